@@ -1,0 +1,1 @@
+"""torch -> ONNX: split a trained network into front/middle/rear graphs, bundles, Triton."""

@@ -1,0 +1,120 @@
+"""The ``evtool`` command line: a thin typer layer over library functions.
+
+Commands parse options and call one function; heavy imports (torch, onnx, pycolmap) happen
+inside the commands that need them, so ``evtool --help`` and the device commands work without
+torch. Errors a user can cause (:class:`runtime.errors.EvtoolError`) end as one line on stderr
+and exit code 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from runtime.errors import EvtoolError
+
+app = typer.Typer(
+    name="evtool",
+    help="Privacy-preserving visual localization with event cameras.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+log = logging.getLogger("evtool")
+
+WidthOpt = Annotated[int | None, typer.Option("--width", help="Sensor width (overrides the file).")]
+HeightOpt = Annotated[int | None, typer.Option("--height", help="Sensor height (overrides the file).")]
+FormatOpt = Annotated[str | None, typer.Option("--format", help="ecd|dat|h5|aedat4|npz (default: detect).")]
+
+
+@app.callback()
+def _main(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logging.")] = False
+          ) -> None:
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+
+
+def _size(width: int | None, height: int | None) -> dict[str, int | None]:
+    if (width is None) != (height is None):
+        raise EvtoolError("give both --width and --height, or neither")
+    return {"width": width, "height": height}
+
+
+@app.command()
+def info(
+    file: Annotated[Path, typer.Argument(help="Event file or scene directory.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    width: WidthOpt = None,
+    height: HeightOpt = None,
+    format: FormatOpt = None,
+) -> None:
+    """Format, event count, duration, rate, sensor size and polarity balance of an event file."""
+    from runtime.events import open_events, summarize
+
+    stats = summarize(open_events(file, format=format, **_size(width, height)))
+    if as_json:
+        typer.echo(json.dumps(stats))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=str(file), show_header=False)
+    rows = [
+        ("format", stats["format"]),
+        ("events", f"{stats['count']:,}"),
+        ("sensor", f"{stats['width']} x {stats['height']}"),
+        ("time", f"{stats['t_start_us']} .. {stats['t_end_us']} us"),
+        ("duration", f"{stats['duration_s']:.3f} s"),
+        ("rate", f"{stats['rate_ev_per_s'] / 1e6:.3f} Mev/s"),
+        ("polarity", f"{stats['positive_ratio']:.1%} positive"),
+    ]
+    for k, v in rows:
+        table.add_row(k, v)
+    Console().print(table)
+
+
+@app.command()
+def voxel(
+    file: Annotated[Path, typer.Argument(help="Event file or scene directory.")],
+    out: Annotated[Path, typer.Option("--out", help="Output .npy: [num_windows, B, H, W] float32.")],
+    bins: Annotated[int, typer.Option("--bins", min=1, help="Temporal bins B per window.")] = 5,
+    window_events: Annotated[int | None, typer.Option(
+        "--window-events", min=1, help="Events per window (default 0.35*W*H).")] = None,
+    window_ms: Annotated[float | None, typer.Option(
+        "--window-ms", min=0.001, help="Fixed window duration in ms instead.")] = None,
+    width: WidthOpt = None,
+    height: HeightOpt = None,
+    format: FormatOpt = None,
+    no_normalize: Annotated[bool, typer.Option("--no-normalize", help="Skip E2VID normalisation.")] = False,
+) -> None:
+    """Cut events into windows and write their E2VID voxel grids."""
+    from runtime.pipeline import write_voxels
+    from runtime.windows import WindowSpec
+
+    spec = WindowSpec(num_events=window_events,
+                      duration_us=None if window_ms is None else int(round(window_ms * 1000)))
+    n, shape = write_voxels(file, out, spec=spec, num_bins=bins, normalize=not no_normalize,
+                            format=format, **_size(width, height))
+    typer.echo(f"wrote {n} windows {shape} to {out}")
+
+
+def main() -> None:
+    """Console entry point: user errors become one line and exit code 2."""
+    try:
+        app()
+    except EvtoolError as e:
+        typer.echo(f"evtool: error: {e}", err=True)
+        raise SystemExit(2) from None
+    except KeyboardInterrupt:
+        typer.echo("evtool: interrupted", err=True)
+        raise SystemExit(130) from None
+
+
+if __name__ == "__main__":
+    main()
