@@ -104,6 +104,46 @@ def voxel(
     typer.echo(f"wrote {n} windows {shape} to {out}")
 
 
+def _parse_size(size: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in size.lower().split("x"))
+    except ValueError:
+        raise EvtoolError(f"--size must look like 240x180, got {size!r}") from None
+    return w, h
+
+
+@app.command()
+def simulate(
+    out_dir: Annotated[Path, typer.Argument(help="Scene directory to write (ECD layout).")],
+    preset: Annotated[str, typer.Option(help="room | fast | dark | people")] = "room",
+    seed: Annotated[int, typer.Option(help="Random seed (deterministic).")] = 0,
+    duration: Annotated[float, typer.Option(help="Seconds of events.", min=0.01)] = 6.0,
+    size: Annotated[str, typer.Option(help="Sensor size WxH.")] = "240x180",
+    fps_render: Annotated[float | None, typer.Option(
+        "--fps-render", help="Render rate (default: the preset's).")] = None,
+    no_txt: Annotated[bool, typer.Option("--no-txt", help="Skip events.txt (keep .npz).")] = False,
+) -> None:
+    """Simulate an event camera in a textured room along a known trajectory."""
+    from toolkit.simulator import preset_config, simulate_scene
+
+    w, h = _parse_size(size)
+    cfg = preset_config(preset, seed=seed, duration_s=duration, width=w, height=h,
+                        fps_render=fps_render)
+    path = simulate_scene(out_dir, cfg, txt=not no_txt)
+    typer.echo(f"wrote {cfg.preset} scene ({duration:g} s, {w}x{h}, seed {seed}) to {path}")
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option(help="Output directory.")] = Path("demo-out"),
+    duration: Annotated[float, typer.Option(help="Seconds of simulated events.")] = 4.0,
+) -> None:
+    """End-to-end demo on built-in synthetic data (grows with the pipeline)."""
+    from toolkit.demo import run_demo
+
+    run_demo(out=out, duration_s=duration)
+
+
 def main() -> None:
     """Console entry point: user errors become one line and exit code 2."""
     try:

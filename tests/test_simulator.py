@@ -1,0 +1,159 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from runtime.events import read_events
+from runtime.geometry import invert_pose, project
+from toolkit.simulator import load_scene, preset_config, simulate, write_scene
+from toolkit.simulator.esim import EventSensor, SensorModel
+
+DURATION = 1.0
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("scenes")
+    out = {}
+    for preset in ("room", "fast", "dark", "people"):
+        out[preset] = write_scene(simulate(preset_config(preset, duration_s=DURATION, seed=3)),
+                                  root / preset)
+    return out
+
+
+def test_physics_events_integrate_to_log_intensity_change() -> None:
+    rng = np.random.default_rng(0)
+    w, h = 40, 30
+    model = SensorModel(refractory_us=0, noise_rate_hz=0, hot_pixels=0)
+    sensor = EventSensor(w, h, model, rng)
+    frames = [np.clip(rng.uniform(0.05, 1.0, (h, w)), 0, 1).astype(np.float32)]
+    for _ in range(6):
+        frames.append(np.clip(frames[-1] * rng.uniform(0.6, 1.6, (h, w)), 0.01, 1).astype(np.float32))
+    sensor.reset(frames[0], 0.0)
+    events = [sensor.step(f, 1000.0 * (i + 1)) for i, f in enumerate(frames[1:])]
+    ev = np.concatenate(events)
+    idx = ev["y"].astype(int) * w + ev["x"]
+    c = np.where(ev["p"] > 0, sensor.cpos[idx], -sensor.cneg[idx])
+    integrated = np.bincount(idx, weights=c, minlength=w * h)
+    dl = sensor.log_intensity(frames[-1]) - sensor.log_intensity(frames[0])
+    resid = dl - integrated
+    # the residual stays inside one threshold (what has not crossed yet)
+    assert np.all(resid < sensor.cpos + 1e-9) and np.all(resid > -sensor.cneg - 1e-9)
+    assert len(ev) > 1000
+    assert np.all(np.diff(ev["t"]) >= 0)
+    # a static image makes no events
+    static = sensor.step(frames[-1], 10_000.0)
+    assert len(static) == 0
+
+
+def test_refractory_period_respected() -> None:
+    rng = np.random.default_rng(1)
+    model = SensorModel(refractory_us=500, noise_rate_hz=0, hot_pixels=0, contrast=0.05)
+    s = EventSensor(8, 8, model, rng)
+    s.reset(np.full((8, 8), 0.05, np.float32), 0.0)
+    ev = s.step(np.full((8, 8), 1.0, np.float32), 1000.0)  # many crossings in 1 ms
+    for pix in np.unique(ev["y"].astype(int) * 8 + ev["x"]):
+        t = ev["t"][(ev["y"].astype(int) * 8 + ev["x"]) == pix]
+        assert np.all(np.diff(t) >= 499)
+
+
+def test_files_parse_with_our_readers(scenes: dict[str, Path]) -> None:
+    for path in scenes.values():
+        txt = read_events(path / "events.txt")  # ECD default 240x180
+        npz = read_events(path / "events.npz")
+        np.testing.assert_array_equal(txt.events, npz.events)
+        assert (txt.width, txt.height) == (240, 180)
+        sc = load_scene(path)
+        assert len(sc.frame_paths) == sc.meta["num_frames"] > 10
+        assert sc.frame(0).shape == (180, 240)
+        assert len(sc.pose_times_us) == int(DURATION * sc.meta["config"]["fps_render"]) + 1
+        rate = len(npz) / npz.duration_s
+        assert 1e5 < rate < 5e6, rate
+
+
+def test_geometry_markers_land_where_frames_show_them(scenes: dict[str, Path]) -> None:
+    sc = load_scene(scenes["room"])
+    markers = np.asarray(sc.meta["markers"])
+    checked = 0
+    for i in range(0, len(sc.frame_paths), 2):
+        r_wc, c = sc.pose_at(sc.frame_times_us[i])
+        r_cw, t_cw = invert_pose(r_wc, c)
+        uv, z = project(markers, r_cw, t_cw, sc.k)
+        img = sc.frame(i).astype(np.float64)
+        for (u, v), depth in zip(uv, z, strict=True):
+            if depth <= 0.3 or not (12 <= u < sc.width - 12 and 12 <= v < sc.height - 12):
+                continue
+            y0, x0 = int(round(v)) - 8, int(round(u)) - 8
+            win = img[y0:y0 + 17, x0:x0 + 17]
+            bright = np.clip(win - 0.5 * (win.max() + win.min()), 0, None)
+            if win.max() - win.min() < 100:
+                continue  # dot too small at this distance
+            yy, xx = np.mgrid[0:17, 0:17]
+            cy, cx = (bright * yy).sum() / bright.sum() + y0, (bright * xx).sum() / bright.sum() + x0
+            assert np.hypot(cx - u, cy - v) < 1.0, (i, u, v, cx, cy)
+            checked += 1
+    assert checked >= 3
+
+
+def _sharpness(sc_path: Path) -> tuple[float, float, float]:
+    sc = load_scene(sc_path)
+    imgs = np.stack([sc.frame(i) for i in range(len(sc.frame_paths))]).astype(np.float32) / 255
+    blur = [cv2.GaussianBlur(im, (0, 0), 1.0) for im in imgs]  # so sensor noise is not "sharp"
+    gx = np.stack([cv2.Sobel(b, cv2.CV_32F, 1, 0) for b in blur])
+    gy = np.stack([cv2.Sobel(b, cv2.CV_32F, 0, 1) for b in blur])
+    return float(np.hypot(gx, gy).mean()), float(imgs.mean()), float(imgs.std(axis=(1, 2)).mean())
+
+
+def test_presets_differ_as_claimed(scenes: dict[str, Path]) -> None:
+    room, fast, dark = (_sharpness(scenes[p]) for p in ("room", "fast", "dark"))
+    assert dark[1] < 0.4 * room[1] and dark[2] < 0.5 * room[2]  # low mean and contrast
+    n_room = len(read_events(scenes["room"]))
+    n_fast = len(read_events(scenes["fast"]))
+    assert n_fast > 1.5 * n_room  # faster motion, more events per second
+    people = load_scene(scenes["people"])
+    masks = [cv2.imread(str(people.root / f"masks/mask_{i:08d}.png"), 0)
+             for i in range(len(people.frame_paths))]
+    assert all(m is not None and (m > 0).mean() > 0.01 for m in masks)
+    assert not (scenes["room"] / "masks").exists()
+
+
+def test_deterministic_for_a_seed() -> None:
+    a = simulate(preset_config("room", duration_s=0.2, seed=5, width=64, height=48))
+    b = simulate(preset_config("room", duration_s=0.2, seed=5, width=64, height=48))
+    c = simulate(preset_config("room", duration_s=0.2, seed=6, width=64, height=48))
+    np.testing.assert_array_equal(a.events.events, b.events.events)
+    np.testing.assert_array_equal(a.frames, b.frames)
+    assert len(c.events) != len(a.events) or not np.array_equal(c.events.events, a.events.events)
+
+
+def test_cli_simulate(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from toolkit.cli import app
+
+    r = CliRunner().invoke(app, ["simulate", str(tmp_path / "s"), "--preset", "people",
+                                 "--duration", "0.3", "--size", "64x48", "--seed", "1"])
+    assert r.exit_code == 0, r.output
+    rec = read_events(tmp_path / "s")  # sensor size from scene.yaml
+    assert (rec.width, rec.height) == (64, 48)
+    bad = CliRunner().invoke(app, ["simulate", str(tmp_path / "t"), "--preset", "nope"])
+    assert bad.exit_code != 0
+
+
+def _grad(img: np.ndarray) -> float:
+    b = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 1.0)
+    return float(np.hypot(cv2.Sobel(b, cv2.CV_32F, 1, 0), cv2.Sobel(b, cv2.CV_32F, 0, 1)).mean())
+
+
+def test_fast_preset_frames_carry_motion_blur() -> None:
+    """Sharpness of the intensity frames relative to the sharp scene at the same instant."""
+    ratios = {}
+    for preset in ("room", "fast"):
+        r = simulate(preset_config(preset, duration_s=2.5, seed=3, width=120, height=90))
+        ratios[preset] = np.mean([_grad(f / 255.0) / _grad(s) for f, s in zip(r.frames, r.sharp,
+                                                                                strict=True)])
+    assert ratios["room"] > 0.9
+    assert ratios["fast"] < 0.9 * ratios["room"]

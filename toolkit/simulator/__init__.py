@@ -1,0 +1,18 @@
+"""Event-camera simulator: a textured 3D room, smooth 6DoF trajectories, ESIM-style events,
+intensity frames, face sprites, written in the ECD / DAVIS240C layout (numpy + opencv only).
+"""
+
+from toolkit.simulator.simulate import (
+                                        PRESETS,
+                                        Scene,
+                                        SimConfig,
+                                        SimResult,
+                                        load_scene,
+                                        preset_config,
+                                        simulate,
+                                        simulate_scene,
+                                        write_scene,
+)
+
+__all__ = ["PRESETS", "Scene", "SimConfig", "SimResult", "load_scene", "preset_config",
+           "simulate", "simulate_scene", "write_scene"]

@@ -1,0 +1,221 @@
+"""A textured 3D room of planar quads, rendered with a pinhole camera by ray casting.
+
+World frame: x right, y forward, z up, metres; the room spans ``[0, X] x [0, Y] x [0, Z]``.
+Each :class:`Quad` is ``origin + s·u + t·v`` for ``s, t`` in [0, 1] (``u`` ⟂ ``v``) with its
+own procedural texture. Rendering casts one ray per pixel centre (OpenCV convention),
+intersects every quad at once (one matrix product for all quads), keeps the nearest hit and
+samples the textures, packed in one atlas, with a single bilinear ``cv2.remap``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+TEXELS_PER_M = 160.0  # ~1.5 texels per pixel at 2 m for fx = 200 px
+
+
+@dataclass(frozen=True)
+class Quad:
+    origin: np.ndarray  # [3] world
+    u: np.ndarray  # [3] edge along the texture's x (length = width in m)
+    v: np.ndarray  # [3] edge along the texture's y
+    texture: np.ndarray  # [h, w] float32 in [0, 1]
+    name: str = ""
+
+    def point(self, s: float, t: float) -> np.ndarray:
+        return self.origin + s * self.u + t * self.v
+
+
+@dataclass(frozen=True)
+class Marker:
+    """A fiducial: a white dot at ``position`` on a black square (for geometry tests)."""
+
+    position: np.ndarray
+    quad: str
+
+
+def procedural_texture(h: int, w: int, rng: np.random.Generator, *, poster: bool = False
+                       ) -> np.ndarray:
+    """Rich, non-repeating texture: multi-scale noise plus random shapes, strokes and text-like
+    marks, so SIFT finds distinctive features and edges run in every direction."""
+    # smooth multi-octave noise as a base
+    img = np.zeros((h, w), np.float32)
+    for octave, amp in ((4, 0.5), (12, 0.25), (32, 0.08)):
+        small = rng.random((max(2, h * octave // 512), max(2, w * octave // 512))).astype(np.float32)
+        img += amp * cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
+    base = float(rng.uniform(0.35, 0.65))
+    img = (img - img.mean()) / max(float(np.ptp(img)), 1e-6) * 0.3 + base
+    area = h * w
+    n_shapes = int(area / (2500 if poster else 9000)) + 6
+    for _ in range(n_shapes):
+        kind = rng.integers(0, 5)
+        c = float(rng.uniform(0.02, 0.98))
+        x, y = int(rng.integers(0, w)), int(rng.integers(0, h))
+        size = int(rng.integers(4, max(6, min(h, w) // (4 if poster else 8))))
+        if kind == 0:
+            cv2.rectangle(img, (x, y), (x + size, y + int(size * rng.uniform(0.3, 1.5))), c, -1)
+        elif kind == 1:
+            cv2.circle(img, (x, y), size // 2, c, -1, lineType=cv2.LINE_AA)
+        elif kind == 2:
+            x2, y2 = x + int(rng.integers(-3 * size, 3 * size)), y + int(rng.integers(-3 * size, 3 * size))
+            cv2.line(img, (x, y), (x2, y2), c, int(rng.integers(1, 4)), lineType=cv2.LINE_AA)
+        elif kind == 3:
+            pts = (np.array([x, y]) + rng.integers(-size, size, (int(rng.integers(3, 7)), 2)))
+            cv2.fillPoly(img, [pts.astype(np.int32)], c, lineType=cv2.LINE_AA)
+        else:
+            cv2.ellipse(img, (x, y), (size, max(2, size // 2)), float(rng.uniform(0, 180)), 0, 360,
+                        c, int(rng.integers(1, 3)), lineType=cv2.LINE_AA)
+    img = cv2.GaussianBlur(img, (0, 0), 0.8)
+    return np.clip(img, 0.0, 1.0)
+
+
+def _quad(origin: list[float], u: list[float], v: list[float], rng: np.random.Generator,
+          name: str, poster: bool = False) -> Quad:
+    o, uu, vv = (np.asarray(a, np.float64) for a in (origin, u, v))
+    w = max(8, int(np.linalg.norm(uu) * TEXELS_PER_M))
+    h = max(8, int(np.linalg.norm(vv) * TEXELS_PER_M))
+    return Quad(o, uu, vv, procedural_texture(h, w, rng, poster=poster), name)
+
+
+def _put_marker(q: Quad, s: float, t: float, radius_m: float = 0.05) -> Marker:
+    """Paint a black square with a white centre dot on the quad's texture at (s, t)."""
+    h, w = q.texture.shape
+    cx, cy = s * (w - 1), t * (h - 1)
+    r = radius_m * TEXELS_PER_M
+    cv2.rectangle(q.texture, (int(cx - 2.2 * r), int(cy - 2.2 * r)),
+                  (int(cx + 2.2 * r), int(cy + 2.2 * r)), 0.0, -1)
+    shift = 4  # sub-texel accurate centre
+    cv2.circle(q.texture, (int(round(cx * 16)), int(round(cy * 16))), int(round(r * 16)), 1.0, -1,
+               lineType=cv2.LINE_AA, shift=shift)
+    return Marker(q.point(s, t), q.name)
+
+
+class Room:
+    """Walls, floor, ceiling, boxes and posters with procedural textures."""
+
+    def __init__(self, size: tuple[float, float, float] = (6.0, 5.0, 3.0), seed: int = 0,
+                 num_boxes: int = 3, num_posters: int = 4) -> None:
+        rng = np.random.default_rng(seed)
+        X, Y, Z = size
+        self.size = size
+        q: list[Quad] = [
+            _quad([0, 0, 0], [X, 0, 0], [0, Y, 0], rng, "floor"),
+            _quad([0, Y, Z], [X, 0, 0], [0, -Y, 0], rng, "ceiling"),
+            _quad([0, Y, Z], [X, 0, 0], [0, 0, -Z], rng, "wall_north"),  # y = Y, faces -y
+            _quad([X, 0, Z], [-X, 0, 0], [0, 0, -Z], rng, "wall_south"),
+            _quad([0, 0, Z], [0, Y, 0], [0, 0, -Z], rng, "wall_west"),
+            _quad([X, Y, Z], [0, -Y, 0], [0, 0, -Z], rng, "wall_east"),
+        ]
+        walls = q[2:6]
+        for i in range(num_posters):  # posters 1 cm in front of the walls
+            wall = walls[i % 4]
+            n = np.cross(wall.u, wall.v)
+            n /= np.linalg.norm(n)
+            if np.dot(n, np.array([X, Y, Z]) / 2 - wall.point(0.5, 0.5)) < 0:
+                n = -n  # towards the room's inside
+            # posters stay left of s = 0.7, clear of the fiducial markers (s >= 0.75)
+            s0, t0 = rng.uniform(0.1, 0.45), rng.uniform(0.15, 0.45)
+            ws, hs = rng.uniform(0.12, 0.25), rng.uniform(0.2, 0.35)
+            o = wall.point(s0, t0) + 0.01 * n
+            q.append(_quad(list(o), list(wall.u * ws), list(wall.v * hs), rng, f"poster{i}", poster=True))
+        for i in range(num_boxes):
+            bw, bd, bh = rng.uniform(0.4, 0.9, 3)
+            x0 = rng.uniform(0.3, X - bw - 0.3)
+            y0 = rng.choice([rng.uniform(0.2, 0.8), rng.uniform(Y - bd - 0.8, Y - bd - 0.2)])
+            p = np.array([x0, y0, 0.0])
+            top = [p[0], p[1] + bd, bh]
+            q += [
+                _quad(top, [bw, 0, 0], [0, -bd, 0], rng, f"box{i}_top"),
+                _quad([p[0], p[1], bh], [bw, 0, 0], [0, 0, -bh], rng, f"box{i}_south"),
+                _quad([p[0] + bw, p[1] + bd, bh], [-bw, 0, 0], [0, 0, -bh], rng, f"box{i}_north"),
+                _quad([p[0], p[1] + bd, bh], [0, -bd, 0], [0, 0, -bh], rng, f"box{i}_west"),
+                _quad([p[0] + bw, p[1], bh], [0, bd, 0], [0, 0, -bh], rng, f"box{i}_east"),
+            ]
+        # fiducial markers on the walls (known 3D points for tests)
+        self.markers = [_put_marker(w, s, t) for w, (s, t) in
+                        zip(walls, [(0.8, 0.2), (0.85, 0.25), (0.75, 0.3), (0.9, 0.2)], strict=True)]
+        self.quads = q
+        self._build_atlas()
+
+    def _build_atlas(self) -> None:
+        width = max(qd.texture.shape[1] for qd in self.quads) + 2
+        offsets = []
+        rows = []
+        y = 0
+        for qd in self.quads:
+            h, w = qd.texture.shape
+            pad = np.zeros((h + 2, width), np.float32)
+            pad[1:h + 1, 1:w + 1] = qd.texture
+            pad[0, 1:w + 1], pad[h + 1, 1:w + 1] = qd.texture[0], qd.texture[-1]
+            pad[:, 0], pad[:, w + 1] = pad[:, 1], pad[:, w]
+            rows.append(pad)
+            offsets.append((1.0, y + 1.0, w - 1.0, h - 1.0))
+            y += h + 2
+        self.atlas = np.concatenate(rows, 0)
+        if self.atlas.shape[0] >= 32767:
+            raise ValueError("texture atlas too tall for cv2.remap; lower TEXELS_PER_M")
+        self._offsets = np.asarray(offsets, np.float32)  # x0, y0, sx, sy per quad
+        self._origins = np.stack([qd.origin for qd in self.quads])
+        self._u = np.stack([qd.u for qd in self.quads])
+        self._v = np.stack([qd.v for qd in self.quads])
+
+    def _visible(self, r_cw: np.ndarray, t_cw: np.ndarray, k: np.ndarray, width: int,
+                 height: int) -> np.ndarray:
+        """Indices of quads that may cover a pixel (conservative frustum test on corners)."""
+        corners = np.stack([self._origins, self._origins + self._u, self._origins + self._v,
+                            self._origins + self._u + self._v], 1)  # [Q, 4, 3]
+        xc = corners @ r_cw.T + t_cw
+        z = xc[..., 2]
+        in_front = z > 1e-3
+        keep = in_front.any(1)
+        all_front = in_front.all(1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            px = k[0, 0] * xc[..., 0] / z + k[0, 2]
+            py = k[1, 1] * xc[..., 1] / z + k[1, 2]
+        outside = ((px < -1).all(1) | (px > width).all(1) | (py < -1).all(1)
+                   | (py > height).all(1))
+        keep &= ~(all_front & outside)
+        return np.flatnonzero(keep)
+
+    def render(self, r_cw: np.ndarray, t_cw: np.ndarray, k: np.ndarray, width: int, height: int,
+               rays: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Intensity image [H, W] float32 in [0, 1] and depth [H, W] for ``cam_from_world``."""
+        if rays is None:
+            rays = pixel_rays(k, width, height)
+        keep = self._visible(r_cw, t_cw, k, width, height)
+        o = self._origins[keep] @ r_cw.T + t_cw  # quad origins in the camera frame [Q, 3]
+        u = self._u[keep] @ r_cw.T
+        v = self._v[keep] @ r_cw.T
+        n = np.cross(u, v)
+        # all dot products in one product: rows n, u, v of every quad against every ray
+        m = np.concatenate([n, u, v]).astype(np.float32) @ rays  # [3Q, N]
+        nq = len(keep)
+        den, ru, rv = m[:nq], m[nq:2 * nq], m[2 * nq:]
+        no = np.einsum("qi,qi->q", n, o).astype(np.float32)[:, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam = no / den  # depth along the ray (ray z = 1)
+            s = (lam * ru - np.einsum("qi,qi->q", u, o)[:, None]) / np.einsum("qi,qi->q", u, u)[:, None]
+            t = (lam * rv - np.einsum("qi,qi->q", v, o)[:, None]) / np.einsum("qi,qi->q", v, v)[:, None]
+            valid = (lam > 1e-3) & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
+        lam = np.where(valid, lam, np.inf)
+        best = np.argmin(lam, axis=0)
+        cols = np.arange(lam.shape[1])
+        depth = lam[best, cols]
+        sb, tb = s[best, cols], t[best, cols]
+        off = self._offsets[keep][best]
+        mapx = (off[:, 0] + sb * off[:, 2]).astype(np.float32).reshape(height, width)
+        mapy = (off[:, 1] + tb * off[:, 3]).astype(np.float32).reshape(height, width)
+        img = cv2.remap(self.atlas, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        hit = np.isfinite(depth).reshape(height, width)
+        img = np.where(hit, img, 0.5).astype(np.float32)
+        return img, depth.reshape(height, width)
+
+
+def pixel_rays(k: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Camera-frame rays (z = 1) through every pixel centre, [3, H*W] float32."""
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    return (np.linalg.inv(k) @ pix).astype(np.float32)

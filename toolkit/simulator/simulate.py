@@ -1,0 +1,285 @@
+"""Synthetic scenes with ground truth, in the ECD / DAVIS240C layout.
+
+``simulate(config)`` renders the room along the trajectory at ``fps_render``, feeds every
+frame to the event sensor (:mod:`toolkit.simulator.esim`) and forms intensity-camera frames
+at ``aps_fps`` by averaging the render frames inside each exposure (motion blur) with the
+preset's gain and noise. ``write_scene`` writes::
+
+    events.txt       t x y p (seconds, polarity 0/1: ECD)    events.npz  the same, for speed
+    images.txt       t images/frame_XXXXXXXX.png             images/     8-bit frames
+    groundtruth.txt  t px py pz qx qy qz qw (world_from_cam, at the render rate)
+    calib.txt        fx fy cx cy k1 k2 p1 p2 k3 (OpenCV pixel centres, no distortion)
+    scene.yaml       every setting, the seed, the sensor size and the fiducial markers
+    masks.txt, masks/  (people preset) face masks of each frame
+
+Deterministic for a given seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from runtime.errors import EvtoolError
+from runtime.events import Recording, write_events
+from runtime.geometry import intrinsics_matrix, rotmat_to_quat
+from runtime.progress import progress
+from toolkit.simulator.esim import EventSensor, SensorModel
+from toolkit.simulator.people import draw_faces, make_faces
+from toolkit.simulator.scene import Room, pixel_rays
+from toolkit.simulator.trajectory import Trajectory, TrajectorySpec
+
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    preset: str = "room"
+    seed: int = 0
+    duration_s: float = 6.0
+    width: int = 240
+    height: int = 180
+    fps_render: float = 200.0
+    aps_fps: float = 20.0
+    exposure_ms: float = 5.0
+    illumination: float = 1.0  # scene radiance scale seen by both sensors
+    aps_gain: float = 1.0
+    aps_noise: float = 0.004  # std of additive read noise on APS frames
+    speed: float = 1.0
+    faces: int = 0
+    room_size: tuple[float, float, float] = (6.0, 5.0, 3.0)
+    sensor: SensorModel = field(default_factory=SensorModel)
+
+    @property
+    def focal(self) -> float:
+        return 200.0 * self.width / 240.0  # DAVIS240C-like field of view
+
+    @property
+    def intrinsics(self) -> np.ndarray:
+        return intrinsics_matrix(self.focal, self.focal, (self.width - 1) / 2, (self.height - 1) / 2)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "room": {},
+    "fast": {"speed": 3.0, "fps_render": 500.0, "exposure_ms": 40.0},
+    "dark": {"illumination": 0.1, "aps_gain": 2.0, "aps_noise": 0.03, "exposure_ms": 20.0,
+             "sensor": SensorModel(contrast=0.25, contrast_spread=0.05, noise_rate_hz=1.0,
+                                   hot_pixels=6)},
+    "people": {"faces": 2},
+}
+
+
+def preset_config(name: str, **overrides: Any) -> SimConfig:
+    """The named preset with ``overrides`` (checked against :class:`SimConfig`'s fields)."""
+    if name not in PRESETS:
+        raise EvtoolError(f"unknown preset {name!r} (expected one of {', '.join(PRESETS)})")
+    fields = {f.name for f in dataclasses.fields(SimConfig)}
+    bad = set(overrides) - fields
+    if bad:
+        raise EvtoolError(f"unknown simulator settings: {', '.join(sorted(bad))}")
+    cfg = {**PRESETS[name], **{k: v for k, v in overrides.items() if v is not None}}
+    c = SimConfig(preset=name, **cfg)
+    if c.width < 16 or c.height < 16:
+        raise EvtoolError(f"sensor size {c.width}x{c.height} too small (min 16x16)")
+    if c.duration_s <= 0 or c.fps_render <= 0 or c.aps_fps <= 0:
+        raise EvtoolError("duration, render rate and frame rate must be positive")
+    return c
+
+
+@dataclass
+class SimResult:
+    config: SimConfig
+    events: Recording
+    frame_times_us: np.ndarray  # [F]
+    frames: np.ndarray  # [F, H, W] uint8, intensity camera (blur/noise as the preset says)
+    sharp: np.ndarray  # [F, H, W] float32 in [0, 1], the sharp scene at the frame time
+    masks: np.ndarray | None  # [F, H, W] uint8 face masks (people preset)
+    pose_times_us: np.ndarray  # [P]
+    positions: np.ndarray  # [P, 3] world_from_cam centre
+    quats: np.ndarray  # [P, 4] world_from_cam rotation (qx, qy, qz, qw)
+    markers: np.ndarray  # [M, 3] world points of the fiducials
+
+
+def simulate(config: SimConfig, *, show_progress: bool | None = None) -> SimResult:
+    """Run the simulator in memory."""
+    c = config
+    rng = np.random.default_rng(c.seed)
+    room = Room(c.room_size, seed=c.seed)
+    traj = Trajectory(c.room_size, TrajectorySpec(speed=c.speed), c.seed)
+    k = c.intrinsics
+    rays = pixel_rays(k, c.width, c.height)
+    sensor = EventSensor(c.width, c.height, c.sensor, np.random.default_rng(c.seed + 1))
+    faces = make_faces(c.faces, c.width, c.height, np.random.default_rng(c.seed + 2))
+    n_render = int(round(c.duration_s * c.fps_render)) + 1
+    render_t = np.arange(n_render) / c.fps_render  # seconds
+    step = max(1, int(round(c.fps_render / c.aps_fps)))
+    half_exp = max(0, int(round(c.exposure_ms * 1e-3 * c.fps_render / 2)))
+    aps_idx = np.arange(half_exp, n_render - half_exp, step)
+    aps_slot = {int(i): j for j, i in enumerate(aps_idx)}
+    frames = np.zeros((len(aps_idx), c.height, c.width), np.uint8)
+    sharp = np.zeros((len(aps_idx), c.height, c.width), np.float32)
+    masks = np.zeros_like(frames) if faces else None
+    exposure: dict[int, list[np.ndarray]] = {}
+    positions = np.zeros((n_render, 3))
+    rots = np.zeros((n_render, 3, 3))
+    chunks = []
+    with progress(f"simulating {c.preset}", total=n_render, unit="frames",
+                  enabled=show_progress) as bar:
+        for i, t in enumerate(render_t):
+            r_wc, center = traj.world_from_cam(t)
+            positions[i], rots[i] = center, r_wc
+            r_cw = r_wc.T
+            img, _ = room.render(r_cw, -r_cw @ center, k, c.width, c.height, rays)
+            mask = None
+            if faces:
+                img, mask = draw_faces(img, faces, t)
+            img = img * c.illumination
+            chunks.append(sensor.step(img, t * 1e6))
+            # exposures this frame contributes to
+            for j in range(i - half_exp, i + half_exp + 1):
+                if j in aps_slot:
+                    exposure.setdefault(j, []).append(img)
+            if i in aps_slot:
+                sharp[aps_slot[i]] = img / max(c.illumination, 1e-6)
+                if masks is not None and mask is not None:
+                    masks[aps_slot[i]] = mask
+            done = i - half_exp
+            if done in aps_slot:
+                frames[aps_slot[done]] = _aps_frame(np.mean(exposure.pop(done), 0), c, rng)
+            bar.advance(1)
+    ev = np.concatenate(chunks)
+    return SimResult(
+        config=c, events=Recording(ev, c.width, c.height),
+        frame_times_us=np.rint(render_t[aps_idx] * 1e6).astype(np.int64), frames=frames,
+        sharp=sharp, masks=masks, pose_times_us=np.rint(render_t * 1e6).astype(np.int64),
+        positions=positions, quats=rotmat_to_quat(rots),
+        markers=np.stack([m.position for m in room.markers]))
+
+
+def _aps_frame(radiance: np.ndarray, c: SimConfig, rng: np.random.Generator) -> np.ndarray:
+    """Intensity-camera frame: gain, shot + read noise, 8-bit quantisation."""
+    v = radiance * c.aps_gain
+    if c.aps_noise > 0:  # read noise + shot noise (std ~ sqrt of the signal)
+        sigma = c.aps_noise + 0.01 * np.sqrt(np.maximum(v, 0))
+        v = v + rng.normal(0.0, 1.0, v.shape) * sigma
+    return np.clip(np.rint(v * 255), 0, 255).astype(np.uint8)
+
+
+def write_scene(result: SimResult, out_dir: str | Path, *, txt: bool = True, npz: bool = True
+                ) -> Path:
+    """Write the ECD-layout scene directory; returns it."""
+    out = Path(out_dir)
+    c = result.config
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    if txt:
+        write_events(out / "events.txt", result.events)
+    if npz:
+        write_events(out / "events.npz", result.events)
+    lines = []
+    for j, (t, f) in enumerate(zip(result.frame_times_us, result.frames, strict=True)):
+        name = f"images/frame_{j:08d}.png"
+        cv2.imwrite(str(out / name), f)
+        lines.append(f"{t / 1e6:.6f} {name}")
+    (out / "images.txt").write_text("\n".join(lines) + "\n")
+    if result.masks is not None:
+        (out / "masks").mkdir(exist_ok=True)
+        mlines = []
+        for j, (t, m) in enumerate(zip(result.frame_times_us, result.masks, strict=True)):
+            name = f"masks/mask_{j:08d}.png"
+            cv2.imwrite(str(out / name), m)
+            mlines.append(f"{t / 1e6:.6f} {name}")
+        (out / "masks.txt").write_text("\n".join(mlines) + "\n")
+    gt = np.column_stack([result.pose_times_us / 1e6, result.positions, result.quats])
+    np.savetxt(out / "groundtruth.txt", gt, fmt="%.6f " + " ".join(["%.9f"] * 7))
+    k = c.intrinsics
+    (out / "calib.txt").write_text(f"{k[0, 0]:.6f} {k[1, 1]:.6f} {k[0, 2]:.6f} {k[1, 2]:.6f} 0 0 0 0 0\n")
+    import yaml
+
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "generator": "evtool simulate",
+        "width": c.width,
+        "height": c.height,
+        "num_events": len(result.events),
+        "num_frames": int(len(result.frames)),
+        "markers": result.markers.round(6).tolist(),
+        "config": _plain(dataclasses.asdict(c)),
+    }
+    (out / "scene.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    return out
+
+
+def _plain(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def simulate_scene(out_dir: str | Path, config: SimConfig, **write_kw: Any) -> Path:
+    """``simulate`` then ``write_scene``."""
+    return write_scene(simulate(config), out_dir, **write_kw)
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A scene directory read back: events, frames, poses, intrinsics."""
+
+    root: Path
+    width: int
+    height: int
+    k: np.ndarray
+    frame_times_us: np.ndarray
+    frame_paths: list[Path]
+    pose_times_us: np.ndarray
+    positions: np.ndarray
+    quats: np.ndarray
+    meta: dict[str, Any]
+
+    def frame(self, i: int) -> np.ndarray:
+        img = cv2.imread(str(self.frame_paths[i]), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise EvtoolError(f"{self.frame_paths[i]}: cannot read image")
+        return img
+
+    def pose_at(self, t_us: float) -> tuple[np.ndarray, np.ndarray]:
+        """world_from_cam (R_wc, c) at ``t_us`` (nearest ground-truth sample)."""
+        from runtime.geometry import quat_to_rotmat
+
+        i = int(np.argmin(np.abs(self.pose_times_us - t_us)))
+        return quat_to_rotmat(self.quats[i]), self.positions[i]
+
+
+def load_scene(root: str | Path) -> Scene:
+    """Read an ECD-layout scene directory (ours or a real ECD sequence)."""
+    root = Path(root)
+    for name in ("images.txt", "groundtruth.txt", "calib.txt"):
+        if not (root / name).is_file():
+            raise EvtoolError(f"{root}: not a scene directory (missing {name})")
+    import yaml
+
+    meta = yaml.safe_load((root / "scene.yaml").read_text()) if (root / "scene.yaml").is_file() else {}
+    cal = np.loadtxt(root / "calib.txt", ndmin=1)
+    k = intrinsics_matrix(*cal[:4])
+    times, paths = [], []
+    for line in (root / "images.txt").read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            t, p = line.split()[:2]
+            times.append(int(round(float(t) * 1e6)))
+            paths.append(root / p)
+    gt = np.loadtxt(root / "groundtruth.txt", ndmin=2)
+    if meta.get("width"):
+        w, h = int(meta["width"]), int(meta["height"])
+    else:
+        first = cv2.imread(str(paths[0]), cv2.IMREAD_GRAYSCALE)
+        h, w = first.shape
+    return Scene(root, w, h, k, np.asarray(times, np.int64), paths,
+                 np.rint(gt[:, 0] * 1e6).astype(np.int64), gt[:, 1:4], gt[:, 4:8], meta)
