@@ -60,3 +60,119 @@ def events_to_voxel_loops(t: np.ndarray, x: np.ndarray, y: np.ndarray, p: np.nda
         for b in range(num_bins):
             out[b, int(y[i]), int(x[i])] += float(p[i]) * max(0.0, 1.0 - abs(b - ts))
     return out
+
+
+# ---- sensor-level filter (paper §Sensor-Level, Appendix B), one voxel at a time -------------
+
+
+def median_filter_loops(e: np.ndarray, window: int) -> np.ndarray:
+    """E_med(l, m, n) = median(E[l-k : l+k+1, m, n]), window truncated at the ends."""
+    t, h, w = e.shape
+    k = window // 2
+    out = np.zeros_like(e, dtype=np.float64)
+    for l in range(t):
+        for m in range(h):
+            for n in range(w):
+                out[l, m, n] = np.median(e[max(0, l - k): l + k + 1, m, n])
+    return out
+
+
+def max_reflection_loops(e: np.ndarray, window: int) -> np.ndarray:
+    """E_ref(l, m, n) = E(l, 2m*-m, 2n*-n), (m*, n*) = first argmax of |E| in the window."""
+    t, h, w = e.shape
+    k = window // 2
+    out = np.zeros_like(e, dtype=np.float64)
+    for l in range(t):
+        for m in range(h):
+            for n in range(w):
+                best, bm, bn = -1.0, m, n
+                for mm in range(max(0, m - k), min(h, m + k + 1)):  # raster order
+                    for nn in range(max(0, n - k), min(w, n + k + 1)):
+                        if abs(e[l, mm, nn]) > best:
+                            best, bm, bn = abs(e[l, mm, nn]), mm, nn
+                rm = min(max(2 * bm - m, 0), h - 1)  # outside the sensor: clamp
+                rn = min(max(2 * bn - n, 0), w - 1)
+                out[l, m, n] = e[l, rm, rn]
+    return out
+
+
+def blend_mask_loops(e: np.ndarray) -> np.ndarray:
+    t, h, w = e.shape
+    es = np.zeros((h, w))
+    for m in range(h):
+        for n in range(w):
+            es[m, n] = sum(abs(float(e[l, m, n])) for l in range(t))
+    mu = es.mean()
+    sigma = np.sqrt(((es - mu) ** 2).mean())
+    return es > mu + sigma
+
+
+def smooth3d_loops(e: np.ndarray, weights_1d: np.ndarray) -> np.ndarray:
+    """Separable 3D filter with replicated borders, as a literal triple sum."""
+    t, h, w = e.shape
+    k = len(weights_1d) // 2
+    out = np.zeros_like(e, dtype=np.float64)
+    for l in range(t):
+        for m in range(h):
+            for n in range(w):
+                acc = 0.0
+                for a in range(-k, k + 1):
+                    for b in range(-k, k + 1):
+                        for c in range(-k, k + 1):
+                            ll = min(max(l + a, 0), t - 1)
+                            mm = min(max(m + b, 0), h - 1)
+                            nn = min(max(n + c, 0), w - 1)
+                            acc += (weights_1d[a + k] * weights_1d[b + k] * weights_1d[c + k]
+                                    * e[ll, mm, nn])
+                out[l, m, n] = acc
+    return out
+
+
+def mean2d_loops(e: np.ndarray, size: int) -> np.ndarray:
+    """Per-bin spatial box mean with replicated borders."""
+    t, h, w = e.shape
+    k = size // 2
+    out = np.zeros_like(e, dtype=np.float64)
+    for l in range(t):
+        for m in range(h):
+            for n in range(w):
+                acc = 0.0
+                for b in range(-k, k + 1):
+                    for c in range(-k, k + 1):
+                        acc += e[l, min(max(m + b, 0), h - 1), min(max(n + c, 0), w - 1)]
+                out[l, m, n] = acc / size ** 2
+    return out
+
+
+def sensor_filter_loops(e: np.ndarray, variant: str = "paper", median: int = 13,
+                        reflect: int = 23, smooth: int = 5, prefilter: int = 3,
+                        mad_k: float = 3.0, dilate: int = 5) -> np.ndarray:
+    """The whole filter, variant by variant, from the loop implementations above."""
+    import cv2
+
+    e = e.astype(np.float64)
+    t, h, w = e.shape
+    src = e
+    if variant == "reference-code":
+        src = mean2d_loops(e, prefilter)
+        es = np.abs(e).sum(0)
+        med = np.median(es)
+        u = es > med + mad_k * np.median(np.abs(es - med))
+        r = dilate // 2
+        u = np.array([[u[max(0, m - r): m + r + 1, max(0, n - r): n + r + 1].any()
+                       for n in range(w)] for m in range(h)])
+    elif variant == "no-blend":
+        u = np.ones((h, w), bool)
+    else:
+        u = blend_mask_loops(e)
+    if variant in ("gaussian", "mean"):
+        k1 = (cv2.getGaussianKernel(smooth, 0).ravel() if variant == "gaussian"
+              else np.full(smooth, 1.0 / smooth))
+        avg = smooth3d_loops(e, k1)
+    elif variant == "no-median":
+        avg = max_reflection_loops(src, reflect)
+    elif variant == "no-reflect":
+        avg = median_filter_loops(src, median)
+    else:
+        avg = 0.5 * (median_filter_loops(src, median) + max_reflection_loops(src, reflect))
+    return np.where(u[None], avg, e)

@@ -104,6 +104,33 @@ def voxel(
     typer.echo(f"wrote {n} windows {shape} to {out}")
 
 
+@app.command("filter")
+def filter_cmd(
+    file: Annotated[Path, typer.Argument(help="Event file or scene directory.")],
+    out: Annotated[Path, typer.Option("--out", help="Output .npz: voxels [blocks, unroll*B, H, W].")],
+    median: Annotated[int, typer.Option(help="Temporal median window (bins, odd).")] = 13,
+    reflect: Annotated[int, typer.Option(help="Maximum-reflection window (pixels, odd).")] = 23,
+    variant: Annotated[str, typer.Option(
+        help="paper | no-blend | no-median | no-reflect | gaussian | mean | reference-code")] = "paper",
+    bins: Annotated[int, typer.Option(min=1, help="Temporal bins B per window.")] = 5,
+    unroll: Annotated[int, typer.Option(min=1, help="Windows per block.")] = 10,
+    window_events: Annotated[int | None, typer.Option(
+        "--window-events", min=1, help="Events per window (default 0.35*W*H).")] = None,
+    width: WidthOpt = None,
+    height: HeightOpt = None,
+    format: FormatOpt = None,
+) -> None:
+    """Sensor-level privacy filter: write filtered block voxels (and the raw ones)."""
+    from runtime.pipeline import write_filtered_blocks
+    from runtime.sensor_filter import FilterConfig
+    from runtime.windows import WindowSpec
+
+    cfg = FilterConfig(variant=variant, median=median, reflect=reflect)
+    n = write_filtered_blocks(file, out, cfg, spec=WindowSpec(num_events=window_events),
+                              num_bins=bins, unroll=unroll, format=format, **_size(width, height))
+    typer.echo(f"wrote {n} filtered blocks to {out}")
+
+
 def _parse_size(size: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in size.lower().split("x"))

@@ -1,0 +1,167 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime.errors import EvtoolError
+from runtime.reference import blend_mask_loops, max_reflection_loops, median_filter_loops, sensor_filter_loops
+from runtime.sensor_filter import (
+    VARIANTS,
+    FilterConfig,
+    blend_mask,
+    max_reflection,
+    sensor_filter,
+    temporal_median,
+)
+
+
+def _sparse_volume(shape: tuple[int, int, int], seed: int, density: float = 0.3) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    v = rng.normal(0, 1, shape).astype(np.float32)
+    v[rng.random(shape) > density] = 0
+    return v
+
+
+SHAPES = [(12, 9, 11), (7, 5, 4), (3, 1, 1), (20, 6, 30), (1, 4, 4)]
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+@pytest.mark.parametrize("window", [1, 3, 5, 13])
+def test_median_matches_loops(shape: tuple[int, int, int], window: int) -> None:
+    v = _sparse_volume(shape, 0)
+    ours = temporal_median(v, window).reshape(shape)
+    np.testing.assert_allclose(ours, median_filter_loops(v, window), atol=1e-6)
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+@pytest.mark.parametrize("window", [1, 3, 7, 23, 61])  # 61: larger than the sensor
+def test_max_reflection_matches_loops(shape: tuple[int, int, int], window: int) -> None:
+    v = _sparse_volume(shape, 1)
+    v[:, 0, 0] = 5.0  # ties and borders: identical maxima along the first row
+    if shape[2] > 2:
+        v[:, 0, 2] = 5.0
+    ours = max_reflection(v, window).reshape(shape)
+    np.testing.assert_array_equal(ours, max_reflection_loops(v, window).astype(np.float32))
+
+
+def test_blend_mask_matches_loops() -> None:
+    v = _sparse_volume((10, 8, 9), 2)
+    np.testing.assert_array_equal(blend_mask(v), blend_mask_loops(v))
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("shape", [(12, 9, 11), (6, 1, 1), (10, 4, 3)])
+def test_every_variant_matches_brute_force(variant: str, shape: tuple[int, int, int]) -> None:
+    v = _sparse_volume(shape, 3)
+    cfg = FilterConfig.for_variant(variant, median=5, reflect=7)
+    ours = sensor_filter(v, cfg)
+    ref = sensor_filter_loops(v, variant, median=cfg.median, reflect=cfg.reflect,
+                              smooth=cfg.smooth, prefilter=cfg.prefilter, mad_k=cfg.mad_k,
+                              dilate=cfg.dilate)
+    np.testing.assert_allclose(ours, ref, atol=1e-5)
+    # sparse and dense evaluation agree (the paper's acceleration is exact)
+    dense = sensor_filter(v, FilterConfig.for_variant(variant, median=5, reflect=7, sparse=False))
+    np.testing.assert_allclose(ours, dense, atol=1e-6)
+
+
+def test_odd_inputs() -> None:
+    zero = np.zeros((50, 6, 7), np.float32)
+    np.testing.assert_array_equal(sensor_filter(zero), zero)
+    one = np.zeros((50, 6, 7), np.float32)
+    one[20, 3, 4] = 1.0  # a single event
+    ours = sensor_filter(one)
+    np.testing.assert_allclose(ours, sensor_filter_loops(one), atol=1e-6)
+    tiny = np.ones((5, 1, 1), np.float32)
+    np.testing.assert_allclose(sensor_filter(tiny), sensor_filter_loops(tiny), atol=1e-6)
+    with pytest.raises(EvtoolError):
+        sensor_filter(np.zeros((4, 4), np.float32))
+    with pytest.raises(EvtoolError):
+        FilterConfig(median=4)
+    with pytest.raises(EvtoolError):
+        FilterConfig(variant="blur")
+
+
+def test_input_never_modified() -> None:
+    v = _sparse_volume((20, 16, 16), 4)
+    before = v.copy()
+    for variant in VARIANTS:
+        sensor_filter(v, FilterConfig.for_variant(variant))
+    np.testing.assert_array_equal(v, before)
+
+
+def _edge_volume(t: int, h: int, w: int, speed: float) -> np.ndarray:
+    """Events of a vertical step edge moving right at constant speed (px per bin): a narrow
+    ridge of accumulation, symmetric about its maximum and monotone in time at each pixel."""
+    bins = np.arange(t)[:, None, None]
+    x = np.arange(w)[None, None, :]
+    pos = 5 + speed * bins
+    v = np.exp(-0.5 * ((x - pos) / 1.0) ** 2) * np.ones((1, h, 1))
+    return v.astype(np.float32)
+
+
+def test_straight_moving_edge_is_preserved() -> None:
+    v = _edge_volume(50, 24, 40, 0.1)
+    out = sensor_filter(v)
+    u = blend_mask(v)
+    assert 0 < u.sum() < u.size
+    # outside the blend mask nothing changes
+    np.testing.assert_array_equal(out[:, ~u], v[:, ~u])
+    # the events of a straight edge form a ridge symmetric about its maximum: reflecting about
+    # the maximum gives the same value back (rows away from the top/bottom border)
+    t, h, w = 50, 24, 40
+    pos = 8 + np.arange(t) // 5  # integer ridge centre, one pixel every 5 bins
+    x = np.arange(w)
+    ridge = np.exp(-0.5 * ((x[None, :] - pos[:, None]) / 1.5) ** 2)
+    edge = np.repeat(ridge[:, None, :], h, axis=1).astype(np.float32)
+    ref = max_reflection(edge, 23).reshape(edge.shape)
+    near = (np.abs(x[None, :] - pos[:, None]) <= 11) & (2 * pos[:, None] - x[None, :] >= 0)
+    checked = np.broadcast_to(near[:, None, :], edge.shape)
+    assert checked.sum() > 10_000
+    np.testing.assert_array_equal(ref[checked], edge[checked])
+    # a pixel whose accumulation is monotone in time keeps its value under the median
+    ramp = np.cumsum(np.abs(_sparse_volume((50, 6, 7), 5, 0.9)), axis=0)
+    med = temporal_median(ramp, 13).reshape(ramp.shape)
+    np.testing.assert_array_equal(med[6:-6], ramp[6:-6])
+
+
+def test_curved_deforming_blob_is_changed() -> None:
+    t, h, w = 50, 40, 40
+    yy, xx = np.mgrid[0:h, 0:w]
+    vols = []
+    for l in range(t):
+        r = 8 + 3 * np.sin(l / 3.0)  # breathing circle with a wobbling centre
+        cx, cy = 20 + 2 * np.cos(l / 2.0), 20 + 2 * np.sin(l / 5.0)
+        ring = np.exp(-0.5 * ((np.hypot(xx - cx, yy - cy) - r) / 1.2) ** 2)
+        vols.append(ring * np.sign(np.sin(l / 2.5 + xx / 7.0)))
+    v = np.stack(vols).astype(np.float32)
+    out = sensor_filter(v)
+    u = blend_mask(v)
+    change = np.abs(out - v)[:, u].mean() / np.abs(v[:, u]).mean()
+    edge = _edge_volume(t, h, w, 0.1)
+    ue = blend_mask(edge)
+    edge_change = np.abs(sensor_filter(edge) - edge)[:, ue].mean() / np.abs(edge[:, ue]).mean()
+    assert change > 0.3
+    assert change > 3 * edge_change
+
+
+def test_cli_filter(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from runtime.events import write_events
+    from tests.conftest import random_recording
+    from toolkit.cli import app
+
+    rec = random_recording(n=20_000, width=32, height=24)
+    p = write_events(tmp_path / "e.npz", rec)
+    out = tmp_path / "f.npz"
+    r = CliRunner().invoke(app, ["filter", str(p), "--out", str(out), "--window-events", "1000",
+                                 "--unroll", "4", "--median", "5", "--reflect", "7"])
+    assert r.exit_code == 0, r.output
+    with np.load(out) as z:
+        voxels, raw = z["voxels"], z["raw"]
+    assert voxels.shape == raw.shape == (5, 20, 24, 32)  # 20 windows -> 5 blocks of 4 x 5 bins
+    assert voxels.dtype == np.float32
+    np.testing.assert_allclose(voxels[2], sensor_filter(raw[2], FilterConfig(median=5, reflect=7)))
+    assert not np.array_equal(voxels, raw)
