@@ -19,6 +19,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+from _timing import best_of  # noqa: E402
 
 from runtime.reference import sensor_filter_loops  # noqa: E402
 from runtime.sensor_filter import FilterConfig, blend_mask, sensor_filter  # noqa: E402
@@ -49,16 +50,6 @@ def scipy_naive(v: np.ndarray, median: int, reflect: int) -> np.ndarray:
     return np.where(u, 0.5 * (med + ref), v)
 
 
-def best(fn, repeat: int) -> float:  # type: ignore[no-untyped-def]
-    fn()
-    ts = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return min(ts)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeat", type=int, default=5)
@@ -73,8 +64,8 @@ def main() -> None:
     v = block_volume([events_to_voxel(x, 5, w, h) for x in wins])
     cfg = FilterConfig()
     u = blend_mask(v)
-    ours = best(lambda: sensor_filter(v, cfg), args.repeat)
-    dense = best(lambda: sensor_filter(v, FilterConfig(sparse=False)), max(1, args.repeat // 2))
+    ours = best_of(lambda: sensor_filter(v, cfg), args.repeat)
+    dense = best_of(lambda: sensor_filter(v, FilterConfig(sparse=False)), max(1, args.repeat // 2))
     t0 = time.perf_counter()
     naive = scipy_naive(v, 13, 23)
     t_naive = time.perf_counter() - t0

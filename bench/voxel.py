@@ -9,23 +9,13 @@ the ratio, both measured in this process (best of --repeat runs, after one warm-
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
+from _timing import best_of
 
 from runtime.events import EVENT_DTYPE
 from runtime.reference import events_to_voxel_addat
 from runtime.voxel import events_to_voxel
-
-
-def best(fn, repeat: int) -> float:  # type: ignore[no-untyped-def]
-    fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def main() -> None:
@@ -40,8 +30,8 @@ def main() -> None:
     ev["x"] = rng.integers(0, w, n)
     ev["y"] = rng.integers(0, h, n)
     ev["p"] = rng.choice(np.array([-1, 1], np.int8), n)
-    ours = best(lambda: events_to_voxel(ev, b, w, h), args.repeat)
-    ref = best(lambda: events_to_voxel_addat(ev["t"], ev["x"], ev["y"], ev["p"], b, w, h),
+    ours = best_of(lambda: events_to_voxel(ev, b, w, h), args.repeat)
+    ref = best_of(lambda: events_to_voxel_addat(ev["t"], ev["x"], ev["y"], ev["p"], b, w, h),
                args.repeat)
     err = np.abs(events_to_voxel(ev, b, w, h)
                  - events_to_voxel_addat(ev["t"], ev["x"], ev["y"], ev["p"], b, w, h)).max()

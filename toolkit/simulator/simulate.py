@@ -175,25 +175,14 @@ def write_scene(result: SimResult, out_dir: str | Path, *, txt: bool = True, npz
     """Write the ECD-layout scene directory; returns it."""
     out = Path(out_dir)
     c = result.config
-    (out / "images").mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
     if txt:
         write_events(out / "events.txt", result.events)
     if npz:
         write_events(out / "events.npz", result.events)
-    lines = []
-    for j, (t, f) in enumerate(zip(result.frame_times_us, result.frames, strict=True)):
-        name = f"images/frame_{j:08d}.png"
-        cv2.imwrite(str(out / name), f)
-        lines.append(f"{t / 1e6:.6f} {name}")
-    (out / "images.txt").write_text("\n".join(lines) + "\n")
+    _write_frames(out, "images", "frame", result.frame_times_us, result.frames)
     if result.masks is not None:
-        (out / "masks").mkdir(exist_ok=True)
-        mlines = []
-        for j, (t, m) in enumerate(zip(result.frame_times_us, result.masks, strict=True)):
-            name = f"masks/mask_{j:08d}.png"
-            cv2.imwrite(str(out / name), m)
-            mlines.append(f"{t / 1e6:.6f} {name}")
-        (out / "masks.txt").write_text("\n".join(mlines) + "\n")
+        _write_frames(out, "masks", "mask", result.frame_times_us, result.masks)
     gt = np.column_stack([result.pose_times_us / 1e6, result.positions, result.quats])
     np.savetxt(out / "groundtruth.txt", gt, fmt="%.6f " + " ".join(["%.9f"] * 7))
     k = c.intrinsics
@@ -212,6 +201,18 @@ def write_scene(result: SimResult, out_dir: str | Path, *, txt: bool = True, npz
     }
     (out / "scene.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
     return out
+
+
+def _write_frames(out: Path, folder: str, prefix: str, times_us: np.ndarray, images: np.ndarray
+                  ) -> None:
+    """PNG per frame in ``out/folder`` plus ``out/folder.txt`` (``t folder/prefix_XXXXXXXX.png``)."""
+    (out / folder).mkdir(parents=True, exist_ok=True)
+    lines = []
+    for j, (t, img) in enumerate(zip(times_us, images, strict=True)):
+        name = f"{folder}/{prefix}_{j:08d}.png"
+        cv2.imwrite(str(out / name), img)
+        lines.append(f"{t / 1e6:.6f} {name}")
+    (out / f"{folder}.txt").write_text("\n".join(lines) + "\n")
 
 
 def _plain(obj: Any) -> Any:
