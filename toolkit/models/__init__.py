@@ -1,0 +1,1 @@
+"""E2VID models, checkpoint loading and the three-part split."""
