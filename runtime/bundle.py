@@ -1,0 +1,133 @@
+"""Bundles on disk (DESIGN §4): manifests, verification, loading (no torch, no onnx).
+
+``device/``: ``manifest.yaml``, ``front.onnx``, ``rear.onnx``, ``watermark.npy`` (files 0600).
+``server/``: ``manifest.yaml``, ``middle.onnx``, ``triton/<model>/config.pbtxt`` +
+``triton/<model>/1/model.onnx``, and ``map/`` once ``evtool map`` has run.
+
+The manifest records the format version, scene id, sensor and padded size, window / voxel /
+filter settings, the split, every tensor's name, shape and dtype, the wire codec and the
+sha256 of every file. :func:`load_bundle` verifies all of it and refuses a mismatch.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from runtime.errors import EvtoolError
+
+FORMAT_VERSION = 1
+MANIFEST = "manifest.yaml"
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class Bundle:
+    root: Path
+    manifest: dict[str, Any]
+
+    @property
+    def kind(self) -> str:
+        return str(self.manifest["kind"])
+
+    @property
+    def sensor_size(self) -> tuple[int, int]:
+        s = self.manifest["sensor"]
+        return int(s["width"]), int(s["height"])
+
+    @property
+    def padding(self) -> dict[str, int]:
+        return {k: int(v) for k, v in self.manifest["padding"].items()}
+
+    @property
+    def num_bins(self) -> int:
+        return int(self.manifest["voxel"]["num_bins"])
+
+    @property
+    def unroll(self) -> int:
+        return int(self.manifest["unroll"])
+
+    @property
+    def codec(self) -> str:
+        return str(self.manifest["codec"])
+
+    def path(self, name: str) -> Path:
+        return self.root / name
+
+    def tensors(self, part: str) -> dict[str, list[dict[str, Any]]]:
+        return self.manifest["tensors"][part]
+
+    def watermark(self) -> np.ndarray | None:
+        if "watermark.npy" not in self.manifest["files"]:
+            return None
+        wm = np.load(self.root / "watermark.npy", allow_pickle=False)
+        expect = (self.num_bins, self.sensor_size[1], self.sensor_size[0])
+        if wm.shape != expect or wm.dtype != np.float32:
+            raise EvtoolError(f"{self.root}: watermark has shape {wm.shape} {wm.dtype}, the "
+                              f"manifest needs {expect} float32")
+        return wm
+
+
+def write_manifest(root: Path, manifest: dict[str, Any]) -> Path:
+    """Hash every listed file and write ``manifest.yaml``."""
+    files = {}
+    for name in manifest["files"]:
+        p = root / name
+        if not p.is_file():
+            raise EvtoolError(f"{root}: bundle file {name} is missing")
+        files[name] = sha256_file(p)
+    out = dict(manifest, files=files, format_version=FORMAT_VERSION)
+    path = root / MANIFEST
+    path.write_text(yaml.safe_dump(out, sort_keys=False))
+    return path
+
+
+def load_bundle(root: str | Path, *, kind: str | None = None) -> Bundle:
+    """Read and verify a bundle: format, kind, every file's presence and sha256."""
+    root = Path(root)
+    mpath = root / MANIFEST
+    if not mpath.is_file():
+        raise EvtoolError(f"{root}: not a bundle (no {MANIFEST})")
+    try:
+        manifest = yaml.safe_load(mpath.read_text())
+    except yaml.YAMLError as e:
+        raise EvtoolError(f"{mpath}: unreadable manifest ({e})") from None
+    if not isinstance(manifest, dict):
+        raise EvtoolError(f"{mpath}: manifest is not a mapping")
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise EvtoolError(f"{mpath}: format version {manifest.get('format_version')!r}, this "
+                          f"evtool reads {FORMAT_VERSION}")
+    if kind is not None and manifest.get("kind") != kind:
+        raise EvtoolError(f"{root}: this is a {manifest.get('kind')!r} bundle, expected {kind!r}")
+    for key in ("sensor", "padding", "voxel", "unroll", "split", "codec", "tensors", "files"):
+        if key not in manifest:
+            raise EvtoolError(f"{mpath}: manifest lacks {key!r}")
+    for name, digest in manifest["files"].items():
+        p = root / name
+        if not p.is_file():
+            raise EvtoolError(f"{root}: {name} is listed in the manifest but missing")
+        actual = sha256_file(p)
+        if actual != digest:
+            raise EvtoolError(f"{root}: {name} does not match its sha256 in the manifest "
+                              "(modified or corrupted); re-export the bundle")
+    return Bundle(root, manifest)
+
+
+def check_pair(device: Bundle, server: Bundle) -> None:
+    """Refuse a device and server bundle that were not exported together."""
+    for key in ("scene_id", "split", "codec", "sensor", "padding", "export_id"):
+        if device.manifest.get(key) != server.manifest.get(key):
+            raise EvtoolError(f"device bundle {device.root} and server bundle {server.root} "
+                              f"differ in {key!r}: they were not exported together")

@@ -1,0 +1,131 @@
+"""Split inference on onnxruntime: the device's front and rear, and a middle to call.
+
+Per window the device adds the watermark to the normalised voxel, pads it (E2VID's centred
+zero padding), runs the front and hands the wire tensor to the middle, which keeps its own
+recurrent state. The rear runs once per block on the last window's middle output when it
+holds no recurrent layer (the paper's split), else once per window. States reset at each
+block start.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+
+from runtime.bundle import Bundle
+from runtime.errors import EvtoolError
+
+_NP = {"tensor(float)": np.float32, "tensor(float16)": np.float16, "tensor(uint8)": np.uint8,
+       "tensor(int8)": np.int8}
+
+
+class PartSession:
+    """One part's ONNX graph on onnxruntime, with its states as named arrays."""
+
+    def __init__(self, path: Path, threads: int = 1) -> None:
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+        opts.log_severity_level = 3
+        self.path = path
+        self.sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        self.inputs = {i.name: (tuple(i.shape), _NP[i.type]) for i in self.sess.get_inputs()}
+        self.outputs = [o.name for o in self.sess.get_outputs()]
+        self.state_names = [n[len("state_in."):] for n in self.inputs if n.startswith("state_in.")]
+
+    def zero_states(self) -> dict[str, np.ndarray]:
+        return {s: np.zeros(self.inputs[f"state_in.{s}"][0], np.float32) for s in self.state_names}
+
+    def run(self, feeds: dict[str, np.ndarray], states: dict[str, np.ndarray]
+            ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """Returns (outputs without states, new states)."""
+        all_feeds = dict(feeds)
+        all_feeds.update({f"state_in.{k}": v for k, v in states.items()})
+        res = self.sess.run(None, all_feeds)
+        outs, new_states = {}, {}
+        for name, val in zip(self.outputs, res, strict=True):
+            if name.startswith("state_out."):
+                new_states[name[len("state_out."):]] = val
+            else:
+                outs[name] = val
+        return outs, new_states
+
+
+MiddleFn = Callable[[np.ndarray, bool], np.ndarray]
+"""(wire tensor of one window, is_first_window_of_block) -> middle output."""
+
+
+class LocalMiddle:
+    """The middle part run in-process (offline use and tests), stateful per block."""
+
+    def __init__(self, server: Bundle, threads: int = 1) -> None:
+        self.part = PartSession(server.path("middle.onnx"), threads)
+        self.states = self.part.zero_states()
+
+    def __call__(self, wire: np.ndarray, first: bool) -> np.ndarray:
+        if first:
+            self.states = self.part.zero_states()
+        outs, self.states = self.part.run({"front_out": wire}, self.states)
+        return outs["middle_out"]
+
+
+class DeviceRuntime:
+    """The device side of one bundle: front and rear sessions, watermark, padding."""
+
+    def __init__(self, device: Bundle, threads: int = 1) -> None:
+        self.bundle = device
+        self.front = PartSession(device.path("front.onnx"), threads)
+        self.rear = PartSession(device.path("rear.onnx"), threads)
+        self.watermark = device.watermark()
+        pad = device.padding
+        self.pad = (pad["top"], pad["bottom"], pad["left"], pad["right"])
+        self.width, self.height = device.sensor_size
+        self.skip_names = [n for n in self.rear.inputs if n.startswith("skip.")]
+        self.rear_every_window = bool(self.rear.state_names)
+
+    def prepare(self, voxel: np.ndarray) -> np.ndarray:
+        """[B, H, W] normalised voxel -> padded [1, B, Hp, Wp] front input (+ watermark)."""
+        b, h, w = voxel.shape
+        if (h, w) != (self.height, self.width) or b != self.bundle.num_bins:
+            raise EvtoolError(f"voxel shape {voxel.shape} does not match the bundle "
+                              f"({self.bundle.num_bins}, {self.height}, {self.width})")
+        x = voxel.astype(np.float32, copy=True)
+        if self.watermark is not None:
+            x += self.watermark
+        top, bottom, left, right = self.pad
+        return np.pad(x, ((0, 0), (top, bottom), (left, right)))[None]
+
+    def crop(self, image: np.ndarray) -> np.ndarray:
+        top, _, left, _ = self.pad
+        return image[0, 0, top:top + self.height, left:left + self.width]
+
+    def reconstruct_block(self, voxels: list[np.ndarray] | np.ndarray, middle: MiddleFn
+                          ) -> np.ndarray:
+        """One block of window voxels [T x [B, H, W]] -> image [H, W] float32 in [0, 1]."""
+        front_states = self.front.zero_states()
+        rear_states = self.rear.zero_states()
+        mid_out: np.ndarray | None = None
+        image = None
+        skips: dict[str, np.ndarray] = {}
+        n = len(voxels)
+        for t in range(n):
+            fo, front_states = self.front.run({"voxel": self.prepare(voxels[t])}, front_states)
+            skips = {k: fo[k] for k in self.skip_names}
+            mid_out = middle(fo["front_out"], t == 0)
+            if self.rear_every_window:
+                ro, rear_states = self.rear.run({"middle_out": mid_out, **skips}, rear_states)
+                image = ro["image"]
+        if not self.rear_every_window:
+            assert mid_out is not None
+            ro, _ = self.rear.run({"middle_out": mid_out, **skips}, rear_states)
+            image = ro["image"]
+        assert image is not None
+        return self.crop(image).astype(np.float32)
+
+    def info(self) -> dict[str, Any]:
+        return {"front": str(self.front.path), "rear": str(self.rear.path),
+                "watermark": self.watermark is not None, "rear_every_window": self.rear_every_window}

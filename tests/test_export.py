@@ -1,0 +1,165 @@
+from __future__ import annotations
+
+import stat
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+onnx = pytest.importorskip("onnx")
+
+from export.bundle import ExportSettings, export_bundles, weights_of  # noqa: E402
+from runtime.bundle import check_pair, load_bundle  # noqa: E402
+from runtime.errors import EvtoolError  # noqa: E402
+from runtime.split_runtime import DeviceRuntime, LocalMiddle  # noqa: E402
+from toolkit.models.e2vid import E2VIDConfig, E2VIDRecurrent  # noqa: E402
+
+W, H = 61, 45  # odd sizes: exercises E2VID's centred padding (to 64 x 48)
+
+
+def _model(cfg: E2VIDConfig | None = None, seed: int = 0) -> E2VIDRecurrent:
+    torch.manual_seed(seed)
+    m = E2VIDRecurrent(cfg or E2VIDConfig(base_num_channels=8)).eval()
+    with torch.no_grad():  # livelier weights than the default init, so errors show
+        for p in m.parameters():
+            p.mul_(1.5)
+    return m
+
+
+def _voxels(n: int = 6, seed: int = 1, w: int = W, h: int = H) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    v = rng.normal(0, 1, (n, 5, h, w)).astype(np.float32)
+    v[rng.random(v.shape) > 0.2] = 0
+    return v
+
+
+def _export(tmp: Path, model: E2VIDRecurrent, split: tuple[int, int] = (2, 2),
+            codec: str = "fp32", watermark: np.ndarray | None = None) -> tuple[Path, Path]:
+    return export_bundles(model, tmp / "device", tmp / "server",
+                          ExportSettings(width=W, height=H, split=split, codec=codec),
+                          watermark=watermark)
+
+
+def _onnx_image(dev: Path, srv: Path, vox: np.ndarray) -> np.ndarray:
+    d, s = load_bundle(dev, kind="device"), load_bundle(srv, kind="server")
+    check_pair(d, s)
+    return DeviceRuntime(d).reconstruct_block(list(vox), LocalMiddle(s))
+
+
+@pytest.mark.parametrize("split", [(2, 2), (0, 0), (1, 1), (3, 2), (4, 3), (0, 1)])
+def test_onnx_split_equals_torch_fp32(tmp_path: Path, split: tuple[int, int]) -> None:
+    m = _model()
+    vox = _voxels()
+    ref = m.reconstruct_block(torch.from_numpy(vox)).numpy()
+    img = _onnx_image(*_export(tmp_path, m, split), vox)
+    assert img.shape == (H, W)
+    np.testing.assert_allclose(img, ref, atol=1e-4)
+
+
+def test_convgru_bn_transposed_model_exports(tmp_path: Path) -> None:
+    m = _model(E2VIDConfig(base_num_channels=8, recurrent_block_type="convgru", norm="BN",
+                           use_upsample_conv=False))
+    vox = _voxels()
+    ref = m.reconstruct_block(torch.from_numpy(vox)).numpy()
+    np.testing.assert_allclose(_onnx_image(*_export(tmp_path, m), vox), ref, atol=1e-4)
+
+
+@pytest.mark.parametrize(("codec", "max_err", "mean_err"), [("fp16", 5e-3, 5e-4), ("int8", 0.08, 0.01)])
+def test_codecs_within_tolerance(tmp_path: Path, codec: str, max_err: float, mean_err: float) -> None:
+    m = _model()
+    vox = _voxels()
+    ref = m.reconstruct_block(torch.from_numpy(vox)).numpy()
+    dev, srv = _export(tmp_path, m, codec=codec)
+    man = load_bundle(dev).manifest
+    up = man["wire"]["up"]
+    assert up["dtype"] == {"fp16": "float16", "int8": "uint8"}[codec]
+    err = np.abs(_onnx_image(dev, srv, vox) - ref)
+    assert err.max() < max_err and err.mean() < mean_err, (err.max(), err.mean())
+
+
+def test_watermark_is_added_on_the_device(tmp_path: Path) -> None:
+    m = _model()
+    vox = _voxels()
+    wm = np.random.default_rng(5).normal(0, 1, (5, H, W)).astype(np.float32)
+    dev, srv = _export(tmp_path, m, watermark=wm)
+    ref = m.reconstruct_block(torch.from_numpy(vox + wm)).numpy()
+    np.testing.assert_allclose(_onnx_image(dev, srv, vox), ref, atol=1e-4)
+
+
+def test_privacy_invariant_server_bundle_holds_no_device_secrets(tmp_path: Path) -> None:
+    m = _model()
+    wm = np.random.default_rng(7).normal(0, 1, (5, H, W)).astype(np.float32)
+    dev, srv = _export(tmp_path, m, watermark=wm, codec="int8")
+    secrets = weights_of(dev / "front.onnx") + weights_of(dev / "rear.onnx")
+    assert len(secrets) >= 4
+    wm_bytes = wm.tobytes()
+    pieces = [wm_bytes[i:i + 256] for i in range(0, len(wm_bytes), 4096)]  # any fragment
+    server_files = [p for p in srv.rglob("*") if p.is_file()]
+    assert {p.name for p in server_files} == {"manifest.yaml", "middle.onnx", "config.pbtxt", "model.onnx"}
+    for p in server_files:
+        blob = p.read_bytes()
+        for s in secrets:
+            assert s not in blob, f"{p} holds a front/rear weight"
+        for piece in pieces:
+            assert piece not in blob, f"{p} holds part of the watermark"
+        assert b"watermark" not in blob
+    # the check can fail: the device bundle does hold them
+    assert secrets[0] in (dev / "front.onnx").read_bytes()
+    # device files are private
+    for f in ("front.onnx", "rear.onnx", "watermark.npy", "manifest.yaml"):
+        assert stat.S_IMODE((dev / f).stat().st_mode) == 0o600
+
+
+def test_manifest_verification(tmp_path: Path) -> None:
+    m = _model()
+    dev, srv = _export(tmp_path, m)
+    man = load_bundle(dev).manifest
+    assert man["split"]["front"] == ["head", "enc0.conv"] and man["split"]["rear"] == ["dec2", "pred"]
+    assert man["padding"]["padded_width"] == 64 and man["padding"]["padded_height"] == 48
+    names = [t["name"] for t in man["tensors"]["front"]["inputs"]]
+    assert names[0] == "voxel"
+    with pytest.raises(EvtoolError, match="expected 'server'"):
+        load_bundle(dev, kind="server")
+    blob = bytearray((dev / "rear.onnx").read_bytes())
+    blob[len(blob) // 2] ^= 0xFF
+    (dev / "rear.onnx").write_bytes(bytes(blob))
+    with pytest.raises(EvtoolError, match="sha256"):
+        load_bundle(dev)
+    other_dev, other_srv = export_bundles(m, tmp_path / "d2", tmp_path / "s2",
+                                          ExportSettings(width=W, height=H))
+    with pytest.raises(EvtoolError, match="not exported together"):
+        check_pair(load_bundle(other_dev), load_bundle(srv))
+    (other_dev / "front.onnx").unlink()
+    with pytest.raises(EvtoolError, match="missing"):
+        load_bundle(other_dev)
+
+
+def test_onnx_checker_and_triton_config(tmp_path: Path) -> None:
+    m = _model()
+    dev, srv = _export(tmp_path, m, codec="fp16")
+    for p in (dev / "front.onnx", dev / "rear.onnx", srv / "middle.onnx"):
+        onnx.checker.check_model(onnx.load(str(p)), full_check=True)
+    mc = pytest.importorskip("tritonclient.grpc.model_config_pb2")
+    from google.protobuf import text_format
+
+    cfg = text_format.Parse((srv / "triton/middle/config.pbtxt").read_text(), mc.ModelConfig())
+    assert cfg.name == "middle" and cfg.backend == "onnxruntime"
+    assert [i.name for i in cfg.input] == ["front_out"] and [o.name for o in cfg.output] == ["middle_out"]
+    assert cfg.input[0].data_type == mc.TYPE_FP16
+    states = {s.input_name for s in cfg.sequence_batching.state}
+    assert states == {f"state_in.enc{i}.lstm.{x}" for i in range(3) for x in "hc"}
+    assert all(s.initial_state[0].zero_data for s in cfg.sequence_batching.state)
+    assert (srv / "triton/middle/1/model.onnx").read_bytes() == (srv / "middle.onnx").read_bytes()
+
+
+def test_full_e2vid_size_at_240x180(tmp_path: Path) -> None:
+    """One export of the E2VID (lightweight) size at the DAVIS240C resolution."""
+    m = _model(E2VIDConfig(base_num_channels=32), seed=3)
+    vox = _voxels(n=2, w=240, h=180)
+    ref = m.reconstruct_block(torch.from_numpy(vox)).numpy()
+    dev, srv = export_bundles(m, tmp_path / "device", tmp_path / "server",
+                              ExportSettings(width=240, height=180, codec="fp32"))
+    img = DeviceRuntime(load_bundle(dev)).reconstruct_block(list(vox), LocalMiddle(load_bundle(srv)))
+    assert img.shape == (180, 240)
+    np.testing.assert_allclose(img, ref, atol=1e-4)
