@@ -131,6 +131,96 @@ def filter_cmd(
     typer.echo(f"wrote {n} filtered blocks to {out}")
 
 
+def _parse_split(split: str) -> tuple[int, int]:
+    try:
+        k, j = (int(v) for v in split.split(","))
+    except ValueError:
+        raise EvtoolError(f"--split must look like 2,2 (front layers, rear layers), got {split!r}") from None
+    return k, j
+
+
+def _load_model(source: Path | None, preset: str | None, unsafe: bool) -> tuple[object, dict]:
+    from toolkit.models.checkpoint import load_checkpoint, load_run
+
+    if source is not None:
+        return load_run(source, allow_unsafe=unsafe) if source.is_dir() else load_checkpoint(
+            source, allow_unsafe=unsafe)
+    if preset is None:
+        raise EvtoolError("give a checkpoint (or run directory) or --preset")
+    from toolkit.models.e2vid import PRESETS, E2VIDRecurrent
+
+    if preset not in PRESETS:
+        raise EvtoolError(f"unknown preset {preset!r} (expected one of {', '.join(PRESETS)})")
+    return E2VIDRecurrent(PRESETS[preset]).eval(), {"model": PRESETS[preset].to_dict(),
+                                                    "untrained": True}
+
+
+@app.command()
+def plan(
+    checkpoint: Annotated[Path | None, typer.Option("--checkpoint", help="Checkpoint or run dir.")] = None,
+    preset: Annotated[str | None, typer.Option(help="tiny | small | e2vid (architecture only).")] = None,
+    size: Annotated[str, typer.Option(help="Sensor size WxH.")] = "240x180",
+    unroll: Annotated[int, typer.Option(min=1, help="Windows per block.")] = 10,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON rows.")] = False,
+    unsafe_load: Annotated[bool, typer.Option("--unsafe-load", help="Allow full unpickling.")] = False,
+) -> None:
+    """Device/server MACs, wire bytes and state placement for every candidate split."""
+    from export.plan import plan as plan_rows
+
+    model, _ = _load_model(checkpoint, preset or ("e2vid" if checkpoint is None else None), unsafe_load)
+    w, h = _parse_size(size)
+    rows = plan_rows(model, w, h, unroll)  # type: ignore[arg-type]
+    if as_json:
+        typer.echo(json.dumps(rows))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    full = rows[0]["full_macs_window"]
+    t = Table(title=f"splits at {w}x{h}, {unroll} windows per block (MACs from the ONNX graphs)")
+    for col in ("k,j", "device GMAC/window", "device GMAC/block", "% of full/block",
+                "server GMAC/window", "up MB fp32/fp16/int8", "down MB fp32/fp16/int8",
+                "device states", "server sees"):
+        t.add_column(col)
+    for r in rows:
+        t.add_row(f"{r['k']},{r['j']}", f"{r['device_macs_window'] / 1e9:.2f}",
+                  f"{r['device_macs_block'] / 1e9:.2f}",
+                  f"{100 * r['device_macs_block'] / (unroll * full):.1f}%",  # type: ignore[operator]
+                  f"{r['server_macs_window'] / 1e9:.2f}",
+                  "/".join(f"{r[f'up_bytes_{c}'] / 1e6:.2f}" for c in ("fp32", "fp16", "int8")),
+                  "/".join(f"{r[f'down_bytes_{c}'] / 1e6:.2f}" for c in ("fp32", "fp16", "int8")),
+                  ", ".join(r["device_states"]) or "-", str(r["server_sees"]))  # type: ignore[arg-type]
+    Console(width=200).print(t)
+
+
+@app.command("export")
+def export_cmd(
+    source: Annotated[Path, typer.Argument(help="Checkpoint (.safetensors / E2VID .pth.tar) or run dir.")],
+    device_bundle: Annotated[Path, typer.Option("--device-bundle", help="Device bundle directory.")],
+    server_bundle: Annotated[Path, typer.Option("--server-bundle", help="Server bundle directory.")],
+    split: Annotated[str, typer.Option(help="k,j: front and rear layer counts.")] = "2,2",
+    codec: Annotated[str, typer.Option(help="Wire codec: fp16 | fp32 | int8.")] = "fp16",
+    size: Annotated[str, typer.Option(help="Sensor size WxH.")] = "240x180",
+    scene_id: Annotated[str, typer.Option("--scene-id", help="Scene name recorded in manifests.")] = "scene",
+    unroll: Annotated[int, typer.Option(min=1, help="Windows per block.")] = 10,
+    unsafe_load: Annotated[bool, typer.Option("--unsafe-load", help="Allow full unpickling.")] = False,
+) -> None:
+    """Write the device bundle (front/rear ONNX + watermark) and the server bundle (middle ONNX +
+    Triton repository)."""
+    from export.bundle import ExportSettings, export_bundles
+    from toolkit.models.checkpoint import load_run_watermark
+
+    model, meta = _load_model(source, None, unsafe_load)
+    w, h = _parse_size(size)
+    wm = load_run_watermark(source) if source.is_dir() else None
+    settings = ExportSettings(width=w, height=h, split=_parse_split(split), codec=codec,
+                              num_bins=model.cfg.num_bins, unroll=unroll, scene_id=scene_id)  # type: ignore[attr-defined]
+    dev, srv = export_bundles(model, device_bundle, server_bundle, settings,  # type: ignore[arg-type]
+                              watermark=wm, source=str(source))
+    typer.echo(f"device bundle: {dev}  (watermark: {'yes' if wm is not None else 'no'})")
+    typer.echo(f"server bundle: {srv}")
+
+
 def _parse_size(size: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in size.lower().split("x"))

@@ -23,6 +23,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from runtime.errors import EvtoolError
@@ -134,3 +135,30 @@ def save_published_layout(model: E2VIDRecurrent, path: str | Path) -> Path:
     torch.save({"arch": "E2VIDRecurrent", "model": model.cfg.to_dict(),
                 "state_dict": model.state_dict()}, path)
     return path
+
+
+RUN_MODEL = "model.safetensors"
+RUN_WATERMARK = "watermark.npy"
+
+
+def load_run(run_dir: str | Path, *, allow_unsafe: bool = False
+             ) -> tuple[E2VIDRecurrent, dict[str, Any]]:
+    """The model of a run directory (``evtool retrain`` / ``pretrain`` output)."""
+    run_dir = Path(run_dir)
+    path = run_dir / RUN_MODEL
+    if not path.is_file():
+        raise EvtoolError(f"{run_dir}: not a run directory (no {RUN_MODEL})")
+    return load_checkpoint(path, allow_unsafe=allow_unsafe)
+
+
+def load_run_watermark(run_dir: str | Path) -> np.ndarray | None:
+    """The run's secret noise watermark [B, H, W] float32, if it has one."""
+    import numpy as np
+
+    p = Path(run_dir) / RUN_WATERMARK
+    if not p.is_file():
+        return None
+    wm = np.load(p, allow_pickle=False)
+    if wm.ndim != 3 or wm.dtype != np.float32:
+        raise EvtoolError(f"{p}: a watermark is a [B, H, W] float32 array, got {wm.shape} {wm.dtype}")
+    return wm

@@ -1,0 +1,45 @@
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("torch")
+
+from typer.testing import CliRunner  # noqa: E402
+
+from runtime.bundle import load_bundle  # noqa: E402
+from toolkit.cli import app  # noqa: E402
+
+
+def test_plan_json_counts_from_graphs() -> None:
+    r = CliRunner().invoke(app, ["plan", "--preset", "tiny", "--size", "64x48", "--json"])
+    assert r.exit_code == 0, r.output
+    rows = {(x["k"], x["j"]): x for x in json.loads(r.stdout)}
+    paper = rows[(2, 2)]
+    assert paper["device_states"] == [] and len(paper["server_states"]) == 6
+    assert paper["device_skips"] == ["head"]
+    full = paper["full_macs_window"]
+    assert paper["device_macs_window"] + paper["server_macs_window"] + 0 <= full
+    # head conv of the tiny net: 64x48 pixels x 8 out x (5 in x 5 x 5) MACs
+    assert rows[(1, 1)]["device_macs_window"] == 64 * 48 * 8 * 5 * 25
+    assert paper["up_bytes_fp16"] == 2 * 16 * 24 * 32  # enc0.conv output, fp16
+    assert (0, 0) in rows and (2, 0) not in rows  # invalid splits are not candidates
+
+
+def test_export_command(tmp_path: Path) -> None:
+    from toolkit.models.checkpoint import save_checkpoint
+    from toolkit.models.e2vid import PRESETS, E2VIDRecurrent
+
+    ck = save_checkpoint(E2VIDRecurrent(PRESETS["tiny"]), tmp_path / "m.safetensors")
+    r = CliRunner().invoke(app, ["export", str(ck), "--device-bundle", str(tmp_path / "dev"),
+                                 "--server-bundle", str(tmp_path / "srv"), "--size", "64x48",
+                                 "--codec", "int8", "--split", "2,2"])
+    assert r.exit_code == 0, r.output
+    assert load_bundle(tmp_path / "dev").codec == "int8"
+    assert load_bundle(tmp_path / "srv", kind="server").manifest["split"]["k"] == 2
+    bad = CliRunner().invoke(app, ["export", str(ck), "--device-bundle", str(tmp_path / "d"),
+                                   "--server-bundle", str(tmp_path / "s"), "--split", "2,4",
+                                   "--size", "64x48"])
+    assert bad.exit_code != 0 and "first rear layer" in str(bad.exception)
