@@ -58,7 +58,7 @@ def main() -> None:
         times["middle"] = best_of(lambda: middle.run({"front_out": fo["front_out"]},
                                                      middle.zero_states()), args.repeat)
         times["rear"] = best_of(lambda: rear.run(feeds_rear, rear.zero_states()), args.repeat)
-        wire = {"up": (int(fo["front_out"].size), 0), "down": (int(mo["middle_out"].size), 0)}  # noqa: F841
+        wire = {"up": (int(fo["front_out"].size), 0), "down": (int(mo["middle_out"].size), 0)}
     u = args.unroll
     dev_block = u * times["front"] + times["rear"]
     full_block = u * times["full"]
