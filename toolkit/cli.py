@@ -221,6 +221,54 @@ def export_cmd(
     typer.echo(f"server bundle: {srv}")
 
 
+@app.command()
+def pretrain(
+    out: Annotated[Path, typer.Option("--out", help="Run directory (model.safetensors, logs).")],
+    preset: Annotated[str, typer.Option(help="tiny | small | e2vid")] = "small",
+    steps: Annotated[int | None, typer.Option(min=1, help="Training steps.")] = None,
+    minutes: Annotated[float | None, typer.Option(help="Stop after this many minutes.")] = None,
+    seed: Annotated[int | None, typer.Option(help="Random seed.")] = None,
+    device: Annotated[str, typer.Option(help="cpu | cuda")] = "cpu",
+    resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out.")] = False,
+) -> None:
+    """Train the public base network on simulated sequences (E2VID's recipe)."""
+    from toolkit.pretrain import pretrain as run
+    from toolkit.pretrain import pretrain_config
+
+    cfg = pretrain_config(preset, steps=steps, minutes=minutes, seed=seed, device=device)
+    path = run(out, cfg, resume=resume)
+    typer.echo(f"wrote {path}")
+
+
+@app.command("eval-recon")
+def eval_recon_cmd(
+    scene: Annotated[Path, typer.Argument(help="Scene directory (ECD layout with frames).")],
+    model: Annotated[Path | None, typer.Option("--model", help="Checkpoint or run dir.")] = None,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the results as JSON.")] = None,
+    max_blocks: Annotated[int | None, typer.Option("--max-blocks", min=1)] = None,
+    unsafe_load: Annotated[bool, typer.Option("--unsafe-load", help="Allow full unpickling.")] = False,
+) -> None:
+    """Reconstruction quality (MAE, SSIM) of a model and two classical baselines."""
+    from toolkit.eval_recon import eval_recon
+
+    net = _load_model(model, None, unsafe_load)[0] if model is not None else None
+    res = eval_recon(scene, net, max_blocks=max_blocks)  # type: ignore[arg-type]
+    if json_out is not None:
+        json_out.write_text(json.dumps(res, indent=2))
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"{scene}: {res['blocks']} blocks (affine-matched / raw)")
+    for c in ("method", "MAE", "SSIM", "MAE raw", "SSIM raw"):
+        t.add_column(c)
+    for name in ("network", "direct_integration", "leaky_integration"):
+        if name in res:
+            r = res[name]
+            t.add_row(name, f"{r['mae']:.4f}", f"{r['ssim']:.4f}", f"{r['mae_raw']:.4f}",
+                      f"{r['ssim_raw']:.4f}")
+    Console(width=120).print(t)
+
+
 def _parse_size(size: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in size.lower().split("x"))

@@ -1,0 +1,64 @@
+"""Training sequences for the public base network, made on the fly (E2VID's recipe: ESIM on
+random scenes with random motion and sensor settings, paired with ground-truth frames).
+
+Each sequence is a fresh random room (new textures), a random trajectory phase and speed,
+random contrast thresholds, noise and illumination. Events are cut into windows of
+``0.35·W·H`` events; each window's target is the sharp rendered frame nearest to its last
+event.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from runtime.geometry import intrinsics_matrix
+from runtime.voxel import events_to_voxel
+from runtime.windows import WindowSpec, iter_windows
+from toolkit.simulator.esim import EventSensor, SensorModel
+from toolkit.simulator.scene import Room, pixel_rays
+from toolkit.simulator.trajectory import Trajectory, TrajectorySpec
+
+
+def training_sequence(rng: np.random.Generator, width: int = 128, height: int = 96,
+                      num_windows: int = 8, num_bins: int = 5, fps_render: float = 300.0,
+                      max_seconds: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """One sequence: voxels [T, B, H, W] float32 and target frames [T, H, W] float32."""
+    seed = int(rng.integers(0, 2 ** 31))
+    room = Room(seed=seed, num_boxes=int(rng.integers(1, 4)), num_posters=int(rng.integers(2, 6)))
+    traj = Trajectory(room.size, TrajectorySpec(speed=float(rng.uniform(0.5, 2.5))), seed)
+    focal = 200.0 * width / 240.0 * float(rng.uniform(0.8, 1.25))
+    k = intrinsics_matrix(focal, focal, (width - 1) / 2, (height - 1) / 2)
+    c = float(rng.uniform(0.15, 0.35))
+    model = SensorModel(contrast=c, contrast_spread=float(rng.uniform(0.0, 0.06)),
+                        refractory_us=int(rng.integers(0, 300)),
+                        noise_rate_hz=float(rng.uniform(0.0, 1.0)), hot_pixels=int(rng.integers(0, 4)))
+    sensor = EventSensor(width, height, model, np.random.default_rng(seed + 1))
+    illum = float(rng.uniform(0.3, 1.0))
+    rays = pixel_rays(k, width, height)
+    need = num_windows * int(round(0.35 * width * height))
+    t0 = float(rng.uniform(0, 8.0))
+    times, frames, chunks = [], [], []
+    have = 0
+    n = 0
+    while have < need and n < max_seconds * fps_render:
+        t = t0 + n / fps_render
+        r_wc, center = traj.world_from_cam(t)
+        img, _ = room.render(r_wc.T, -r_wc.T @ center, k, width, height, rays)
+        ev = sensor.step(img * illum, (t - t0) * 1e6)
+        chunks.append(ev)
+        have += len(ev)
+        times.append((t - t0) * 1e6)
+        frames.append(img)
+        n += 1
+    events = np.concatenate(chunks)
+    spec = WindowSpec().resolved(width, height)
+    wins = list(iter_windows([events], spec))[:num_windows]
+    times_arr = np.asarray(times)
+    vox = np.stack([events_to_voxel(w, num_bins, width, height) for w in wins])
+    idx = [int(np.argmin(np.abs(times_arr - w["t"][-1]))) for w in wins]
+    target = np.stack([frames[i] for i in idx]).astype(np.float32)
+    if len(wins) < num_windows:  # a very slow sequence: repeat the last window
+        reps = num_windows - len(wins)
+        vox = np.concatenate([vox, np.repeat(vox[-1:], reps, 0)])
+        target = np.concatenate([target, np.repeat(target[-1:], reps, 0)])
+    return vox, target
