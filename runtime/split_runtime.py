@@ -9,9 +9,8 @@ block start.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import onnxruntime as ort
@@ -55,22 +54,26 @@ class PartSession:
         return outs, new_states
 
 
-MiddleFn = Callable[[np.ndarray, bool], np.ndarray]
-"""(wire tensor of one window, is_first_window_of_block) -> middle output."""
+class Middle(Protocol):
+    """Runs the middle over one block's wire tensors (state reset at the block start);
+    returns the middle output of every window, or of the last only."""
+
+    def run_block(self, wires: list[np.ndarray], every_window: bool) -> list[np.ndarray]: ...
 
 
 class LocalMiddle:
-    """The middle part run in-process (offline use and tests), stateful per block."""
+    """The middle part run in-process (offline use and tests)."""
 
     def __init__(self, server: Bundle, threads: int = 1) -> None:
         self.part = PartSession(server.path("middle.onnx"), threads)
-        self.states = self.part.zero_states()
 
-    def __call__(self, wire: np.ndarray, first: bool) -> np.ndarray:
-        if first:
-            self.states = self.part.zero_states()
-        outs, self.states = self.part.run({"front_out": wire}, self.states)
-        return outs["middle_out"]
+    def run_block(self, wires: list[np.ndarray], every_window: bool) -> list[np.ndarray]:
+        states = self.part.zero_states()
+        outs = []
+        for w in wires:
+            o, states = self.part.run({"front_out": w}, states)
+            outs.append(o["middle_out"])
+        return outs if every_window else outs[-1:]
 
 
 class DeviceRuntime:
@@ -103,28 +106,23 @@ class DeviceRuntime:
         top, _, left, _ = self.pad
         return image[0, 0, top:top + self.height, left:left + self.width]
 
-    def reconstruct_block(self, voxels: list[np.ndarray] | np.ndarray, middle: MiddleFn
+    def reconstruct_block(self, voxels: list[np.ndarray] | np.ndarray, middle: Middle
                           ) -> np.ndarray:
         """One block of window voxels [T x [B, H, W]] -> image [H, W] float32 in [0, 1]."""
         front_states = self.front.zero_states()
-        rear_states = self.rear.zero_states()
-        mid_out: np.ndarray | None = None
-        image = None
-        skips: dict[str, np.ndarray] = {}
-        n = len(voxels)
-        for t in range(n):
-            fo, front_states = self.front.run({"voxel": self.prepare(voxels[t])}, front_states)
-            skips = {k: fo[k] for k in self.skip_names}
-            mid_out = middle(fo["front_out"], t == 0)
-            if self.rear_every_window:
-                ro, rear_states = self.rear.run({"middle_out": mid_out, **skips}, rear_states)
-                image = ro["image"]
-        if not self.rear_every_window:
-            assert mid_out is not None
-            ro, _ = self.rear.run({"middle_out": mid_out, **skips}, rear_states)
-            image = ro["image"]
-        assert image is not None
-        return self.crop(image).astype(np.float32)
+        wires, skips = [], []
+        for v in voxels:
+            fo, front_states = self.front.run({"voxel": self.prepare(v)}, front_states)
+            wires.append(fo["front_out"])
+            skips.append({k: fo[k] for k in self.skip_names})
+        outs = middle.run_block(wires, self.rear_every_window)
+        if self.rear_every_window:
+            rear_states = self.rear.zero_states()
+            for mid, sk in zip(outs, skips, strict=True):
+                ro, rear_states = self.rear.run({"middle_out": mid, **sk}, rear_states)
+        else:
+            ro, _ = self.rear.run({"middle_out": outs[-1], **skips[-1]}, self.rear.zero_states())
+        return self.crop(ro["image"]).astype(np.float32)
 
     def info(self) -> dict[str, Any]:
         return {"front": str(self.front.path), "rear": str(self.rear.path),

@@ -269,6 +269,87 @@ def eval_recon_cmd(
     Console(width=120).print(t)
 
 
+client_app = typer.Typer(help="Device-side commands (no torch needed).", no_args_is_help=True)
+app.add_typer(client_app, name="client")
+
+
+def _tokens(token: list[str] | None, token_file: Path | None) -> list[str]:
+    import os
+
+    from runtime.server import load_tokens
+
+    return load_tokens(token, token_file, os.environ.get("EVTOOL_TOKENS"))
+
+
+@app.command()
+def serve(
+    server_bundle: Annotated[Path, typer.Argument(help="Server bundle directory.")],
+    host: Annotated[str, typer.Option(help="Address to bind.")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="Port.")] = 8000,
+    token: Annotated[list[str] | None, typer.Option(help="Accepted bearer token (repeatable).")] = None,
+    token_file: Annotated[Path | None, typer.Option("--token-file", help="One token per line.")] = None,
+    threads: Annotated[int, typer.Option(min=1, help="onnxruntime threads per request.")] = 1,
+    max_sequences: Annotated[int, typer.Option("--max-sequences", min=1)] = 64,
+    idle_timeout: Annotated[float, typer.Option("--idle-timeout", help="Seconds.")] = 60.0,
+) -> None:
+    """Serve the middle part (and the localizer, once mapped) over KServe v2 / HTTP."""
+    from runtime.server import serve as run
+
+    run(server_bundle, host=host, port=port, tokens=_tokens(token, token_file), threads=threads,
+        max_sequences=max_sequences, idle_timeout_s=idle_timeout)
+
+
+@client_app.command("reconstruct")
+def client_reconstruct(
+    bundle: Annotated[Path, typer.Option("--bundle", help="Device bundle directory.")],
+    events: Annotated[Path, typer.Option("--events", help="Event file or scene directory.")],
+    out: Annotated[Path, typer.Option("--out", help="Output directory (PNGs + images.txt).")],
+    server: Annotated[str | None, typer.Option(help="Server URL, e.g. http://127.0.0.1:8000.")] = None,
+    token: Annotated[str | None, typer.Option(help="Bearer token (or EVTOOL_TOKEN).")] = None,
+    mode: Annotated[str, typer.Option(help="block | stream | local")] = "block",
+    server_bundle: Annotated[Path | None, typer.Option(
+        "--server-bundle", help="For --mode local: run the middle in-process.")] = None,
+    sensor_filter: Annotated[bool, typer.Option("--sensor-filter", help="Apply the sensor filter.")] = False,
+    threads: Annotated[int, typer.Option(min=1)] = 1,
+) -> None:
+    """Reconstruct images from events with split inference against a server."""
+    import os
+
+    from runtime.bundle import check_pair, load_bundle
+    from runtime.device import Reconstructor, write_images
+    from runtime.progress import progress
+
+    dev = load_bundle(bundle, kind="device")
+    if mode == "local":
+        if server_bundle is None:
+            raise EvtoolError("--mode local needs --server-bundle")
+        from runtime.split_runtime import LocalMiddle
+
+        srv = load_bundle(server_bundle, kind="server")
+        check_pair(dev, srv)
+        middle: object = LocalMiddle(srv, threads)
+    elif mode in ("block", "stream"):
+        if server is None:
+            raise EvtoolError(f"--mode {mode} needs --server URL")
+        from runtime.client import BlockMiddle, KServeClient, StreamMiddle
+
+        client = KServeClient(server, token or os.environ.get("EVTOOL_TOKEN"))
+        name = str(dev.manifest.get("model_name", "middle"))
+        middle = BlockMiddle(client, name) if mode == "block" else StreamMiddle(client, name)
+    else:
+        raise EvtoolError(f"--mode must be block, stream or local, got {mode!r}")
+    rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None, threads=threads)  # type: ignore[arg-type]
+
+    def images():  # type: ignore[no-untyped-def]
+        with progress("reconstructing", unit="blocks") as bar:
+            for b in rec.iter_file(events):
+                bar.advance(1)
+                yield b
+
+    n = write_images(images(), out)
+    typer.echo(f"wrote {n} images to {out}")
+
+
 def _parse_size(size: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in size.lower().split("x"))

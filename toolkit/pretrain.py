@@ -121,7 +121,8 @@ def sequence_loss(model: E2VIDRecurrent, vox: torch.Tensor, target: torch.Tensor
 
 
 def _lr(cfg: PretrainConfig, step: int) -> float:
-    return cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + math.cos(math.pi * min(step, cfg.steps) / cfg.steps))
+    progress_ = min(step, cfg.steps) / cfg.steps
+    return cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + math.cos(math.pi * progress_))
 
 
 def pretrain(out: str | Path, cfg: PretrainConfig, *, resume: bool = False,

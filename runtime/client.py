@@ -1,0 +1,159 @@
+"""The device's HTTP client for the KServe v2 protocol: standard library only.
+
+:class:`KServeClient` keeps one keep-alive connection, sends tensors with the binary
+extension, retries with exponential backoff when the connection fails (refused, reset,
+timed out), and raises :class:`ServerError` with the server's ``{"error": ...}`` for 4xx/5xx.
+
+:class:`StreamMiddle` and :class:`BlockMiddle` plug the remote middle into
+:class:`runtime.split_runtime.DeviceRuntime`; the stream one restarts the block under a new
+sequence id when the server has lost the sequence (HTTP 409, e.g. after a restart).
+"""
+
+from __future__ import annotations
+
+import http.client
+import json
+import logging
+import time
+import uuid
+from typing import Any
+from urllib.parse import urlparse
+
+import numpy as np
+
+from runtime.errors import EvtoolError
+from runtime.kserve import HEADER, Tensor, decode, encode
+
+log = logging.getLogger("evtool.client")
+
+
+class ServerError(EvtoolError):
+    def __init__(self, status: int, message: str) -> None:
+        super().__init__(f"server answered {status}: {message}")
+        self.status = status
+        self.message = message
+
+
+class KServeClient:
+    def __init__(self, url: str, token: str | None = None, *, timeout_s: float = 30.0,
+                 retries: int = 4, backoff_s: float = 0.25) -> None:
+        u = urlparse(url)
+        if u.scheme not in ("http", "https") or not u.hostname:
+            raise EvtoolError(f"server URL must look like http://host:port, got {url!r}")
+        self.scheme, self.host = u.scheme, u.hostname
+        self.port = u.port or (443 if u.scheme == "https" else 80)
+        self.token = token
+        self.timeout_s, self.retries, self.backoff_s = timeout_s, retries, backoff_s
+        self._conn: http.client.HTTPConnection | None = None
+        self.bytes_sent = 0
+        self.bytes_received = 0
+
+    def __del__(self) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if getattr(self, "_conn", None) is not None:
+            self._conn.close()  # type: ignore[union-attr]
+            self._conn = None
+
+    def _connection(self) -> http.client.HTTPConnection:
+        if self._conn is None:
+            cls = http.client.HTTPSConnection if self.scheme == "https" else http.client.HTTPConnection
+            self._conn = cls(self.host, self.port, timeout=self.timeout_s)
+        return self._conn
+
+    def request(self, method: str, path: str, body: bytes | None = None,
+                headers: dict[str, str] | None = None) -> tuple[int, dict[str, str], bytes]:
+        hdrs = dict(headers or {})
+        if self.token:
+            hdrs["Authorization"] = f"Bearer {self.token}"
+        delay = self.backoff_s
+        for attempt in range(self.retries + 1):
+            try:
+                conn = self._connection()
+                conn.request(method, path, body=body, headers=hdrs)
+                resp = conn.getresponse()
+                data = resp.read()
+                self.bytes_sent += len(body or b"")
+                self.bytes_received += len(data)
+                return resp.status, {k.lower(): v for k, v in resp.getheaders()}, data
+            except (TimeoutError, ConnectionError, http.client.HTTPException, OSError) as e:
+                self.close()
+                if attempt == self.retries:
+                    raise EvtoolError(f"cannot reach {self.host}:{self.port} after "
+                                      f"{self.retries + 1} tries ({e})") from None
+                log.warning("connection problem (%s); retrying in %.2f s", e, delay)
+                time.sleep(delay)
+                delay *= 2
+        raise AssertionError("unreachable")
+
+    def _json(self, method: str, path: str) -> dict[str, Any]:
+        status, _, data = self.request(method, path)
+        payload = json.loads(data or b"{}")
+        if status >= 400:
+            raise ServerError(status, payload.get("error", data.decode(errors="replace")))
+        return payload
+
+    def ready(self) -> bool:
+        status, _, _ = self.request("GET", "/v2/health/ready")
+        return status == 200
+
+    def model_metadata(self, model: str) -> dict[str, Any]:
+        return self._json("GET", f"/v2/models/{model}")
+
+    def infer(self, model: str, inputs: dict[str, np.ndarray], params: dict[str, Any] | None = None
+              ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        header: dict[str, Any] = {"id": uuid.uuid4().hex[:12],
+                                  "parameters": {**(params or {}), "binary_data_output": True}}
+        body, hlen = encode(header, [Tensor(k, v) for k, v in inputs.items()], "inputs")
+        status, hdrs, data = self.request("POST", f"/v2/models/{model}/infer", body,
+                                          {HEADER: str(hlen),
+                                           "Content-Type": "application/octet-stream"})
+        if status >= 400:
+            try:
+                msg = json.loads(data).get("error", "")
+            except (json.JSONDecodeError, AttributeError):
+                msg = data[:200].decode(errors="replace")
+            raise ServerError(status, msg)
+        hl = hdrs.get(HEADER.lower())
+        head, tensors = decode(data, int(hl) if hl is not None else None, "outputs")
+        return {t.name: t.array for t in tensors}, head.get("parameters") or {}
+
+
+class StreamMiddle:
+    """Remote middle, one request per window (``sequence_*`` parameters)."""
+
+    def __init__(self, client: KServeClient, model: str = "middle", max_restarts: int = 2) -> None:
+        self.client, self.model, self.max_restarts = client, model, max_restarts
+        self.restarts = 0
+
+    def run_block(self, wires: list[np.ndarray], every_window: bool) -> list[np.ndarray]:
+        for attempt in range(self.max_restarts + 1):
+            seq = int(uuid.uuid4().int % (2 ** 62)) + 1
+            outs = []
+            try:
+                for t, w in enumerate(wires):
+                    o, _ = self.client.infer(self.model, {"front_out": w}, {
+                        "sequence_id": seq, "sequence_start": t == 0,
+                        "sequence_end": t == len(wires) - 1})
+                    outs.append(o["middle_out"])
+                return outs if every_window else outs[-1:]
+            except ServerError as e:
+                if e.status != 409 or attempt == self.max_restarts:
+                    raise
+                self.restarts += 1
+                log.warning("server lost sequence %d (%s); restarting the block", seq, e.message)
+        raise AssertionError("unreachable")
+
+
+class BlockMiddle:
+    """Remote middle, one request per block (stateless server)."""
+
+    def __init__(self, client: KServeClient, model: str = "middle") -> None:
+        self.client, self.model = client, model
+
+    def run_block(self, wires: list[np.ndarray], every_window: bool) -> list[np.ndarray]:
+        o, _ = self.client.infer(self.model, {"front_out": np.concatenate(wires)},
+                                 {"block_outputs": "all" if every_window else "last"})
+        out = o["middle_out"]
+        return [out[i:i + 1] for i in range(out.shape[0])]
