@@ -78,14 +78,14 @@ def main() -> None:
                 for name in ("stream", "block"):
                     done = []
 
-                    def work() -> None:
+                    def work(mode: str, done: list[int]) -> None:
                         cl = KServeClient(url, TOKEN)
-                        m = StreamMiddle(cl) if name == "stream" else BlockMiddle(cl)  # noqa: B023
+                        m = StreamMiddle(cl) if mode == "stream" else BlockMiddle(cl)
                         for _ in range(args.blocks):
                             m.run_block(wires, False)
                         done.append(args.blocks * args.unroll)
 
-                    threads = [threading.Thread(target=work) for _ in range(n)]
+                    threads = [threading.Thread(target=work, args=(name, done)) for _ in range(n)]
                     t0 = time.perf_counter()
                     for t in threads:
                         t.start()

@@ -198,7 +198,8 @@ def export_cmd(
     source: Annotated[Path, typer.Argument(help="Checkpoint (.safetensors / E2VID .pth.tar) or run dir.")],
     device_bundle: Annotated[Path, typer.Option("--device-bundle", help="Device bundle directory.")],
     server_bundle: Annotated[Path, typer.Option("--server-bundle", help="Server bundle directory.")],
-    split: Annotated[str, typer.Option(help="k,j: front and rear layer counts.")] = "2,2",
+    split: Annotated[str | None, typer.Option(
+        help="k,j: front and rear layer counts (default: the run's, else 2,2).")] = None,
     codec: Annotated[str, typer.Option(help="Wire codec: fp16 | fp32 | int8.")] = "fp16",
     size: Annotated[str, typer.Option(help="Sensor size WxH.")] = "240x180",
     scene_id: Annotated[str, typer.Option("--scene-id", help="Scene name recorded in manifests.")] = "scene",
@@ -213,7 +214,9 @@ def export_cmd(
     model, meta = _load_model(source, None, unsafe_load)
     w, h = _parse_size(size)
     wm = load_run_watermark(source) if source.is_dir() else None
-    settings = ExportSettings(width=w, height=h, split=_parse_split(split), codec=codec,
+    run_split = (meta.get("extra") or {}).get("split")  # type: ignore[union-attr]
+    k_j = _parse_split(split) if split else (tuple(run_split) if run_split else (2, 2))
+    settings = ExportSettings(width=w, height=h, split=k_j, codec=codec,  # type: ignore[arg-type]
                               num_bins=model.cfg.num_bins, unroll=unroll, scene_id=scene_id)  # type: ignore[attr-defined]
     dev, srv = export_bundles(model, device_bundle, server_bundle, settings,  # type: ignore[arg-type]
                               watermark=wm, source=str(source))
@@ -348,6 +351,38 @@ def client_reconstruct(
 
     n = write_images(images(), out)
     typer.echo(f"wrote {n} images to {out}")
+
+
+@app.command()
+def retrain(
+    scene: Annotated[Path, typer.Option("--scene", help="Scene directory or event file of the room.")],
+    base: Annotated[Path, typer.Option("--base", help="Public base checkpoint (Θ).")],
+    out: Annotated[Path, typer.Option("--out", help="Run directory.")],
+    preset: Annotated[str, typer.Option(help="paper | tiny")] = "paper",
+    split: Annotated[str | None, typer.Option(help="k,j (default 2,2).")] = None,
+    epochs: Annotated[int | None, typer.Option(min=1)] = None,
+    lr: Annotated[float | None, typer.Option()] = None,
+    batch_size: Annotated[int | None, typer.Option("--batch-size", min=1)] = None,
+    adv_weight: Annotated[float | None, typer.Option("--adv-weight")] = None,
+    distance: Annotated[str | None, typer.Option(help="l1ssim | lpips")] = None,
+    no_adv: Annotated[bool, typer.Option("--no-adv", help="Ablation: no adversarial loss.")] = False,
+    no_watermark: Annotated[bool, typer.Option("--no-watermark", help="Ablation: no watermark.")] = False,
+    seed: Annotated[int | None, typer.Option(
+        help="Seed (tests only: the watermark then is not secret).")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out.")] = False,
+    device: Annotated[str, typer.Option(help="cpu | cuda")] = "cpu",
+    unsafe_load: Annotated[bool, typer.Option("--unsafe-load", help="Allow full unpickling.")] = False,
+) -> None:
+    """Per-room private re-training with the adversarial loss and the noise watermark."""
+    from toolkit.retrain import retrain as run
+    from toolkit.retrain import retrain_config
+
+    cfg = retrain_config(preset, split=_parse_split(split) if split else None, epochs=epochs, lr=lr,
+                         batch_size=batch_size, adv_weight=adv_weight, distance=distance,
+                         adv=False if no_adv else None, watermark=False if no_watermark else None,
+                         seed=seed, device=device)
+    path = run(scene, base, out, cfg, resume=resume, allow_unsafe=unsafe_load)
+    typer.echo(f"wrote {path} (watermark: {out / 'watermark.npy'}, keep it on the device)")
 
 
 def _parse_size(size: str) -> tuple[int, int]:

@@ -190,3 +190,40 @@ def state_shapes(model: E2VIDRecurrent, split: Split, part: str, width: int, hei
             i = layer.index
             out[name] = (1, base * 2 ** (i + 1), height // 2 ** (i + 1), width // 2 ** (i + 1))
     return out
+
+
+def forward_layers(models: list[E2VIDRecurrent], x: Tensor,
+                   states: list[tuple[Tensor, ...]] | None) -> tuple[Tensor, list[tuple[Tensor, ...]]]:
+    """One window through the layer list with layer ``i`` taken from ``models[i]`` (so parts of
+    different networks can be combined, as the swapping attacks and the adversarial loss do).
+    ``states`` holds one tuple per layer (empty for stateless layers); None starts at zero."""
+    ls = layers(models[0])
+    if len(models) != len(ls):
+        raise ValueError(f"need one model per layer ({len(ls)}), got {len(models)}")
+    skips: dict[str, Tensor] = {}
+    new_states: list[tuple[Tensor, ...]] = []
+    for i, layer in enumerate(ls):
+        if layer.skip_in:
+            x = x + skips[layer.skip_in]
+        st: tuple[Tensor, ...] = ()
+        if layer.state_names:
+            if states is None or not states[i]:
+                enc = models[i].unetrecurrent.encoders[layer.index].recurrent_block
+                z = enc.zero_state(x)
+                st = tuple(z) if isinstance(z, tuple) else (z,)
+            else:
+                st = states[i]
+        x, st = run_layer(models[i], layer, x, st)
+        new_states.append(st)
+        if layer.skip_out:
+            skips[layer.skip_out] = x
+    return x, new_states
+
+
+def mixed(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Split, private_parts: set[str]
+          ) -> list[E2VIDRecurrent]:
+    """Per-layer model list: layers of ``private_parts`` from ``private``, the rest public."""
+    out = []
+    for part in ("front", "middle", "rear"):
+        out += [private if part in private_parts else public] * len(split.part(part))
+    return out

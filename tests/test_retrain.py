@@ -1,0 +1,122 @@
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from export.bundle import ExportSettings, export_bundles, weights_of  # noqa: E402
+from runtime.bundle import load_bundle  # noqa: E402
+from runtime.errors import EvtoolError  # noqa: E402
+from runtime.split_runtime import DeviceRuntime, LocalMiddle  # noqa: E402
+from toolkit.models.checkpoint import load_run, load_run_watermark, save_checkpoint  # noqa: E402
+from toolkit.models.e2vid import PRESETS, E2VIDRecurrent  # noqa: E402
+from toolkit.retrain import reference_voxels, retrain, retrain_config  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    tmp = tmp_path_factory.mktemp("retrain")
+    torch.manual_seed(0)
+    base = E2VIDRecurrent(PRESETS["tiny"])
+    with torch.no_grad():  # a public network with structured (non-constant) output
+        for p in base.parameters():
+            p.mul_(1.5)
+    from toolkit.simulator import preset_config, simulate_scene
+
+    scene = simulate_scene(tmp / "scene", preset_config("room", duration_s=2.0, width=64, height=48,
+                                                        seed=1), txt=False)
+    return {"tmp": tmp, "base": save_checkpoint(base, tmp / "base.safetensors"), "scene": scene}
+
+
+def _log(run: Path) -> list[dict[str, float]]:
+    return [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def runs(data: dict[str, Path]) -> dict[str, Path]:
+    out = {}
+    for name, kw in (("full", {}), ("no_adv", {"adv": False}), ("no_wm", {"watermark": False})):
+        out[name] = data["tmp"] / name
+        retrain(data["scene"], data["base"], out[name], retrain_config("tiny", seed=0, **kw),
+                show_progress=False)
+    return out
+
+
+def test_tiny_run_learns_and_the_adversarial_loss_blurs_swaps(runs: dict[str, Path]) -> None:
+    log = _log(runs["full"])
+    assert len(log) == 10
+    first, last = log[0], log[-1]
+    assert last["recon"] < first["recon"] - 0.1  # the loss decreases
+    assert last["mae_private"] < first["mae_private"]  # approaches the public network
+    # both swapped combinations lose sharpness; the rear swap falls far below the private output
+    assert last["sharp_swap_front"] < 0.6 * first["sharp_swap_front"]
+    assert last["sharp_swap_rear"] < 0.3 * last["sharp_private"]
+    # without the adversarial loss the swaps stay sharp (paper: "w/o adversarial loss")
+    plain = _log(runs["no_adv"])[-1]
+    assert plain["adv_front"] == plain["adv_rear"] == 0
+    assert plain["sharp_swap_rear"] > 5 * last["sharp_swap_rear"]
+    assert plain["sharp_swap_front"] > last["sharp_swap_front"]
+    assert plain["sharp_swap_rear"] > plain["sharp_private"]
+
+
+def test_watermark_secret_and_ablation(runs: dict[str, Path], data: dict[str, Path]) -> None:
+    import stat
+
+    wm = load_run_watermark(runs["full"])
+    assert wm is not None and wm.shape == (5, 48, 64) and wm.dtype == np.float32
+    assert abs(wm.mean()) < 0.05 and abs(wm.std() - 1) < 0.05  # N(0, 1)
+    assert stat.S_IMODE((runs["full"] / "watermark.npy").stat().st_mode) == 0o600
+    assert load_run_watermark(runs["no_wm"]) is None  # nothing secret to export
+    # without --seed the watermark comes from os.urandom: two runs differ
+    from toolkit.retrain import make_watermark
+
+    assert not np.array_equal(make_watermark(5, 4, 4, None), make_watermark(5, 4, 4, None))
+    np.testing.assert_array_equal(make_watermark(5, 4, 4, 3), make_watermark(5, 4, 4, 3))
+
+
+def test_resume_after_interruption_gives_the_same_weights(data: dict[str, Path]) -> None:
+    cfg = retrain_config("tiny", seed=1, epochs=2)
+    a, b = data["tmp"] / "resume-a", data["tmp"] / "resume-b"
+    retrain(data["scene"], data["base"], a, cfg, show_progress=False)
+    retrain(data["scene"], data["base"], b, cfg, show_progress=False, stop_after_steps=5)  # mid-epoch 2
+    assert len(_log(b)) == 1
+    retrain(data["scene"], data["base"], b, cfg, resume=True, show_progress=False)
+    ma, mb = load_run(a)[0], load_run(b)[0]
+    for (k, x), y in zip(ma.state_dict().items(), mb.state_dict().values(), strict=True):
+        assert torch.equal(x, y), k
+    assert len(_log(b)) == 2
+    with pytest.raises(EvtoolError, match="already holds a run"):
+        retrain(data["scene"], data["base"], a, cfg, show_progress=False)
+
+
+def test_exported_retrained_run_is_exact_and_private(runs: dict[str, Path], data: dict[str, Path]) -> None:
+    model, _ = load_run(runs["full"])
+    wm = load_run_watermark(runs["full"])
+    dev, srv = export_bundles(model, data["tmp"] / "dev", data["tmp"] / "srv",
+                              ExportSettings(width=64, height=48, codec="fp32", unroll=4), watermark=wm)
+    seqs, _ = reference_voxels(data["scene"], 5, 4, 1.0)
+    ref = model.reconstruct_block(torch.from_numpy(seqs[0] + wm)).numpy()
+    img = DeviceRuntime(load_bundle(dev)).reconstruct_block(list(seqs[0]), LocalMiddle(load_bundle(srv)))
+    np.testing.assert_allclose(img, ref, atol=1e-4)
+    secrets = weights_of(dev / "front.onnx") + weights_of(dev / "rear.onnx")
+    for p in (x for x in srv.rglob("*") if x.is_file()):
+        blob = p.read_bytes()
+        assert not any(s in blob for s in secrets)
+        assert wm.tobytes()[:256] not in blob
+
+
+def test_bad_inputs_fail_up_front(data: dict[str, Path]) -> None:
+    with pytest.raises(EvtoolError, match="crop"):
+        retrain(data["scene"], data["base"], data["tmp"] / "bad1", retrain_config("tiny", crop=96))
+    from toolkit.simulator import preset_config, simulate_scene
+
+    short = simulate_scene(data["tmp"] / "short", preset_config("room", duration_s=0.05, width=64,
+                                                               height=48), txt=False)
+    with pytest.raises(EvtoolError, match="fewer than"):
+        retrain(short, data["base"], data["tmp"] / "bad2", retrain_config("tiny"))
+    with pytest.raises(EvtoolError, match="unknown preset"):
+        retrain_config("huge")
