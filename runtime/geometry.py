@@ -99,3 +99,54 @@ def rotation_angle_deg(r_a: np.ndarray, r_b: np.ndarray) -> np.ndarray:
     rel = np.swapaxes(r_a, -1, -2) @ r_b
     c = (np.trace(rel, axis1=-2, axis2=-1) - 1) / 2
     return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def umeyama_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Least-squares similarity ``dst ≈ s R src + t`` (Umeyama 1991): (s, R, t)."""
+    src, dst = np.asarray(src, float), np.asarray(dst, float)
+    if len(src) < 3:
+        raise ValueError("Sim3 alignment needs at least 3 points")
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    cov = xd.T @ xs / len(src)
+    u, d, vt = np.linalg.svd(cov)
+    e = np.eye(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        e[2, 2] = -1
+    r = u @ e @ vt
+    var_s = (xs ** 2).sum() / len(src)
+    s = float(np.trace(np.diag(d) @ e) / var_s)
+    t = mu_d - s * r @ mu_s
+    return s, r, t
+
+
+def pose_errors(r_wc_est: np.ndarray, c_est: np.ndarray, r_wc_gt: np.ndarray, c_gt: np.ndarray
+                ) -> tuple[float, float]:
+    """(translation error in the units of c, rotation error in degrees) of a camera pose."""
+    return float(np.linalg.norm(c_est - c_gt)), float(rotation_angle_deg(r_wc_est, r_wc_gt))
+
+
+def qvec_wxyz_to_rotmat(q: np.ndarray) -> np.ndarray:
+    """COLMAP's (qw, qx, qy, qz) -> rotation matrix."""
+    w, x, y, z = q
+    return quat_to_rotmat(np.array([x, y, z, w]))
+
+
+def project_to_so3(m: np.ndarray) -> np.ndarray:
+    u, _, vt = np.linalg.svd(m)
+    d = np.sign(np.linalg.det(u @ vt))
+    return u @ np.diag([1.0, 1.0, d]) @ vt
+
+
+def align_sim3_with_rotations(c_src: np.ndarray, r_wc_src: np.ndarray, c_dst: np.ndarray,
+                              r_wc_dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Sim3 ``dst ≈ s R src + t`` for camera trajectories: R is the chordal mean of the
+    per-camera offsets ``R_dst,i R_src,i^T`` (well conditioned even when the centres are almost
+    coplanar, where a positions-only fit cannot pin the tilt), then s and t by least squares."""
+    r = project_to_so3(np.einsum("nij,nkj->ik", r_wc_dst, r_wc_src))
+    c_src, c_dst = np.asarray(c_src, float), np.asarray(c_dst, float)
+    mu_s, mu_d = c_src.mean(0), c_dst.mean(0)
+    xs = (c_src - mu_s) @ r.T
+    xd = c_dst - mu_d
+    s = float((xs * xd).sum() / max((xs ** 2).sum(), 1e-12))
+    return s, r, mu_d - s * r @ mu_s

@@ -49,12 +49,15 @@ def procedural_texture(h: int, w: int, rng: np.random.Generator, *, poster: bool
     base = float(rng.uniform(0.35, 0.65))
     img = (img - img.mean()) / max(float(np.ptp(img)), 1e-6) * 0.3 + base
     area = h * w
-    n_shapes = int(area / (2500 if poster else 9000)) + 6
+    # many small, distinctive blobs and corners (what SIFT and COLMAP need) and a few large
+    # shapes; long strokes are rarer (they make many events and few features)
+    n_shapes = int(area / (600 if poster else 800)) + 6
     for _ in range(n_shapes):
-        kind = rng.integers(0, 5)
-        c = float(rng.uniform(0.02, 0.98))
+        kind = rng.choice(5, p=[0.3, 0.3, 0.08, 0.24, 0.08])
+        c = float(rng.uniform(0.05, 0.95))
         x, y = int(rng.integers(0, w)), int(rng.integers(0, h))
-        size = int(rng.integers(4, max(6, min(h, w) // (4 if poster else 8))))
+        large = rng.random() < 0.1
+        size = int(rng.integers(5, max(7, min(h, w) // (4 if large else 14))))
         if kind == 0:
             cv2.rectangle(img, (x, y), (x + size, y + int(size * rng.uniform(0.3, 1.5))), c, -1)
         elif kind == 1:

@@ -1,0 +1,34 @@
+"""Local features on the device: OpenCV SIFT on reconstructed (or intensity) images.
+
+Reconstructions from events have low contrast in places; a percentile contrast stretch
+before SIFT finds more repeatable features (DESIGN §8). Keypoints use OpenCV's pixel
+convention (centre of the top-left pixel at 0, 0); :mod:`runtime.mapping` adds COLMAP's +0.5.
+Descriptors are SIFT's 128 values rounded to uint8 (COLMAP's database type).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def to_uint8(image: np.ndarray, stretch: bool = True) -> np.ndarray:
+    """[H, W] float in [0, 1] or uint8 -> uint8, with a 1-99 percentile stretch."""
+    img = image.astype(np.float32)
+    if image.dtype == np.uint8:
+        img /= 255.0
+    if stretch:
+        lo, hi = np.percentile(img, [1, 99])
+        img = (img - lo) / max(hi - lo, 1e-6)
+    return np.clip(np.rint(img * 255), 0, 255).astype(np.uint8)
+
+
+def extract_sift(image: np.ndarray, max_features: int = 2000, stretch: bool = True
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """keypoints [N x 2] float32 (x, y; OpenCV convention), descriptors [N x 128] uint8."""
+    sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=0.02)
+    kps, desc = sift.detectAndCompute(to_uint8(image, stretch), None)
+    if desc is None or not kps:
+        return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8)
+    xy = np.array([k.pt for k in kps], np.float32)
+    return xy, np.clip(np.rint(desc), 0, 255).astype(np.uint8)

@@ -1,0 +1,178 @@
+"""Server side: a COLMAP map from reference images, and what the localizer needs (pycolmap).
+
+``build_map`` writes the images, lets COLMAP create its database entries (one PINHOLE camera
+with the known intrinsics), replaces COLMAP's features with the device's OpenCV SIFT features
+(so query features from the device match the map's), matches (sequential or exhaustive, with
+geometric verification), and runs incremental mapping with the intrinsics held fixed
+(``ba_refine_*`` off). The largest model is kept. Outputs in the map directory::
+
+    sparse/          the COLMAP model (cameras, images, points3D)
+    localizer.npz    per registered image: keypoints, descriptors, 3D point index per
+                     keypoint; the 3D points; the VLAD vocabulary and global descriptors
+    map.yaml         intrinsics, counts, settings
+
+Conventions: OpenCV keypoints + 0.5 = COLMAP keypoints (pixel centres).
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import yaml
+
+from runtime.errors import EvtoolError
+from runtime.features import extract_sift
+
+VLAD_K = 32
+
+
+def vlad_vocabulary(descriptors: np.ndarray, k: int = VLAD_K, seed: int = 0) -> np.ndarray:
+    """k-means centres [k x 128] of (a sample of) the map's descriptors."""
+    x = descriptors.astype(np.float32)
+    if len(x) > 50_000:
+        x = x[np.random.default_rng(seed).choice(len(x), 50_000, replace=False)]
+    k = min(k, len(x))
+    cv2.setRNGSeed(seed)
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 1e-3)
+    _, _, centres = cv2.kmeans(x, k, None, crit, 2, cv2.KMEANS_PP_CENTERS)
+    return centres.astype(np.float32)
+
+
+def vlad(descriptors: np.ndarray, vocab: np.ndarray) -> np.ndarray:
+    """VLAD of one image: residuals to the nearest centre, intra-normalised, L2 [k*128]."""
+    k, d = vocab.shape
+    out = np.zeros((k, d), np.float32)
+    if len(descriptors):
+        x = descriptors.astype(np.float32)
+        d2 = (x ** 2).sum(1, keepdims=True) - 2 * x @ vocab.T + (vocab ** 2).sum(1)[None]
+        nn = d2.argmin(1)
+        np.add.at(out, nn, x - vocab[nn])
+        out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
+    flat = out.ravel()
+    return flat / max(float(np.linalg.norm(flat)), 1e-12)
+
+
+@dataclass(frozen=True)
+class MapInfo:
+    root: Path
+    num_images: int
+    num_registered: int
+    num_points3D: int
+    registered: list[str]
+
+
+def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Path, *,
+              matcher: str = "sequential", overlap: int = 10, max_features: int = 2000,
+              min_model_size: int = 5, threads: int = -1) -> MapInfo:
+    """Map ``images`` ([(name, [H, W] uint8 or float in [0, 1])]) with intrinsics ``k`` (OpenCV)."""
+    import pycolmap
+
+    out = Path(out)
+    if out.exists():
+        shutil.rmtree(out)
+    img_dir = out / "images"
+    img_dir.mkdir(parents=True)
+    if len(images) < 3:
+        raise EvtoolError(f"mapping needs at least 3 images, got {len(images)}")
+    feats: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for name, img in images:
+        u8 = img if img.dtype == np.uint8 else np.clip(np.rint(img * 255), 0, 255).astype(np.uint8)
+        cv2.imwrite(str(img_dir / name), u8)
+        feats[name] = extract_sift(img, max_features)
+    h, w = images[0][1].shape
+    db_path = out / "database.db"
+    fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2] + 0.5, k[1, 2] + 0.5  # COLMAP pixel centres
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "PINHOLE"
+    reader.camera_params = f"{fx},{fy},{cx},{cy}"
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.sift.max_num_features = 16  # only to create the entries; replaced below
+    extraction.num_threads = threads
+    pycolmap.extract_features(db_path, img_dir, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=reader, extraction_options=extraction,
+                              device=pycolmap.Device.cpu)
+    db = pycolmap.Database.open(db_path)
+    try:
+        db.clear_keypoints()
+        db.clear_descriptors()
+        for image in db.read_all_images():
+            xy, desc = feats[image.name]
+            db.write_keypoints(image.image_id, (xy + 0.5).astype(np.float32))
+            db.write_descriptors(image.image_id, pycolmap.FeatureDescriptors(
+                pycolmap.FeatureExtractorType.SIFT, np.ascontiguousarray(desc)))
+    finally:
+        db.close()
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = threads
+    if matcher == "exhaustive":
+        pycolmap.match_exhaustive(db_path, matching_options=matching, device=pycolmap.Device.cpu)
+    elif matcher == "sequential":
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = overlap
+        pairing.quadratic_overlap = True
+        pycolmap.match_sequential(db_path, matching_options=matching, pairing_options=pairing,
+                                  device=pycolmap.Device.cpu)
+    else:
+        raise EvtoolError(f"matcher must be sequential or exhaustive, got {matcher!r}")
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.ba_refine_focal_length = False
+    opts.ba_refine_principal_point = False
+    opts.ba_refine_extra_params = False
+    opts.min_model_size = min_model_size
+    opts.num_threads = threads
+    opts.random_seed = 0
+    sparse = out / "sparse"
+    sparse.mkdir()
+    models = pycolmap.incremental_mapping(db_path, img_dir, sparse, opts)
+    if not models:
+        raise EvtoolError(f"COLMAP registered no model from {len(images)} images (too few "
+                          "matches: more texture, more overlap or a better reconstruction needed)")
+    best = max(models.values(), key=lambda r: r.num_reg_images())
+    final = out / "model"
+    final.mkdir()
+    best.write(final)
+    _write_localizer_data(best, feats, out)
+    registered = sorted(img.name for img in best.images.values() if img.has_pose)
+    info = MapInfo(out, len(images), len(registered), best.num_points3D(), registered)
+    (out / "map.yaml").write_text(yaml.safe_dump({
+        "width": int(w), "height": int(h), "intrinsics_opencv": [float(fx), float(fy),
+                                                                  float(k[0, 2]), float(k[1, 2])],
+        "num_images": len(images), "num_registered": info.num_registered,
+        "num_points3D": info.num_points3D, "models_found": len(models), "matcher": matcher,
+        "registered": registered}, sort_keys=False))
+    return info
+
+
+def _write_localizer_data(rec: Any, feats: dict[str, tuple[np.ndarray, np.ndarray]], out: Path
+                          ) -> None:
+    pids = sorted(rec.point3D_ids())
+    index = {pid: i for i, pid in enumerate(pids)}
+    xyz = np.array([rec.points3D[p].xyz for p in pids], np.float64).reshape(-1, 3)
+    names, kp_all, desc_all, p3d_all, offsets, poses = [], [], [], [], [0], []
+    for img in sorted(rec.images.values(), key=lambda i: i.name):
+        if not img.has_pose:
+            continue
+        xy, desc = feats[img.name]
+        p3d = np.full(len(xy), -1, np.int64)
+        for i, p2 in enumerate(img.points2D):
+            if i < len(xy) and p2.has_point3D():
+                p3d[i] = index[p2.point3D_id]
+        names.append(img.name)
+        kp_all.append(xy)
+        desc_all.append(desc)
+        p3d_all.append(p3d)
+        offsets.append(offsets[-1] + len(xy))
+        cfw = img.cam_from_world()
+        poses.append(np.concatenate([cfw.rotation.quat, cfw.translation]))  # (x, y, z, w), t
+    desc = np.concatenate(desc_all)
+    vocab = vlad_vocabulary(desc)
+    glob = np.stack([vlad(d, vocab) for d in desc_all])
+    np.savez(out / "localizer.npz", names=np.array(names), keypoints=np.concatenate(kp_all),
+             descriptors=desc, point3D_index=np.concatenate(p3d_all),
+             offsets=np.asarray(offsets, np.int64), points3D=xyz, vocabulary=vocab,
+             global_descriptors=glob, cam_from_world=np.asarray(poses))
