@@ -116,6 +116,7 @@ class Localizer:
         pts3d = self.data["points3D"][p_idx]
         est = pycolmap.AbsolutePoseEstimationOptions()
         est.ransac.max_error = self.max_error_px
+        est.ransac.random_seed = 0  # deterministic: the same query gives the same pose
         ref = pycolmap.AbsolutePoseRefinementOptions()
         ref.refine_focal_length = False
         ref.refine_extra_params = False

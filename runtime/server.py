@@ -350,6 +350,11 @@ def build_registry(server_bundle: str | Path, *, threads: int = 1, max_sequences
     reg = ModelRegistry()
     reg.add(MiddleModel(bundle, threads=threads, max_sequences=max_sequences,
                         idle_timeout_s=idle_timeout_s))
+    map_dir = Path(server_bundle) / "map"
+    if (map_dir / "localizer.npz").is_file():  # written by `evtool map`
+        from runtime.localizer import LocalizerModel
+
+        reg.add(LocalizerModel(map_dir))
     return reg
 
 

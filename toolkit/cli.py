@@ -385,6 +385,104 @@ def retrain(
     typer.echo(f"wrote {path} (watermark: {out / 'watermark.npy'}, keep it on the device)")
 
 
+eval_app = typer.Typer(help="Evaluations (localization).", no_args_is_help=True)
+app.add_typer(eval_app, name="eval")
+
+
+def _mode_model(model: Path | None, mode: str, unsafe: bool) -> tuple[object, object]:
+    if model is None:
+        return None, None
+    from toolkit.models.checkpoint import load_run_watermark
+
+    net = _load_model(model, None, unsafe)[0]
+    wm = load_run_watermark(model) if model.is_dir() else None
+    return net, wm
+
+
+@app.command("map")
+def map_cmd(
+    scene: Annotated[Path, typer.Argument(help="Scene directory.")],
+    out: Annotated[Path, typer.Option("--out", help="Map directory (e.g. SERVER_BUNDLE/map).")],
+    model: Annotated[Path | None, typer.Option("--model", help="Checkpoint or retrain run.")] = None,
+    mode: Annotated[str, typer.Option(help="none | sensor | network | joint")] = "none",
+    from_frames: Annotated[bool, typer.Option("--from-frames", help="Map the intensity frames.")] = False,
+    fraction: Annotated[float, typer.Option(help="Reference part of the sequence.")] = 0.7,
+    unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
+) -> None:
+    """Build the server's COLMAP map from a scene's reference part."""
+    from toolkit.eval_localize import EventImages, frame_images, make_map
+
+    if from_frames:
+        ref, _ = frame_images(scene, fraction)
+    else:
+        net, wm = _mode_model(model, mode, unsafe_load)
+        if net is None:
+            raise EvtoolError("give --model (or --from-frames)")
+        ref, _ = EventImages(net, mode, wm).split(scene, fraction, 3)  # type: ignore[arg-type]
+    info = make_map(scene, ref, out)
+    typer.echo(f"map {out}: {info.num_registered} of {info.num_images} reference images registered, "
+               f"{info.num_points3D} points")
+
+
+@eval_app.command("localize")
+def eval_localize(
+    scenes: Annotated[list[Path], typer.Argument(help="Scene directories.")],
+    model: Annotated[Path | None, typer.Option("--model", help="Checkpoint or retrain run.")] = None,
+    mode: Annotated[str, typer.Option(help="none | sensor | network | joint")] = "none",
+    baseline: Annotated[str | None, typer.Option(help="intensity: localize the frames.")] = None,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the results as JSON.")] = None,
+    unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
+) -> None:
+    """The paper's localization table: median errors and accuracy (0.1 m, 5°) per scene."""
+    from toolkit.eval_localize import evaluate
+
+    net, wm = _mode_model(model, mode, unsafe_load)
+    results = [evaluate(s, model=net, mode=mode, watermark=wm, baseline=baseline)  # type: ignore[arg-type]
+               for s in scenes]
+    if json_out is not None:
+        json_out.write_text(json.dumps(results if len(results) > 1 else results[0], indent=2))
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title="localization (errors after Sim3 alignment to ground truth)")
+    for c in ("scene", "mode", "t-err (m)", "R-err (°)", "acc", "queries", "registered/ref"):
+        t.add_column(c)
+    for r in results:
+        t.add_row(Path(r["scene"]).name, r["mode"], f"{r['t_err_median_m']:.3f}",
+                  f"{r['r_err_median_deg']:.2f}", f"{r['accuracy']:.2f}", str(r["num_queries"]),
+                  f"{r['num_registered']}/{r['num_reference']}")
+    Console(width=120).print(t)
+
+
+@client_app.command("localize")
+def client_localize(
+    bundle: Annotated[Path, typer.Option("--bundle", help="Device bundle directory.")],
+    events: Annotated[Path, typer.Option("--events", help="Event file or scene directory.")],
+    server: Annotated[str, typer.Option(help="Server URL.")],
+    out: Annotated[Path, typer.Option("--out", help="Output directory (poses.txt TUM + poses.json).")],
+    token: Annotated[str | None, typer.Option(help="Bearer token (or EVTOOL_TOKEN).")] = None,
+    mode: Annotated[str, typer.Option(help="block | stream")] = "block",
+    sensor_filter: Annotated[bool, typer.Option("--sensor-filter")] = False,
+) -> None:
+    """Reconstruct each block on the device, send only SIFT keypoints + descriptors, get poses."""
+    import os
+
+    from runtime.bundle import load_bundle
+    from runtime.client import BlockMiddle, KServeClient, StreamMiddle
+    from runtime.device import Reconstructor
+    from runtime.localize_client import localize_stream, write_poses
+
+    dev = load_bundle(bundle, kind="device")
+    client = KServeClient(server, token or os.environ.get("EVTOOL_TOKEN"))
+    name = str(dev.manifest.get("model_name", "middle"))
+    middle = BlockMiddle(client, name) if mode == "block" else StreamMiddle(client, name)
+    rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None)
+    poses = list(localize_stream(rec.iter_file(events), client))
+    write_poses(poses, out)
+    ok = sum(p["status"] == "ok" for p in poses)
+    typer.echo(f"localized {ok} of {len(poses)} blocks; poses in {out}")
+
+
 def _parse_size(size: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in size.lower().split("x"))
@@ -417,7 +515,7 @@ def simulate(
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option(help="Output directory.")] = Path("demo-out"),
-    duration: Annotated[float, typer.Option(help="Seconds of simulated events.")] = 4.0,
+    duration: Annotated[float, typer.Option(help="Seconds of simulated events.")] = 8.0,
 ) -> None:
     """End-to-end demo on built-in synthetic data (grows with the pipeline)."""
     from toolkit.demo import run_demo

@@ -1,66 +1,150 @@
-"""The end-to-end demo on built-in synthetic data (``make demo``).
+"""The end-to-end demo on built-in synthetic data (``make demo``), a few minutes on 2 cores.
 
-Today it runs every stage the project has: simulate a room and a scene with people, read the
-events back, cut windows, build voxel grids, apply the sensor-level privacy filter and report
-what it changed where the faces are. Each later stage (retrain, export, serve, localize) is
-appended here as it lands.
+1. simulate a room (ground-truth poses, intensity frames) and a scene with people;
+2. reconstruct with the shipped public base network and compare with two classical baselines;
+3. export the paper's split (front/rear on the device, middle on the server), start
+   ``evtool serve`` on loopback and reconstruct blocks through it from the device runtime;
+4. build the map from the reference part's reconstructions and localize the queries
+   (median errors and accuracy after Sim3 alignment, the paper's metrics);
+5. the sensor-level filter on the people scene: how much it changes voxels on faces;
+6. network-level protection mechanics: a short private re-training (tiny preset: far too
+   short for good images, it shows the steps), its bundles, and the privacy-invariant scan.
+
+Everything lands in ``--out`` with a ``report.json``.
 """
 
 from __future__ import annotations
 
 import json
+import socket
+import subprocess
+import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from runtime.events import open_events, summarize
-from runtime.voxel import events_to_voxel
-from runtime.windows import WindowSpec, iter_blocks, iter_windows
+from runtime.errors import EvtoolError
+
+REPO = Path(__file__).resolve().parents[1]
+BASE = REPO / "models" / "base-small.safetensors"
 
 
-def run_demo(*, out: Path, duration_s: float = 4.0) -> dict[str, object]:
+def _step(report: dict[str, Any], name: str, t0: float, **values: Any) -> None:
+    report[name] = {**values, "seconds": round(time.perf_counter() - t0, 1)}
+    print(f"[demo] {name}: {json.dumps(report[name])}", flush=True)
+
+
+def run_demo(*, out: Path, duration_s: float = 8.0) -> dict[str, Any]:
+    import torch
+
+    from toolkit.eval_recon import eval_recon
+    from toolkit.models.checkpoint import load_checkpoint
     from toolkit.simulator import preset_config, simulate_scene
 
+    if not BASE.is_file():
+        raise EvtoolError(f"{BASE} is missing (see models/README.md)")
     out.mkdir(parents=True, exist_ok=True)
-    report: dict[str, object] = {}
+    torch.set_num_threads(2)
+    report: dict[str, Any] = {}
     t0 = time.perf_counter()
-    scene = simulate_scene(out / "scene-room", preset_config("room", duration_s=duration_s, seed=0))
-    report["simulate_room_s"] = round(time.perf_counter() - t0, 2)
-    src = open_events(scene)
-    report["events"] = summarize(src)
-    spec = WindowSpec().resolved(src.width, src.height)
+    room = simulate_scene(out / "scene-room", preset_config("room", duration_s=duration_s, seed=7))
+    people = simulate_scene(out / "scene-people", preset_config("people", duration_s=2.0, seed=8),
+                            txt=False)
+    _step(report, "simulate", t0, room=str(room), people=str(people))
+
     t0 = time.perf_counter()
-    voxels = [events_to_voxel(w, 5, src.width, src.height) for w in iter_windows(src.chunks(), spec)]
-    report["windows"] = len(voxels)
-    report["voxel_ms_per_window"] = round((time.perf_counter() - t0) * 1e3 / max(1, len(voxels)), 2)
-    blocks = list(iter_blocks(iter(voxels), unroll=10))
-    report["blocks"] = len(blocks)
-    np.save(out / "voxels.npy", np.stack(voxels))
-    report["sensor_filter"] = _filter_people(out, duration_s)
+    base, _ = load_checkpoint(BASE)
+    rec = eval_recon(room, base, max_blocks=6)
+    _step(report, "reconstruction_quality", t0, blocks=rec["blocks"],
+          **{k: {"ssim": round(rec[k]["ssim"], 3), "mae": round(rec[k]["mae"], 3)}
+             for k in ("network", "direct_integration", "leaky_integration")})
+
+    t0 = time.perf_counter()
+    report["split_inference"] = _serve_and_reconstruct(base, room, out)
+    report["split_inference"]["seconds"] = round(time.perf_counter() - t0, 1)
+    print(f"[demo] split_inference: {json.dumps(report['split_inference'])}", flush=True)
+
+    t0 = time.perf_counter()
+    from toolkit.eval_localize import evaluate
+
+    loc = evaluate(room, model=base, mode="none", out=out / "localize")
+    _step(report, "localization", t0, **{k: loc[k] for k in (
+        "num_reference", "num_registered", "num_points3D", "num_queries", "num_localized",
+        "t_err_median_m", "r_err_median_deg", "accuracy")})
+
+    t0 = time.perf_counter()
+    _step(report, "sensor_filter", t0, **_filter_people(people))
+
+    t0 = time.perf_counter()
+    _step(report, "network_protection", t0, **_private_mechanics(room, out))
     (out / "report.json").write_text(json.dumps(report, indent=2))
-    print(json.dumps(report, indent=2))
-    print(f"demo outputs in {out}")
+    print(f"[demo] done: {out / 'report.json'}")
     return report
 
 
-def _filter_people(out: Path, duration_s: float) -> dict[str, float]:
-    """Sensor filter on a scene with faces: how much it changes voxels on faces vs elsewhere."""
-    from runtime.sensor_filter import FilterConfig, sensor_filter
-    from runtime.voxel import block_volume
-    from toolkit.simulator import preset_config, simulate
+def _serve_and_reconstruct(base: Any, scene: Path, out: Path) -> dict[str, Any]:
+    import torch
 
-    res = simulate(preset_config("people", duration_s=duration_s, seed=1))
-    w, h = res.config.width, res.config.height
-    spec = WindowSpec().resolved(w, h)
+    from export.bundle import ExportSettings, export_bundles
+    from runtime.bundle import load_bundle
+    from runtime.client import KServeClient, StreamMiddle
+    from runtime.device import Reconstructor, write_images
+    from runtime.events import read_events
+    from runtime.voxel import events_to_voxel
+    from runtime.windows import WindowSpec, iter_blocks, iter_windows
+
+    dev, srv = export_bundles(base, out / "bundles" / "device", out / "bundles" / "server",
+                              ExportSettings(width=240, height=180, codec="fp16"))
+    token = "demo-token-" + "0" * 16
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "toolkit.cli", "serve", str(srv), "--port", str(port),
+                             "--token", token], cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        client = KServeClient(f"http://127.0.0.1:{port}", token, retries=30, backoff_s=0.2)
+        client.model_metadata("middle")
+        rec = Reconstructor(load_bundle(dev), StreamMiddle(client))
+        events = read_events(scene).events
+        blocks = [b for _, b in zip(range(3), rec.iter_images([events]), strict=False)]
+        write_images(blocks, out / "split-images")
+        ref = [base.reconstruct_block(torch.from_numpy(np.stack(
+            [events_to_voxel(x, 5, 240, 180) for x in blk]))).numpy()
+               for _, blk in zip(range(3), iter_blocks(iter_windows([events], WindowSpec().resolved(240, 180)), 10),
+                                 strict=False)]
+        err = max(float(np.abs(a.image - b).max()) for a, b in zip(blocks, ref, strict=True))
+        return {"blocks": len(blocks), "max_abs_diff_vs_torch": err,
+                "bytes_up": client.bytes_sent, "bytes_down": client.bytes_received,
+                "images": str(out / "split-images")}
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def _filter_people(scene: Path) -> dict[str, float]:
+    """Sensor filter on a scene with faces: how much it changes voxels on faces vs elsewhere."""
+    from runtime.events import read_events
+    from runtime.sensor_filter import FilterConfig, sensor_filter
+    from runtime.voxel import block_volume, events_to_voxel
+    from runtime.windows import WindowSpec, iter_blocks, iter_windows
+    from toolkit.simulator import load_scene
+
+    sc = load_scene(scene)
+    import cv2
+
+    masks = [cv2.imread(str(scene / f"masks/mask_{i:08d}.png"), 0) for i in range(len(sc.frame_paths))]
+    ev = read_events(scene).events
     on_face, off_face, times = [], [], []
-    for block in iter_blocks(iter_windows([res.events.events], spec), 10):
-        vol = block_volume([events_to_voxel(x, 5, w, h) for x in block])
+    for block in iter_blocks(iter_windows([ev], WindowSpec().resolved(sc.width, sc.height)), 10):
+        vol = block_volume([events_to_voxel(x, 5, sc.width, sc.height) for x in block])
         t0 = time.perf_counter()
         filt = sensor_filter(vol, FilterConfig())
         times.append(time.perf_counter() - t0)
         t_mid = 0.5 * (block[0]["t"][0] + block[-1]["t"][-1])
-        mask = res.masks[int(np.argmin(np.abs(res.frame_times_us - t_mid)))] > 0  # type: ignore[index]
+        mask = masks[int(np.argmin(np.abs(sc.frame_times_us - t_mid)))] > 0
         change = np.abs(filt - vol).sum(0)
         mass = np.abs(vol).sum(0) + 1e-9
         on_face.append(change[mask].sum() / mass[mask].sum())
@@ -68,3 +152,29 @@ def _filter_people(out: Path, duration_s: float) -> dict[str, float]:
     return {"blocks": len(times), "ms_per_block": round(1e3 * float(np.mean(times)), 2),
             "relative_change_on_faces": round(float(np.mean(on_face)), 3),
             "relative_change_elsewhere": round(float(np.mean(off_face)), 3)}
+
+
+def _private_mechanics(scene: Path, out: Path) -> dict[str, Any]:
+    from export.bundle import ExportSettings, export_bundles, weights_of
+    from toolkit.models.checkpoint import load_run, load_run_watermark
+    from toolkit.retrain import retrain, retrain_config
+
+    run = out / "retrain-tiny"
+    if run.exists():
+        import shutil
+
+        shutil.rmtree(run)
+    retrain(scene, BASE, run, retrain_config("tiny", epochs=2), show_progress=False)
+    log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    model, _ = load_run(run)
+    wm = load_run_watermark(run)
+    dev, srv = export_bundles(model, out / "bundles-private" / "device",
+                              out / "bundles-private" / "server",
+                              ExportSettings(width=240, height=180, codec="int8"), watermark=wm)
+    secrets = weights_of(dev / "front.onnx") + weights_of(dev / "rear.onnx")
+    blobs = [p.read_bytes() for p in srv.rglob("*") if p.is_file()]
+    leaked = any(s in b for s in secrets for b in blobs) or any(
+        wm.tobytes()[:256] in b for b in blobs)  # type: ignore[union-attr]
+    return {"epochs": len(log), "last_epoch": {k: round(v, 4) for k, v in log[-1].items()},
+            "server_bundle_holds_device_secrets": leaked, "device_bundle": str(dev),
+            "server_bundle": str(srv)}

@@ -120,6 +120,18 @@ def frame_images(scene: Path, fraction: float, stride: int = 1) -> tuple[Images,
     return ref, qry
 
 
+def make_map(scene: Path, ref: Images, out: str | Path, matcher: str = "exhaustive",
+             max_reference: int = 80) -> MapInfo:
+    """Map ``ref`` (subsampled to ``max_reference``) with the scene's intrinsics."""
+    if len(ref.names) > max_reference:  # exhaustive matching is quadratic: subsample evenly
+        keep = np.linspace(0, len(ref.names) - 1, max_reference).round().astype(int)
+        ref.names[:] = [ref.names[i] for i in keep]
+        ref.times_us[:] = [ref.times_us[i] for i in keep]
+        ref.images[:] = [ref.images[i] for i in keep]
+    sc = load_scene(scene)
+    return build_map(list(zip(ref.names, ref.images, strict=True)), sc.k, out, matcher=matcher)
+
+
 def align_map(map_dir: Path, ref: Images, scene: Path) -> tuple[float, np.ndarray, np.ndarray, int]:
     """Sim3 from the map frame to the ground-truth world frame: (s, R, t, cameras used)."""
     sc = load_scene(scene)
@@ -154,14 +166,9 @@ def evaluate(scene: str | Path, *, model: E2VIDRecurrent | None = None, mode: st
         if model is None:
             raise EvtoolError("give a model (or --baseline intensity)")
         ref, qry = EventImages(model, mode, watermark).split(scene, fraction, stride)
-    if len(ref.names) > max_reference:  # exhaustive matching is quadratic: subsample evenly
-        keep = np.linspace(0, len(ref.names) - 1, max_reference).round().astype(int)
-        ref = Images([ref.names[i] for i in keep], [ref.times_us[i] for i in keep],
-                     [ref.images[i] for i in keep])
     t_images = time.perf_counter() - t0
     sc = load_scene(scene)
-    info: MapInfo = build_map(list(zip(ref.names, ref.images, strict=True)), sc.k, work / "map",
-                              matcher=matcher)
+    info = make_map(scene, ref, work / "map", matcher, max_reference)
     s, r_sim, t_sim, n_align = align_map(work / "map", ref, scene)
     loc = Localizer(work / "map")
     rows = []

@@ -84,7 +84,8 @@ def load_checkpoint(path: str | Path, *, allow_unsafe: bool = False
         try:
             with safe_open(str(path), framework="pt") as f:
                 meta = dict(f.metadata() or {})
-            sd = load_file(str(path))
+            sd = {k: v.float() if v.dtype == torch.float16 else v
+                  for k, v in load_file(str(path)).items()}
         except Exception as e:
             raise EvtoolError(f"{path}: not a readable safetensors file ({e})") from None
         if meta.get("format") != FORMAT or "model" not in meta:
@@ -113,9 +114,10 @@ def load_checkpoint(path: str | Path, *, allow_unsafe: bool = False
                    **{k: v for k, v in raw.items() if k not in ("state_dict", "model", "arch")}}
 
 
-def save_checkpoint(model: E2VIDRecurrent, path: str | Path, extra: dict[str, Any] | None = None
-                    ) -> Path:
-    """Write ``model`` as a safetensors checkpoint with its config in the header."""
+def save_checkpoint(model: E2VIDRecurrent, path: str | Path, extra: dict[str, Any] | None = None,
+                    *, half: bool = False) -> Path:
+    """Write ``model`` as a safetensors checkpoint with its config in the header
+    (``half``: floating tensors stored as float16, loaded back as float32)."""
     from safetensors.torch import save_file
 
     path = Path(path)
@@ -125,6 +127,8 @@ def save_checkpoint(model: E2VIDRecurrent, path: str | Path, extra: dict[str, An
     meta = {"format": FORMAT, "arch": "E2VIDRecurrent", "model": json.dumps(model.cfg.to_dict()),
             "extra": json.dumps(extra or {})}
     sd = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    if half:
+        sd = {k: v.half() if v.is_floating_point() else v for k, v in sd.items()}
     save_file(sd, str(path), metadata=meta)
     return path
 

@@ -1,0 +1,35 @@
+"""The shipped public base network (models/base-small.safetensors) is good enough to use."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from tests.conftest import REPO  # noqa: E402
+
+BASE = REPO / "models" / "base-small.safetensors"
+
+
+@pytest.mark.skipif(not BASE.exists(), reason="no shipped base yet")
+def test_shipped_base_beats_classical_baselines(tmp_path: Path) -> None:
+    from toolkit.eval_recon import eval_recon
+    from toolkit.models.checkpoint import load_checkpoint
+    from toolkit.simulator import preset_config, simulate_scene
+
+    model, meta = load_checkpoint(BASE)
+    assert meta["extra"]["trained_steps"] > 500
+    scene = simulate_scene(tmp_path / "room", preset_config("room", duration_s=1.6, seed=4321),
+                           txt=False)
+    res = eval_recon(scene, model, max_blocks=3)
+    net = res["network"]["ssim"]
+    assert net > res["direct_integration"]["ssim"] + 0.05
+    assert net > res["leaky_integration"]["ssim"] + 0.05
+    # an untrained network of the same size does not
+    from toolkit.models.e2vid import E2VIDRecurrent
+
+    torch.manual_seed(0)
+    untrained = eval_recon(scene, E2VIDRecurrent(model.cfg).eval(), max_blocks=3)["network"]["ssim"]
+    assert net > untrained + 0.1

@@ -1,0 +1,131 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pycolmap")
+
+from runtime.geometry import (align_sim3_with_rotations, invert_pose, pose_errors,  # noqa: E402
+                              quat_to_rotmat, qvec_wxyz_to_rotmat, rotation_angle_deg,
+                              rotmat_to_quat, umeyama_sim3)
+from runtime.localizer import mutual_ratio_matches  # noqa: E402
+from runtime.mapping import vlad  # noqa: E402
+
+
+def _rand_rot(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    return quat_to_rotmat(q / np.linalg.norm(q))
+
+
+def test_sim3_alignment_recovers_a_known_transform() -> None:
+    rng = np.random.default_rng(0)
+    r, s, t = _rand_rot(rng), 2.5, np.array([1.0, -2.0, 0.5])
+    src = rng.normal(size=(20, 3))
+    dst = s * src @ r.T + t
+    s2, r2, t2 = umeyama_sim3(src, dst)
+    assert abs(s2 - s) < 1e-9 and rotation_angle_deg(r2, r) < 1e-6 and np.allclose(t2, t)
+    # cameras on an almost flat arc: the rotation-aware fit still recovers the tilt
+    ang = np.linspace(-0.05, 0.05, 30)  # nearly collinear centres
+    c_src = np.stack([np.cos(ang), np.sin(ang), 0.001 * rng.normal(size=30)], 1)
+    r_src = np.stack([_rand_rot(rng) for _ in range(30)])
+    c_dst = s * c_src @ r.T + t + 0.002 * rng.normal(size=(30, 3))
+    r_dst = np.einsum("ij,njk->nik", r, r_src)
+    s3, r3, t3 = align_sim3_with_rotations(c_src, r_src, c_dst, r_dst)
+    assert rotation_angle_deg(r3, r) < 1e-6 and abs(s3 - s) < 0.05
+    _, r4, _ = umeyama_sim3(c_src, c_dst)
+    assert rotation_angle_deg(r4, r) > 1.0  # positions alone cannot pin the roll about the line
+
+
+def test_pose_conventions_and_metrics() -> None:
+    rng = np.random.default_rng(1)
+    r_wc, c = _rand_rot(rng), np.array([1.0, 2.0, 3.0])
+    r_cw, t_cw = invert_pose(r_wc, c)
+    assert np.allclose(r_cw @ c + t_cw, 0)  # the centre maps to the camera origin
+    q = rotmat_to_quat(r_wc)  # (x, y, z, w)
+    assert np.allclose(qvec_wxyz_to_rotmat(np.array([q[3], q[0], q[1], q[2]])), r_wc)
+    rz = quat_to_rotmat(np.array([0, 0, np.sin(np.radians(5)), np.cos(np.radians(5))]))  # 10°
+    te, re = pose_errors(r_wc @ rz, c + [0.03, 0.04, 0], r_wc, c)
+    assert abs(te - 0.05) < 1e-12 and abs(re - 10) < 1e-9
+
+
+def test_mutual_ratio_matches_against_brute_force() -> None:
+    rng = np.random.default_rng(2)
+    q = rng.integers(0, 255, (60, 128)).astype(np.uint8)
+    r = np.concatenate([q[:30] + rng.integers(0, 3, (30, 128)).astype(np.uint8),
+                        rng.integers(0, 255, (40, 128)).astype(np.uint8)])
+    got = {tuple(x) for x in mutual_ratio_matches(q, r, 0.8)}
+    d = np.linalg.norm(q[:, None].astype(float) - r[None].astype(float), axis=2)
+    want = set()
+    for i in range(len(q)):
+        j = int(np.argmin(d[i]))
+        second = np.sort(d[i])[1]
+        if d[i, j] < 0.8 * second and int(np.argmin(d[:, j])) == i:
+            want.add((i, j))
+    assert got == want and len(got) >= 25
+    g = vlad(q, q[:8].astype(np.float32))
+    assert abs(np.linalg.norm(g) - 1) < 1e-6
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from toolkit.simulator import preset_config, simulate_scene
+
+    return simulate_scene(tmp_path_factory.mktemp("loc") / "room",
+                          preset_config("room", duration_s=8.0, seed=0), txt=False)
+
+
+def test_room_mapped_from_frames_localizes_accurately(room: Path) -> None:
+    from toolkit.eval_localize import evaluate
+
+    res = evaluate(room, baseline="intensity", out=room.parent / "eval", max_reference=80)
+    assert res["num_registered"] >= 0.9 * res["num_reference"]
+    assert res["num_queries"] >= 20
+    assert res["accuracy"] >= 0.9, res
+    assert res["t_err_median_m"] < 0.1 and res["r_err_median_deg"] < 3.0
+
+
+def test_localizer_served_over_http(room: Path, tmp_path: Path) -> None:
+    pytest.importorskip("torch")
+    import shutil
+
+    from export.bundle import ExportSettings, export_bundles
+    from runtime.client import KServeClient, ServerError
+    from runtime.device import BlockImage
+    from runtime.localize_client import localize_stream, write_poses
+    from runtime.localizer import Localizer
+    from tests.test_serve import TOKEN, _free_port, _start
+    from toolkit.models.e2vid import PRESETS, E2VIDRecurrent
+    from toolkit.simulator import load_scene
+
+    _, srv = export_bundles(E2VIDRecurrent(PRESETS["tiny"]), tmp_path / "dev", tmp_path / "srv",
+                            ExportSettings(width=240, height=180))
+    shutil.copytree(room.parent / "eval" / "map", srv / "map")  # from the test above
+    port = _free_port()
+    proc = _start(srv, port)
+    try:
+        sc = load_scene(room)
+        frames = [BlockImage(i, int(t), int(t), sc.frame(i).astype(np.float32) / 255)
+                  for i, t in enumerate(sc.frame_times_us) if i % 10 == 5][:6]
+        client = KServeClient(f"http://127.0.0.1:{port}", TOKEN)
+        rows = list(localize_stream(frames, client))
+        assert sum(r["status"] == "ok" for r in rows) >= 5
+        local = Localizer(srv / "map")
+        from runtime.features import extract_sift
+
+        ref = local.localize(*extract_sift(frames[0].image))
+        assert np.allclose(rows[0]["qvec_cam_from_world"], ref.qvec)
+        write_poses(rows, tmp_path / "poses")
+        assert len((tmp_path / "poses/poses.txt").read_text().splitlines()) == sum(
+            r["status"] == "ok" for r in rows)
+        with pytest.raises(ServerError) as e:
+            client.infer("localizer", {"keypoints": np.zeros((5, 2), np.float64),
+                                       "descriptors": np.zeros((5, 128), np.uint8)})
+        assert e.value.status == 400
+        out, _ = client.infer("localizer", {"keypoints": np.zeros((2, 2), np.float32),
+                                            "descriptors": np.zeros((2, 128), np.uint8)})
+        assert int(out["status"][0]) == 1  # not localizable: a status, not an error
+    finally:
+        proc.terminate()
+        proc.wait(10)
