@@ -7,9 +7,16 @@ import pytest
 
 pytest.importorskip("pycolmap")
 
-from runtime.geometry import (align_sim3_with_rotations, invert_pose, pose_errors,  # noqa: E402
-                              quat_to_rotmat, qvec_wxyz_to_rotmat, rotation_angle_deg,
-                              rotmat_to_quat, umeyama_sim3)
+from runtime.geometry import (  # noqa: E402
+    align_sim3_with_rotations,
+    invert_pose,
+    pose_errors,
+    quat_to_rotmat,
+    qvec_wxyz_to_rotmat,
+    rotation_angle_deg,
+    rotmat_to_quat,
+    umeyama_sim3,
+)
 from runtime.localizer import mutual_ratio_matches  # noqa: E402
 from runtime.mapping import vlad  # noqa: E402
 

@@ -86,12 +86,17 @@ def test_geometry_markers_land_where_frames_show_them(scenes: dict[str, Path]) -
         for (u, v), depth in zip(uv, z, strict=True):
             if depth <= 0.3 or not (12 <= u < sc.width - 12 and 12 <= v < sc.height - 12):
                 continue
-            y0, x0 = int(round(v)) - 8, int(round(u)) - 8
-            win = img[y0:y0 + 17, x0:x0 + 17]
+            # look only inside the marker's black square (half-size 0.11 m), so the texture
+            # around it cannot pull the centroid
+            half = int(0.8 * sc.k[0, 0] * 0.11 / depth)
+            if half < 4:
+                continue  # too far to resolve the dot
+            y0, x0 = int(round(v)) - half, int(round(u)) - half
+            win = img[y0:y0 + 2 * half + 1, x0:x0 + 2 * half + 1]
             bright = np.clip(win - 0.5 * (win.max() + win.min()), 0, None)
             if win.max() - win.min() < 100:
                 continue  # dot too small at this distance
-            yy, xx = np.mgrid[0:17, 0:17]
+            yy, xx = np.mgrid[0:2 * half + 1, 0:2 * half + 1]
             cy, cx = (bright * yy).sum() / bright.sum() + y0, (bright * xx).sum() / bright.sum() + x0
             assert np.hypot(cx - u, cy - v) < 1.0, (i, u, v, cx, cy)
             checked += 1

@@ -111,10 +111,11 @@ def _serve_and_reconstruct(base: Any, scene: Path, out: Path) -> dict[str, Any]:
         events = read_events(scene).events
         blocks = [b for _, b in zip(range(3), rec.iter_images([events]), strict=False)]
         write_images(blocks, out / "split-images")
-        ref = [base.reconstruct_block(torch.from_numpy(np.stack(
-            [events_to_voxel(x, 5, 240, 180) for x in blk]))).numpy()
-               for _, blk in zip(range(3), iter_blocks(iter_windows([events], WindowSpec().resolved(240, 180)), 10),
-                                 strict=False)]
+        torch_blocks = iter_blocks(iter_windows([events], WindowSpec().resolved(240, 180)), 10)
+        ref = []
+        for _, blk in zip(range(3), torch_blocks, strict=False):
+            vox = np.stack([events_to_voxel(x, 5, 240, 180) for x in blk])
+            ref.append(base.reconstruct_block(torch.from_numpy(vox)).numpy())
         err = max(float(np.abs(a.image - b).max()) for a, b in zip(blocks, ref, strict=True))
         return {"blocks": len(blocks), "max_abs_diff_vs_torch": err,
                 "bytes_up": client.bytes_sent, "bytes_down": client.bytes_received,

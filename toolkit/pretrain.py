@@ -28,6 +28,7 @@ import yaml
 
 from runtime.errors import EvtoolError
 from runtime.progress import progress
+from toolkit.config import from_preset
 from toolkit.losses import l1_ssim
 from toolkit.models.checkpoint import RUN_MODEL, save_checkpoint
 from toolkit.models.e2vid import PRESETS, E2VIDRecurrent
@@ -63,14 +64,7 @@ PRETRAIN_PRESETS: dict[str, PretrainConfig] = {
 
 
 def pretrain_config(preset: str, **overrides: Any) -> PretrainConfig:
-    if preset not in PRETRAIN_PRESETS:
-        raise EvtoolError(f"unknown preset {preset!r} (expected one of {', '.join(PRETRAIN_PRESETS)})")
-    names = {f.name for f in dataclasses.fields(PretrainConfig)}
-    bad = set(overrides) - names
-    if bad:
-        raise EvtoolError(f"unknown pretrain settings: {', '.join(sorted(bad))}")
-    return dataclasses.replace(PRETRAIN_PRESETS[preset],
-                               **{k: v for k, v in overrides.items() if v is not None})
+    return from_preset(PRETRAIN_PRESETS, preset, overrides, "pretrain")
 
 
 class _Pool:

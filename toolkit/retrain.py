@@ -44,6 +44,7 @@ from runtime.events import open_events
 from runtime.progress import progress
 from runtime.voxel import events_to_voxel
 from runtime.windows import WindowSpec, iter_blocks, iter_windows
+from toolkit.config import from_preset
 from toolkit.losses import l1_ssim, sobel_sharpness
 from toolkit.models.checkpoint import RUN_MODEL, RUN_WATERMARK, load_checkpoint, save_checkpoint
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
@@ -75,14 +76,7 @@ RETRAIN_PRESETS: dict[str, RetrainConfig] = {
 
 
 def retrain_config(preset: str, **overrides: Any) -> RetrainConfig:
-    if preset not in RETRAIN_PRESETS:
-        raise EvtoolError(f"unknown preset {preset!r} (expected one of {', '.join(RETRAIN_PRESETS)})")
-    names = {f.name for f in dataclasses.fields(RetrainConfig)}
-    bad = set(overrides) - names
-    if bad:
-        raise EvtoolError(f"unknown retrain settings: {', '.join(sorted(bad))}")
-    cfg = dataclasses.replace(RETRAIN_PRESETS[preset],
-                              **{k: v for k, v in overrides.items() if v is not None})
+    cfg = from_preset(RETRAIN_PRESETS, preset, overrides, "retrain")
     if cfg.distance not in ("l1ssim", "lpips"):
         raise EvtoolError(f"--distance must be l1ssim or lpips, got {cfg.distance!r}")
     if not 0 < cfg.reference_fraction <= 1:

@@ -76,6 +76,13 @@ PRESETS: dict[str, E2VIDConfig] = {
 # ---- E2VID's submodules (names as published) ------------------------------------------------
 
 
+def _norm_layer(norm: str, channels: int) -> nn.Module:
+    """E2VID's normalisation layers ('BN' / 'IN', the latter with running statistics)."""
+    if norm == "BN":
+        return nn.BatchNorm2d(channels)
+    return nn.InstanceNorm2d(channels, track_running_stats=True)
+
+
 class ConvLayer(nn.Module):
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int, stride: int = 1,
                  padding: int = 0, activation: str | None = "relu", norm: str | None = None
@@ -85,10 +92,8 @@ class ConvLayer(nn.Module):
                                 bias=norm != "BN")
         self.activation = activation
         self.norm = norm
-        if norm == "BN":
-            self.norm_layer: nn.Module = nn.BatchNorm2d(out_channels)
-        elif norm == "IN":
-            self.norm_layer = nn.InstanceNorm2d(out_channels, track_running_stats=True)
+        if norm in ("BN", "IN"):
+            self.norm_layer = _norm_layer(norm, out_channels)
 
     def forward(self, x: Tensor) -> Tensor:
         out = self.conv2d(x)
@@ -105,10 +110,8 @@ class TransposedConvLayer(nn.Module):
                                                     stride=2, padding=padding, output_padding=1,
                                                     bias=norm != "BN")
         self.norm = norm
-        if norm == "BN":
-            self.norm_layer: nn.Module = nn.BatchNorm2d(out_channels)
-        elif norm == "IN":
-            self.norm_layer = nn.InstanceNorm2d(out_channels, track_running_stats=True)
+        if norm in ("BN", "IN"):
+            self.norm_layer = _norm_layer(norm, out_channels)
 
     def forward(self, x: Tensor) -> Tensor:
         out = self.transposed_conv2d(x)
@@ -124,10 +127,8 @@ class UpsampleConvLayer(nn.Module):
         self.conv2d = nn.Conv2d(in_channels, out_channels, kernel_size, 1, padding,
                                 bias=norm != "BN")
         self.norm = norm
-        if norm == "BN":
-            self.norm_layer: nn.Module = nn.BatchNorm2d(out_channels)
-        elif norm == "IN":
-            self.norm_layer = nn.InstanceNorm2d(out_channels, track_running_stats=True)
+        if norm in ("BN", "IN"):
+            self.norm_layer = _norm_layer(norm, out_channels)
 
     def forward(self, x: Tensor) -> Tensor:
         up = F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)

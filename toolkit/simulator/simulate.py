@@ -29,6 +29,7 @@ from runtime.errors import EvtoolError
 from runtime.events import Recording, write_events
 from runtime.geometry import intrinsics_matrix, rotmat_to_quat
 from runtime.progress import progress
+from toolkit.config import from_preset
 from toolkit.simulator.esim import EventSensor, SensorModel
 from toolkit.simulator.people import draw_faces, make_faces
 from toolkit.simulator.scene import Room, pixel_rays
@@ -64,26 +65,19 @@ class SimConfig:
         return intrinsics_matrix(self.focal, self.focal, (self.width - 1) / 2, (self.height - 1) / 2)
 
 
-PRESETS: dict[str, dict[str, Any]] = {
-    "room": {},
-    "fast": {"speed": 3.0, "fps_render": 500.0, "exposure_ms": 40.0},
-    "dark": {"illumination": 0.1, "aps_gain": 2.0, "aps_noise": 0.03, "exposure_ms": 20.0,
-             "sensor": SensorModel(contrast=0.25, contrast_spread=0.05, noise_rate_hz=1.0,
-                                   hot_pixels=6)},
-    "people": {"faces": 2},
+PRESETS: dict[str, SimConfig] = {
+    "room": SimConfig(preset="room"),
+    "fast": SimConfig(preset="fast", speed=3.0, fps_render=500.0, exposure_ms=40.0),
+    "dark": SimConfig(preset="dark", illumination=0.1, aps_gain=2.0, aps_noise=0.03,
+                      exposure_ms=20.0, sensor=SensorModel(contrast=0.25, contrast_spread=0.05,
+                                                           noise_rate_hz=1.0, hot_pixels=6)),
+    "people": SimConfig(preset="people", faces=2),
 }
 
 
 def preset_config(name: str, **overrides: Any) -> SimConfig:
     """The named preset with ``overrides`` (checked against :class:`SimConfig`'s fields)."""
-    if name not in PRESETS:
-        raise EvtoolError(f"unknown preset {name!r} (expected one of {', '.join(PRESETS)})")
-    fields = {f.name for f in dataclasses.fields(SimConfig)}
-    bad = set(overrides) - fields
-    if bad:
-        raise EvtoolError(f"unknown simulator settings: {', '.join(sorted(bad))}")
-    cfg = {**PRESETS[name], **{k: v for k, v in overrides.items() if v is not None}}
-    c = SimConfig(preset=name, **cfg)
+    c = from_preset(PRESETS, name, overrides, "simulator")
     if c.width < 16 or c.height < 16:
         raise EvtoolError(f"sensor size {c.width}x{c.height} too small (min 16x16)")
     if c.duration_s <= 0 or c.fps_render <= 0 or c.aps_fps <= 0:
