@@ -13,7 +13,8 @@ COLMAP's convention.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +35,7 @@ class LocalizeResult:
     inliers: int
     matches: int
     references: list[int]
+    timings_s: dict[str, float] = field(default_factory=dict)  # retrieval, matching, pnp
 
     @property
     def ok(self) -> bool:
@@ -94,9 +96,12 @@ class Localizer:
         import pycolmap
 
         fail = np.array([1.0, 0, 0, 0]), np.zeros(3)
+        timings: dict[str, float] = {}
         if len(keypoints) < 4:
-            return LocalizeResult(1, *fail, 0, 0, [])
+            return LocalizeResult(1, *fail, 0, 0, [], timings)
+        t0 = time.perf_counter()
         refs = self.retrieve(descriptors)
+        t1 = time.perf_counter()
         per_ref = []
         for r in refs:
             s, e = self.offsets[r], self.offsets[r + 1]
@@ -110,8 +115,11 @@ class Localizer:
         if self.use_all and len(q_idx):  # one 3D point per query keypoint
             _, first = np.unique(q_idx, return_index=True)
             q_idx, p_idx = q_idx[first], p_idx[first]
+        t2 = time.perf_counter()
+        timings.update(retrieval=t1 - t0, matching=t2 - t1)
+        used = [c[0] for c in chosen]
         if len(q_idx) < max(6, self.min_inliers // 2):
-            return LocalizeResult(2, *fail, 0, int(len(q_idx)), [c[0] for c in chosen])
+            return LocalizeResult(2, *fail, 0, int(len(q_idx)), used, timings)
         pts2d = keypoints[q_idx].astype(np.float64) + 0.5  # COLMAP pixel centres
         pts3d = self.data["points3D"][p_idx]
         est = pycolmap.AbsolutePoseEstimationOptions()
@@ -121,13 +129,14 @@ class Localizer:
         ref.refine_focal_length = False
         ref.refine_extra_params = False
         res = pycolmap.estimate_and_refine_absolute_pose(pts2d, pts3d, self.camera, est, ref)
+        timings["pnp"] = time.perf_counter() - t2
         if res is None or int(res["num_inliers"]) < self.min_inliers:
             n = 0 if res is None else int(res["num_inliers"])
-            return LocalizeResult(3, *fail, n, int(len(q_idx)), [c[0] for c in chosen])
+            return LocalizeResult(3, *fail, n, int(len(q_idx)), used, timings)
         cfw = res["cam_from_world"]
         x, y, z, w = cfw.rotation.quat
         return LocalizeResult(0, np.array([w, x, y, z]), np.asarray(cfw.translation, float),
-                              int(res["num_inliers"]), int(len(q_idx)), [c[0] for c in chosen])
+                              int(res["num_inliers"]), int(len(q_idx)), used, timings)
 
 
 class LocalizerModel:

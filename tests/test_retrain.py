@@ -55,7 +55,7 @@ def test_tiny_run_learns_and_the_adversarial_loss_blurs_swaps(runs: dict[str, Pa
     # term; with it the whole-frame MAE swings while the swaps collapse (40 steps is short)
     plain_log = _log(runs["no_adv"])
     assert plain_log[-1]["mae_private"] < 0.8 * plain_log[0]["mae_private"]
-    assert all(b["recon"] <= a["recon"] + 1e-6 for a, b in zip(plain_log, plain_log[1:]))
+    assert all(b["recon"] <= a["recon"] + 1e-6 for a, b in zip(plain_log, plain_log[1:], strict=False))
     # both swapped combinations lose sharpness; the rear swap falls far below the private output
     assert last["sharp_swap_front"] < 0.6 * first["sharp_swap_front"]
     assert last["sharp_swap_rear"] < 0.3 * last["sharp_private"]
