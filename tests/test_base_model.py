@@ -33,3 +33,19 @@ def test_shipped_base_beats_classical_baselines(tmp_path: Path) -> None:
     torch.manual_seed(0)
     untrained = eval_recon(scene, E2VIDRecurrent(model.cfg).eval(), max_blocks=3)["network"]["ssim"]
     assert net > untrained + 0.1
+
+
+@pytest.mark.skipif(not BASE.exists(), reason="no shipped base yet")
+def test_event_pipeline_with_the_base_maps_and_localizes(tmp_path: Path) -> None:
+    """Reconstructions of a held-out room map in COLMAP and localize most queries."""
+    from toolkit.eval_localize import evaluate
+    from toolkit.models.checkpoint import load_checkpoint
+    from toolkit.simulator import preset_config, simulate_scene
+
+    model, _ = load_checkpoint(BASE)
+    scene = simulate_scene(tmp_path / "room", preset_config("room", duration_s=8.0, seed=9001),
+                           txt=False)
+    res = evaluate(scene, model=model, mode="none", out=tmp_path / "eval")
+    assert res["num_registered"] >= 0.8 * res["num_reference"]
+    assert res["num_queries"] >= 6
+    assert res["accuracy"] >= 0.5, {k: v for k, v in res.items() if k != "queries"}
