@@ -69,7 +69,11 @@ class MapInfo:
 def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Path, *,
               matcher: str = "sequential", overlap: int = 10, max_features: int = 2000,
               min_model_size: int = 5, threads: int = -1) -> MapInfo:
-    """Map ``images`` ([(name, [H, W] uint8 or float in [0, 1])]) with intrinsics ``k`` (OpenCV)."""
+    """Map ``images`` ([(name, [H, W] uint8 or float in [0, 1])]) with intrinsics ``k`` (OpenCV).
+
+    With several threads COLMAP is not deterministic: maps of event reconstructions varied
+    from run to run (query accuracy 0.75, 0.125; and 0.0 with ``threads=1``), all with every
+    reference registered but bent to different degrees. Maps of intensity frames were stable."""
     import pycolmap
 
     out = Path(out)
