@@ -63,7 +63,10 @@ def reconstruct_scene(scene: str | Path, model: E2VIDRecurrent | None, *, unroll
         block_events = np.concatenate(block)
         images: dict[str, np.ndarray] = {
             "direct_integration": direct_integration(block_events, w, h),
-            "leaky_integration": leaky_integration(everything[everything["t"] <= t_end], t_end, w, h),
+            # the leaky integrator forgets: events older than 10/alpha (alpha = 2/s) weigh < 5e-5
+            "leaky_integration": leaky_integration(
+                everything[np.searchsorted(everything["t"], t_end - 5_000_000):
+                           np.searchsorted(everything["t"], t_end, side="right")], t_end, w, h),
         }
         if model is not None:
             vox = torch.from_numpy(np.stack([events_to_voxel(x, bins, w, h) for x in block]))
