@@ -54,11 +54,6 @@ FORMATS = ("ecd", "dat", "h5", "aedat4", "npz")
 _TIME_SCALE = {"s": 1e6, "ms": 1e3, "us": 1.0}
 
 
-def empty_events(n: int = 0) -> np.ndarray:
-    """A zeroed structured event array of length ``n``."""
-    return np.zeros(n, dtype=EVENT_DTYPE)
-
-
 @dataclass(frozen=True)
 class Recording:
     """Events with their sensor size. ``events`` is :data:`EVENT_DTYPE`, sorted by ``t``."""
@@ -91,11 +86,6 @@ class Recording:
     def duration_s(self) -> float:
         return (self.t_end_us - self.t_start_us) * 1e-6
 
-    def slice_time(self, t0_us: int, t1_us: int) -> Recording:
-        """Events with ``t0_us <= t < t1_us`` (a view, not a copy)."""
-        t = self.events["t"]
-        i0, i1 = np.searchsorted(t, [t0_us, t1_us], side="left")
-        return Recording(self.events[i0:i1], self.width, self.height)
 
 
 class EventValidator:

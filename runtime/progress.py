@@ -19,12 +19,8 @@ class _Bar:
 
     def update(self, **fields: Any) -> None:
         """Set ``total`` or ``description`` (or the info text with ``info=...``)."""
-        if self._progress is None:
-            return
-        info = fields.pop("info", None)
-        if info is not None:
-            fields["info"] = info
-        self._progress.update(self._task, **fields)
+        if self._progress is not None:
+            self._progress.update(self._task, **fields)
 
 
 @contextmanager

@@ -10,7 +10,7 @@ block start.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 import onnxruntime as ort
@@ -124,6 +124,3 @@ class DeviceRuntime:
             ro, _ = self.rear.run({"middle_out": outs[-1], **skips[-1]}, self.rear.zero_states())
         return self.crop(ro["image"]).astype(np.float32)
 
-    def info(self) -> dict[str, Any]:
-        return {"front": str(self.front.path), "rear": str(self.rear.path),
-                "watermark": self.watermark is not None, "rear_every_window": self.rear_every_window}

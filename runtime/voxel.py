@@ -17,8 +17,6 @@ The kernel is one numba pass over the events (``bench/voxel.py`` compares it aga
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
-
 import numba
 import numpy as np
 
@@ -108,13 +106,6 @@ def normalize_voxel(voxel: np.ndarray) -> np.ndarray:
     out = np.empty(acc.shape, dtype=np.float32)
     _finish(acc, out, True)
     return out
-
-
-def iter_voxels(windows: Iterable[np.ndarray], num_bins: int, width: int, height: int,
-                *, normalize: bool = True) -> Iterator[np.ndarray]:
-    """One ``[B, H, W]`` voxel grid per window."""
-    for w in windows:
-        yield events_to_voxel(w, num_bins, width, height, normalize=normalize)
 
 
 def block_volume(voxels: list[np.ndarray]) -> np.ndarray:

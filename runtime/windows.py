@@ -17,7 +17,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from runtime.errors import EvtoolError
-from runtime.events import EVENT_DTYPE
 
 E2VID_WINDOW_FACTOR = 0.35  # events per window = 0.35 * W * H (E2VID)
 
@@ -143,11 +142,3 @@ def iter_blocks(windows: Iterable[np.ndarray], unroll: int = 10, *, keep_partial
     if keep_partial and block:
         yield block
 
-
-def window_bounds(window: np.ndarray) -> tuple[int, int]:
-    """(first, last) timestamp of a window in µs; (0, 0) for an empty one."""
-    if window.dtype != EVENT_DTYPE:
-        raise TypeError(f"expected events of dtype {EVENT_DTYPE}")
-    if not len(window):
-        return (0, 0)
-    return int(window["t"][0]), int(window["t"][-1])

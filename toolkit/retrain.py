@@ -124,17 +124,23 @@ def _distance(name: str) -> Any:
     return d
 
 
+def combinations(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Split
+                 ) -> dict[str, list[E2VIDRecurrent]]:
+    """The private network and the two swapped combinations of the adversarial loss."""
+    return {
+        "private": mixed(public, private, split, {"front", "middle", "rear"}),
+        "swap_front": mixed(public, private, split, {"front"}),  # F³_Θ ∘ F²_Θ ∘ F¹_Θ'
+        "swap_rear": mixed(public, private, split, {"front", "middle"}),  # F³_Θ ∘ F²_Θ' ∘ F¹_Θ'
+    }
+
+
 class _Trainer:
     def __init__(self, public: E2VIDRecurrent, private: E2VIDRecurrent, split: Split,
                  cfg: RetrainConfig, watermark: Tensor) -> None:
         self.public, self.private, self.split, self.cfg = public, private, split, cfg
         self.wm = watermark
         self.d = _distance(cfg.distance)
-        self.nets = {
-            "private": mixed(public, private, split, {"front", "middle", "rear"}),
-            "swap_front": mixed(public, private, split, {"front"}),  # F³_Θ ∘ F²_Θ ∘ F¹_Θ'
-            "swap_rear": mixed(public, private, split, {"front", "middle"}),  # F³_Θ ∘ F²_Θ' ∘ F¹_Θ'
-        }
+        self.nets = combinations(public, private, split)
 
     def losses(self, vox: Tensor, teacher: Tensor, wm: Tensor) -> dict[str, Tensor]:
         """vox [T, N, B, h, w] clean voxels, teacher [T, N, 1, h, w], wm [N, B, h, w]."""
@@ -201,9 +207,7 @@ def privacy_measures(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Spl
                      ) -> dict[str, float]:
     """MAE to the public network and Sobel sharpness of the private and swapped outputs, and
     of the private network fed voxels without the watermark, on whole frames."""
-    nets = {"private": mixed(public, private, split, {"front", "middle", "rear"}),
-            "swap_front": mixed(public, private, split, {"front"}),
-            "swap_rear": mixed(public, private, split, {"front", "middle"})}
+    nets = combinations(public, private, split)
     s, t, b, h, w = seqs.shape
     pad = Padding.for_size(w, h, public.cfg.pad_multiple)
     acc: dict[str, list[float]] = {}
