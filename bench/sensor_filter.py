@@ -1,30 +1,51 @@
-"""Sensor-level filter speed on a realistic 50x180x240 block, one thread.
+"""Sensor-level filter speed on realistic 50x180x240 blocks, one thread.
 
-    .venv/bin/python bench/sensor_filter.py [--repeat 5]
+    .venv/bin/python bench/sensor_filter.py [--repeat 30]
 
-The block is 10 windows x 5 bins of events from the simulator's `people` preset (~2-3e5
-events). Compares, in this process: ours (sparse, numba + OpenCV), ours dense, a naive scipy
-`generic_filter` implementation, and the brute-force loop reference (timed on a crop and
-scaled, it needs minutes for the whole block). Checks that all agree.
+Blocks are 10 windows x 5 bins of events from the simulator's `people` preset: one with
+E2VID's window rule (0.35*W*H = 15,120 events per window, ~1.5e5 per block) and one with
+30,000 events per window (~3e5 per block, the issue's and the paper's anchor). Compares, in
+this process: ours (sparse, numba + OpenCV) with a breakdown by stage, ours dense, a naive scipy
+`generic_filter` implementation, and the brute-force loop reference (timed on a crop and scaled:
+it needs minutes for a whole block). Checks that they agree. Best and median of the repeats
+are printed: this machine's timings vary by +-30% from run to run.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import time
+from collections.abc import Callable
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
-from _timing import best_of  # noqa: E402
 
 from runtime.reference import sensor_filter_loops  # noqa: E402
-from runtime.sensor_filter import FilterConfig, blend_mask, sensor_filter  # noqa: E402
+from runtime.sensor_filter import (  # noqa: E402
+    FilterConfig,
+    blend_mask,
+    max_reflection,
+    sensor_filter,
+    temporal_median,
+)
 from runtime.voxel import block_volume, events_to_voxel  # noqa: E402
 from runtime.windows import WindowSpec, iter_windows  # noqa: E402
+
+
+def timings(fn: Callable[[], object], repeat: int) -> tuple[float, float]:
+    """(best, median) wall time in ms of ``repeat`` runs after one warm-up run."""
+    fn()
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times) * 1e3, statistics.median(times) * 1e3
 
 
 def scipy_naive(v: np.ndarray, median: int, reflect: int) -> np.ndarray:
@@ -50,38 +71,67 @@ def scipy_naive(v: np.ndarray, median: int, reflect: int) -> np.ndarray:
     return np.where(u, 0.5 * (med + ref), v)
 
 
+def make_block(events: np.ndarray, w: int, h: int, per_window: int) -> tuple[np.ndarray, int]:
+    wins = list(iter_windows([events], WindowSpec(num_events=per_window)))[:10]
+    if len(wins) < 10:
+        raise SystemExit(f"simulation too short for 10 windows of {per_window} events")
+    return block_volume([events_to_voxel(x, 5, w, h) for x in wins]), sum(len(x) for x in wins)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--repeat", type=int, default=30)
     args = ap.parse_args()
     cv2.setNumThreads(1)
     from toolkit.simulator import preset_config, simulate
 
-    res = simulate(preset_config("people", duration_s=1.0, seed=0), show_progress=False)
+    res = simulate(preset_config("people", duration_s=2.0, seed=0), show_progress=False)
     w, h = res.config.width, res.config.height
-    wins = list(iter_windows([res.events.events], WindowSpec().resolved(w, h)))[:10]
-    n_events = sum(len(x) for x in wins)
-    v = block_volume([events_to_voxel(x, 5, w, h) for x in wins])
+    e2vid_rule = WindowSpec().resolved(w, h).num_events
+    assert e2vid_rule is not None
     cfg = FilterConfig()
+    print(f"sensor filter (median {cfg.median}, reflection {cfg.reflect}), 1 thread; "
+          f"ms per block, best / median of {args.repeat}")
+    for label, per_window in (("E2VID windows", e2vid_rule), ("3e5 events", 30_000)):
+        v, n_events = make_block(res.events.events, w, h, per_window)
+        ours = bench_block(v, n_events, label, cfg, args.repeat)
+        if label == "E2VID windows":
+            compare_naive(v, cfg, ours)
+
+
+def bench_block(v: np.ndarray, n_events: int, label: str, cfg: FilterConfig, repeat: int
+                ) -> float:
     u = blend_mask(v)
-    ours = best_of(lambda: sensor_filter(v, cfg), args.repeat)
-    dense = best_of(lambda: sensor_filter(v, FilterConfig(sparse=False)), max(1, args.repeat // 2))
+    pix = np.flatnonzero(u)
+    ours = timings(lambda: sensor_filter(v, cfg), repeat)
+    med = timings(lambda: temporal_median(v, cfg.median, pix), repeat)
+    ref = timings(lambda: max_reflection(v, cfg.reflect, pix), repeat)
+    mask = timings(lambda: blend_mask(v), repeat)
+    dense = timings(lambda: sensor_filter(v, FilterConfig(sparse=False)), 3)
+    print(f"\nblock {v.shape} [{label}]: {n_events:,} events, {u.mean():.1%} of pixels in "
+          f"the blend mask")
+    print(f"  ours, sparse (default)   {ours[0]:8.2f} / {ours[1]:6.2f}")
+    print(f"    temporal median        {med[0]:8.2f} / {med[1]:6.2f}   (masked pixels)")
+    print(f"    maximum reflection     {ref[0]:8.2f} / {ref[1]:6.2f}   (masked pixels)")
+    print(f"    blend mask (numpy)     {mask[0]:8.2f} / {mask[1]:6.2f}   (fused with the "
+          "output copy in the filter)")
+    print(f"  ours, dense              {dense[0]:8.2f} / {dense[1]:6.2f}")
+    return ours[0]
+
+
+def compare_naive(v: np.ndarray, cfg: FilterConfig, ours_ms: float) -> None:
     t0 = time.perf_counter()
-    naive = scipy_naive(v, 13, 23)
-    t_naive = time.perf_counter() - t0
-    crop = v[:, 60:84, 80:112]  # brute force on a crop, scaled to the block by voxel count
+    naive = scipy_naive(v, cfg.median, cfg.reflect)
+    t_naive = (time.perf_counter() - t0) * 1e3
+    crop = v[:, 60:84, 80:112]  # brute force on a crop, scaled by voxel count
     t0 = time.perf_counter()
     sensor_filter_loops(crop)
-    t_loops = (time.perf_counter() - t0) * v.size / crop.size
-    err = np.abs(sensor_filter(v, cfg) - naive)[6:-6].max()  # interior bins (median borders)
-    print(f"sensor filter, block {v.shape} ({n_events:,} events, {u.mean():.1%} pixels in the "
-          f"blend mask), 1 thread")
-    print(f"  ours, sparse (default)   {ours * 1e3:9.2f} ms")
-    print(f"  ours, dense              {dense * 1e3:9.2f} ms")
-    print(f"  scipy generic_filter     {t_naive * 1e3:9.0f} ms   ({t_naive / ours:,.0f}x slower)")
-    print(f"  brute-force loops (est.) {t_loops * 1e3:9.0f} ms   ({t_loops / ours:,.0f}x slower)")
+    t_loops = (time.perf_counter() - t0) * 1e3 * v.size / crop.size
+    err = np.abs(sensor_filter(v, cfg) - naive)[6:-6].max()  # median borders differ
+    print(f"  scipy generic_filter     {t_naive:8.0f}            "
+          f"({t_naive / ours_ms:,.0f}x slower than ours)")
+    print(f"  brute-force loops (est.) {t_loops:8.0f}            ({t_loops / ours_ms:,.0f}x slower)")
     print(f"  max |ours - scipy|       {err:.2e}  (bins 6..43)")
-
 
 if __name__ == "__main__":
     main()

@@ -12,6 +12,7 @@ from runtime.sensor_filter import (
     FilterConfig,
     blend_mask,
     max_reflection,
+    selection_network,
     sensor_filter,
     temporal_median,
 )
@@ -44,6 +45,66 @@ def test_max_reflection_matches_loops(shape: tuple[int, int, int], window: int) 
         v[:, 0, 2] = 5.0
     ours = max_reflection(v, window).reshape(shape)
     np.testing.assert_array_equal(ours, max_reflection_loops(v, window).astype(np.float32))
+
+
+def _apply_network(net: np.ndarray, x: np.ndarray) -> np.ndarray:
+    x = x.copy()
+    for i, j in net:
+        lo, hi = np.minimum(x[i], x[j]), np.maximum(x[i], x[j])
+        x[i], x[j] = lo, hi
+    return x
+
+
+@pytest.mark.parametrize("n", range(1, 17))
+def test_selection_networks_by_the_zero_one_principle(n: int) -> None:
+    # a comparator network puts rank r in place for every input iff it does for all 0/1 inputs
+    codes = np.arange(2 ** n, dtype=np.uint32)
+    x = ((codes[None, :] >> np.arange(n, dtype=np.uint32)[:, None]) & 1).astype(np.uint8)
+    want = np.sort(x, axis=0)
+    for ranks in {(n // 2,), (max(n // 2 - 1, 0), n // 2), (0, n - 1)}:
+        got = _apply_network(selection_network(n, ranks), x)
+        for r in ranks:
+            np.testing.assert_array_equal(got[r], want[r])
+    assert len(selection_network(13, (6,))) < 63  # pruned from Batcher's 16-input network
+
+
+def _tied_volume(shape: tuple[int, int, int], seed: int) -> np.ndarray:
+    """Few distinct values (many exact ties, signed zeros), like sparse voxel grids."""
+    rng = np.random.default_rng(seed)
+    v = (rng.integers(-3, 4, shape) * 0.5).astype(np.float32)
+    v[rng.random(shape) < 0.5] = 0.0
+    v[rng.random(shape) < 0.1] = -0.0
+    return v
+
+
+@pytest.mark.parametrize("window", [11, 13])
+def test_median_long_block_matches_loops(window: int) -> None:
+    # 50 bins: neighbouring full windows go through the shared-samples (pair) path
+    v = _tied_volume((50, 3, 5), 7)
+    ref = median_filter_loops(v, window)
+    np.testing.assert_array_equal(temporal_median(v, window).reshape(v.shape), ref)
+    pix = np.array([14, 0, 7, 3])  # any order
+    np.testing.assert_array_equal(temporal_median(v, window, pix), ref.reshape(50, -1)[:, pix])
+
+
+def test_max_reflection_larger_volume_with_ties_matches_loops() -> None:
+    v = _tied_volume((3, 30, 41), 8)
+    ref = max_reflection_loops(v, 23).astype(np.float32)
+    np.testing.assert_array_equal(max_reflection(v, 23).reshape(v.shape), ref)
+    pix = np.array([1229, 5, 600, 41, 40])  # unsorted subset: results in the order given
+    np.testing.assert_array_equal(max_reflection(v, 23, pix), ref.reshape(3, -1)[:, pix])
+    with pytest.raises(EvtoolError):
+        max_reflection(v, 23, np.array([30 * 41]))
+
+
+def test_bad_values_and_sizes_are_refused() -> None:
+    v = _sparse_volume((10, 4, 5), 9)
+    v[3, 1, 1] = np.nan
+    for variant in ("paper", "no-blend"):
+        with pytest.raises(EvtoolError, match="NaN"):
+            sensor_filter(v, FilterConfig.for_variant(variant))
+    with pytest.raises(EvtoolError, match="too large"):
+        max_reflection(np.zeros((1, 1, 65535), np.float32), 3)
 
 
 def test_blend_mask_matches_loops() -> None:
