@@ -7,7 +7,8 @@ E2VID's window rule (0.35*W*H = 15,120 events per window, ~1.5e5 per block) and 
 30,000 events per window (~3e5 per block, the issue's and the paper's anchor). Compares, in
 this process: ours (sparse, numba + OpenCV) with a breakdown by stage, ours dense, a naive scipy
 `generic_filter` implementation, and the brute-force loop reference (timed on a crop and scaled:
-it needs minutes for a whole block). Checks that they agree. Best and median of the repeats
+it needs minutes for a whole block). Checks that they agree. With `../shared` present, also
+the first block of the real DVXplorer recording (320x240). Best and median of the repeats
 are printed: this machine's timings vary by +-30% from run to run.
 """
 
@@ -18,6 +19,7 @@ import os
 import statistics
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -35,6 +37,8 @@ from runtime.sensor_filter import (  # noqa: E402
 )
 from runtime.voxel import block_volume, events_to_voxel  # noqa: E402
 from runtime.windows import WindowSpec, iter_windows  # noqa: E402
+
+REAL = Path(__file__).resolve().parents[2] / "shared/data/real/dvxplorer-sample.aedat4"
 
 
 def timings(fn: Callable[[], object], repeat: int) -> tuple[float, float]:
@@ -81,6 +85,8 @@ def make_block(events: np.ndarray, w: int, h: int, per_window: int) -> tuple[np.
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeat", type=int, default=30)
+    ap.add_argument("--real", type=Path, default=REAL,
+                    help="also time the first block of a real recording (skipped if absent)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     from toolkit.simulator import preset_config, simulate
@@ -97,6 +103,13 @@ def main() -> None:
         ours = bench_block(v, n_events, label, cfg, args.repeat)
         if label == "E2VID windows":
             compare_naive(v, cfg, ours)
+    if args.real.exists():
+        from runtime.events import read_events
+
+        rec = read_events(args.real)
+        v, n_events = make_block(rec.events, rec.width, rec.height, 5000)
+        bench_block(v, n_events, f"real: {args.real.name}, 5,000 events per window", cfg,
+                    args.repeat)
 
 
 def bench_block(v: np.ndarray, n_events: int, label: str, cfg: FilterConfig, repeat: int
