@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -26,6 +25,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+from _timing import best_and_median  # noqa: E402
 
 from runtime.reference import sensor_filter_loops  # noqa: E402
 from runtime.sensor_filter import (  # noqa: E402
@@ -42,14 +42,9 @@ REAL = Path(__file__).resolve().parents[2] / "shared/data/real/dvxplorer-sample.
 
 
 def timings(fn: Callable[[], object], repeat: int) -> tuple[float, float]:
-    """(best, median) wall time in ms of ``repeat`` runs after one warm-up run."""
-    fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times) * 1e3, statistics.median(times) * 1e3
+    """(best, median) in ms."""
+    best, median = best_and_median(fn, repeat)
+    return best * 1e3, median * 1e3
 
 
 def scipy_naive(v: np.ndarray, median: int, reflect: int) -> np.ndarray:

@@ -48,6 +48,12 @@ class KServeClient:
         self.bytes_sent = 0
         self.bytes_received = 0
 
+    def __enter__(self) -> KServeClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     def __del__(self) -> None:
         self.close()
 

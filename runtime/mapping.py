@@ -68,12 +68,19 @@ class MapInfo:
 
 def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Path, *,
               matcher: str = "sequential", overlap: int = 10, max_features: int = 2000,
-              min_model_size: int = 5, threads: int = -1) -> MapInfo:
+              min_model_size: int = 5, threads: int = -1, guided: bool = True,
+              mapping_retries: int = 2) -> MapInfo:
     """Map ``images`` ([(name, [H, W] uint8 or float in [0, 1])]) with intrinsics ``k`` (OpenCV).
 
-    With several threads COLMAP is not deterministic: maps of event reconstructions varied
-    from run to run (query accuracy 0.75, 0.125; and 0.0 with ``threads=1``), all with every
-    reference registered but bent to different degrees. Maps of intensity frames were stable."""
+    ``guided``: COLMAP's guided matching (after a pair's two-view geometry is verified, its
+    features are matched again inside the epipolar constraint). On event reconstructions it
+    is what keeps maps straight: three held-out rooms, two runs each, reference cameras within
+    1.0-1.9 cm (median) of the ground truth after the Sim3 and query accuracy 0.875-1.0,
+    against 1.7-7.2 cm and 0.5-1.0 without (docs/localization.md). With several threads COLMAP
+    is not deterministic, so maps still differ a little from run to run.
+
+    ``mapping_retries``: when the largest model leaves images out, incremental mapping runs
+    again (new seed, same matches) up to this many times; the model with the most images wins."""
     import pycolmap
 
     out = Path(out)
@@ -113,6 +120,7 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
         db.close()
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = threads
+    matching.guided_matching = guided
     if matcher == "exhaustive":
         pycolmap.match_exhaustive(db_path, matching_options=matching, device=pycolmap.Device.cpu)
     elif matcher == "sequential":
@@ -129,14 +137,25 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
     opts.ba_refine_extra_params = False
     opts.min_model_size = min_model_size
     opts.num_threads = threads
-    opts.random_seed = 0
     sparse = out / "sparse"
-    sparse.mkdir()
-    models = pycolmap.incremental_mapping(db_path, img_dir, sparse, opts)
-    if not models:
+    best, n_models, attempts = None, 0, 0
+    for attempt in range(1 + mapping_retries):
+        # a map that leaves images out (COLMAP started a second model) is mapped again with
+        # another seed (it happened in one of seven runs on the same 80 frames here)
+        opts.random_seed = attempt
+        attempts += 1
+        (sparse / str(attempt)).mkdir(parents=True)
+        models = pycolmap.incremental_mapping(db_path, img_dir, sparse / str(attempt), opts)
+        if not models:
+            continue
+        cand = max(models.values(), key=lambda r: r.num_reg_images())
+        if best is None or cand.num_reg_images() > best.num_reg_images():
+            best, n_models = cand, len(models)
+        if best.num_reg_images() == len(images):
+            break
+    if best is None:
         raise EvtoolError(f"COLMAP registered no model from {len(images)} images (too few "
                           "matches: more texture, more overlap or a better reconstruction needed)")
-    best = max(models.values(), key=lambda r: r.num_reg_images())
     final = out / "model"
     final.mkdir()
     best.write(final)
@@ -147,7 +166,8 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
         "width": int(w), "height": int(h), "intrinsics_opencv": [float(fx), float(fy),
                                                                   float(k[0, 2]), float(k[1, 2])],
         "num_images": len(images), "num_registered": info.num_registered,
-        "num_points3D": info.num_points3D, "models_found": len(models), "matcher": matcher,
+        "num_points3D": info.num_points3D, "models_found": n_models,
+        "mapping_attempts": attempts, "matcher": matcher, "guided_matching": guided,
         "registered": registered}, sort_keys=False))
     return info
 

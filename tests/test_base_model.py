@@ -50,5 +50,8 @@ def test_event_pipeline_with_the_base_maps_and_localizes(tmp_path: Path) -> None
     assert res["num_registered"] >= 0.8 * res["num_reference"], summary
     assert res["num_queries"] >= 6
     assert res["num_localized"] >= 0.6 * res["num_queries"], summary  # most queries localize
-    # not asserted: the accuracy. These maps register every reference but bend by a different
-    # amount from run to run (accuracy 0.75, 0.125, 0.0 in three runs): open work, see notes.
+    # guided matching keeps these maps straight (bench/event_maps.py on this room: reference
+    # cameras 1.6 cm from the ground truth and accuracy 0.875 in two runs; without it 6-16 cm
+    # and 0.0-0.125). COLMAP's multithreaded mapping varies between runs, hence the margins.
+    assert res["map_t_err_median_m"] < 0.05, summary
+    assert res["accuracy"] >= 0.5, summary

@@ -93,6 +93,28 @@ def test_room_mapped_from_frames_localizes_accurately(room: Path) -> None:
     assert res["t_err_median_m"] < 0.1 and res["r_err_median_deg"] < 3.0
 
 
+def test_fragmented_map_is_retried_and_keeps_the_largest_model(room: Path, tmp_path: Path
+                                                               ) -> None:
+    import yaml
+
+    from runtime.mapping import build_map
+    from toolkit.simulator import load_scene
+
+    sc = load_scene(room)
+    # mirrored frames cannot match the originals (SIFT is not mirror-invariant), so no model
+    # holds all 20 images
+    plain = [(f"a{i:03d}.png", sc.frame(i)) for i in range(0, 36, 3)]
+    mirrored = [(f"b{i:03d}.png", np.ascontiguousarray(sc.frame(i)[:, ::-1]))
+                for i in range(60, 84, 3)]
+    info = build_map(plain + mirrored, sc.k, tmp_path / "map", matcher="exhaustive",
+                     mapping_retries=1)
+    meta = yaml.safe_load((tmp_path / "map" / "map.yaml").read_text())
+    assert meta["mapping_attempts"] == 2  # never all 20 images: retried once
+    assert 5 <= info.num_registered <= len(plain)
+    assert all(n.startswith("a") for n in info.registered) or all(
+        n.startswith("b") for n in info.registered)
+
+
 def test_localizer_served_over_http(room: Path, tmp_path: Path) -> None:
     pytest.importorskip("torch")
     import shutil
@@ -115,24 +137,24 @@ def test_localizer_served_over_http(room: Path, tmp_path: Path) -> None:
         sc = load_scene(room)
         frames = [BlockImage(i, int(t), int(t), sc.frame(i).astype(np.float32) / 255)
                   for i, t in enumerate(sc.frame_times_us) if i % 10 == 5][:6]
-        client = KServeClient(f"http://127.0.0.1:{port}", TOKEN)
-        rows = list(localize_stream(frames, client))
-        assert sum(r["status"] == "ok" for r in rows) >= 5
-        local = Localizer(srv / "map")
-        from runtime.features import extract_sift
+        with KServeClient(f"http://127.0.0.1:{port}", TOKEN) as client:
+            rows = list(localize_stream(frames, client))
+            assert sum(r["status"] == "ok" for r in rows) >= 5
+            local = Localizer(srv / "map")
+            from runtime.features import extract_sift
 
-        ref = local.localize(*extract_sift(frames[0].image))
-        assert np.allclose(rows[0]["qvec_cam_from_world"], ref.qvec)
-        write_poses(rows, tmp_path / "poses")
-        assert len((tmp_path / "poses/poses.txt").read_text().splitlines()) == sum(
-            r["status"] == "ok" for r in rows)
-        with pytest.raises(ServerError) as e:
-            client.infer("localizer", {"keypoints": np.zeros((5, 2), np.float64),
-                                       "descriptors": np.zeros((5, 128), np.uint8)})
-        assert e.value.status == 400
-        out, _ = client.infer("localizer", {"keypoints": np.zeros((2, 2), np.float32),
-                                            "descriptors": np.zeros((2, 128), np.uint8)})
-        assert int(out["status"][0]) == 1  # not localizable: a status, not an error
+            ref = local.localize(*extract_sift(frames[0].image))
+            assert np.allclose(rows[0]["qvec_cam_from_world"], ref.qvec)
+            write_poses(rows, tmp_path / "poses")
+            assert len((tmp_path / "poses/poses.txt").read_text().splitlines()) == sum(
+                r["status"] == "ok" for r in rows)
+            with pytest.raises(ServerError) as e:
+                client.infer("localizer", {"keypoints": np.zeros((5, 2), np.float64),
+                                           "descriptors": np.zeros((5, 128), np.uint8)})
+            assert e.value.status == 400
+            out, _ = client.infer("localizer", {"keypoints": np.zeros((2, 2), np.float32),
+                                                "descriptors": np.zeros((2, 128), np.uint8)})
+            assert int(out["status"][0]) == 1  # not localizable: a status, not an error
     finally:
         proc.terminate()
         proc.wait(10)

@@ -45,15 +45,17 @@ def _start(srv: Path, port: int, *extra: str) -> subprocess.Popen[bytes]:
     p = subprocess.Popen([sys.executable, "-m", "toolkit.cli", "serve", str(srv), "--port", str(port),
                           "--token", TOKEN, *extra], cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
     log.close()
-    client = KServeClient(f"http://127.0.0.1:{port}", TOKEN, retries=0)
-    for _ in range(300):
-        try:
-            if client.ready():
-                return p
-        except Exception:
-            time.sleep(0.1)
-        if p.poll() is not None:
-            raise RuntimeError((srv.parent / f"server-{port}.log").read_text())
+    with KServeClient(f"http://127.0.0.1:{port}", TOKEN, retries=0) as client:
+        for _ in range(300):
+            try:
+                if client.ready():
+                    return p
+            except Exception:
+                time.sleep(0.1)
+            if p.poll() is not None:
+                raise RuntimeError((srv.parent / f"server-{port}.log").read_text())
+    p.terminate()  # never leave a server behind
+    p.wait(10)
     raise RuntimeError("server did not become ready")
 
 

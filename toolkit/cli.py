@@ -349,7 +349,11 @@ def client_reconstruct(
                 bar.advance(1)
                 yield b
 
-    n = write_images(images(), out)
+    try:
+        n = write_images(images(), out)
+    finally:
+        if mode in ("block", "stream"):
+            client.close()
     typer.echo(f"wrote {n} images to {out}")
 
 
@@ -445,12 +449,14 @@ def eval_localize(
     from rich.table import Table
 
     t = Table(title="localization (errors after Sim3 alignment to ground truth)")
-    for c in ("scene", "mode", "t-err (m)", "R-err (°)", "acc", "queries", "registered/ref"):
+    for c in ("scene", "mode", "t-err (m)", "R-err (°)", "acc", "queries", "registered/ref",
+              "map err (m / °)"):
         t.add_column(c)
     for r in results:
         t.add_row(Path(r["scene"]).name, r["mode"], f"{r['t_err_median_m']:.3f}",
                   f"{r['r_err_median_deg']:.2f}", f"{r['accuracy']:.2f}", str(r["num_queries"]),
-                  f"{r['num_registered']}/{r['num_reference']}")
+                  f"{r['num_registered']}/{r['num_reference']}",
+                  f"{r['map_t_err_median_m']:.3f} / {r['map_r_err_median_deg']:.2f}")
     Console(width=120).print(t)
 
 
@@ -473,11 +479,11 @@ def client_localize(
     from runtime.localize_client import localize_stream, write_poses
 
     dev = load_bundle(bundle, kind="device")
-    client = KServeClient(server, token or os.environ.get("EVTOOL_TOKEN"))
-    name = str(dev.manifest.get("model_name", "middle"))
-    middle = BlockMiddle(client, name) if mode == "block" else StreamMiddle(client, name)
-    rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None)
-    poses = list(localize_stream(rec.iter_file(events), client))
+    with KServeClient(server, token or os.environ.get("EVTOOL_TOKEN")) as client:
+        name = str(dev.manifest.get("model_name", "middle"))
+        middle = BlockMiddle(client, name) if mode == "block" else StreamMiddle(client, name)
+        rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None)
+        poses = list(localize_stream(rec.iter_file(events), client))
     write_poses(poses, out)
     ok = sum(p["status"] == "ok" for p in poses)
     typer.echo(f"localized {ok} of {len(poses)} blocks; poses in {out}")

@@ -72,7 +72,8 @@ def run_demo(*, out: Path, duration_s: float = 8.0) -> dict[str, Any]:
     loc = evaluate(room, model=base, mode="none", out=out / "localize")
     _step(report, "localization", t0, **{k: loc[k] for k in (
         "num_reference", "num_registered", "num_points3D", "num_queries", "num_localized",
-        "t_err_median_m", "r_err_median_deg", "accuracy")})
+        "t_err_median_m", "r_err_median_deg", "accuracy", "map_t_err_median_m",
+        "map_r_err_median_deg")})
 
     t0 = time.perf_counter()
     _step(report, "sensor_filter", t0, **_filter_people(people))
@@ -105,21 +106,21 @@ def _serve_and_reconstruct(base: Any, scene: Path, out: Path) -> dict[str, Any]:
                              "--token", token], cwd=REPO, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     try:
-        client = KServeClient(f"http://127.0.0.1:{port}", token, retries=30, backoff_s=0.2)
-        client.model_metadata("middle")
-        rec = Reconstructor(load_bundle(dev), StreamMiddle(client))
-        events = read_events(scene).events
-        blocks = [b for _, b in zip(range(3), rec.iter_images([events]), strict=False)]
-        write_images(blocks, out / "split-images")
-        torch_blocks = iter_blocks(iter_windows([events], WindowSpec().resolved(240, 180)), 10)
-        ref = []
-        for _, blk in zip(range(3), torch_blocks, strict=False):
-            vox = np.stack([events_to_voxel(x, 5, 240, 180) for x in blk])
-            ref.append(base.reconstruct_block(torch.from_numpy(vox)).numpy())
-        err = max(float(np.abs(a.image - b).max()) for a, b in zip(blocks, ref, strict=True))
-        return {"blocks": len(blocks), "max_abs_diff_vs_torch": err,
-                "bytes_up": client.bytes_sent, "bytes_down": client.bytes_received,
-                "images": str(out / "split-images")}
+        with KServeClient(f"http://127.0.0.1:{port}", token, retries=30, backoff_s=0.2) as client:
+            client.model_metadata("middle")
+            rec = Reconstructor(load_bundle(dev), StreamMiddle(client))
+            events = read_events(scene).events
+            blocks = [b for _, b in zip(range(3), rec.iter_images([events]), strict=False)]
+            write_images(blocks, out / "split-images")
+            torch_blocks = iter_blocks(iter_windows([events], WindowSpec().resolved(240, 180)), 10)
+            ref = []
+            for _, blk in zip(range(3), torch_blocks, strict=False):
+                vox = np.stack([events_to_voxel(x, 5, 240, 180) for x in blk])
+                ref.append(base.reconstruct_block(torch.from_numpy(vox)).numpy())
+            err = max(float(np.abs(a.image - b).max()) for a, b in zip(blocks, ref, strict=True))
+            return {"blocks": len(blocks), "max_abs_diff_vs_torch": err,
+                    "bytes_up": client.bytes_sent, "bytes_down": client.bytes_received,
+                    "images": str(out / "split-images")}
     finally:
         proc.terminate()
         proc.wait(10)
@@ -150,7 +151,9 @@ def _filter_people(scene: Path) -> dict[str, float]:
         mass = np.abs(vol).sum(0) + 1e-9
         on_face.append(change[mask].sum() / mass[mask].sum())
         off_face.append(change[~mask].sum() / mass[~mask].sum())
-    return {"blocks": len(times), "ms_per_block": round(1e3 * float(np.mean(times)), 2),
+    warm = times[1:] or times  # the first call also loads the compiled kernels
+    return {"blocks": len(times), "ms_per_block": round(1e3 * float(np.median(warm)), 2),
+            "first_block_ms": round(1e3 * times[0], 1),
             "relative_change_on_faces": round(float(np.mean(on_face)), 3),
             "relative_change_elsewhere": round(float(np.mean(off_face)), 3)}
 

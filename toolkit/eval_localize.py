@@ -121,7 +121,7 @@ def frame_images(scene: Path, fraction: float, stride: int = 1) -> tuple[Images,
 
 
 def make_map(scene: Path, ref: Images, out: str | Path, matcher: str = "exhaustive",
-             max_reference: int = 80) -> MapInfo:
+             max_reference: int = 80, guided: bool = True) -> MapInfo:
     """Map ``ref`` (subsampled to ``max_reference``) with the scene's intrinsics."""
     if len(ref.names) > max_reference:  # exhaustive matching is quadratic: subsample evenly
         keep = np.linspace(0, len(ref.names) - 1, max_reference).round().astype(int)
@@ -129,32 +129,38 @@ def make_map(scene: Path, ref: Images, out: str | Path, matcher: str = "exhausti
         ref.times_us[:] = [ref.times_us[i] for i in keep]
         ref.images[:] = [ref.images[i] for i in keep]
     sc = load_scene(scene)
-    return build_map(list(zip(ref.names, ref.images, strict=True)), sc.k, out, matcher=matcher)
+    return build_map(list(zip(ref.names, ref.images, strict=True)), sc.k, out, matcher=matcher,
+                     guided=guided)
 
 
-def align_map(map_dir: Path, ref: Images, scene: Path) -> tuple[float, np.ndarray, np.ndarray, int]:
-    """Sim3 from the map frame to the ground-truth world frame: (s, R, t, cameras used)."""
+def align_map(map_dir: Path, ref: Images, scene: Path
+              ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Sim3 from the map frame to the ground-truth world frame: (s, R, t) and the reference
+    cameras' own errors after it (m, degrees), which say how straight the map is."""
     sc = load_scene(scene)
     with np.load(map_dir / "localizer.npz", allow_pickle=False) as z:
         names, poses = [str(n) for n in z["names"]], z["cam_from_world"]
     times = dict(zip(ref.names, ref.times_us, strict=True))
     src, dst, r_src, r_dst = [], [], [], []
     for name, p in zip(names, poses, strict=True):
-        r_cw = qvec_wxyz_to_rotmat(np.array([p[3], p[0], p[1], p[2]]))
-        src.append(-r_cw.T @ p[4:7])
-        r_src.append(r_cw.T)
+        r_wc, c = invert_pose(qvec_wxyz_to_rotmat(np.array([p[3], p[0], p[1], p[2]])), p[4:7])
+        src.append(c)
+        r_src.append(r_wc)
         r_gt, c_gt = sc.pose_at(times[name])
         dst.append(c_gt)
         r_dst.append(r_gt)
     s, r, t = align_sim3_with_rotations(np.array(src), np.array(r_src), np.array(dst),
                                         np.array(r_dst))
-    return s, r, t, len(src)
+    errs = [pose_errors(r @ rs, s * r @ c + t, rd, cd)
+            for c, rs, cd, rd in zip(src, r_src, dst, r_dst, strict=True)]
+    return s, r, t, np.array([e[0] for e in errs]), np.array([e[1] for e in errs])
 
 
 def evaluate(scene: str | Path, *, model: E2VIDRecurrent | None = None, mode: str = "none",
              watermark: np.ndarray | None = None, baseline: str | None = None,
              out: str | Path | None = None, fraction: float = 0.7, stride: int = 3,
-             matcher: str = "exhaustive", max_reference: int = 80) -> dict[str, Any]:
+             matcher: str = "exhaustive", max_reference: int = 80, guided: bool = True
+             ) -> dict[str, Any]:
     scene = Path(scene)
     work = Path(out) if out is not None else scene / "eval-localize"
     t0 = time.perf_counter()
@@ -167,9 +173,21 @@ def evaluate(scene: str | Path, *, model: E2VIDRecurrent | None = None, mode: st
             raise EvtoolError("give a model (or --baseline intensity)")
         ref, qry = EventImages(model, mode, watermark).split(scene, fraction, stride)
     t_images = time.perf_counter() - t0
+    result = evaluate_images(scene, ref, qry, work, matcher=matcher,
+                             max_reference=max_reference, guided=guided)
+    result.update(mode=baseline or mode, seconds_images=round(t_images, 1),
+                  seconds_total=round(time.perf_counter() - t0, 1))
+    (work / "result.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def evaluate_images(scene: Path, ref: Images, qry: Images, work: Path, *,
+                    matcher: str = "exhaustive", max_reference: int = 80, guided: bool = True
+                    ) -> dict[str, Any]:
+    """Map ``ref``, localize ``qry``, and score both against the scene's ground truth."""
     sc = load_scene(scene)
-    info = make_map(scene, ref, work / "map", matcher, max_reference)
-    s, r_sim, t_sim, n_align = align_map(work / "map", ref, scene)
+    info = make_map(scene, ref, work / "map", matcher, max_reference, guided)
+    s, r_sim, t_sim, map_t, map_r = align_map(work / "map", ref, scene)
     loc = Localizer(work / "map")
     rows = []
     for name, t_us, img in zip(qry.names, qry.times_us, qry.images, strict=True):
@@ -190,15 +208,15 @@ def evaluate(scene: str | Path, *, model: E2VIDRecurrent | None = None, mode: st
         rows.append(row)
     te = np.array([x["t_err_m"] for x in rows])
     re = np.array([x["r_err_deg"] for x in rows])
-    result = {
-        "scene": str(scene), "mode": baseline or mode, "num_reference": info.num_images,
+    return {
+        "scene": str(scene), "num_reference": info.num_images,
         "num_registered": info.num_registered, "num_points3D": info.num_points3D,
         "num_queries": len(rows), "num_localized": int(sum(x["status"] == "ok" for x in rows)),
         "t_err_median_m": float(np.median(te)) if len(te) else float("inf"),
         "r_err_median_deg": float(np.median(re)) if len(re) else float("inf"),
         "accuracy": float(np.mean((te < 0.1) & (re < 5.0))) if len(te) else 0.0,
-        "sim3_scale": s, "sim3_cameras": n_align, "seconds_images": round(t_images, 1),
-        "seconds_total": round(time.perf_counter() - t0, 1), "queries": rows,
+        "sim3_scale": s, "sim3_cameras": len(map_t),
+        "map_t_err_median_m": float(np.median(map_t)), "map_t_err_max_m": float(np.max(map_t)),
+        "map_r_err_median_deg": float(np.median(map_r)), "map_r_err_max_deg": float(np.max(map_r)),
+        "queries": rows,
     }
-    (work / "result.json").write_text(json.dumps(result, indent=2))
-    return result
