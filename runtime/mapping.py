@@ -74,10 +74,10 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
 
     ``guided``: COLMAP's guided matching (after a pair's two-view geometry is verified, its
     features are matched again inside the epipolar constraint). On event reconstructions it
-    is what keeps maps straight: three held-out rooms, two runs each, reference cameras within
-    1.0-1.9 cm (median) of the ground truth after the Sim3 and query accuracy 0.875-1.0,
-    against 1.7-7.2 cm and 0.5-1.0 without (docs/localization.md). With several threads COLMAP
-    is not deterministic, so maps still differ a little from run to run.
+    is what keeps maps straight: three held-out rooms, two maps each (bench/event_maps.py),
+    reference cameras 1.1-1.6 cm (median) from the ground truth after the Sim3 and query
+    accuracy 0.875-1.0, against 2.8-16 cm and 0.0-1.0 without. With several threads COLMAP is
+    not deterministic, so maps still differ a little from run to run.
 
     ``mapping_retries``: when the largest model leaves images out, incremental mapping runs
     again (new seed, same matches) up to this many times; the model with the most images wins."""
