@@ -201,8 +201,8 @@ def evaluate_images(scene: Path, ref: Images, qry: Images, work: Path, *,
             r_wc_map, c_map = invert_pose(r_cw, res.tvec)
             c_w = s * r_sim @ c_map + t_sim
             r_wc = r_sim @ r_wc_map
-            te, re = pose_errors(r_wc, c_w, r_gt, c_gt)
-            row.update(t_err_m=te, r_err_deg=re)
+            t_err, r_err = pose_errors(r_wc, c_w, r_gt, c_gt)
+            row.update(t_err_m=t_err, r_err_deg=r_err)
         else:
             row.update(t_err_m=float("inf"), r_err_deg=float("inf"))
         rows.append(row)
