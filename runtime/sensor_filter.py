@@ -252,12 +252,6 @@ def _kmax3(x: np.ndarray, y: np.ndarray, z: np.ndarray, out: np.ndarray) -> None
 
 
 @numba.njit(cache=True, nogil=True)
-def _keys(bits: np.ndarray, out: np.ndarray, base: np.int64) -> None:
-    for c in range(bits.shape[0]):
-        out[c] = (np.int64(bits[c] & 0x7FFFFFFF) << 32) | (base - c)
-
-
-@numba.njit(cache=True, nogil=True)
 def _keys_pairs(bits: np.ndarray, out: np.ndarray, base: np.int64) -> None:
     """out[i] = max(key(i-1), key(i)) for i in 0..w, padding keys 0 (the 2-sample level)."""
     w = bits.shape[0]
@@ -273,9 +267,7 @@ def _keys_pairs(bits: np.ndarray, out: np.ndarray, base: np.int64) -> None:
 def _span_max(src: np.ndarray, dst: np.ndarray, offs: np.ndarray) -> None:
     """dst[i] = max over o in offs of src[i + o]."""
     n = dst.shape[0]
-    if len(offs) == 1:
-        _copy(src[offs[0]:offs[0] + n], dst)
-    elif len(offs) == 3:
+    if len(offs) == 3:
         _kmax3(src[offs[0]:offs[0] + n], src[offs[1]:offs[1] + n], src[offs[2]:offs[2] + n], dst)
     else:
         _kmax(src[offs[0]:offs[0] + n], src[offs[1]:offs[1] + n], dst)
@@ -304,10 +296,11 @@ def _reflect_row(rows: np.ndarray, starts: np.ndarray, cols: np.ndarray, vl: np.
 def _reflect_kernel(v: np.ndarray, bits: np.ndarray, rowptr: np.ndarray, cols: np.ndarray,
                     half: int, out: np.ndarray) -> None:
     """out[l, j]: v at the reflection of the j-th masked pixel (row-major order; row m holds
-    cols[rowptr[m]:rowptr[m+1]]) about the raster-first argmax of |v| in its window."""
+    cols[rowptr[m]:rowptr[m+1]]) about the raster-first argmax of |v| in its window.
+    ``half`` >= 1 (a 1-pixel window reflects every pixel onto itself)."""
     t_len, h, w = v.shape
     k = 2 * half + 1
-    nlev = 0  # levels of 2, 4, 8 samples
+    nlev = 0  # levels of 2, 4, 8 samples; k is odd, so at least two offsets below
     while (2 << nlev) <= k and nlev < 3:
         nlev += 1
     span = 1 << nlev
@@ -337,11 +330,7 @@ def _reflect_kernel(v: np.ndarray, bits: np.ndarray, rowptr: np.ndarray, cols: n
             if r1 > r0:  # row maxima of the sensor rows in this step
                 for r in range(r0, r1):
                     o = (r - r0) * wp + half
-                    b = np.int64(0x7FFFFFFF - (r << 16))
-                    if nlev >= 1:
-                        _keys_pairs(bl[r], row_lv[1, o - 1:o + w], b)
-                    else:
-                        _keys(bl[r], row_lv[0, o:o + w], b)
+                    _keys_pairs(bl[r], row_lv[1, o - 1:o + w], np.int64(0x7FFFFFFF - (r << 16)))
                 n = (r1 - r0) * wp
                 for j in range(2, nlev + 1):
                     s = 1 << (j - 1)
@@ -421,8 +410,8 @@ def blend_mask(volume: np.ndarray) -> np.ndarray:
     return _threshold(es)
 
 
-def _mad_mask(volume: np.ndarray, k: float, dilate: int) -> np.ndarray:
-    es = np.abs(volume).sum(axis=0, dtype=np.float64)
+def _mad_mask(es: np.ndarray, k: float, dilate: int) -> np.ndarray:
+    """The reference code's mask from E_s [H, W]: above median + k·MAD, dilated."""
     med = np.median(es)
     mad = np.median(np.abs(es - med))
     u = (es > med + k * mad).astype(np.uint8)
@@ -467,6 +456,8 @@ def max_reflection(volume: np.ndarray, window: int, pixels: np.ndarray | None = 
         raise EvtoolError(f"sensor {w}x{h} too large for the reflection kernel "
                           "(at most 65534 x 32767)")
     pix = _pixels((h, w), pixels)
+    if window == 1:  # the window is the pixel: it reflects onto itself
+        return v.reshape(t, h * w)[:, pix]
     order = None
     if len(pix) > 1 and np.any(pix[1:] < pix[:-1]):  # the kernel walks pixels in raster order
         order = np.argsort(pix, kind="stable")
@@ -526,18 +517,17 @@ def sensor_filter(volume: np.ndarray, config: FilterConfig | None = None) -> np.
     t, h, w = v.shape
     if v.size == 0:
         return v.copy()
-    if cfg.variant in ("reference-code", "no-blend"):
-        out = v.copy()
-        if not np.isfinite(out).all():
-            raise EvtoolError("sensor filter input contains NaN or infinite values")
-        mask = (_mad_mask(v, cfg.mad_k, cfg.dilate) if cfg.variant == "reference-code"
-                else np.ones((h, w), bool))
-    else:  # one pass: the copy and the temporal sum of |E| for the blend mask
-        out = np.empty_like(v)
-        es = np.zeros(h * w, np.float64)
-        _copy_abs_sum(v.reshape(t, h * w), out.reshape(t, h * w), es)
-        if not np.isfinite(es).all():
-            raise EvtoolError("sensor filter input contains NaN or infinite values")
+    # one pass: the output copy and E_s, the temporal sum of |E| the masks are made from
+    out = np.empty_like(v)
+    es = np.zeros(h * w, np.float64)
+    _copy_abs_sum(v.reshape(t, h * w), out.reshape(t, h * w), es)
+    if not np.isfinite(es).all():
+        raise EvtoolError("sensor filter input contains NaN or infinite values")
+    if cfg.variant == "reference-code":
+        mask = _mad_mask(es.reshape(h, w), cfg.mad_k, cfg.dilate)
+    elif cfg.variant == "no-blend":
+        mask = np.ones((h, w), bool)
+    else:
         mask = _threshold(es).reshape(h, w)
     sparse = cfg.sparse or cfg.variant == "no-blend"
     pix = np.flatnonzero(mask) if sparse else np.arange(h * w)
