@@ -20,8 +20,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from toolkit.eval_localize import EventImages, evaluate_images
+from toolkit.eval_localize import evaluate_images
 from toolkit.models.checkpoint import load_checkpoint
+from toolkit.reference_map import EventImages
 from toolkit.simulator import preset_config, simulate_scene
 
 BASE = Path(__file__).resolve().parents[1] / "models" / "base-small.safetensors"
@@ -43,7 +44,7 @@ def main() -> None:
         scene = work / f"room{seed}"
         if not (scene / "scene.yaml").exists():
             simulate_scene(scene, preset_config("room", duration_s=8.0, seed=seed), txt=False)
-        ref, qry = EventImages(model, "none", None).split(scene, 0.7, 3)
+        ref, qry = EventImages(model, "none").reference_and_queries(scene, 0.7, 3)
         for run in range(args.runs):
             for guided in (False, True):
                 r = evaluate_images(scene, ref, qry, work / f"eval{seed}-{int(guided)}-{run}",

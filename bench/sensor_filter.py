@@ -27,7 +27,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from _timing import best_and_median  # noqa: E402
 
-from runtime.reference import sensor_filter_loops  # noqa: E402
+from runtime.blocks import BlockSpec, BlockStep  # noqa: E402
 from runtime.sensor_filter import (  # noqa: E402
     FilterConfig,
     blend_mask,
@@ -35,8 +35,8 @@ from runtime.sensor_filter import (  # noqa: E402
     sensor_filter,
     temporal_median,
 )
-from runtime.voxel import block_volume, events_to_voxel  # noqa: E402
-from runtime.windows import WindowSpec, iter_windows  # noqa: E402
+from runtime.windows import WindowSpec  # noqa: E402
+from toolkit.reference import sensor_filter_loops  # noqa: E402
 
 REAL = Path(__file__).resolve().parents[2] / "shared/data/real/dvxplorer-sample.aedat4"
 
@@ -71,10 +71,11 @@ def scipy_naive(v: np.ndarray, median: int, reflect: int) -> np.ndarray:
 
 
 def make_block(events: np.ndarray, w: int, h: int, per_window: int) -> tuple[np.ndarray, int]:
-    wins = list(iter_windows([events], WindowSpec(num_events=per_window)))[:10]
-    if len(wins) < 10:
+    step = BlockStep(BlockSpec(window=WindowSpec(num_events=per_window)), w, h)
+    wins = list(step.windows([events]))[:step.spec.unroll]
+    if len(wins) < step.spec.unroll:
         raise SystemExit(f"simulation too short for 10 windows of {per_window} events")
-    return block_volume([events_to_voxel(x, 5, w, h) for x in wins]), sum(len(x) for x in wins)
+    return step.volume(wins), sum(len(x) for x in wins)
 
 
 def main() -> None:

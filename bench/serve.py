@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from export.bundle import ExportSettings, export_bundles
+from runtime.blocks import BlockSpec
 from runtime.bundle import load_bundle
 from runtime.client import BlockMiddle, KServeClient, StreamMiddle
 
@@ -44,7 +45,8 @@ def main() -> None:
     w, h = (64, 48) if args.size == "tiny" else (240, 180)
     with tempfile.TemporaryDirectory() as d:
         dev, srv = export_bundles(model, Path(d) / "dev", Path(d) / "srv",
-                                  ExportSettings(width=w, height=h, codec="fp16", unroll=args.unroll))
+                                  ExportSettings(width=w, height=h, codec="fp16",
+                                                 blocks=BlockSpec(unroll=args.unroll)))
         with socket.socket() as s:
             s.bind(("127.0.0.1", 0))
             port = s.getsockname()[1]

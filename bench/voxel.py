@@ -14,8 +14,8 @@ import numpy as np
 from _timing import best_of
 
 from runtime.events import EVENT_DTYPE
-from runtime.reference import events_to_voxel_addat
 from runtime.voxel import events_to_voxel
+from toolkit.reference import events_to_voxel_addat
 
 
 def main() -> None:

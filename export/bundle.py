@@ -7,7 +7,7 @@ manifest (plus the map later); nothing of the front or rear weights, nothing of 
 
 from __future__ import annotations
 
-import os
+import dataclasses
 import shutil
 import uuid
 from dataclasses import dataclass
@@ -18,12 +18,17 @@ import numpy as np
 import onnx
 
 from export.onnx_export import ExportedPart, TensorSpec, conv_macs, export_parts, save_onnx
-from runtime.bundle import write_manifest
+from runtime.blocks import BlockSpec
+from runtime.bundle import MANIFEST, MIDDLE_MODEL, write_manifest
+from runtime.choices import WireCodec
 from runtime.errors import EvtoolError
+from runtime.outputs import make_private, prepare_output_dir
+from runtime.server_limits import DEFAULT_IDLE_TIMEOUT_S
+from runtime.watermark import WATERMARK_FILE, check_watermark, save_watermark
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
-from toolkit.models.split import make_split
+from toolkit.models.split import DEFAULT_SPLIT, make_split
 
-TRITON_MODEL = "middle"
+TRITON_MODEL = MIDDLE_MODEL
 _TRITON_TYPES = {"float32": "TYPE_FP32", "float16": "TYPE_FP16", "int8": "TYPE_INT8",
                  "uint8": "TYPE_UINT8"}
 
@@ -32,15 +37,11 @@ _TRITON_TYPES = {"float32": "TYPE_FP32", "float16": "TYPE_FP16", "int8": "TYPE_I
 class ExportSettings:
     width: int
     height: int
-    split: tuple[int, int] = (2, 2)
-    codec: str = "fp16"
-    num_bins: int = 5
-    unroll: int = 10
-    window_events: int | None = None  # None: 0.35 W H (E2VID)
-    window_ms: float | None = None
-    sensor_filter: dict[str, Any] | None = None  # FilterConfig fields, or None for off
+    split: tuple[int, int] = DEFAULT_SPLIT
+    codec: str = WireCodec.FP16.value
+    blocks: BlockSpec = BlockSpec()  # windows, bins, unroll, sensor filter (the one block step)
     scene_id: str = "scene"
-    sequence_idle_s: float = 60.0
+    sequence_idle_s: float = DEFAULT_IDLE_TIMEOUT_S
 
 
 def triton_config(middle: ExportedPart, idle_s: float) -> str:
@@ -75,22 +76,23 @@ def triton_config(middle: ExportedPart, idle_s: float) -> str:
     return "\n".join(lines)
 
 
-def _private(path: Path) -> None:
-    os.chmod(path, 0o600)
-
-
 def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: str | Path,
                    settings: ExportSettings, *, watermark: np.ndarray | None = None,
-                   calibration: np.ndarray | None = None, source: str = "") -> tuple[Path, Path]:
-    """Export ``model`` split at ``settings.split`` into the two bundle directories."""
+                   calibration: np.ndarray | None = None, source: str = "",
+                   overwrite: bool = False) -> tuple[Path, Path]:
+    """Export ``model`` split at ``settings.split`` into the two bundle directories.
+
+    ``source`` (the checkpoint or run it came from) is recorded in the device manifest only:
+    the server learns nothing of the user's paths. An existing bundle directory is replaced;
+    another non-empty directory is refused unless ``overwrite``."""
     device_dir, server_dir = Path(device_dir), Path(server_dir)
     if device_dir.resolve() == server_dir.resolve():
         raise EvtoolError("device and server bundles must be different directories")
-    if model.cfg.num_bins != settings.num_bins:
-        raise EvtoolError(f"the model takes {model.cfg.num_bins} bins, settings say {settings.num_bins}")
-    if watermark is not None and watermark.shape != (settings.num_bins, settings.height, settings.width):
-        raise EvtoolError(f"watermark shape {watermark.shape} does not match "
-                          f"({settings.num_bins}, {settings.height}, {settings.width})")
+    bins = settings.blocks.num_bins
+    if model.cfg.num_bins != bins:
+        raise EvtoolError(f"the model takes {model.cfg.num_bins} bins, settings say {bins}")
+    if watermark is not None:
+        check_watermark(watermark, (bins, settings.height, settings.width))
     k, j = settings.split
     split = make_split(model, k, j)
     parts = export_parts(model, split, settings.width, settings.height, codec=settings.codec,
@@ -100,39 +102,33 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
     common: dict[str, Any] = {
         "scene_id": settings.scene_id,
         "export_id": export_id,
-        "source": source,
         "sensor": {"width": settings.width, "height": settings.height},
         "padding": {"left": pad.left, "right": pad.right, "top": pad.top, "bottom": pad.bottom,
                     "padded_width": pad.padded_width, "padded_height": pad.padded_height},
-        "window": {"events": settings.window_events, "ms": settings.window_ms},
-        "voxel": {"num_bins": settings.num_bins, "normalize": "e2vid"},
-        "unroll": settings.unroll,
-        "sensor_filter": settings.sensor_filter,
+        **settings.blocks.resolved(settings.width, settings.height).to_manifest(),
         "split": {"k": k, "j": j, "front": [x.name for x in split.front],
                   "middle": [x.name for x in split.middle], "rear": [x.name for x in split.rear]},
         "codec": settings.codec,
         "model": {"arch": "E2VIDRecurrent", **model.cfg.to_dict()},
     }
     for d in (device_dir, server_dir):
-        if d.exists() and any(d.iterdir()):
-            shutil.rmtree(d)
-        d.mkdir(parents=True, exist_ok=True)
+        prepare_output_dir(d, MANIFEST, overwrite=overwrite, what="bundle")
     # device
     device_files = ["front.onnx", "rear.onnx"]
     save_onnx(parts["front"].model, device_dir / "front.onnx")
     save_onnx(parts["rear"].model, device_dir / "rear.onnx")
     if watermark is not None:
-        np.save(device_dir / "watermark.npy", watermark.astype(np.float32))
-        device_files.append("watermark.npy")
+        save_watermark(device_dir / WATERMARK_FILE, watermark)
+        device_files.append(WATERMARK_FILE)
     tensors = {p: {"inputs": [s.to_dict() for s in parts[p].inputs],
                    "outputs": [s.to_dict() for s in parts[p].outputs]} for p in parts}
-    write_manifest(device_dir, {"kind": "device", **common, "files": device_files,
+    write_manifest(device_dir, {"kind": "device", **common, "source": source, "files": device_files,
                                 "tensors": {p: tensors[p] for p in ("front", "rear")},
                                 "wire": {"up": tensors["front"]["outputs"][0],
                                          "down": tensors["middle"]["outputs"][0]},
                                 "model_name": TRITON_MODEL})
-    for f in [*device_files, "manifest.yaml"]:
-        _private(device_dir / f)
+    for f in [*device_files, MANIFEST]:
+        make_private(device_dir / f)
     # server
     save_onnx(parts["middle"].model, server_dir / "middle.onnx")
     triton = server_dir / "triton" / TRITON_MODEL
@@ -163,3 +159,44 @@ def weights_of(path: Path, min_bytes: int = 64) -> list[bytes]:
         if arr.nbytes >= min_bytes:
             out.append(np.ascontiguousarray(arr).tobytes())
     return out
+
+
+def export_source(source: str | Path, device_dir: str | Path, server_dir: str | Path, *,
+                  codec: str | None = None, split: tuple[int, int] | None = None,
+                  size: tuple[int, int] | None = None, unroll: int | None = None,
+                  scene_id: str | None = None, overwrite: bool = False,
+                  allow_unsafe: bool = False) -> tuple[Path, Path, bool]:
+    """``evtool export``: a checkpoint or a retrain run -> device and server bundles.
+
+    A run exports at its own sensor size, split, block settings and with its watermark; a
+    checkpoint at the sensor size it records (else DAVIS240C's 240x180) and the paper's
+    split. Options given here override; a size that contradicts the run's watermark is refused.
+    Returns the two directories and whether a watermark went into the device bundle."""
+    from toolkit.models.checkpoint import load_checkpoint, load_run, load_run_config, load_run_watermark
+
+    source = Path(source)
+    is_run = source.is_dir()
+    model, meta = (load_run(source, allow_unsafe=allow_unsafe) if is_run
+                   else load_checkpoint(source, allow_unsafe=allow_unsafe))
+    extra = meta.get("extra") or {}
+    run_cfg = load_run_config(source) if is_run and (source / "config.yaml").is_file() else {}
+    run_size = run_cfg.get("sensor") or extra.get("sensor")
+    w, h = size or (tuple(run_size) if run_size else (240, 180))
+    if run_cfg.get("blocks"):
+        blocks = BlockSpec.from_manifest(run_cfg["blocks"])
+    else:
+        blocks = BlockSpec(num_bins=model.cfg.num_bins)
+    if unroll is not None:
+        blocks = dataclasses.replace(blocks, unroll=unroll)
+    run_split = (run_cfg.get("retrain") or {}).get("split") or extra.get("split")
+    k_j = split or (tuple(run_split) if run_split else DEFAULT_SPLIT)
+    watermark = load_run_watermark(source) if is_run else None
+    if watermark is not None and watermark.shape[1:] != (h, w):
+        raise EvtoolError(f"{source} was trained at {watermark.shape[2]}x{watermark.shape[1]}; its "
+                          f"watermark cannot serve a {w}x{h} sensor (leave --size out)")
+    settings = ExportSettings(width=w, height=h, split=(int(k_j[0]), int(k_j[1])),
+                              codec=codec or WireCodec.FP16.value, blocks=blocks,
+                              scene_id=scene_id or "scene")
+    dev, srv = export_bundles(model, device_dir, server_dir, settings, watermark=watermark,
+                              source=str(source), overwrite=overwrite)
+    return dev, srv, watermark is not None

@@ -20,9 +20,11 @@ import numpy as np
 import yaml
 
 from runtime.errors import EvtoolError
+from runtime.watermark import WATERMARK_FILE, load_watermark
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.yaml"
+MIDDLE_MODEL = "middle"  # the middle's model name on the wire (evtool serve and Triton)
 
 
 def sha256_file(path: Path) -> str:
@@ -60,6 +62,10 @@ class Bundle:
         return int(self.manifest["unroll"])
 
     @property
+    def model_name(self) -> str:
+        return str(self.manifest.get("model_name", MIDDLE_MODEL))
+
+    @property
     def codec(self) -> str:
         return str(self.manifest["codec"])
 
@@ -70,14 +76,11 @@ class Bundle:
         return self.manifest["tensors"][part]
 
     def watermark(self) -> np.ndarray | None:
-        if "watermark.npy" not in self.manifest["files"]:
+        """The device's secret watermark [B, H, W], if the manifest lists one."""
+        if WATERMARK_FILE not in self.manifest["files"]:
             return None
-        wm = np.load(self.root / "watermark.npy", allow_pickle=False)
-        expect = (self.num_bins, self.sensor_size[1], self.sensor_size[0])
-        if wm.shape != expect or wm.dtype != np.float32:
-            raise EvtoolError(f"{self.root}: watermark has shape {wm.shape} {wm.dtype}, the "
-                              f"manifest needs {expect} float32")
-        return wm
+        w, h = self.sensor_size
+        return load_watermark(self.root / WATERMARK_FILE, (self.num_bins, h, w))
 
 
 def write_manifest(root: Path, manifest: dict[str, Any]) -> Path:

@@ -21,6 +21,7 @@ from urllib.parse import urlparse
 
 import numpy as np
 
+from runtime.bundle import MIDDLE_MODEL
 from runtime.errors import EvtoolError
 from runtime.kserve import HEADER, Tensor, decode, encode
 
@@ -129,7 +130,7 @@ class KServeClient:
 class StreamMiddle:
     """Remote middle, one request per window (``sequence_*`` parameters)."""
 
-    def __init__(self, client: KServeClient, model: str = "middle", max_restarts: int = 2) -> None:
+    def __init__(self, client: KServeClient, model: str = MIDDLE_MODEL, max_restarts: int = 2) -> None:
         self.client, self.model, self.max_restarts = client, model, max_restarts
         self.restarts = 0
 
@@ -155,7 +156,7 @@ class StreamMiddle:
 class BlockMiddle:
     """Remote middle, one request per block (stateless server)."""
 
-    def __init__(self, client: KServeClient, model: str = "middle") -> None:
+    def __init__(self, client: KServeClient, model: str = MIDDLE_MODEL) -> None:
         self.client, self.model = client, model
 
     def run_block(self, wires: list[np.ndarray], every_window: bool) -> list[np.ndarray]:

@@ -1,10 +1,10 @@
-"""The device pipeline: event stream -> windows -> voxels -> (sensor filter) -> split inference
--> one image per block. Numpy + onnxruntime only.
+"""The device pipeline: event stream -> block voxels (:class:`runtime.blocks.BlockStep`: windows,
+voxel grids, sensor filter, watermark) -> split inference -> one image per block. Numpy +
+onnxruntime only.
 
 The event source is a file or any iterable of :data:`~runtime.events.EVENT_DTYPE` chunks (as a
-camera SDK delivers them). The window size and unroll come from the bundle's manifest
-(E2VID's 0.35·W·H events by default); the sensor filter runs on each block's
-``[unroll·B, H, W]`` volume when asked (or when the manifest sets it), before the watermark.
+camera SDK delivers them). Window size, bins, unroll and the sensor filter come from the
+bundle's manifest (:meth:`BlockSpec.from_manifest`); the filter can be forced on or off.
 """
 
 from __future__ import annotations
@@ -15,12 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.blocks import BlockSpec, BlockStep
 from runtime.bundle import Bundle
-from runtime.events import open_events
-from runtime.sensor_filter import FilterConfig, sensor_filter
+from runtime.errors import EvtoolError
+from runtime.events import EventSource, open_events
 from runtime.split_runtime import DeviceRuntime, Middle
-from runtime.voxel import block_volume, events_to_voxel
-from runtime.windows import WindowSpec, iter_blocks, iter_windows
 
 
 @dataclass(frozen=True)
@@ -31,23 +30,18 @@ class BlockImage:
     image: np.ndarray  # [H, W] float32 in [0, 1]
 
 
-def window_spec(bundle: Bundle) -> WindowSpec:
-    w = bundle.manifest.get("window") or {}
-    if w.get("ms"):
-        return WindowSpec(duration_us=int(round(float(w["ms"]) * 1000)))
-    if w.get("events"):
-        return WindowSpec(num_events=int(w["events"]))
-    width, height = bundle.sensor_size
-    return WindowSpec().resolved(width, height)
-
-
-def filter_config(bundle: Bundle, sensor_filter_on: bool | None) -> FilterConfig | None:
-    saved = bundle.manifest.get("sensor_filter")
-    if sensor_filter_on is False:
-        return None
-    if saved:
-        return FilterConfig(**saved)
-    return FilterConfig() if sensor_filter_on else None
+def open_for_bundle(path: str | Path, bundle: Bundle, width: int | None = None,
+                    height: int | None = None) -> EventSource:
+    """Open an event file for a bundle: a file that stores no sensor size (ECD text) takes the
+    bundle's; any other size that differs from the bundle's is refused."""
+    w, h = bundle.sensor_size
+    src = open_events(path, width=width, height=height)
+    if not src.size_known and width is None:
+        src = open_events(path, width=w, height=h)
+    if src.sensor_size != (w, h):
+        raise EvtoolError(f"{path}: sensor {src.width}x{src.height}, the bundle was exported "
+                          f"for {w}x{h}")
+    return src
 
 
 class Reconstructor:
@@ -58,35 +52,18 @@ class Reconstructor:
         self.bundle = bundle
         self.runtime = DeviceRuntime(bundle, threads)
         self.middle = middle
-        self.filter = filter_config(bundle, sensor_filter_on)
-        self.spec = window_spec(bundle)
-
-    def block_voxels(self, block: list[np.ndarray]) -> list[np.ndarray]:
-        w, h = self.bundle.sensor_size
-        b = self.bundle.num_bins
-        voxels = [events_to_voxel(x, b, w, h) for x in block]
-        if self.filter is None:
-            return voxels
-        vol = sensor_filter(block_volume(voxels), self.filter)
-        return [vol[i * b:(i + 1) * b] for i in range(len(voxels))]
+        w, h = bundle.sensor_size
+        self.step = BlockStep(BlockSpec.from_manifest(bundle.manifest, sensor_filter_on), w, h,
+                              bundle.watermark())
 
     def iter_images(self, chunks: Iterable[np.ndarray]) -> Iterator[BlockImage]:
-        wins = iter_windows(chunks, self.spec)
-        for i, block in enumerate(iter_blocks(wins, self.bundle.unroll)):
-            img = self.runtime.reconstruct_block(self.block_voxels(block), self.middle)
-            t0 = int(block[0]["t"][0]) if len(block[0]) else 0
-            t1 = int(block[-1]["t"][-1]) if len(block[-1]) else t0
-            yield BlockImage(i, t0, t1, img)
+        for blk in self.step.blocks(chunks):
+            img = self.runtime.reconstruct_block(blk.voxels, self.middle)
+            yield BlockImage(blk.index, blk.t_start_us, blk.t_end_us, img)
 
-    def iter_file(self, path: str | Path) -> Iterator[BlockImage]:
-        w, h = self.bundle.sensor_size
-        src = open_events(path)
-        if src.sensor_size != (w, h):
-            from runtime.errors import EvtoolError
-
-            raise EvtoolError(f"{path}: sensor {src.width}x{src.height}, the bundle was exported "
-                              f"for {w}x{h}")
-        yield from self.iter_images(src.chunks())
+    def iter_file(self, path: str | Path, width: int | None = None, height: int | None = None
+                  ) -> Iterator[BlockImage]:
+        yield from self.iter_images(open_for_bundle(path, self.bundle, width, height).chunks())
 
 
 def write_images(images: Iterable[BlockImage], out: str | Path) -> int:

@@ -213,6 +213,7 @@ class EventSource:
     width: int
     height: int
     _chunker: Callable[[int], Iterator[np.ndarray]]
+    size_known: bool = True  # False: the file stores no size (ECD default, or scanned .dat)
 
     @property
     def sensor_size(self) -> tuple[int, int]:
@@ -407,7 +408,7 @@ def _open_ecd(path: Path, size: tuple[int, int] | None, time_unit: str | None) -
         v = EventValidator(path, w, h, time_scale=scale)
         yield from _text_chunks(path, v, chunk_size, (0, 1, 2, 3))
 
-    return EventSource(path, "ecd", w, h, chunker)
+    return EventSource(path, "ecd", w, h, chunker, size_known=size is not None)
 
 
 # ---- events.dat (float64 rows x y t p) -----------------------------------------------------
@@ -421,6 +422,7 @@ def _open_dat(path: Path, size: tuple[int, int] | None, time_unit: str | None) -
         raise EventFileError(path, f"truncated file: {nbytes % 32} trailing bytes after the last "
                              "complete 4 x float64 row", row=nbytes // 32 + 1)
     rows = np.memmap(path, dtype="<f8", mode="r", shape=(nbytes // 32, 4))
+    size_known = size is not None
     if size is None:
         # no size stored: scan the coordinates once (cheap on a memmap)
         xs, ys = rows[:, 0], rows[:, 1]
@@ -436,7 +438,7 @@ def _open_dat(path: Path, size: tuple[int, int] | None, time_unit: str | None) -
             block = np.asarray(rows[i: i + chunk_size])
             yield v(block[:, 2], block[:, 0], block[:, 1], block[:, 3])
 
-    return EventSource(path, "dat", w, h, chunker)
+    return EventSource(path, "dat", w, h, chunker, size_known=size_known)
 
 
 # ---- HDF5 ----------------------------------------------------------------------------------

@@ -15,22 +15,22 @@ from runtime.client import KServeClient
 from runtime.device import BlockImage
 from runtime.features import extract_sift
 from runtime.geometry import invert_pose, qvec_wxyz_to_rotmat, rotmat_to_quat
-from runtime.localizer import STATUS
+from runtime.localize_protocol import LOCALIZER_MODEL, LocalizeStatus
 
 
-def localize_stream(images: Iterable[BlockImage], client: KServeClient, model: str = "localizer"
+def localize_stream(images: Iterable[BlockImage], client: KServeClient, model: str = LOCALIZER_MODEL
                     ) -> Iterator[dict[str, Any]]:
     for b in images:
         kp, desc = extract_sift(b.image)
         row: dict[str, Any] = {"block": b.index, "t_us": b.t_end_us, "num_keypoints": len(kp)}
         if len(kp) < 4:
-            row.update(status=STATUS[1])
+            row.update(status=LocalizeStatus.NO_FEATURES.message)
             yield row
             continue
         out, _ = client.infer(model, {"keypoints": kp.astype(np.float32), "descriptors": desc})
-        status = int(out["status"][0])
-        row.update(status=STATUS[status], inliers=int(out["inliers"][0]))
-        if status == 0:
+        status = LocalizeStatus(int(out["status"][0]))
+        row.update(status=status.message, inliers=int(out["inliers"][0]))
+        if status == LocalizeStatus.OK:
             row.update(qvec_cam_from_world=out["qvec"].tolist(),
                        tvec_cam_from_world=out["tvec"].tolist())
         yield row

@@ -22,9 +22,8 @@ import numpy as np
 import yaml
 
 from runtime.errors import EvtoolError
-from runtime.mapping import vlad
-
-STATUS = {0: "ok", 1: "no features", 2: "too few matches", 3: "pnp failed"}
+from runtime.localize_protocol import LOCALIZER_MODEL, LocalizeStatus
+from runtime.retrieval import vlad
 
 
 @dataclass(frozen=True)
@@ -39,11 +38,11 @@ class LocalizeResult:
 
     @property
     def ok(self) -> bool:
-        return self.status == 0
+        return self.status == LocalizeStatus.OK
 
     @property
     def message(self) -> str:
-        return STATUS[self.status]
+        return LocalizeStatus(self.status).message
 
 
 def mutual_ratio_matches(q: np.ndarray, r: np.ndarray, ratio: float = 0.8) -> np.ndarray:
@@ -98,7 +97,7 @@ class Localizer:
         fail = np.array([1.0, 0, 0, 0]), np.zeros(3)
         timings: dict[str, float] = {}
         if len(keypoints) < 4:
-            return LocalizeResult(1, *fail, 0, 0, [], timings)
+            return LocalizeResult(LocalizeStatus.NO_FEATURES, *fail, 0, 0, [], timings)
         t0 = time.perf_counter()
         refs = self.retrieve(descriptors)
         t1 = time.perf_counter()
@@ -119,7 +118,7 @@ class Localizer:
         timings.update(retrieval=t1 - t0, matching=t2 - t1)
         used = [c[0] for c in chosen]
         if len(q_idx) < max(6, self.min_inliers // 2):
-            return LocalizeResult(2, *fail, 0, int(len(q_idx)), used, timings)
+            return LocalizeResult(LocalizeStatus.TOO_FEW_MATCHES, *fail, 0, int(len(q_idx)), used, timings)
         pts2d = keypoints[q_idx].astype(np.float64) + 0.5  # COLMAP pixel centres
         pts3d = self.data["points3D"][p_idx]
         est = pycolmap.AbsolutePoseEstimationOptions()
@@ -132,10 +131,10 @@ class Localizer:
         timings["pnp"] = time.perf_counter() - t2
         if res is None or int(res["num_inliers"]) < self.min_inliers:
             n = 0 if res is None else int(res["num_inliers"])
-            return LocalizeResult(3, *fail, n, int(len(q_idx)), used, timings)
+            return LocalizeResult(LocalizeStatus.PNP_FAILED, *fail, n, int(len(q_idx)), used, timings)
         cfw = res["cam_from_world"]
         x, y, z, w = cfw.rotation.quat
-        return LocalizeResult(0, np.array([w, x, y, z]), np.asarray(cfw.translation, float),
+        return LocalizeResult(LocalizeStatus.OK, np.array([w, x, y, z]), np.asarray(cfw.translation, float),
                               int(res["num_inliers"]), int(len(q_idx)), used, timings)
 
 
@@ -144,7 +143,7 @@ class LocalizerModel:
 
     platform = "evtool_localizer"
 
-    def __init__(self, map_dir: str | Path, name: str = "localizer", max_keypoints: int = 8192,
+    def __init__(self, map_dir: str | Path, name: str = LOCALIZER_MODEL, max_keypoints: int = 8192,
                  **kw: Any) -> None:
         self.name = name
         self.localizer = Localizer(map_dir, **kw)
@@ -179,5 +178,5 @@ class LocalizerModel:
             raise ProtocolError(f"at most {self.max_keypoints} keypoints per query")
         r = self.localizer.localize(kp, desc)
         return ({"qvec": r.qvec.astype(np.float64), "tvec": r.tvec.astype(np.float64),
-                 "inliers": np.array([r.inliers], np.int32), "status": np.array([r.status], np.int32)},
+                 "inliers": np.array([r.inliers], np.int32), "status": np.array([int(r.status)], np.int32)},
                 {"status": r.message})

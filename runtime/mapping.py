@@ -16,7 +16,6 @@ Conventions: OpenCV keypoints + 0.5 = COLMAP keypoints (pixel centres).
 
 from __future__ import annotations
 
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,34 +26,12 @@ import yaml
 
 from runtime.errors import EvtoolError
 from runtime.features import extract_sift
+from runtime.outputs import prepare_output_dir
+from runtime.retrieval import vlad, vlad_vocabulary
 
-VLAD_K = 32
-
-
-def vlad_vocabulary(descriptors: np.ndarray, k: int = VLAD_K, seed: int = 0) -> np.ndarray:
-    """k-means centres [k x 128] of (a sample of) the map's descriptors."""
-    x = descriptors.astype(np.float32)
-    if len(x) > 50_000:
-        x = x[np.random.default_rng(seed).choice(len(x), 50_000, replace=False)]
-    k = min(k, len(x))
-    cv2.setRNGSeed(seed)
-    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 1e-3)
-    _, _, centres = cv2.kmeans(x, k, None, crit, 2, cv2.KMEANS_PP_CENTERS)
-    return centres.astype(np.float32)
-
-
-def vlad(descriptors: np.ndarray, vocab: np.ndarray) -> np.ndarray:
-    """VLAD of one image: residuals to the nearest centre, intra-normalised, L2 [k*128]."""
-    k, d = vocab.shape
-    out = np.zeros((k, d), np.float32)
-    if len(descriptors):
-        x = descriptors.astype(np.float32)
-        d2 = (x ** 2).sum(1, keepdims=True) - 2 * x @ vocab.T + (vocab ** 2).sum(1)[None]
-        nn = d2.argmin(1)
-        np.add.at(out, nn, x - vocab[nn])
-        out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
-    flat = out.ravel()
-    return flat / max(float(np.linalg.norm(flat)), 1e-12)
+DEFAULT_MATCHER = "exhaustive"  # with at most DEFAULT_MAX_REFERENCE images (quadratic cost)
+DEFAULT_MAX_REFERENCE = 80
+MAP_MARKER = "database.db"  # a directory holding it is a map build_map may replace
 
 
 @dataclass(frozen=True)
@@ -67,9 +44,9 @@ class MapInfo:
 
 
 def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Path, *,
-              matcher: str = "sequential", overlap: int = 10, max_features: int = 2000,
+              matcher: str = DEFAULT_MATCHER, overlap: int = 10, max_features: int = 2000,
               min_model_size: int = 5, threads: int = -1, guided: bool = True,
-              mapping_retries: int = 2) -> MapInfo:
+              mapping_retries: int = 2, overwrite: bool = False) -> MapInfo:
     """Map ``images`` ([(name, [H, W] uint8 or float in [0, 1])]) with intrinsics ``k`` (OpenCV).
 
     ``guided``: COLMAP's guided matching (after a pair's two-view geometry is verified, its
@@ -80,16 +57,17 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
     not deterministic, so maps still differ a little from run to run.
 
     ``mapping_retries``: when the largest model leaves images out, incremental mapping runs
-    again (new seed, same matches) up to this many times; the model with the most images wins."""
+    again (new seed, same matches) up to this many times; the model with the most images wins.
+
+    ``out`` is replaced when it is an earlier map; another non-empty directory is refused
+    unless ``overwrite``."""
     import pycolmap
 
-    out = Path(out)
-    if out.exists():
-        shutil.rmtree(out)
-    img_dir = out / "images"
-    img_dir.mkdir(parents=True)
     if len(images) < 3:
         raise EvtoolError(f"mapping needs at least 3 images, got {len(images)}")
+    out = prepare_output_dir(out, MAP_MARKER, overwrite=overwrite, what="map")
+    img_dir = out / "images"
+    img_dir.mkdir()
     feats: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for name, img in images:
         u8 = img if img.dtype == np.uint8 else np.clip(np.rint(img * 255), 0, 255).astype(np.uint8)

@@ -1,4 +1,5 @@
-"""Steps that chain the runtime modules: file -> windows -> voxels (-> filter)."""
+"""File-to-file steps: every window's voxel grid to .npy, and filtered block volumes to .npz
+(through the one block step, :class:`runtime.blocks.BlockStep`)."""
 
 from __future__ import annotations
 
@@ -6,11 +7,12 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.blocks import BlockSpec, BlockStep, block_times
 from runtime.events import open_events
 from runtime.progress import progress
-from runtime.sensor_filter import FilterConfig, sensor_filter
-from runtime.voxel import block_volume, events_to_voxel
-from runtime.windows import WindowSpec, iter_blocks, iter_windows
+from runtime.sensor_filter import FilterConfig
+from runtime.voxel import DEFAULT_BINS, events_to_voxel
+from runtime.windows import DEFAULT_UNROLL, WindowSpec, iter_blocks, iter_windows
 
 _NPY_HEADER = 128  # bytes reserved for the .npy header, written once the count is known
 
@@ -20,7 +22,7 @@ def write_voxels(
     out: str | Path,
     *,
     spec: WindowSpec | None = None,
-    num_bins: int = 5,
+    num_bins: int = DEFAULT_BINS,
     normalize: bool = True,
     width: int | None = None,
     height: int | None = None,
@@ -57,8 +59,8 @@ def write_filtered_blocks(
     config: FilterConfig,
     *,
     spec: WindowSpec | None = None,
-    num_bins: int = 5,
-    unroll: int = 10,
+    num_bins: int = DEFAULT_BINS,
+    unroll: int = DEFAULT_UNROLL,
     width: int | None = None,
     height: int | None = None,
     format: str | None = None,
@@ -66,15 +68,17 @@ def write_filtered_blocks(
     """Block volumes before (``raw``) and after (``voxels``) the sensor filter, in one .npz
     ``[blocks, unroll·B, H, W]`` float32, with the block start/end times (µs). Returns the count."""
     src = open_events(events_path, width=width, height=height, format=format)
-    spec = (spec or WindowSpec()).resolved(src.width, src.height)
+    step = BlockStep(BlockSpec(window=spec or WindowSpec(), num_bins=num_bins, unroll=unroll,
+                               sensor_filter=config), src.width, src.height)
     raw, filtered, t0, t1 = [], [], [], []
     with progress("sensor filter", unit="blocks") as bar:
-        for block in iter_blocks(iter_windows(src.chunks(), spec), unroll):
-            vol = block_volume([events_to_voxel(w, num_bins, src.width, src.height) for w in block])
+        for block in iter_blocks(step.windows(src.chunks()), unroll):
+            vol = step.volume(block)
             raw.append(vol)
-            filtered.append(sensor_filter(vol, config))
-            t0.append(int(block[0]["t"][0]) if len(block[0]) else 0)
-            t1.append(int(block[-1]["t"][-1]) if len(block[-1]) else 0)
+            filtered.append(step.from_volume(vol).reshape(vol.shape))
+            times = block_times(block)
+            t0.append(times[0])
+            t1.append(times[1])
             bar.advance(1)
     shape = (0, unroll * num_bins, src.height, src.width)
     out = Path(out)

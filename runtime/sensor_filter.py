@@ -59,27 +59,38 @@ import cv2
 import numba
 import numpy as np
 
+from runtime.choices import FilterVariant
 from runtime.errors import EvtoolError
 
-VARIANTS = ("paper", "no-blend", "no-median", "no-reflect", "gaussian", "mean", "reference-code")
+VARIANTS = tuple(v.value for v in FilterVariant)
+
+
+# the paper's Table A.3 sizes; the published code's EvHumans settings (DESIGN §3)
+_DEFAULT_MEDIAN = {"reference-code": 5}
+DEFAULT_MEDIAN, DEFAULT_REFLECT = 13, 23
 
 
 @dataclass(frozen=True)
 class FilterConfig:
+    """One filter's settings. ``median`` left out (None) takes the variant's default: 13 bins
+    (paper) or 5 (``reference-code``, the published code)."""
+
     variant: str = "paper"
-    median: int = 13  # full temporal window (bins)
-    reflect: int = 23  # full spatial window (pixels)
+    median: int | None = None  # full temporal window (bins)
+    reflect: int = DEFAULT_REFLECT  # full spatial window (pixels)
     smooth: int = 5  # gaussian / mean kernel size (Table A.2: 5x5x5)
     sparse: bool = True  # filter only where the blend mask is set (exact for blended variants)
-    # reference-code variant
-    prefilter: int = 3
-    mad_k: float = 3.0
-    dilate: int = 5
+    # reference-code variant (the published apply_voxel_weight, EvHumans settings)
+    prefilter: int = 5  # mean pre-filter, spatial size
+    mad_k: float = 1.0  # mask: E_s > median + mad_k * MAD (over the nonzero E_s)
+    dilate: int = 3  # mask dilation, square size
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise EvtoolError(f"unknown filter variant {self.variant!r} "
                               f"(expected one of {', '.join(VARIANTS)})")
+        if self.median is None:
+            object.__setattr__(self, "median", _DEFAULT_MEDIAN.get(self.variant, DEFAULT_MEDIAN))
         for name in ("median", "reflect", "smooth", "prefilter", "dilate"):
             v = getattr(self, name)
             if v < 1 or v % 2 == 0:
@@ -87,9 +98,12 @@ class FilterConfig:
 
     @classmethod
     def for_variant(cls, variant: str, **kw: object) -> FilterConfig:
-        if variant == "reference-code":
-            kw.setdefault("median", 5)
         return cls(variant=variant, **kw)  # type: ignore[arg-type]
+
+    @property
+    def median_window(self) -> int:
+        assert self.median is not None  # set in __post_init__
+        return self.median
 
 
 # ---- temporal median: selection networks, pixel-parallel -----------------------------------
@@ -411,12 +425,17 @@ def blend_mask(volume: np.ndarray) -> np.ndarray:
 
 
 def _mad_mask(es: np.ndarray, k: float, dilate: int) -> np.ndarray:
-    """The reference code's mask from E_s [H, W]: above median + k·MAD, dilated."""
-    med = np.median(es)
-    mad = np.median(np.abs(es - med))
+    """The published code's mask from E_s [H, W]: above median + k·MAD of the *nonzero* E_s,
+    dilated by a ``dilate`` x ``dilate`` square (outside the sensor counts as unset)."""
+    nz = es[es != 0]
+    if not len(nz):
+        return np.zeros(es.shape, bool)
+    med = np.median(nz)
+    mad = np.median(np.abs(nz - med))
     u = (es > med + k * mad).astype(np.uint8)
     if dilate > 1:
-        u = cv2.dilate(u, np.ones((dilate, dilate), np.uint8))
+        u = cv2.dilate(u, np.ones((dilate, dilate), np.uint8), borderType=cv2.BORDER_CONSTANT,
+                       borderValue=0)
     return u.astype(bool)
 
 
@@ -497,10 +516,83 @@ def _smooth3d(volume: np.ndarray, size: int, kind: str) -> np.ndarray:
 
 
 def _box2d(volume: np.ndarray, size: int) -> np.ndarray:
-    t, h, w = volume.shape
+    """Per-bin ``size`` x ``size`` mean with mirrored borders (``dcba|abcd``), as
+    ``scipy.ndimage.uniform_filter(E, size=(1, size, size))`` (mode 'reflect') computes it."""
     v = np.ascontiguousarray(volume, dtype=np.float32)
-    return np.stack([cv2.blur(v[l], (size, size), borderType=cv2.BORDER_REPLICATE)
-                     for l in range(t)]) if t else v.copy()
+    out = np.empty_like(v)
+    for l in range(v.shape[0]):
+        cv2.blur(v[l], (size, size), dst=out[l], borderType=cv2.BORDER_REFLECT)
+    return out
+
+
+def _median_nearest(src: np.ndarray, pix: np.ndarray, window: int) -> np.ndarray:
+    """Temporal median at ``pix`` with the border bins replicated (scipy's mode 'nearest'),
+    the published code's rule: [T, P]. The full-window kernel runs on the padded sequence."""
+    t = src.shape[0]
+    half = window // 2
+    flat = src.reshape(t, -1)
+    x = np.empty((t + 2 * half, len(pix)), np.float32)
+    _gather(flat, pix, x[half:half + t])
+    x[:half] = x[half]
+    x[half + t:] = x[half + t - 1]
+    out = np.empty_like(x)
+    nets, offs, pair = _median_networks(half)
+    _median_kernel(x, half, nets, offs, pair, out)
+    return out[half:half + t]
+
+
+def _patch_flips(src: np.ndarray, mask: np.ndarray, window: int) -> np.ndarray:
+    """The published code's maximum reflection: around every local maximum of ``|src|`` (equal to
+    its ``window`` x ``window`` dilation within 1e-6, and > 1e-6) that lies in ``mask`` and whose
+    whole patch lies inside the sensor, the patch is replaced by itself flipped vertically and
+    horizontally (values read from ``src``; maxima visited in raster order, later patches
+    overwriting earlier ones). Returns a new [T, H, W] array.
+
+    Vectorised: a pixel ends with the reflection about the raster-last such maximum whose patch
+    covers it, ``src[2c - p]``; that maximum is a window maximum of the maxima's raster index
+    (exact in float32 below 2^24 pixels)."""
+    t, h, w = src.shape
+    half = window // 2
+    kernel = np.ones((window, window), np.uint8)
+    out = src.copy()
+    inside = np.zeros((h, w), bool)
+    inside[half:h - half, half:w - half] = True  # the patch fits: h - half >= 0, h + half < H
+    allowed = mask & inside
+    if not allowed.any():
+        return out
+    raster = np.arange(h * w, dtype=np.float32).reshape(h, w)
+    rows, cols = np.mgrid[0:h, 0:w]
+    for l in range(t):
+        a = np.abs(src[l])
+        m = cv2.dilate(a, kernel)  # the border never wins (dilation pads with -inf)
+        peak = (np.abs(m - a) < 1e-6) & (m > 1e-6) & allowed
+        if not peak.any():
+            continue
+        last = cv2.dilate(np.where(peak, raster, -1.0).astype(np.float32), kernel,
+                          borderType=cv2.BORDER_CONSTANT, borderValue=-1.0)
+        hit = last >= 0
+        c = last[hit].astype(np.int64)
+        cy, cx = c // w, c % w
+        out[l][hit] = src[l][2 * cy - rows[hit], 2 * cx - cols[hit]]
+    return out
+
+
+def reference_code_filter(volume: np.ndarray, cfg: FilterConfig, es: np.ndarray,
+                          out: np.ndarray) -> np.ndarray:
+    """The published ``apply_voxel_weight`` (DESIGN §3) on a [T, H, W] volume, written into
+    ``out`` (a copy of the volume): mean pre-filter, median/MAD mask dilated, temporal median
+    with replicated borders and patch flips around local maxima, both of the pre-filtered
+    input, averaged where the mask is set; the original voxels elsewhere."""
+    t, h, w = volume.shape
+    mask = _mad_mask(es.reshape(h, w), cfg.mad_k, cfg.dilate)
+    pix = np.flatnonzero(mask)
+    if not len(pix):
+        return out
+    src = _box2d(volume, cfg.prefilter) if cfg.prefilter > 1 else np.ascontiguousarray(volume)
+    med = _median_nearest(src, pix, cfg.median_window)
+    ref = (_patch_flips(src, mask, cfg.reflect) if cfg.reflect > 1 else src).reshape(t, h * w)
+    _scatter_mean(med, np.ascontiguousarray(ref[:, pix]), pix, out.reshape(t, h * w))
+    return out
 
 
 # ---- the filter ----------------------------------------------------------------------------
@@ -524,8 +616,8 @@ def sensor_filter(volume: np.ndarray, config: FilterConfig | None = None) -> np.
     if not np.isfinite(es).all():
         raise EvtoolError("sensor filter input contains NaN or infinite values")
     if cfg.variant == "reference-code":
-        mask = _mad_mask(es.reshape(h, w), cfg.mad_k, cfg.dilate)
-    elif cfg.variant == "no-blend":
+        return reference_code_filter(v, cfg, es, out)
+    if cfg.variant == "no-blend":
         mask = np.ones((h, w), bool)
     else:
         mask = _threshold(es).reshape(h, w)
@@ -534,11 +626,11 @@ def sensor_filter(volume: np.ndarray, config: FilterConfig | None = None) -> np.
     if not len(pix):
         return out
     flat = out.reshape(t, h * w)
-    src = _box2d(v, cfg.prefilter) if cfg.variant == "reference-code" else v
+    src = v
     if cfg.variant in ("gaussian", "mean"):
         avg = _smooth3d(v, cfg.smooth, cfg.variant).reshape(t, h * w)[:, pix]
     else:
-        med = (_median_at(src.reshape(t, h * w), pix, cfg.median)
+        med = (_median_at(src.reshape(t, h * w), pix, cfg.median_window)
                if cfg.variant != "no-median" else None)
         ref = max_reflection(src, cfg.reflect, pix) if cfg.variant != "no-reflect" else None
         if med is not None and ref is not None:

@@ -44,6 +44,8 @@ import numpy as np
 from runtime.bundle import Bundle, load_bundle
 from runtime.errors import EvtoolError
 from runtime.kserve import HEADER, ProtocolError, Tensor, datatype_of, decode, encode
+from runtime.server_limits import DEFAULT_IDLE_TIMEOUT_S, DEFAULT_MAX_SEQUENCES
+from runtime.split_runtime import PartSession, run_middle_block
 
 log = logging.getLogger("evtool.server")
 
@@ -73,12 +75,11 @@ class MiddleModel:
 
     platform = "onnxruntime_onnx"
 
-    def __init__(self, bundle: Bundle, *, threads: int = 1, max_sequences: int = 64,
-                 idle_timeout_s: float = 60.0, max_block: int = 64) -> None:
-        from runtime.split_runtime import PartSession
+    def __init__(self, bundle: Bundle, *, threads: int = 1, max_sequences: int = DEFAULT_MAX_SEQUENCES,
+                 idle_timeout_s: float = DEFAULT_IDLE_TIMEOUT_S, max_block: int = 64) -> None:
 
         self.bundle = bundle
-        self.name = str(bundle.manifest.get("model_name", "middle"))
+        self.name = bundle.model_name
         self.part = PartSession(bundle.path("middle.onnx"), threads)
         spec = bundle.tensors("middle")
         self.input = next(t for t in spec["inputs"] if t["name"] == "front_out")
@@ -163,13 +164,9 @@ class MiddleModel:
         seq_id = params.get("sequence_id")
         if seq_id in (None, 0, ""):
             self._check(x, block=True)
-            states = self.part.zero_states()
-            outs = []
-            for t in range(x.shape[0]):
-                o, states = self.part.run({"front_out": x[t:t + 1]}, states)
-                outs.append(o["middle_out"])
             every = params.get("block_outputs", "last") == "all"
-            return {"middle_out": np.concatenate(outs) if every else outs[-1]}, {}
+            outs = run_middle_block(self.part, (x[t:t + 1] for t in range(x.shape[0])), every)
+            return {"middle_out": np.concatenate(outs)}, {}
         self._check(x, block=False)
         start = bool(params.get("sequence_start", False))
         end = bool(params.get("sequence_end", False))
@@ -344,8 +341,8 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
     return app
 
 
-def build_registry(server_bundle: str | Path, *, threads: int = 1, max_sequences: int = 64,
-                   idle_timeout_s: float = 60.0) -> ModelRegistry:
+def build_registry(server_bundle: str | Path, *, threads: int = 1, max_sequences: int = DEFAULT_MAX_SEQUENCES,
+                   idle_timeout_s: float = DEFAULT_IDLE_TIMEOUT_S) -> ModelRegistry:
     bundle = load_bundle(server_bundle, kind="server")
     reg = ModelRegistry()
     reg.add(MiddleModel(bundle, threads=threads, max_sequences=max_sequences,
@@ -369,8 +366,8 @@ def max_body_for(registry: ModelRegistry) -> int:
 
 
 def serve(server_bundle: str | Path, *, host: str = "127.0.0.1", port: int = 8000,
-          tokens: list[str], threads: int = 1, max_sequences: int = 64,
-          idle_timeout_s: float = 60.0) -> None:
+          tokens: list[str], threads: int = 1, max_sequences: int = DEFAULT_MAX_SEQUENCES,
+          idle_timeout_s: float = DEFAULT_IDLE_TIMEOUT_S) -> None:
     import uvicorn
 
     reg = build_registry(server_bundle, threads=threads, max_sequences=max_sequences,

@@ -1,7 +1,7 @@
 """Split inference on onnxruntime: the device's front and rear, and a middle to call.
 
-Per window the device adds the watermark to the normalised voxel, pads it (E2VID's centred
-zero padding), runs the front and hands the wire tensor to the middle, which keeps its own
+Per window the device pads the (watermarked, :mod:`runtime.blocks`) voxel with E2VID's centred
+zero padding, runs the front and hands the wire tensor to the middle, which keeps its own
 recurrent state. The rear runs once per block on the last window's middle output when it
 holds no recurrent layer (the paper's split), else once per window. States reset at each
 block start.
@@ -9,6 +9,7 @@ block start.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Protocol
 
@@ -61,6 +62,18 @@ class Middle(Protocol):
     def run_block(self, wires: list[np.ndarray], every_window: bool) -> list[np.ndarray]: ...
 
 
+def run_middle_block(part: PartSession, wires: Iterable[np.ndarray], every_window: bool
+                     ) -> list[np.ndarray]:
+    """The middle over one block's wire tensors, states from zero: the middle output of every
+    window, or of the last only. Shared by :class:`LocalMiddle` and the server's block mode."""
+    states = part.zero_states()
+    outs = []
+    for w in wires:
+        o, states = part.run({"front_out": w}, states)
+        outs.append(o["middle_out"])
+    return outs if every_window else outs[-1:]
+
+
 class LocalMiddle:
     """The middle part run in-process (offline use and tests)."""
 
@@ -68,22 +81,16 @@ class LocalMiddle:
         self.part = PartSession(server.path("middle.onnx"), threads)
 
     def run_block(self, wires: list[np.ndarray], every_window: bool) -> list[np.ndarray]:
-        states = self.part.zero_states()
-        outs = []
-        for w in wires:
-            o, states = self.part.run({"front_out": w}, states)
-            outs.append(o["middle_out"])
-        return outs if every_window else outs[-1:]
+        return run_middle_block(self.part, wires, every_window)
 
 
 class DeviceRuntime:
-    """The device side of one bundle: front and rear sessions, watermark, padding."""
+    """The device side of one bundle: front and rear sessions and the padding."""
 
     def __init__(self, device: Bundle, threads: int = 1) -> None:
         self.bundle = device
         self.front = PartSession(device.path("front.onnx"), threads)
         self.rear = PartSession(device.path("rear.onnx"), threads)
-        self.watermark = device.watermark()
         pad = device.padding
         self.pad = (pad["top"], pad["bottom"], pad["left"], pad["right"])
         self.width, self.height = device.sensor_size
@@ -91,16 +98,13 @@ class DeviceRuntime:
         self.rear_every_window = bool(self.rear.state_names)
 
     def prepare(self, voxel: np.ndarray) -> np.ndarray:
-        """[B, H, W] normalised voxel -> padded [1, B, Hp, Wp] front input (+ watermark)."""
+        """[B, H, W] voxel (already watermarked) -> padded [1, B, Hp, Wp] front input."""
         b, h, w = voxel.shape
         if (h, w) != (self.height, self.width) or b != self.bundle.num_bins:
             raise EvtoolError(f"voxel shape {voxel.shape} does not match the bundle "
                               f"({self.bundle.num_bins}, {self.height}, {self.width})")
-        x = voxel.astype(np.float32, copy=True)
-        if self.watermark is not None:
-            x += self.watermark
         top, bottom, left, right = self.pad
-        return np.pad(x, ((0, 0), (top, bottom), (left, right)))[None]
+        return np.pad(voxel.astype(np.float32, copy=False), ((0, 0), (top, bottom), (left, right)))[None]
 
     def crop(self, image: np.ndarray) -> np.ndarray:
         top, _, left, _ = self.pad
@@ -108,7 +112,8 @@ class DeviceRuntime:
 
     def reconstruct_block(self, voxels: list[np.ndarray] | np.ndarray, middle: Middle
                           ) -> np.ndarray:
-        """One block of window voxels [T x [B, H, W]] -> image [H, W] float32 in [0, 1]."""
+        """One block of window voxels [T x [B, H, W]] (watermark included) -> image [H, W]
+        float32 in [0, 1]."""
         front_states = self.front.zero_states()
         wires, skips = [], []
         for v in voxels:

@@ -12,7 +12,7 @@ would divide by a zero standard deviation (all nonzero entries equal, e.g. a sin
 we divide by 1 instead of producing NaN.
 
 The kernel is one numba pass over the events (``bench/voxel.py`` compares it against the
-``np.add.at`` formulation in :mod:`runtime.reference`). Input arrays are never modified.
+``np.add.at`` formulation in :mod:`toolkit.reference`). Input arrays are never modified.
 """
 
 from __future__ import annotations
@@ -106,9 +106,3 @@ def normalize_voxel(voxel: np.ndarray) -> np.ndarray:
     out = np.empty(acc.shape, dtype=np.float32)
     _finish(acc, out, True)
     return out
-
-
-def block_volume(voxels: list[np.ndarray]) -> np.ndarray:
-    """Stack a block's window voxels ``unroll x [B, H, W]`` into one ``[unroll·B, H, W]`` volume
-    (the sensor filter's input, 50 bins by default)."""
-    return np.concatenate(voxels, axis=0)

@@ -19,6 +19,7 @@ import numpy as np
 from runtime.errors import EvtoolError
 
 E2VID_WINDOW_FACTOR = 0.35  # events per window = 0.35 * W * H (E2VID)
+DEFAULT_UNROLL = 10  # windows per block (the paper's code: num_unroll = 10)
 
 
 def default_window_events(width: int, height: int) -> int:
@@ -128,7 +129,7 @@ def _time_windows(chunks: Iterable[np.ndarray], dt: int, keep_partial: bool
         yield np.concatenate(pending)
 
 
-def iter_blocks(windows: Iterable[np.ndarray], unroll: int = 10, *, keep_partial: bool = False
+def iter_blocks(windows: Iterable[np.ndarray], unroll: int = DEFAULT_UNROLL, *, keep_partial: bool = False
                 ) -> Iterator[list[np.ndarray]]:
     """Group windows into blocks of ``unroll`` (the recurrent state resets at each block)."""
     if unroll <= 0:

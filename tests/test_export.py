@@ -13,6 +13,7 @@ from export.bundle import ExportSettings, export_bundles, weights_of  # noqa: E4
 from runtime.bundle import check_pair, load_bundle  # noqa: E402
 from runtime.errors import EvtoolError  # noqa: E402
 from runtime.split_runtime import DeviceRuntime, LocalMiddle  # noqa: E402
+from runtime.watermark import apply_watermark  # noqa: E402
 from toolkit.models.e2vid import E2VIDConfig, E2VIDRecurrent  # noqa: E402
 
 W, H = 61, 45  # odd sizes: exercises E2VID's centred padding (to 64 x 48)
@@ -44,7 +45,8 @@ def _export(tmp: Path, model: E2VIDRecurrent, split: tuple[int, int] = (2, 2),
 def _onnx_image(dev: Path, srv: Path, vox: np.ndarray) -> np.ndarray:
     d, s = load_bundle(dev, kind="device"), load_bundle(srv, kind="server")
     check_pair(d, s)
-    return DeviceRuntime(d).reconstruct_block(list(vox), LocalMiddle(s))
+    # the device's block step adds the bundle's watermark (if any) before the front
+    return DeviceRuntime(d).reconstruct_block(apply_watermark(vox, d.watermark()), LocalMiddle(s))
 
 
 @pytest.mark.parametrize("split", [(2, 2), (0, 0), (1, 1), (3, 2), (4, 3), (0, 1)])

@@ -98,7 +98,7 @@ def test_fragmented_map_is_retried_and_keeps_the_largest_model(room: Path, tmp_p
     import yaml
 
     from runtime.mapping import build_map
-    from toolkit.simulator import load_scene
+    from runtime.scene import load_scene
 
     sc = load_scene(room)
     # mirrored frames cannot match the originals (SIFT is not mirror-invariant), so no model
@@ -124,9 +124,9 @@ def test_localizer_served_over_http(room: Path, tmp_path: Path) -> None:
     from runtime.device import BlockImage
     from runtime.localize_client import localize_stream, write_poses
     from runtime.localizer import Localizer
+    from runtime.scene import load_scene
     from tests.test_serve import TOKEN, _free_port, _start
     from toolkit.models.e2vid import PRESETS, E2VIDRecurrent
-    from toolkit.simulator import load_scene
 
     _, srv = export_bundles(E2VIDRecurrent(PRESETS["tiny"]), tmp_path / "dev", tmp_path / "srv",
                             ExportSettings(width=240, height=180))

@@ -9,6 +9,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from export.bundle import ExportSettings, export_bundles, weights_of  # noqa: E402
+from runtime.blocks import BlockSpec  # noqa: E402
 from runtime.bundle import load_bundle  # noqa: E402
 from runtime.errors import EvtoolError  # noqa: E402
 from runtime.split_runtime import DeviceRuntime, LocalMiddle  # noqa: E402
@@ -41,8 +42,8 @@ def runs(data: dict[str, Path]) -> dict[str, Path]:
     out = {}
     for name, kw in (("full", {}), ("no_adv", {"adv": False}), ("no_wm", {"watermark": False})):
         out[name] = data["tmp"] / name
-        retrain(data["scene"], data["base"], out[name], retrain_config("tiny", seed=0, **kw),
-                show_progress=False)
+        retrain(data["scene"], data["base"], out[name],
+                retrain_config("tiny", seed=0, test_watermark_seed=0, **kw), show_progress=False)
     return out
 
 
@@ -73,17 +74,28 @@ def test_watermark_secret_and_ablation(runs: dict[str, Path], data: dict[str, Pa
     wm = load_run_watermark(runs["full"])
     assert wm is not None and wm.shape == (5, 48, 64) and wm.dtype == np.float32
     assert abs(wm.mean()) < 0.05 and abs(wm.std() - 1) < 0.05  # N(0, 1)
-    assert stat.S_IMODE((runs["full"] / "watermark.npy").stat().st_mode) == 0o600
+    # every file that holds the private network or the watermark is 0600
+    for name in ("watermark.npy", "model.safetensors", "train_state.pt", "checkpoints/epoch_001.safetensors"):
+        assert stat.S_IMODE((runs["full"] / name).stat().st_mode) == 0o600, name
     assert load_run_watermark(runs["no_wm"]) is None  # nothing secret to export
-    # without --seed the watermark comes from os.urandom: two runs differ
-    from toolkit.retrain import make_watermark
+    # the watermark comes from os.urandom: two draws differ; only the test helper is reproducible
+    from runtime.watermark import make_test_watermark, make_watermark
 
-    assert not np.array_equal(make_watermark(5, 4, 4, None), make_watermark(5, 4, 4, None))
-    np.testing.assert_array_equal(make_watermark(5, 4, 4, 3), make_watermark(5, 4, 4, 3))
+    assert not np.array_equal(make_watermark(5, 4, 4), make_watermark(5, 4, 4))
+    np.testing.assert_array_equal(make_test_watermark(5, 4, 4, 3), make_test_watermark(5, 4, 4, 3))
+
+
+def test_training_seed_does_not_fix_the_watermark(data: dict[str, Path]) -> None:
+    cfg = retrain_config("tiny", seed=0, epochs=1, max_sequences=2)
+    a, b = data["tmp"] / "seed-a", data["tmp"] / "seed-b"
+    for run in (a, b):
+        retrain(data["scene"], data["base"], run, cfg, show_progress=False)
+    wa, wb = load_run_watermark(a), load_run_watermark(b)
+    assert wa is not None and wb is not None and not np.array_equal(wa, wb)
 
 
 def test_resume_after_interruption_gives_the_same_weights(data: dict[str, Path]) -> None:
-    cfg = retrain_config("tiny", seed=1, epochs=2)
+    cfg = retrain_config("tiny", seed=1, test_watermark_seed=1, epochs=2)
     a, b = data["tmp"] / "resume-a", data["tmp"] / "resume-b"
     retrain(data["scene"], data["base"], a, cfg, show_progress=False)
     retrain(data["scene"], data["base"], b, cfg, show_progress=False, stop_after_steps=5)  # mid-epoch 2
@@ -101,10 +113,11 @@ def test_exported_retrained_run_is_exact_and_private(runs: dict[str, Path], data
     model, _ = load_run(runs["full"])
     wm = load_run_watermark(runs["full"])
     dev, srv = export_bundles(model, data["tmp"] / "dev", data["tmp"] / "srv",
-                              ExportSettings(width=64, height=48, codec="fp32", unroll=4), watermark=wm)
-    seqs, _ = reference_voxels(data["scene"], 5, 4, 1.0)
+                              ExportSettings(width=64, height=48, codec="fp32",
+                                             blocks=BlockSpec(unroll=4)), watermark=wm)
+    seqs, _ = reference_voxels(data["scene"], BlockSpec(unroll=4), 1.0)
     ref = model.reconstruct_block(torch.from_numpy(seqs[0] + wm)).numpy()
-    img = DeviceRuntime(load_bundle(dev)).reconstruct_block(list(seqs[0]), LocalMiddle(load_bundle(srv)))
+    img = DeviceRuntime(load_bundle(dev)).reconstruct_block(seqs[0] + wm, LocalMiddle(load_bundle(srv)))
     np.testing.assert_allclose(img, ref, atol=1e-4)
     secrets = weights_of(dev / "front.onnx") + weights_of(dev / "rear.onnx")
     for p in (x for x in srv.rglob("*") if x.is_file()):
@@ -124,3 +137,38 @@ def test_bad_inputs_fail_up_front(data: dict[str, Path]) -> None:
         retrain(short, data["base"], data["tmp"] / "bad2", retrain_config("tiny"))
     with pytest.raises(EvtoolError, match="unknown preset"):
         retrain_config("huge")
+
+
+def test_cli_exports_a_run_at_its_own_size_and_the_client_takes_the_bundles(
+        runs: dict[str, Path], data: dict[str, Path]) -> None:
+    """A 64x48 run exports without --size; an ECD text file (which stores no sensor size)
+    reconstructs at the bundle's size."""
+    from typer.testing import CliRunner
+
+    from runtime.events import read_events, write_events
+    from toolkit.cli import app
+
+    tmp = data["tmp"] / "cli"
+    r = CliRunner().invoke(app, ["export", str(runs["full"]), "--device-bundle", str(tmp / "dev"),
+                                 "--server-bundle", str(tmp / "srv"), "--codec", "fp32"])
+    assert r.exit_code == 0, r.output
+    dev = load_bundle(tmp / "dev")
+    assert dev.sensor_size == (64, 48) and dev.unroll == 4 and dev.watermark() is not None
+    assert "source" not in load_bundle(tmp / "srv").manifest  # the server learns no local path
+    bare = write_events(tmp / "bare.txt", read_events(data["scene"]))
+    out = tmp / "images"
+    r = CliRunner().invoke(app, ["client", "reconstruct", "--bundle", str(tmp / "dev"), "--events",
+                                 str(bare), "--out", str(out), "--transport", "local",
+                                 "--server-bundle", str(tmp / "srv")])
+    assert r.exit_code == 0, r.output
+    assert len(list((out / "images").glob("*.png"))) >= 2
+    # a size the run's watermark cannot serve is refused, and so is a foreign directory
+    (tmp / "notes").mkdir()
+    (tmp / "notes" / "a.txt").write_text("keep")
+    r = CliRunner().invoke(app, ["export", str(runs["full"]), "--device-bundle", str(tmp / "d2"),
+                                 "--server-bundle", str(tmp / "s2"), "--size", "240x180"])
+    assert r.exit_code != 0 and "watermark" in str(r.exception)
+    r = CliRunner().invoke(app, ["export", str(runs["full"]), "--device-bundle", str(tmp / "notes"),
+                                 "--server-bundle", str(tmp / "s3")])
+    assert r.exit_code != 0 and "--overwrite" in str(r.exception)
+    assert (tmp / "notes" / "a.txt").read_text() == "keep"

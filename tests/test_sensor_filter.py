@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from runtime.errors import EvtoolError
-from runtime.reference import blend_mask_loops, max_reflection_loops, median_filter_loops, sensor_filter_loops
 from runtime.sensor_filter import (
     VARIANTS,
     FilterConfig,
@@ -16,6 +15,7 @@ from runtime.sensor_filter import (
     sensor_filter,
     temporal_median,
 )
+from toolkit.reference import blend_mask_loops, max_reflection_loops, median_filter_loops, sensor_filter_loops
 
 
 def _sparse_volume(shape: tuple[int, int, int], seed: int, density: float = 0.3) -> np.ndarray:
@@ -226,3 +226,18 @@ def test_cli_filter(tmp_path: Path) -> None:
     assert voxels.dtype == np.float32
     np.testing.assert_allclose(voxels[2], sensor_filter(raw[2], FilterConfig(median=5, reflect=7)))
     assert not np.array_equal(voxels, raw)
+
+
+def test_reference_code_variant_follows_the_published_algorithm() -> None:
+    """Default sizes (median 5, patches 23, mean 5, MAD mask dilated 3) on a block big enough
+    for whole 23x23 patches, against the step-by-step loop oracle of DESIGN §3."""
+    rng = np.random.default_rng(11)
+    v = _sparse_volume((10, 40, 52), 12)
+    v[:, 10:30, 12:40] += rng.normal(0, 1.5, (10, 20, 28)).astype(np.float32)  # a busy region
+    cfg = FilterConfig.for_variant("reference-code")
+    assert (cfg.median, cfg.reflect, cfg.prefilter, cfg.mad_k, cfg.dilate) == (5, 23, 5, 1.0, 3)
+    ours = sensor_filter(v, cfg)
+    ref = sensor_filter_loops(v, "reference-code")
+    np.testing.assert_allclose(ours, ref, atol=1e-5)
+    changed = np.abs(ours - v).sum(0) > 1e-6
+    assert changed.any() and not changed.all()  # it filters the mask, keeps the rest

@@ -18,13 +18,14 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from export.bundle import ExportSettings, export_bundles  # noqa: E402
+from runtime.blocks import BlockSpec  # noqa: E402
 from runtime.bundle import load_bundle  # noqa: E402
 from runtime.client import BlockMiddle, KServeClient, ServerError, StreamMiddle  # noqa: E402
 from runtime.device import Reconstructor  # noqa: E402
 from runtime.kserve import HEADER, Tensor, encode  # noqa: E402
 from runtime.sensor_filter import FilterConfig, sensor_filter  # noqa: E402
 from runtime.split_runtime import LocalMiddle  # noqa: E402
-from runtime.voxel import block_volume, events_to_voxel  # noqa: E402
+from runtime.voxel import events_to_voxel  # noqa: E402
 from runtime.windows import WindowSpec, iter_blocks, iter_windows  # noqa: E402
 from tests.conftest import REPO  # noqa: E402
 from tests.test_dependency_rule import BLOCK_TORCH  # noqa: E402
@@ -69,7 +70,7 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, object
             p.mul_(1.5)
     wm = np.random.default_rng(3).normal(0, 1, (5, H, W)).astype(np.float32)
     dev, srv = export_bundles(model, tmp / "dev", tmp / "srv",
-                              ExportSettings(width=W, height=H, codec="fp16", unroll=4),
+                              ExportSettings(width=W, height=H, codec="fp16", blocks=BlockSpec(unroll=4)),
                               watermark=wm)
     from toolkit.simulator import preset_config, simulate_scene
 
@@ -91,7 +92,7 @@ def _torch_images(setup: dict, filt: bool) -> list[np.ndarray]:  # type: ignore[
     for block in iter_blocks(iter_windows([rec.events], WindowSpec().resolved(W, H)), 4):
         vox = [events_to_voxel(x, 5, W, H) for x in block]
         if filt:
-            vol = sensor_filter(block_volume(vox), FilterConfig())
+            vol = sensor_filter(np.concatenate(vox), FilterConfig())  # independent of BlockStep
             vox = [vol[i * 5:(i + 1) * 5] for i in range(len(vox))]
         v = torch.from_numpy(np.stack(vox) + setup["wm"])
         out.append(setup["model"].reconstruct_block(v).numpy())
@@ -116,7 +117,7 @@ def test_end_to_end_equals_torch(setup: dict, mode: str, filt: bool) -> None:  #
 def test_cli_client_without_torch(setup: dict) -> None:  # type: ignore[type-arg]
     out = setup["tmp"] / "cli-out"
     argv = ["evtool", "client", "reconstruct", "--bundle", str(setup["dev"]), "--events",
-            str(setup["scene"]), "--server", setup["url"], "--token", TOKEN, "--mode", "stream",
+            str(setup["scene"]), "--server", setup["url"], "--token", TOKEN, "--transport", "stream",
             "--out", str(out)]
     code = BLOCK_TORCH + (
         f"import sys; sys.argv = {argv!r}\n"

@@ -8,7 +8,8 @@ import pytest
 
 from runtime.events import read_events
 from runtime.geometry import invert_pose, project
-from toolkit.simulator import load_scene, preset_config, simulate, write_scene
+from runtime.scene import load_scene
+from toolkit.simulator import preset_config, simulate, write_scene
 from toolkit.simulator.esim import EventSensor, SensorModel
 
 DURATION = 1.0

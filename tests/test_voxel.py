@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from runtime.events import EVENT_DTYPE, Recording, write_events
-from runtime.reference import events_to_voxel_addat, events_to_voxel_loops
 from runtime.voxel import events_to_voxel, normalize_voxel
 from tests.conftest import random_recording
+from toolkit.reference import events_to_voxel_addat, events_to_voxel_loops
 
 
 def _cols(ev: np.ndarray) -> tuple[np.ndarray, ...]:

@@ -12,11 +12,22 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
+from runtime.choices import FilterVariant, ProtectionMode, Transport, WireCodec
 from runtime.errors import EvtoolError
+from toolkit.choices import ModelPreset, RetrainPreset, SimPreset
+
+if TYPE_CHECKING:
+    from collections.abc import Iterator
+
+    from runtime.bundle import Bundle
+    from runtime.client import KServeClient
+    from runtime.device import BlockImage
+    from runtime.split_runtime import Middle
+    from toolkit.models.e2vid import E2VIDRecurrent
 
 app = typer.Typer(
     name="evtool",
@@ -38,6 +49,11 @@ def _main(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug l
           ) -> None:
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+
+
+def _given(**options: Any) -> dict[str, Any]:
+    """The options the user gave (None = "keep the library's default")."""
+    return {k: v for k, v in options.items() if v is not None}
 
 
 def _size(width: int | None, height: int | None) -> dict[str, int | None]:
@@ -108,12 +124,14 @@ def voxel(
 def filter_cmd(
     file: Annotated[Path, typer.Argument(help="Event file or scene directory.")],
     out: Annotated[Path, typer.Option("--out", help="Output .npz: voxels [blocks, unroll*B, H, W].")],
-    median: Annotated[int, typer.Option(help="Temporal median window (bins, odd).")] = 13,
-    reflect: Annotated[int, typer.Option(help="Maximum-reflection window (pixels, odd).")] = 23,
-    variant: Annotated[str, typer.Option(
-        help="paper | no-blend | no-median | no-reflect | gaussian | mean | reference-code")] = "paper",
-    bins: Annotated[int, typer.Option(min=1, help="Temporal bins B per window.")] = 5,
-    unroll: Annotated[int, typer.Option(min=1, help="Windows per block.")] = 10,
+    variant: Annotated[FilterVariant, typer.Option(help="Filter variant (paper tables).")
+                       ] = FilterVariant.PAPER,
+    median: Annotated[int | None, typer.Option(
+        help="Temporal median window (bins, odd; default: the variant's).")] = None,
+    reflect: Annotated[int | None, typer.Option(
+        help="Maximum-reflection window (pixels, odd; default: the variant's).")] = None,
+    bins: Annotated[int | None, typer.Option(min=1, help="Temporal bins B per window.")] = None,
+    unroll: Annotated[int | None, typer.Option(min=1, help="Windows per block.")] = None,
     window_events: Annotated[int | None, typer.Option(
         "--window-events", min=1, help="Events per window (default 0.35*W*H).")] = None,
     width: WidthOpt = None,
@@ -125,9 +143,10 @@ def filter_cmd(
     from runtime.sensor_filter import FilterConfig
     from runtime.windows import WindowSpec
 
-    cfg = FilterConfig(variant=variant, median=median, reflect=reflect)
+    cfg = FilterConfig.for_variant(variant.value, **_given(median=median, reflect=reflect))
     n = write_filtered_blocks(file, out, cfg, spec=WindowSpec(num_events=window_events),
-                              num_bins=bins, unroll=unroll, format=format, **_size(width, height))
+                              format=format, **_given(num_bins=bins, unroll=unroll),
+                              **_size(width, height))
     typer.echo(f"wrote {n} filtered blocks to {out}")
 
 
@@ -139,7 +158,8 @@ def _parse_split(split: str) -> tuple[int, int]:
     return k, j
 
 
-def _load_model(source: Path | None, preset: str | None, unsafe: bool) -> tuple[object, dict]:
+def _load_model(source: Path | None, preset: str | None, unsafe: bool
+                ) -> tuple[E2VIDRecurrent, dict[str, Any]]:
     from toolkit.models.checkpoint import load_checkpoint, load_run
 
     if source is not None:
@@ -158,7 +178,7 @@ def _load_model(source: Path | None, preset: str | None, unsafe: bool) -> tuple[
 @app.command()
 def plan(
     checkpoint: Annotated[Path | None, typer.Option("--checkpoint", help="Checkpoint or run dir.")] = None,
-    preset: Annotated[str | None, typer.Option(help="tiny | small | e2vid (architecture only).")] = None,
+    preset: Annotated[ModelPreset | None, typer.Option(help="Architecture only (untrained).")] = None,
     size: Annotated[str, typer.Option(help="Sensor size WxH.")] = "240x180",
     unroll: Annotated[int, typer.Option(min=1, help="Windows per block.")] = 10,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON rows.")] = False,
@@ -167,9 +187,10 @@ def plan(
     """Device/server MACs, wire bytes and state placement for every candidate split."""
     from export.plan import plan as plan_rows
 
-    model, _ = _load_model(checkpoint, preset or ("e2vid" if checkpoint is None else None), unsafe_load)
+    name = preset.value if preset else (ModelPreset.E2VID.value if checkpoint is None else None)
+    model, _ = _load_model(checkpoint, name, unsafe_load)
     w, h = _parse_size(size)
-    rows = plan_rows(model, w, h, unroll)  # type: ignore[arg-type]
+    rows = plan_rows(model, w, h, unroll)
     if as_json:
         typer.echo(json.dumps(rows))
         return
@@ -200,34 +221,32 @@ def export_cmd(
     server_bundle: Annotated[Path, typer.Option("--server-bundle", help="Server bundle directory.")],
     split: Annotated[str | None, typer.Option(
         help="k,j: front and rear layer counts (default: the run's, else 2,2).")] = None,
-    codec: Annotated[str, typer.Option(help="Wire codec: fp16 | fp32 | int8.")] = "fp16",
-    size: Annotated[str, typer.Option(help="Sensor size WxH.")] = "240x180",
-    scene_id: Annotated[str, typer.Option("--scene-id", help="Scene name recorded in manifests.")] = "scene",
-    unroll: Annotated[int, typer.Option(min=1, help="Windows per block.")] = 10,
+    codec: Annotated[WireCodec | None, typer.Option(help="Wire codec (default fp16).")] = None,
+    size: Annotated[str | None, typer.Option(
+        help="Sensor size WxH (default: the run's or checkpoint's, else 240x180).")] = None,
+    scene_id: Annotated[str | None, typer.Option("--scene-id", help="Scene name in manifests.")] = None,
+    unroll: Annotated[int | None, typer.Option(min=1, help="Windows per block (default: the run's).")
+                      ] = None,
+    overwrite: Annotated[bool, typer.Option(
+        "--overwrite", help="Replace non-empty directories that are not bundles.")] = False,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load", help="Allow full unpickling.")] = False,
 ) -> None:
     """Write the device bundle (front/rear ONNX + watermark) and the server bundle (middle ONNX +
     Triton repository)."""
-    from export.bundle import ExportSettings, export_bundles
-    from toolkit.models.checkpoint import load_run_watermark
+    from export.bundle import export_source
 
-    model, meta = _load_model(source, None, unsafe_load)
-    w, h = _parse_size(size)
-    wm = load_run_watermark(source) if source.is_dir() else None
-    run_split = (meta.get("extra") or {}).get("split")  # type: ignore[union-attr]
-    k_j = _parse_split(split) if split else (tuple(run_split) if run_split else (2, 2))
-    settings = ExportSettings(width=w, height=h, split=k_j, codec=codec,  # type: ignore[arg-type]
-                              num_bins=model.cfg.num_bins, unroll=unroll, scene_id=scene_id)  # type: ignore[attr-defined]
-    dev, srv = export_bundles(model, device_bundle, server_bundle, settings,  # type: ignore[arg-type]
-                              watermark=wm, source=str(source))
-    typer.echo(f"device bundle: {dev}  (watermark: {'yes' if wm is not None else 'no'})")
+    dev, srv, wm = export_source(
+        source, device_bundle, server_bundle, codec=codec.value if codec else None,
+        split=_parse_split(split) if split else None, size=_parse_size(size) if size else None,
+        unroll=unroll, scene_id=scene_id, overwrite=overwrite, allow_unsafe=unsafe_load)
+    typer.echo(f"device bundle: {dev}  (watermark: {'yes' if wm else 'no'})")
     typer.echo(f"server bundle: {srv}")
 
 
 @app.command()
 def pretrain(
     out: Annotated[Path, typer.Option("--out", help="Run directory (model.safetensors, logs).")],
-    preset: Annotated[str, typer.Option(help="tiny | small | e2vid")] = "small",
+    preset: Annotated[ModelPreset, typer.Option(help="Network size and recipe.")] = ModelPreset.SMALL,
     steps: Annotated[int | None, typer.Option(min=1, help="Training steps.")] = None,
     minutes: Annotated[float | None, typer.Option(help="Stop after this many minutes.")] = None,
     seed: Annotated[int | None, typer.Option(help="Random seed.")] = None,
@@ -238,7 +257,7 @@ def pretrain(
     from toolkit.pretrain import pretrain as run
     from toolkit.pretrain import pretrain_config
 
-    cfg = pretrain_config(preset, steps=steps, minutes=minutes, seed=seed, device=device)
+    cfg = pretrain_config(preset.value, steps=steps, minutes=minutes, seed=seed, device=device)
     path = run(out, cfg, resume=resume)
     typer.echo(f"wrote {path}")
 
@@ -255,7 +274,7 @@ def eval_recon_cmd(
     from toolkit.eval_recon import eval_recon
 
     net = _load_model(model, None, unsafe_load)[0] if model is not None else None
-    res = eval_recon(scene, net, max_blocks=max_blocks)  # type: ignore[arg-type]
+    res = eval_recon(scene, net, max_blocks=max_blocks)
     if json_out is not None:
         json_out.write_text(json.dumps(res, indent=2))
     from rich.console import Console
@@ -292,14 +311,40 @@ def serve(
     token: Annotated[list[str] | None, typer.Option(help="Accepted bearer token (repeatable).")] = None,
     token_file: Annotated[Path | None, typer.Option("--token-file", help="One token per line.")] = None,
     threads: Annotated[int, typer.Option(min=1, help="onnxruntime threads per request.")] = 1,
-    max_sequences: Annotated[int, typer.Option("--max-sequences", min=1)] = 64,
-    idle_timeout: Annotated[float, typer.Option("--idle-timeout", help="Seconds.")] = 60.0,
+    max_sequences: Annotated[int | None, typer.Option(
+        "--max-sequences", min=1, help="Live stream sequences (default 64).")] = None,
+    idle_timeout: Annotated[float | None, typer.Option(
+        "--idle-timeout", help="Seconds before an idle sequence is dropped (default 60).")] = None,
 ) -> None:
     """Serve the middle part (and the localizer, once mapped) over KServe v2 / HTTP."""
     from runtime.server import serve as run
 
     run(server_bundle, host=host, port=port, tokens=_tokens(token, token_file), threads=threads,
-        max_sequences=max_sequences, idle_timeout_s=idle_timeout)
+        **_given(max_sequences=max_sequences, idle_timeout_s=idle_timeout))  # type: ignore[arg-type]
+
+
+def _middle(transport: Transport, dev: Bundle, server: str | None, token: str | None,
+            server_bundle: Path | None, threads: int) -> tuple[Middle, KServeClient | None]:
+    """The middle the device talks to, and the client to close afterwards (if any)."""
+    import os
+
+    if transport is Transport.LOCAL:
+        if server_bundle is None:
+            raise EvtoolError("--transport local needs --server-bundle")
+        from runtime.bundle import check_pair, load_bundle
+        from runtime.split_runtime import LocalMiddle
+
+        srv = load_bundle(server_bundle, kind="server")
+        check_pair(dev, srv)
+        return LocalMiddle(srv, threads), None
+    if server is None:
+        raise EvtoolError(f"--transport {transport.value} needs --server URL")
+    from runtime.client import BlockMiddle, KServeClient, StreamMiddle
+
+    client = KServeClient(server, token or os.environ.get("EVTOOL_TOKEN"))
+    name = dev.model_name
+    middle = BlockMiddle(client, name) if transport is Transport.BLOCK else StreamMiddle(client, name)
+    return middle, client
 
 
 @client_app.command("reconstruct")
@@ -309,50 +354,34 @@ def client_reconstruct(
     out: Annotated[Path, typer.Option("--out", help="Output directory (PNGs + images.txt).")],
     server: Annotated[str | None, typer.Option(help="Server URL, e.g. http://127.0.0.1:8000.")] = None,
     token: Annotated[str | None, typer.Option(help="Bearer token (or EVTOOL_TOKEN).")] = None,
-    mode: Annotated[str, typer.Option(help="block | stream | local")] = "block",
+    transport: Annotated[Transport, typer.Option(help="How to reach the middle.")] = Transport.BLOCK,
     server_bundle: Annotated[Path | None, typer.Option(
-        "--server-bundle", help="For --mode local: run the middle in-process.")] = None,
+        "--server-bundle", help="For --transport local: run the middle in-process.")] = None,
     sensor_filter: Annotated[bool, typer.Option("--sensor-filter", help="Apply the sensor filter.")] = False,
     threads: Annotated[int, typer.Option(min=1)] = 1,
+    width: WidthOpt = None,
+    height: HeightOpt = None,
 ) -> None:
     """Reconstruct images from events with split inference against a server."""
-    import os
-
-    from runtime.bundle import check_pair, load_bundle
+    from runtime.bundle import load_bundle
     from runtime.device import Reconstructor, write_images
     from runtime.progress import progress
 
     dev = load_bundle(bundle, kind="device")
-    if mode == "local":
-        if server_bundle is None:
-            raise EvtoolError("--mode local needs --server-bundle")
-        from runtime.split_runtime import LocalMiddle
+    _size(width, height)
+    middle, client = _middle(transport, dev, server, token, server_bundle, threads)
+    rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None, threads=threads)
 
-        srv = load_bundle(server_bundle, kind="server")
-        check_pair(dev, srv)
-        middle: object = LocalMiddle(srv, threads)
-    elif mode in ("block", "stream"):
-        if server is None:
-            raise EvtoolError(f"--mode {mode} needs --server URL")
-        from runtime.client import BlockMiddle, KServeClient, StreamMiddle
-
-        client = KServeClient(server, token or os.environ.get("EVTOOL_TOKEN"))
-        name = str(dev.manifest.get("model_name", "middle"))
-        middle = BlockMiddle(client, name) if mode == "block" else StreamMiddle(client, name)
-    else:
-        raise EvtoolError(f"--mode must be block, stream or local, got {mode!r}")
-    rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None, threads=threads)  # type: ignore[arg-type]
-
-    def images():  # type: ignore[no-untyped-def]
+    def images() -> Iterator[BlockImage]:
         with progress("reconstructing", unit="blocks") as bar:
-            for b in rec.iter_file(events):
+            for b in rec.iter_file(events, width, height):
                 bar.advance(1)
                 yield b
 
     try:
         n = write_images(images(), out)
     finally:
-        if mode in ("block", "stream"):
+        if client is not None:
             client.close()
     typer.echo(f"wrote {n} images to {out}")
 
@@ -362,27 +391,37 @@ def retrain(
     scene: Annotated[Path, typer.Option("--scene", help="Scene directory or event file of the room.")],
     base: Annotated[Path, typer.Option("--base", help="Public base checkpoint (Θ).")],
     out: Annotated[Path, typer.Option("--out", help="Run directory.")],
-    preset: Annotated[str, typer.Option(help="paper | tiny")] = "paper",
+    preset: Annotated[RetrainPreset, typer.Option(help="Recipe.")] = RetrainPreset.QUICK,
     split: Annotated[str | None, typer.Option(help="k,j (default 2,2).")] = None,
     epochs: Annotated[int | None, typer.Option(min=1)] = None,
     lr: Annotated[float | None, typer.Option()] = None,
     batch_size: Annotated[int | None, typer.Option("--batch-size", min=1)] = None,
+    crop: Annotated[int | None, typer.Option(min=8, help="Random square crops (pixels).")] = None,
+    stride: Annotated[int | None, typer.Option(
+        min=1, help="Windows between training sequences (overlap; default: the preset's).")] = None,
+    max_sequences: Annotated[int | None, typer.Option(
+        "--max-sequences", min=1, help="Use at most this many training sequences.")] = None,
+    reference_fraction: Annotated[float | None, typer.Option(
+        "--reference-fraction", help="Part of the recording to train on (default 0.7).")] = None,
+    init: Annotated[str | None, typer.Option(help="random (paper) | public (start from Θ).")] = None,
     adv_weight: Annotated[float | None, typer.Option("--adv-weight")] = None,
     distance: Annotated[str | None, typer.Option(help="l1ssim | lpips")] = None,
     no_adv: Annotated[bool, typer.Option("--no-adv", help="Ablation: no adversarial loss.")] = False,
     no_watermark: Annotated[bool, typer.Option("--no-watermark", help="Ablation: no watermark.")] = False,
     seed: Annotated[int | None, typer.Option(
-        help="Seed (tests only: the watermark then is not secret).")] = None,
+        help="Seed for order and crops (the watermark stays secret: os.urandom).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out.")] = False,
-    device: Annotated[str, typer.Option(help="cpu | cuda")] = "cpu",
+    device: Annotated[str | None, typer.Option(help="cpu | cuda")] = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load", help="Allow full unpickling.")] = False,
 ) -> None:
     """Per-room private re-training with the adversarial loss and the noise watermark."""
     from toolkit.retrain import retrain as run
     from toolkit.retrain import retrain_config
 
-    cfg = retrain_config(preset, split=_parse_split(split) if split else None, epochs=epochs, lr=lr,
-                         batch_size=batch_size, adv_weight=adv_weight, distance=distance,
+    cfg = retrain_config(preset.value, split=_parse_split(split) if split else None, epochs=epochs,
+                         lr=lr, batch_size=batch_size, crop=crop, stride=stride,
+                         max_sequences=max_sequences, reference_fraction=reference_fraction,
+                         init=init, adv_weight=adv_weight, distance=distance,
                          adv=False if no_adv else None, watermark=False if no_watermark else None,
                          seed=seed, device=device)
     path = run(scene, base, out, cfg, resume=resume, allow_unsafe=unsafe_load)
@@ -393,37 +432,23 @@ eval_app = typer.Typer(help="Evaluations (localization).", no_args_is_help=True)
 app.add_typer(eval_app, name="eval")
 
 
-def _mode_model(model: Path | None, mode: str, unsafe: bool) -> tuple[object, object]:
-    if model is None:
-        return None, None
-    from toolkit.models.checkpoint import load_run_watermark
-
-    net = _load_model(model, None, unsafe)[0]
-    wm = load_run_watermark(model) if model.is_dir() else None
-    return net, wm
-
-
 @app.command("map")
 def map_cmd(
     scene: Annotated[Path, typer.Argument(help="Scene directory.")],
     out: Annotated[Path, typer.Option("--out", help="Map directory (e.g. SERVER_BUNDLE/map).")],
     model: Annotated[Path | None, typer.Option("--model", help="Checkpoint or retrain run.")] = None,
-    mode: Annotated[str, typer.Option(help="none | sensor | network | joint")] = "none",
+    mode: Annotated[ProtectionMode, typer.Option(help="Protection mode.")] = ProtectionMode.NONE,
     from_frames: Annotated[bool, typer.Option("--from-frames", help="Map the intensity frames.")] = False,
-    fraction: Annotated[float, typer.Option(help="Reference part of the sequence.")] = 0.7,
+    fraction: Annotated[float | None, typer.Option(help="Reference part of the sequence (0.7).")] = None,
+    overwrite: Annotated[bool, typer.Option(
+        "--overwrite", help="Replace a non-empty directory that is not a map.")] = False,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
 ) -> None:
     """Build the server's COLMAP map from a scene's reference part."""
-    from toolkit.eval_localize import EventImages, frame_images, make_map
+    from toolkit.reference_map import map_scene
 
-    if from_frames:
-        ref, _ = frame_images(scene, fraction)
-    else:
-        net, wm = _mode_model(model, mode, unsafe_load)
-        if net is None:
-            raise EvtoolError("give --model (or --from-frames)")
-        ref, _ = EventImages(net, mode, wm).split(scene, fraction, 3)  # type: ignore[arg-type]
-    info = make_map(scene, ref, out)
+    info = map_scene(scene, out, model=model, mode=mode.value, from_frames=from_frames,
+                     overwrite=overwrite, allow_unsafe=unsafe_load, **_given(fraction=fraction))
     typer.echo(f"map {out}: {info.num_registered} of {info.num_images} reference images registered, "
                f"{info.num_points3D} points")
 
@@ -432,16 +457,17 @@ def map_cmd(
 def eval_localize(
     scenes: Annotated[list[Path], typer.Argument(help="Scene directories.")],
     model: Annotated[Path | None, typer.Option("--model", help="Checkpoint or retrain run.")] = None,
-    mode: Annotated[str, typer.Option(help="none | sensor | network | joint")] = "none",
+    mode: Annotated[ProtectionMode, typer.Option(help="Protection mode.")] = ProtectionMode.NONE,
     baseline: Annotated[str | None, typer.Option(help="intensity: localize the frames.")] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the results as JSON.")] = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
 ) -> None:
     """The paper's localization table: median errors and accuracy (0.1 m, 5°) per scene."""
     from toolkit.eval_localize import evaluate
+    from toolkit.reference_map import load_mode_model
 
-    net, wm = _mode_model(model, mode, unsafe_load)
-    results = [evaluate(s, model=net, mode=mode, watermark=wm, baseline=baseline)  # type: ignore[arg-type]
+    net, wm, spec = load_mode_model(model, allow_unsafe=unsafe_load)
+    results = [evaluate(s, model=net, mode=mode.value, watermark=wm, spec=spec, baseline=baseline)
                for s in scenes]
     if json_out is not None:
         json_out.write_text(json.dumps(results if len(results) > 1 else results[0], indent=2))
@@ -467,23 +493,27 @@ def client_localize(
     server: Annotated[str, typer.Option(help="Server URL.")],
     out: Annotated[Path, typer.Option("--out", help="Output directory (poses.txt TUM + poses.json).")],
     token: Annotated[str | None, typer.Option(help="Bearer token (or EVTOOL_TOKEN).")] = None,
-    mode: Annotated[str, typer.Option(help="block | stream")] = "block",
+    transport: Annotated[Transport, typer.Option(
+        help="How to reach the middle (block or stream; the localizer is always remote).")
+                         ] = Transport.BLOCK,
     sensor_filter: Annotated[bool, typer.Option("--sensor-filter")] = False,
+    width: WidthOpt = None,
+    height: HeightOpt = None,
 ) -> None:
     """Reconstruct each block on the device, send only SIFT keypoints + descriptors, get poses."""
-    import os
-
     from runtime.bundle import load_bundle
-    from runtime.client import BlockMiddle, KServeClient, StreamMiddle
     from runtime.device import Reconstructor
     from runtime.localize_client import localize_stream, write_poses
 
+    if transport is Transport.LOCAL:
+        raise EvtoolError("client localize needs the server's localizer: --transport block or stream")
     dev = load_bundle(bundle, kind="device")
-    with KServeClient(server, token or os.environ.get("EVTOOL_TOKEN")) as client:
-        name = str(dev.manifest.get("model_name", "middle"))
-        middle = BlockMiddle(client, name) if mode == "block" else StreamMiddle(client, name)
+    _size(width, height)
+    middle, client = _middle(transport, dev, server, token, None, 1)
+    assert client is not None
+    with client:
         rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None)
-        poses = list(localize_stream(rec.iter_file(events), client))
+        poses = list(localize_stream(rec.iter_file(events, width, height), client))
     write_poses(poses, out)
     ok = sum(p["status"] == "ok" for p in poses)
     typer.echo(f"localized {ok} of {len(poses)} blocks; poses in {out}")
@@ -500,7 +530,7 @@ def _parse_size(size: str) -> tuple[int, int]:
 @app.command()
 def simulate(
     out_dir: Annotated[Path, typer.Argument(help="Scene directory to write (ECD layout).")],
-    preset: Annotated[str, typer.Option(help="room | fast | dark | people")] = "room",
+    preset: Annotated[SimPreset, typer.Option(help="Scene preset.")] = SimPreset.ROOM,
     seed: Annotated[int, typer.Option(help="Random seed (deterministic).")] = 0,
     duration: Annotated[float, typer.Option(help="Seconds of events.", min=0.01)] = 6.0,
     size: Annotated[str, typer.Option(help="Sensor size WxH.")] = "240x180",
@@ -512,7 +542,7 @@ def simulate(
     from toolkit.simulator import preset_config, simulate_scene
 
     w, h = _parse_size(size)
-    cfg = preset_config(preset, seed=seed, duration_s=duration, width=w, height=h,
+    cfg = preset_config(preset.value, seed=seed, duration_s=duration, width=w, height=h,
                         fps_render=fps_render)
     path = simulate_scene(out_dir, cfg, txt=not no_txt)
     typer.echo(f"wrote {cfg.preset} scene ({duration:g} s, {w}x{h}, seed {seed}) to {path}")

@@ -89,12 +89,11 @@ def _serve_and_reconstruct(base: Any, scene: Path, out: Path) -> dict[str, Any]:
     import torch
 
     from export.bundle import ExportSettings, export_bundles
+    from runtime.blocks import BlockSpec, BlockStep
     from runtime.bundle import load_bundle
     from runtime.client import KServeClient, StreamMiddle
     from runtime.device import Reconstructor, write_images
     from runtime.events import read_events
-    from runtime.voxel import events_to_voxel
-    from runtime.windows import WindowSpec, iter_blocks, iter_windows
 
     dev, srv = export_bundles(base, out / "bundles" / "device", out / "bundles" / "server",
                               ExportSettings(width=240, height=180, codec="fp16"))
@@ -112,11 +111,9 @@ def _serve_and_reconstruct(base: Any, scene: Path, out: Path) -> dict[str, Any]:
             events = read_events(scene).events
             blocks = [b for _, b in zip(range(3), rec.iter_images([events]), strict=False)]
             write_images(blocks, out / "split-images")
-            torch_blocks = iter_blocks(iter_windows([events], WindowSpec().resolved(240, 180)), 10)
             ref = []
-            for _, blk in zip(range(3), torch_blocks, strict=False):
-                vox = np.stack([events_to_voxel(x, 5, 240, 180) for x in blk])
-                ref.append(base.reconstruct_block(torch.from_numpy(vox)).numpy())
+            for _, blk in zip(range(3), BlockStep(BlockSpec(), 240, 180).blocks([events]), strict=False):
+                ref.append(base.reconstruct_block(torch.from_numpy(blk.voxels)).numpy())
             err = max(float(np.abs(a.image - b).max()) for a, b in zip(blocks, ref, strict=True))
             return {"blocks": len(blocks), "max_abs_diff_vs_torch": err,
                     "bytes_up": client.bytes_sent, "bytes_down": client.bytes_received,
@@ -128,11 +125,11 @@ def _serve_and_reconstruct(base: Any, scene: Path, out: Path) -> dict[str, Any]:
 
 def _filter_people(scene: Path) -> dict[str, float]:
     """Sensor filter on a scene with faces: how much it changes voxels on faces vs elsewhere."""
+    from runtime.blocks import BlockSpec, BlockStep
     from runtime.events import read_events
-    from runtime.sensor_filter import FilterConfig, sensor_filter
-    from runtime.voxel import block_volume, events_to_voxel
-    from runtime.windows import WindowSpec, iter_blocks, iter_windows
-    from toolkit.simulator import load_scene
+    from runtime.scene import load_scene
+    from runtime.sensor_filter import FilterConfig
+    from runtime.windows import iter_blocks
 
     sc = load_scene(scene)
     import cv2
@@ -140,10 +137,11 @@ def _filter_people(scene: Path) -> dict[str, float]:
     masks = [cv2.imread(str(scene / f"masks/mask_{i:08d}.png"), 0) for i in range(len(sc.frame_paths))]
     ev = read_events(scene).events
     on_face, off_face, times = [], [], []
-    for block in iter_blocks(iter_windows([ev], WindowSpec().resolved(sc.width, sc.height)), 10):
-        vol = block_volume([events_to_voxel(x, 5, sc.width, sc.height) for x in block])
+    step = BlockStep(BlockSpec(sensor_filter=FilterConfig()), sc.width, sc.height)
+    for block in iter_blocks(step.windows([ev]), step.spec.unroll):
+        vol = step.volume(block)
         t0 = time.perf_counter()
-        filt = sensor_filter(vol, FilterConfig())
+        filt = step.from_volume(vol).reshape(vol.shape)
         times.append(time.perf_counter() - t0)
         t_mid = 0.5 * (block[0]["t"][0] + block[-1]["t"][-1])
         mask = masks[int(np.argmin(np.abs(sc.frame_times_us - t_mid)))] > 0

@@ -1,136 +1,32 @@
-"""``evtool map`` and ``evtool eval localize``: the paper's localization evaluation.
+"""``evtool eval localize``: the paper's localization evaluation (Table loc_eval).
 
-Reference = the first 70% of a sequence, queries = the rest (paper, Appendix D). Images come
-from the events (blocks of ``unroll`` windows through the chosen mode's network) or, for the
-``intensity`` baseline, from the scene's intensity frames. Reference blocks overlap (a new
-block every ``stride`` windows) so the map gets enough views; query blocks do not.
-
-Modes (DESIGN §1): ``none`` (public network), ``sensor`` (sensor filter, public network),
-``network`` (private network of a retrain run, with its watermark), ``joint`` (both).
-
-The map is aligned to the ground truth with a Sim3 between the registered reference cameras
-and the ground truth at their times (rotation: chordal mean of the per-camera rotation
-offsets; scale and translation: least squares on the centres; a positions-only Umeyama fit
-left a 3° tilt here because a person's sweep keeps the camera centres almost coplanar); then
-each query's
-error is the distance between camera centres (m) and the angle between rotations (degrees).
+The map is built from the reference part (:mod:`toolkit.reference_map`) and aligned to the
+ground truth with a Sim3 between the registered reference cameras and the ground truth at
+their times (rotation: chordal mean of the per-camera rotation offsets; scale and translation:
+least squares on the centres; a positions-only Umeyama fit left a 3° tilt here because a
+person's sweep keeps the camera centres almost coplanar); then each query's error is the
+distance between camera centres (m) and the angle between rotations (degrees).
 Accuracy = share of queries within 0.1 m and 5°; failed queries count as misses.
-
-Matching is exhaustive over at most ``max_reference`` (80) evenly spaced reference images:
-a sweep revisits its views, and sequential matching (no loop closure without a vocabulary
-tree) fragmented such maps and let them drift here (81 of 113 frames registered, 4.7°
-systematic error, against 56 of 56 and 1.5° exhaustive on the same scene).
 """
 
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
+from runtime.blocks import BlockSpec
 from runtime.errors import EvtoolError
-from runtime.events import open_events
 from runtime.features import extract_sift
 from runtime.geometry import align_sim3_with_rotations, invert_pose, pose_errors, qvec_wxyz_to_rotmat
 from runtime.localizer import Localizer
-from runtime.mapping import MapInfo, build_map
-from runtime.sensor_filter import FilterConfig, sensor_filter
-from runtime.voxel import block_volume, events_to_voxel
-from runtime.windows import WindowSpec, iter_windows
+from runtime.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE
+from runtime.scene import load_scene
 from toolkit.models.e2vid import E2VIDRecurrent
-from toolkit.simulator import load_scene
-
-MODES = ("none", "sensor", "network", "joint")
-
-
-@dataclass
-class Images:
-    names: list[str]
-    times_us: list[int]
-    images: list[np.ndarray]
-
-
-class EventImages:
-    """Blocks of windows -> images with the chosen mode."""
-
-    def __init__(self, model: E2VIDRecurrent, mode: str, watermark: np.ndarray | None,
-                 unroll: int = 10) -> None:
-        if mode not in MODES:
-            raise EvtoolError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
-        if mode in ("network", "joint") and watermark is None:
-            raise EvtoolError(f"mode {mode} needs a retrain run (private network + watermark)")
-        self.model, self.mode, self.unroll = model, mode, unroll
-        self.watermark = watermark if mode in ("network", "joint") else None
-        self.filter = FilterConfig() if mode in ("sensor", "joint") else None
-
-    def block_image(self, block: list[np.ndarray], w: int, h: int) -> np.ndarray:
-        b = self.model.cfg.num_bins
-        vox = [events_to_voxel(x, b, w, h) for x in block]
-        if self.filter is not None:
-            vol = sensor_filter(block_volume(vox), self.filter)
-            vox = [vol[i * b:(i + 1) * b] for i in range(len(vox))]
-        v = np.stack(vox)
-        if self.watermark is not None:
-            v = v + self.watermark
-        return self.model.reconstruct_block(torch.from_numpy(v)).numpy()
-
-    def split(self, scene: Path, fraction: float, stride: int) -> tuple[Images, Images]:
-        src = open_events(scene)
-        w, h = src.width, src.height
-        ev = src.read().events
-        t_cut = ev["t"][0] + fraction * (ev["t"][-1] - ev["t"][0])
-        wins = list(iter_windows([ev], WindowSpec().resolved(w, h)))
-        ref, qry = Images([], [], []), Images([], [], [])
-        u = self.unroll
-        for i in range(0, len(wins) - u + 1, stride):
-            if wins[i + u - 1]["t"][-1] > t_cut:
-                break
-            ref.names.append(f"ref_{i:05d}.png")
-            ref.times_us.append(int(wins[i + u - 1]["t"][-1]))
-            ref.images.append(self.block_image(wins[i:i + u], w, h))
-        first_q = next((i for i, x in enumerate(wins) if x["t"][0] > t_cut), len(wins))
-        for i in range(first_q, len(wins) - u + 1, u):
-            qry.names.append(f"query_{i:05d}.png")
-            qry.times_us.append(int(wins[i + u - 1]["t"][-1]))
-            qry.images.append(self.block_image(wins[i:i + u], w, h))
-        return ref, qry
-
-
-def frame_images(scene: Path, fraction: float, stride: int = 1) -> tuple[Images, Images]:
-    """The intensity-camera baseline: frames of the first ``fraction`` as reference (every
-    ``stride``-th), all later frames as queries."""
-    sc = load_scene(scene)
-    t = sc.frame_times_us
-    t_cut = t[0] + fraction * (t[-1] - t[0])
-    ref, qry = Images([], [], []), Images([], [], [])
-    for i, ti in enumerate(t):
-        if ti <= t_cut and i % stride == 0:
-            ref.names.append(f"ref_{i:05d}.png")
-            ref.times_us.append(int(ti))
-            ref.images.append(sc.frame(i))
-        elif ti > t_cut:
-            qry.names.append(f"query_{i:05d}.png")
-            qry.times_us.append(int(ti))
-            qry.images.append(sc.frame(i))
-    return ref, qry
-
-
-def make_map(scene: Path, ref: Images, out: str | Path, matcher: str = "exhaustive",
-             max_reference: int = 80, guided: bool = True) -> MapInfo:
-    """Map ``ref`` (subsampled to ``max_reference``) with the scene's intrinsics."""
-    if len(ref.names) > max_reference:  # exhaustive matching is quadratic: subsample evenly
-        keep = np.linspace(0, len(ref.names) - 1, max_reference).round().astype(int)
-        ref.names[:] = [ref.names[i] for i in keep]
-        ref.times_us[:] = [ref.times_us[i] for i in keep]
-        ref.images[:] = [ref.images[i] for i in keep]
-    sc = load_scene(scene)
-    return build_map(list(zip(ref.names, ref.images, strict=True)), sc.k, out, matcher=matcher,
-                     guided=guided)
+from toolkit.reference_map import EventImages, Images, frame_images, make_map
 
 
 def align_map(map_dir: Path, ref: Images, scene: Path
@@ -157,9 +53,11 @@ def align_map(map_dir: Path, ref: Images, scene: Path
 
 
 def evaluate(scene: str | Path, *, model: E2VIDRecurrent | None = None, mode: str = "none",
-             watermark: np.ndarray | None = None, baseline: str | None = None,
+             watermark: np.ndarray | None = None, spec: BlockSpec | None = None,
+             baseline: str | None = None,
              out: str | Path | None = None, fraction: float = 0.7, stride: int = 3,
-             matcher: str = "exhaustive", max_reference: int = 80, guided: bool = True
+             matcher: str = DEFAULT_MATCHER, max_reference: int = DEFAULT_MAX_REFERENCE,
+             guided: bool = True
              ) -> dict[str, Any]:
     scene = Path(scene)
     work = Path(out) if out is not None else scene / "eval-localize"
@@ -171,7 +69,8 @@ def evaluate(scene: str | Path, *, model: E2VIDRecurrent | None = None, mode: st
     else:
         if model is None:
             raise EvtoolError("give a model (or --baseline intensity)")
-        ref, qry = EventImages(model, mode, watermark).split(scene, fraction, stride)
+        ref, qry = EventImages(model, mode, watermark, spec).reference_and_queries(
+            scene, fraction, stride)
     t_images = time.perf_counter() - t0
     result = evaluate_images(scene, ref, qry, work, matcher=matcher,
                              max_reference=max_reference, guided=guided)
@@ -182,7 +81,8 @@ def evaluate(scene: str | Path, *, model: E2VIDRecurrent | None = None, mode: st
 
 
 def evaluate_images(scene: Path, ref: Images, qry: Images, work: Path, *,
-                    matcher: str = "exhaustive", max_reference: int = 80, guided: bool = True
+                    matcher: str = DEFAULT_MATCHER, max_reference: int = DEFAULT_MAX_REFERENCE,
+             guided: bool = True
                     ) -> dict[str, Any]:
     """Map ``ref``, localize ``qry``, and score both against the scene's ground truth."""
     sc = load_scene(scene)

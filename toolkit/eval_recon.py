@@ -16,13 +16,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from runtime.blocks import BlockSpec, BlockStep
 from runtime.events import open_events
-from runtime.voxel import events_to_voxel
-from runtime.windows import WindowSpec, iter_blocks, iter_windows
+from runtime.scene import load_scene
+from runtime.voxel import DEFAULT_BINS
+from runtime.windows import DEFAULT_UNROLL, iter_blocks
 from toolkit.baselines import direct_integration, leaky_integration
 from toolkit.losses import ssim
 from toolkit.models.e2vid import E2VIDRecurrent
-from toolkit.simulator import load_scene
 
 
 def affine_match(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
@@ -42,18 +43,18 @@ def metrics(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
             "mae_raw": float(np.abs(raw - gt).mean()), "ssim_raw": _ssim(raw, gt)}
 
 
-def reconstruct_scene(scene: str | Path, model: E2VIDRecurrent | None, *, unroll: int = 10,
+def reconstruct_scene(scene: str | Path, model: E2VIDRecurrent | None, *, unroll: int = DEFAULT_UNROLL,
                       max_blocks: int | None = None, first_fraction: float | None = None
                       ) -> list[dict[str, Any]]:
     """Per block: time, images of every method and the ground truth."""
     sc = load_scene(scene)
     src = open_events(scene)
     w, h = src.width, src.height
-    spec = WindowSpec().resolved(w, h)
+    step = BlockStep(BlockSpec(num_bins=model.cfg.num_bins if model is not None else DEFAULT_BINS,
+                               unroll=unroll), w, h)
     everything = src.read().events
     out = []
-    bins = model.cfg.num_bins if model is not None else 5
-    for block in iter_blocks(iter_windows([everything], spec), unroll):
+    for block in iter_blocks(step.windows([everything]), unroll):
         t_end = int(block[-1]["t"][-1])
         if first_fraction is not None and t_end > everything["t"][0] + first_fraction * (
                 everything["t"][-1] - everything["t"][0]):
@@ -69,8 +70,7 @@ def reconstruct_scene(scene: str | Path, model: E2VIDRecurrent | None, *, unroll
                            np.searchsorted(everything["t"], t_end, side="right")], t_end, w, h),
         }
         if model is not None:
-            vox = torch.from_numpy(np.stack([events_to_voxel(x, bins, w, h) for x in block]))
-            images["network"] = model.reconstruct_block(vox).numpy()
+            images["network"] = model.reconstruct_block(torch.from_numpy(step(block))).numpy()
         out.append({"t_us": t_end, "frame": fi, "gt": gt, "images": images})
         if max_blocks is not None and len(out) >= max_blocks:
             break

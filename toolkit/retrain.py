@@ -1,33 +1,43 @@
 """``evtool retrain``: per-scene private re-training (paper §Network-Level, eqs. recon/adv,
 Appendix C).
 
-Θ' (same architecture as the public Θ) is trained from random init on the scene's reference
-events (the first 70% by default) with the public network frozen::
+Θ' (same architecture as the public Θ) is trained on the scene's reference events (the first
+70% by default) with the public network frozen::
 
     L = L_recon + λ L_adv
     L_recon = d(F_Θ(E), F_Θ'(Ẽ))
     L_adv   = s(F³_Θ ∘ F²_Θ ∘ F¹_Θ'(Ẽ)) + s(F³_Θ ∘ F²_Θ' ∘ F¹_Θ'(Ẽ))
-    Ẽ = E + E_noise,   E_noise ~ N(0, 1)^[B, H, W] from a secret seed
+    Ẽ = E + E_noise,   E_noise ~ N(0, 1)^[B, H, W], secret (:mod:`runtime.watermark`)
 
 with F¹/F²/F³ the front / middle / rear of the split, s the mean Sobel gradient magnitude and d
 L1 + (1 - SSIM) by default (LPIPS, the paper's d, needs backbone weights that cannot be
 fetched here). Every term runs over sequences of ``unroll`` windows with the recurrent states
-carried (TBPTT), reset at each sequence start as at a block start.
+carried (TBPTT), reset at each sequence start as at a block start. The three outputs share
+their common prefix: the private front runs once per window and feeds all three, and the
+private middle's output feeds both the private rear and the public rear (same loss, about a
+third less compute than three separate passes).
+
+The teacher F_Θ(E) runs once on whole frames and is cached; training takes random crops of
+voxels, teacher and watermark at the same place (the network is fully convolutional, so the
+device's full-frame watermark still matches).
 
 Ablations: ``--no-adv`` (λ = 0: "w/o adversarial loss"), ``--no-watermark`` (E_noise = 0: "w/o
 noise watermark"), both ("vanilla re-training").
 
-Run directory: ``config.yaml``, ``model.safetensors`` (latest Θ'), ``watermark.npy`` (0600,
-the device's secret), ``checkpoints/epoch_XXX.safetensors``, ``train_state.pt`` (optimizer and
-position, for ``--resume``), ``log.jsonl`` (one line per epoch with every loss term and the
-privacy measures). Order and crops derive from (seed, epoch, step), so an interrupted run
-resumed from its state ends with the same weights as an uninterrupted one.
+Run directory (every file that holds Θ' or the watermark is 0600): ``config.yaml`` (settings,
+sensor size, block spec), ``model.safetensors`` (latest Θ'), ``watermark.npy`` (the device's
+secret), ``checkpoints/epoch_XXX.safetensors``, ``train_state.pt`` (optimizer and position,
+for ``--resume``), ``log.jsonl`` (one line per epoch with every loss term and the privacy
+measures). Order and crops derive from (seed, epoch, step), so an interrupted run resumed from
+its state ends with the same weights as an uninterrupted one.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
+import math
 import os
 import time
 from dataclasses import dataclass
@@ -39,16 +49,20 @@ import torch
 import yaml
 from torch import Tensor
 
+from runtime.blocks import BlockSpec, BlockStep
 from runtime.errors import EvtoolError
 from runtime.events import open_events
+from runtime.outputs import write_private
 from runtime.progress import progress
-from runtime.voxel import events_to_voxel
-from runtime.windows import WindowSpec, iter_blocks, iter_windows
+from runtime.watermark import WATERMARK_FILE, make_test_watermark, make_watermark, save_watermark
+from runtime.windows import DEFAULT_UNROLL
 from toolkit.config import from_preset
 from toolkit.losses import l1_ssim, sobel_sharpness
-from toolkit.models.checkpoint import RUN_MODEL, RUN_WATERMARK, load_checkpoint, save_checkpoint
+from toolkit.models.checkpoint import RUN_CONFIG, RUN_MODEL, load_checkpoint, load_run_config, save_checkpoint
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
-from toolkit.models.split import Split, forward_layers, make_split, mixed
+from toolkit.models.split import DEFAULT_SPLIT, Split, make_split, run_layers
+
+RUN_STATE = "train_state.pt"
 
 
 @dataclass(frozen=True)
@@ -60,16 +74,24 @@ class RetrainConfig:
     distance: str = "l1ssim"
     adv: bool = True
     watermark: bool = True
-    split: tuple[int, int] = (2, 2)
+    split: tuple[int, int] = DEFAULT_SPLIT
     reference_fraction: float = 0.7
-    unroll: int = 10
+    unroll: int = DEFAULT_UNROLL
+    stride: int | None = None  # windows between training sequences (None: unroll, no overlap)
     crop: int | None = None  # random square crops (None: whole frames)
     max_sequences: int | None = None  # cap on training sequences per epoch
-    seed: int | None = None  # None: secret watermark from os.urandom, random order
+    init: str = "random"  # random (the paper) | public (start from Θ)
+    warmup_steps: int = 0
+    schedule: str = "constant"  # constant | cosine (to lr_min_ratio·lr at the last step)
+    lr_min_ratio: float = 0.05
+    grad_clip: float | None = None
+    seed: int | None = None  # order and crops; None: random. Never touches the watermark.
+    test_watermark_seed: int | None = None  # tests only: a reproducible, NOT secret watermark
     device: str = "cpu"
 
 
 RETRAIN_PRESETS: dict[str, RetrainConfig] = {
+    "quick": RetrainConfig(),  # replaced by the measured CPU recipe (docs/privacy.md)
     "paper": RetrainConfig(),  # Adam 1e-4, batch 2, 10 epochs (paper, Appendix C)
     "tiny": RetrainConfig(epochs=10, lr=1e-3, batch_size=2, unroll=4, crop=32, max_sequences=8),
 }
@@ -79,31 +101,35 @@ def retrain_config(preset: str, **overrides: Any) -> RetrainConfig:
     cfg = from_preset(RETRAIN_PRESETS, preset, overrides, "retrain")
     if cfg.distance not in ("l1ssim", "lpips"):
         raise EvtoolError(f"--distance must be l1ssim or lpips, got {cfg.distance!r}")
+    if cfg.init not in ("random", "public"):
+        raise EvtoolError(f"--init must be random or public, got {cfg.init!r}")
+    if cfg.schedule not in ("constant", "cosine"):
+        raise EvtoolError(f"the learning-rate schedule must be constant or cosine, got {cfg.schedule!r}")
     if not 0 < cfg.reference_fraction <= 1:
         raise EvtoolError("the reference fraction must be in (0, 1]")
+    if cfg.stride is not None and cfg.stride < 1:
+        raise EvtoolError("the sequence stride must be >= 1 window")
     return cfg
 
 
-def make_watermark(num_bins: int, height: int, width: int, seed: int | None) -> np.ndarray:
-    """E_noise ~ N(0, 1) of shape [B, H, W]; the seed is secret (os.urandom) unless given."""
-    s = seed if seed is not None else int.from_bytes(os.urandom(16), "little")
-    return np.random.default_rng([s, 0x5EC7E7]).standard_normal((num_bins, height, width)).astype(np.float32)
-
-
-def reference_voxels(scene: str | Path, num_bins: int, unroll: int, fraction: float
+def reference_voxels(scene: str | Path, spec: BlockSpec, fraction: float, stride: int | None = None
                      ) -> tuple[np.ndarray, tuple[int, int]]:
-    """Voxel sequences of the reference part: [S, unroll, B, H, W] and the sensor size."""
+    """Voxel sequences of the reference part, through the one block step (no filter, no
+    watermark): [S, unroll, B, H, W] and the sensor size. A new sequence starts every
+    ``stride`` windows (default: ``unroll``, no overlap)."""
     src = open_events(scene)
     w, h = src.width, src.height
+    step = BlockStep(spec, w, h)
     rec = src.read()
     t_end = rec.t_start_us + fraction * (rec.t_end_us - rec.t_start_us)
     ev = rec.events[rec.events["t"] <= t_end]
-    seqs = [np.stack([events_to_voxel(x, num_bins, w, h) for x in block])
-            for block in iter_blocks(iter_windows([ev], WindowSpec().resolved(w, h)), unroll)]
-    if not seqs:
-        raise EvtoolError(f"{scene}: the reference part holds fewer than {unroll} windows of "
-                          f"{WindowSpec().resolved(w, h).num_events} events")
-    return np.stack(seqs), (w, h)
+    wins = list(step.windows([ev]))
+    u = step.spec.unroll
+    starts = range(0, len(wins) - u + 1, stride or u)
+    if not len(starts):
+        raise EvtoolError(f"{scene}: the reference part holds fewer than {u} windows of "
+                          f"{step.window.num_events} events")
+    return np.stack([step(wins[i:i + u]) for i in starts]), (w, h)
 
 
 def _distance(name: str) -> Any:
@@ -124,50 +150,66 @@ def _distance(name: str) -> Any:
     return d
 
 
-def combinations(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Split
-                 ) -> dict[str, list[E2VIDRecurrent]]:
-    """The private network and the two swapped combinations of the adversarial loss."""
-    return {
-        "private": mixed(public, private, split, {"front", "middle", "rear"}),
-        "swap_front": mixed(public, private, split, {"front"}),  # F³_Θ ∘ F²_Θ ∘ F¹_Θ'
-        "swap_rear": mixed(public, private, split, {"front", "middle"}),  # F³_Θ ∘ F²_Θ' ∘ F¹_Θ'
-    }
+class SplitPaths:
+    """One window at a time through the private network and the two swapped combinations of
+    the adversarial loss, sharing their common prefix (the private front feeds all three, the
+    private middle feeds the private and the public rear). States reset with :meth:`reset`."""
+
+    def __init__(self, public: E2VIDRecurrent, private: E2VIDRecurrent, split: Split) -> None:
+        self.public, self.private, self.split = public, private, split
+        self.reset()
+
+    def reset(self) -> None:
+        self.st: dict[str, dict[int, tuple[Tensor, ...]]] = {
+            k: {} for k in ("private", "public_middle", "public_rear_a", "public_rear_b")}
+
+    def step(self, x: Tensor, swaps: bool = True) -> dict[str, Tensor]:
+        """``x`` [N, B, h, w] (watermarked) -> images: ``private``, and with ``swaps``
+        ``swap_rear`` (F³_Θ ∘ F²_Θ' ∘ F¹_Θ') and ``swap_front`` (F³_Θ ∘ F²_Θ ∘ F¹_Θ')."""
+        sp, pv, pb = self.split, self.private, self.public
+        skips: dict[str, Tensor] = {}
+        f = run_layers(pv, *sp.bounds("front"), x, self.st["private"], skips)
+        m = run_layers(pv, *sp.bounds("middle"), f, self.st["private"], skips)
+        out = {"private": run_layers(pv, *sp.bounds("rear"), m, self.st["private"], dict(skips))}
+        if swaps:
+            out["swap_rear"] = run_layers(pb, *sp.bounds("rear"), m, self.st["public_rear_a"],
+                                          dict(skips))
+            sk = dict(skips)
+            mp = run_layers(pb, *sp.bounds("middle"), f, self.st["public_middle"], sk)
+            out["swap_front"] = run_layers(pb, *sp.bounds("rear"), mp, self.st["public_rear_b"], sk)
+        return out
 
 
 class _Trainer:
     def __init__(self, public: E2VIDRecurrent, private: E2VIDRecurrent, split: Split,
-                 cfg: RetrainConfig, watermark: Tensor) -> None:
-        self.public, self.private, self.split, self.cfg = public, private, split, cfg
-        self.wm = watermark
+                 cfg: RetrainConfig) -> None:
+        self.cfg = cfg
         self.d = _distance(cfg.distance)
-        self.nets = combinations(public, private, split)
+        self.paths = SplitPaths(public, private, split)
 
     def losses(self, vox: Tensor, teacher: Tensor, wm: Tensor) -> dict[str, Tensor]:
         """vox [T, N, B, h, w] clean voxels, teacher [T, N, 1, h, w], wm [N, B, h, w]."""
-        states: dict[str, Any] = {k: None for k in self.nets}
-        recon = vox.new_zeros(())
-        adv = {"adv_front": vox.new_zeros(()), "adv_rear": vox.new_zeros(())}
-        sharp_private = vox.new_zeros(())
         need_adv = self.cfg.adv and self.cfg.adv_weight > 0
+        self.paths.reset()
+        zero = vox.new_zeros(())
+        recon, adv_f, adv_r, sharp = zero, zero, zero, zero
         for t in range(vox.shape[0]):
-            noisy = vox[t] + wm
-            img, states["private"] = forward_layers(self.nets["private"], noisy, states["private"])
-            recon = recon + self.d(img, teacher[t])
-            sharp_private = sharp_private + sobel_sharpness(img.detach())
-            for key, name in (("adv_front", "swap_front"), ("adv_rear", "swap_rear")):
-                if need_adv:
-                    out, states[name] = forward_layers(self.nets[name], noisy, states[name])
-                    adv[key] = adv[key] + sobel_sharpness(out)
+            out = self.paths.step(vox[t] + wm, swaps=need_adv)
+            recon = recon + self.d(out["private"], teacher[t])
+            sharp = sharp + sobel_sharpness(out["private"].detach())
+            if need_adv:
+                adv_f = adv_f + sobel_sharpness(out["swap_front"])
+                adv_r = adv_r + sobel_sharpness(out["swap_rear"])
         n = vox.shape[0]
-        res = {"recon": recon / n, "adv_front": adv["adv_front"] / n, "adv_rear": adv["adv_rear"] / n,
-               "sharp_private": sharp_private / n}
+        res = {"recon": recon / n, "adv_front": adv_f / n, "adv_rear": adv_r / n,
+               "sharp_private": sharp / n}
         res["total"] = res["recon"] + (self.cfg.adv_weight * (res["adv_front"] + res["adv_rear"])
                                        if need_adv else 0.0)
         return res
 
 
 @torch.no_grad()
-def _teacher(public: E2VIDRecurrent, seqs: np.ndarray) -> np.ndarray:
+def teacher_outputs(public: E2VIDRecurrent, seqs: np.ndarray) -> np.ndarray:
     """F_Θ(E) of every window: [S, T, 1, H, W] (padded to the network's multiple, cropped)."""
     s, t, b, h, w = seqs.shape
     pad = Padding.for_size(w, h, public.cfg.pad_multiple)
@@ -205,30 +247,43 @@ def _crop_batch(seqs: np.ndarray, teacher: np.ndarray, wm: np.ndarray, idx: np.n
 def privacy_measures(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Split,
                      seqs: np.ndarray, teacher: np.ndarray, wm: np.ndarray, max_seq: int = 4
                      ) -> dict[str, float]:
-    """MAE to the public network and Sobel sharpness of the private and swapped outputs, and
-    of the private network fed voxels without the watermark, on whole frames."""
-    nets = combinations(public, private, split)
+    """On whole frames of a few training sequences: MAE to the public network and Sobel
+    sharpness of the private output, of both swapped combinations and of the private network
+    fed voxels without the watermark, and the MAE of the best constant image (the per-pixel
+    median of the public outputs) for scale."""
+    paths = SplitPaths(public, private, split)
     s, t, b, h, w = seqs.shape
     pad = Padding.for_size(w, h, public.cfg.pad_multiple)
     acc: dict[str, list[float]] = {}
     wmt = torch.from_numpy(wm)
-    for i in range(min(s, max_seq)):
+    n = min(s, max_seq)
+    last = torch.from_numpy(teacher[:n, -1])  # [n, 1, H, W]
+    const = last.median(dim=0).values
+    for i in range(n):
         x = torch.from_numpy(seqs[i])
-        for name, inp in (("private", x + wmt), ("swap_front", x + wmt), ("swap_rear", x + wmt),
-                          ("private_no_wm", x)):
-            net = nets["private" if name == "private_no_wm" else name]
-            st = None
+        for feed, inp in (("wm", x + wmt), ("no_wm", x)):
+            paths.reset()
             px = pad.pad(inp)
             for k in range(t):
-                img, st = forward_layers(net, px[k:k + 1], st)
-            img = pad.crop(img)
-            acc.setdefault(f"sharp_{name}", []).append(float(sobel_sharpness(img)))
-            acc.setdefault(f"mae_{name}", []).append(
-                float((img - torch.from_numpy(teacher[i, -1:])).abs().mean()))
-    out = {k: float(np.mean(v)) for k, v in acc.items()}
-    out["sharp_public"] = float(np.mean([float(sobel_sharpness(torch.from_numpy(teacher[i, -1:])))
-                                         for i in range(min(s, max_seq))]))
-    return out
+                out = paths.step(px[k:k + 1], swaps=feed == "wm")
+            for name, img in out.items():
+                key = name if feed == "wm" else "private_no_wm"
+                img = pad.crop(img)
+                acc.setdefault(f"sharp_{key}", []).append(float(sobel_sharpness(img)))
+                acc.setdefault(f"mae_{key}", []).append(float((img - last[i:i + 1]).abs().mean()))
+        acc.setdefault("mae_constant", []).append(float((const - last[i]).abs().mean()))
+    res = {k: float(np.mean(v)) for k, v in acc.items()}
+    res["sharp_public"] = float(np.mean([float(sobel_sharpness(last[i:i + 1])) for i in range(n)]))
+    return res
+
+
+def _lr(cfg: RetrainConfig, step: int, total: int) -> float:
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    if cfg.schedule == "cosine":
+        frac = (step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps)
+        return cfg.lr * (cfg.lr_min_ratio + (1 - cfg.lr_min_ratio) * 0.5 * (1 + math.cos(math.pi * frac)))
+    return cfg.lr
 
 
 def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainConfig, *,
@@ -239,20 +294,21 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
     ``stop_after_steps`` stops (saving a resumable state) after that many optimizer steps of
     this call, as an interruption would."""
     out = Path(out)
-    state_path = out / "train_state.pt"
+    state_path = out / RUN_STATE
     if resume:
         if not state_path.is_file():
-            raise EvtoolError(f"{out}: nothing to resume (no train_state.pt)")
-        saved = yaml.safe_load((out / "config.yaml").read_text())["retrain"]
+            raise EvtoolError(f"{out}: nothing to resume (no {RUN_STATE})")
+        saved = load_run_config(out)["retrain"]
         saved["split"] = tuple(saved["split"])
         cfg = RetrainConfig(**saved)
-    elif (out / "config.yaml").exists():
+    elif (out / RUN_CONFIG).exists():
         raise EvtoolError(f"{out} already holds a run; pass --resume or choose another --out")
     public, base_meta = load_checkpoint(base, allow_unsafe=allow_unsafe)
     for p in public.parameters():
         p.requires_grad_(False)
     public.eval()
-    seqs, (w, h) = reference_voxels(scene, public.cfg.num_bins, cfg.unroll, cfg.reference_fraction)
+    spec = BlockSpec(num_bins=public.cfg.num_bins, unroll=cfg.unroll)
+    seqs, (w, h) = reference_voxels(scene, spec, cfg.reference_fraction, cfg.stride)
     trained_size = (base_meta.get("extra") or {}).get("sensor")
     if trained_size and tuple(trained_size) != (w, h):
         raise EvtoolError(f"base {base} was trained for sensor {trained_size}, the scene is {w}x{h}")
@@ -262,26 +318,31 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
     split = make_split(public, *cfg.split)
     out.mkdir(parents=True, exist_ok=True)
     (out / "checkpoints").mkdir(exist_ok=True)
-    if resume:
-        wm = (np.load(out / RUN_WATERMARK) if cfg.watermark
-              else np.zeros((public.cfg.num_bins, h, w), np.float32))
+    shape = (public.cfg.num_bins, h, w)
+    if not cfg.watermark:  # ablation "w/o noise watermark": nothing to keep secret, nothing exported
+        wm = np.zeros(shape, np.float32)
+    elif resume:
+        from runtime.watermark import load_watermark
+
+        wm = load_watermark(out / WATERMARK_FILE, shape)
     else:
-        if cfg.watermark:
-            wm = make_watermark(public.cfg.num_bins, h, w, cfg.seed)
-            np.save(out / RUN_WATERMARK, wm)
-            os.chmod(out / RUN_WATERMARK, 0o600)
-        else:  # ablation "w/o noise watermark": nothing to keep secret, nothing exported
-            wm = np.zeros((public.cfg.num_bins, h, w), np.float32)
-        (out / "config.yaml").write_text(yaml.safe_dump({
+        wm = (make_watermark(*shape) if cfg.test_watermark_seed is None
+              else make_test_watermark(*shape, seed=cfg.test_watermark_seed))
+        save_watermark(out / WATERMARK_FILE, wm)
+    if not resume:
+        (out / RUN_CONFIG).write_text(yaml.safe_dump({
             "scene": str(scene), "base": str(base), "sensor": [w, h],
+            "blocks": spec.resolved(w, h).to_manifest(),
             "retrain": {**dataclasses.asdict(cfg), "split": list(cfg.split)},
             "model": public.cfg.to_dict()}, sort_keys=False))
     if cfg.max_sequences is not None:
         seqs = seqs[:cfg.max_sequences]
-    teacher = _teacher(public, seqs)
+    teacher = teacher_outputs(public, seqs)
     run_seed = cfg.seed if cfg.seed is not None else int.from_bytes(os.urandom(8), "little")
     torch.manual_seed(run_seed)
     private = E2VIDRecurrent(public.cfg).to(cfg.device)
+    if cfg.init == "public":
+        private.load_state_dict(public.state_dict())
     opt = torch.optim.Adam(private.parameters(), lr=cfg.lr)
     epoch, step_in_epoch = 0, 0
     if resume:
@@ -289,20 +350,24 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
         private.load_state_dict(st["model"])
         opt.load_state_dict(st["optimizer"])
         epoch, step_in_epoch, run_seed = int(st["epoch"]), int(st["step_in_epoch"]), int(st["run_seed"])
-    trainer = _Trainer(public, private, split, cfg, torch.from_numpy(wm))
+    trainer = _Trainer(public, private, split, cfg)
     steps_per_epoch = max(1, int(np.ceil(len(seqs) / cfg.batch_size)))
+    total_steps = cfg.epochs * steps_per_epoch
     steps_done = 0
+    provenance = {"scene": str(scene), "sensor": [w, h], "split": list(cfg.split),
+                  "kind": "private (retrained)"}
 
     def save_state() -> None:
+        buf = io.BytesIO()
         torch.save({"model": private.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch,
-                    "step_in_epoch": step_in_epoch, "run_seed": run_seed}, state_path)
-        save_checkpoint(private, out / RUN_MODEL, extra={
-            "epoch": epoch, "step_in_epoch": step_in_epoch, "scene": str(scene), "sensor": [w, h],
-            "split": list(cfg.split), "kind": "private (retrained)"})
+                    "step_in_epoch": step_in_epoch, "run_seed": run_seed}, buf)
+        write_private(state_path, buf.getvalue())
+        save_checkpoint(private, out / RUN_MODEL, private=True,
+                        extra={"epoch": epoch, "step_in_epoch": step_in_epoch, **provenance})
 
     t0 = time.perf_counter()
     with open(out / "log.jsonl", "a") as log, progress(
-            "retrain", total=cfg.epochs * steps_per_epoch, unit="steps", enabled=show_progress) as bar:
+            "retrain", total=total_steps, unit="steps", enabled=show_progress) as bar:
         bar.advance(epoch * steps_per_epoch + step_in_epoch)
         try:
             while epoch < cfg.epochs:
@@ -314,9 +379,13 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
                     rng = np.random.default_rng([run_seed, epoch, step_in_epoch])
                     vox, tea, wmb = _crop_batch(seqs, teacher, wm, idx, cfg.crop, rng,
                                                 public.cfg.pad_multiple)
+                    for g in opt.param_groups:
+                        g["lr"] = _lr(cfg, epoch * steps_per_epoch + step_in_epoch, total_steps)
                     terms = trainer.losses(vox, tea, wmb)
                     opt.zero_grad()
                     terms["total"].backward()
+                    if cfg.grad_clip:
+                        torch.nn.utils.clip_grad_norm_(private.parameters(), cfg.grad_clip)
                     opt.step()
                     for k, v in terms.items():
                         sums[k] = sums.get(k, 0.0) + float(v.detach() if isinstance(v, Tensor) else v)
@@ -338,7 +407,7 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
                 step_in_epoch = 0
                 save_state()
                 save_checkpoint(private, out / "checkpoints" / f"epoch_{epoch:03d}.safetensors",
-                                extra={"epoch": epoch})
+                                extra={"epoch": epoch}, private=True)
         except KeyboardInterrupt:
             save_state()
             raise

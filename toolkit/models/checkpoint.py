@@ -25,8 +25,11 @@ from typing import Any
 
 import numpy as np
 import torch
+import yaml
 
 from runtime.errors import EvtoolError
+from runtime.outputs import write_private
+from runtime.watermark import WATERMARK_FILE, load_watermark
 from toolkit.models.e2vid import E2VIDConfig, E2VIDRecurrent
 
 log = logging.getLogger(__name__)
@@ -115,10 +118,11 @@ def load_checkpoint(path: str | Path, *, allow_unsafe: bool = False
 
 
 def save_checkpoint(model: E2VIDRecurrent, path: str | Path, extra: dict[str, Any] | None = None,
-                    *, half: bool = False) -> Path:
+                    *, half: bool = False, private: bool = False) -> Path:
     """Write ``model`` as a safetensors checkpoint with its config in the header
-    (``half``: floating tensors stored as float16, loaded back as float32)."""
-    from safetensors.torch import save_file
+    (``half``: floating tensors stored as float16, loaded back as float32; ``private``: the file
+    is 0600 from its creation, for a private network Θ')."""
+    from safetensors.torch import save
 
     path = Path(path)
     if path.suffix != ".safetensors":
@@ -129,7 +133,10 @@ def save_checkpoint(model: E2VIDRecurrent, path: str | Path, extra: dict[str, An
     sd = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
     if half:
         sd = {k: v.half() if v.is_floating_point() else v for k, v in sd.items()}
-    save_file(sd, str(path), metadata=meta)
+    data = save(sd, metadata=meta)
+    if private:
+        return write_private(path, data)
+    path.write_bytes(data)
     return path
 
 
@@ -142,7 +149,7 @@ def save_published_layout(model: E2VIDRecurrent, path: str | Path) -> Path:
 
 
 RUN_MODEL = "model.safetensors"
-RUN_WATERMARK = "watermark.npy"
+RUN_CONFIG = "config.yaml"
 
 
 def load_run(run_dir: str | Path, *, allow_unsafe: bool = False
@@ -157,12 +164,19 @@ def load_run(run_dir: str | Path, *, allow_unsafe: bool = False
 
 def load_run_watermark(run_dir: str | Path) -> np.ndarray | None:
     """The run's secret noise watermark [B, H, W] float32, if it has one."""
-    import numpy as np
+    p = Path(run_dir) / WATERMARK_FILE
+    return load_watermark(p) if p.is_file() else None
 
-    p = Path(run_dir) / RUN_WATERMARK
-    if not p.is_file():
-        return None
-    wm = np.load(p, allow_pickle=False)
-    if wm.ndim != 3 or wm.dtype != np.float32:
-        raise EvtoolError(f"{p}: a watermark is a [B, H, W] float32 array, got {wm.shape} {wm.dtype}")
-    return wm
+
+def load_run_config(run: str | Path) -> dict[str, Any]:
+    """A retrain run's ``config.yaml``: its settings, sensor size, block spec and split."""
+    path = Path(run) / RUN_CONFIG
+    if not path.is_file():
+        raise EvtoolError(f"{run}: not a retrain run (no {RUN_CONFIG})")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise EvtoolError(f"{path}: unreadable ({e})") from None
+    if not isinstance(data, dict) or "retrain" not in data:
+        raise EvtoolError(f"{path}: not a retrain run configuration")
+    return data

@@ -29,6 +29,8 @@ from torch import Tensor, nn
 from runtime.errors import EvtoolError
 from toolkit.models.e2vid import E2VIDRecurrent
 
+DEFAULT_SPLIT = (2, 2)  # paper: the first two layers front, the last two rear
+
 
 @dataclass(frozen=True)
 class Layer:
@@ -72,6 +74,11 @@ class Split:
 
     def part(self, name: str) -> tuple[Layer, ...]:
         return {"front": self.front, "middle": self.middle, "rear": self.rear}[name]
+
+    def bounds(self, name: str) -> tuple[int, int]:
+        """Layer index range ``[lo, hi)`` of a part."""
+        n = len(self.front) + len(self.middle) + len(self.rear)
+        return {"front": (0, self.k), "middle": (self.k, n - self.j), "rear": (n - self.j, n)}[name]
 
     def states(self, part: str) -> tuple[str, ...]:
         return tuple(s for layer in self.part(part) for s in layer.state_names)
@@ -192,38 +199,30 @@ def state_shapes(model: E2VIDRecurrent, split: Split, part: str, width: int, hei
     return out
 
 
-def forward_layers(models: list[E2VIDRecurrent], x: Tensor,
-                   states: list[tuple[Tensor, ...]] | None) -> tuple[Tensor, list[tuple[Tensor, ...]]]:
-    """One window through the layer list with layer ``i`` taken from ``models[i]`` (so parts of
-    different networks can be combined, as the swapping attacks and the adversarial loss do).
-    ``states`` holds one tuple per layer (empty for stateless layers); None starts at zero."""
-    ls = layers(models[0])
-    if len(models) != len(ls):
-        raise ValueError(f"need one model per layer ({len(ls)}), got {len(models)}")
-    skips: dict[str, Tensor] = {}
-    new_states: list[tuple[Tensor, ...]] = []
-    for i, layer in enumerate(ls):
+def run_layers(model: E2VIDRecurrent, lo: int, hi: int, x: Tensor,
+               states: dict[int, tuple[Tensor, ...]], skips: dict[str, Tensor]) -> Tensor:
+    """One window through layers ``lo .. hi-1`` of ``model`` (indices into :func:`layers`).
+
+    Parts of different networks chain by calling this once per part, as the swapping attacks
+    and the adversarial loss do. ``states`` maps a layer index to its state tensors and is
+    updated in place (a missing entry starts at zero, as at a block start); ``skips`` holds
+    the skip tensors produced so far and gets the ones these layers produce (a skip a layer
+    needs but nobody produced, e.g. the device's head skip on the server side, counts as
+    zero)."""
+    ls = layers(model)
+    for i in range(lo, hi):
+        layer = ls[i]
         if layer.skip_in:
-            x = x + skips[layer.skip_in]
-        st: tuple[Tensor, ...] = ()
-        if layer.state_names:
-            if states is None or not states[i]:
-                enc = models[i].unetrecurrent.encoders[layer.index].recurrent_block
-                z = enc.zero_state(x)
-                st = tuple(z) if isinstance(z, tuple) else (z,)
-            else:
-                st = states[i]
-        x, st = run_layer(models[i], layer, x, st)
-        new_states.append(st)
+            skip = skips.get(layer.skip_in)
+            if skip is not None:
+                x = x + skip
+        st = states.get(i, ())
+        if layer.state_names and not st:
+            z = model.unetrecurrent.encoders[layer.index].recurrent_block.zero_state(x)
+            st = tuple(z) if isinstance(z, tuple) else (z,)
+        x, st = run_layer(model, layer, x, st)
+        if st:
+            states[i] = st
         if layer.skip_out:
             skips[layer.skip_out] = x
-    return x, new_states
-
-
-def mixed(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Split, private_parts: set[str]
-          ) -> list[E2VIDRecurrent]:
-    """Per-layer model list: layers of ``private_parts`` from ``private``, the rest public."""
-    out = []
-    for part in ("front", "middle", "rear"):
-        out += [private if part in private_parts else public] * len(split.part(part))
-    return out
+    return x

@@ -4,15 +4,13 @@ intensity frames, face sprites, written in the ECD / DAVIS240C layout (numpy + o
 
 from toolkit.simulator.simulate import (
                                         PRESETS,
-                                        Scene,
                                         SimConfig,
                                         SimResult,
-                                        load_scene,
                                         preset_config,
                                         simulate,
                                         simulate_scene,
                                         write_scene,
 )
 
-__all__ = ["PRESETS", "Scene", "SimConfig", "SimResult", "load_scene", "preset_config",
+__all__ = ["PRESETS", "SimConfig", "SimResult", "preset_config",
            "simulate", "simulate_scene", "write_scene"]

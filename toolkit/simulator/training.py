@@ -11,9 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from runtime.blocks import BlockSpec, BlockStep
 from runtime.geometry import intrinsics_matrix
-from runtime.voxel import events_to_voxel
-from runtime.windows import WindowSpec, iter_windows
 from toolkit.simulator.esim import EventSensor, SensorModel
 from toolkit.simulator.scene import Room, pixel_rays
 from toolkit.simulator.trajectory import Trajectory, TrajectorySpec
@@ -35,7 +34,9 @@ def training_sequence(rng: np.random.Generator, width: int = 128, height: int = 
     sensor = EventSensor(width, height, model, np.random.default_rng(seed + 1))
     illum = float(rng.uniform(0.3, 1.0))
     rays = pixel_rays(k, width, height)
-    need = num_windows * int(round(0.35 * width * height))
+    spec = BlockSpec(num_bins=num_bins, unroll=num_windows)
+    step = BlockStep(spec, width, height)
+    need = num_windows * step.window.num_events
     t0 = float(rng.uniform(0, 8.0))
     times, frames, chunks = [], [], []
     have = 0
@@ -51,10 +52,9 @@ def training_sequence(rng: np.random.Generator, width: int = 128, height: int = 
         frames.append(img)
         n += 1
     events = np.concatenate(chunks)
-    spec = WindowSpec().resolved(width, height)
-    wins = list(iter_windows([events], spec))[:num_windows]
+    wins = list(step.windows([events]))[:num_windows]
     times_arr = np.asarray(times)
-    vox = np.stack([events_to_voxel(w, num_bins, width, height) for w in wins])
+    vox = step(wins)
     idx = [int(np.argmin(np.abs(times_arr - w["t"][-1]))) for w in wins]
     target = np.stack([frames[i] for i in idx]).astype(np.float32)
     if len(wins) < num_windows:  # a very slow sequence: repeat the last window

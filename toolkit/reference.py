@@ -144,25 +144,72 @@ def mean2d_loops(e: np.ndarray, size: int) -> np.ndarray:
     return out
 
 
-def sensor_filter_loops(e: np.ndarray, variant: str = "paper", median: int = 13,
-                        reflect: int = 23, smooth: int = 5, prefilter: int = 3,
-                        mad_k: float = 3.0, dilate: int = 5) -> np.ndarray:
+def reference_code_loops(e: np.ndarray, median: int = 5, reflect: int = 23, prefilter: int = 5,
+                         mad_k: float = 1.0, dilate: int = 3) -> np.ndarray:
+    """The published code's filter (``apply_voxel_weight``) as DESIGN §3 describes it, step by
+    step with loops, in float64: the oracle of the ``reference-code`` variant."""
+    e = e.astype(np.float64)
+    t, h, w = e.shape
+
+    def mirror(i: int, n: int) -> int:  # scipy mode 'reflect': d c b a | a b c d | d c b a
+        i %= 2 * n
+        return i if i < n else 2 * n - 1 - i
+
+    # 1. mean pre-filter (1, k, k), mirrored borders
+    k = prefilter // 2
+    pre = np.empty_like(e)
+    for l in range(t):
+        for m in range(h):
+            for n in range(w):
+                pre[l, m, n] = np.mean([e[l, mirror(m + b, h), mirror(n + c, w)]
+                                        for b in range(-k, k + 1) for c in range(-k, k + 1)])
+    # 2. mask: E_s of the original voxels above median + k * MAD of its nonzero values, dilated
+    es = np.abs(e).sum(0)
+    nz = es[es != 0]
+    med = np.median(nz)
+    thres = es > med + mad_k * np.median(np.abs(nz - med))
+    r = dilate // 2
+    u = np.array([[thres[max(0, m - r): m + r + 1, max(0, n - r): n + r + 1].any()
+                   for n in range(w)] for m in range(h)])
+    # 3. temporal median of the pre-filtered voxels, window `median`, borders replicated
+    hm = median // 2
+    med_vox = pre.copy()
+    for m, n in zip(*np.nonzero(u), strict=True):
+        for l in range(t):
+            med_vox[l, m, n] = np.median([pre[min(max(l + d, 0), t - 1), m, n]
+                                          for d in range(-hm, hm + 1)])
+    # 4. patch flips around local maxima of |pre| inside the mask, raster order
+    hr = reflect // 2
+    a = np.abs(pre)
+    ref_vox = pre.copy()
+    for l in range(t):
+        for m in range(h):
+            for n in range(w):
+                if not u[m, n]:
+                    continue
+                win = a[l, max(0, m - hr): m + hr + 1, max(0, n - hr): n + hr + 1].max()
+                if not (abs(win - a[l, m, n]) < 1e-6 and win > 1e-6):
+                    continue
+                if m - hr < 0 or m + hr + 1 > h or n - hr < 0 or n + hr + 1 > w:
+                    continue
+                patch = pre[l, m - hr: m + hr + 1, n - hr: n + hr + 1]
+                ref_vox[l, m - hr: m + hr + 1, n - hr: n + hr + 1] = patch[::-1, ::-1]
+    # 5. blend with the original voxels
+    return np.where(u[None], 0.5 * ref_vox + 0.5 * med_vox, e)
+
+
+def sensor_filter_loops(e: np.ndarray, variant: str = "paper", median: int | None = None,
+                        reflect: int = 23, smooth: int = 5, prefilter: int = 5,
+                        mad_k: float = 1.0, dilate: int = 3) -> np.ndarray:
     """The whole filter, variant by variant, from the loop implementations above."""
     import cv2
 
-    e = e.astype(np.float64)
-    t, h, w = e.shape
-    src = e
     if variant == "reference-code":
-        src = mean2d_loops(e, prefilter)
-        es = np.abs(e).sum(0)
-        med = np.median(es)
-        u = es > med + mad_k * np.median(np.abs(es - med))
-        r = dilate // 2
-        u = np.array([[u[max(0, m - r): m + r + 1, max(0, n - r): n + r + 1].any()
-                       for n in range(w)] for m in range(h)])
-    elif variant == "no-blend":
-        u = np.ones((h, w), bool)
+        return reference_code_loops(e, median or 5, reflect, prefilter, mad_k, dilate)
+    median = median or 13
+    e = e.astype(np.float64)
+    if variant == "no-blend":
+        u = np.ones(e.shape[1:], bool)
     else:
         u = blend_mask_loops(e)
     if variant in ("gaussian", "mean"):
@@ -170,9 +217,9 @@ def sensor_filter_loops(e: np.ndarray, variant: str = "paper", median: int = 13,
               else np.full(smooth, 1.0 / smooth))
         avg = smooth3d_loops(e, k1)
     elif variant == "no-median":
-        avg = max_reflection_loops(src, reflect)
+        avg = max_reflection_loops(e, reflect)
     elif variant == "no-reflect":
-        avg = median_filter_loops(src, median)
+        avg = median_filter_loops(e, median)
     else:
-        avg = 0.5 * (median_filter_loops(src, median) + max_reflection_loops(src, reflect))
+        avg = 0.5 * (median_filter_loops(e, median) + max_reflection_loops(e, reflect))
     return np.where(u[None], avg, e)

@@ -1,0 +1,153 @@
+"""The one block step (DESIGN §3): events -> windows -> voxel grids -> sensor filter ->
+watermark -> block voxels ``[unroll, B, H, W]``.
+
+Every consumer goes through :class:`BlockStep`: the device runtime, the map and the
+localization evaluation, the retrain data, the reconstruction evaluation, the demo and the
+benches, so for the same settings they see bit-identical voxels. The settings travel as a
+:class:`BlockSpec`, which a bundle's manifest records (:meth:`BlockSpec.to_manifest`) and
+restores (:meth:`BlockSpec.from_manifest`).
+
+Order (the published code's, DESIGN §3): each window's voxel grid is normalised on its own
+(E2VID), the sensor filter runs on the block's ``[unroll·B, H, W]`` volume, and the watermark
+is added to every window's (filtered) grid last.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from runtime.errors import EvtoolError
+from runtime.sensor_filter import FilterConfig, sensor_filter
+from runtime.voxel import DEFAULT_BINS, events_to_voxel
+from runtime.watermark import apply_watermark, check_watermark
+from runtime.windows import DEFAULT_UNROLL, WindowSpec, iter_blocks, iter_windows
+
+
+@dataclass(frozen=True)
+class BlockSpec:
+    """How events become block voxels: windows, bins, unroll and the sensor filter (None: off)."""
+
+    window: WindowSpec = WindowSpec()
+    num_bins: int = DEFAULT_BINS
+    unroll: int = DEFAULT_UNROLL
+    sensor_filter: FilterConfig | None = None
+
+    def __post_init__(self) -> None:
+        if self.num_bins < 1 or self.unroll < 1:
+            raise EvtoolError(f"bins ({self.num_bins}) and unroll ({self.unroll}) must be >= 1")
+
+    def resolved(self, width: int, height: int) -> BlockSpec:
+        """This spec with E2VID's window size filled in for the sensor."""
+        return dataclasses.replace(self, window=self.window.resolved(width, height))
+
+    def with_filter(self, config: FilterConfig | None) -> BlockSpec:
+        return dataclasses.replace(self, sensor_filter=config)
+
+    def to_manifest(self) -> dict[str, Any]:
+        """The manifest entries (DESIGN §4) that restore this spec."""
+        w = self.window
+        return {"window": {"events": w.num_events,
+                           "ms": None if w.duration_us is None else w.duration_us / 1000.0},
+                "voxel": {"num_bins": self.num_bins, "normalize": "e2vid"},
+                "unroll": self.unroll,
+                "sensor_filter": (None if self.sensor_filter is None
+                                  else dataclasses.asdict(self.sensor_filter))}
+
+    @classmethod
+    def from_manifest(cls, manifest: dict[str, Any], sensor_filter_on: bool | None = None
+                      ) -> BlockSpec:
+        """The spec a bundle was exported with. ``sensor_filter_on``: None keeps the bundle's
+        setting, False turns the filter off, True turns it on (the bundle's settings, else the
+        defaults)."""
+        w = manifest.get("window") or {}
+        if w.get("ms"):
+            window = WindowSpec(duration_us=int(round(float(w["ms"]) * 1000)))
+        elif w.get("events"):
+            window = WindowSpec(num_events=int(w["events"]))
+        else:
+            window = WindowSpec()
+        saved = manifest.get("sensor_filter")
+        if sensor_filter_on is False:
+            filt = None
+        elif saved:
+            filt = FilterConfig(**saved)
+        else:
+            filt = FilterConfig() if sensor_filter_on else None
+        return cls(window=window, num_bins=int(manifest["voxel"]["num_bins"]),
+                   unroll=int(manifest["unroll"]), sensor_filter=filt)
+
+
+@dataclass(frozen=True)
+class Block:
+    """One block of a stream: its position, time span and voxels ``[unroll, B, H, W]``."""
+
+    index: int
+    t_start_us: int
+    t_end_us: int
+    voxels: np.ndarray
+
+
+def block_times(windows: Sequence[np.ndarray]) -> tuple[int, int]:
+    """First and last event time of a block (0 for empty windows, as duration windows can be)."""
+    t0 = next((int(w["t"][0]) for w in windows if len(w)), 0)
+    t1 = next((int(w["t"][-1]) for w in reversed(windows) if len(w)), t0)
+    return t0, t1
+
+
+class BlockStep:
+    """Windows of one block -> voxels, for a ``width`` x ``height`` sensor.
+
+    ``watermark`` ([B, H, W], the device's secret) is added last; None leaves it out (the
+    public network, the teacher of the retraining, the sensor-only modes)."""
+
+    def __init__(self, spec: BlockSpec, width: int, height: int,
+                 watermark: np.ndarray | None = None) -> None:
+        self.spec = spec.resolved(width, height)
+        self.width, self.height = width, height
+        if watermark is not None:
+            check_watermark(watermark, (spec.num_bins, height, width))
+        self.watermark = watermark
+
+    @property
+    def window(self) -> WindowSpec:
+        return self.spec.window
+
+    def window_voxels(self, window: np.ndarray) -> np.ndarray:
+        """One window's normalised voxel grid [B, H, W] (no filter, no watermark)."""
+        return events_to_voxel(window, self.spec.num_bins, self.width, self.height)
+
+    def volume(self, windows: Sequence[np.ndarray]) -> np.ndarray:
+        """The block's unfiltered volume ``[T·B, H, W]``: the windows' grids one after another."""
+        b = self.spec.num_bins
+        vol = np.empty((len(windows) * b, self.height, self.width), np.float32)
+        for i, w in enumerate(windows):
+            vol[i * b:(i + 1) * b] = self.window_voxels(w)
+        return vol
+
+    def from_volume(self, volume: np.ndarray) -> np.ndarray:
+        """Sensor filter (if set) and watermark (if any) on a block volume -> ``[T, B, H, W]``."""
+        b = self.spec.num_bins
+        if self.spec.sensor_filter is not None and len(volume):
+            volume = sensor_filter(volume, self.spec.sensor_filter)
+        vox = volume.reshape(len(volume) // b, b, self.height, self.width)
+        return vox if self.watermark is None else apply_watermark(vox, self.watermark)
+
+    def __call__(self, windows: Sequence[np.ndarray]) -> np.ndarray:
+        """``windows`` (event arrays) -> block voxels ``[T, B, H, W]`` float32."""
+        return self.from_volume(self.volume(windows))
+
+    def windows(self, chunks: Iterable[np.ndarray]) -> Iterator[np.ndarray]:
+        """The complete windows of an event stream."""
+        return iter_windows(chunks, self.spec.window)
+
+    def blocks(self, chunks: Iterable[np.ndarray]) -> Iterator[Block]:
+        """Consecutive, non-overlapping blocks of ``unroll`` windows of an event stream (a
+        trailing incomplete block is dropped, as the device does)."""
+        for i, block in enumerate(iter_blocks(self.windows(chunks), self.spec.unroll)):
+            t0, t1 = block_times(block)
+            yield Block(i, t0, t1, self(block))

@@ -1,0 +1,57 @@
+"""Writing outputs safely: private files (0600 from creation) and output directories that are
+never destroyed unless they are evtool's own (or the user says ``--overwrite``).
+
+hloc's habit: a step writes into its own directory and never silently deletes someone else's
+files. An output directory is *ours* when it holds the marker file of the step that wrote it
+(a bundle's ``manifest.yaml``, a map's ``localizer.npz``, ...); such a directory is replaced.
+A non-empty directory without the marker is refused unless ``overwrite`` is set.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+from runtime.errors import EvtoolError
+
+
+def write_private(path: str | Path, data: bytes) -> Path:
+    """Write ``data`` to ``path``, mode 0600 from its creation (no moment where it is wider);
+    atomic (a temporary file renamed into place)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        os.fchmod(fd, 0o600)  # an existing temporary file is narrowed too
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
+    return path
+
+
+def make_private(path: str | Path) -> None:
+    """Narrow an existing file to 0600."""
+    os.chmod(path, 0o600)
+
+
+def prepare_output_dir(path: str | Path, marker: str, *, overwrite: bool = False,
+                       what: str = "output") -> Path:
+    """Make ``path`` an empty directory to write into.
+
+    An existing empty directory is used as is; one holding ``marker`` (written by the same
+    evtool step earlier) is cleared; any other non-empty directory is refused unless
+    ``overwrite``. A file at ``path`` is always refused."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise EvtoolError(f"{path}: exists and is not a directory; choose another {what} path")
+    if path.is_dir() and any(path.iterdir()):
+        if not (path / marker).exists() and not overwrite:
+            raise EvtoolError(f"{path}: not empty and not an evtool {what} (no {marker}); "
+                              "choose another path or pass --overwrite")
+        shutil.rmtree(path)
+    path.mkdir(parents=True, exist_ok=True)
+    return path

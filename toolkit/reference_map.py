@@ -1,0 +1,172 @@
+"""``evtool map``: the server's COLMAP map of a room, from its reference images.
+
+Reference = the first 70% of a sequence (paper, Appendix D); the rest are queries, which
+:mod:`toolkit.eval_localize` scores. Images come from the events (blocks of ``unroll`` windows
+through the chosen mode's network, via the one block step :class:`runtime.blocks.BlockStep`)
+or, for the ``intensity`` baseline, from the scene's intensity frames. Reference blocks
+overlap (a new block every ``stride`` windows) so the map gets enough views; query blocks do
+not.
+
+Modes (DESIGN §1): ``none`` (public network), ``sensor`` (sensor filter on the queries, public
+network), ``network`` (private network of a retrain run, with its watermark), ``joint``
+(both).
+
+Matching is exhaustive over at most ``max_reference`` (80) evenly spaced reference images:
+a sweep revisits its views, and sequential matching (no loop closure without a vocabulary
+tree) fragmented such maps and let them drift here (81 of 113 frames registered, 4.7°
+systematic error, against 56 of 56 and 1.5° exhaustive on the same scene).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from runtime.blocks import BlockSpec, BlockStep
+from runtime.choices import ProtectionMode
+from runtime.errors import EvtoolError
+from runtime.events import open_events
+from runtime.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE, MapInfo, build_map
+from runtime.scene import load_scene
+from runtime.sensor_filter import FilterConfig
+from toolkit.models.e2vid import E2VIDRecurrent
+
+MODES = tuple(m.value for m in ProtectionMode)
+
+
+@dataclass
+class Images:
+    names: list[str]
+    times_us: list[int]
+    images: list[np.ndarray]
+
+
+def mode_settings(mode: str, spec: BlockSpec, watermark: np.ndarray | None
+                  ) -> tuple[BlockSpec, np.ndarray | None]:
+    """The block spec and watermark of a protection mode: the sensor filter for ``sensor`` and
+    ``joint`` (the spec's filter settings, else the defaults), the watermark for ``network``
+    and ``joint``."""
+    if mode not in MODES:
+        raise EvtoolError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if mode in ("network", "joint") and watermark is None:
+        raise EvtoolError(f"mode {mode} needs a retrain run (private network + watermark)")
+    filt = (spec.sensor_filter or FilterConfig()) if mode in ("sensor", "joint") else None
+    return spec.with_filter(filt), (watermark if mode in ("network", "joint") else None)
+
+
+class EventImages:
+    """Blocks of windows -> images with the chosen mode, through the one block step.
+
+    The paper's protocol (its ``localize.py``): the sensor filter protects the device's live
+    view, so it runs on the query blocks; the map is built from unfiltered reconstructions
+    unless ``filter_reference``. The watermark (network modes) goes into both."""
+
+    def __init__(self, model: E2VIDRecurrent, mode: str, watermark: np.ndarray | None = None,
+                 spec: BlockSpec | None = None, *, filter_reference: bool = False) -> None:
+        base = spec or BlockSpec(num_bins=model.cfg.num_bins)
+        self.model, self.mode = model, mode
+        self.spec, self.watermark = mode_settings(mode, base, watermark)
+        self.filter_reference = filter_reference
+
+    def steps(self, width: int, height: int) -> tuple[BlockStep, BlockStep]:
+        """The block steps of the reference and of the query blocks."""
+        query = BlockStep(self.spec, width, height, self.watermark)
+        ref = (query if self.filter_reference
+               else BlockStep(self.spec.with_filter(None), width, height, self.watermark))
+        return ref, query
+
+    def reference_and_queries(self, scene: Path, fraction: float, stride: int
+                              ) -> tuple[Images, Images]:
+        """Reference blocks (a new one every ``stride`` windows) ending in the first
+        ``fraction`` of the sequence, and non-overlapping query blocks after it."""
+        src = open_events(scene)
+        ref_step, query_step = self.steps(src.width, src.height)
+        ev = src.read().events
+        t_cut = ev["t"][0] + fraction * (ev["t"][-1] - ev["t"][0])
+        wins = list(query_step.windows([ev]))
+        ref, qry = Images([], [], []), Images([], [], [])
+        u = self.spec.unroll
+
+        def image(step: BlockStep, i: int) -> np.ndarray:
+            return self.model.reconstruct_block(torch.from_numpy(step(wins[i:i + u]))).numpy()
+
+        for i in range(0, len(wins) - u + 1, stride):
+            if wins[i + u - 1]["t"][-1] > t_cut:
+                break
+            ref.names.append(f"ref_{i:05d}.png")
+            ref.times_us.append(int(wins[i + u - 1]["t"][-1]))
+            ref.images.append(image(ref_step, i))
+        first_q = next((i for i, x in enumerate(wins) if x["t"][0] > t_cut), len(wins))
+        for i in range(first_q, len(wins) - u + 1, u):
+            qry.names.append(f"query_{i:05d}.png")
+            qry.times_us.append(int(wins[i + u - 1]["t"][-1]))
+            qry.images.append(image(query_step, i))
+        return ref, qry
+
+
+def frame_images(scene: Path, fraction: float, stride: int = 1) -> tuple[Images, Images]:
+    """The intensity-camera baseline: frames of the first ``fraction`` as reference (every
+    ``stride``-th), all later frames as queries."""
+    sc = load_scene(scene)
+    t = sc.frame_times_us
+    t_cut = t[0] + fraction * (t[-1] - t[0])
+    ref, qry = Images([], [], []), Images([], [], [])
+    for i, ti in enumerate(t):
+        if ti <= t_cut and i % stride == 0:
+            ref.names.append(f"ref_{i:05d}.png")
+            ref.times_us.append(int(ti))
+            ref.images.append(sc.frame(i))
+        elif ti > t_cut:
+            qry.names.append(f"query_{i:05d}.png")
+            qry.times_us.append(int(ti))
+            qry.images.append(sc.frame(i))
+    return ref, qry
+
+
+def make_map(scene: Path, ref: Images, out: str | Path, matcher: str = DEFAULT_MATCHER,
+             max_reference: int = DEFAULT_MAX_REFERENCE, guided: bool = True,
+             overwrite: bool = False) -> MapInfo:
+    """Map ``ref`` (subsampled to ``max_reference``) with the scene's intrinsics."""
+    if len(ref.names) > max_reference:  # exhaustive matching is quadratic: subsample evenly
+        keep = np.linspace(0, len(ref.names) - 1, max_reference).round().astype(int)
+        ref.names[:] = [ref.names[i] for i in keep]
+        ref.times_us[:] = [ref.times_us[i] for i in keep]
+        ref.images[:] = [ref.images[i] for i in keep]
+    sc = load_scene(scene)
+    return build_map(list(zip(ref.names, ref.images, strict=True)), sc.k, out, matcher=matcher,
+                     guided=guided, overwrite=overwrite)
+
+
+def load_mode_model(source: Path | None, *, allow_unsafe: bool = False
+                    ) -> tuple[E2VIDRecurrent | None, np.ndarray | None, BlockSpec | None]:
+    """A checkpoint or retrain run for the protection modes: the network, the run's watermark
+    (None for a checkpoint) and the block settings it was trained with (a run's, else None for
+    the defaults). ``None`` in, ``None`` out (the intensity baseline needs no network)."""
+    if source is None:
+        return None, None, None
+    from toolkit.models.checkpoint import load_checkpoint, load_run, load_run_config, load_run_watermark
+
+    if not source.is_dir():
+        return load_checkpoint(source, allow_unsafe=allow_unsafe)[0], None, None
+    model, _ = load_run(source, allow_unsafe=allow_unsafe)
+    blocks = load_run_config(source).get("blocks") if (source / "config.yaml").is_file() else None
+    return model, load_run_watermark(source), BlockSpec.from_manifest(blocks) if blocks else None
+
+
+def map_scene(scene: str | Path, out: str | Path, *, model: Path | None = None, mode: str = "none",
+              from_frames: bool = False, fraction: float = 0.7, stride: int = 3,
+              overwrite: bool = False, allow_unsafe: bool = False) -> MapInfo:
+    """``evtool map``: the server's map of ``scene`` from its reference part, made of the
+    intensity frames or of the chosen mode's reconstructions; returns what COLMAP registered."""
+    scene = Path(scene)
+    if from_frames:
+        ref, _ = frame_images(scene, fraction)
+    else:
+        net, wm, spec = load_mode_model(model, allow_unsafe=allow_unsafe)
+        if net is None:
+            raise EvtoolError("give --model (or --from-frames)")
+        ref, _ = EventImages(net, mode, wm, spec).reference_and_queries(scene, fraction, stride)
+    return make_map(scene, ref, out, overwrite=overwrite)
