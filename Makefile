@@ -17,6 +17,8 @@ demo: $(STAMP)
 	$(PY) -m toolkit.cli demo --out $(DEMO)
 
 test: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy
 	$(PY) -m pytest -q
 
 lint: $(STAMP)

@@ -70,6 +70,50 @@ def scipy_naive(v: np.ndarray, median: int, reflect: int) -> np.ndarray:
     return np.where(u, 0.5 * (med + ref), v)
 
 
+def published_style(v: np.ndarray, median: int = 5, reflect: int = 23, mean_size: int = 5,
+                    mad_k: float = 1.0, dilation: int = 3) -> np.ndarray:
+    """The published code's filter as DESIGN §3 describes it, written the direct way (scipy
+    filters, an OpenCV dilation, a Python loop over the local maxima): the baseline the
+    ``reference-code`` variant is timed against."""
+    from scipy import ndimage
+
+    e = v.astype(np.float64)
+    pre = ndimage.uniform_filter(e, size=(1, mean_size, mean_size))
+    es = np.abs(e).sum(0)
+    nz = es[es != 0]
+    med = np.median(nz)
+    u = ndimage.binary_dilation(es > med + mad_k * np.median(np.abs(nz - med)),
+                                np.ones((dilation, dilation), bool))
+    ys, xs = np.nonzero(u)
+    med_vox = pre.copy()
+    med_vox[:, ys, xs] = ndimage.median_filter(pre[:, ys, xs], footprint=np.ones((median, 1), bool),
+                                               mode="nearest")
+    a = np.abs(pre)
+    peak_of = np.transpose(cv2.dilate(np.ascontiguousarray(np.transpose(a, (1, 2, 0))),
+                                      np.ones((reflect, reflect), np.uint8)), (2, 0, 1))
+    peaks = (np.abs(peak_of - a) < 1e-6) & (peak_of > 1e-6) & u[None]
+    ref_vox = pre.copy()
+    t, h, w = e.shape
+    r = reflect // 2
+    for b, y, x in zip(*np.nonzero(peaks), strict=True):
+        if r <= y < h - r and r <= x < w - r:
+            patch = pre[b, y - r:y + r + 1, x - r:x + r + 1]
+            ref_vox[b, y - r:y + r + 1, x - r:x + r + 1] = patch[::-1, ::-1]
+    return np.where(u[None], 0.5 * ref_vox + 0.5 * med_vox, e)
+
+
+def compare_published(v: np.ndarray, repeat: int) -> None:
+    cfg = FilterConfig.for_variant("reference-code")
+    ours = timings(lambda: sensor_filter(v, cfg), repeat)
+    t0 = time.perf_counter()
+    theirs = published_style(v)
+    t_pub = (time.perf_counter() - t0) * 1e3
+    err = np.abs(sensor_filter(v, cfg) - theirs).max()
+    print(f"  reference-code (ours)    {ours[0]:8.2f} / {ours[1]:6.2f}   (the published algorithm)")
+    print(f"  published, direct scipy  {t_pub:8.0f}            ({t_pub / ours[0]:,.0f}x slower; "
+          f"max |diff| {err:.1e})")
+
+
 def make_block(events: np.ndarray, w: int, h: int, per_window: int) -> tuple[np.ndarray, int]:
     step = BlockStep(BlockSpec(window=WindowSpec(num_events=per_window)), w, h)
     wins = list(step.windows([events]))[:step.spec.unroll]
@@ -99,6 +143,7 @@ def main() -> None:
         ours = bench_block(v, n_events, label, cfg, args.repeat)
         if label == "E2VID windows":
             compare_naive(v, cfg, ours)
+            compare_published(v, args.repeat)
     if args.real.exists():
         from runtime.events import read_events
 

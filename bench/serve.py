@@ -24,7 +24,7 @@ import torch
 
 from export.bundle import ExportSettings, export_bundles
 from runtime.blocks import BlockSpec
-from runtime.bundle import load_bundle
+from runtime.bundle import MIDDLE_MODEL, load_bundle
 from runtime.client import BlockMiddle, KServeClient, StreamMiddle
 
 TOKEN = "bench-token-0123456789abcdef"
@@ -55,7 +55,7 @@ def main() -> None:
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             url = f"http://127.0.0.1:{port}"
-            KServeClient(url, TOKEN, retries=20, backoff_s=0.2).model_metadata("middle")
+            KServeClient(url, TOKEN, retries=20, backoff_s=0.2).model_metadata(MIDDLE_MODEL)
             shape = load_bundle(srv).tensors("middle")["inputs"][0]["shape"]
             rng = np.random.default_rng(0)
             wires = [np.abs(rng.normal(0, 1, shape)).astype(np.float16) for _ in range(args.unroll)]
@@ -65,7 +65,7 @@ def main() -> None:
             lat = []
             for _ in range(3 * args.unroll):
                 t0 = time.perf_counter()
-                c.infer("middle", {"front_out": wires[0]}, {"sequence_id": 1, "sequence_start": True,
+                c.infer(MIDDLE_MODEL, {"front_out": wires[0]}, {"sequence_id": 1, "sequence_start": True,
                                                             "sequence_end": True})
                 lat.append(time.perf_counter() - t0)
             print(f"  stream, one window        p50 {np.median(lat) * 1e3:7.1f} ms")

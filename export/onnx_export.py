@@ -99,7 +99,8 @@ def _to_onnx(module: torch.nn.Module, args: tuple[torch.Tensor, ...], in_names: 
         # the TorchScript exporter is deprecated in torch 2.9+ but exact and dependency-free
         # (the dynamo exporter needs onnxscript); its deprecation notices are not ours
         warnings.simplefilter("ignore")
-        torch.onnx.export(module, args, buf, input_names=in_names, output_names=out_names,
+        torch.onnx.export(module, args, buf, input_names=in_names,  # type: ignore[arg-type]
+                          output_names=out_names,
                           opset_version=OPSET, dynamo=False, do_constant_folding=True)
     return onnx.load_from_string(buf.getvalue())
 
@@ -171,7 +172,7 @@ def apply_sender_codec(m: onnx.ModelProto, wire: str, codec: str,
     shape = [d.dim_value for d in out.type.tensor_type.shape.dim]
     if codec == "fp16":
         m.graph.node.append(helper.make_node("Cast", [raw], [wire], to=TensorProto.FLOAT16))
-        elem = TensorProto.FLOAT16
+        elem = int(TensorProto.FLOAT16)
     else:
         assert minmax is not None
         scale, zp, elem = _qparams(minmax)
@@ -195,7 +196,7 @@ def apply_receiver_codec(m: onnx.ModelProto, wire: str, codec: str,
     shape = [d.dim_value for d in inp.type.tensor_type.shape.dim]
     if codec == "fp16":
         node = helper.make_node("Cast", [wire], [raw], to=TensorProto.FLOAT)
-        elem = TensorProto.FLOAT16
+        elem = int(TensorProto.FLOAT16)
     else:
         assert minmax is not None
         scale, zp, elem = _qparams(minmax)

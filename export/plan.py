@@ -9,6 +9,7 @@ that cross the cuts.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -16,6 +17,7 @@ from torch import Tensor, nn
 
 from export.onnx_export import _to_onnx, conv_macs
 from runtime.errors import EvtoolError
+from runtime.windows import DEFAULT_UNROLL
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
 from toolkit.models.split import Layer, layers, make_split, run_layer
 
@@ -60,8 +62,8 @@ def layer_costs(model: E2VIDRecurrent, width: int, height: int) -> list[LayerCos
     return out
 
 
-def plan(model: E2VIDRecurrent, width: int, height: int, unroll: int = 10,
-         max_k: int = 6, max_j: int = 4) -> list[dict[str, object]]:
+def plan(model: E2VIDRecurrent, width: int, height: int, unroll: int = DEFAULT_UNROLL,
+         max_k: int = 6, max_j: int = 4) -> list[dict[str, Any]]:
     """One row per valid split with k <= max_k, j <= max_j."""
     costs = layer_costs(model, width, height)
     n = len(costs)

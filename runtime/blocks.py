@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from runtime.errors import EvtoolError
-from runtime.sensor_filter import FilterConfig, sensor_filter
+from runtime.sensor_filter import FilterConfig, filter_block
 from runtime.voxel import DEFAULT_BINS, events_to_voxel
 from runtime.watermark import apply_watermark, check_watermark
 from runtime.windows import DEFAULT_UNROLL, WindowSpec, iter_blocks, iter_windows
@@ -84,12 +84,14 @@ class BlockSpec:
 
 @dataclass(frozen=True)
 class Block:
-    """One block of a stream: its position, time span and voxels ``[unroll, B, H, W]``."""
+    """One block of a stream: its position, time span, voxels ``[unroll, B, H, W]`` and, when
+    the sensor filter ran, its blend mask ``[H, W]`` (the pixels it may have changed)."""
 
     index: int
     t_start_us: int
     t_end_us: int
     voxels: np.ndarray
+    filtered: np.ndarray | None = None
 
 
 def block_times(windows: Sequence[np.ndarray]) -> tuple[int, int]:
@@ -129,17 +131,28 @@ class BlockStep:
             vol[i * b:(i + 1) * b] = self.window_voxels(w)
         return vol
 
+    def from_volume_and_mask(self, volume: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Sensor filter (if set) and watermark (if any) on a block volume -> ``[T, B, H, W]``,
+        and the filter's blend mask (None without the filter)."""
+        b = self.spec.num_bins
+        mask = None
+        if self.spec.sensor_filter is not None and len(volume):
+            res = filter_block(volume, self.spec.sensor_filter)
+            volume, mask = res.voxels, res.mask
+        vox = volume.reshape(len(volume) // b, b, self.height, self.width)
+        return (vox if self.watermark is None else apply_watermark(vox, self.watermark)), mask
+
     def from_volume(self, volume: np.ndarray) -> np.ndarray:
         """Sensor filter (if set) and watermark (if any) on a block volume -> ``[T, B, H, W]``."""
-        b = self.spec.num_bins
-        if self.spec.sensor_filter is not None and len(volume):
-            volume = sensor_filter(volume, self.spec.sensor_filter)
-        vox = volume.reshape(len(volume) // b, b, self.height, self.width)
-        return vox if self.watermark is None else apply_watermark(vox, self.watermark)
+        return self.from_volume_and_mask(volume)[0]
 
     def __call__(self, windows: Sequence[np.ndarray]) -> np.ndarray:
         """``windows`` (event arrays) -> block voxels ``[T, B, H, W]`` float32."""
         return self.from_volume(self.volume(windows))
+
+    def with_mask(self, windows: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray | None]:
+        """Block voxels and the sensor filter's blend mask (None without the filter)."""
+        return self.from_volume_and_mask(self.volume(windows))
 
     def windows(self, chunks: Iterable[np.ndarray]) -> Iterator[np.ndarray]:
         """The complete windows of an event stream."""
@@ -150,4 +163,4 @@ class BlockStep:
         trailing incomplete block is dropped, as the device does)."""
         for i, block in enumerate(iter_blocks(self.windows(chunks), self.spec.unroll)):
             t0, t1 = block_times(block)
-            yield Block(i, t0, t1, self(block))
+            yield Block(i, t0, t1, *self.with_mask(block))

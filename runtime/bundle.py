@@ -20,6 +20,7 @@ import numpy as np
 import yaml
 
 from runtime.errors import EvtoolError
+from runtime.outputs import read_yaml_mapping
 from runtime.watermark import WATERMARK_FILE, load_watermark
 
 FORMAT_VERSION = 1
@@ -101,14 +102,7 @@ def load_bundle(root: str | Path, *, kind: str | None = None) -> Bundle:
     """Read and verify a bundle: format, kind, every file's presence and sha256."""
     root = Path(root)
     mpath = root / MANIFEST
-    if not mpath.is_file():
-        raise EvtoolError(f"{root}: not a bundle (no {MANIFEST})")
-    try:
-        manifest = yaml.safe_load(mpath.read_text())
-    except yaml.YAMLError as e:
-        raise EvtoolError(f"{mpath}: unreadable manifest ({e})") from None
-    if not isinstance(manifest, dict):
-        raise EvtoolError(f"{mpath}: manifest is not a mapping")
+    manifest = read_yaml_mapping(mpath, f"{root}: not a bundle (no {MANIFEST})", "manifest")
     if manifest.get("format_version") != FORMAT_VERSION:
         raise EvtoolError(f"{mpath}: format version {manifest.get('format_version')!r}, this "
                           f"evtool reads {FORMAT_VERSION}")

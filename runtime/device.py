@@ -28,6 +28,7 @@ class BlockImage:
     t_start_us: int
     t_end_us: int
     image: np.ndarray  # [H, W] float32 in [0, 1]
+    filtered: np.ndarray | None = None  # [H, W] bool: the sensor filter's blend mask, if it ran
 
 
 def open_for_bundle(path: str | Path, bundle: Bundle, width: int | None = None,
@@ -59,7 +60,7 @@ class Reconstructor:
     def iter_images(self, chunks: Iterable[np.ndarray]) -> Iterator[BlockImage]:
         for blk in self.step.blocks(chunks):
             img = self.runtime.reconstruct_block(blk.voxels, self.middle)
-            yield BlockImage(blk.index, blk.t_start_us, blk.t_end_us, img)
+            yield BlockImage(blk.index, blk.t_start_us, blk.t_end_us, img, blk.filtered)
 
     def iter_file(self, path: str | Path, width: int | None = None, height: int | None = None
                   ) -> Iterator[BlockImage]:

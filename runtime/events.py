@@ -330,7 +330,7 @@ def read_events(path: str | Path, **kwargs: Any) -> Recording:
 def _open_text_stream(path: Path) -> IO[bytes]:
     name = path.name.lower()
     if name.endswith(".gz"):
-        return gzip.open(path, "rb")
+        return gzip.open(path, "rb")  # type: ignore[return-value]  # a GzipFile is a binary IO
     if name.endswith(".zip") or zipfile.is_zipfile(path):
         z = zipfile.ZipFile(path)
         members = [n for n in z.namelist() if n.lower().endswith(".txt")]

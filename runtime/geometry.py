@@ -52,8 +52,8 @@ def rotmat_to_quat(r: np.ndarray) -> np.ndarray:
         else:
             s = np.sqrt(1.0 + a[2, 2] - a[0, 0] - a[1, 1]) * 2
             q = [(a[0, 2] + a[2, 0]) / s, (a[1, 2] + a[2, 1]) / s, s / 4, (a[1, 0] - a[0, 1]) / s]
-        q = np.asarray(q)
-        out[i] = q * (1 if q[3] >= 0 else -1)
+        qa = np.asarray(q)
+        out[i] = qa * (1 if qa[3] >= 0 else -1)
     out /= np.linalg.norm(out, axis=1, keepdims=True)
     return out.reshape(r.shape[:-2] + (4,))
 

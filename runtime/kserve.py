@@ -18,9 +18,10 @@ import numpy as np
 
 HEADER = "Inference-Header-Content-Length"
 
-DATATYPES = {"FP32": np.dtype("<f4"), "FP16": np.dtype("<f2"), "FP64": np.dtype("<f8"),
-             "INT8": np.dtype("i1"), "UINT8": np.dtype("u1"), "INT16": np.dtype("<i2"),
-             "INT32": np.dtype("<i4"), "INT64": np.dtype("<i8"), "BOOL": np.dtype("?")}
+DATATYPES: dict[str, np.dtype[Any]] = {
+    "FP32": np.dtype("<f4"), "FP16": np.dtype("<f2"), "FP64": np.dtype("<f8"),
+    "INT8": np.dtype("i1"), "UINT8": np.dtype("u1"), "INT16": np.dtype("<i2"),
+    "INT32": np.dtype("<i4"), "INT64": np.dtype("<i8"), "BOOL": np.dtype("?")}
 _BY_DTYPE = {v.name: k for k, v in DATATYPES.items()}
 
 
@@ -71,8 +72,8 @@ def decode(body: bytes, header_length: int | None, key: str) -> tuple[dict[str, 
         head_bytes, rest = body[:header_length], body[header_length:]
     try:
         head = json.loads(head_bytes)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ProtocolError(f"request header is not valid JSON ({e})") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ProtocolError(f"request header is not valid JSON ({err})") from None
     if not isinstance(head, dict):
         raise ProtocolError("request header must be a JSON object")
     entries = head.get(key, [])
@@ -80,7 +81,8 @@ def decode(body: bytes, header_length: int | None, key: str) -> tuple[dict[str, 
         raise ProtocolError(f"'{key}' must be a list")
     tensors = []
     offset = 0
-    for e in entries:
+    for entry in entries:
+        e: Any = entry
         if not isinstance(e, dict) or not isinstance(e.get("name"), str):
             raise ProtocolError(f"each entry of '{key}' needs a name")
         dt = DATATYPES.get(str(e.get("datatype")))

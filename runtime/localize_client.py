@@ -18,10 +18,13 @@ from runtime.geometry import invert_pose, qvec_wxyz_to_rotmat, rotmat_to_quat
 from runtime.localize_protocol import LOCALIZER_MODEL, LocalizeStatus
 
 
-def localize_stream(images: Iterable[BlockImage], client: KServeClient, model: str = LOCALIZER_MODEL
-                    ) -> Iterator[dict[str, Any]]:
+def localize_stream(images: Iterable[BlockImage], client: KServeClient, model: str = LOCALIZER_MODEL,
+                    *, exclude_filtered: bool = False) -> Iterator[dict[str, Any]]:
+    """Per block: SIFT on the device, the pose from the server. ``exclude_filtered`` keeps the
+    features out of the sensor filter's blend mask (docs/sensor_filter.md: it leaves too few
+    on textured scenes, so it is off by default)."""
     for b in images:
-        kp, desc = extract_sift(b.image)
+        kp, desc = extract_sift(b.image, exclude=b.filtered if exclude_filtered else None)
         row: dict[str, Any] = {"block": b.index, "t_us": b.t_end_us, "num_keypoints": len(kp)}
         if len(kp) < 4:
             row.update(status=LocalizeStatus.NO_FEATURES.message)

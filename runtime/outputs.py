@@ -1,5 +1,6 @@
-"""Writing outputs safely: private files (0600 from creation) and output directories that are
-never destroyed unless they are evtool's own (or the user says ``--overwrite``).
+"""Files evtool writes and reads back: private files (0600 from creation), output directories
+that are never destroyed unless they are evtool's own (or the user says ``--overwrite``), and
+the YAML mappings of manifests and run configurations.
 
 hloc's habit: a step writes into its own directory and never silently deletes someone else's
 files. An output directory is *ours* when it holds the marker file of the step that wrote it
@@ -12,6 +13,9 @@ from __future__ import annotations
 import os
 import shutil
 from pathlib import Path
+from typing import Any
+
+import yaml
 
 from runtime.errors import EvtoolError
 
@@ -55,3 +59,17 @@ def prepare_output_dir(path: str | Path, marker: str, *, overwrite: bool = False
         shutil.rmtree(path)
     path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+def read_yaml_mapping(path: Path, missing: str, what: str) -> dict[str, Any]:
+    """A YAML file that must hold a mapping; one-line errors naming the file (``missing`` when
+    it does not exist, else ``what`` it should have been)."""
+    if not path.is_file():
+        raise EvtoolError(missing)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise EvtoolError(f"{path}: unreadable {what} ({e})") from None
+    if not isinstance(data, dict):
+        raise EvtoolError(f"{path}: not a {what} (no mapping)")
+    return data

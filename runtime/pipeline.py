@@ -86,5 +86,5 @@ def write_filtered_blocks(
     np.savez(out, voxels=np.stack(filtered) if filtered else np.zeros(shape, np.float32),
              raw=np.stack(raw) if raw else np.zeros(shape, np.float32),
              t_start_us=np.asarray(t0, np.int64), t_end_us=np.asarray(t1, np.int64),
-             variant=config.variant, median=config.median, reflect=config.reflect)
+             variant=config.variant, median=config.median_window, reflect=config.reflect)
     return len(filtered)

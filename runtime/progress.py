@@ -1,21 +1,47 @@
-"""Progress bars for long work: rich on a terminal, silent elsewhere (CI, pipes, tests)."""
+"""Progress for long work: a rich bar on a terminal; off a terminal (a log file, ``nohup``) a
+log line about once a minute with the count and the time left; silent when disabled (tests)."""
 
 from __future__ import annotations
 
+import logging
 import sys
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
+log = logging.getLogger("evtool.progress")
+LOG_EVERY_S = 60.0
+
 
 class _Bar:
-    def __init__(self, progress: Any = None, task: Any = None) -> None:
+    def __init__(self, progress: Any = None, task: Any = None, *, log_as: str | None = None,
+                 total: float | None = None, unit: str = "") -> None:
         self._progress = progress
         self._task = task
+        self._log_as, self._total, self._unit = log_as, total, unit
+        self._done = 0.0
+        self._t0 = self._last = time.monotonic()
+        self._start: float | None = None  # count when advance() first ran (resumed work)
 
     def advance(self, n: float = 1) -> None:
         if self._progress is not None:
             self._progress.advance(self._task, n)
+        if self._log_as is None:
+            return
+        if self._start is None:
+            self._start = self._done
+            self._t0 = time.monotonic()
+        self._done += n
+        now = time.monotonic()
+        if now - self._last >= LOG_EVERY_S:
+            self._last = now
+            rate = (self._done - self._start) / max(now - self._t0, 1e-9)
+            left = ""
+            if self._total and rate > 0:
+                left = f", about {(self._total - self._done) / rate / 60:.0f} min left"
+            of = f"/{self._total:g}" if self._total else ""
+            log.info("%s: %g%s %s%s", self._log_as, self._done, of, self._unit, left)
 
     def update(self, **fields: Any) -> None:
         """Set ``total`` or ``description`` (or the info text with ``info=...``)."""
@@ -26,10 +52,12 @@ class _Bar:
 @contextmanager
 def progress(description: str, total: float | None = None, unit: str = "",
              enabled: bool | None = None) -> Iterator[_Bar]:
-    """``with progress("training", total=n) as bar: bar.advance()``; no-op off a terminal."""
-    if enabled is None:
-        enabled = sys.stderr.isatty()
-    if not enabled:
+    """``with progress("training", total=n) as bar: bar.advance()``. ``enabled`` None: a bar on
+    a terminal, log lines elsewhere; False: silent."""
+    if enabled is None and not sys.stderr.isatty():
+        yield _Bar(log_as=description, total=total, unit=unit)
+        return
+    if not enabled and enabled is not None:
         yield _Bar()
         return
     from rich.console import Console

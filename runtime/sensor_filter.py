@@ -577,14 +577,13 @@ def _patch_flips(src: np.ndarray, mask: np.ndarray, window: int) -> np.ndarray:
     return out
 
 
-def reference_code_filter(volume: np.ndarray, cfg: FilterConfig, es: np.ndarray,
+def reference_code_filter(volume: np.ndarray, cfg: FilterConfig, mask: np.ndarray,
                           out: np.ndarray) -> np.ndarray:
     """The published ``apply_voxel_weight`` (DESIGN §3) on a [T, H, W] volume, written into
-    ``out`` (a copy of the volume): mean pre-filter, median/MAD mask dilated, temporal median
-    with replicated borders and patch flips around local maxima, both of the pre-filtered
-    input, averaged where the mask is set; the original voxels elsewhere."""
+    ``out`` (a copy of the volume): with ``mask`` its median/MAD mask (dilated), the temporal
+    median with replicated borders and the patch flips around local maxima, both of the
+    mean-pre-filtered input, averaged where the mask is set; the original voxels elsewhere."""
     t, h, w = volume.shape
-    mask = _mad_mask(es.reshape(h, w), cfg.mad_k, cfg.dilate)
     pix = np.flatnonzero(mask)
     if not len(pix):
         return out
@@ -598,17 +597,32 @@ def reference_code_filter(volume: np.ndarray, cfg: FilterConfig, es: np.ndarray,
 # ---- the filter ----------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class Filtered:
+    """A filtered block: the voxels ``[T, H, W]`` and the blend mask ``U`` ``[H, W]`` (the
+    pixels whose voxels the filter may have replaced; elsewhere they are the input's)."""
+
+    voxels: np.ndarray
+    mask: np.ndarray
+
+
 def sensor_filter(volume: np.ndarray, config: FilterConfig | None = None) -> np.ndarray:
     """Apply the sensor-level privacy filter to one block volume ``[T, H, W]``.
 
     Returns a new float32 array; ``volume`` is not modified."""
+    return filter_block(volume, config).voxels
+
+
+def filter_block(volume: np.ndarray, config: FilterConfig | None = None) -> Filtered:
+    """:func:`sensor_filter` that also returns the blend mask (the device uses it to keep
+    local features out of the filtered regions)."""
     cfg = config or FilterConfig()
     if volume.ndim != 3:
         raise EvtoolError(f"sensor filter expects a [T, H, W] block volume, got shape {volume.shape}")
     v = np.ascontiguousarray(volume, dtype=np.float32)
     t, h, w = v.shape
     if v.size == 0:
-        return v.copy()
+        return Filtered(v.copy(), np.zeros((h, w), bool))
     # one pass: the output copy and E_s, the temporal sum of |E| the masks are made from
     out = np.empty_like(v)
     es = np.zeros(h * w, np.float64)
@@ -616,11 +630,19 @@ def sensor_filter(volume: np.ndarray, config: FilterConfig | None = None) -> np.
     if not np.isfinite(es).all():
         raise EvtoolError("sensor filter input contains NaN or infinite values")
     if cfg.variant == "reference-code":
-        return reference_code_filter(v, cfg, es, out)
+        mask = _mad_mask(es.reshape(h, w), cfg.mad_k, cfg.dilate)
+        return Filtered(reference_code_filter(v, cfg, mask, out), mask)
     if cfg.variant == "no-blend":
         mask = np.ones((h, w), bool)
     else:
         mask = _threshold(es).reshape(h, w)
+    return Filtered(_blend_filter(v, cfg, mask, out), mask)
+
+
+def _blend_filter(v: np.ndarray, cfg: FilterConfig, mask: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """The paper's variants: averaged (or smoothed) voxels where ``mask``, ``out`` (a copy of the
+    input) elsewhere."""
+    t, h, w = v.shape
     sparse = cfg.sparse or cfg.variant == "no-blend"
     pix = np.flatnonzero(mask) if sparse else np.arange(h * w)
     if not len(pix):

@@ -56,7 +56,7 @@ def _given(**options: Any) -> dict[str, Any]:
     return {k: v for k, v in options.items() if v is not None}
 
 
-def _size(width: int | None, height: int | None) -> dict[str, int | None]:
+def _size(width: int | None, height: int | None) -> dict[str, Any]:
     if (width is None) != (height is None):
         raise EvtoolError("give both --width and --height, or neither")
     return {"width": width, "height": height}
@@ -99,7 +99,8 @@ def info(
 def voxel(
     file: Annotated[Path, typer.Argument(help="Event file or scene directory.")],
     out: Annotated[Path, typer.Option("--out", help="Output .npy: [num_windows, B, H, W] float32.")],
-    bins: Annotated[int, typer.Option("--bins", min=1, help="Temporal bins B per window.")] = 5,
+    bins: Annotated[int | None, typer.Option("--bins", min=1, help="Temporal bins B per window (5).")
+                    ] = None,
     window_events: Annotated[int | None, typer.Option(
         "--window-events", min=1, help="Events per window (default 0.35*W*H).")] = None,
     window_ms: Annotated[float | None, typer.Option(
@@ -115,8 +116,8 @@ def voxel(
 
     spec = WindowSpec(num_events=window_events,
                       duration_us=None if window_ms is None else int(round(window_ms * 1000)))
-    n, shape = write_voxels(file, out, spec=spec, num_bins=bins, normalize=not no_normalize,
-                            format=format, **_size(width, height))
+    n, shape = write_voxels(file, out, spec=spec, normalize=not no_normalize, format=format,
+                            **_given(num_bins=bins), **_size(width, height))
     typer.echo(f"wrote {n} windows {shape} to {out}")
 
 
@@ -130,6 +131,8 @@ def filter_cmd(
         help="Temporal median window (bins, odd; default: the variant's).")] = None,
     reflect: Annotated[int | None, typer.Option(
         help="Maximum-reflection window (pixels, odd; default: the variant's).")] = None,
+    prefilter: Annotated[int | None, typer.Option(
+        help="reference-code: mean pre-filter size (odd; 5; 1 = off).")] = None,
     bins: Annotated[int | None, typer.Option(min=1, help="Temporal bins B per window.")] = None,
     unroll: Annotated[int | None, typer.Option(min=1, help="Windows per block.")] = None,
     window_events: Annotated[int | None, typer.Option(
@@ -143,7 +146,8 @@ def filter_cmd(
     from runtime.sensor_filter import FilterConfig
     from runtime.windows import WindowSpec
 
-    cfg = FilterConfig.for_variant(variant.value, **_given(median=median, reflect=reflect))
+    cfg = FilterConfig.for_variant(variant.value, **_given(median=median, reflect=reflect,
+                                                           prefilter=prefilter))
     n = write_filtered_blocks(file, out, cfg, spec=WindowSpec(num_events=window_events),
                               format=format, **_given(num_bins=bins, unroll=unroll),
                               **_size(width, height))
@@ -179,17 +183,20 @@ def _load_model(source: Path | None, preset: str | None, unsafe: bool
 def plan(
     checkpoint: Annotated[Path | None, typer.Option("--checkpoint", help="Checkpoint or run dir.")] = None,
     preset: Annotated[ModelPreset | None, typer.Option(help="Architecture only (untrained).")] = None,
-    size: Annotated[str, typer.Option(help="Sensor size WxH.")] = "240x180",
-    unroll: Annotated[int, typer.Option(min=1, help="Windows per block.")] = 10,
+    size: Annotated[str | None, typer.Option(help="Sensor size WxH (240x180).")] = None,
+    unroll: Annotated[int | None, typer.Option(min=1, help="Windows per block (10).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON rows.")] = False,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load", help="Allow full unpickling.")] = False,
 ) -> None:
     """Device/server MACs, wire bytes and state placement for every candidate split."""
     from export.plan import plan as plan_rows
+    from runtime.events import DAVIS240C_SIZE
+    from runtime.windows import DEFAULT_UNROLL
 
     name = preset.value if preset else (ModelPreset.E2VID.value if checkpoint is None else None)
     model, _ = _load_model(checkpoint, name, unsafe_load)
-    w, h = _parse_size(size)
+    w, h = _parse_size(size) if size else DAVIS240C_SIZE
+    unroll = unroll or DEFAULT_UNROLL
     rows = plan_rows(model, w, h, unroll)
     if as_json:
         typer.echo(json.dumps(rows))
@@ -393,6 +400,7 @@ def retrain(
     out: Annotated[Path, typer.Option("--out", help="Run directory.")],
     preset: Annotated[RetrainPreset, typer.Option(help="Recipe.")] = RetrainPreset.QUICK,
     split: Annotated[str | None, typer.Option(help="k,j (default 2,2).")] = None,
+    steps: Annotated[int | None, typer.Option(min=1, help="Optimizer steps (sets the epochs).")] = None,
     epochs: Annotated[int | None, typer.Option(min=1)] = None,
     lr: Annotated[float | None, typer.Option()] = None,
     batch_size: Annotated[int | None, typer.Option("--batch-size", min=1)] = None,
@@ -405,6 +413,8 @@ def retrain(
         "--reference-fraction", help="Part of the recording to train on (default 0.7).")] = None,
     init: Annotated[str | None, typer.Option(help="random (paper) | public (start from Θ).")] = None,
     adv_weight: Annotated[float | None, typer.Option("--adv-weight")] = None,
+    adv_start: Annotated[float | None, typer.Option(
+        "--adv-start", help="Fraction of the steps before the adversarial loss starts.")] = None,
     distance: Annotated[str | None, typer.Option(help="l1ssim | lpips")] = None,
     no_adv: Annotated[bool, typer.Option("--no-adv", help="Ablation: no adversarial loss.")] = False,
     no_watermark: Annotated[bool, typer.Option("--no-watermark", help="Ablation: no watermark.")] = False,
@@ -419,9 +429,10 @@ def retrain(
     from toolkit.retrain import retrain_config
 
     cfg = retrain_config(preset.value, split=_parse_split(split) if split else None, epochs=epochs,
+                         steps=steps,
                          lr=lr, batch_size=batch_size, crop=crop, stride=stride,
                          max_sequences=max_sequences, reference_fraction=reference_fraction,
-                         init=init, adv_weight=adv_weight, distance=distance,
+                         init=init, adv_weight=adv_weight, adv_start=adv_start, distance=distance,
                          adv=False if no_adv else None, watermark=False if no_watermark else None,
                          seed=seed, device=device)
     path = run(scene, base, out, cfg, resume=resume, allow_unsafe=unsafe_load)
@@ -519,6 +530,87 @@ def client_localize(
     typer.echo(f"localized {ok} of {len(poses)} blocks; poses in {out}")
 
 
+audit_app = typer.Typer(help="Privacy audits: the paper's attacks and face blurring.",
+                        no_args_is_help=True)
+app.add_typer(audit_app, name="audit")
+
+
+def _print_rows(title: str, columns: list[str], rows: list[list[str]]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=title)
+    for c in columns:
+        t.add_column(c)
+    for r in rows:
+        t.add_row(*r)
+    Console(width=140).print(t)
+
+
+@audit_app.command("sensor")
+def audit_sensor_cmd(
+    scene: Annotated[Path, typer.Argument(help="Scene with face masks (simulator preset people).")],
+    model: Annotated[Path, typer.Option("--model", help="Public base checkpoint.")],
+    variant: Annotated[list[FilterVariant] | None, typer.Option(
+        help="Filter variants to audit (repeatable; default: paper and reference-code).")] = None,
+    all_variants: Annotated[bool, typer.Option(
+        "--all-variants", help="Every row of Tables sensor_eval, A.2 and A.3.")] = False,
+    map_scene: Annotated[Path | None, typer.Option(
+        "--map-scene", help="Map from this recording of the room (e.g. without people).")] = None,
+    no_localize: Annotated[bool, typer.Option("--no-localize", help="Skip the localization cost.")
+                           ] = False,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the results as JSON.")] = None,
+    figures: Annotated[Path | None, typer.Option(help="Save side-by-side face crops here.")] = None,
+    unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
+) -> None:
+    """Does the sensor filter blur faces and keep localization? (paper Table sensor_eval)."""
+    from runtime.sensor_filter import FilterConfig
+    from toolkit.audit_sensor import Variant, audit_sensor, default_variants, format_table, paper_variants
+
+    net, _ = _load_model(model, None, unsafe_load)
+    if all_variants:
+        rows = paper_variants()
+    elif variant:
+        rows = [Variant("no filter", None)] + [Variant(v.value, FilterConfig.for_variant(v.value))
+                                               for v in variant]
+    else:
+        rows = default_variants()
+    res = audit_sensor(scene, net, variants=rows, map_scene=map_scene, localize=not no_localize,
+                       figures=figures)
+    if json_out is not None:
+        json_out.write_text(json.dumps(res, indent=2, default=float))
+    _print_rows(f"{scene}: {res['face_blocks']} of {res['blocks']} blocks with a face",
+                ["variant", "accuracy (localized)", "t / R error", "face sharpness filt/unfilt",
+                 "SSIM face / bg", "PSNR face / bg"], format_table(res))
+
+
+@audit_app.command("network")
+def audit_network_cmd(
+    runs: Annotated[list[Path], typer.Argument(help="Retrain runs of one room (the rows).")],
+    public: Annotated[list[Path], typer.Option("--public", help="Public scenes the attacker trains on.")],
+    base: Annotated[Path | None, typer.Option(help="Public base (default: the runs').")] = None,
+    preset: Annotated[str, typer.Option(help="quick | tiny (attack training budget).")] = "quick",
+    seeds: Annotated[int | None, typer.Option(min=1, help="Attacker seeds (strongest kept).")] = None,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the results as JSON.")] = None,
+    figures: Annotated[Path | None, typer.Option(help="Save example images per attack here.")] = None,
+    unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
+) -> None:
+    """The paper's three attacks (inversion, weight swapping, reverse engineering) per run."""
+    from toolkit.audit_network import attack_config, audit_network, format_table
+
+    res = audit_network(runs, public, base=base, cfg=attack_config(preset, seeds=seeds),
+                        figures=figures, allow_unsafe=unsafe_load)
+    if json_out is not None:
+        json_out.write_text(json.dumps(res, indent=2))
+    _print_rows(f"attacks on {res['scene']} ({res['held_out_blocks']} held-out blocks; MAE / "
+                "correlation with F_Θ(E))",
+                ["row", "legitimate", "", "inversion", "swap (best cut)", "reverse eng.",
+                 "effective"], format_table(res))
+    for r in res["rows"]:
+        for why in r["why_not"]:
+            typer.echo(f"{r['row']}: {why}")
+
+
 def _parse_size(size: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in size.lower().split("x"))
@@ -531,9 +623,9 @@ def _parse_size(size: str) -> tuple[int, int]:
 def simulate(
     out_dir: Annotated[Path, typer.Argument(help="Scene directory to write (ECD layout).")],
     preset: Annotated[SimPreset, typer.Option(help="Scene preset.")] = SimPreset.ROOM,
-    seed: Annotated[int, typer.Option(help="Random seed (deterministic).")] = 0,
-    duration: Annotated[float, typer.Option(help="Seconds of events.", min=0.01)] = 6.0,
-    size: Annotated[str, typer.Option(help="Sensor size WxH.")] = "240x180",
+    seed: Annotated[int | None, typer.Option(help="Random seed (deterministic; 0).")] = None,
+    duration: Annotated[float | None, typer.Option(help="Seconds of events (6).", min=0.01)] = None,
+    size: Annotated[str | None, typer.Option(help="Sensor size WxH (240x180).")] = None,
     fps_render: Annotated[float | None, typer.Option(
         "--fps-render", help="Render rate (default: the preset's).")] = None,
     no_txt: Annotated[bool, typer.Option("--no-txt", help="Skip events.txt (keep .npz).")] = False,
@@ -541,11 +633,12 @@ def simulate(
     """Simulate an event camera in a textured room along a known trajectory."""
     from toolkit.simulator import preset_config, simulate_scene
 
-    w, h = _parse_size(size)
+    w, h = _parse_size(size) if size else (None, None)
     cfg = preset_config(preset.value, seed=seed, duration_s=duration, width=w, height=h,
                         fps_render=fps_render)
     path = simulate_scene(out_dir, cfg, txt=not no_txt)
-    typer.echo(f"wrote {cfg.preset} scene ({duration:g} s, {w}x{h}, seed {seed}) to {path}")
+    typer.echo(f"wrote {cfg.preset} scene ({cfg.duration_s:g} s, {cfg.width}x{cfg.height}, seed "
+               f"{cfg.seed}) to {path}")
 
 
 @app.command()

@@ -6,7 +6,8 @@
    ``evtool serve`` on loopback and reconstruct blocks through it from the device runtime;
 4. build the map from the reference part's reconstructions and localize the queries
    (median errors and accuracy after Sim3 alignment, the paper's metrics);
-5. the sensor-level filter on the people scene: how much it changes voxels on faces;
+5. the sensor-level audit on the people scene: face sharpness and SSIM faces vs background
+   with the default filter (``evtool audit sensor``), and the filter's speed;
 6. network-level protection mechanics: a short private re-training (tiny preset: far too
    short for good images, it shows the steps), its bundles, and the privacy-invariant scan.
 
@@ -76,7 +77,7 @@ def run_demo(*, out: Path, duration_s: float = 8.0) -> dict[str, Any]:
         "map_r_err_median_deg")})
 
     t0 = time.perf_counter()
-    _step(report, "sensor_filter", t0, **_filter_people(people))
+    _step(report, "sensor_filter", t0, **_filter_people(people, base, out))
 
     t0 = time.perf_counter()
     _step(report, "network_protection", t0, **_private_mechanics(room, out))
@@ -90,7 +91,7 @@ def _serve_and_reconstruct(base: Any, scene: Path, out: Path) -> dict[str, Any]:
 
     from export.bundle import ExportSettings, export_bundles
     from runtime.blocks import BlockSpec, BlockStep
-    from runtime.bundle import load_bundle
+    from runtime.bundle import MIDDLE_MODEL, load_bundle
     from runtime.client import KServeClient, StreamMiddle
     from runtime.device import Reconstructor, write_images
     from runtime.events import read_events
@@ -106,7 +107,7 @@ def _serve_and_reconstruct(base: Any, scene: Path, out: Path) -> dict[str, Any]:
                             stderr=subprocess.DEVNULL)
     try:
         with KServeClient(f"http://127.0.0.1:{port}", token, retries=30, backoff_s=0.2) as client:
-            client.model_metadata("middle")
+            client.model_metadata(MIDDLE_MODEL)
             rec = Reconstructor(load_bundle(dev), StreamMiddle(client))
             events = read_events(scene).events
             blocks = [b for _, b in zip(range(3), rec.iter_images([events]), strict=False)]
@@ -123,37 +124,34 @@ def _serve_and_reconstruct(base: Any, scene: Path, out: Path) -> dict[str, Any]:
         proc.wait(10)
 
 
-def _filter_people(scene: Path) -> dict[str, float]:
-    """Sensor filter on a scene with faces: how much it changes voxels on faces vs elsewhere."""
+def _filter_people(scene: Path, base: Any, out: Path) -> dict[str, Any]:
+    """The sensor-level audit on the scene with faces (no localization: 2 s are too short to
+    map): face sharpness and SSIM faces vs background for the default filter, and its speed."""
     from runtime.blocks import BlockSpec, BlockStep
     from runtime.events import read_events
-    from runtime.scene import load_scene
     from runtime.sensor_filter import FilterConfig
     from runtime.windows import iter_blocks
+    from toolkit.audit_sensor import Variant, audit_sensor
 
-    sc = load_scene(scene)
-    import cv2
-
-    masks = [cv2.imread(str(scene / f"masks/mask_{i:08d}.png"), 0) for i in range(len(sc.frame_paths))]
+    res = audit_sensor(scene, base, variants=[Variant("no filter", None),
+                                              Variant("default", FilterConfig())],
+                       localize=False, work=out / "audit-sensor", figures=out / "audit-sensor" / "fig",
+                       show_progress=False)
+    row = res["rows"][1]
     ev = read_events(scene).events
-    on_face, off_face, times = [], [], []
-    step = BlockStep(BlockSpec(sensor_filter=FilterConfig()), sc.width, sc.height)
+    step = BlockStep(BlockSpec(sensor_filter=FilterConfig()), 240, 180)
+    times = []
     for block in iter_blocks(step.windows([ev]), step.spec.unroll):
         vol = step.volume(block)
         t0 = time.perf_counter()
-        filt = step.from_volume(vol).reshape(vol.shape)
+        step.from_volume(vol)
         times.append(time.perf_counter() - t0)
-        t_mid = 0.5 * (block[0]["t"][0] + block[-1]["t"][-1])
-        mask = masks[int(np.argmin(np.abs(sc.frame_times_us - t_mid)))] > 0
-        change = np.abs(filt - vol).sum(0)
-        mass = np.abs(vol).sum(0) + 1e-9
-        on_face.append(change[mask].sum() / mass[mask].sum())
-        off_face.append(change[~mask].sum() / mass[~mask].sum())
     warm = times[1:] or times  # the first call also loads the compiled kernels
-    return {"blocks": len(times), "ms_per_block": round(1e3 * float(np.median(warm)), 2),
-            "first_block_ms": round(1e3 * times[0], 1),
-            "relative_change_on_faces": round(float(np.mean(on_face)), 3),
-            "relative_change_elsewhere": round(float(np.mean(off_face)), 3)}
+    return {"filter": FilterConfig().variant, "face_blocks": row["face_blocks"],
+            "face_sharpness_ratio": round(row["sharpness_ratio"], 3),
+            "ssim_faces": round(row["ssim_face"], 3), "ssim_background": round(row["ssim_bg"], 3),
+            "ms_per_block": round(1e3 * float(np.median(warm)), 2),
+            "first_block_ms": round(1e3 * times[0], 1), "figures": str(out / "audit-sensor" / "fig")}
 
 
 def _private_mechanics(scene: Path, out: Path) -> dict[str, Any]:
@@ -175,8 +173,8 @@ def _private_mechanics(scene: Path, out: Path) -> dict[str, Any]:
                               ExportSettings(width=240, height=180, codec="int8"), watermark=wm)
     secrets = weights_of(dev / "front.onnx") + weights_of(dev / "rear.onnx")
     blobs = [p.read_bytes() for p in srv.rglob("*") if p.is_file()]
-    leaked = any(s in b for s in secrets for b in blobs) or any(
-        wm.tobytes()[:256] in b for b in blobs)  # type: ignore[union-attr]
+    assert wm is not None  # the tiny run trains with a watermark
+    leaked = any(s in b for s in secrets for b in blobs) or any(wm.tobytes()[:256] in b for b in blobs)
     return {"epochs": len(log), "last_epoch": {k: round(v, 4) for k, v in log[-1].items()},
             "server_bundle_holds_device_secrets": leaked, "device_bundle": str(dev),
             "server_bundle": str(srv)}

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +24,7 @@ from runtime.errors import EvtoolError
 from runtime.features import extract_sift
 from runtime.geometry import align_sim3_with_rotations, invert_pose, pose_errors, qvec_wxyz_to_rotmat
 from runtime.localizer import Localizer
-from runtime.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE
+from runtime.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE, MapInfo
 from runtime.scene import load_scene
 from toolkit.models.e2vid import E2VIDRecurrent
 from toolkit.reference_map import EventImages, Images, frame_images, make_map
@@ -80,18 +81,46 @@ def evaluate(scene: str | Path, *, model: E2VIDRecurrent | None = None, mode: st
     return result
 
 
-def evaluate_images(scene: Path, ref: Images, qry: Images, work: Path, *,
-                    matcher: str = DEFAULT_MATCHER, max_reference: int = DEFAULT_MAX_REFERENCE,
-             guided: bool = True
-                    ) -> dict[str, Any]:
-    """Map ``ref``, localize ``qry``, and score both against the scene's ground truth."""
+@dataclass(frozen=True)
+class AlignedMap:
+    """A map built from reference images and its Sim3 to the ground truth (map -> world), with
+    the reference cameras' own errors after it (how straight the map is)."""
+
+    root: Path
+    info: MapInfo
+    scale: float
+    rotation: np.ndarray
+    translation: np.ndarray
+    camera_t_err: np.ndarray
+    camera_r_err: np.ndarray
+
+    def summary(self) -> dict[str, Any]:
+        t, r = self.camera_t_err, self.camera_r_err
+        return {"num_reference": self.info.num_images, "num_registered": self.info.num_registered,
+                "num_points3D": self.info.num_points3D, "sim3_scale": self.scale,
+                "sim3_cameras": len(t),
+                "map_t_err_median_m": float(np.median(t)), "map_t_err_max_m": float(np.max(t)),
+                "map_r_err_median_deg": float(np.median(r)), "map_r_err_max_deg": float(np.max(r))}
+
+
+def build_aligned_map(scene: Path, ref: Images, out: Path, *, matcher: str = DEFAULT_MATCHER,
+                      max_reference: int = DEFAULT_MAX_REFERENCE, guided: bool = True,
+                      overwrite: bool = False) -> AlignedMap:
+    """Map ``ref`` (images of ``scene``'s reference part) and align it to the ground truth."""
+    info = make_map(scene, ref, out, matcher, max_reference, guided, overwrite)
+    s, r_sim, t_sim, map_t, map_r = align_map(out, ref, scene)
+    return AlignedMap(out, info, s, r_sim, t_sim, map_t, map_r)
+
+
+def score_queries(amap: AlignedMap, scene: Path, qry: Images) -> dict[str, Any]:
+    """Localize ``qry`` (images of ``scene``, whose ground truth shares the map's world frame)
+    against the map; per-query errors and the paper's summary (failed queries count as misses)."""
     sc = load_scene(scene)
-    info = make_map(scene, ref, work / "map", matcher, max_reference, guided)
-    s, r_sim, t_sim, map_t, map_r = align_map(work / "map", ref, scene)
-    loc = Localizer(work / "map")
+    loc = Localizer(amap.root)
     rows = []
-    for name, t_us, img in zip(qry.names, qry.times_us, qry.images, strict=True):
-        kp, desc = extract_sift(img)
+    excluded = qry.excluded or [None] * len(qry.names)
+    for name, t_us, img, ex in zip(qry.names, qry.times_us, qry.images, excluded, strict=True):
+        kp, desc = extract_sift(img, exclude=ex)
         res = loc.localize(kp, desc)
         r_gt, c_gt = sc.pose_at(t_us)
         row: dict[str, Any] = {"name": name, "t_us": t_us, "status": res.message,
@@ -99,8 +128,8 @@ def evaluate_images(scene: Path, ref: Images, qry: Images, work: Path, *,
         if res.ok:
             r_cw = qvec_wxyz_to_rotmat(res.qvec)
             r_wc_map, c_map = invert_pose(r_cw, res.tvec)
-            c_w = s * r_sim @ c_map + t_sim
-            r_wc = r_sim @ r_wc_map
+            c_w = amap.scale * amap.rotation @ c_map + amap.translation
+            r_wc = amap.rotation @ r_wc_map
             t_err, r_err = pose_errors(r_wc, c_w, r_gt, c_gt)
             row.update(t_err_m=t_err, r_err_deg=r_err)
         else:
@@ -109,14 +138,21 @@ def evaluate_images(scene: Path, ref: Images, qry: Images, work: Path, *,
     te = np.array([x["t_err_m"] for x in rows])
     re = np.array([x["r_err_deg"] for x in rows])
     return {
-        "scene": str(scene), "num_reference": info.num_images,
-        "num_registered": info.num_registered, "num_points3D": info.num_points3D,
+        "scene": str(scene),
         "num_queries": len(rows), "num_localized": int(sum(x["status"] == "ok" for x in rows)),
         "t_err_median_m": float(np.median(te)) if len(te) else float("inf"),
         "r_err_median_deg": float(np.median(re)) if len(re) else float("inf"),
         "accuracy": float(np.mean((te < 0.1) & (re < 5.0))) if len(te) else 0.0,
-        "sim3_scale": s, "sim3_cameras": len(map_t),
-        "map_t_err_median_m": float(np.median(map_t)), "map_t_err_max_m": float(np.max(map_t)),
-        "map_r_err_median_deg": float(np.median(map_r)), "map_r_err_max_deg": float(np.max(map_r)),
         "queries": rows,
     }
+
+
+def evaluate_images(scene: Path, ref: Images, qry: Images, work: Path, *,
+                    matcher: str = DEFAULT_MATCHER, max_reference: int = DEFAULT_MAX_REFERENCE,
+                    guided: bool = True) -> dict[str, Any]:
+    """Map ``ref``, localize ``qry``, and score both against the scene's ground truth."""
+    amap = build_aligned_map(scene, ref, work / "map", matcher=matcher,
+                             max_reference=max_reference, guided=guided, overwrite=True)
+    scored = score_queries(amap, scene, qry)
+    queries = scored.pop("queries")
+    return {**scored, **amap.summary(), "queries": queries}

@@ -35,7 +35,8 @@ def events_to_voxel_addat(t: np.ndarray, x: np.ndarray, y: np.ndarray, p: np.nda
     valid = (tis + 1) < num_bins
     np.add.at(voxel, xs[valid] + ys[valid] * width + (tis[valid] + 1) * width * height,
               pols[valid] * dts[valid])
-    voxel = voxel.reshape(num_bins, height, width)
+    grid = voxel.reshape(num_bins, height, width)
+    voxel = grid  # type: ignore[assignment]  # [B, H, W] from here on
     if normalize:
         nz = voxel != 0
         nnz = nz.sum()

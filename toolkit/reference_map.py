@@ -42,6 +42,7 @@ class Images:
     names: list[str]
     times_us: list[int]
     images: list[np.ndarray]
+    excluded: list[np.ndarray | None] | None = None  # per image: no local features there
 
 
 def mode_settings(mode: str, spec: BlockSpec, watermark: np.ndarray | None
@@ -62,14 +63,18 @@ class EventImages:
 
     The paper's protocol (its ``localize.py``): the sensor filter protects the device's live
     view, so it runs on the query blocks; the map is built from unfiltered reconstructions
-    unless ``filter_reference``. The watermark (network modes) goes into both."""
+    unless ``filter_reference``. The watermark (network modes) goes into both. With
+    ``exclude_filtered`` the query features are kept out of the filter's blend mask (measured:
+    the mask is scattered over textured pixels, so too few features remain; off by default)."""
 
     def __init__(self, model: E2VIDRecurrent, mode: str, watermark: np.ndarray | None = None,
-                 spec: BlockSpec | None = None, *, filter_reference: bool = False) -> None:
+                 spec: BlockSpec | None = None, *, filter_reference: bool = False,
+                 exclude_filtered: bool = False) -> None:
         base = spec or BlockSpec(num_bins=model.cfg.num_bins)
         self.model, self.mode = model, mode
         self.spec, self.watermark = mode_settings(mode, base, watermark)
         self.filter_reference = filter_reference
+        self.exclude_filtered = exclude_filtered
 
     def steps(self, width: int, height: int) -> tuple[BlockStep, BlockStep]:
         """The block steps of the reference and of the query blocks."""
@@ -90,20 +95,24 @@ class EventImages:
         ref, qry = Images([], [], []), Images([], [], [])
         u = self.spec.unroll
 
-        def image(step: BlockStep, i: int) -> np.ndarray:
-            return self.model.reconstruct_block(torch.from_numpy(step(wins[i:i + u]))).numpy()
+        def image(step: BlockStep, i: int) -> tuple[np.ndarray, np.ndarray | None]:
+            vox, mask = step.with_mask(wins[i:i + u])
+            return self.model.reconstruct_block(torch.from_numpy(vox)).numpy(), mask
 
         for i in range(0, len(wins) - u + 1, stride):
             if wins[i + u - 1]["t"][-1] > t_cut:
                 break
             ref.names.append(f"ref_{i:05d}.png")
             ref.times_us.append(int(wins[i + u - 1]["t"][-1]))
-            ref.images.append(image(ref_step, i))
+            ref.images.append(image(ref_step, i)[0])
         first_q = next((i for i, x in enumerate(wins) if x["t"][0] > t_cut), len(wins))
+        qry.excluded = []
         for i in range(first_q, len(wins) - u + 1, u):
             qry.names.append(f"query_{i:05d}.png")
             qry.times_us.append(int(wins[i + u - 1]["t"][-1]))
-            qry.images.append(image(query_step, i))
+            img, mask = image(query_step, i)
+            qry.images.append(img)
+            qry.excluded.append(mask if self.exclude_filtered else None)
         return ref, qry
 
 

@@ -68,9 +68,11 @@ RUN_STATE = "train_state.pt"
 @dataclass(frozen=True)
 class RetrainConfig:
     epochs: int = 10
+    steps: int | None = None  # total optimizer steps; when set, the epochs follow from it
     lr: float = 1e-4
     batch_size: int = 2
     adv_weight: float = 1.0
+    adv_start: float = 0.0  # fraction of the steps trained on the reconstruction loss alone first
     distance: str = "l1ssim"
     adv: bool = True
     watermark: bool = True
@@ -91,7 +93,11 @@ class RetrainConfig:
 
 
 RETRAIN_PRESETS: dict[str, RetrainConfig] = {
-    "quick": RetrainConfig(),  # replaced by the measured CPU recipe (docs/privacy.md)
+    # the default: ~45 minutes on a 2-core laptop CPU at 240x180 (docs/privacy.md): random 64 px
+    # crops, Adam 1e-3 with warm-up and cosine decay, 1000 steps, the adversarial loss from step
+    # 600 on (from the start it stalls the reconstruction: docs/privacy.md)
+    "quick": RetrainConfig(steps=1000, lr=1e-3, batch_size=2, crop=64, warmup_steps=20,
+                           schedule="cosine", grad_clip=1.0, adv_start=0.6),
     "paper": RetrainConfig(),  # Adam 1e-4, batch 2, 10 epochs (paper, Appendix C)
     "tiny": RetrainConfig(epochs=10, lr=1e-3, batch_size=2, unroll=4, crop=32, max_sequences=8),
 }
@@ -105,6 +111,8 @@ def retrain_config(preset: str, **overrides: Any) -> RetrainConfig:
         raise EvtoolError(f"--init must be random or public, got {cfg.init!r}")
     if cfg.schedule not in ("constant", "cosine"):
         raise EvtoolError(f"the learning-rate schedule must be constant or cosine, got {cfg.schedule!r}")
+    if not 0 <= cfg.adv_start < 1:
+        raise EvtoolError("adv_start is the fraction of steps before the adversarial loss, in [0, 1)")
     if not 0 < cfg.reference_fraction <= 1:
         raise EvtoolError("the reference fraction must be in (0, 1]")
     if cfg.stride is not None and cfg.stride < 1:
@@ -187,9 +195,10 @@ class _Trainer:
         self.d = _distance(cfg.distance)
         self.paths = SplitPaths(public, private, split)
 
-    def losses(self, vox: Tensor, teacher: Tensor, wm: Tensor) -> dict[str, Tensor]:
-        """vox [T, N, B, h, w] clean voxels, teacher [T, N, 1, h, w], wm [N, B, h, w]."""
-        need_adv = self.cfg.adv and self.cfg.adv_weight > 0
+    def losses(self, vox: Tensor, teacher: Tensor, wm: Tensor, adv: bool = True) -> dict[str, Tensor]:
+        """vox [T, N, B, h, w] clean voxels, teacher [T, N, 1, h, w], wm [N, B, h, w];
+        ``adv`` False skips the adversarial terms (the reconstruction-only phase)."""
+        need_adv = adv and self.cfg.adv and self.cfg.adv_weight > 0
         self.paths.reset()
         zero = vox.new_zeros(())
         recon, adv_f, adv_r, sharp = zero, zero, zero, zero
@@ -209,17 +218,18 @@ class _Trainer:
 
 
 @torch.no_grad()
-def teacher_outputs(public: E2VIDRecurrent, seqs: np.ndarray) -> np.ndarray:
-    """F_Θ(E) of every window: [S, T, 1, H, W] (padded to the network's multiple, cropped)."""
+def teacher_outputs(public: E2VIDRecurrent, seqs: np.ndarray, batch: int = 8) -> np.ndarray:
+    """F_Θ(E) of every window: [S, T, 1, H, W] (padded to the network's multiple, cropped).
+    Sequences run ``batch`` at a time (the convolutions are faster on batches)."""
     s, t, b, h, w = seqs.shape
     pad = Padding.for_size(w, h, public.cfg.pad_multiple)
     out = np.zeros((s, t, 1, h, w), np.float32)
-    for i in range(s):
-        x = pad.pad(torch.from_numpy(seqs[i]))
+    for i in range(0, s, batch):
+        x = pad.pad(torch.from_numpy(seqs[i:i + batch]).flatten(0, 1)).unflatten(0, (-1, t))
         states = None
         for k in range(t):
-            img, states = public(x[k:k + 1], states)
-            out[i, k] = pad.crop(img)[0].numpy()
+            img, states = public(x[:, k], states)
+            out[i:i + batch, k] = pad.crop(img).numpy()
     return out
 
 
@@ -352,7 +362,8 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
         epoch, step_in_epoch, run_seed = int(st["epoch"]), int(st["step_in_epoch"]), int(st["run_seed"])
     trainer = _Trainer(public, private, split, cfg)
     steps_per_epoch = max(1, int(np.ceil(len(seqs) / cfg.batch_size)))
-    total_steps = cfg.epochs * steps_per_epoch
+    total_steps = cfg.steps or cfg.epochs * steps_per_epoch
+    epochs = int(np.ceil(total_steps / steps_per_epoch))
     steps_done = 0
     provenance = {"scene": str(scene), "sensor": [w, h], "split": list(cfg.split),
                   "kind": "private (retrained)"}
@@ -370,18 +381,20 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
             "retrain", total=total_steps, unit="steps", enabled=show_progress) as bar:
         bar.advance(epoch * steps_per_epoch + step_in_epoch)
         try:
-            while epoch < cfg.epochs:
+            while epoch < epochs:
                 order = np.random.default_rng([run_seed, epoch]).permutation(len(seqs))
                 sums: dict[str, float] = {}
-                while step_in_epoch < steps_per_epoch:
+                in_epoch = min(steps_per_epoch, total_steps - epoch * steps_per_epoch)
+                while step_in_epoch < in_epoch:
                     private.train()
                     idx = order[step_in_epoch * cfg.batch_size:(step_in_epoch + 1) * cfg.batch_size]
                     rng = np.random.default_rng([run_seed, epoch, step_in_epoch])
                     vox, tea, wmb = _crop_batch(seqs, teacher, wm, idx, cfg.crop, rng,
                                                 public.cfg.pad_multiple)
+                    step = epoch * steps_per_epoch + step_in_epoch
                     for g in opt.param_groups:
-                        g["lr"] = _lr(cfg, epoch * steps_per_epoch + step_in_epoch, total_steps)
-                    terms = trainer.losses(vox, tea, wmb)
+                        g["lr"] = _lr(cfg, step, total_steps)
+                    terms = trainer.losses(vox, tea, wmb, adv=step >= cfg.adv_start * total_steps)
                     opt.zero_grad()
                     terms["total"].backward()
                     if cfg.grad_clip:
@@ -399,7 +412,8 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
                         return out / RUN_MODEL
                 private.eval()
                 measures = privacy_measures(public, private, split, seqs, teacher, wm)
-                entry = {"epoch": epoch + 1, **{k: v / steps_per_epoch for k, v in sums.items()},
+                entry = {"epoch": epoch + 1, "steps": epoch * steps_per_epoch + in_epoch,
+                         **{k: v / max(1, in_epoch) for k, v in sums.items()},
                          **measures, "elapsed_s": round(time.perf_counter() - t0, 1)}
                 log.write(json.dumps(entry) + "\n")
                 log.flush()

@@ -25,10 +25,9 @@ from typing import Any
 
 import numpy as np
 import torch
-import yaml
 
 from runtime.errors import EvtoolError
-from runtime.outputs import write_private
+from runtime.outputs import read_yaml_mapping, write_private
 from runtime.watermark import WATERMARK_FILE, load_watermark
 from toolkit.models.e2vid import E2VIDConfig, E2VIDRecurrent
 
@@ -171,12 +170,8 @@ def load_run_watermark(run_dir: str | Path) -> np.ndarray | None:
 def load_run_config(run: str | Path) -> dict[str, Any]:
     """A retrain run's ``config.yaml``: its settings, sensor size, block spec and split."""
     path = Path(run) / RUN_CONFIG
-    if not path.is_file():
-        raise EvtoolError(f"{run}: not a retrain run (no {RUN_CONFIG})")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise EvtoolError(f"{path}: unreadable ({e})") from None
-    if not isinstance(data, dict) or "retrain" not in data:
+    data = read_yaml_mapping(path, f"{run}: not a retrain run (no {RUN_CONFIG})",
+                             "retrain run configuration")
+    if "retrain" not in data:
         raise EvtoolError(f"{path}: not a retrain run configuration")
     return data

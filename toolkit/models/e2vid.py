@@ -194,6 +194,7 @@ class ConvGRU(nn.Module):
         self.out_gate = nn.Conv2d(input_size + hidden_size, hidden_size, kernel_size, padding=pad)
         for conv in (self.reset_gate, self.update_gate, self.out_gate):
             nn.init.orthogonal_(conv.weight)
+            assert conv.bias is not None
             nn.init.constant_(conv.bias, 0.0)
 
     def zero_state(self, x: Tensor) -> Tensor:

@@ -27,7 +27,7 @@ import torch
 from torch import Tensor, nn
 
 from runtime.errors import EvtoolError
-from toolkit.models.e2vid import E2VIDRecurrent
+from toolkit.models.e2vid import E2VIDRecurrent, RecurrentConvLayer
 
 DEFAULT_SPLIT = (2, 2)  # paper: the first two layers front, the last two rear
 
@@ -129,10 +129,11 @@ def run_layer(model: E2VIDRecurrent, layer: Layer, x: Tensor, state: tuple[Tenso
     u = model.unetrecurrent
     if layer.kind == "head":
         return u.head(x), ()
+    if layer.kind in ("conv", "lstm", "gru"):
+        enc: RecurrentConvLayer = u.encoders[layer.index]  # type: ignore[assignment]
     if layer.kind == "conv":
-        return u.encoders[layer.index].conv(x), ()
+        return enc.conv(x), ()
     if layer.kind in ("lstm", "gru"):
-        enc = u.encoders[layer.index]
         prev = (state[0], state[1]) if layer.kind == "lstm" else state[0]
         h, st = enc.step(x, prev)
         return h, (tuple(st) if isinstance(st, tuple) else (st,))
@@ -191,7 +192,7 @@ def state_shapes(model: E2VIDRecurrent, split: Split, part: str, width: int, hei
                  ) -> dict[str, tuple[int, ...]]:
     """Shapes of a part's state tensors for a (padded) ``width`` x ``height`` input."""
     base = model.cfg.base_num_channels
-    out = {}
+    out: dict[str, tuple[int, ...]] = {}
     for layer in split.part(part):
         for name in layer.state_names:
             i = layer.index
@@ -218,7 +219,8 @@ def run_layers(model: E2VIDRecurrent, lo: int, hi: int, x: Tensor,
                 x = x + skip
         st = states.get(i, ())
         if layer.state_names and not st:
-            z = model.unetrecurrent.encoders[layer.index].recurrent_block.zero_state(x)
+            enc: RecurrentConvLayer = model.unetrecurrent.encoders[layer.index]  # type: ignore[assignment]
+            z = enc.recurrent_block.zero_state(x)
             st = tuple(z) if isinstance(z, tuple) else (z,)
         x, st = run_layer(model, layer, x, st)
         if st:

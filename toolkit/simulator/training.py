@@ -36,6 +36,7 @@ def training_sequence(rng: np.random.Generator, width: int = 128, height: int = 
     rays = pixel_rays(k, width, height)
     spec = BlockSpec(num_bins=num_bins, unroll=num_windows)
     step = BlockStep(spec, width, height)
+    assert step.window.num_events is not None  # resolved for the sensor
     need = num_windows * step.window.num_events
     t0 = float(rng.uniform(0, 8.0))
     times, frames, chunks = [], [], []

@@ -1,0 +1,125 @@
+"""Privacy audits: the measures on inputs with known answers, and both audits end to end."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from toolkit import image_metrics as im
+
+torch = pytest.importorskip("torch")
+
+BASE = Path(__file__).resolve().parents[1] / "models" / "base-small.safetensors"
+
+
+def _texture(h: int = 48, w: int = 64, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.random((h, w)).astype(np.float32), (0, 0), 1.5)
+    return (img - img.min()) / (img.max() - img.min())
+
+
+def test_measures_have_the_known_answers() -> None:
+    a = _texture()
+    mask = np.zeros(a.shape, bool)
+    mask[10:30, 20:40] = True
+    # sharpness is linear in contrast: half the contrast, half the sharpness; blur lowers it
+    assert im.sharpness(0.5 * a + 0.25, mask) == pytest.approx(0.5 * im.sharpness(a, mask), rel=1e-5)
+    blurred = cv2.GaussianBlur(a, (0, 0), 2.0)
+    assert im.sharpness(blurred, mask) < 0.6 * im.sharpness(a, mask)
+    assert im.ssim(a, a) == pytest.approx(1.0) and im.ssim(a, a, mask) == pytest.approx(1.0)
+    assert im.ssim(a, blurred, mask) < 0.9
+    assert im.psnr(a, a) == float("inf") and im.mae(a, a) == 0.0
+    assert im.psnr(a, a + 0.1) == pytest.approx(20.0)
+    assert im.mae(a, a + 0.1, mask) == pytest.approx(0.1)
+    assert im.correlation(a, 3 * a + 1) == pytest.approx(1.0)
+    assert im.correlation(a, 1 - a) == pytest.approx(-1.0)
+    assert im.correlation(a, np.full_like(a, 0.5)) == 0.0
+    stack = np.stack([a, 1 - a, np.full_like(a, 0.3)])
+    np.testing.assert_allclose(im.best_constant_image(stack), np.median(stack, axis=0))
+
+
+def test_face_measures_and_summary() -> None:
+    from toolkit.audit_sensor import face_measures, summarize_faces
+
+    a = _texture()
+    mask = np.zeros(a.shape, bool)
+    mask[8:28, 10:34] = True
+    b = a.copy()
+    b[mask] = cv2.GaussianBlur(a, (0, 0), 3.0)[mask]  # blur only the "face"
+    same = summarize_faces([face_measures(a, a, mask)])
+    assert same["sharpness_ratio"] == pytest.approx(1.0) and same["ssim_face"] == pytest.approx(1.0)
+    s = summarize_faces([face_measures(a, b, mask)])
+    assert s["sharpness_ratio"] < 0.6
+    assert s["ssim_bg"] > s["ssim_face"] + 0.2  # the face changed, the background did not
+    assert s["mae_bg"] < 0.01 < s["mae_face"]
+    assert summarize_faces([])["face_blocks"] == 0
+
+
+@pytest.fixture(scope="module")
+def people(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from toolkit.simulator import preset_config, simulate_scene
+
+    return simulate_scene(tmp_path_factory.mktemp("audit") / "people",
+                          preset_config("people", duration_s=1.0, width=96, height=72, seed=5),
+                          txt=False)
+
+
+def test_sensor_audit_end_to_end(people: Path, tmp_path: Path) -> None:
+    from toolkit.audit_sensor import audit_sensor, default_variants
+    from toolkit.models.checkpoint import load_checkpoint
+
+    model, _ = load_checkpoint(BASE)
+    res = audit_sensor(people, model, variants=default_variants(), localize=False,
+                       work=tmp_path / "work", figures=tmp_path / "fig", show_progress=False)
+    rows = {r["variant"].split(" ")[0]: r for r in res["rows"]}
+    assert res["face_blocks"] >= 2
+    assert rows["no"]["sharpness_ratio"] == pytest.approx(1.0)
+    assert rows["no"]["ssim_face"] == pytest.approx(1.0)
+    # the published filter scrambles the masked voxels: the faces lose sharpness
+    assert rows["reference-code"]["sharpness_ratio"] < 0.95
+    assert rows["reference-code"]["ssim_face"] < 0.95
+    assert list((tmp_path / "fig").glob("faces_*.png"))
+    assert (tmp_path / "work" / "audit_sensor.json").is_file()
+
+
+@pytest.fixture(scope="module")
+def rooms(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A 64x48 room recorded for 3 s and two public scenes (other rooms) for the attacker."""
+    from toolkit.simulator import preset_config, simulate_scene
+
+    tmp = tmp_path_factory.mktemp("rooms")
+    out = {"room": simulate_scene(tmp / "room", preset_config("room", duration_s=3.0, width=64,
+                                                              height=48, seed=21), txt=False)}
+    for i, seed in enumerate((22, 23)):
+        out[f"public{i}"] = simulate_scene(tmp / f"public{i}", preset_config(
+            "room", duration_s=1.5, width=64, height=48, seed=seed), txt=False)
+    out["tmp"] = tmp
+    return out
+
+
+def test_network_audit_attacks_work_on_the_unprotected_base(rooms: dict[str, Path]) -> None:
+    from toolkit.audit_network import attack_config, audit_network
+    from toolkit.retrain import retrain, retrain_config
+
+    run = rooms["tmp"] / "run"
+    retrain(rooms["room"], BASE, run, retrain_config("tiny", seed=0, epochs=1, max_sequences=2),
+            show_progress=False)
+    res = audit_network([run], [rooms["public0"], rooms["public1"]],
+                        cfg=attack_config("tiny"), work=rooms["tmp"] / "audit",
+                        figures=rooms["tmp"] / "fig", show_progress=False)
+    const = res["reference"]["constant"]
+    vanilla, barely = res["rows"]
+    assert vanilla["row"].startswith("vanilla") and barely["row"] == "full"
+    # Θ' = Θ: the legitimate output is F_Θ itself, and the server's swap (public rear on the
+    # middle's output, without the device's head skip) recovers the view
+    assert vanilla["legitimate"]["mae"] < 1e-6
+    assert vanilla["swap"]["mae"] < 0.5 * const["mae"] and vanilla["swap"]["corr"] > 0.8
+    assert vanilla["validated"]["swap"]
+    assert not vanilla["effective"]  # an unprotected network is not a protection
+    # one epoch on two sequences: the private output is not useful, and the audit says so
+    assert not barely["effective"]
+    assert any("legitimate output is not useful" in w for w in barely["why_not"])
+    assert list((rooms["tmp"] / "fig").glob("attacks_*.png"))

@@ -1,0 +1,234 @@
+"""``evtool audit sensor``: does the sensor-level filter blur faces while keeping localization?
+(paper Table sensor_eval (a), (b) and Appendix Tables A.2, A.3).
+
+For a scene with people and known face masks (the simulator's ``people`` preset writes them),
+every block is reconstructed by the public network from unfiltered and from filtered voxels
+(each filter variant through the one block step), and compared:
+
+- **face sharpness**: mean Sobel magnitude inside the face mask of the block's last moment,
+  filtered / unfiltered (paper: 0.0475 / 0.0956 = 0.50);
+- **faces vs background**: PSNR, SSIM and MAE between the filtered and the unfiltered
+  reconstruction, inside the face masks and outside them (paper: SSIM 0.36 on faces, 0.67 on the
+  background; the filter should change faces much more than the room);
+- **localization with the filter**, the paper's protocol (its ``localize.py``): the map is built
+  once from unfiltered reconstructions of the reference part (of ``map_scene`` when given, e.g.
+  the same room recorded without people, as the paper's human scenes use references captured in
+  normal conditions), and only the queries are filtered; t/R errors and accuracy per variant
+  next to the unfiltered queries.
+
+Face detection: the paper counts faces with MTCNN (FaceNet). OpenCV 5 (the version installed
+here) no longer ships the Haar cascades the issue suggested, and no detector weights can be
+fetched at run time, so the audit scores the ground-truth masks; the protocol the paper uses for
+sharpness (crops from detections on the unfiltered image) is what the masks give exactly.
+
+Output: a dict (and ``--json``) with one row per variant, and with ``figures`` side-by-side face
+crops (unfiltered | each variant) as PNGs.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from runtime.blocks import BlockSpec, BlockStep
+from runtime.errors import EvtoolError
+from runtime.events import open_events
+from runtime.progress import progress
+from runtime.scene import load_scene
+from runtime.sensor_filter import FilterConfig
+from toolkit import image_metrics as im
+from toolkit.eval_localize import build_aligned_map, score_queries
+from toolkit.models.e2vid import E2VIDRecurrent
+from toolkit.reference_map import EventImages, Images
+
+MIN_FACE_PIXELS = 150  # a block counts as "with a face" when its mask covers this many pixels
+
+
+@dataclass(frozen=True)
+class Variant:
+    label: str
+    config: FilterConfig | None  # None: no filter (the reference row)
+
+
+def paper_variants() -> list[Variant]:
+    """The rows of Tables sensor_eval (a), A.2 and A.3, plus the published code's filter."""
+    fc = FilterConfig.for_variant
+    return [
+        Variant("no filter", None),
+        Variant("paper (median 13, reflect 23)", fc("paper")),
+        Variant("reference-code (published)", fc("reference-code")),
+        Variant("w/o blending", fc("no-blend")),
+        Variant("w/o max reflection", fc("no-reflect")),
+        Variant("w/o median", fc("no-median")),
+        Variant("gaussian 5x5x5", fc("gaussian")),
+        Variant("mean 5x5x5", fc("mean")),
+        Variant("median 21", fc("paper", median=21)),
+        Variant("median 7", fc("paper", median=7)),
+        Variant("reflect 31", fc("paper", reflect=31)),
+        Variant("reflect 11", fc("paper", reflect=11)),
+    ]
+
+
+def default_variants() -> list[Variant]:
+    """The reference row and the two candidate defaults (the paper's formula, the code's)."""
+    return [v for v in paper_variants() if v.label.startswith(("no filter", "paper", "reference"))]
+
+
+def face_measures(unfiltered: np.ndarray, filtered: np.ndarray, mask: np.ndarray) -> dict[str, float]:
+    """One block: sharpness of the face region in both images, and PSNR / SSIM / MAE between
+    them inside and outside the face mask."""
+    bg = ~mask
+    return {"sharp_face_unfiltered": im.sharpness(unfiltered, mask),
+            "sharp_face_filtered": im.sharpness(filtered, mask),
+            "sharp_bg_unfiltered": im.sharpness(unfiltered, bg),
+            "sharp_bg_filtered": im.sharpness(filtered, bg),
+            "psnr_face": im.psnr(filtered, unfiltered, mask), "psnr_bg": im.psnr(filtered, unfiltered, bg),
+            "ssim_face": im.ssim(filtered, unfiltered, mask), "ssim_bg": im.ssim(filtered, unfiltered, bg),
+            "mae_face": im.mae(filtered, unfiltered, mask), "mae_bg": im.mae(filtered, unfiltered, bg)}
+
+
+def summarize_faces(per_block: list[dict[str, float]]) -> dict[str, float]:
+    """Means over the blocks with a face; the sharpness ratio is a ratio of means (as the
+    paper's table reports mean sharpness per condition)."""
+    if not per_block:
+        return {"face_blocks": 0}
+    def mean(key: str) -> float:
+        vals = [b[key] for b in per_block if np.isfinite(b[key])]
+        return float(np.mean(vals)) if vals else float("inf")  # PSNR of identical images
+
+    out: dict[str, float] = {k: mean(k) for k in per_block[0]}
+    out["face_blocks"] = len(per_block)
+    out["sharpness_ratio"] = out["sharp_face_filtered"] / max(out["sharp_face_unfiltered"], 1e-12)
+    out["bg_sharpness_ratio"] = out["sharp_bg_filtered"] / max(out["sharp_bg_unfiltered"], 1e-12)
+    out["ssim_gap"] = out["ssim_bg"] - out["ssim_face"]
+    return out
+
+
+def _crop_box(mask: np.ndarray, margin: int = 4) -> tuple[slice, slice]:
+    ys, xs = np.nonzero(mask)
+    h, w = mask.shape
+    return (slice(max(0, ys.min() - margin), min(h, ys.max() + margin + 1)),
+            slice(max(0, xs.min() - margin), min(w, xs.max() + margin + 1)))
+
+
+def _save_crops(path: Path, unfiltered: np.ndarray, filtered: list[np.ndarray], mask: np.ndarray) -> None:
+    import cv2
+
+    sy, sx = _crop_box(mask)
+    tiles = [unfiltered[sy, sx]] + [f[sy, sx] for f in filtered]
+    gap = np.ones((tiles[0].shape[0], 3), np.float32)
+    row = np.concatenate([x for t in tiles for x in (t, gap)][:-1], axis=1)
+    big = cv2.resize(row, None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST)
+    cv2.imwrite(str(path), np.clip(np.rint(big * 255), 0, 255).astype(np.uint8))
+
+
+def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Variant] | None = None,
+                 map_scene: str | Path | None = None, work: str | Path | None = None,
+                 figures: str | Path | None = None, localize: bool = True, fraction: float = 0.7,
+                 max_blocks: int | None = None, show_progress: bool | None = None,
+                 exclude_check: bool = False) -> dict[str, Any]:
+    """Run the sensor-level audit; returns the rows (one per variant) and the settings.
+    ``exclude_check``: also localize with the device's features kept out of the blend mask."""
+    scene = Path(scene)
+    sc = load_scene(scene)
+    if not sc.has_masks and not localize:
+        raise EvtoolError(f"{scene}: without face masks (masks.txt; the simulator's people preset "
+                          "writes them) only the localization cost can be audited")
+    variants = variants or default_variants()
+    work = Path(work) if work is not None else scene / "audit-sensor"
+    work.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    src = open_events(scene)
+    w, h = src.width, src.height
+    ev = src.read().events
+    spec = BlockSpec(num_bins=model.cfg.num_bins)
+    base_step = BlockStep(spec, w, h)
+    wins = list(base_step.windows([ev]))
+    u = base_step.spec.unroll
+    starts = list(range(0, len(wins) - u + 1, u))[:max_blocks]
+    if not starts:
+        raise EvtoolError(f"{scene}: fewer than {u} windows")
+    t_cut = ev["t"][0] + fraction * (ev["t"][-1] - ev["t"][0])
+    ends = [int(wins[i + u - 1]["t"][-1]) for i in starts]
+    masks = ([sc.mask_at(t) for t in ends] if sc.has_masks
+             else [np.zeros((h, w), bool) for _ in ends])  # no faces to score: localization only
+    vols = [base_step.volume(wins[i:i + u]) for i in starts]
+
+    def images(config: FilterConfig | None) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
+        step = BlockStep(spec.with_filter(config), w, h)
+        out, masks = [], []
+        for v in vols:
+            vox, m = step.from_volume_and_mask(v)
+            out.append(model.reconstruct_block(torch.from_numpy(vox)).numpy())
+            masks.append(m)
+        return out, masks
+
+    amap = None
+    if localize:
+        mscene = Path(map_scene) if map_scene is not None else scene
+        ref, _ = EventImages(model, "none").reference_and_queries(mscene, fraction, 3)
+        amap = build_aligned_map(mscene, ref, work / "map", overwrite=True)
+    rows, recon, blend = [], {}, {}
+    with progress("sensor audit", total=len(variants), unit="variants", enabled=show_progress) as bar:
+        for v in variants:
+            recon[v.label], blend[v.label] = images(v.config)
+            bar.advance(1)
+    plain = recon[variants[0].label] if variants[0].config is None else images(None)[0]
+    face_idx = [i for i, m in enumerate(masks) if m.sum() >= MIN_FACE_PIXELS]
+    for v in variants:
+        row: dict[str, Any] = {"variant": v.label,
+                               "filter": None if v.config is None else v.config.__dict__.copy()}
+        row.update(summarize_faces([face_measures(plain[i], recon[v.label][i], masks[i])
+                                    for i in face_idx]))
+        if amap is not None:
+            q = [i for i, t in zip(range(len(starts)), starts, strict=True)
+                 if wins[t]["t"][0] > t_cut]
+            names, times = [f"query_{starts[i]:05d}.png" for i in q], [ends[i] for i in q]
+            imgs = [recon[v.label][i] for i in q]
+            loc = score_queries(amap, scene, Images(names, times, imgs))
+            row.update({k: loc[k] for k in ("num_queries", "num_localized", "t_err_median_m",
+                                            "r_err_median_deg", "accuracy")})
+            row["blend_mask_coverage"] = float(np.mean([m.mean() for m in blend[v.label] if m is not None])
+                                               if v.config is not None else 0.0)
+            if v.config is not None and exclude_check:  # features kept out of the blend mask
+                outside = score_queries(amap, scene, Images(names, times, imgs,
+                                                            [blend[v.label][i] for i in q]))
+                row["accuracy_features_outside_mask"] = outside["accuracy"]
+        rows.append(row)
+    if figures is not None:
+        fig = Path(figures)
+        fig.mkdir(parents=True, exist_ok=True)
+        for n, i in enumerate(face_idx[:: max(1, len(face_idx) // 6)][:6]):
+            _save_crops(fig / f"faces_{n}.png", plain[i], [recon[v.label][i] for v in variants
+                                                           if v.config is not None], masks[i])
+        (fig / "faces_legend.txt").write_text(
+            "left to right: unfiltered, " + ", ".join(v.label for v in variants if v.config) + "\n")
+    result = {"scene": str(scene), "map_scene": str(map_scene or scene), "blocks": len(starts),
+              "face_blocks": len(face_idx), "min_face_pixels": MIN_FACE_PIXELS,
+              "map": amap.summary() if amap is not None else None, "rows": rows,
+              "seconds": round(time.perf_counter() - t0, 1)}
+    (work / "audit_sensor.json").write_text(json.dumps(result, indent=2, default=float))
+    return result
+
+
+def format_table(result: dict[str, Any]) -> list[list[str]]:
+    """Rows for printing: variant, localization, face sharpness ratio, SSIM faces / background."""
+    out = []
+    for r in result["rows"]:
+        loc = (f"{r['accuracy']:.2f} ({r['num_localized']}/{r['num_queries']})"
+               if "accuracy" in r else "-")
+        errs = (f"{r['t_err_median_m']:.3f} / {r['r_err_median_deg']:.2f}"
+                if "t_err_median_m" in r else "-")
+        if r.get("face_blocks"):
+            faces = [f"{r['sharpness_ratio']:.2f}", f"{r['ssim_face']:.2f} / {r['ssim_bg']:.2f}",
+                     f"{r['psnr_face']:.1f} / {r['psnr_bg']:.1f}"]
+        else:
+            faces = ["-", "-", "-"]
+        out.append([r["variant"], loc, errs, *faces])
+    return out
