@@ -23,18 +23,23 @@ WATERMARK_FILE = "watermark.npy"
 _DOMAIN = 0x5EC7E7  # separates the watermark's stream from any other use of a seed
 
 
-def _draw(shape: tuple[int, int, int], seed: int) -> np.ndarray:
-    return np.random.default_rng([seed, _DOMAIN]).standard_normal(shape).astype(np.float32)
+def _draw(shape: tuple[int, int, int], seed: int, std: float) -> np.ndarray:
+    if not (np.isfinite(std) and std > 0):
+        raise EvtoolError(f"the watermark's standard deviation must be > 0, got {std}")
+    rng = np.random.default_rng([seed, _DOMAIN])
+    return (rng.standard_normal(shape) * std).astype(np.float32)
 
 
-def make_watermark(num_bins: int, height: int, width: int) -> np.ndarray:
-    """A fresh secret watermark ``[B, H, W]`` float32 from 128 bits of ``os.urandom``."""
-    return _draw((num_bins, height, width), int.from_bytes(os.urandom(16), "little"))
+def make_watermark(num_bins: int, height: int, width: int, std: float = 1.0) -> np.ndarray:
+    """A fresh secret watermark ``[B, H, W]`` float32, N(0, std²), from 128 bits of
+    ``os.urandom``."""
+    return _draw((num_bins, height, width), int.from_bytes(os.urandom(16), "little"), std)
 
 
-def make_test_watermark(num_bins: int, height: int, width: int, seed: int) -> np.ndarray:
+def make_test_watermark(num_bins: int, height: int, width: int, seed: int,
+                        std: float = 1.0) -> np.ndarray:
     """A reproducible watermark for tests and benchmarks. Not secret: never ship one."""
-    return _draw((num_bins, height, width), seed)
+    return _draw((num_bins, height, width), seed, std)
 
 
 def save_watermark(path: str | Path, watermark: np.ndarray) -> Path:

@@ -83,6 +83,12 @@ def test_watermark_secret_and_ablation(runs: dict[str, Path], data: dict[str, Pa
 
     assert not np.array_equal(make_watermark(5, 4, 4), make_watermark(5, 4, 4))
     np.testing.assert_array_equal(make_test_watermark(5, 4, 4, 3), make_test_watermark(5, 4, 4, 3))
+    # --watermark-std scales the same draw; a non-positive scale is refused
+    np.testing.assert_allclose(make_test_watermark(5, 4, 4, 3, std=0.3),
+                               0.3 * make_test_watermark(5, 4, 4, 3), rtol=1e-6)
+    assert abs(make_watermark(5, 64, 64, std=0.3).std() - 0.3) < 0.01
+    with pytest.raises(EvtoolError, match="standard deviation"):
+        make_watermark(5, 4, 4, std=0.0)
 
 
 def test_training_seed_does_not_fix_the_watermark(data: dict[str, Path]) -> None:

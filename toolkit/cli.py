@@ -418,6 +418,8 @@ def retrain(
     distance: Annotated[str | None, typer.Option(help="l1ssim | lpips")] = None,
     no_adv: Annotated[bool, typer.Option("--no-adv", help="Ablation: no adversarial loss.")] = False,
     no_watermark: Annotated[bool, typer.Option("--no-watermark", help="Ablation: no watermark.")] = False,
+    watermark_std: Annotated[float | None, typer.Option(
+        "--watermark-std", min=1e-3, help="Watermark N(0, std²) (paper: 1; docs/privacy.md).")] = None,
     seed: Annotated[int | None, typer.Option(
         help="Seed for order and crops (the watermark stays secret: os.urandom).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out.")] = False,
@@ -434,7 +436,7 @@ def retrain(
                          max_sequences=max_sequences, reference_fraction=reference_fraction,
                          init=init, adv_weight=adv_weight, adv_start=adv_start, distance=distance,
                          adv=False if no_adv else None, watermark=False if no_watermark else None,
-                         seed=seed, device=device)
+                         watermark_std=watermark_std, seed=seed, device=device)
     path = run(scene, base, out, cfg, resume=resume, allow_unsafe=unsafe_load)
     typer.echo(f"wrote {path} (watermark: {out / 'watermark.npy'}, keep it on the device)")
 

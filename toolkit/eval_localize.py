@@ -71,7 +71,7 @@ def evaluate(scene: str | Path, *, model: E2VIDRecurrent | None = None, mode: st
         if model is None:
             raise EvtoolError("give a model (or --baseline intensity)")
         ref, qry = EventImages(model, mode, watermark, spec).reference_and_queries(
-            scene, fraction, stride)
+            scene, fraction, stride, max_reference)
     t_images = time.perf_counter() - t0
     result = evaluate_images(scene, ref, qry, work, matcher=matcher,
                              max_reference=max_reference, guided=guided)

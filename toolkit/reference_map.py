@@ -83,10 +83,13 @@ class EventImages:
                else BlockStep(self.spec.with_filter(None), width, height, self.watermark))
         return ref, query
 
-    def reference_and_queries(self, scene: Path, fraction: float, stride: int
+    def reference_and_queries(self, scene: Path, fraction: float, stride: int,
+                              max_reference: int | None = DEFAULT_MAX_REFERENCE
                               ) -> tuple[Images, Images]:
         """Reference blocks (a new one every ``stride`` windows) ending in the first
-        ``fraction`` of the sequence, and non-overlapping query blocks after it."""
+        ``fraction`` of the sequence, at most ``max_reference`` of them evenly spaced (the ones
+        :func:`make_map` keeps; the others are never reconstructed), and non-overlapping query
+        blocks after it."""
         src = open_events(scene)
         ref_step, query_step = self.steps(src.width, src.height)
         ev = src.read().events
@@ -99,9 +102,10 @@ class EventImages:
             vox, mask = step.with_mask(wins[i:i + u])
             return self.model.reconstruct_block(torch.from_numpy(vox)).numpy(), mask
 
-        for i in range(0, len(wins) - u + 1, stride):
-            if wins[i + u - 1]["t"][-1] > t_cut:
-                break
+        starts = [i for i in range(0, len(wins) - u + 1, stride) if wins[i + u - 1]["t"][-1] <= t_cut]
+        if max_reference is not None:
+            starts = [starts[k] for k in evenly_spaced(len(starts), max_reference)]
+        for i in starts:
             ref.names.append(f"ref_{i:05d}.png")
             ref.times_us.append(int(wins[i + u - 1]["t"][-1]))
             ref.images.append(image(ref_step, i)[0])
@@ -114,6 +118,13 @@ class EventImages:
             qry.images.append(img)
             qry.excluded.append(mask if self.exclude_filtered else None)
         return ref, qry
+
+
+def evenly_spaced(n: int, k: int) -> list[int]:
+    """At most ``k`` of the indices ``0..n-1``, evenly spaced, first and last included."""
+    if n <= k:
+        return list(range(n))
+    return [int(i) for i in np.linspace(0, n - 1, k).round().astype(int)]
 
 
 def frame_images(scene: Path, fraction: float, stride: int = 1) -> tuple[Images, Images]:
@@ -140,7 +151,7 @@ def make_map(scene: Path, ref: Images, out: str | Path, matcher: str = DEFAULT_M
              overwrite: bool = False) -> MapInfo:
     """Map ``ref`` (subsampled to ``max_reference``) with the scene's intrinsics."""
     if len(ref.names) > max_reference:  # exhaustive matching is quadratic: subsample evenly
-        keep = np.linspace(0, len(ref.names) - 1, max_reference).round().astype(int)
+        keep = evenly_spaced(len(ref.names), max_reference)
         ref.names[:] = [ref.names[i] for i in keep]
         ref.times_us[:] = [ref.times_us[i] for i in keep]
         ref.images[:] = [ref.images[i] for i in keep]

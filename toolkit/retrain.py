@@ -76,6 +76,7 @@ class RetrainConfig:
     distance: str = "l1ssim"
     adv: bool = True
     watermark: bool = True
+    watermark_std: float = 1.0  # the paper's N(0, 1); docs/privacy.md measures smaller ones
     split: tuple[int, int] = DEFAULT_SPLIT
     reference_fraction: float = 0.7
     unroll: int = DEFAULT_UNROLL
@@ -336,8 +337,8 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
 
         wm = load_watermark(out / WATERMARK_FILE, shape)
     else:
-        wm = (make_watermark(*shape) if cfg.test_watermark_seed is None
-              else make_test_watermark(*shape, seed=cfg.test_watermark_seed))
+        wm = (make_watermark(*shape, std=cfg.watermark_std) if cfg.test_watermark_seed is None
+              else make_test_watermark(*shape, seed=cfg.test_watermark_seed, std=cfg.watermark_std))
         save_watermark(out / WATERMARK_FILE, wm)
     if not resume:
         (out / RUN_CONFIG).write_text(yaml.safe_dump({
