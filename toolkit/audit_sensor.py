@@ -162,12 +162,12 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
 
     def images(config: FilterConfig | None) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
         step = BlockStep(spec.with_filter(config), w, h)
-        out, masks = [], []
+        out, blends = [], []
         for v in vols:
             vox, m = step.from_volume_and_mask(v)
             out.append(model.reconstruct_block(torch.from_numpy(vox)).numpy())
-            masks.append(m)
-        return out, masks
+            blends.append(m)
+        return out, blends
 
     amap = None
     if localize:
@@ -181,15 +181,14 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
             bar.advance(1)
     plain = recon[variants[0].label] if variants[0].config is None else images(None)[0]
     face_idx = [i for i, m in enumerate(masks) if m.sum() >= MIN_FACE_PIXELS]
+    q = [i for i, t in enumerate(starts) if wins[t]["t"][0] > t_cut]  # the query blocks
+    names, times = [f"query_{starts[i]:05d}.png" for i in q], [ends[i] for i in q]
     for v in variants:
         row: dict[str, Any] = {"variant": v.label,
                                "filter": None if v.config is None else v.config.__dict__.copy()}
         row.update(summarize_faces([face_measures(plain[i], recon[v.label][i], masks[i])
                                     for i in face_idx]))
         if amap is not None:
-            q = [i for i, t in zip(range(len(starts)), starts, strict=True)
-                 if wins[t]["t"][0] > t_cut]
-            names, times = [f"query_{starts[i]:05d}.png" for i in q], [ends[i] for i in q]
             imgs = [recon[v.label][i] for i in q]
             loc = score_queries(amap, scene, Images(names, times, imgs))
             row.update({k: loc[k] for k in ("num_queries", "num_localized", "t_err_median_m",

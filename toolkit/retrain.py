@@ -94,8 +94,8 @@ class RetrainConfig:
 
 
 RETRAIN_PRESETS: dict[str, RetrainConfig] = {
-    # the default: ~45 minutes on a 2-core laptop CPU at 240x180 (docs/privacy.md): random 64 px
-    # crops, Adam 1e-3 with warm-up and cosine decay, 1000 steps, the adversarial loss from step
+    # the default: 33 minutes measured on this 2-core CPU, 30 s room at 240x180 (docs/privacy.md): 64 px
+    # random crops, Adam 1e-3 with warm-up and cosine decay, 1000 steps, the adversarial loss from step
     # 600 on (from the start it stalls the reconstruction: docs/privacy.md)
     "quick": RetrainConfig(steps=1000, lr=1e-3, batch_size=2, crop=64, warmup_steps=20,
                            schedule="cosine", grad_clip=1.0, adv_start=0.6),
