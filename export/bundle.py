@@ -123,6 +123,7 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
     tensors = {p: {"inputs": [s.to_dict() for s in parts[p].inputs],
                    "outputs": [s.to_dict() for s in parts[p].outputs]} for p in parts}
     write_manifest(device_dir, {"kind": "device", **common, "source": source, "files": device_files,
+                                "watermark": watermark is not None,
                                 "tensors": {p: tensors[p] for p in ("front", "rear")},
                                 "wire": {"up": tensors["front"]["outputs"][0],
                                          "down": tensors["middle"]["outputs"][0]},

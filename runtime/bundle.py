@@ -4,14 +4,19 @@
 ``server/``: ``manifest.yaml``, ``middle.onnx``, ``triton/<model>/config.pbtxt`` +
 ``triton/<model>/1/model.onnx``, and ``map/`` once ``evtool map`` has run.
 
-The manifest records the format version, scene id, sensor and padded size, window / voxel /
-filter settings, the split, every tensor's name, shape and dtype, the wire codec and the
-sha256 of every file. :func:`load_bundle` verifies all of it and refuses a mismatch.
+The manifest records the format version, scene id, export id, sensor and padded size, window /
+voxel / filter settings, the split, every tensor's name, shape and dtype, the wire codec,
+whether the device holds a watermark, the sha256 of every file, and ``manifest_sha256``: the
+sha256 of the canonical (sorted-key JSON) manifest body without that field, so no field can
+change unnoticed. :func:`load_bundle` verifies all of it and refuses a mismatch, a listed
+file that is missing and a file that is not listed (except a server bundle's ``map/``, which
+``evtool map`` adds later and the localizer checks on load).
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,9 +28,11 @@ from runtime.errors import EvtoolError
 from runtime.outputs import read_yaml_mapping
 from runtime.watermark import WATERMARK_FILE, load_watermark
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: manifest_sha256, every file listed, the watermark flag
 MANIFEST = "manifest.yaml"
 MIDDLE_MODEL = "middle"  # the middle's model name on the wire (evtool serve and Triton)
+DIGEST = "manifest_sha256"
+LATER = {"server": ("map",)}  # directories added after export (not in the manifest)
 
 
 def sha256_file(path: Path) -> str:
@@ -78,21 +85,37 @@ class Bundle:
 
     def watermark(self) -> np.ndarray | None:
         """The device's secret watermark [B, H, W], if the manifest lists one."""
-        if WATERMARK_FILE not in self.manifest["files"]:
+        if not self.manifest.get("watermark"):
             return None
         w, h = self.sensor_size
         return load_watermark(self.root / WATERMARK_FILE, (self.num_bins, h, w))
 
 
+def manifest_digest(manifest: dict[str, Any]) -> str:
+    body = {k: v for k, v in manifest.items() if k != DIGEST}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def _present(root: Path, kind: str) -> set[str]:
+    later = LATER.get(kind, ())
+    return {p.relative_to(root).as_posix() for p in root.rglob("*")
+            if (p.is_file() or p.is_symlink()) and p.name != MANIFEST
+            and p.relative_to(root).parts[0] not in later}
+
+
 def write_manifest(root: Path, manifest: dict[str, Any]) -> Path:
-    """Hash every listed file and write ``manifest.yaml``."""
+    """Hash every listed file and the manifest body, and write ``manifest.yaml``."""
     files = {}
     for name in manifest["files"]:
         p = root / name
         if not p.is_file():
             raise EvtoolError(f"{root}: bundle file {name} is missing")
         files[name] = sha256_file(p)
+    extra = _present(root, str(manifest["kind"])) - set(files)
+    if extra:
+        raise EvtoolError(f"{root}: files not in the bundle's manifest: {', '.join(sorted(extra))}")
     out = dict(manifest, files=files, format_version=FORMAT_VERSION)
+    out[DIGEST] = manifest_digest(out)
     path = root / MANIFEST
     path.write_text(yaml.safe_dump(out, sort_keys=False))
     return path
@@ -108,10 +131,24 @@ def load_bundle(root: str | Path, *, kind: str | None = None) -> Bundle:
                           f"evtool reads {FORMAT_VERSION}")
     if kind is not None and manifest.get("kind") != kind:
         raise EvtoolError(f"{root}: this is a {manifest.get('kind')!r} bundle, expected {kind!r}")
-    for key in ("sensor", "padding", "voxel", "unroll", "split", "codec", "tensors", "files"):
+    for key in ("kind", "export_id", "sensor", "padding", "voxel", "unroll", "split", "codec",
+                "tensors", "files", DIGEST):
         if key not in manifest:
             raise EvtoolError(f"{mpath}: manifest lacks {key!r}")
-    for name, digest in manifest["files"].items():
+    if manifest[DIGEST] != manifest_digest(manifest):
+        raise EvtoolError(f"{mpath}: the manifest was modified after export (its fields do not "
+                          "match manifest_sha256); re-export the bundle")
+    files = manifest["files"]
+    if not isinstance(files, dict):
+        raise EvtoolError(f"{mpath}: 'files' must map names to sha256")
+    extra = _present(root, str(manifest["kind"])) - set(files)
+    if extra:
+        raise EvtoolError(f"{root}: files not listed in the manifest: {', '.join(sorted(extra))} "
+                          "(a bundle is used only as exported)")
+    if manifest.get("watermark") and WATERMARK_FILE not in files:
+        raise EvtoolError(f"{mpath}: the bundle was exported with a watermark but does not list "
+                          f"{WATERMARK_FILE}")
+    for name, digest in files.items():
         p = root / name
         if not p.is_file():
             raise EvtoolError(f"{root}: {name} is listed in the manifest but missing")

@@ -14,6 +14,8 @@ from __future__ import annotations
 import http.client
 import json
 import logging
+import os
+import ssl
 import time
 import uuid
 from typing import Any
@@ -21,7 +23,7 @@ from urllib.parse import urlparse
 
 import numpy as np
 
-from runtime.bundle import MIDDLE_MODEL
+from runtime.bundle import MIDDLE_MODEL, Bundle
 from runtime.errors import EvtoolError
 from runtime.kserve import HEADER, Tensor, decode, encode
 
@@ -37,7 +39,9 @@ class ServerError(EvtoolError):
 
 class KServeClient:
     def __init__(self, url: str, token: str | None = None, *, timeout_s: float = 30.0,
-                 retries: int = 4, backoff_s: float = 0.25) -> None:
+                 retries: int = 4, backoff_s: float = 0.25, ca_file: str | None = None) -> None:
+        """``ca_file``: certificate(s) to trust for ``https`` (a self-signed server's PEM);
+        default: the ``EVTOOL_CA_FILE`` variable, else the system's trust store."""
         u = urlparse(url)
         if u.scheme not in ("http", "https") or not u.hostname:
             raise EvtoolError(f"server URL must look like http://host:port, got {url!r}")
@@ -45,6 +49,7 @@ class KServeClient:
         self.port = u.port or (443 if u.scheme == "https" else 80)
         self.token = token
         self.timeout_s, self.retries, self.backoff_s = timeout_s, retries, backoff_s
+        self.ca_file = ca_file or os.environ.get("EVTOOL_CA_FILE") or None
         self._conn: http.client.HTTPConnection | None = None
         self.bytes_sent = 0
         self.bytes_received = 0
@@ -65,8 +70,12 @@ class KServeClient:
 
     def _connection(self) -> http.client.HTTPConnection:
         if self._conn is None:
-            cls = http.client.HTTPSConnection if self.scheme == "https" else http.client.HTTPConnection
-            self._conn = cls(self.host, self.port, timeout=self.timeout_s)
+            if self.scheme == "https":
+                ctx = ssl.create_default_context(cafile=self.ca_file)  # verifies host and chain
+                self._conn = http.client.HTTPSConnection(self.host, self.port, timeout=self.timeout_s,
+                                                         context=ctx)
+            else:
+                self._conn = http.client.HTTPConnection(self.host, self.port, timeout=self.timeout_s)
         return self._conn
 
     def request(self, method: str, path: str, body: bytes | None = None,
@@ -125,6 +134,17 @@ class KServeClient:
         hl = hdrs.get(HEADER.lower())
         head, tensors = decode(data, int(hl) if hl is not None else None, "outputs")
         return {t.name: t.array for t in tensors}, head.get("parameters") or {}
+
+
+def check_server(client: KServeClient, device: Bundle) -> None:
+    """Refuse a server that serves another export's middle than ``device`` was exported with
+    (its model metadata carries the export id; the device's manifest is hash-checked)."""
+    meta = client.model_metadata(device.model_name)
+    theirs = (meta.get("parameters") or {}).get("export_id")
+    if theirs != device.manifest.get("export_id"):
+        raise EvtoolError(f"the server at {client.host}:{client.port} serves export {theirs!r}, the "
+                          f"device bundle {device.root} is export {device.manifest.get('export_id')!r}: "
+                          "they were not exported together")
 
 
 class StreamMiddle:

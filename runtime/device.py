@@ -67,18 +67,25 @@ class Reconstructor:
         yield from self.iter_images(open_for_bundle(path, self.bundle, width, height).chunks())
 
 
+IMAGES_LIST = "images.txt"
+
+
 def write_images(images: Iterable[BlockImage], out: str | Path) -> int:
-    """PNG per block plus ``images.txt`` (``t_end_seconds images/frame_XXXXXXXX.png``)."""
+    """PNG per block plus ``images.txt`` (``t_end_seconds images/frame_XXXXXXXX.png``).
+
+    Written into a temporary directory that replaces ``out`` only once every image is written:
+    a failed run (server gone, bad events) leaves ``out`` as it was."""
     import cv2
 
-    out = Path(out)
-    (out / "images").mkdir(parents=True, exist_ok=True)
-    lines = []
-    n = 0
-    for b in images:
-        name = f"images/frame_{b.index:08d}.png"
-        cv2.imwrite(str(out / name), np.clip(np.rint(b.image * 255), 0, 255).astype(np.uint8))
-        lines.append(f"{b.t_end_us / 1e6:.6f} {name}")
-        n += 1
-    (out / "images.txt").write_text("\n".join(lines) + ("\n" if lines else ""))
-    return n
+    from runtime.outputs import replace_on_success
+
+    with replace_on_success(out, IMAGES_LIST, what="image directory") as tmp:
+        (tmp / "images").mkdir()
+        lines = []
+        for b in images:
+            name = f"images/frame_{b.index:08d}.png"
+            if not cv2.imwrite(str(tmp / name), np.clip(np.rint(b.image * 255), 0, 255).astype(np.uint8)):
+                raise EvtoolError(f"{out}: could not write {name}")
+            lines.append(f"{b.t_end_us / 1e6:.6f} {name}")
+        (tmp / IMAGES_LIST).write_text("\n".join(lines) + ("\n" if lines else ""))
+    return len(lines)

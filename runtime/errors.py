@@ -15,6 +15,6 @@ class EventFileError(EvtoolError, ValueError):
     def __init__(self, path: str | Path, problem: str, row: int | None = None) -> None:
         self.path = str(path)
         self.row = row
-        self.problem = problem
+        self.problem = problem = " ".join(problem.split())  # one line, whatever a decoder said
         where = f"{self.path}: row {row}" if row is not None else self.path
         super().__init__(f"{where}: {problem}")

@@ -31,7 +31,9 @@ from __future__ import annotations
 
 import gzip
 import io
+import warnings
 import zipfile
+import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -52,6 +54,23 @@ DEFAULT_CHUNK = 1 << 20  # events per chunk when streaming
 FORMATS = ("ecd", "dat", "h5", "aedat4", "npz")
 
 _TIME_SCALE = {"s": 1e6, "ms": 1e3, "us": 1.0}
+
+MAX_SENSOR_SIDE = 8192
+"""Largest sensor width or height accepted (today's largest event sensors are 1280x720; the
+in-memory coordinates are uint16). Larger sizes are refused before anything is allocated."""
+
+MAX_TIME_US = 1 << 62
+"""Event times must lie in [0, 2^62) µs (about 146,000 years): negative times are refused
+(shift the recording), larger ones would overflow the int64 microseconds."""
+
+_UNREADABLE = (OSError, EOFError, ValueError, TypeError, IndexError, KeyError, zlib.error,
+               zipfile.BadZipFile)  # what decoders raise on corrupt input
+
+
+def check_sensor_size(source: str | Path, width: int, height: int) -> None:
+    if not (0 < width <= MAX_SENSOR_SIDE and 0 < height <= MAX_SENSOR_SIDE):
+        raise EventFileError(source, f"invalid sensor size {width}x{height} (each side must be "
+                             f"1..{MAX_SENSOR_SIDE})")
 
 
 @dataclass(frozen=True)
@@ -93,7 +112,8 @@ class EventValidator:
 
     Call it with raw columns (any numeric dtype) and get a structured :data:`EVENT_DTYPE`
     array back, or an :class:`EventFileError` naming file, row and problem. Checks: NaN or
-    infinite time, time going backwards (also across chunks), non-integral or out-of-sensor
+    infinite time, time outside [0, :data:`MAX_TIME_US`), time going backwards (also across
+    chunks), non-numeric columns, non-integral or out-of-sensor
     coordinates, polarity not in {+1, -1} (with ``zero_is_negative``, 0/1 encodings map 0 to
     -1, and a file that mixes 0 and -1 is refused).
     """
@@ -108,8 +128,7 @@ class EventValidator:
         zero_is_negative: bool = True,
         first_row: int = 1,
     ) -> None:
-        if width <= 0 or height <= 0:
-            raise EventFileError(source, f"invalid sensor size {width}x{height}")
+        check_sensor_size(source, width, height)
         self.source = str(source)
         self.width = int(width)
         self.height = int(height)
@@ -136,18 +155,27 @@ class EventValidator:
         n = len(t)
         if not (len(x) == len(y) == len(p) == n):
             raise EventFileError(self.source, "columns t, x, y, p have different lengths")
+        for name, col in (("t", t), ("x", x), ("y", y), ("p", p)):
+            if col.ndim != 1 or col.dtype.kind not in "iufb":
+                raise EventFileError(self.source, f"column {name} must be a 1-D array of numbers, "
+                                     f"got {col.dtype} {list(col.shape)}")
         out = np.empty(n, dtype=EVENT_DTYPE)
         if n == 0:
             return out
-        # time
-        if np.issubdtype(t.dtype, np.floating):
-            bad = ~np.isfinite(t)
-            if bad.any():
-                raise self._fail(int(np.argmax(bad)), "time is NaN or infinite", rows)
-            t_us = np.rint(t * self.time_scale).astype(np.int64)
+        # time (checked in float64 before the int64 cast, so nothing wraps)
+        scaled = t.astype(np.float64) * self.time_scale
+        bad = ~np.isfinite(scaled)
+        if bad.any():
+            raise self._fail(int(np.argmax(bad)), "time is NaN or infinite", rows)
+        bad = (scaled < 0) | (scaled >= MAX_TIME_US)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise self._fail(i, f"time {t[i]} is outside [0, {MAX_TIME_US}) us (negative times "
+                             "are refused: shift the recording to start at 0)", rows)
+        if t.dtype.kind in "iu" and self.time_scale == 1.0:
+            t_us = t.astype(np.int64)  # exact
         else:
-            t_us = t.astype(np.int64) if self.time_scale == 1.0 else np.rint(
-                t.astype(np.float64) * self.time_scale).astype(np.int64)
+            t_us = np.rint(scaled).astype(np.int64)
         if self.last_t is not None and t_us[0] < self.last_t:
             raise self._fail(0, f"time goes backwards ({t_us[0]} us after {self.last_t} us)",
                              rows)
@@ -220,9 +248,22 @@ class EventSource:
         return (self.width, self.height)
 
     def chunks(self, chunk_size: int = DEFAULT_CHUNK) -> Iterator[np.ndarray]:
-        """Yield validated :data:`EVENT_DTYPE` chunks of about ``chunk_size`` events."""
+        """Yield validated :data:`EVENT_DTYPE` chunks of about ``chunk_size`` events.
+
+        A decoder's own exception on corrupt input (truncated gzip, bad zip, HDF5 read error)
+        becomes an :class:`EventFileError` naming the file."""
         yielded = False
-        for chunk in self._chunker(chunk_size):
+        it = self._chunker(chunk_size)
+        while True:
+            try:
+                chunk = next(it)
+            except StopIteration:
+                break
+            except EventFileError:
+                raise
+            except _UNREADABLE as e:
+                raise EventFileError(self.path, f"corrupt or truncated {self.format} file "
+                                     f"({type(e).__name__}: {str(e)[:200]})") from None
             if len(chunk):
                 yielded = True
                 yield chunk
@@ -274,9 +315,16 @@ def _scene_file(directory: Path) -> tuple[Path, tuple[int, int] | None]:
     if meta.is_file():
         import yaml
 
-        info = yaml.safe_load(meta.read_text()) or {}
-        if "width" in info and "height" in info:
-            size = (int(info["width"]), int(info["height"]))
+        try:
+            info = yaml.safe_load(meta.read_text()) or {}
+            if not isinstance(info, dict):
+                raise ValueError("not a mapping")
+            if "width" in info and "height" in info:
+                if not all(type(info[k]) is int for k in ("width", "height")):
+                    raise ValueError("width and height must be integers")
+                size = (info["width"], info["height"])
+        except (yaml.YAMLError, ValueError, UnicodeDecodeError) as e:
+            raise EventFileError(meta, f"unreadable scene.yaml ({str(e)[:200]})") from None
     for candidate in ("events.npz", "events.txt", "events.zip", "events.txt.gz", "events.h5",
                       "events.aedat4", "events.dat"):
         if (directory / candidate).is_file():
@@ -308,6 +356,8 @@ def open_events(
             width, height = scene_size
     if (width is None) != (height is None):
         raise EventFileError(path, "give both width and height, or neither")
+    if width is not None and height is not None:
+        check_sensor_size(path, width, height)
     fmt = format or detect_format(path)
     if fmt not in FORMATS:
         raise EventFileError(path, f"unknown format {fmt!r} (expected one of {', '.join(FORMATS)})")
@@ -316,7 +366,13 @@ def open_events(
     size = (width, height) if width is not None and height is not None else None
     opener = {"ecd": _open_ecd, "dat": _open_dat, "h5": _open_h5, "aedat4": _open_aedat4,
               "npz": _open_npz}[fmt]
-    return opener(path, size, time_unit)
+    try:
+        return opener(path, size, time_unit)
+    except EventFileError:
+        raise
+    except _UNREADABLE as e:
+        raise EventFileError(path, f"not a readable {fmt} file ({type(e).__name__}: "
+                             f"{str(e)[:200]})") from None
 
 
 def read_events(path: str | Path, **kwargs: Any) -> Recording:
@@ -385,7 +441,9 @@ def _text_chunks(path: Path, validator: EventValidator, chunk_size: int,
             nlines = buf.count(b"\n") + (0 if buf.endswith(b"\n") or not buf else 1)
             if buf.strip():
                 try:  # numpy's C parser; the exact parser below names the bad line
-                    vals = np.loadtxt(io.BytesIO(buf), dtype=np.float64, ndmin=2)
+                    with warnings.catch_warnings():  # a block of comments only: "no data"
+                        warnings.simplefilter("ignore", UserWarning)
+                        vals = np.loadtxt(io.BytesIO(buf), dtype=np.float64, ndmin=2)
                 except ValueError:
                     vals = None
                 if vals is not None and vals.shape[1] != 4:
@@ -402,6 +460,9 @@ def _text_chunks(path: Path, validator: EventValidator, chunk_size: int,
 
 def _open_ecd(path: Path, size: tuple[int, int] | None, time_unit: str | None) -> EventSource:
     w, h = size or DAVIS240C_SIZE
+    if path.name.lower().endswith(".zip") or zipfile.is_zipfile(path):
+        with _open_text_stream(path):  # a bad archive is refused on open, not mid-read
+            pass
     scale = _TIME_SCALE[time_unit or "s"]
 
     def chunker(chunk_size: int) -> Iterator[np.ndarray]:
@@ -428,7 +489,13 @@ def _open_dat(path: Path, size: tuple[int, int] | None, time_unit: str | None) -
         xs, ys = rows[:, 0], rows[:, 1]
         if not (np.isfinite(xs).all() and np.isfinite(ys).all()):
             raise EventFileError(path, "non-finite coordinates; cannot infer the sensor size")
-        size = (int(xs.max()) + 1, int(ys.max()) + 1)
+        if xs.min() < 0 or ys.min() < 0:
+            raise EventFileError(path, "negative coordinates; cannot infer the sensor size")
+        mx, my = float(xs.max()) + 1, float(ys.max()) + 1
+        if mx > MAX_SENSOR_SIDE or my > MAX_SENSOR_SIDE:
+            raise EventFileError(path, f"coordinates up to x={mx - 1:g}, y={my - 1:g}: beyond the "
+                                 f"largest sensor ({MAX_SENSOR_SIDE}); pass --width/--height")
+        size = (int(mx), int(my))
     w, h = size
     scale = _TIME_SCALE[time_unit or "s"]
 
@@ -472,6 +539,10 @@ def _open_h5(path: Path, size: tuple[int, int] | None, time_unit: str | None) ->
             if layout is None:
                 raise EventFileError(path, "HDF5 file has neither events/{t,x,y,p} nor "
                                      "xs/ys/ts/ps datasets")
+            for k in layout:
+                d = f[k]
+                if not isinstance(d, h5py.Dataset) or d.ndim != 1 or d.dtype.kind not in "iufb":
+                    raise EventFileError(path, f"HDF5 {k} must be a 1-D numeric dataset")
             n = f[layout[0]].shape[0]
             if any(f[k].shape[0] != n for k in layout):
                 raise EventFileError(path, "truncated file: t, x, y, p datasets differ in length",
@@ -485,6 +556,7 @@ def _open_h5(path: Path, size: tuple[int, int] | None, time_unit: str | None) ->
     if size is None:
         raise EventFileError(path, "HDF5 file stores no sensor size; pass --width/--height")
     w, h = size
+    check_sensor_size(path, w, h)
     unit = time_unit or ("s" if t_is_float else "us")
     scale = _TIME_SCALE[unit]
 
@@ -518,6 +590,7 @@ def _open_aedat4(path: Path, size: tuple[int, int] | None, time_unit: str | None
         raise EventFileError(path, "AEDAT4 file has no event stream")
     sid = ev_ids[0]
     w, h = size or (int(streams[sid]["width"]), int(streams[sid]["height"]))
+    check_sensor_size(path, w, h)
 
     def chunker(chunk_size: int) -> Iterator[np.ndarray]:
         v = EventValidator(path, w, h, time_scale=1.0)
@@ -563,7 +636,12 @@ def _open_npz(path: Path, size: tuple[int, int] | None, time_unit: str | None) -
             cols = {k: z[k] for k in "txyp"}
         else:
             raise EventFileError(path, f".npz needs arrays t, x, y, p (or 'events'); has {sorted(keys)}")
-        stored = (int(z["width"]), int(z["height"])) if {"width", "height"} <= keys else None
+        stored = None
+        if {"width", "height"} <= keys:
+            wh = [z["width"], z["height"]]
+            if not all(a.shape == () and a.dtype.kind in "iu" for a in wh):
+                raise EventFileError(path, ".npz width and height must be integer scalars")
+            stored = (int(wh[0]), int(wh[1]))
     n = len(cols["t"])
     if any(len(c) != n for c in cols.values()):
         raise EventFileError(path, "truncated file: t, x, y, p differ in length",
@@ -572,6 +650,7 @@ def _open_npz(path: Path, size: tuple[int, int] | None, time_unit: str | None) -
     if size is None:
         raise EventFileError(path, ".npz stores no width/height; pass --width/--height")
     w, h = size
+    check_sensor_size(path, w, h)
     scale = _TIME_SCALE[time_unit or ("s" if np.issubdtype(cols["t"].dtype, np.floating) else "us")]
 
     def chunker(chunk_size: int) -> Iterator[np.ndarray]:
@@ -632,7 +711,7 @@ def summarize(source: EventSource) -> dict[str, Any]:
         "t_start_us": t_start,
         "t_end_us": t_end,
         "duration_s": duration,
-        "rate_ev_per_s": count / duration if duration > 0 else float("inf"),
+        "rate_ev_per_s": count / duration if duration > 0 else None,  # None: one instant (JSON null)
         "width": source.width,
         "height": source.height,
         "positive": pos,

@@ -11,6 +11,7 @@ Shared by the server (:mod:`runtime.server`) and the stdlib client (:mod:`runtim
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -46,6 +47,19 @@ class Tensor:
     array: np.ndarray
 
 
+def encode_json(header: dict[str, Any], tensors: list[Tensor], key: str) -> bytes:
+    """Body with ``tensors`` as JSON ``data`` under ``header[key]`` (strict JSON: a non-finite
+    value is a ValueError)."""
+    entries = []
+    for t in tensors:
+        a = t.array
+        flat = (a.astype(np.float64) if a.dtype.kind == "f" else a if a.dtype.kind == "b"
+                else a.astype(np.int64)).ravel().tolist()
+        entries.append({"name": t.name, "datatype": datatype_of(a), "shape": list(a.shape),
+                        "data": flat})
+    return json.dumps({**header, key: entries}, allow_nan=False).encode()
+
+
 def encode(header: dict[str, Any], tensors: list[Tensor], key: str) -> tuple[bytes, int]:
     """Body with ``tensors`` as binary data under ``header[key]``; returns (body, json length)."""
     entries = []
@@ -62,18 +76,73 @@ def encode(header: dict[str, Any], tensors: list[Tensor], key: str) -> tuple[byt
     return head + b"".join(blobs), len(head)
 
 
+MAX_ELEMENTS = 1 << 31  # per tensor; larger shapes are refused before any allocation
+
+
+def _no_constants(name: str) -> Any:
+    raise ValueError(f"{name} is not JSON")
+
+
+def parse_json(data: bytes, what: str = "request header") -> Any:
+    """Strict JSON: no NaN/Infinity tokens, bounded nesting (a RecursionError is a 400)."""
+    try:
+        return json.loads(data, parse_constant=_no_constants)
+    except (ValueError, UnicodeDecodeError) as err:  # JSONDecodeError is a ValueError
+        raise ProtocolError(f"{what} is not valid JSON ({str(err)[:200]})") from None
+    except RecursionError:
+        raise ProtocolError(f"{what} is nested too deeply") from None
+
+
+def _shape(name: str, shape: Any) -> tuple[list[int], int]:
+    if not isinstance(shape, list) or not all(type(d) is int and d >= 0 for d in shape):
+        raise ProtocolError(f"tensor {name}: shape must be a list of non-negative integers")
+    count = math.prod(shape)  # Python ints: no overflow
+    if count > MAX_ELEMENTS:
+        raise ProtocolError(f"tensor {name}: shape {shape} has more than {MAX_ELEMENTS} elements")
+    return shape, count
+
+
+def _json_data(name: str, data: Any, dt: np.dtype[Any], shape: list[int], count: int) -> np.ndarray:
+    """``data`` (flat or nested, row-major) as ``dt``, refusing values ``dt`` cannot hold."""
+    try:
+        if dt.kind == "f":
+            arr = np.asarray(data, dtype=np.float64)
+            if not np.isfinite(arr).all():
+                raise ProtocolError(f"tensor {name}: 'data' holds non-finite values")
+            if arr.size and np.abs(arr).max() > np.finfo(dt).max:
+                raise ProtocolError(f"tensor {name}: 'data' exceeds the range of {dt.name}")
+        elif dt.kind == "b":
+            arr = np.asarray(data)
+            if arr.size and arr.dtype != np.bool_:
+                raise ProtocolError(f"tensor {name}: BOOL 'data' must be true/false")
+        else:
+            arr = np.asarray(data)
+            if arr.size and arr.dtype.kind not in "iu":
+                raise ProtocolError(f"tensor {name}: {dt.name} 'data' must be integers")
+            info = np.iinfo(dt)
+            if arr.size and (arr.min() < info.min or arr.max() > info.max):
+                raise ProtocolError(f"tensor {name}: 'data' exceeds the range of {dt.name}")
+    except ProtocolError:
+        raise
+    except (ValueError, TypeError, OverflowError):
+        raise ProtocolError(f"tensor {name}: 'data' must be numbers of its datatype") from None
+    if arr.size != count:
+        raise ProtocolError(f"tensor {name}: 'data' has {arr.size} values, shape {shape} needs {count}")
+    return arr.astype(dt).reshape(shape)
+
+
 def decode(body: bytes, header_length: int | None, key: str) -> tuple[dict[str, Any], list[Tensor]]:
-    """Parse a body into its JSON header and the tensors listed under ``key``."""
+    """Parse a body into its JSON header and the tensors listed under ``key``.
+
+    Everything a client controls is checked: strict JSON, entry types, shapes (no overflow),
+    byte counts, values that fit the datatype. Any problem is a :class:`ProtocolError` (400)."""
     if header_length is None:
         head_bytes, rest = body, b""
     else:
         if header_length < 0 or header_length > len(body):
             raise ProtocolError(f"{HEADER} is {header_length} but the body has {len(body)} bytes")
         head_bytes, rest = body[:header_length], body[header_length:]
-    try:
-        head = json.loads(head_bytes)
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ProtocolError(f"request header is not valid JSON ({err})") from None
+    head = parse_json(head_bytes)
     if not isinstance(head, dict):
         raise ProtocolError("request header must be a JSON object")
     entries = head.get(key, [])
@@ -85,33 +154,31 @@ def decode(body: bytes, header_length: int | None, key: str) -> tuple[dict[str, 
         e: Any = entry
         if not isinstance(e, dict) or not isinstance(e.get("name"), str):
             raise ProtocolError(f"each entry of '{key}' needs a name")
-        dt = DATATYPES.get(str(e.get("datatype")))
+        name = e["name"][:64]
+        datatype = e.get("datatype")
+        dt = DATATYPES.get(datatype) if isinstance(datatype, str) else None
         if dt is None:
-            raise ProtocolError(f"tensor {e['name']}: unsupported datatype {e.get('datatype')!r}")
-        shape = e.get("shape")
-        if not isinstance(shape, list) or not all(isinstance(d, int) and d >= 0 for d in shape):
-            raise ProtocolError(f"tensor {e['name']}: shape must be a list of non-negative integers")
-        count = int(np.prod(shape)) if shape else 1
+            raise ProtocolError(f"tensor {name}: unsupported datatype {str(e.get('datatype'))[:32]!r}")
+        shape, count = _shape(name, e.get("shape"))
         params = e.get("parameters") or {}
+        if not isinstance(params, dict):
+            raise ProtocolError(f"tensor {name}: 'parameters' must be an object")
         if "binary_data_size" in params:
             size = params["binary_data_size"]
-            if not isinstance(size, int) or size < 0:
-                raise ProtocolError(f"tensor {e['name']}: bad binary_data_size")
+            if type(size) is not int or size < 0:
+                raise ProtocolError(f"tensor {name}: bad binary_data_size")
             if size != count * dt.itemsize:
-                raise ProtocolError(f"tensor {e['name']}: binary_data_size {size} does not match "
+                raise ProtocolError(f"tensor {name}: binary_data_size {size} does not match "
                                     f"shape {shape} x {dt.itemsize} bytes")
             if offset + size > len(rest):
-                raise ProtocolError(f"tensor {e['name']}: body truncated ({len(rest) - offset} of "
+                raise ProtocolError(f"tensor {name}: body truncated ({len(rest) - offset} of "
                                     f"{size} bytes)")
             arr = np.frombuffer(rest, dtype=dt, count=count, offset=offset).reshape(shape)
             offset += size
         elif "data" in e:
-            try:
-                arr = np.asarray(e["data"], dtype=dt).reshape(shape)
-            except (ValueError, TypeError):
-                raise ProtocolError(f"tensor {e['name']}: 'data' does not fit shape {shape}") from None
+            arr = _json_data(name, e["data"], dt, shape, count)
         else:
-            raise ProtocolError(f"tensor {e['name']}: neither binary data nor 'data'")
+            raise ProtocolError(f"tensor {name}: neither binary data nor 'data'")
         tensors.append(Tensor(e["name"], arr))
     if offset != len(rest):
         raise ProtocolError(f"{len(rest) - offset} bytes of binary data are not claimed by any tensor")

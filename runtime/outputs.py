@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import os
 import shutil
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +62,34 @@ def prepare_output_dir(path: str | Path, marker: str, *, overwrite: bool = False
         shutil.rmtree(path)
     path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+@contextmanager
+def replace_on_success(path: str | Path, marker: str, *, what: str = "output") -> Iterator[Path]:
+    """Yield an empty temporary directory next to ``path``; when the block succeeds it takes
+    ``path``'s place (an old output of ours is replaced whole), when it fails it is removed
+    and ``path`` is left exactly as it was. Refuses, before any work, a ``path`` that is a
+    file or a non-empty directory without ``marker``."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise EvtoolError(f"{path}: exists and is not a directory; choose another {what} path")
+    if path.is_dir() and any(path.iterdir()) and not (path / marker).exists():
+        raise EvtoolError(f"{path}: not empty and not an evtool {what} (no {marker}); choose "
+                          "another path")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = None
+    if path.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old.", dir=path.parent))
+        os.replace(path, old / "x")
+    os.replace(tmp, path)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def read_yaml_mapping(path: Path, missing: str, what: str) -> dict[str, Any]:

@@ -22,19 +22,32 @@ the answer is the last window's ``middle_out`` (or every window's with parameter
 ``block_outputs: "all"``).
 
 Security: every request but health needs ``Authorization: Bearer <token>`` (tokens from
-``--token``, ``--token-file`` or ``EVTOOL_TOKENS``, compared in constant time); bodies are
-size-limited; names, datatypes, shapes and byte counts are checked against the manifest.
-Every malformed request gets a 4xx with ``{"error": ...}`` and the server keeps serving.
+``--token-file`` or ``EVTOOL_TOKENS``; ``--token`` works but is visible in ``ps``; compared in
+constant time); bodies are size-limited; names, datatypes, shapes, byte counts, values
+(finite, in range) and parameters are all checked before the model runs, so a refused request
+leaves every sequence exactly as it was. Every malformed request gets a 4xx with
+``{"error": ...}``; a bug is a 500 with the same JSON body; the server keeps serving.
+
+Shared fate is bounded (:class:`runtime.server_limits.ServingLimits`): sequences are capped per
+token, in count and in bytes of state, so one token never evicts another's; open
+connections, the time to send a request head and each body piece, and the infer requests
+admitted at once are bounded; large JSON bodies are parsed and JSON answers encoded in a
+worker process, inference runs in a thread pool, so health answers while the server is
+saturated (``bench/load.py``).
 """
 
 # no `from __future__ import annotations`: FastAPI resolves the endpoints' annotations
 # (Request) at definition time, inside create_app
+import asyncio
 import hmac
 import logging
+import socket
 import threading
 import time
 import uuid
 from collections import OrderedDict
+from collections.abc import Callable
+from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -43,13 +56,26 @@ import numpy as np
 
 from runtime.bundle import Bundle, load_bundle
 from runtime.errors import EvtoolError
-from runtime.kserve import HEADER, ProtocolError, Tensor, datatype_of, decode, encode
-from runtime.server_limits import DEFAULT_IDLE_TIMEOUT_S, DEFAULT_MAX_SEQUENCES
+from runtime.kserve import HEADER, ProtocolError, Tensor, datatype_of, decode, encode, encode_json
+from runtime.server_limits import DEFAULT_LIMITS, ServingLimits
 from runtime.split_runtime import PartSession, run_middle_block
 
 log = logging.getLogger("evtool.server")
 
 VERSION = "0.1.0"
+MODEL_VERSION = "1"
+
+
+class LogOnce:
+    """Log each named condition once (a flood of bad clients must not flood the log)."""
+
+    def __init__(self) -> None:
+        self.seen: set[str] = set()
+
+    def __call__(self, key: str, message: str, *args: object) -> None:
+        if key not in self.seen:
+            self.seen.add(key)
+            log.warning(message + " (logged once)", *args)
 
 
 class ServedModel(Protocol):
@@ -63,6 +89,32 @@ class ServedModel(Protocol):
               ) -> tuple[dict[str, np.ndarray], dict[str, Any]]: ...
 
 
+def check_finite(name: str, x: np.ndarray) -> None:
+    """Refuse NaN/Inf before a tensor touches any state."""
+    if x.dtype.kind == "f" and not np.isfinite(x).all():
+        raise ProtocolError(f"{name} holds non-finite values (NaN or Inf)")
+
+
+def _flag(params: dict[str, Any], key: str) -> bool:
+    v = params.get(key, False)
+    if not isinstance(v, bool):
+        raise ProtocolError(f"parameter {key!r} must be true or false")
+    return v
+
+
+def sequence_key(seq_id: Any) -> tuple[str, Any] | None:
+    """Triton's sequence ids: an unsigned integer or a string, 1 and "1" distinct; 0 / "" /
+    absent mean no sequence (block mode)."""
+    if seq_id is None or seq_id == "" or (type(seq_id) is int and seq_id == 0):
+        return None
+    if type(seq_id) is int and 0 < seq_id < 2 ** 64:
+        return ("int", seq_id)
+    if isinstance(seq_id, str) and len(seq_id) <= 128:
+        return ("str", seq_id)
+    raise ProtocolError("sequence_id must be an integer in [1, 2^64) or a string of at most 128 "
+                        "characters")
+
+
 @dataclass
 class _Sequence:
     states: dict[str, np.ndarray]
@@ -70,14 +122,21 @@ class _Sequence:
     lock: threading.Lock = field(default_factory=threading.Lock)
 
 
+@dataclass
+class _TokenStore:
+    """One token's live sequences (least recently used first) and why others ended."""
+
+    seqs: OrderedDict[tuple[str, Any], _Sequence] = field(default_factory=OrderedDict)
+    gone: OrderedDict[tuple[str, Any], str] = field(default_factory=OrderedDict)
+
+
 class MiddleModel:
     """The middle part: stream mode (stateful sequences) and block mode (stateless)."""
 
     platform = "onnxruntime_onnx"
 
-    def __init__(self, bundle: Bundle, *, threads: int = 1, max_sequences: int = DEFAULT_MAX_SEQUENCES,
-                 idle_timeout_s: float = DEFAULT_IDLE_TIMEOUT_S, max_block: int = 64) -> None:
-
+    def __init__(self, bundle: Bundle, *, threads: int = 1, limits: ServingLimits = DEFAULT_LIMITS,
+                 once: LogOnce | None = None) -> None:
         self.bundle = bundle
         self.name = bundle.model_name
         self.part = PartSession(bundle.path("middle.onnx"), threads)
@@ -85,12 +144,14 @@ class MiddleModel:
         self.input = next(t for t in spec["inputs"] if t["name"] == "front_out")
         self.output = next(t for t in spec["outputs"] if t["name"] == "middle_out")
         self.in_dtype = np.dtype(self.input["dtype"])
-        self.max_sequences = max_sequences
-        self.idle_timeout_s = idle_timeout_s
-        self.max_block = max_block
-        self._seqs: OrderedDict[tuple[str, str], _Sequence] = OrderedDict()
-        self._gone: OrderedDict[tuple[str, str], str] = OrderedDict()  # why a sequence ended
+        self.limits = limits
+        self.state_bytes = sum(a.nbytes for a in self.part.zero_states().values())
+        # per token: the count cap, lowered to what the byte budget holds
+        self.max_sequences = max(1, min(limits.max_sequences,
+                                        limits.max_state_bytes // max(self.state_bytes, 1)))
+        self._tokens: dict[str, _TokenStore] = {}
         self._lock = threading.Lock()
+        self._once = once or LogOnce()
 
     # -- metadata
     def metadata(self) -> dict[str, Any]:
@@ -98,48 +159,69 @@ class MiddleModel:
             return {"name": t["name"], "datatype": datatype_of(np.zeros(0, t["dtype"])),
                     "shape": t["shape"]}
 
-        return {"name": self.name, "versions": ["1"], "platform": self.platform,
-                "inputs": [entry(self.input)], "outputs": [entry(self.output)]}
+        return {"name": self.name, "versions": [MODEL_VERSION], "platform": self.platform,
+                "inputs": [entry(self.input)], "outputs": [entry(self.output)],
+                "parameters": {"export_id": self.bundle.manifest.get("export_id", ""),
+                               "max_sequences_per_token": self.max_sequences,
+                               "state_bytes_per_sequence": self.state_bytes,
+                               "sequence_idle_timeout_s": self.limits.idle_timeout_s,
+                               "max_block_windows": self.limits.max_block}}
 
     def ready(self) -> bool:
         return True
 
     @property
     def live_sequences(self) -> int:
-        return len(self._seqs)
+        return sum(len(t.seqs) for t in self._tokens.values())
 
-    # -- state store
-    def _forget(self, key: tuple[str, str], why: str) -> None:
-        self._seqs.pop(key, None)
-        self._gone[key] = why
-        while len(self._gone) > 4 * self.max_sequences:
-            self._gone.popitem(last=False)
+    # -- state store (under self._lock)
+    def _store(self, client: str) -> _TokenStore:
+        return self._tokens.setdefault(client, _TokenStore())
+
+    def _forget(self, store: _TokenStore, key: tuple[str, Any], why: str) -> None:
+        store.seqs.pop(key, None)
+        store.gone[key] = why
+        while len(store.gone) > 4 * self.max_sequences:
+            store.gone.popitem(last=False)
 
     def _expire(self, now: float) -> None:
-        for key in [k for k, s in self._seqs.items() if now - s.last_used > self.idle_timeout_s]:
-            self._forget(key, f"expired after {self.idle_timeout_s:g} s idle")
+        idle = self.limits.idle_timeout_s
+        for store in self._tokens.values():
+            for key in [k for k, s in store.seqs.items() if now - s.last_used > idle]:
+                self._forget(store, key, f"expired after {idle:g} s idle")
 
-    def _sequence(self, key: tuple[str, str], start: bool) -> "_Sequence":
+    def _held(self, client: str, key: tuple[str, Any]) -> _Sequence:
         now = time.monotonic()
         with self._lock:
             self._expire(now)
-            if start:
-                seq = _Sequence(self.part.zero_states(), now)
-                self._seqs[key] = seq
-                self._seqs.move_to_end(key)
-                self._gone.pop(key, None)
-                while len(self._seqs) > self.max_sequences:
-                    old, _ = self._seqs.popitem(last=False)
-                    self._forget(old, "evicted (too many live sequences)")
-                return seq
-            seq = self._seqs.get(key)  # type: ignore[assignment]
+            store = self._store(client)
+            seq = store.seqs.get(key)
             if seq is None:
-                why = self._gone.get(key, "unknown (never started, or the server restarted)")
-                raise ProtocolError(f"sequence {key[1]} is {why}; restart it with "
+                why = store.gone.get(key, "unknown (never started, or the server restarted)")
+                raise ProtocolError(f"sequence {key[1]!r} is {why}; restart it with "
                                     "sequence_start", 409)
             seq.last_used = now
-            self._seqs.move_to_end(key)
+            store.seqs.move_to_end(key)
             return seq
+
+    def _begin(self, client: str, key: tuple[str, Any], seq: _Sequence) -> None:
+        with self._lock:
+            store = self._store(client)
+            store.seqs[key] = seq
+            store.seqs.move_to_end(key)
+            store.gone.pop(key, None)
+            while len(store.seqs) > self.max_sequences:
+                old, _ = store.seqs.popitem(last=False)
+                self._forget(store, old, f"evicted (this token holds at most {self.max_sequences} "
+                                         "live sequences)")
+                self._once(f"evict:{client}", "a token reached its cap of %d live sequences; its "
+                           "least recently used are evicted", self.max_sequences)
+
+    def _end(self, client: str, key: tuple[str, Any]) -> None:
+        with self._lock:
+            store = self._store(client)
+            if key in store.seqs:
+                self._forget(store, key, "ended (sequence_end was sent)")
 
     # -- inference
     def _check(self, x: np.ndarray, block: bool) -> None:
@@ -149,35 +231,45 @@ class MiddleModel:
                                 f"got {datatype_of(x)}")
         shape = list(x.shape)
         if block:
-            if len(shape) != len(want) or shape[1:] != want[1:] or not 1 <= shape[0] <= self.max_block:
+            if (len(shape) != len(want) or shape[1:] != want[1:]
+                    or not 1 <= shape[0] <= self.limits.max_block):
                 raise ProtocolError(f"block mode: front_out must be [T, {', '.join(map(str, want[1:]))}]"
-                                    f" with 1 <= T <= {self.max_block}, got {shape}")
+                                    f" with 1 <= T <= {self.limits.max_block}, got {shape}")
         elif shape != want:
             raise ProtocolError(f"stream mode: front_out must be {want}, got {shape}")
+        check_finite("front_out", x)
 
     def infer(self, inputs: dict[str, np.ndarray], params: dict[str, Any], client: str
               ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        # everything is validated before any state is read or written
         if set(inputs) != {"front_out"}:
             raise ProtocolError(f"model {self.name} takes exactly one input 'front_out', got "
-                                f"{sorted(inputs)}")
+                                f"{sorted(inputs)[:8]}")
         x = inputs["front_out"]
         seq_id = params.get("sequence_id")
-        if seq_id in (None, 0, ""):
+        key = sequence_key(seq_id)
+        if key is None:
+            outputs = params.get("block_outputs", "last")
+            if outputs not in ("last", "all"):
+                raise ProtocolError("parameter 'block_outputs' must be \"last\" or \"all\"")
             self._check(x, block=True)
-            every = params.get("block_outputs", "last") == "all"
-            outs = run_middle_block(self.part, (x[t:t + 1] for t in range(x.shape[0])), every)
+            outs = run_middle_block(self.part, (x[t:t + 1] for t in range(x.shape[0])),
+                                    outputs == "all")
             return {"middle_out": np.concatenate(outs)}, {}
+        start, end = _flag(params, "sequence_start"), _flag(params, "sequence_end")
         self._check(x, block=False)
-        start = bool(params.get("sequence_start", False))
-        end = bool(params.get("sequence_end", False))
-        key = (client, str(seq_id))
-        seq = self._sequence(key, start)
-        with seq.lock:
+        if start:  # the new sequence enters the store only once its first window ran
+            seq = _Sequence(self.part.zero_states(), time.monotonic())
             o, seq.states = self.part.run({"front_out": x}, seq.states)
-        if end:
-            with self._lock:
-                self._seqs.pop(key, None)
-                self._gone[key] = "ended (sequence_end was sent)"
+            if not end:
+                self._begin(client, key, seq)
+        else:
+            seq = self._held(client, key)
+            with seq.lock:
+                o, states = self.part.run({"front_out": x}, seq.states)
+                seq.states = states
+            if end:
+                self._end(client, key)
         return {"middle_out": o["middle_out"]}, {"sequence_id": seq_id}
 
 
@@ -190,10 +282,13 @@ class ModelRegistry:
             raise EvtoolError(f"model {model.name!r} registered twice")
         self.models[model.name] = model
 
-    def get(self, name: str) -> ServedModel:
+    def get(self, name: str, version: str | None = None) -> ServedModel:
         model = self.models.get(name)
         if model is None:
-            raise ProtocolError(f"unknown model {name!r} (serving: {', '.join(self.models)})", 404)
+            raise ProtocolError(f"unknown model {name[:64]!r} (serving: {', '.join(self.models)})", 404)
+        if version is not None and version != MODEL_VERSION:
+            raise ProtocolError(f"model {name} has no version {version[:16]!r} (versions: "
+                                f"{MODEL_VERSION})", 404)
         return model
 
 
@@ -213,22 +308,107 @@ def load_tokens(tokens: list[str] | None = None, token_file: Path | None = None,
     return out
 
 
-def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: int = 64 << 20
-               ) -> Any:
+def requested_outputs(head: dict[str, Any], model: ServedModel) -> tuple[list[str] | None, bool]:
+    """The output names a request asks for (None: all) and whether any wants binary data,
+    validated against the model before it runs."""
+    params = head.get("parameters") or {}
+    if not isinstance(params, dict):
+        raise ProtocolError("'parameters' must be an object")
+    binary = _flag(params, "binary_data_output")
+    requested = head.get("outputs")
+    if requested is None:
+        return None, binary
+    if not isinstance(requested, list):
+        raise ProtocolError("'outputs' must be a list of objects")
+    known = {o["name"] for o in model.metadata()["outputs"]}
+    names = []
+    for o in requested:
+        if not isinstance(o, dict) or not isinstance(o.get("name"), str):
+            raise ProtocolError("each entry of 'outputs' must be an object with a string 'name'")
+        if o["name"] not in known:
+            raise ProtocolError(f"unknown output {o['name'][:64]!r} (outputs: {', '.join(sorted(known))})")
+        op = o.get("parameters") or {}
+        if not isinstance(op, dict):
+            raise ProtocolError(f"output {o['name']}: 'parameters' must be an object")
+        binary = _flag(op, "binary_data") or binary
+        names.append(o["name"])
+    return names or None, binary
+
+
+def handle_infer(model: ServedModel, name: str, body: bytes, header_length: int | None,
+                 client: str, parse: Callable[[], Executor] | None, json_offload_bytes: int
+                 ) -> tuple[bytes, str, dict[str, str]]:
+    """Decode, validate, run and encode one infer request (in a worker thread); JSON of more
+    than ``json_offload_bytes`` is parsed and written by ``parse()`` (a process pool), so the
+    server's GIL is never held for long by one request."""
+    json_len = len(body) if header_length is None else header_length
+    if parse is not None and json_len > json_offload_bytes:
+        head, tensors = parse().submit(decode, body, header_length, "inputs").result()
+    else:
+        head, tensors = decode(body, header_length, "inputs")
+    params = head.get("parameters") or {}
+    if not isinstance(params, dict):
+        raise ProtocolError("'parameters' must be an object")
+    inputs = {t.name: t.array for t in tensors}
+    if len(inputs) != len(tensors):
+        raise ProtocolError("an input is given twice")
+    names, binary = requested_outputs(head, model)
+    rid = head.get("id", uuid.uuid4().hex)
+    if not isinstance(rid, str) or len(rid) > 256:
+        raise ProtocolError("'id' must be a string of at most 256 characters")
+    outputs, out_params = model.infer(inputs, params, client)
+    header: dict[str, Any] = {"model_name": name, "model_version": MODEL_VERSION, "id": rid}
+    if out_params:
+        header["parameters"] = out_params
+    out = [Tensor(n, outputs[n]) for n in (names or list(outputs))]
+    if binary:
+        data, hlen = encode(header, out, "outputs")
+        return data, "application/octet-stream", {HEADER: str(hlen)}
+    big = sum(t.array.size for t in out) * 20 > json_offload_bytes
+    data = (parse().submit(encode_json, header, out, "outputs").result() if parse is not None and big
+            else encode_json(header, out, "outputs"))
+    return data, "application/json", {}
+
+
+def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: int = 64 << 20,
+               limits: ServingLimits = DEFAULT_LIMITS, once: LogOnce | None = None) -> Any:
+    import multiprocessing
+
     from fastapi import FastAPI, Request
     from fastapi.responses import JSONResponse, Response
-    from starlette.concurrency import run_in_threadpool
     from starlette.exceptions import HTTPException as StarletteHTTPException
+    from starlette.requests import ClientDisconnect
 
     if not tokens:
-        raise EvtoolError("the server needs at least one bearer token (--token, --token-file "
-                          "or EVTOOL_TOKENS)")
+        raise EvtoolError("the server needs at least one bearer token (--token-file, "
+                          "EVTOOL_TOKENS or --token)")
     token_bytes = [t.encode() for t in tokens]
+    once = once or LogOnce()
+    pool = ThreadPoolExecutor(limits.workers, thread_name_prefix="infer")
+    parse_pool: list[ProcessPoolExecutor] = []  # started on the first large JSON body
+    parse_lock = threading.Lock()
+    busy = {"pending": 0}
+
+    def parser() -> ProcessPoolExecutor:
+        with parse_lock:
+            if not parse_pool:
+                parse_pool.append(ProcessPoolExecutor(
+                    1, mp_context=multiprocessing.get_context("spawn")))
+            return parse_pool[0]
+
+    async def lifespan(_: Any) -> Any:
+        yield
+        pool.shutdown(wait=False, cancel_futures=True)
+        for p in parse_pool:
+            p.shutdown(wait=False, cancel_futures=True)
+
     app = FastAPI(title="evtool", version=VERSION, docs_url=None, redoc_url=None,
-                  openapi_url=None)
+                  openapi_url=None, lifespan=lifespan)
 
     def error(status: int, message: str) -> JSONResponse:
         headers = {"WWW-Authenticate": "Bearer"} if status == 401 else None
+        if status == 503:
+            headers = {"Retry-After": "1"}
         return JSONResponse({"error": message}, status_code=status, headers=headers)
 
     @app.exception_handler(StarletteHTTPException)
@@ -238,6 +418,15 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
     @app.exception_handler(ProtocolError)
     async def _protocol_error(_: Request, exc: ProtocolError) -> JSONResponse:
         return error(exc.status, str(exc))
+
+    @app.exception_handler(ClientDisconnect)
+    async def _gone(_: Request, exc: ClientDisconnect) -> Response:
+        return Response(status_code=400)  # nobody reads it; no traceback in the log
+
+    @app.exception_handler(Exception)
+    async def _bug(_: Request, exc: Exception) -> JSONResponse:
+        log.exception("internal error: %s", type(exc).__name__)
+        return error(500, f"internal server error ({type(exc).__name__})")
 
     def client_of(request: Request) -> str:
         auth = request.headers.get("authorization", "")
@@ -269,15 +458,15 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
 
     @app.get("/v2/models/{name}")
     @app.get("/v2/models/{name}/versions/{version}")
-    async def model_metadata(name: str, request: Request, version: str = "1") -> dict[str, Any]:
+    async def model_metadata(name: str, request: Request, version: str | None = None) -> dict[str, Any]:
         client_of(request)
-        return registry.get(name).metadata()
+        return registry.get(name, version).metadata()
 
     @app.get("/v2/models/{name}/ready")
     @app.get("/v2/models/{name}/versions/{version}/ready")
-    async def model_ready(name: str, request: Request, version: str = "1") -> Response:
+    async def model_ready(name: str, request: Request, version: str | None = None) -> Response:
         client_of(request)
-        ok = registry.get(name).ready()
+        ok = registry.get(name, version).ready()
         return JSONResponse({"name": name, "ready": ok}, status_code=200 if ok else 503)
 
     async def read_body(request: Request) -> bytes:
@@ -290,7 +479,17 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
             if n > max_body_bytes:
                 raise ProtocolError(f"body of {n} bytes exceeds the limit of {max_body_bytes}", 413)
         chunks, size = [], 0
-        async for chunk in request.stream():
+        stream = request.stream().__aiter__()
+        while True:
+            try:
+                chunk = await asyncio.wait_for(stream.__anext__(), limits.body_timeout_s)
+            except StopAsyncIteration:
+                break
+            except asyncio.TimeoutError:
+                once("body", "a client sent its body slower than one piece per %g s; such "
+                     "requests get 408", limits.body_timeout_s)
+                raise ProtocolError(f"request body not received within {limits.body_timeout_s:g} s",
+                                    408) from None
             size += len(chunk)
             if size > max_body_bytes:
                 raise ProtocolError(f"body exceeds the limit of {max_body_bytes} bytes", 413)
@@ -299,54 +498,77 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
 
     @app.post("/v2/models/{name}/infer")
     @app.post("/v2/models/{name}/versions/{version}/infer")
-    async def infer(name: str, request: Request, version: str = "1") -> Response:
+    async def infer(name: str, request: Request, version: str | None = None) -> Response:
         client = client_of(request)
-        model = registry.get(name)
-        body = await read_body(request)
+        model = registry.get(name, version)
         hl = request.headers.get(HEADER.lower())
         try:
             header_length = int(hl) if hl is not None else None
         except ValueError:
             raise ProtocolError(f"bad {HEADER}") from None
-        head, tensors = decode(body, header_length, "inputs")
-        params = head.get("parameters") or {}
-        if not isinstance(params, dict):
-            raise ProtocolError("'parameters' must be an object")
-        inputs = {t.name: t.array for t in tensors}
-        if len(inputs) != len(tensors):
-            raise ProtocolError("an input is given twice")
-        outputs, out_params = await run_in_threadpool(model.infer, inputs, params, client)
-        requested = head.get("outputs") or []
-        binary = bool(params.get("binary_data_output", False)) or any(
-            (o.get("parameters") or {}).get("binary_data", False) for o in requested
-            if isinstance(o, dict))
-        names = [o["name"] for o in requested if isinstance(o, dict) and "name" in o] or list(outputs)
-        unknown = [n for n in names if n not in outputs]
-        if unknown:
-            raise ProtocolError(f"unknown output {unknown[0]!r}")
-        header = {"model_name": name, "model_version": "1", "id": head.get("id", uuid.uuid4().hex)}
-        if out_params:
-            header["parameters"] = out_params
-        if binary:
-            data, hlen = encode(header, [Tensor(n, outputs[n]) for n in names], "outputs")
-            return Response(content=data, media_type="application/octet-stream",
-                            headers={HEADER: str(hlen)})
-        header["outputs"] = [{"name": n, "datatype": datatype_of(outputs[n]),
-                              "shape": list(outputs[n].shape),
-                              "data": outputs[n].astype(np.float64 if outputs[n].dtype.kind == "f"
-                                                        else np.int64).ravel().tolist()}
-                             for n in names]
-        return JSONResponse(header)
+        if busy["pending"] >= limits.max_pending:
+            once("pending", "more than %d infer requests at once; the rest get 503",
+                 limits.max_pending)
+            raise ProtocolError(f"server busy ({limits.max_pending} requests in progress); retry", 503)
+        busy["pending"] += 1
+        try:
+            body = await read_body(request)
+            data, media, headers = await asyncio.get_running_loop().run_in_executor(
+                pool, handle_infer, model, name, body, header_length, client, parser,
+                limits.json_offload_bytes)
+        finally:
+            busy["pending"] -= 1
+        return Response(content=data, media_type=media, headers=headers)
 
     return app
 
 
-def build_registry(server_bundle: str | Path, *, threads: int = 1, max_sequences: int = DEFAULT_MAX_SEQUENCES,
-                   idle_timeout_s: float = DEFAULT_IDLE_TIMEOUT_S) -> ModelRegistry:
+def guarded_protocol(limits: ServingLimits, once: LogOnce) -> type:
+    """uvicorn's h11 protocol with a cap on open connections and a deadline for each request
+    head (uvicorn has neither: idle sockets would pile up until the file limit)."""
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    class Guarded(H11Protocol):  # type: ignore[misc]
+        _deadline: asyncio.TimerHandle | None = None
+
+        def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+            super().connection_made(transport)
+            if len(self.connections) > limits.max_connections:
+                once("connections", "more than %d open connections; new ones are closed at once",
+                     limits.max_connections)
+                transport.close()
+                return
+            self._arm()
+
+        def _arm(self) -> None:
+            if self._deadline is not None:
+                self._deadline.cancel()
+            self._deadline = self.loop.call_later(limits.header_timeout_s, self._expired, self.cycle)
+
+        def _expired(self, armed: object) -> None:
+            if self.cycle is armed and not self.transport.is_closing():  # no new request head
+                once("header", "closing connections that send no complete request head within "
+                     "%g s", limits.header_timeout_s)
+                self.transport.close()
+
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            self._arm()
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            if self._deadline is not None:
+                self._deadline.cancel()
+            super().connection_lost(exc)
+
+    return Guarded
+
+
+def build_registry(server_bundle: str | Path, *, threads: int = 1,
+                   limits: ServingLimits = DEFAULT_LIMITS, once: LogOnce | None = None
+                   ) -> ModelRegistry:
     bundle = load_bundle(server_bundle, kind="server")
     reg = ModelRegistry()
-    reg.add(MiddleModel(bundle, threads=threads, max_sequences=max_sequences,
-                        idle_timeout_s=idle_timeout_s))
+    reg.add(MiddleModel(bundle, threads=threads, limits=limits, once=once))
     map_dir = Path(server_bundle) / "map"
     if (map_dir / "localizer.npz").is_file():  # written by `evtool map`
         from runtime.localizer import LocalizerModel
@@ -361,17 +583,45 @@ def max_body_for(registry: ModelRegistry) -> int:
     for m in registry.models.values():
         if isinstance(m, MiddleModel):
             per = int(np.prod(m.input["shape"])) * m.in_dtype.itemsize
-            biggest = max(biggest, per * m.max_block + (1 << 16))
+            biggest = max(biggest, per * m.limits.max_block + (1 << 16))
     return biggest
 
 
+def listen(host: str, port: int) -> socket.socket:
+    """Bind before anything says "serving": a port in use is a one-line error."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as e:
+        sock.close()
+        raise EvtoolError(f"cannot listen on {host}:{port}: {e.strerror or e}") from None
+    sock.set_inheritable(True)
+    return sock
+
+
 def serve(server_bundle: str | Path, *, host: str = "127.0.0.1", port: int = 8000,
-          tokens: list[str], threads: int = 1, max_sequences: int = DEFAULT_MAX_SEQUENCES,
-          idle_timeout_s: float = DEFAULT_IDLE_TIMEOUT_S) -> None:
+          tokens: list[str], threads: int = 1, limits: ServingLimits = DEFAULT_LIMITS,
+          ssl_certfile: Path | None = None, ssl_keyfile: Path | None = None) -> None:
     import uvicorn
 
-    reg = build_registry(server_bundle, threads=threads, max_sequences=max_sequences,
-                         idle_timeout_s=idle_timeout_s)
-    app = create_app(reg, tokens, max_body_bytes=max_body_for(reg))
-    log.info("serving %s on http://%s:%d", ", ".join(reg.models), host, port)
-    uvicorn.run(app, host=host, port=port, log_level="warning", timeout_graceful_shutdown=10)
+    if (ssl_certfile is None) != (ssl_keyfile is None):
+        raise EvtoolError("TLS needs both --ssl-certfile and --ssl-keyfile")
+    for f in (ssl_certfile, ssl_keyfile):
+        if f is not None and not Path(f).is_file():
+            raise EvtoolError(f"{f}: no such file")
+    once = LogOnce()
+    reg = build_registry(server_bundle, threads=threads, limits=limits, once=once)
+    app = create_app(reg, tokens, max_body_bytes=max_body_for(reg), limits=limits, once=once)
+    sock = listen(host, port)
+    config = uvicorn.Config(app, log_level="warning", timeout_graceful_shutdown=10,
+                            http=guarded_protocol(limits, once),  # type: ignore[arg-type]
+                            ssl_certfile=ssl_certfile, ssl_keyfile=ssl_keyfile)
+    scheme = "https" if ssl_certfile else "http"
+    for m in reg.models.values():
+        if isinstance(m, MiddleModel):
+            log.info("sequences: at most %d per token, %.1f MB of state each, %g s idle timeout",
+                     m.max_sequences, m.state_bytes / 1e6, limits.idle_timeout_s)
+    log.info("serving %s on %s://%s:%d", ", ".join(reg.models), scheme, host, port)
+    uvicorn.Server(config).run(sockets=[sock])

@@ -1,10 +1,13 @@
 from __future__ import annotations
 
 import stat
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+import yaml
 
 torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
@@ -165,3 +168,57 @@ def test_full_e2vid_size_at_240x180(tmp_path: Path) -> None:
     img = DeviceRuntime(load_bundle(dev)).reconstruct_block(list(vox), LocalMiddle(load_bundle(srv)))
     assert img.shape == (180, 240)
     np.testing.assert_allclose(img, ref, atol=1e-4)
+
+
+def _rewrite_manifest(root: Path, edit: Callable[[dict[str, Any]], None]) -> None:
+    """Edit a manifest as an attacker or a careless hand would (the digest left as it was)."""
+    path = root / "manifest.yaml"
+    man = yaml.safe_load(path.read_text())
+    edit(man)
+    path.write_text(yaml.safe_dump(man, sort_keys=False))
+
+
+@pytest.mark.parametrize("tamper", ["extra file", "tensor shape", "unroll", "watermark line",
+                                    "watermark flag", "unlisted watermark"])
+def test_a_bundle_is_used_only_as_exported(tmp_path: Path, tamper: str) -> None:
+    wm = np.random.default_rng(7).normal(0, 1, (5, H, W)).astype(np.float32)
+    dev, srv = _export(tmp_path, _model(), watermark=wm)
+    load_bundle(dev), load_bundle(srv)  # as exported: fine
+    target = srv if tamper in ("extra file", "tensor shape") else dev
+    if tamper == "extra file":
+        (srv / "notes.txt").write_text("hello")
+        want = "not listed"
+    elif tamper == "tensor shape":
+        def grow(m: dict[str, Any]) -> None:
+            m["tensors"]["middle"]["inputs"][0]["shape"][1] += 1
+
+        _rewrite_manifest(srv, grow)
+        want = "modified"
+    elif tamper == "unroll":
+        _rewrite_manifest(dev, lambda m: m.__setitem__("unroll", 3))
+        want = "modified"
+    elif tamper == "watermark line":  # the device would silently run without its watermark
+        _rewrite_manifest(dev, lambda m: m["files"].pop("watermark.npy"))
+        want = "modified"
+    elif tamper == "watermark flag":
+        _rewrite_manifest(dev, lambda m: m.__setitem__("watermark", False))
+        want = "modified"
+    else:  # a manifest without its watermark line, re-digested: the file itself is then extra
+        from runtime.bundle import DIGEST, manifest_digest
+
+        def drop(m: dict[str, Any]) -> None:
+            m["files"].pop("watermark.npy")
+            m["watermark"] = False
+            m[DIGEST] = manifest_digest(m)
+
+        _rewrite_manifest(dev, drop)
+        want = "not listed"
+    with pytest.raises(EvtoolError, match=want):
+        load_bundle(target)
+
+
+def test_a_server_bundle_may_gain_a_map(tmp_path: Path) -> None:
+    _, srv = _export(tmp_path, _model())
+    (srv / "map").mkdir()
+    (srv / "map" / "map.yaml").write_text("images: 0\n")
+    assert load_bundle(srv).kind == "server"

@@ -299,3 +299,230 @@ def test_server_refuses_to_start_without_token(setup: dict) -> None:  # type: ig
     r = subprocess.run([sys.executable, "-m", "toolkit.cli", "serve", str(setup["srv"]), "--port",
                         str(_free_port())], cwd=REPO, capture_output=True, text=True, env=env, timeout=120)
     assert r.returncode == 2 and "token" in r.stderr
+
+
+# ---- hostile clients (issue 16): each probe gets a specific 4xx, the server stays ready and
+# the sequence it aimed at continues exactly as if the probe had never been sent
+
+
+def _post(url: str, head: dict | bytes, blob: bytes = b"", token: str = TOKEN,  # type: ignore[type-arg]
+          path: str = "/v2/models/middle/infer") -> tuple[int, dict]:  # type: ignore[type-arg]
+    hb = head if isinstance(head, bytes) else json.dumps(head).encode()
+    headers = {"Authorization": f"Bearer {token}"}
+    if blob:
+        headers[HEADER] = str(len(hb))
+    return _raw(url, "POST", path, hb + blob, headers)
+
+
+def _wire(shape: list[int], value: float | None = None, seed: int = 0) -> np.ndarray:
+    if value is not None:
+        return np.full(shape, value, np.float16)
+    return np.abs(np.random.default_rng(seed).normal(0, 1, shape)).astype(np.float16)
+
+
+def _entry(arr: np.ndarray) -> dict:  # type: ignore[type-arg]
+    return {"name": "front_out", "datatype": "FP16", "shape": list(arr.shape),
+            "parameters": {"binary_data_size": arr.nbytes}}
+
+
+def test_hostile_requests_are_4xx_and_leave_the_sequence_untouched(setup: dict) -> None:  # type: ignore[type-arg]
+    url = setup["url"]
+    srv = load_bundle(setup["srv"])
+    shape = srv.tensors("middle")["inputs"][0]["shape"]
+    w0, w1 = _wire(shape, seed=1), _wire(shape, seed=2)
+    seq = {"sequence_id": 4242}
+    status, first = _post(url, {"parameters": {**seq, "sequence_start": True},
+                                "inputs": [_entry(w0)]}, w0.tobytes())
+    assert status == 200, first
+    nan = w0.copy()
+    nan[0, 0, 0, 0] = np.nan
+    inf = w0.copy()
+    inf[0, 0, 0, 1] = np.inf
+    one = {"name": "front_out", "datatype": "FP16", "shape": [1]}
+    probes: list[tuple[str, dict | bytes, bytes, int, str]] = [  # type: ignore[type-arg]
+        ("nested 200k deep", b"[" * 200_000 + b"]" * 200_000, b"", 400, "nested"),
+        ("INT8 out of range", {"inputs": [{**one, "datatype": "INT8", "data": [1000]}]}, b"", 400, "range"),
+        ("FP16 1e400", b'{"inputs": [{"name": "front_out", "datatype": "FP16", "shape": [1], '
+                       b'"data": [1e400]}]}', b"", 400, "non-finite"),
+        ("FP16 beyond its range", {"inputs": [{**one, "data": [70000.0]}]}, b"", 400, "range"),
+        ("NaN token", b'{"inputs": [{"name": "front_out", "datatype": "FP16", "shape": [1], '
+                      b'"data": [NaN]}]}', b"", 400, "JSON"),
+        ("shape product 2^64", {"inputs": [{**one, "shape": [2 ** 62, 4], "data": [1]}]}, b"", 400,
+         "elements"),
+        ("shape 2^32 x 2^32", {"inputs": [{**one, "shape": [2 ** 32, 2 ** 32, 1, 1],
+                                            "parameters": {"binary_data_size": 0}}]}, b"", 400, "elements"),
+        ("bool shape", {"inputs": [{**one, "shape": [True], "data": [1]}]}, b"", 400, "shape"),
+        ("NaN binary, stream", {"parameters": seq, "inputs": [_entry(nan)]}, nan.tobytes(), 400,
+         "non-finite"),
+        ("Inf binary, JSON output", {"parameters": seq, "inputs": [_entry(inf)]}, inf.tobytes(), 400,
+         "non-finite"),
+        ("outputs: 5", {"parameters": seq, "inputs": [_entry(w1)], "outputs": 5}, w1.tobytes(), 400,
+         "outputs"),
+        ("output name a list", {"parameters": seq, "inputs": [_entry(w1)], "outputs": [{"name": ["a"]}]},
+         w1.tobytes(), 400, "name"),
+        ("output parameters a string", {"parameters": seq, "inputs": [_entry(w1)],
+                                        "outputs": [{"name": "middle_out", "parameters": "x"}]},
+         w1.tobytes(), 400, "parameters"),
+        ("no output name", {"parameters": seq, "inputs": [_entry(w1)], "outputs": [{"parameters": "x"}]},
+         w1.tobytes(), 400, "name"),
+        ("unknown output, stream", {"parameters": seq, "inputs": [_entry(w1)], "outputs": [{"name": "x"}]},
+         w1.tobytes(), 400, "unknown output"),
+        ("parameters a list", {"parameters": [1], "inputs": [_entry(w1)]}, w1.tobytes(), 400, "parameters"),
+        ("sequence_start a string", {"parameters": {**seq, "sequence_start": "yes"},
+                                     "inputs": [_entry(w1)]}, w1.tobytes(), 400, "sequence_start"),
+        ("sequence_id a float", {"parameters": {"sequence_id": 1.5}, "inputs": [_entry(w1)]},
+         w1.tobytes(), 400, "sequence_id"),
+        ("block_outputs bad", {"parameters": {"block_outputs": "some"}, "inputs": [_entry(w1)]},
+         w1.tobytes(), 400, "block_outputs"),
+        ("binary_data_output not a bool", {"parameters": {**seq, "binary_data_output": "yes"},
+                                           "inputs": [_entry(w1)]}, w1.tobytes(), 400, "binary_data_output"),
+        ("id not a string", {"id": {"a": 1}, "parameters": seq, "inputs": [_entry(w1)]}, w1.tobytes(), 400,
+         "'id'"),
+        ("input parameters a list", {"inputs": [{**_entry(w1), "parameters": [1]}]}, w1.tobytes(), 400,
+         "parameters"),
+    ]
+    for name, head, blob, want, word in probes:
+        status, payload = _post(url, head, blob)
+        assert status == want, (name, status, payload)
+        assert word in payload.get("error", ""), (name, payload)
+        assert _raw(url, "GET", "/v2/health/ready")[0] == 200, name
+    status, payload = _post(url, {"parameters": seq, "inputs": [_entry(w1)]}, w1.tobytes(),
+                            path="/v2/models/middle/versions/99/infer")
+    assert status == 404 and "version" in payload["error"]
+    # the sequence went on as if none of the probes had been sent
+    status, last = _post(url, {"parameters": {**seq, "sequence_end": True}, "inputs": [_entry(w1)]},
+                         w1.tobytes(), path="/v2/models/middle/versions/1/infer")
+    assert status == 200, last
+    expect = LocalMiddle(srv).run_block([w0, w1], True)
+    for got, ref in zip((first, last), expect, strict=True):
+        np.testing.assert_array_equal(np.asarray(got["outputs"][0]["data"], np.float32).reshape(ref.shape),
+                                      ref)
+
+
+def test_integer_and_string_sequence_ids_are_distinct(setup: dict) -> None:  # type: ignore[type-arg]
+    client = KServeClient(setup["url"], TOKEN)
+    srv = load_bundle(setup["srv"])
+    shape = srv.tensors("middle")["inputs"][0]["shape"]
+    a0, a1, b0 = _wire(shape, seed=5), _wire(shape, seed=6), _wire(shape, seed=7)
+    client.infer("middle", {"front_out": a0}, {"sequence_id": 77, "sequence_start": True})
+    client.infer("middle", {"front_out": b0}, {"sequence_id": "77", "sequence_start": True})
+    o, _ = client.infer("middle", {"front_out": a1}, {"sequence_id": 77, "sequence_end": True})
+    np.testing.assert_array_equal(o["middle_out"], LocalMiddle(srv).run_block([a0, a1], False)[0])
+    with pytest.raises(ServerError) as e:  # ended: int 77 is gone, string "77" is still live
+        client.infer("middle", {"front_out": a1}, {"sequence_id": 77})
+    assert e.value.status == 409
+    client.infer("middle", {"front_out": a1}, {"sequence_id": "77", "sequence_end": True})
+    meta = client.model_metadata("middle")["parameters"]
+    assert meta["export_id"] == srv.manifest["export_id"] and meta["max_sequences_per_token"] >= 1
+
+
+def test_one_token_never_evicts_another_tokens_sequences(setup: dict) -> None:  # type: ignore[type-arg]
+    port = _free_port()
+    other = "other-token-0123456789abcdef"
+    proc = _start(setup["srv"], port, "--max-sequences", "2", "--token", other)
+    try:
+        url = f"http://127.0.0.1:{port}"
+        mine, theirs = KServeClient(url, TOKEN), KServeClient(url, other)
+        shape = load_bundle(setup["srv"]).tensors("middle")["inputs"][0]["shape"]
+        w = _wire(shape, seed=9)
+        mine.infer("middle", {"front_out": w}, {"sequence_id": 1, "sequence_start": True})
+        for s in range(1, 6):  # the other token opens 5 sequences: its own oldest go
+            theirs.infer("middle", {"front_out": w}, {"sequence_id": s, "sequence_start": True})
+        mine.infer("middle", {"front_out": w}, {"sequence_id": 1})  # still live
+        with pytest.raises(ServerError) as e:
+            theirs.infer("middle", {"front_out": w}, {"sequence_id": 1})
+        assert e.value.status == 409 and "evicted" in e.value.message
+        theirs.infer("middle", {"front_out": w}, {"sequence_id": 5})
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def test_connection_cap_and_header_timeout(setup: dict) -> None:  # type: ignore[type-arg]
+    port = _free_port()
+    proc = _start(setup["srv"], port, "--max-connections", "8", "--header-timeout", "1")
+    socks = []
+    try:
+        for _ in range(12):
+            socks.append(socket.create_connection(("127.0.0.1", port)))
+        time.sleep(0.3)
+        closed = 0
+        for s in socks:
+            s.settimeout(0.2)
+            try:
+                closed += s.recv(1) == b""
+            except TimeoutError:
+                pass
+        assert closed >= 4  # beyond the cap: closed at once
+        time.sleep(1.5)  # the rest sent no request head within 1 s
+        for s in socks:
+            s.settimeout(1)
+            assert s.recv(1) == b""
+        with KServeClient(f"http://127.0.0.1:{port}", TOKEN, retries=0) as c:
+            assert c.ready()
+    finally:
+        for s in socks:
+            s.close()
+        proc.terminate()
+        proc.wait(10)
+    log = (setup["tmp"] / f"server-{port}.log").read_text()
+    assert log.count("open connections") == 1 and log.count("request head") == 1, log
+
+
+def test_port_in_use_is_a_one_line_error(setup: dict) -> None:  # type: ignore[type-arg]
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        r = subprocess.run([sys.executable, "-m", "toolkit.cli", "serve", str(setup["srv"]), "--port",
+                            str(port)], cwd=REPO, capture_output=True, text=True, timeout=120,
+                           env={**os.environ, "EVTOOL_TOKENS": TOKEN})
+    assert r.returncode != 0
+    assert "cannot listen" in r.stderr and "Traceback" not in r.stderr and "serving" not in r.stderr
+
+
+def test_tls_with_a_self_signed_certificate(setup: dict) -> None:  # type: ignore[type-arg]
+    tmp = setup["tmp"]
+    cert, key = tmp / "cert.pem", tmp / "key.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1",
+                    "-subj", "/CN=localhost", "-addext", "subjectAltName=IP:127.0.0.1",
+                    "-keyout", str(key), "-out", str(cert)], check=True, capture_output=True)
+    port = _free_port()
+    log = open(tmp / f"server-{port}.log", "wb")  # noqa: SIM115
+    proc = subprocess.Popen([sys.executable, "-m", "toolkit.cli", "serve", str(setup["srv"]), "--port",
+                             str(port), "--ssl-certfile", str(cert), "--ssl-keyfile", str(key)],
+                            cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
+                            env={**os.environ, "EVTOOL_TOKENS": TOKEN})
+    log.close()
+    try:
+        url = f"https://127.0.0.1:{port}"
+        client = KServeClient(url, TOKEN, retries=12, backoff_s=0.2, ca_file=str(cert))
+        shape = load_bundle(setup["srv"]).tensors("middle")["inputs"][0]["shape"]
+        w = _wire(shape, seed=3)
+        o, _ = client.infer("middle", {"front_out": w})
+        np.testing.assert_array_equal(o["middle_out"], LocalMiddle(load_bundle(setup["srv"])).run_block(
+            [w], False)[0])
+        from runtime.errors import EvtoolError
+
+        client.close()
+        untrusting = KServeClient(url, TOKEN, retries=0)
+        with pytest.raises(EvtoolError):  # without trusting the certificate: refused
+            untrusting.ready()
+        untrusting.close()
+    finally:
+        proc.terminate()
+        proc.wait(30)
+
+
+def test_client_refuses_a_server_of_another_export(setup: dict) -> None:  # type: ignore[type-arg]
+    from runtime.client import check_server
+    from runtime.errors import EvtoolError
+
+    tmp = setup["tmp"]
+    dev2, _ = export_bundles(setup["model"], tmp / "dev2", tmp / "srv2",
+                             ExportSettings(width=W, height=H, codec="fp16", blocks=BlockSpec(unroll=4)),
+                             watermark=setup["wm"])
+    client = KServeClient(setup["url"], TOKEN)
+    check_server(client, load_bundle(setup["dev"]))
+    with pytest.raises(EvtoolError, match="not exported together"):
+        check_server(client, load_bundle(dev2))

@@ -87,7 +87,8 @@ def info(
         ("sensor", f"{stats['width']} x {stats['height']}"),
         ("time", f"{stats['t_start_us']} .. {stats['t_end_us']} us"),
         ("duration", f"{stats['duration_s']:.3f} s"),
-        ("rate", f"{stats['rate_ev_per_s'] / 1e6:.3f} Mev/s"),
+        ("rate", "n/a (all events at one instant)" if stats["rate_ev_per_s"] is None
+         else f"{stats['rate_ev_per_s'] / 1e6:.3f} Mev/s"),
         ("polarity", f"{stats['positive_ratio']:.1%} positive"),
     ]
     for k, v in rows:
@@ -315,19 +316,40 @@ def serve(
     server_bundle: Annotated[Path, typer.Argument(help="Server bundle directory.")],
     host: Annotated[str, typer.Option(help="Address to bind.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="Port.")] = 8000,
-    token: Annotated[list[str] | None, typer.Option(help="Accepted bearer token (repeatable).")] = None,
-    token_file: Annotated[Path | None, typer.Option("--token-file", help="One token per line.")] = None,
+    token: Annotated[list[str] | None, typer.Option(
+        help="Accepted bearer token (repeatable; visible in `ps`: prefer --token-file or "
+             "EVTOOL_TOKENS).")] = None,
+    token_file: Annotated[Path | None, typer.Option(
+        "--token-file", help="One token per line (keep it 0600).")] = None,
     threads: Annotated[int, typer.Option(min=1, help="onnxruntime threads per request.")] = 1,
+    workers: Annotated[int | None, typer.Option(min=1, help="Inference threads (default 4).")] = None,
     max_sequences: Annotated[int | None, typer.Option(
-        "--max-sequences", min=1, help="Live stream sequences (default 64).")] = None,
+        "--max-sequences", min=1, help="Live stream sequences per token (default 64).")] = None,
+    max_state_mb: Annotated[float | None, typer.Option(
+        "--max-state-mb", min=1, help="Recurrent state held per token, MB (default 268).")] = None,
     idle_timeout: Annotated[float | None, typer.Option(
         "--idle-timeout", help="Seconds before an idle sequence is dropped (default 60).")] = None,
+    max_pending: Annotated[int | None, typer.Option(
+        "--max-pending", min=1, help="Infer requests admitted at once; beyond: 503 (default 64).")] = None,
+    max_connections: Annotated[int | None, typer.Option(
+        "--max-connections", min=1, help="Open connections (default 256).")] = None,
+    header_timeout: Annotated[float | None, typer.Option(
+        "--header-timeout", min=0.1, help="Seconds a connection has to send a request head "
+        "(default 10).")] = None,
+    ssl_certfile: Annotated[Path | None, typer.Option(
+        "--ssl-certfile", help="TLS certificate (PEM).")] = None,
+    ssl_keyfile: Annotated[Path | None, typer.Option("--ssl-keyfile", help="TLS private key (PEM).")] = None,
 ) -> None:
-    """Serve the middle part (and the localizer, once mapped) over KServe v2 / HTTP."""
+    """Serve the middle part (and the localizer, once mapped) over KServe v2 / HTTP(S)."""
     from runtime.server import serve as run
+    from runtime.server_limits import ServingLimits
 
+    limits = ServingLimits(**_given(
+        max_sequences=max_sequences, idle_timeout_s=idle_timeout, workers=workers,
+        max_pending=max_pending, max_connections=max_connections, header_timeout_s=header_timeout,
+        max_state_bytes=None if max_state_mb is None else int(max_state_mb * 1e6)))
     run(server_bundle, host=host, port=port, tokens=_tokens(token, token_file), threads=threads,
-        **_given(max_sequences=max_sequences, idle_timeout_s=idle_timeout))  # type: ignore[arg-type]
+        limits=limits, ssl_certfile=ssl_certfile, ssl_keyfile=ssl_keyfile)
 
 
 def _middle(transport: Transport, dev: Bundle, server: str | None, token: str | None,
@@ -346,9 +368,10 @@ def _middle(transport: Transport, dev: Bundle, server: str | None, token: str | 
         return LocalMiddle(srv, threads), None
     if server is None:
         raise EvtoolError(f"--transport {transport.value} needs --server URL")
-    from runtime.client import BlockMiddle, KServeClient, StreamMiddle
+    from runtime.client import BlockMiddle, KServeClient, StreamMiddle, check_server
 
     client = KServeClient(server, token or os.environ.get("EVTOOL_TOKEN"))
+    check_server(client, dev)
     name = dev.model_name
     middle = BlockMiddle(client, name) if transport is Transport.BLOCK else StreamMiddle(client, name)
     return middle, client

@@ -17,6 +17,7 @@ Everything lands in ``--out`` with a ``report.json``.
 from __future__ import annotations
 
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -91,8 +92,8 @@ def _serve_and_reconstruct(base: Any, scene: Path, out: Path) -> dict[str, Any]:
 
     from export.bundle import ExportSettings, export_bundles
     from runtime.blocks import BlockSpec, BlockStep
-    from runtime.bundle import MIDDLE_MODEL, load_bundle
-    from runtime.client import KServeClient, StreamMiddle
+    from runtime.bundle import load_bundle
+    from runtime.client import KServeClient, StreamMiddle, check_server
     from runtime.device import Reconstructor, write_images
     from runtime.events import read_events
 
@@ -102,13 +103,14 @@ def _serve_and_reconstruct(base: Any, scene: Path, out: Path) -> dict[str, Any]:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    proc = subprocess.Popen([sys.executable, "-m", "toolkit.cli", "serve", str(srv), "--port", str(port),
-                             "--token", token], cwd=REPO, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+    env = {**os.environ, "EVTOOL_TOKENS": token}  # not --token: that is visible in `ps`
+    proc = subprocess.Popen([sys.executable, "-m", "toolkit.cli", "serve", str(srv), "--port", str(port)],
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     try:
         with KServeClient(f"http://127.0.0.1:{port}", token, retries=30, backoff_s=0.2) as client:
-            client.model_metadata(MIDDLE_MODEL)
-            rec = Reconstructor(load_bundle(dev), StreamMiddle(client))
+            device = load_bundle(dev)
+            check_server(client, device)  # also waits for the server (retries)
+            rec = Reconstructor(device, StreamMiddle(client))
             events = read_events(scene).events
             blocks = [b for _, b in zip(range(3), rec.iter_images([events]), strict=False)]
             write_images(blocks, out / "split-images")
