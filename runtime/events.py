@@ -7,7 +7,9 @@ together with the sensor size ``(width, height)``; :class:`Recording` bundles bo
 Every reader converts its format to that form through :class:`EventValidator`, which rejects
 bad input with an :class:`~runtime.errors.EventFileError` naming the file, the row (1-based
 event index; the line number for text files) and the problem. Readers stream in chunks so a
-multi-GB file never needs to be in memory at once (:meth:`EventSource.chunks`).
+multi-GB file never needs to be in memory at once (:meth:`EventSource.chunks`). Limits:
+:data:`MAX_SENSOR_SIDE` per sensor side, times in [0, :data:`MAX_TIME_US`) µs; a decoder's
+own exception on a corrupt container becomes an :class:`EventFileError` too.
 
 Formats (``format=`` name, detected from the extension or the file's magic bytes):
 

@@ -41,7 +41,9 @@ saturated (``bench/load.py``).
 import asyncio
 import hmac
 import logging
+import os
 import socket
+import sys
 import threading
 import time
 import uuid
@@ -383,6 +385,7 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
         raise EvtoolError("the server needs at least one bearer token (--token-file, "
                           "EVTOOL_TOKENS or --token)")
     token_bytes = [t.encode() for t in tokens]
+    max_json_body_bytes = min(16 * max_body_bytes, 256 << 20)
     once = once or LogOnce()
     pool = ThreadPoolExecutor(limits.workers, thread_name_prefix="infer")
     parse_pool: list[ProcessPoolExecutor] = []  # started on the first large JSON body
@@ -392,8 +395,9 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
     def parser() -> ProcessPoolExecutor:
         with parse_lock:
             if not parse_pool:
-                parse_pool.append(ProcessPoolExecutor(
-                    1, mp_context=multiprocessing.get_context("spawn")))
+                parse_pool.append(ProcessPoolExecutor(  # niced: JSON is the slow path
+                    1, mp_context=multiprocessing.get_context("spawn"), initializer=os.nice,
+                    initargs=(10,)))
             return parse_pool[0]
 
     async def lifespan(_: Any) -> Any:
@@ -469,15 +473,15 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
         ok = registry.get(name, version).ready()
         return JSONResponse({"name": name, "ready": ok}, status_code=200 if ok else 503)
 
-    async def read_body(request: Request) -> bytes:
+    async def read_body(request: Request, limit: int) -> bytes:
         length = request.headers.get("content-length")
         if length is not None:
             try:
                 n = int(length)
             except ValueError:
                 raise ProtocolError("bad Content-Length") from None
-            if n > max_body_bytes:
-                raise ProtocolError(f"body of {n} bytes exceeds the limit of {max_body_bytes}", 413)
+            if n > limit:
+                raise ProtocolError(f"body of {n} bytes exceeds the limit of {limit}", 413)
         chunks, size = [], 0
         stream = request.stream().__aiter__()
         while True:
@@ -491,8 +495,8 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
                 raise ProtocolError(f"request body not received within {limits.body_timeout_s:g} s",
                                     408) from None
             size += len(chunk)
-            if size > max_body_bytes:
-                raise ProtocolError(f"body exceeds the limit of {max_body_bytes} bytes", 413)
+            if size > limit:
+                raise ProtocolError(f"body exceeds the limit of {limit} bytes", 413)
             chunks.append(chunk)
         return b"".join(chunks)
 
@@ -512,7 +516,9 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
             raise ProtocolError(f"server busy ({limits.max_pending} requests in progress); retry", 503)
         busy["pending"] += 1
         try:
-            body = await read_body(request)
+            # JSON-only bodies (no binary part) spell each number out: a larger limit
+            body = await read_body(request, max_body_bytes if header_length is not None
+                                   else max_json_body_bytes)
             data, media, headers = await asyncio.get_running_loop().run_in_executor(
                 pool, handle_infer, model, name, body, header_length, client, parser,
                 limits.json_offload_bytes)
@@ -524,8 +530,8 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
 
 
 def guarded_protocol(limits: ServingLimits, once: LogOnce) -> type:
-    """uvicorn's h11 protocol with a cap on open connections and a deadline for each request
-    head (uvicorn has neither: idle sockets would pile up until the file limit)."""
+    """uvicorn's h11 protocol with a cap on open connections, a deadline for each request head
+    (uvicorn has neither: idle sockets would pile up until the file limit) and TCP_NODELAY."""
     from uvicorn.protocols.http.h11_impl import H11Protocol
 
     class Guarded(H11Protocol):  # type: ignore[misc]
@@ -533,6 +539,11 @@ def guarded_protocol(limits: ServingLimits, once: LogOnce) -> type:
 
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
             super().connection_made(transport)
+            sock = transport.get_extra_info("socket")
+            if sock is not None and sock.family in (socket.AF_INET, socket.AF_INET6):
+                # h11 writes the head and the body apart: without this, Nagle holds the body
+                # until the client's delayed ACK (40 ms per keep-alive request, measured)
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             if len(self.connections) > limits.max_connections:
                 once("connections", "more than %d open connections; new ones are closed at once",
                      limits.max_connections)
@@ -612,6 +623,9 @@ def serve(server_bundle: str | Path, *, host: str = "127.0.0.1", port: int = 800
         if f is not None and not Path(f).is_file():
             raise EvtoolError(f"{f}: no such file")
     once = LogOnce()
+    # the event loop thread waits for the GIL behind the inference threads' Python parts: hand
+    # it over every 1 ms instead of 5 ms so health and admission stay responsive (bench/load.py)
+    sys.setswitchinterval(0.001)
     reg = build_registry(server_bundle, threads=threads, limits=limits, once=once)
     app = create_app(reg, tokens, max_body_bytes=max_body_for(reg), limits=limits, once=once)
     sock = listen(host, port)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import stat
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -150,3 +151,30 @@ def test_choices_match_the_tables_they_name() -> None:
     assert {p.value for p in SimPreset} == set(SIMS)
     assert {p.value for p in ModelPreset} == set(MODELS) == set(PRETRAIN_PRESETS)
     assert {p.value for p in RetrainPreset} == set(RETRAIN_PRESETS)
+
+
+def test_images_of_a_failed_run_never_replace_the_old_ones(tmp_path: Path) -> None:
+    from runtime.device import BlockImage, write_images
+
+    def blocks(fail_at: int | None) -> Iterator[BlockImage]:
+        for i in range(4):
+            if i == fail_at:
+                raise EvtoolError("server gone")
+            yield BlockImage(index=i, t_start_us=i * 50_000, t_end_us=(i + 1) * 50_000,
+                             image=np.full((6, 8), i / 4, np.float32))
+
+    out = tmp_path / "images-out"
+    assert write_images(blocks(None), out) == 4
+    before = sorted((p.relative_to(out), p.read_bytes()) for p in out.rglob("*") if p.is_file())
+    with pytest.raises(EvtoolError, match="server gone"):
+        write_images(blocks(2), out)
+    after = sorted((p.relative_to(out), p.read_bytes()) for p in out.rglob("*") if p.is_file())
+    assert after == before  # untouched, not a mix
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["images-out"]  # no temporary left
+    with pytest.raises(EvtoolError):  # a first run that fails leaves nothing either
+        write_images(blocks(0), tmp_path / "fresh")
+    assert not (tmp_path / "fresh").exists()
+    (tmp_path / "theirs").mkdir()
+    (tmp_path / "theirs" / "keep.txt").write_text("x")
+    with pytest.raises(EvtoolError, match="not an evtool"):
+        write_images(blocks(None), tmp_path / "theirs")
