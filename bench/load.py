@@ -100,7 +100,7 @@ def main() -> None:
                                     env={**os.environ, "EVTOOL_TOKENS": ",".join(TOKENS)})
         try:
             url = f"http://127.0.0.1:{port}"
-            KServeClient(url, TOKENS[0], retries=30, backoff_s=0.2).model_metadata(MIDDLE_MODEL)
+            KServeClient(url, TOKENS[0]).wait_ready(120)
             rss0 = rss_mb(proc.pid)
             print(f"evtool serve, tiny 64x48 fp16, {args.sequences} sequences x {args.windows} windows "
                   f"from 2 tokens, {args.idle} idle sockets, 1 slowloris, {args.json_clients} JSON "

@@ -114,6 +114,24 @@ class KServeClient:
         status, _, _ = self.request("GET", "/v2/health/ready")
         return status == 200
 
+    def wait_ready(self, timeout_s: float = 60.0, interval_s: float = 0.1) -> None:
+        """Poll health until the server answers ready (quietly: a server that is still
+        starting is not a connection problem); EvtoolError after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        retries, self.retries = self.retries, 0
+        try:
+            while True:
+                try:
+                    if self.ready():
+                        return
+                except EvtoolError:
+                    pass
+                if time.monotonic() > deadline:
+                    raise EvtoolError(f"server at {self.host}:{self.port} not ready after {timeout_s:g} s")
+                time.sleep(interval_s)
+        finally:
+            self.retries = retries
+
     def model_metadata(self, model: str) -> dict[str, Any]:
         return self._json("GET", f"/v2/models/{model}")
 

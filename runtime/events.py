@@ -534,7 +534,7 @@ def _open_h5(path: Path, size: tuple[int, int] | None, time_unit: str | None) ->
     try:
         import h5py
     except ImportError:  # pragma: no cover - depends on the install
-        raise EventFileError(path, "reading HDF5 needs h5py: pip install 'evtool[io]'") from None
+        raise EventFileError(path, "reading HDF5 needs h5py: pip install 'evtool-privloc[io]'") from None
     try:
         with h5py.File(path, "r") as f:
             layout = next((lay for lay in _H5_LAYOUTS if all(k in f for k in lay)), None)
@@ -582,7 +582,7 @@ def _open_aedat4(path: Path, size: tuple[int, int] | None, time_unit: str | None
     try:
         import aedat
     except ImportError:  # pragma: no cover - depends on the install
-        raise EventFileError(path, "reading AEDAT4 needs aedat: pip install 'evtool[io]'") from None
+        raise EventFileError(path, "reading AEDAT4 needs aedat: pip install 'evtool-privloc[io]'") from None
     try:
         streams = aedat.Decoder(str(path)).id_to_stream()
     except Exception as e:  # the decoder raises plain exceptions for bad headers

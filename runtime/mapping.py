@@ -34,6 +34,22 @@ DEFAULT_MAX_REFERENCE = 80
 MAP_MARKER = "database.db"  # a directory holding it is a map build_map may replace
 
 
+def colmap_logs(log_dir: Path | None) -> None:
+    """Where COLMAP's glog lines go: files ``log_dir/colmap.*`` with only errors on stderr, or
+    (``None``, the ``--verbose`` choice) everything on stderr as pycolmap does by default."""
+    import pycolmap
+
+    logging = pycolmap.logging
+    if log_dir is None:
+        logging.alsologtostderr = True
+        return
+    Path(log_dir).mkdir(parents=True, exist_ok=True)
+    logging.alsologtostderr = False
+    logging.logtostderr = False
+    logging.stderrthreshold = 2  # glog ERROR
+    logging.set_log_destination(logging.INFO, str(Path(log_dir) / "colmap.INFO."))
+
+
 @dataclass(frozen=True)
 class MapInfo:
     root: Path

@@ -206,20 +206,22 @@ def plan(
     from rich.table import Table
 
     full = rows[0]["full_macs_window"]
-    t = Table(title=f"splits at {w}x{h}, {unroll} windows per block (MACs from the ONNX graphs)")
-    for col in ("k,j", "device GMAC/window", "device GMAC/block", "% of full/block",
-                "server GMAC/window", "up MB fp32/fp16/int8", "down MB fp32/fp16/int8",
-                "device states", "server sees"):
-        t.add_column(col)
+    t = Table(title=f"splits at {w}x{h}, {unroll} windows per block (MACs from the ONNX graphs)",
+              caption="GMAC per window / per block; MB on the wire per window as fp32/fp16/int8; "
+                      "--json for every field")
+    for col in ("k,j", "device GMAC win/blk", "% of full", "server GMAC/win", "up MB", "down MB"):
+        t.add_column(col, no_wrap=True)
+    t.add_column("device states", overflow="fold", max_width=24)
+    t.add_column("server sees", overflow="fold", max_width=14)
     for r in rows:
-        t.add_row(f"{r['k']},{r['j']}", f"{r['device_macs_window'] / 1e9:.2f}",
-                  f"{r['device_macs_block'] / 1e9:.2f}",
+        t.add_row(f"{r['k']},{r['j']}", f"{r['device_macs_window'] / 1e9:.2f} / "
+                  f"{r['device_macs_block'] / 1e9:.1f}",
                   f"{100 * r['device_macs_block'] / (unroll * full):.1f}%",  # type: ignore[operator]
                   f"{r['server_macs_window'] / 1e9:.2f}",
                   "/".join(f"{r[f'up_bytes_{c}'] / 1e6:.2f}" for c in ("fp32", "fp16", "int8")),
                   "/".join(f"{r[f'down_bytes_{c}'] / 1e6:.2f}" for c in ("fp32", "fp16", "int8")),
                   ", ".join(r["device_states"]) or "-", str(r["server_sees"]))  # type: ignore[arg-type]
-    Console(width=200).print(t)
+    Console().print(t)
 
 
 @app.command("export")
@@ -670,11 +672,13 @@ def simulate(
 def demo(
     out: Annotated[Path, typer.Option(help="Output directory.")] = Path("demo-out"),
     duration: Annotated[float, typer.Option(help="Seconds of simulated events.")] = 8.0,
+    verbose: Annotated[bool, typer.Option(
+        "--verbose", help="Library logs (COLMAP, the server) on the terminal, not in OUT/logs.")] = False,
 ) -> None:
     """End-to-end demo on built-in synthetic data (grows with the pipeline)."""
     from toolkit.demo import run_demo
 
-    run_demo(out=out, duration_s=duration)
+    run_demo(out=out, duration_s=duration, verbose=verbose)
 
 
 def main() -> None:

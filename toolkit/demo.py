@@ -38,9 +38,10 @@ def _step(report: dict[str, Any], name: str, t0: float, **values: Any) -> None:
     print(f"[demo] {name}: {json.dumps(report[name])}", flush=True)
 
 
-def run_demo(*, out: Path, duration_s: float = 8.0) -> dict[str, Any]:
+def run_demo(*, out: Path, duration_s: float = 8.0, verbose: bool = False) -> dict[str, Any]:
     import torch
 
+    from runtime.mapping import colmap_logs
     from toolkit.eval_recon import eval_recon
     from toolkit.models.checkpoint import load_checkpoint
     from toolkit.simulator import preset_config, simulate_scene
@@ -48,6 +49,8 @@ def run_demo(*, out: Path, duration_s: float = 8.0) -> dict[str, Any]:
     if not BASE.is_file():
         raise EvtoolError(f"{BASE} is missing (see models/README.md)")
     out.mkdir(parents=True, exist_ok=True)
+    logs = None if verbose else out / "logs"
+    colmap_logs(logs)
     torch.set_num_threads(2)
     report: dict[str, Any] = {}
     t0 = time.perf_counter()
@@ -64,7 +67,7 @@ def run_demo(*, out: Path, duration_s: float = 8.0) -> dict[str, Any]:
              for k in ("network", "direct_integration", "leaky_integration")})
 
     t0 = time.perf_counter()
-    report["split_inference"] = _serve_and_reconstruct(base, room, out)
+    report["split_inference"] = _serve_and_reconstruct(base, room, out, logs)
     report["split_inference"]["seconds"] = round(time.perf_counter() - t0, 1)
     print(f"[demo] split_inference: {json.dumps(report['split_inference'])}", flush=True)
 
@@ -87,7 +90,7 @@ def run_demo(*, out: Path, duration_s: float = 8.0) -> dict[str, Any]:
     return report
 
 
-def _serve_and_reconstruct(base: Any, scene: Path, out: Path) -> dict[str, Any]:
+def _serve_and_reconstruct(base: Any, scene: Path, out: Path, logs: Path | None) -> dict[str, Any]:
     import torch
 
     from export.bundle import ExportSettings, export_bundles
@@ -104,12 +107,16 @@ def _serve_and_reconstruct(base: Any, scene: Path, out: Path) -> dict[str, Any]:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     env = {**os.environ, "EVTOOL_TOKENS": token}  # not --token: that is visible in `ps`
+    log = open(logs / "serve.log", "ab") if logs is not None else None  # noqa: SIM115 - the server's
     proc = subprocess.Popen([sys.executable, "-m", "toolkit.cli", "serve", str(srv), "--port", str(port)],
-                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+                            cwd=REPO, stdout=log, stderr=subprocess.STDOUT if log else None, env=env)
+    if log is not None:
+        log.close()  # the child holds its own descriptor
     try:
-        with KServeClient(f"http://127.0.0.1:{port}", token, retries=30, backoff_s=0.2) as client:
+        with KServeClient(f"http://127.0.0.1:{port}", token) as client:
+            client.wait_ready(120)
             device = load_bundle(dev)
-            check_server(client, device)  # also waits for the server (retries)
+            check_server(client, device)
             rec = Reconstructor(device, StreamMiddle(client))
             events = read_events(scene).events
             blocks = [b for _, b in zip(range(3), rec.iter_images([events]), strict=False)]
