@@ -23,7 +23,16 @@ name        layout                                                     time unit
 ``h5``      HDF5 ``events/{x,y,t,p}`` or ``xs/ys/ts/ps``               float: s, integer: µs
 ``aedat4``  iniVation AEDAT4 container (first event stream)            µs
 ``npz``     numpy ``.npz`` with ``t x y p`` (+ ``width``, ``height``)  µs (int64)
+``raw``     Prophesee RAW, EVT 3.0 (``% evt 3.0`` header; via          µs
+            ``evt3``); sensor size from ``% geometry`` / ``% format``
+``bag``     ROS1 bag (via ``rosbags``): the first topic of             µs
+            ``dvs_msgs/EventArray`` or ``event_camera_msgs/EventPacket``
+            (``evt3`` payloads); sensor size from the messages
 ==========  ========================================================  =====================
+
+``raw`` and ``bag`` need the ``io`` extra (``evt3``: MIT, Rust, a streaming decoder that
+matches Prophesee's C++ reference; ``rosbags``: Apache-2.0, pure Python, ROS1 and ROS2, no ROS
+install). Both are checked against :func:`toolkit.reference.evt3_reference` in the tests.
 
 A directory is read as a scene: its ``events.npz``, else ``events.txt`` / ``events.zip``, with
 the sensor size from its ``scene.yaml`` when present.
@@ -53,7 +62,7 @@ DAVIS240C_SIZE = (240, 180)
 
 DEFAULT_CHUNK = 1 << 20  # events per chunk when streaming
 
-FORMATS = ("ecd", "dat", "h5", "aedat4", "npz")
+FORMATS = ("ecd", "dat", "h5", "aedat4", "npz", "raw", "bag")
 
 _TIME_SCALE = {"s": 1e6, "ms": 1e3, "us": 1.0}
 
@@ -285,6 +294,7 @@ def detect_format(path: Path) -> str:
     if name.endswith((".txt", ".txt.gz", ".csv")):
         return "ecd"
     by_ext = {".dat": "dat", ".h5": "h5", ".hdf5": "h5", ".hdf": "h5", ".aedat4": "aedat4",
+              ".raw": "raw", ".bag": "bag",
               ".npz": "npz", ".zip": "ecd"}
     for ext, fmt in by_ext.items():
         if name.endswith(ext):
@@ -293,6 +303,10 @@ def detect_format(path: Path) -> str:
             return fmt
     with open(path, "rb") as f:
         head = f.read(16)
+    if head.startswith(b"#ROSBAG"):
+        return "bag"
+    if head.startswith(b"% "):
+        return "raw"
     if head.startswith(b"#!AER-DAT4"):
         return "aedat4"
     if head.startswith(b"\x89HDF"):
@@ -367,7 +381,7 @@ def open_events(
         raise EventFileError(path, f"unknown time unit {time_unit!r} (s, ms or us)")
     size = (width, height) if width is not None and height is not None else None
     opener = {"ecd": _open_ecd, "dat": _open_dat, "h5": _open_h5, "aedat4": _open_aedat4,
-              "npz": _open_npz}[fmt]
+              "npz": _open_npz, "raw": _open_raw, "bag": _open_bag}[fmt]
     try:
         return opener(path, size, time_unit)
     except EventFileError:
@@ -662,6 +676,140 @@ def _open_npz(path: Path, size: tuple[int, int] | None, time_unit: str | None) -
             yield v(cols["t"][s], cols["x"][s], cols["y"][s], cols["p"][s])
 
     return EventSource(path, "npz", w, h, chunker)
+
+
+# ---- Prophesee RAW (EVT 3.0) ---------------------------------------------------------------
+
+
+def _need(module: str, path: Path, what: str) -> Any:
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError:  # pragma: no cover - depends on the install
+        raise EventFileError(path, f"reading {what} needs {module}: pip install "
+                             "'evtool-privloc[io]'") from None
+
+
+def raw_header(path: Path) -> dict[str, str]:
+    """The ``% key value`` lines at the start of a Prophesee RAW file."""
+    out: dict[str, str] = {}
+    with open(path, "rb") as f:
+        while True:
+            pos = f.tell()
+            line = f.readline()
+            if not line.startswith(b"% "):
+                f.seek(pos)
+                break
+            text = line[2:].decode("ascii", errors="replace").strip()
+            if text == "end":
+                break
+            key, _, value = text.partition(" ")
+            out[key] = value.strip()
+    return out
+
+
+def _raw_geometry(header: dict[str, str]) -> tuple[int, int] | None:
+    if "geometry" in header:  # "1280x720"
+        w, _, h = header["geometry"].partition("x")
+        return int(w), int(h)
+    fmt = dict(kv.partition("=")[::2] for kv in header.get("format", "").split(";")[1:])
+    if "width" in fmt and "height" in fmt:
+        return int(fmt["width"]), int(fmt["height"])
+    return None
+
+
+def _open_raw(path: Path, size: tuple[int, int] | None, time_unit: str | None) -> EventSource:
+    header = raw_header(path)
+    version = header.get("evt") or header.get("format", "").split(";")[0].replace("EVT", "").strip()
+    if not version:
+        raise EventFileError(path, "not a Prophesee RAW file (no '% evt' or '% format' header line)")
+    if version not in ("3.0", "3"):
+        raise EventFileError(path, f"Prophesee RAW EVT {version} is not supported (EVT 3.0 is)")
+    evt3 = _need("evt3", path, "Prophesee RAW")
+    stored = _raw_geometry(header)
+    if stored is None:  # the decoder knows the sensor from the plugin name (Gen4.1: 1280x720)
+        stored = tuple(evt3.decode_file_batches(str(path)).sensor_size)
+    w, h = size or stored
+    check_sensor_size(path, w, h)
+
+    def chunker(chunk_size: int) -> Iterator[np.ndarray]:
+        v = EventValidator(path, w, h, time_scale=1.0)
+        for b in evt3.decode_file_batches(str(path), batch_bytes=max(1 << 16, chunk_size * 2)):
+            yield v(b.t.astype(np.int64), b.x, b.y, b.p)
+
+    return EventSource(path, "raw", w, h, chunker)
+
+
+# ---- ROS1 bags -----------------------------------------------------------------------------
+
+BAG_EVENT_TYPES = ("dvs_msgs/msg/EventArray", "event_camera_msgs/msg/EventPacket")
+
+
+def _bag_columns(msg: Any, decoder: Any, msgtype: str, path: Path) -> tuple[np.ndarray, ...]:
+    """t (µs), x, y, p of one message."""
+    if msgtype == "dvs_msgs/msg/EventArray":
+        ev = msg.events
+        t = np.fromiter((e.ts.sec * 1_000_000 + e.ts.nanosec // 1000 for e in ev), np.int64, len(ev))
+        x = np.fromiter((e.x for e in ev), np.int64, len(ev))
+        y = np.fromiter((e.y for e in ev), np.int64, len(ev))
+        p = np.fromiter((bool(e.polarity) for e in ev), np.bool_, len(ev))
+        return t, x, y, p
+    if msg.encoding != "evt3":
+        raise EventFileError(path, f"EventPacket encoding {msg.encoding!r} is not supported (evt3 is)")
+    out = decoder.feed(np.asarray(msg.events, np.uint8).tobytes())
+    if out is None or not len(out):
+        return (np.zeros(0, np.int64),) * 4
+    return out.t.astype(np.int64), out.x, out.y, out.p
+
+
+def _open_bag(path: Path, size: tuple[int, int] | None, time_unit: str | None) -> EventSource:
+    highlevel = _need("rosbags.highlevel", path, "ROS bags")
+
+    def events_topic(reader: Any) -> list[Any]:
+        conns = [c for c in reader.connections if c.msgtype in BAG_EVENT_TYPES]
+        if not conns:
+            types = sorted({c.msgtype for c in reader.connections})
+            raise EventFileError(path, f"bag has no events topic ({' or '.join(BAG_EVENT_TYPES)}); "
+                                 f"it has {', '.join(types) or 'no topics'}")
+        return [c for c in conns if c.topic == conns[0].topic]
+
+    bad_bag = highlevel.AnyReaderError
+    try:
+        with highlevel.AnyReader([path]) as reader:
+            conns = events_topic(reader)
+            topic, msgtype = conns[0].topic, conns[0].msgtype
+            first = next(reader.messages(connections=conns), None)
+            if first is None:
+                raise EventFileError(path, f"topic {topic} holds no messages")
+            msg = reader.deserialize(first[2], msgtype)
+            stored = (int(msg.width), int(msg.height))
+    except bad_bag as e:
+        raise EventFileError(path, f"not a readable ROS bag ({e})") from None
+    w, h = size or stored
+    check_sensor_size(path, w, h)
+
+    def chunker(chunk_size: int) -> Iterator[np.ndarray]:
+        v = EventValidator(path, w, h, time_scale=1.0)
+        decoder = _need("evt3", path, "EVT3 event packets").Decoder() if "EventPacket" in msgtype else None
+        pending: list[np.ndarray] = []
+        count = 0
+        try:
+            with highlevel.AnyReader([path]) as reader:
+                for conn, _, raw in reader.messages(connections=events_topic(reader)):
+                    cols = _bag_columns(reader.deserialize(raw, conn.msgtype), decoder, msgtype, path)
+                    if len(cols[0]):
+                        pending.append(v(*cols))
+                        count += len(cols[0])
+                    if count >= chunk_size:
+                        yield np.concatenate(pending)
+                        pending, count = [], 0
+        except bad_bag as e:
+            raise EventFileError(path, f"corrupt or truncated ROS bag ({e})", row=v.next_row) from None
+        if pending:
+            yield np.concatenate(pending)
+
+    return EventSource(path, "bag", w, h, chunker)
 
 
 # --------------------------------------------------------------------------------------------

@@ -204,3 +204,120 @@ def test_cli_info_json_and_one_line_error(tmp_path: Path, rec: Recording) -> Non
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "row 2" in lines[0] and "Traceback" not in r.stderr
+
+
+RAW_SAMPLE = SHARED / "data" / "real" / "prophesee-gen41-sample.evt3.raw"
+BAG_SAMPLE = SHARED / "data" / "real" / "event-camera-py-sample.bag"
+
+
+def _raw_payload(path: Path) -> bytes:
+    data = path.read_bytes()
+    pos = 0
+    while data[pos:pos + 1] == b"%":
+        pos = data.index(b"\n", pos) + 1
+    return data[pos:]
+
+
+@pytest.mark.skipif(not RAW_SAMPLE.exists(), reason="../shared/data/real is absent")
+def test_prophesee_evt3_raw_real_recording() -> None:
+    pytest.importorskip("evt3")
+    from toolkit.reference import evt3_reference
+
+    src = open_events(RAW_SAMPLE)
+    assert (src.format, src.width, src.height) == ("raw", 1280, 720)  # Gen4.1, no geometry line
+    r = src.read()
+    t, x, y, p = evt3_reference(_raw_payload(RAW_SAMPLE))  # independent word-by-word decoder
+    assert len(r) == len(t) == 219_596  # README of ../shared/data/real
+    np.testing.assert_array_equal(r.events["t"], t)
+    np.testing.assert_array_equal(r.events["x"], x)
+    np.testing.assert_array_equal(r.events["y"], y)
+    np.testing.assert_array_equal(r.events["p"], np.where(p == 1, 1, -1))
+    # the README's end time (11,772,513 us) is beyond the file's largest EVT_TIME_HIGH word
+    # (2863 << 12 | 4095 = 11,730,943): both decoders end at 11,727,457
+    assert (r.t_start_us, r.t_end_us) == (11_718_656, 11_727_457)
+    np.testing.assert_array_equal(np.concatenate(list(src.chunks(chunk_size=20_000))), r.events)
+
+
+@pytest.mark.skipif(not BAG_SAMPLE.exists(), reason="../shared/data/real is absent")
+def test_ros1_bag_with_evt3_event_packets() -> None:
+    pytest.importorskip("evt3")
+    highlevel = pytest.importorskip("rosbags.highlevel")
+    from toolkit.reference import evt3_reference
+
+    src = open_events(BAG_SAMPLE)
+    assert (src.format, src.width, src.height) == ("bag", 640, 480)
+    r = src.read()
+    with highlevel.AnyReader([BAG_SAMPLE]) as reader:  # the packets' bytes, one stream
+        payload = b"".join(reader.deserialize(raw, c.msgtype).events.tobytes()
+                           for c, _, raw in reader.messages())
+    t, x, y, _ = evt3_reference(payload)
+    assert len(r) == len(t) == 343_474
+    np.testing.assert_array_equal(r.events["t"], t)
+    np.testing.assert_array_equal(r.events["x"], x)
+    assert 2.0 < r.duration_s < 2.1
+
+
+def test_ros1_bag_with_dvs_msgs(tmp_path: Path, rec: Recording) -> None:
+    rosbag1 = pytest.importorskip("rosbags.rosbag1")
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS1_NOETIC)  # dvs_msgs from its .msg definitions (rpg_dvs_ros)
+    store.register({**get_types_from_msg("uint16 x\nuint16 y\ntime ts\nbool polarity\n",
+                                         "dvs_msgs/msg/Event"),
+                    **get_types_from_msg("std_msgs/Header header\nuint32 height\nuint32 width\n"
+                                         "dvs_msgs/Event[] events\n", "dvs_msgs/msg/EventArray")})
+    event, array = store.types["dvs_msgs/msg/Event"], store.types["dvs_msgs/msg/EventArray"]
+    header, stamp = store.types["std_msgs/msg/Header"], store.types["builtin_interfaces/msg/Time"]
+    ev = rec.events[:3000]
+    path = tmp_path / "dvs.bag"
+    with rosbag1.Writer(path) as w:
+        w.add_connection("/camera/imu", "std_msgs/msg/String", typestore=store)  # another topic
+        conn = w.add_connection("/dvs/events", "dvs_msgs/msg/EventArray", typestore=store)
+        for i in range(0, len(ev), 700):
+            part = ev[i:i + 700]
+            msg = array(header=header(seq=i, stamp=stamp(sec=0, nanosec=0), frame_id="dvs"),
+                        height=rec.height, width=rec.width,
+                        events=[event(x=int(e["x"]), y=int(e["y"]),
+                                      ts=stamp(sec=int(e["t"]) // 10 ** 6,
+                                               nanosec=int(e["t"]) % 10 ** 6 * 1000),
+                                      polarity=bool(e["p"] > 0)) for e in part])
+            w.write(conn, int(part["t"][-1]) * 1000 + 1, store.serialize_ros1(msg, "dvs_msgs/msg/EventArray"))
+    back = read_events(path)
+    assert back.sensor_size == rec.sensor_size
+    np.testing.assert_array_equal(back.events, ev)
+
+
+def test_unsupported_raw_and_empty_bag_are_one_line_errors(tmp_path: Path) -> None:
+    raw = tmp_path / "evt2.raw"
+    raw.write_bytes(b"% evt 2.0\n% geometry 640x480\n% end\n" + bytes(64))
+    with pytest.raises(EventFileError, match="EVT 2.0 is not supported"):
+        open_events(raw)
+    rosbag1 = pytest.importorskip("rosbags.rosbag1")
+    from rosbags.typesys import Stores, get_typestore
+
+    bag = tmp_path / "noevents.bag"
+    with rosbag1.Writer(bag) as w:
+        w.add_connection("/chatter", "std_msgs/msg/String", typestore=get_typestore(Stores.ROS1_NOETIC))
+    with pytest.raises(EventFileError, match="no events topic"):
+        open_events(bag)
+
+
+@pytest.mark.skipif(not BAG_SAMPLE.exists(), reason="../shared/data/real is absent")
+@pytest.mark.parametrize("sample", ["raw", "bag"])
+@pytest.mark.parametrize("keep", [0.03, 0.5, 0.97])
+def test_truncated_real_recordings_read_a_prefix_or_fail_in_one_line(tmp_path: Path, sample: str,
+                                                                       keep: float) -> None:
+    pytest.importorskip("evt3")
+    pytest.importorskip("rosbags")
+    src = RAW_SAMPLE if sample == "raw" else BAG_SAMPLE
+    cut = tmp_path / src.name
+    data = src.read_bytes()
+    cut.write_bytes(data[:int(len(data) * keep)])
+    full = read_events(src)
+    try:
+        r = read_events(cut)
+    except EventFileError as e:
+        assert "\n" not in str(e)
+        return
+    assert len(r) <= len(full)
+    np.testing.assert_array_equal(r.events, full.events[:len(r)])  # a prefix, never garbage

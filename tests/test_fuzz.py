@@ -102,7 +102,7 @@ def test_valid_round_trip_is_exact() -> None:  # the fuzzers' counterpart: valid
 
 # ---- event readers -------------------------------------------------------------------------
 
-SUFFIXES = [".txt", ".txt.gz", ".zip", ".npz", ".dat", ".h5", ".aedat4", ".csv"]
+SUFFIXES = [".txt", ".txt.gz", ".zip", ".npz", ".dat", ".h5", ".aedat4", ".csv", ".raw", ".bag"]
 
 
 def _reads_or_refuses(path: Path, **kw: Any) -> None:

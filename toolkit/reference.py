@@ -224,3 +224,43 @@ def sensor_filter_loops(e: np.ndarray, variant: str = "paper", median: int | Non
     else:
         avg = 0.5 * (median_filter_loops(e, median) + max_reflection_loops(e, reflect))
     return np.where(u[None], avg, e)
+
+
+def evt3_reference(data: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Prophesee EVT 3.0, word by word from the format's specification (one 16-bit
+    little-endian word at a time, type in the top 4 bits): t (µs), x, y, p of the CD events.
+
+    EVT_ADDR_Y 0x0 sets y; EVT_ADDR_X 0x2 is one event at x (polarity bit 11); VECT_BASE_X 0x3
+    sets the vector base x and polarity; VECT_12 0x4 / VECT_8 0x5 are events at base + each set
+    bit, then base += 12 / 8; EVT_TIME_LOW 0x6 and EVT_TIME_HIGH 0x8 hold the 12 low and 12 high
+    bits of a 24-bit µs time that wraps (a smaller high part than the last one is a wrap).
+    Other types (triggers, continued, others) carry no CD event."""
+    words = np.frombuffer(data[:len(data) // 2 * 2], "<u2")
+    out: list[tuple[int, int, int, int]] = []  # (t, x, y, p)
+    y = base_x = pol = 0
+    t_high = t_low = wraps = 0
+    last_high = -1
+    for w in words.tolist():
+        kind, v = w >> 12, w & 0xFFF
+        if kind == 0x0:
+            y = v & 0x7FF
+        elif kind in (0x2, 0x4, 0x5):
+            t = ((wraps << 24) | (t_high << 12)) | t_low
+            if kind == 0x2:
+                out.append((t, v & 0x7FF, y, (v >> 11) & 1))
+            else:
+                n = 12 if kind == 0x4 else 8
+                for i in range(n):
+                    if (v >> i) & 1:
+                        out.append((t, base_x + i, y, pol))
+                base_x += n
+        elif kind == 0x3:
+            base_x, pol = v & 0x7FF, (v >> 11) & 1
+        elif kind == 0x6:
+            t_low = v
+        elif kind == 0x8:
+            if v < last_high:
+                wraps += 1
+            t_high = last_high = v
+    cols = np.asarray(out, np.int64).reshape(-1, 4)
+    return cols[:, 0], cols[:, 1], cols[:, 2], cols[:, 3]
