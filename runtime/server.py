@@ -429,7 +429,7 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
 
     @app.exception_handler(Exception)
     async def _bug(_: Request, exc: Exception) -> JSONResponse:
-        log.exception("internal error: %s", type(exc).__name__)
+        # Starlette sends this, then re-raises for uvicorn to log the traceback (once)
         return error(500, f"internal server error ({type(exc).__name__})")
 
     def client_of(request: Request) -> str:

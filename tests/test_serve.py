@@ -526,3 +526,57 @@ def test_client_refuses_a_server_of_another_export(setup: dict) -> None:  # type
     check_server(client, load_bundle(setup["dev"]))
     with pytest.raises(EvtoolError, match="not exported together"):
         check_server(client, load_bundle(dev2))
+
+
+def _asgi_post(app: object, path: str, body: bytes, headers: dict[str, str]
+               ) -> tuple[int, dict[str, str], bytes]:
+    """One request straight into the ASGI app (no network, no extra client library)."""
+    import asyncio
+
+    sent: list[dict] = []  # type: ignore[type-arg]
+    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST",
+             "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "",
+             "scheme": "http", "server": ("127.0.0.1", 80), "client": ("127.0.0.1", 1),
+             "headers": [(k.lower().encode(), v.encode()) for k, v in
+                         {**headers, "content-length": str(len(body))}.items()]}
+    messages = [{"type": "http.request", "body": body, "more_body": False}]
+
+    async def receive() -> dict:  # type: ignore[type-arg]
+        return messages.pop(0) if messages else {"type": "http.disconnect"}
+
+    async def send(message: dict) -> None:  # type: ignore[type-arg]
+        sent.append(message)
+
+    async def run() -> None:
+        try:
+            await app(scope, receive, send)  # type: ignore[operator]
+        except RuntimeError:
+            pass  # Starlette re-raises a bug after answering, for the server to log it
+
+    asyncio.run(run())
+    start = next(m for m in sent if m["type"] == "http.response.start")
+    data = b"".join(m.get("body", b"") for m in sent if m["type"] == "http.response.body")
+    return start["status"], {k.decode(): v.decode() for k, v in start["headers"]}, data
+
+
+def test_a_server_bug_is_a_json_500_and_the_server_keeps_serving(setup: dict,  # type: ignore[type-arg]
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    from runtime.server import build_registry, create_app
+
+    reg = build_registry(setup["srv"])
+    app = create_app(reg, [TOKEN])
+    shape = load_bundle(setup["srv"]).tensors("middle")["inputs"][0]["shape"]
+    w = _wire(shape, seed=4)
+    body, n = encode({}, [Tensor("front_out", w)], "inputs")
+    headers = {"Authorization": f"Bearer {TOKEN}", HEADER: str(n)}
+    middle = reg.get("middle")
+
+    def broken(*a: object, **k: object) -> None:
+        raise RuntimeError("simulated bug")
+
+    monkeypatch.setattr(middle.part, "run", broken)  # type: ignore[attr-defined]
+    status, hdrs, data = _asgi_post(app, "/v2/models/middle/infer", body, headers)
+    assert status == 500 and hdrs["content-type"].startswith("application/json")
+    assert json.loads(data) == {"error": "internal server error (RuntimeError)"}  # no traceback leaks
+    monkeypatch.undo()
+    assert _asgi_post(app, "/v2/models/middle/infer", body, headers)[0] == 200
