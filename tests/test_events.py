@@ -321,3 +321,38 @@ def test_truncated_real_recordings_read_a_prefix_or_fail_in_one_line(tmp_path: P
         return
     assert len(r) <= len(full)
     np.testing.assert_array_equal(r.events, full.events[:len(r)])  # a prefix, never garbage
+
+
+def test_dsec_layout_with_its_compression_filter(tmp_path: Path, rec: Recording) -> None:
+    h5py = pytest.importorskip("h5py")
+    hdf5plugin = pytest.importorskip("hdf5plugin")
+    ev = rec.events
+    path = tmp_path / "events.h5"
+    offset = 5_000_000
+    with h5py.File(path, "w") as f:  # DSEC: events/{x,y,t,p}, t relative to t_offset, ms_to_idx
+        for k, col in (("x", ev["x"]), ("y", ev["y"]), ("t", ev["t"] - ev["t"][0]), ("p", (ev["p"] > 0))):
+            f.create_dataset(f"events/{k}", data=col.astype(np.uint32 if k == "t" else np.uint16
+                                                             if k in "xy" else np.uint8),
+                             **hdf5plugin.Blosc(cname="zstd"))
+        f["t_offset"] = np.int64(offset + ev["t"][0])
+        f["ms_to_idx"] = np.searchsorted(ev["t"] - ev["t"][0], np.arange(0, 100) * 1000).astype(np.uint64)
+    with h5py.File(path) as f:  # really compressed with Blosc (filter id 32001)
+        plist = f["events/x"].id.get_create_plist()
+        assert [plist.get_filter(i)[0] for i in range(plist.get_nfilters())] == [32001]
+    r = read_events(path, width=rec.width, height=rec.height)
+    np.testing.assert_array_equal(r.events["t"], ev["t"] + offset)
+    np.testing.assert_array_equal(r.events[["x", "y", "p"]], ev[["x", "y", "p"]])
+    assert open_events(path).sensor_size == (640, 480)  # DSEC's cameras when the file says nothing
+
+
+def test_mvsec_layout(tmp_path: Path, rec: Recording) -> None:
+    h5py = pytest.importorskip("h5py")
+    ev = rec.events
+    path = tmp_path / "mvsec_data.hdf5"
+    with h5py.File(path, "w") as f:
+        f["davis/left/events"] = np.stack([ev["x"], ev["y"], ev["t"] / 1e6, ev["p"]], 1).astype(np.float64)
+        f["davis/left/pose"] = np.zeros((3, 4, 4))
+    src = open_events(path)
+    assert src.sensor_size == (346, 260)
+    r = read_events(path, width=rec.width, height=rec.height)
+    np.testing.assert_array_equal(r.events, ev)
