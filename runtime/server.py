@@ -337,6 +337,22 @@ def requested_outputs(head: dict[str, Any], model: ServedModel) -> tuple[list[st
     return names or None, binary
 
 
+def parse_worker_init() -> None:
+    """The JSON worker process: niced (JSON is the slow path; health and inference come
+    first) and, on Linux, killed with the server however the server ends."""
+    os.nice(10)
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        try:
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        except OSError:  # pragma: no cover - another libc
+            pass
+        if os.getppid() == 1:  # the server died before the line above ran
+            os._exit(0)
+
+
 def handle_infer(model: ServedModel, name: str, body: bytes, header_length: int | None,
                  client: str, parse: Callable[[], Executor] | None, json_offload_bytes: int
                  ) -> tuple[bytes, str, dict[str, str]]:
@@ -395,16 +411,15 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
     def parser() -> ProcessPoolExecutor:
         with parse_lock:
             if not parse_pool:
-                parse_pool.append(ProcessPoolExecutor(  # niced: JSON is the slow path
-                    1, mp_context=multiprocessing.get_context("spawn"), initializer=os.nice,
-                    initargs=(10,)))
+                parse_pool.append(ProcessPoolExecutor(
+                    1, mp_context=multiprocessing.get_context("spawn"), initializer=parse_worker_init))
             return parse_pool[0]
 
     async def lifespan(_: Any) -> Any:
         yield
         pool.shutdown(wait=False, cancel_futures=True)
         for p in parse_pool:
-            p.shutdown(wait=False, cancel_futures=True)
+            p.shutdown(wait=True, cancel_futures=True)  # the worker must not outlive us
 
     app = FastAPI(title="evtool", version=VERSION, docs_url=None, redoc_url=None,
                   openapi_url=None, lifespan=lifespan)

@@ -580,3 +580,37 @@ def test_a_server_bug_is_a_json_500_and_the_server_keeps_serving(setup: dict,  #
     assert json.loads(data) == {"error": "internal server error (RuntimeError)"}  # no traceback leaks
     monkeypatch.undo()
     assert _asgi_post(app, "/v2/models/middle/infer", body, headers)[0] == 200
+
+
+def _children(pid: int) -> set[int]:
+    out = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.add(int(stat.parent.name))
+    return out
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize("how", ["terminate", "kill"])
+def test_the_json_worker_process_dies_with_the_server(setup: dict, how: str) -> None:  # type: ignore[type-arg]
+    port = _free_port()
+    proc = _start(setup["srv"], port)
+    shape = load_bundle(setup["srv"]).tensors("middle")["inputs"][0]["shape"]
+    w = _wire(shape, seed=8)
+    head = {"inputs": [{"name": "front_out", "datatype": "FP16", "shape": shape,
+                        "data": w.astype(np.float64).ravel().tolist()}]}
+    status, _ = _post(f"http://127.0.0.1:{port}", json.dumps(head).encode() + b" " * (300 << 10))
+    assert status == 200  # a JSON body over 256 KB: parsed in the worker process
+    workers = _children(proc.pid)
+    assert workers, "no worker process was started"
+    proc.terminate() if how == "terminate" else proc.kill()
+    proc.wait(30)
+    for _ in range(100):
+        if not any(Path(f"/proc/{p}").exists() for p in workers):
+            break
+        time.sleep(0.1)
+    assert not any(Path(f"/proc/{p}").exists() for p in workers)
