@@ -123,3 +123,22 @@ def test_network_audit_attacks_work_on_the_unprotected_base(rooms: dict[str, Pat
     assert not barely["effective"]
     assert any("legitimate output is not useful" in w for w in barely["why_not"])
     assert list((rooms["tmp"] / "fig").glob("attacks_*.png"))
+
+
+def test_a_subset_of_attacks_is_reported_as_such() -> None:
+    from runtime.errors import EvtoolError
+    from toolkit.audit_network import _verdicts, attack_config, format_table
+
+    with pytest.raises(EvtoolError, match="unknown attack"):
+        attack_config("tiny", attacks=("inversion", "bogus"))
+    assert attack_config("tiny", attacks=("reverse",)).attacks == ("reverse",)
+    const = {"mae": 0.14, "ssim": 0.3, "corr": 0.2}
+    good = {"mae": 0.02, "ssim": 0.9, "corr": 0.98}
+    bad = {"mae": 0.3, "ssim": 0.1, "corr": 0.05}
+    table = [{"row": "vanilla", "legitimate": good, "reverse": good},
+             {"row": "full", "legitimate": good, "reverse": bad}]
+    _verdicts(table, const)
+    assert table[0]["validated"] == {"reverse": True}
+    assert not table[1]["effective"] and "not a full audit" in table[1]["why_not"][-1]
+    rows = format_table({"reference": {"constant": const}, "rows": table})
+    assert rows[2][3] == "not run" and rows[2][5] == "0.300 / 0.05"

@@ -64,6 +64,7 @@ from toolkit.models.e2vid import E2VIDRecurrent, Padding
 from toolkit.models.split import DEFAULT_SPLIT, Split, layers, make_split, run_layers
 from toolkit.retrain import teacher_outputs
 
+ATTACKS = ("inversion", "swap", "reverse")
 CORRELATION_LIMIT = 0.2  # an attack output correlating less than this with F_Θ(E) shows ~nothing
 LEGIT_LIMIT = 0.5  # the legitimate output must be within half the constant image's MAE
 
@@ -80,6 +81,7 @@ class AttackConfig:
     seeds: int = 1  # attacker seeds: every attack is trained this many times, the strongest kept
     held_out_blocks: int = 24  # held-out room blocks scored (evenly spaced)
     reference_fraction: float | None = None  # None: the run's (the room's training part)
+    attacks: tuple[str, ...] = ("inversion", "swap", "reverse")  # which to run (ATTACKS)
 
 
 ATTACK_PRESETS: dict[str, AttackConfig] = {
@@ -90,7 +92,12 @@ ATTACK_PRESETS: dict[str, AttackConfig] = {
 
 
 def attack_config(preset: str, **overrides: Any) -> AttackConfig:
-    return from_preset(ATTACK_PRESETS, preset, overrides, "attack")
+    cfg = from_preset(ATTACK_PRESETS, preset, overrides, "attack")
+    unknown = [a for a in cfg.attacks if a not in ATTACKS]
+    if unknown or not cfg.attacks:
+        raise EvtoolError(f"unknown attack {unknown[0] if unknown else '(none)'!r} (choose from "
+                          f"{', '.join(ATTACKS)})")
+    return cfg
 
 
 # ---- data ------------------------------------------------------------------------------------
@@ -289,7 +296,8 @@ class Row:
 
 @torch.no_grad()
 def _attack_images(row: Row, public: E2VIDRecurrent, split: Split, held: Sequences,
-                   inversion: list[InversionNet], reverse: list[E2VIDRecurrent]) -> dict[str, Any]:
+                   inversion: list[InversionNet], reverse: list[E2VIDRecurrent], swap: bool = True
+                   ) -> dict[str, Any]:
     """Every attack's images on the held-out blocks (and the legitimate output's)."""
     s, t, b, h, w = held.voxels.shape
     pad = Padding.for_size(w, h, public.cfg.pad_multiple)
@@ -306,7 +314,7 @@ def _attack_images(row: Row, public: E2VIDRecurrent, split: Split, held: Sequenc
         add("legitimate", run_chain([(row.private, 0, n)], x))
         front_states: dict[int, tuple[Tensor, ...]] = {}
         acts = torch.stack([run_layers(row.private, 0, k, x[j], front_states, {}) for j in range(t)])
-        for cut in range(k, m_end + 1):  # private layers [k, cut), public [cut, n)
+        for cut in range(k, m_end + 1) if swap else ():  # private layers [k, cut), public [cut, n)
             segs: list[Segment] = [(row.private, k, cut), (public, cut, n)] if cut > k else [(public, k, n)]
             add(f"swap@{layers(public)[cut].name}", run_chain(segs, acts))
         for a, g in enumerate(inversion):
@@ -322,6 +330,8 @@ def _row_result(outs: dict[str, list[np.ndarray]], teacher: list[np.ndarray]) ->
     res: dict[str, Any] = {"legitimate": scored.pop("legitimate"), "details": scored}
     for attack, prefix in (("swap", "swap@"), ("inversion", "inversion#"), ("reverse", "reverse")):
         cands = {n: v for n, v in scored.items() if n.startswith(prefix)}
+        if not cands:  # not run (--attacks)
+            continue
         best = max(cands, key=lambda n: cands[n]["corr"])
         res[attack] = {**cands[best], "best": best}
         if attack == "swap":
@@ -368,7 +378,7 @@ def audit_network(runs: list[Path], public_scenes: list[Path], *, base: Path | N
     const = im.best_constant_image(np.stack(teacher))
     reference = {"constant": _scores([const] * len(teacher), teacher)}
     inversion = [train_inversion(public, split, pub_data, cfg, seed, show_progress)
-                 for seed in range(cfg.seeds)]
+                 for seed in range(cfg.seeds)] if "inversion" in cfg.attacks else []
     rows_in = [Row("vanilla (public base, no protection)", public, None, None)]
     for r in runs:
         model, _ = load_run(r, allow_unsafe=allow_unsafe)
@@ -376,8 +386,8 @@ def audit_network(runs: list[Path], public_scenes: list[Path], *, base: Path | N
     table = []
     for row in rows_in:
         reverse = [train_reverse(public, row.private, split, pub_data, cfg, 1000 + seed, show_progress)
-                   for seed in range(cfg.seeds)]
-        outs = _attack_images(row, public, split, held, inversion, reverse)
+                   for seed in range(cfg.seeds)] if "reverse" in cfg.attacks else []
+        outs = _attack_images(row, public, split, held, inversion, reverse, "swap" in cfg.attacks)
         res = _row_result(outs, teacher)
         table.append({"row": row.label, "run": row.run, **res})
         if figures is not None:
@@ -397,21 +407,24 @@ def _verdicts(table: list[dict[str, Any]], const: dict[str, float]) -> None:
     """Mark each attack validated (it beats the constant image on the vanilla row), and each
     row's protection effective or not, with the reason."""
     vanilla = table[0]
+    run = [a for a in ("swap", "inversion", "reverse") if a in vanilla]
     validated = {a: vanilla[a]["mae"] < const["mae"] and vanilla[a]["corr"] > CORRELATION_LIMIT
-                 for a in ("swap", "inversion", "reverse")}
+                 for a in run}
     for row in table:
         row["validated"] = validated
         reasons = []
         if row["legitimate"]["mae"] > LEGIT_LIMIT * const["mae"]:
             reasons.append(f"the legitimate output is not useful (MAE {row['legitimate']['mae']:.3f} "
                            f"> {LEGIT_LIMIT} x constant {const['mae']:.3f})")
-        for a in ("swap", "inversion", "reverse"):
+        for a in run:
             x = row[a]
             if x["mae"] < const["mae"] or x["corr"] >= CORRELATION_LIMIT:
                 reasons.append(f"{a} recovers the view (MAE {x['mae']:.3f}, corr {x['corr']:.2f})")
             elif not validated[a]:
                 reasons.append(f"{a} fails here but also failed on the unprotected base: not shown "
                                "to be a working attack")
+        if len(run) < 3:
+            reasons.append(f"only {', '.join(run)} run: not a full audit")
         row["effective"] = not reasons
         row["why_not"] = reasons
 
@@ -435,10 +448,10 @@ def format_table(result: dict[str, Any]) -> list[list[str]]:
     c = result["reference"]["constant"]
     out = [["constant image", "-", f"{c['mae']:.3f} / {c['corr']:.2f}", "-", "-", "-", "-"]]
     for r in result["rows"]:
-        def cell(x: dict[str, float]) -> str:
-            return f"{x['mae']:.3f} / {x['corr']:.2f}"
+        def cell(x: dict[str, float] | None) -> str:
+            return "not run" if x is None else f"{x['mae']:.3f} / {x['corr']:.2f}"
 
-        out.append([r["row"], cell(r["legitimate"]), "", cell(r["inversion"]), cell(r["swap"]),
-                    cell(r["reverse"]), "yes" if r["effective"] else "no"])
+        out.append([r["row"], cell(r["legitimate"]), "", cell(r.get("inversion")), cell(r.get("swap")),
+                    cell(r.get("reverse")), "yes" if r["effective"] else "no"])
     return out
 

@@ -618,6 +618,9 @@ def audit_network_cmd(
     base: Annotated[Path | None, typer.Option(help="Public base (default: the runs').")] = None,
     preset: Annotated[str, typer.Option(help="quick | tiny (attack training budget).")] = "quick",
     seeds: Annotated[int | None, typer.Option(min=1, help="Attacker seeds (strongest kept).")] = None,
+    attacks: Annotated[str | None, typer.Option(
+        help="Comma-separated subset of inversion,swap,reverse (default: all three; a subset is "
+             "never reported effective).")] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the results as JSON.")] = None,
     figures: Annotated[Path | None, typer.Option(help="Save example images per attack here.")] = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
@@ -625,7 +628,9 @@ def audit_network_cmd(
     """The paper's three attacks (inversion, weight swapping, reverse engineering) per run."""
     from toolkit.audit_network import attack_config, audit_network, format_table
 
-    res = audit_network(runs, public, base=base, cfg=attack_config(preset, seeds=seeds),
+    chosen = None if attacks is None else tuple(a.strip() for a in attacks.split(",") if a.strip())
+    cfg = attack_config(preset, **_given(seeds=seeds, attacks=chosen))
+    res = audit_network(runs, public, base=base, cfg=cfg,
                         figures=figures, allow_unsafe=unsafe_load)
     if json_out is not None:
         json_out.write_text(json.dumps(res, indent=2))
