@@ -86,7 +86,13 @@ def run_demo(*, out: Path, duration_s: float = 8.0, verbose: bool = False) -> di
     t0 = time.perf_counter()
     _step(report, "network_protection", t0, **_private_mechanics(room, out))
     (out / "report.json").write_text(json.dumps(report, indent=2))
-    print(f"[demo] done: {out / 'report.json'}")
+    try:
+        from toolkit.report import write_demo_report
+
+        page = write_demo_report(out)
+        print(f"[demo] done: {out / 'report.json'}, {page}")
+    except EvtoolError as e:  # matplotlib missing: the JSON still stands
+        print(f"[demo] done: {out / 'report.json'} (no HTML report: {e})")
     return report
 
 
@@ -163,6 +169,42 @@ def _filter_people(scene: Path, base: Any, out: Path) -> dict[str, Any]:
             "first_block_ms": round(1e3 * times[0], 1), "figures": str(out / "audit-sensor" / "fig")}
 
 
+def _save_views(private: Any, watermark: np.ndarray, scene: Path, folder: Path) -> None:
+    """One held-out block through the public network, the private one (its watermark added)
+    and the rear weight swap (the private front and middle, the public rear): the report's
+    figure."""
+    import torch
+
+    from runtime.blocks import BlockSpec, BlockStep
+    from runtime.events import read_events
+    from runtime.watermark import apply_watermark
+    from toolkit.audit_network import run_chain
+    from toolkit.models.checkpoint import load_checkpoint
+    from toolkit.models.e2vid import Padding
+    from toolkit.models.split import DEFAULT_SPLIT, layers, make_split
+
+    public, _ = load_checkpoint(BASE)
+    rec = read_events(scene)
+    blocks = list(BlockStep(BlockSpec(), rec.width, rec.height).blocks([rec.events]))
+    vox = blocks[int(len(blocks) * 0.85)].voxels  # in the query part
+    pad = Padding.for_size(rec.width, rec.height, public.cfg.pad_multiple)
+    n = len(layers(public))
+    _, m_end = make_split(public, *DEFAULT_SPLIT).bounds("middle")
+
+    def chain(segments: list[Any], v: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            x = pad.pad(torch.from_numpy(v))[:, None]
+            return pad.crop(run_chain(segments, x))[0, 0].numpy()
+
+    noisy = apply_watermark(vox, watermark)
+    folder.mkdir(parents=True, exist_ok=True)
+    views: dict[str, Any] = {
+        "public network": chain([(public.eval(), 0, n)], vox),
+        "private network": chain([(private.eval(), 0, n)], noisy),
+        "attack: public rear on the private middle": chain([(private, 0, m_end), (public, m_end, n)], noisy)}
+    np.savez(folder / "views.npz", **views)
+
+
 def _private_mechanics(scene: Path, out: Path) -> dict[str, Any]:
     from export.bundle import ExportSettings, export_bundles, weights_of
     from toolkit.models.checkpoint import load_run, load_run_watermark
@@ -180,9 +222,10 @@ def _private_mechanics(scene: Path, out: Path) -> dict[str, Any]:
     dev, srv = export_bundles(model, out / "bundles-private" / "device",
                               out / "bundles-private" / "server",
                               ExportSettings(width=240, height=180, codec="int8"), watermark=wm)
+    assert wm is not None  # the tiny run trains with a watermark
+    _save_views(model, wm, scene, out / "network-protection")
     secrets = weights_of(dev / "front.onnx") + weights_of(dev / "rear.onnx")
     blobs = [p.read_bytes() for p in srv.rglob("*") if p.is_file()]
-    assert wm is not None  # the tiny run trains with a watermark
     leaked = any(s in b for s in secrets for b in blobs) or any(wm.tobytes()[:256] in b for b in blobs)
     return {"epochs": len(log), "last_epoch": {k: round(v, 4) for k, v in log[-1].items()},
             "server_bundle_holds_device_secrets": leaked, "device_bundle": str(dev),

@@ -53,6 +53,17 @@ def align_map(map_dir: Path, ref: Images, scene: Path
     return s, r, t, np.array([e[0] for e in errs]), np.array([e[1] for e in errs])
 
 
+def aligned_centers(map_dir: Path, s: float, r: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """The map's reference camera centres in the ground truth's frame [N, 3]."""
+    with np.load(map_dir / "localizer.npz", allow_pickle=False) as z:
+        poses = z["cam_from_world"]
+    out = []
+    for p in poses:
+        _, c = invert_pose(qvec_wxyz_to_rotmat(np.array([p[3], p[0], p[1], p[2]])), p[4:7])
+        out.append(s * r @ c + t)
+    return np.array(out).reshape(-1, 3)
+
+
 def evaluate(scene: str | Path, *, model: E2VIDRecurrent | None = None, mode: str = "none",
              watermark: np.ndarray | None = None, spec: BlockSpec | None = None,
              baseline: str | None = None,
@@ -96,11 +107,13 @@ class AlignedMap:
 
     def summary(self) -> dict[str, Any]:
         t, r = self.camera_t_err, self.camera_r_err
+        centers = aligned_centers(self.root, self.scale, self.rotation, self.translation)
         return {"num_reference": self.info.num_images, "num_registered": self.info.num_registered,
                 "num_points3D": self.info.num_points3D, "sim3_scale": self.scale,
                 "sim3_cameras": len(t),
                 "map_t_err_median_m": float(np.median(t)), "map_t_err_max_m": float(np.max(t)),
-                "map_r_err_median_deg": float(np.median(r)), "map_r_err_max_deg": float(np.max(r))}
+                "map_r_err_median_deg": float(np.median(r)), "map_r_err_max_deg": float(np.max(r)),
+                "reference_centers": np.round(centers, 4).tolist()}
 
 
 def build_aligned_map(scene: Path, ref: Images, out: Path, *, matcher: str = DEFAULT_MATCHER,
@@ -131,9 +144,10 @@ def score_queries(amap: AlignedMap, scene: Path, qry: Images) -> dict[str, Any]:
             c_w = amap.scale * amap.rotation @ c_map + amap.translation
             r_wc = amap.rotation @ r_wc_map
             t_err, r_err = pose_errors(r_wc, c_w, r_gt, c_gt)
-            row.update(t_err_m=t_err, r_err_deg=r_err)
+            row.update(t_err_m=t_err, r_err_deg=r_err, center_est=np.round(c_w, 4).tolist())
         else:
-            row.update(t_err_m=float("inf"), r_err_deg=float("inf"))
+            row.update(t_err_m=float("inf"), r_err_deg=float("inf"), center_est=None)
+        row["center_gt"] = np.round(c_gt, 4).tolist()
         rows.append(row)
     te = np.array([x["t_err_m"] for x in rows])
     re = np.array([x["r_err_deg"] for x in rows])

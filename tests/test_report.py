@@ -1,0 +1,107 @@
+"""The demo's HTML report: self-contained, every figure decodes, every section a table; and in
+a real headless browser (Chromium via playwright, when installed) every image loads."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("matplotlib")
+
+from tests.conftest import REPO  # noqa: E402
+from toolkit.report import write_demo_report  # noqa: E402
+
+ARTIFACTS = REPO / "test-artifacts"
+
+
+class _Page(HTMLParser):
+    def __init__(self) -> None:
+        super().__init__()
+        self.images: list[str] = []
+        self.tables = 0
+        self.external: list[str] = []
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        a = dict(attrs)
+        if tag == "img":
+            self.images.append(a.get("src") or "")
+        if tag == "table":
+            self.tables += 1
+        for key in ("src", "href"):
+            v = a.get(key)
+            if v and not v.startswith("data:"):
+                self.external.append(v)
+
+
+@pytest.fixture(scope="module")
+def demo_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A demo output directory as `make demo` writes it, at a tiny size."""
+    from toolkit.simulator import preset_config, simulate_scene
+
+    out = tmp_path_factory.mktemp("demo")
+    room = simulate_scene(out / "scene-room", preset_config("room", duration_s=0.5, width=64, height=48,
+                                                            seed=3), txt=False)
+    rng = np.random.default_rng(0)
+    gt = np.cumsum(rng.normal(0, 0.05, (12, 3)), axis=0)
+    queries = [{"name": f"q{i}", "t_err_m": float(abs(rng.normal(0, 0.05))), "r_err_deg": 1.0 + i,
+                "center_gt": gt[i].tolist(), "center_est": (gt[i] + 0.02).tolist()} for i in range(12)]
+    queries.append({"name": "lost", "t_err_m": float("inf"), "r_err_deg": float("inf"),
+                    "center_gt": gt[-1].tolist(), "center_est": None})
+    (out / "localize").mkdir()
+    (out / "localize" / "result.json").write_text(json.dumps(
+        {"queries": queries, "reference_centers": (gt[::2] + 0.3).tolist()}))
+    (out / "network-protection").mkdir()
+    np.savez(out / "network-protection" / "views.npz", **{n: rng.random((48, 64)) for n in ("a", "b", "c")})
+    report = {"simulate": {"room": str(room), "seconds": 1.0},
+              "localization": {"accuracy": 0.92, "num_queries": 13, "t_err_median_m": 0.02},
+              "network_protection": {"epochs": 2, "last_epoch": {"recon": 1.0, "mae_private": 0.18}}}
+    (out / "report.json").write_text(json.dumps(report))
+    return out
+
+
+def test_report_is_self_contained_with_every_figure_and_table(demo_out: Path) -> None:
+    page = write_demo_report(demo_out)
+    parser = _Page()
+    parser.feed(page.read_text())
+    assert parser.external == []  # nothing outside the file
+    assert parser.tables == 3  # one per report section
+    assert len(parser.images) == 4  # event frame, views, trajectory, CDF (no face figure here)
+    import cv2
+
+    for src in parser.images:
+        head, data = src.split(",", 1)
+        assert head == "data:image/png;base64"
+        import base64
+
+        img = cv2.imdecode(np.frombuffer(base64.b64decode(data), np.uint8), cv2.IMREAD_COLOR)
+        assert img is not None and img.shape[0] > 50 and img.std() > 1  # decodes, not blank
+
+
+def _chromium() -> str | None:
+    for name in ("chromium", "chromium-browser", "google-chrome", "chrome"):
+        if shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+@pytest.mark.skipif(_chromium() is None, reason="no Chromium (apt-get install chromium)")
+def test_report_renders_in_a_headless_browser(demo_out: Path) -> None:
+    sync_api = pytest.importorskip("playwright.sync_api")
+    page_file = write_demo_report(demo_out)
+    with sync_api.sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=_chromium(), args=["--no-sandbox"])
+        page = browser.new_page(viewport={"width": 1200, "height": 900})
+        page.goto(page_file.as_uri())
+        page.wait_for_load_state("load")
+        images = page.evaluate("Array.from(document.images).map(i => [i.complete, i.naturalWidth])")
+        tables = page.evaluate("document.querySelectorAll('table').length")
+        ARTIFACTS.mkdir(exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "report.png"), full_page=True)
+        browser.close()
+    assert len(images) == 4 and all(done and width > 100 for done, width in images), images
+    assert tables == 3
