@@ -5,7 +5,7 @@ PY      = $(VENV)/bin/python
 STAMP   = $(VENV)/.installed-$(shell sha1sum pyproject.toml | cut -c1-12)
 DEMO   ?= demo-out
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test lint bench clean triton
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -17,6 +17,7 @@ demo: $(STAMP)
 	$(PY) -m toolkit.cli demo --out $(DEMO)
 
 test: $(STAMP)
+	-$(MAKE) -s triton  # best effort: without it the Triton tests skip
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/mypy
 	$(PY) -m pytest -q
@@ -29,3 +30,15 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(VENV) $(DEMO) .pytest_cache .ruff_cache
+
+# the real Triton server (tritonserver 2.51 from the nvidia-pytriton wheel, unpacked, not
+# installed); tests/test_triton.py runs against it and skips without it
+.triton/.unpacked:
+	$(PY) -m pip download -q --no-deps nvidia-pytriton==0.7.0 -d .triton/wheel
+	cd .triton && ../$(PY) -m zipfile -e wheel/nvidia_pytriton-0.7.0-*.whl . && rm -rf wheel
+	chmod +x .triton/pytriton/tritonserver/bin/tritonserver
+	$(PYTHON) -m venv .triton/env  # the python backend's interpreter: its stub needs numpy < 2
+	.triton/env/bin/python -m pip install -q "numpy<2" onnxruntime
+	touch $@
+
+triton: $(STAMP) .triton/.unpacked

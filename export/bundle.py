@@ -1,6 +1,8 @@
 """Write the device and server bundles (DESIGN §4) and the Triton model repository.
 
-The privacy invariant: the server bundle holds only the middle graph, its Triton copy and the
+The privacy invariant: the server bundle holds only the middle graph, its two Triton model
+repositories (``triton/``: onnxruntime backend with implicit state, for NVIDIA's containers;
+``triton-python/``: python backend running the same graph, for any ``tritonserver``) and the
 manifest (plus the map later); nothing of the front or rear weights, nothing of the watermark.
 ``tests/test_export.py`` scans every server file for them.
 """
@@ -23,12 +25,14 @@ from runtime.bundle import MANIFEST, MIDDLE_MODEL, write_manifest
 from runtime.choices import WireCodec
 from runtime.errors import EvtoolError
 from runtime.outputs import make_private, prepare_output_dir
-from runtime.server_limits import DEFAULT_IDLE_TIMEOUT_S
+from runtime.server_limits import DEFAULT_IDLE_TIMEOUT_S, DEFAULT_MAX_SEQUENCES
 from runtime.watermark import WATERMARK_FILE, check_watermark, save_watermark
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
 from toolkit.models.split import DEFAULT_SPLIT, make_split
 
 TRITON_MODEL = MIDDLE_MODEL
+TRITON_BLOCK_MODEL = f"{MIDDLE_MODEL}_block"  # block mode on Triton (no sequence batcher)
+TRITON_PYTHON_REPO = "triton-python"  # the python-backend model repository in the server bundle
 _TRITON_TYPES = {"float32": "TYPE_FP32", "float16": "TYPE_FP16", "int8": "TYPE_INT8",
                  "uint8": "TYPE_UINT8"}
 
@@ -44,7 +48,7 @@ class ExportSettings:
     sequence_idle_s: float = DEFAULT_IDLE_TIMEOUT_S
 
 
-def triton_config(middle: ExportedPart, idle_s: float) -> str:
+def triton_config(middle: ExportedPart, idle_s: float, export_id: str = "") -> str:
     """``config.pbtxt`` for the middle: the wire tensors as I/O, the recurrent states as
     implicit sequence state initialised to zeros at each sequence start."""
     def dims(spec: TensorSpec) -> str:
@@ -72,8 +76,58 @@ def triton_config(middle: ExportedPart, idle_s: float) -> str:
             f"        dims: [ {dims(s)} ]\n        zero_data: true\n"
             f'        name: "zeros"\n      }}\n    }}')
     lines.append(",\n".join(entries))
-    lines += ["  ]", "}", "instance_group [ { kind: KIND_CPU, count: 1 } ]", ""]
+    lines += ["  ]", "}", "instance_group [ { kind: KIND_CPU, count: 1 } ]",
+              f'parameters [ {{ key: "export_id" value: {{ string_value: "{export_id}" }} }} ]', ""]
     return "\n".join(lines)
+
+
+def triton_python_config(middle: ExportedPart, idle_s: float, max_sequences: int = DEFAULT_MAX_SEQUENCES,
+                         threads: int = 1, export_id: str = "") -> str:
+    """``config.pbtxt`` of the python-backend middle (``export/triton_python_model.py``): the
+    wire tensors with the batch dimension as Triton's (``[1, ...]`` on the wire), the sequence
+    batcher's START / END / CORRID control inputs, the ``oldest`` strategy so that
+    ``max_sequences`` sequences are live at once (``direct`` would give one slot per instance
+    and batch entry), and the model's own bounds as parameters."""
+    def spec(s: TensorSpec) -> str:
+        return (f'  {{\n    name: "{s.name}"\n    data_type: {_TRITON_TYPES[s.dtype]}\n'
+                f"    dims: [ {', '.join(str(d) for d in s.shape[1:])} ]\n  }}")
+
+    ins = [s for s in middle.inputs if not s.name.startswith("state_in.")]
+    outs = [s for s in middle.outputs if not s.name.startswith("state_out.")]
+    lines = [f'name: "{TRITON_MODEL}"', 'backend: "python"', "max_batch_size: 1",
+             "input [", ",\n".join(spec(s) for s in ins), "]",
+             "output [", ",\n".join(spec(s) for s in outs), "]",
+             "sequence_batching {", f"  max_sequence_idle_microseconds: {int(idle_s * 1e6)}",
+             "  control_input [",
+             '    { name: "START" control [ { kind: CONTROL_SEQUENCE_START int32_false_true: [ 0, 1 ] } ] },',
+             '    { name: "END" control [ { kind: CONTROL_SEQUENCE_END int32_false_true: [ 0, 1 ] } ] },',
+             '    { name: "CORRID" control [ { kind: CONTROL_SEQUENCE_CORRID data_type: TYPE_UINT64 } ] }',
+             "  ]", f"  oldest {{ max_candidate_sequences: {max_sequences} }}", "}",
+             "instance_group [ { kind: KIND_CPU, count: 1 } ]",
+             "parameters [",
+             f'  {{ key: "max_sequences" value: {{ string_value: "{max_sequences}" }} }},',
+             f'  {{ key: "idle_timeout_s" value: {{ string_value: "{idle_s:g}" }} }},',
+             f'  {{ key: "threads" value: {{ string_value: "{threads}" }} }},',
+             f'  {{ key: "export_id" value: {{ string_value: "{export_id}" }} }}',
+             "]", ""]
+    return "\n".join(lines)
+
+
+def triton_block_config(middle: ExportedPart, export_id: str = "", max_block: int = 64) -> str:
+    """``config.pbtxt`` of ``middle_block``: the same python model without the sequence
+    batcher, one block [T, C, h, w] per request (T variable)."""
+    def spec(s: TensorSpec) -> str:
+        return (f'  {{\n    name: "{s.name}"\n    data_type: {_TRITON_TYPES[s.dtype]}\n'
+                f"    dims: [ -1, {', '.join(str(d) for d in s.shape[1:])} ]\n  }}")
+
+    ins = [s for s in middle.inputs if not s.name.startswith("state_in.")]
+    outs = [s for s in middle.outputs if not s.name.startswith("state_out.")]
+    return "\n".join([f'name: "{TRITON_BLOCK_MODEL}"', 'backend: "python"', "max_batch_size: 0",
+                      "input [", ",\n".join(spec(s) for s in ins), "]",
+                      "output [", ",\n".join(spec(s) for s in outs), "]",
+                      "instance_group [ { kind: KIND_CPU, count: 1 } ]", "parameters [",
+                      f'  {{ key: "max_block" value: {{ string_value: "{max_block}" }} }},',
+                      f'  {{ key: "export_id" value: {{ string_value: "{export_id}" }} }}', "]", ""])
 
 
 def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: str | Path,
@@ -132,14 +186,31 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
         make_private(device_dir / f)
     # server
     save_onnx(parts["middle"].model, server_dir / "middle.onnx")
-    triton = server_dir / "triton" / TRITON_MODEL
+    triton = server_dir / "triton" / TRITON_MODEL  # NVIDIA's containers: onnxruntime backend
     (triton / "1").mkdir(parents=True, exist_ok=True)
     shutil.copyfile(server_dir / "middle.onnx", triton / "1" / "model.onnx")
-    (triton / "config.pbtxt").write_text(triton_config(parts["middle"], settings.sequence_idle_s))
+    (triton / "config.pbtxt").write_text(triton_config(parts["middle"], settings.sequence_idle_s, export_id))
+    tpy = server_dir / TRITON_PYTHON_REPO / TRITON_MODEL  # any tritonserver with the python backend
+    (tpy / "1").mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(server_dir / "middle.onnx", tpy / "1" / "middle.onnx")
+    shutil.copyfile(Path(__file__).with_name("triton_python_model.py"), tpy / "1" / "model.py")
+    (tpy / "config.pbtxt").write_text(triton_python_config(parts["middle"], settings.sequence_idle_s,
+                                                           export_id=export_id))
+    tbl = server_dir / TRITON_PYTHON_REPO / TRITON_BLOCK_MODEL
+    (tbl / "1").mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(server_dir / "middle.onnx", tbl / "1" / "middle.onnx")
+    shutil.copyfile(Path(__file__).with_name("triton_python_model.py"), tbl / "1" / "model.py")
+    (tbl / "config.pbtxt").write_text(triton_block_config(parts["middle"], export_id))
     write_manifest(server_dir, {
         "kind": "server", **common,
         "files": ["middle.onnx", f"triton/{TRITON_MODEL}/config.pbtxt",
-                  f"triton/{TRITON_MODEL}/1/model.onnx"],
+                  f"triton/{TRITON_MODEL}/1/model.onnx",
+                  f"{TRITON_PYTHON_REPO}/{TRITON_MODEL}/config.pbtxt",
+                  f"{TRITON_PYTHON_REPO}/{TRITON_MODEL}/1/middle.onnx",
+                  f"{TRITON_PYTHON_REPO}/{TRITON_MODEL}/1/model.py",
+                  f"{TRITON_PYTHON_REPO}/{TRITON_BLOCK_MODEL}/config.pbtxt",
+                  f"{TRITON_PYTHON_REPO}/{TRITON_BLOCK_MODEL}/1/middle.onnx",
+                  f"{TRITON_PYTHON_REPO}/{TRITON_BLOCK_MODEL}/1/model.py"],
         "tensors": {"middle": tensors["middle"]},
         "model_name": TRITON_MODEL,
         "macs": {"middle": conv_macs(parts["middle"].model)}})

@@ -100,7 +100,8 @@ def _present(root: Path, kind: str) -> set[str]:
     later = LATER.get(kind, ())
     return {p.relative_to(root).as_posix() for p in root.rglob("*")
             if (p.is_file() or p.is_symlink()) and p.name != MANIFEST
-            and p.relative_to(root).parts[0] not in later}
+            and p.relative_to(root).parts[0] not in later
+            and "__pycache__" not in p.relative_to(root).parts}  # Triton's stub compiles model.py
 
 
 def write_manifest(root: Path, manifest: dict[str, Any]) -> Path:

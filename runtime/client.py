@@ -6,7 +6,8 @@ timed out), and raises :class:`ServerError` with the server's ``{"error": ...}``
 
 :class:`StreamMiddle` and :class:`BlockMiddle` plug the remote middle into
 :class:`runtime.split_runtime.DeviceRuntime`; the stream one restarts the block under a new
-sequence id when the server has lost the sequence (HTTP 409, e.g. after a restart).
+sequence id when the server has lost the sequence (HTTP 409 from ``evtool serve``, Triton's
+"must specify the START flag"; e.g. after a restart or an idle timeout).
 """
 
 from __future__ import annotations
@@ -159,10 +160,21 @@ def check_server(client: KServeClient, device: Bundle) -> None:
     (its model metadata carries the export id; the device's manifest is hash-checked)."""
     meta = client.model_metadata(device.model_name)
     theirs = (meta.get("parameters") or {}).get("export_id")
+    if theirs is None:  # Triton: the model configuration's parameters carry it
+        config = client._json("GET", f"/v2/models/{device.model_name}/config")
+        theirs = ((config.get("parameters") or {}).get("export_id") or {}).get("string_value")
     if theirs != device.manifest.get("export_id"):
         raise EvtoolError(f"the server at {client.host}:{client.port} serves export {theirs!r}, the "
                           f"device bundle {device.root} is export {device.manifest.get('export_id')!r}: "
                           "they were not exported together")
+
+
+def lost_sequence(e: ServerError) -> bool:
+    """The server no longer holds the sequence: ``evtool serve`` answers 409; Triton's sequence
+    batcher (after its idle timeout, a restart) answers 400 asking for the START flag, and the
+    python-backend middle asks for ``sequence_start``."""
+    return e.status == 409 or (e.status == 400 and ("START flag" in e.message
+                                                     or "sequence_start" in e.message))
 
 
 class StreamMiddle:
@@ -184,7 +196,7 @@ class StreamMiddle:
                     outs.append(o["middle_out"])
                 return outs if every_window else outs[-1:]
             except ServerError as e:
-                if e.status != 409 or attempt == self.max_restarts:
+                if not lost_sequence(e) or attempt == self.max_restarts:
                     raise
                 self.restarts += 1
                 log.warning("server lost sequence %d (%s); restarting the block", seq, e.message)
@@ -192,10 +204,17 @@ class StreamMiddle:
 
 
 class BlockMiddle:
-    """Remote middle, one request per block (stateless server)."""
+    """Remote middle, one request per block (stateless server). On Triton, block mode is a model
+    of its own (``<model>_block``, no sequence batcher): used when the server has it."""
 
     def __init__(self, client: KServeClient, model: str = MIDDLE_MODEL) -> None:
         self.client, self.model = client, model
+        try:
+            client.model_metadata(f"{model}_block")
+            self.model = f"{model}_block"
+        except ServerError as e:
+            if e.status != 404:
+                raise
 
     def run_block(self, wires: list[np.ndarray], every_window: bool) -> list[np.ndarray]:
         o, _ = self.client.infer(self.model, {"front_out": np.concatenate(wires)},

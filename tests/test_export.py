@@ -101,7 +101,8 @@ def test_privacy_invariant_server_bundle_holds_no_device_secrets(tmp_path: Path)
     wm_bytes = wm.tobytes()
     pieces = [wm_bytes[i:i + 256] for i in range(0, len(wm_bytes), 4096)]  # any fragment
     server_files = [p for p in srv.rglob("*") if p.is_file()]
-    assert {p.name for p in server_files} == {"manifest.yaml", "middle.onnx", "config.pbtxt", "model.onnx"}
+    assert {p.name for p in server_files} == {"manifest.yaml", "middle.onnx", "config.pbtxt", "model.onnx",
+                                              "model.py"}
     for p in server_files:
         blob = p.read_bytes()
         for s in secrets:
@@ -156,6 +157,13 @@ def test_onnx_checker_and_triton_config(tmp_path: Path) -> None:
     assert states == {f"state_in.enc{i}.lstm.{x}" for i in range(3) for x in "hc"}
     assert all(s.initial_state[0].zero_data for s in cfg.sequence_batching.state)
     assert (srv / "triton/middle/1/model.onnx").read_bytes() == (srv / "middle.onnx").read_bytes()
+    py = text_format.Parse((srv / "triton-python/middle/config.pbtxt").read_text(), mc.ModelConfig())
+    assert py.backend == "python" and py.max_batch_size == 1
+    shape = load_bundle(srv).tensors("middle")["inputs"][0]["shape"]
+    assert list(py.input[0].dims) == shape[1:]  # [1, ...] on the wire: the batch of one
+    assert [c.name for c in py.sequence_batching.control_input] == ["START", "END", "CORRID"]
+    assert py.sequence_batching.oldest.max_candidate_sequences == 64
+    assert (srv / "triton-python/middle/1/middle.onnx").read_bytes() == (srv / "middle.onnx").read_bytes()
 
 
 def test_full_e2vid_size_at_240x180(tmp_path: Path) -> None:
