@@ -33,6 +33,7 @@ from toolkit.models.split import DEFAULT_SPLIT, make_split
 TRITON_MODEL = MIDDLE_MODEL
 TRITON_BLOCK_MODEL = f"{MIDDLE_MODEL}_block"  # block mode on Triton (no sequence batcher)
 TRITON_PYTHON_REPO = "triton-python"  # the python-backend model repository in the server bundle
+KSERVE_MANIFEST = "kserve-inferenceservice.yaml"  # for Kubernetes
 _TRITON_TYPES = {"float32": "TYPE_FP32", "float16": "TYPE_FP16", "int8": "TYPE_INT8",
                  "uint8": "TYPE_UINT8"}
 
@@ -130,6 +131,22 @@ def triton_block_config(middle: ExportedPart, export_id: str = "", max_block: in
                       f'  {{ key: "export_id" value: {{ string_value: "{export_id}" }} }}', "]", ""])
 
 
+def kserve_inference_service(scene_id: str, export_id: str) -> str:
+    """A KServe ``InferenceService`` for the python-backend repository (Triton predictor).
+    ``storageUri`` is a placeholder for where the provider uploads ``triton-python/``; the
+    image must hold numpy < 2 and onnxruntime for the python backend (docs/serve.md).
+    Not validated against KServe's CRD here (neither its package nor a cluster is available)."""
+    name = "".join(ch if ch.isalnum() else "-" for ch in f"evtool-{scene_id}".lower()).strip("-")[:40]
+    return "\n".join([
+        "apiVersion: serving.kserve.io/v1beta1", "kind: InferenceService", "metadata:",
+        f"  name: {name}", "  annotations:", f'    evtool/export-id: "{export_id}"', "spec:",
+        "  predictor:", "    minReplicas: 1", "    triton:",
+        '      storageUri: "s3://CHANGE-ME/triton-python"  # the uploaded repository',
+        '      runtimeVersion: "24.10-py3"', "      args:",
+        '        - "--strict-model-config=false"', "      resources:",
+        '        requests: { cpu: "2", memory: 2Gi }', '        limits: { cpu: "4", memory: 4Gi }', ""])
+
+
 def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: str | Path,
                    settings: ExportSettings, *, watermark: np.ndarray | None = None,
                    calibration: np.ndarray | None = None, source: str = "",
@@ -196,6 +213,7 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
     shutil.copyfile(Path(__file__).with_name("triton_python_model.py"), tpy / "1" / "model.py")
     (tpy / "config.pbtxt").write_text(triton_python_config(parts["middle"], settings.sequence_idle_s,
                                                            export_id=export_id))
+    (server_dir / KSERVE_MANIFEST).write_text(kserve_inference_service(settings.scene_id, export_id))
     tbl = server_dir / TRITON_PYTHON_REPO / TRITON_BLOCK_MODEL
     (tbl / "1").mkdir(parents=True, exist_ok=True)
     shutil.copyfile(server_dir / "middle.onnx", tbl / "1" / "middle.onnx")
@@ -210,7 +228,7 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
                   f"{TRITON_PYTHON_REPO}/{TRITON_MODEL}/1/model.py",
                   f"{TRITON_PYTHON_REPO}/{TRITON_BLOCK_MODEL}/config.pbtxt",
                   f"{TRITON_PYTHON_REPO}/{TRITON_BLOCK_MODEL}/1/middle.onnx",
-                  f"{TRITON_PYTHON_REPO}/{TRITON_BLOCK_MODEL}/1/model.py"],
+                  f"{TRITON_PYTHON_REPO}/{TRITON_BLOCK_MODEL}/1/model.py", KSERVE_MANIFEST],
         "tensors": {"middle": tensors["middle"]},
         "model_name": TRITON_MODEL,
         "macs": {"middle": conv_macs(parts["middle"].model)}})

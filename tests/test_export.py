@@ -102,7 +102,7 @@ def test_privacy_invariant_server_bundle_holds_no_device_secrets(tmp_path: Path)
     pieces = [wm_bytes[i:i + 256] for i in range(0, len(wm_bytes), 4096)]  # any fragment
     server_files = [p for p in srv.rglob("*") if p.is_file()]
     assert {p.name for p in server_files} == {"manifest.yaml", "middle.onnx", "config.pbtxt", "model.onnx",
-                                              "model.py"}
+                                              "model.py", "kserve-inferenceservice.yaml"}
     for p in server_files:
         blob = p.read_bytes()
         for s in secrets:
@@ -230,3 +230,11 @@ def test_a_server_bundle_may_gain_a_map(tmp_path: Path) -> None:
     (srv / "map").mkdir()
     (srv / "map" / "map.yaml").write_text("images: 0\n")
     assert load_bundle(srv).kind == "server"
+
+
+def test_kserve_manifest_is_an_inference_service(tmp_path: Path) -> None:
+    _, srv = _export(tmp_path, _model())
+    doc = yaml.safe_load((srv / "kserve-inferenceservice.yaml").read_text())
+    assert doc["apiVersion"] == "serving.kserve.io/v1beta1" and doc["kind"] == "InferenceService"
+    assert doc["metadata"]["annotations"]["evtool/export-id"] == load_bundle(srv).manifest["export_id"]
+    assert "storageUri" in doc["spec"]["predictor"]["triton"]

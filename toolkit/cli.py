@@ -354,6 +354,29 @@ def serve(
         limits=limits, ssl_certfile=ssl_certfile, ssl_keyfile=ssl_keyfile)
 
 
+@app.command("triton")
+def triton_cmd(
+    server_bundle: Annotated[Path, typer.Argument(help="Server bundle directory.")],
+    http_port: Annotated[int, typer.Option("--http-port")] = 8000,
+    grpc_port: Annotated[int, typer.Option("--grpc-port")] = 8001,
+    metrics_port: Annotated[int, typer.Option("--metrics-port")] = 8002,
+) -> None:
+    """Serve the bundle's python-backend repository on the real tritonserver (`make triton`).
+
+    No authentication: put an authenticating proxy in front (docs/serve.md)."""
+    import os
+
+    from runtime.bundle import load_bundle
+    from toolkit.triton import triton_command
+
+    bundle = load_bundle(server_bundle, kind="server")
+    argv, env = triton_command(bundle.root / "triton-python", http_port=http_port, grpc_port=grpc_port,
+                               metrics_port=metrics_port)
+    typer.echo(f"tritonserver on http://0.0.0.0:{http_port} (gRPC {grpc_port}); no authentication",
+               err=True)
+    os.execvpe(argv[0], argv, env)
+
+
 def _middle(transport: Transport, dev: Bundle, server: str | None, token: str | None,
             server_bundle: Path | None, threads: int) -> tuple[Middle, KServeClient | None]:
     """The middle the device talks to, and the client to close afterwards (if any)."""
