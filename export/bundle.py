@@ -47,6 +47,7 @@ class ExportSettings:
     blocks: BlockSpec = BlockSpec()  # windows, bins, unroll, sensor filter (the one block step)
     scene_id: str = "scene"
     sequence_idle_s: float = DEFAULT_IDLE_TIMEOUT_S
+    triton_sequences: int = DEFAULT_MAX_SEQUENCES  # live sequences of the python-backend middle
 
 
 def triton_config(middle: ExportedPart, idle_s: float, export_id: str = "") -> str:
@@ -212,7 +213,7 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
     shutil.copyfile(server_dir / "middle.onnx", tpy / "1" / "middle.onnx")
     shutil.copyfile(Path(__file__).with_name("triton_python_model.py"), tpy / "1" / "model.py")
     (tpy / "config.pbtxt").write_text(triton_python_config(parts["middle"], settings.sequence_idle_s,
-                                                           export_id=export_id))
+                                                           settings.triton_sequences, export_id=export_id))
     (server_dir / KSERVE_MANIFEST).write_text(kserve_inference_service(settings.scene_id, export_id))
     tbl = server_dir / TRITON_PYTHON_REPO / TRITON_BLOCK_MODEL
     (tbl / "1").mkdir(parents=True, exist_ok=True)
@@ -255,7 +256,8 @@ def export_source(source: str | Path, device_dir: str | Path, server_dir: str | 
                   codec: str | None = None, split: tuple[int, int] | None = None,
                   size: tuple[int, int] | None = None, unroll: int | None = None,
                   scene_id: str | None = None, overwrite: bool = False,
-                  allow_unsafe: bool = False) -> tuple[Path, Path, bool]:
+                  allow_unsafe: bool = False, triton_sequences: int | None = None
+                  ) -> tuple[Path, Path, bool]:
     """``evtool export``: a checkpoint or a retrain run -> device and server bundles.
 
     A run exports at its own sensor size, split, block settings and with its watermark; a
@@ -286,7 +288,8 @@ def export_source(source: str | Path, device_dir: str | Path, server_dir: str | 
                           f"watermark cannot serve a {w}x{h} sensor (leave --size out)")
     settings = ExportSettings(width=w, height=h, split=(int(k_j[0]), int(k_j[1])),
                               codec=codec or WireCodec.FP16.value, blocks=blocks,
-                              scene_id=scene_id or "scene")
+                              scene_id=scene_id or "scene",
+                              triton_sequences=triton_sequences or DEFAULT_MAX_SEQUENCES)
     dev, srv = export_bundles(model, device_dir, server_dir, settings, watermark=watermark,
                               source=str(source), overwrite=overwrite)
     return dev, srv, watermark is not None

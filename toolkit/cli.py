@@ -237,18 +237,22 @@ def export_cmd(
     scene_id: Annotated[str | None, typer.Option("--scene-id", help="Scene name in manifests.")] = None,
     unroll: Annotated[int | None, typer.Option(min=1, help="Windows per block (default: the run's).")
                       ] = None,
+    triton_sequences: Annotated[int | None, typer.Option(
+        "--triton-sequences", min=1, help="Live sequences of the Triton python-backend middle "
+        "(default 64).")] = None,
     overwrite: Annotated[bool, typer.Option(
         "--overwrite", help="Replace non-empty directories that are not bundles.")] = False,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load", help="Allow full unpickling.")] = False,
 ) -> None:
     """Write the device bundle (front/rear ONNX + watermark) and the server bundle (middle ONNX +
-    Triton repository)."""
+    Triton repositories: onnxruntime and python backends)."""
     from export.bundle import export_source
 
     dev, srv, wm = export_source(
         source, device_bundle, server_bundle, codec=codec.value if codec else None,
         split=_parse_split(split) if split else None, size=_parse_size(size) if size else None,
-        unroll=unroll, scene_id=scene_id, overwrite=overwrite, allow_unsafe=unsafe_load)
+        unroll=unroll, scene_id=scene_id, overwrite=overwrite, allow_unsafe=unsafe_load,
+        triton_sequences=triton_sequences)
     typer.echo(f"device bundle: {dev}  (watermark: {'yes' if wm else 'no'})")
     typer.echo(f"server bundle: {srv}")
 
