@@ -348,6 +348,9 @@ def _scene_file(directory: Path) -> tuple[Path, tuple[int, int] | None]:
                       "events.aedat4", "events.dat"):
         if (directory / candidate).is_file():
             return directory / candidate, size
+    mvsec = sorted(directory.glob("*_data.hdf5"))  # an MVSEC sequence (runtime.scene.load_mvsec)
+    if mvsec:
+        return mvsec[0], size
     raise EventFileError(directory, "directory holds no events file (events.npz, events.txt, "
                          "events.zip, events.h5, events.aedat4 or events.dat)")
 

@@ -69,8 +69,11 @@ class Scene:
 
 
 def load_scene(root: str | Path) -> Scene:
-    """Read an ECD-layout scene directory (ours or a real ECD sequence)."""
+    """Read a scene directory: the ECD layout (ours or a real ECD sequence), or an MVSEC pair
+    (``*_data.hdf5`` + ``*_gt.hdf5`` with a ``calib.txt``, :func:`load_mvsec`)."""
     root = Path(root)
+    if not (root / "images.txt").is_file() and mvsec_pair(root) is not None:
+        return load_mvsec(root)
     for name in ("images.txt", "groundtruth.txt", "calib.txt"):
         if not (root / name).is_file():
             raise EvtoolError(f"{root}: not a scene directory (missing {name})")
@@ -104,3 +107,55 @@ def _timed_list(path: Path) -> tuple[list[int], list[Path]]:
             times.append(int(round(float(t) * 1e6)))
             paths.append(path.parent / p)
     return times, paths
+
+
+# ---- MVSEC ---------------------------------------------------------------------------------
+
+MVSEC_FRAMES = "mvsec-frames-left"  # the left DAVIS frames, extracted once next to the files
+
+
+def mvsec_pair(root: Path) -> tuple[Path, Path] | None:
+    data, gt = sorted(root.glob("*_data.hdf5")), sorted(root.glob("*_gt.hdf5"))
+    return (data[0], gt[0]) if data and gt else None
+
+
+def load_mvsec(root: Path) -> Scene:
+    """An MVSEC sequence as downloaded: ``X_data.hdf5`` (``davis/left/events`` N x 4
+    ``[x, y, t_s, p]``, ``davis/left/image_raw`` [N, H, W] + ``image_raw_ts``) and ``X_gt.hdf5``
+    (``davis/left/pose`` [N, 4, 4] world_from_cam + ``pose_ts``). MVSEC keeps the intrinsics in
+    its camchain YAML, not in the HDF5: write ``fx fy cx cy`` of the left camera into
+    ``calib.txt`` next to them (distortion is not modelled). The frames are written once as PNGs
+    into ``mvsec-frames-left/`` (the frame baseline and the evaluation read frames from files)."""
+    pair = mvsec_pair(root)
+    if pair is None:
+        raise EvtoolError(f"{root}: no *_data.hdf5 and *_gt.hdf5 pair")
+    if not (root / "calib.txt").is_file():
+        raise EvtoolError(f"{root}: MVSEC's HDF5 files hold no intrinsics; write 'fx fy cx cy' of the "
+                          "left camera (from its camchain YAML) into calib.txt")
+    try:
+        import h5py
+    except ImportError:  # pragma: no cover - depends on the install
+        raise EvtoolError("reading MVSEC needs h5py: pip install 'evtool-privloc[io]'") from None
+    data_path, gt_path = pair
+    cal = np.loadtxt(root / "calib.txt", ndmin=1)
+    frames_dir = root / MVSEC_FRAMES
+    try:
+        with h5py.File(data_path, "r") as f, h5py.File(gt_path, "r") as g:
+            images, image_ts = f["davis/left/image_raw"], f["davis/left/image_raw_ts"][()]
+            n, h, w = images.shape
+            paths = [frames_dir / f"frame_{i:06d}.png" for i in range(n)]
+            if not all(p.is_file() for p in paths):
+                frames_dir.mkdir(exist_ok=True)
+                for i, p in enumerate(paths):
+                    cv2.imwrite(str(p), np.asarray(images[i], np.uint8))
+            pose, pose_ts = g["davis/left/pose"][()], g["davis/left/pose_ts"][()]
+    except (OSError, KeyError, ValueError) as e:
+        raise EvtoolError(f"{root}: not an MVSEC pair ({e})") from None
+    if pose.ndim != 3 or pose.shape[1:] != (4, 4) or len(pose) != len(pose_ts):
+        raise EvtoolError(f"{gt_path}: davis/left/pose must be [N, 4, 4] with one pose_ts each")
+    from runtime.geometry import rotmat_to_quat
+
+    return Scene(root, int(w), int(h), intrinsics_matrix(*cal[:4]),
+                 np.rint(np.asarray(image_ts) * 1e6).astype(np.int64), paths,
+                 np.rint(np.asarray(pose_ts) * 1e6).astype(np.int64), pose[:, :3, 3].astype(np.float64),
+                 rotmat_to_quat(pose[:, :3, :3]), {"width": int(w), "height": int(h), "layout": "mvsec"})
