@@ -114,6 +114,7 @@ def error_cdf_figure(queries: list[dict[str, Any]]) -> str:
             ax.step(finite, np.arange(1, len(finite) + 1) / len(errs), where="post")
         ax.axvline(limit, ls="--", c="0.5")
         ax.set_xscale("log")
+        ax.xaxis.set_minor_formatter(plt.NullFormatter())  # decades only: no overlapping labels
         ax.set_ylim(0, 1)
         ax.set_xlabel(f"{key.split('_')[0]} error ({unit})")
         ax.set_ylabel("fraction of queries")
@@ -181,7 +182,8 @@ def write_demo_report(out: Path) -> Path:
         with np.load(views) as z:
             figures.append(("One block reconstructed by the public network, the private network "
                             "(with its watermark), and the server's best attack from what it "
-                            "receives (rear weight swap). The demo's private run is 2 epochs: "
+                            "receives (rear weight swap; a white or flat tile is an attack that "
+                            "recovers nothing). The demo's private run is 2 epochs: "
                             "docs/privacy.md has the measured recipe.",
                             image_row_figure([(str(n), z[n]) for n in z.files])))
     faces = sorted((out / "audit-sensor" / "fig").glob("faces_*.png"))
