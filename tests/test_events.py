@@ -288,9 +288,9 @@ def test_ros1_bag_with_dvs_msgs(tmp_path: Path, rec: Recording) -> None:
 
 
 def test_unsupported_raw_and_empty_bag_are_one_line_errors(tmp_path: Path) -> None:
-    raw = tmp_path / "evt2.raw"
-    raw.write_bytes(b"% evt 2.0\n% geometry 640x480\n% end\n" + bytes(64))
-    with pytest.raises(EventFileError, match="EVT 2.0 is not supported"):
+    raw = tmp_path / "evt4.raw"
+    raw.write_bytes(b"% evt 4.0\n% geometry 640x480\n% end\n" + bytes(64))
+    with pytest.raises(EventFileError, match="EVT 4.0 is not supported"):
         open_events(raw)
     rosbag1 = pytest.importorskip("rosbags.rosbag1")
     from rosbags.typesys import Stores, get_typestore
@@ -356,3 +356,45 @@ def test_mvsec_layout(tmp_path: Path, rec: Recording) -> None:
     assert src.sensor_size == (346, 260)
     r = read_events(path, width=rec.width, height=rec.height)
     np.testing.assert_array_equal(r.events, ev)
+
+
+def _evt2_bytes(ev: np.ndarray) -> bytes:
+    """EVT 2.0 words written one by one from the format's description (an independent encoder):
+    a TIME_HIGH word whenever the time above the low 6 bits changes, then the CD word."""
+    words, high = [], -1
+    for e in ev.tolist():
+        t, x, y, p = e
+        if t >> 6 != high:
+            high = t >> 6
+            words.append((0x8 << 28) | (high & 0x0FFFFFFF))
+        words.append(((1 if p > 0 else 0) << 28) | ((t & 0x3F) << 22) | (x << 11) | y)
+        if len(words) % 97 == 0:
+            words.append(0xA << 28)  # an external trigger: no CD event
+    return np.asarray(words, "<u4").tobytes()
+
+
+def test_prophesee_evt2_raw(tmp_path: Path, rec: Recording) -> None:
+    path = tmp_path / "rec.raw"
+    path.write_bytes(f"% evt 2.0\n% geometry {rec.width}x{rec.height}\n% end\n".encode()
+                     + _evt2_bytes(rec.events))
+    src = open_events(path)
+    assert (src.format, src.sensor_size) == ("raw", rec.sensor_size)
+    np.testing.assert_array_equal(src.read().events, rec.events)
+    np.testing.assert_array_equal(np.concatenate(list(src.chunks(chunk_size=333))), rec.events)
+
+
+def test_prophesee_dat(tmp_path: Path, rec: Recording) -> None:
+    ev = rec.events
+    data = (ev["x"].astype(np.uint32) | (ev["y"].astype(np.uint32) << 14)
+            | ((ev["p"] > 0).astype(np.uint32) << 28))
+    body = np.empty(len(ev), [("t", "<u4"), ("data", "<u4")])
+    body["t"], body["data"] = ev["t"], data
+    path = tmp_path / "rec_td.dat"
+    path.write_bytes(f"% Date 2020-01-01\n% Width {rec.width}\n% Height {rec.height}\n".encode()
+                     + bytes([0x0C, 8]) + body.tobytes())
+    src = open_events(path)
+    assert (src.format, src.sensor_size) == ("dat", rec.sensor_size)
+    np.testing.assert_array_equal(src.read().events, ev)
+    path.write_bytes(path.read_bytes()[:-3])
+    with pytest.raises(EventFileError, match="truncated"):
+        open_events(path)

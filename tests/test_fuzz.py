@@ -248,3 +248,14 @@ def test_info_json_is_strict_json_for_one_instant(tmp_path: Path) -> None:
 
 def test_header_constant_is_the_wire_name() -> None:  # guards the probe tests' raw requests
     assert HEADER == "Inference-Header-Content-Length"
+
+
+@FUZZ
+@given(payload=st.binary(max_size=400),
+       header=st.sampled_from([b"% evt 2.0\n% geometry 64x48\n% end\n", b"% evt 3.0\n% end\n",
+                               b"% Width 64\n% Height 48\n\x0c\x08", b"% Width 64\n% Height 48\n"]))
+def test_fuzz_prophesee_payloads(tmp_path: Path, payload: bytes, header: bytes) -> None:
+    suffix = ".raw" if b"evt" in header else ".dat"
+    path = tmp_path / f"p{suffix}"
+    path.write_bytes(header + payload)
+    _reads_or_refuses(path)
