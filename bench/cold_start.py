@@ -22,25 +22,11 @@ REPO = Path(__file__).resolve().parents[1]
 CHILD = r"""
 import json, time
 t0 = time.perf_counter()
-import numpy as np
-from runtime.sensor_filter import FilterConfig, sensor_filter
-from runtime.voxel import events_to_voxel
-from runtime.events import EVENT_DTYPE
+from runtime.warmup import warm_up
 t_import = time.perf_counter() - t0
-rng = np.random.default_rng(0)
-n = 150_000
-ev = np.zeros(n, EVENT_DTYPE)
-ev["t"] = np.sort(rng.integers(0, 500_000, n)); ev["x"] = rng.integers(0, 240, n)
-ev["y"] = rng.integers(0, 180, n); ev["p"] = rng.choice([-1, 1], n)
-times = []
-for _ in range(2):
-    t = time.perf_counter()
-    vox = np.concatenate([events_to_voxel(ev[i::10], 5, 240, 180) for i in range(10)])
-    sensor_filter(vox, FilterConfig())
-    times.append(time.perf_counter() - t)
-print(json.dumps({"import_s": t_import, "first_s": times[0], "second_s": times[1]}))
+first = warm_up()
+print(json.dumps({"import_s": t_import, "first_s": first, "second_s": warm_up()}))
 """
-
 
 def run(cache_dir: str) -> dict[str, float]:
     env = {**os.environ, "NUMBA_CACHE_DIR": cache_dir, "NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}

@@ -1,0 +1,34 @@
+"""Compile (or load) every numba kernel the device runs, once: ``python -m runtime.warmup``.
+
+``make`` runs it after installing, so numba's cache (``cache=True`` on every kernel) is written
+at install time and a device's first block after its first start costs what a warm start does
+(``bench/cold_start.py``: 7.9 s without the cache, 0.54 s with it)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from runtime.events import EVENT_DTYPE
+from runtime.sensor_filter import FilterConfig, sensor_filter
+from runtime.voxel import events_to_voxel
+
+
+def warm_up(width: int = 240, height: int = 180, events: int = 150_000, bins: int = 5,
+            windows: int = 10) -> float:
+    """One block of random events through the voxel grid and the sensor filter; seconds."""
+    rng = np.random.default_rng(0)
+    ev = np.zeros(events, EVENT_DTYPE)
+    ev["t"] = np.sort(rng.integers(0, 500_000, events))
+    ev["x"] = rng.integers(0, width, events)
+    ev["y"] = rng.integers(0, height, events)
+    ev["p"] = rng.choice(np.array([-1, 1], np.int8), events)
+    t0 = time.perf_counter()
+    vox = np.concatenate([events_to_voxel(ev[i::windows], bins, width, height) for i in range(windows)])
+    sensor_filter(vox, FilterConfig())
+    return time.perf_counter() - t0
+
+
+if __name__ == "__main__":
+    print(f"numba kernels ready ({warm_up():.1f} s)")
