@@ -13,7 +13,7 @@ import argparse
 import numpy as np
 from _timing import best_of
 
-from runtime.events import EVENT_DTYPE
+from runtime.events import random_recording
 from runtime.voxel import events_to_voxel
 from toolkit.reference import events_to_voxel_addat
 
@@ -24,12 +24,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
     n, w, h, b = args.events, 240, 180, 5
-    rng = np.random.default_rng(0)
-    ev = np.zeros(n, EVENT_DTYPE)
-    ev["t"] = np.sort(rng.integers(0, 50_000, n))
-    ev["x"] = rng.integers(0, w, n)
-    ev["y"] = rng.integers(0, h, n)
-    ev["p"] = rng.choice(np.array([-1, 1], np.int8), n)
+    ev = random_recording(n, w, h, t_span_us=50_000).events
     ours = best_of(lambda: events_to_voxel(ev, b, w, h), args.repeat)
     ref = best_of(lambda: events_to_voxel_addat(ev["t"], ev["x"], ev["y"], ev["p"], b, w, h),
                args.repeat)

@@ -946,6 +946,18 @@ def _open_bag(path: Path, size: tuple[int, int] | None, time_unit: str | None) -
     return EventSource(path, "bag", w, h, chunker)
 
 
+def random_recording(n: int = 5000, width: int = 64, height: int = 48, seed: int = 0,
+                     t_span_us: int = 200_000) -> Recording:
+    """Uniformly random events (sorted times, ±1 polarity): tests, benchmarks, kernel warm-up."""
+    rng = np.random.default_rng(seed)
+    ev = np.zeros(n, EVENT_DTYPE)
+    ev["t"] = np.sort(rng.integers(0, t_span_us, n))
+    ev["x"] = rng.integers(0, width, n)
+    ev["y"] = rng.integers(0, height, n)
+    ev["p"] = rng.choice(np.array([-1, 1], np.int8), n)
+    return Recording(ev, width, height)
+
+
 # --------------------------------------------------------------------------------------------
 # writers
 

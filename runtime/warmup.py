@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 
-from runtime.events import EVENT_DTYPE
+from runtime.events import random_recording
 from runtime.sensor_filter import FilterConfig, sensor_filter
 from runtime.voxel import events_to_voxel
 
@@ -18,12 +18,7 @@ from runtime.voxel import events_to_voxel
 def warm_up(width: int = 240, height: int = 180, events: int = 150_000, bins: int = 5,
             windows: int = 10) -> float:
     """One block of random events through the voxel grid and the sensor filter; seconds."""
-    rng = np.random.default_rng(0)
-    ev = np.zeros(events, EVENT_DTYPE)
-    ev["t"] = np.sort(rng.integers(0, 500_000, events))
-    ev["x"] = rng.integers(0, width, events)
-    ev["y"] = rng.integers(0, height, events)
-    ev["p"] = rng.choice(np.array([-1, 1], np.int8), events)
+    ev = random_recording(events, width, height, t_span_us=500_000).events
     t0 = time.perf_counter()
     vox = np.concatenate([events_to_voxel(ev[i::windows], bins, width, height) for i in range(windows)])
     sensor_filter(vox, FilterConfig())
