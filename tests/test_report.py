@@ -69,7 +69,7 @@ def test_report_is_self_contained_with_every_figure_and_table(demo_out: Path) ->
     parser = _Page()
     parser.feed(page.read_text())
     assert parser.external == []  # nothing outside the file
-    assert parser.tables == 3  # one per report section
+    assert parser.tables == 3 + 3  # one per report section; localization, protection, time per step
     assert len(parser.images) == 4  # event frame, views, trajectory, CDF (no face figure here)
     import cv2
 
@@ -104,4 +104,4 @@ def test_report_renders_in_a_headless_browser(demo_out: Path) -> None:
         page.screenshot(path=str(ARTIFACTS / "report.png"), full_page=True)
         browser.close()
     assert len(images) == 4 and all(done and width > 100 for done, width in images), images
-    assert tables == 3
+    assert tables == 6

@@ -149,12 +149,67 @@ img { max-width: 100%; }
 """
 
 
+def _grid(title: str, header: list[str], rows: list[list[Any]]) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{_cell(v)}</td>" for v in r) + "</tr>" for r in rows)
+    return f"<h2>{html.escape(title)}</h2><table><tr>{head}</tr>{body}</table>"
+
+
+def summary_tables(report: dict[str, Any]) -> list[str]:
+    """The paper-style tables: reconstruction quality per method, localization, the
+    protections' numbers, the wire and the time of every step."""
+    out = []
+    rq = report.get("reconstruction_quality") or {}
+    methods = [(k, v) for k, v in rq.items() if isinstance(v, dict) and {"ssim", "mae"} <= set(v)]
+    if methods:
+        out.append(_grid(f"Reconstruction quality ({rq.get('blocks', '?')} blocks, vs the frames)",
+                         ["method", "SSIM ↑", "MAE ↓"],
+                         [[k.replace("_", " "), v["ssim"], v["mae"]] for k, v in methods]))
+    loc = report.get("localization") or {}
+    if loc:
+        out.append(_grid("Localization (events, no protection)",
+                         ["accuracy (0.1 m / 5°)", "localized", "median t / R error", "map cameras"],
+                         [[loc.get("accuracy"), f"{loc.get('num_localized')} / {loc.get('num_queries')}",
+                           f"{_cell(loc.get('t_err_median_m'))} m / {_cell(loc.get('r_err_median_deg'))}°",
+                           f"{loc.get('num_registered')} / {loc.get('num_reference')}"]]))
+    sf = report.get("sensor_filter") or {}
+    if sf:
+        out.append(_grid("Sensor-level protection (faces)",
+                         ["filter", "face sharpness filtered / unfiltered", "SSIM faces / background",
+                          "ms per block"],
+                         [[sf.get("filter"), sf.get("face_sharpness_ratio"),
+                           f"{_cell(sf.get('ssim_faces'))} / {_cell(sf.get('ssim_background'))}",
+                           sf.get("ms_per_block")]]))
+    npr = report.get("network_protection") or {}
+    last = npr.get("last_epoch") or {}
+    if last:
+        out.append(_grid(f"Network-level protection (the demo's {npr.get('epochs')}-epoch run shows "
+                         "the mechanics; docs/privacy.md has the measured recipe and audit)",
+                         ["MAE to F_Θ: private", "constant image", "rear weight swap", "front swap",
+                          "device secrets in the server bundle"],
+                         [[last.get("mae_private"), last.get("mae_constant"), last.get("mae_swap_rear"),
+                           last.get("mae_swap_front"), npr.get("server_bundle_holds_device_secrets")]]))
+    si = report.get("split_inference") or {}
+    if si:
+        out.append(_grid("Split inference over HTTP", ["blocks", "max |diff| vs torch", "bytes up",
+                                                       "bytes down"],
+                         [[si.get("blocks"), si.get("max_abs_diff_vs_torch"), f"{si.get('bytes_up', 0):,}",
+                           f"{si.get('bytes_down', 0):,}"]]))
+    steps = [[k.replace("_", " "), v["seconds"]] for k, v in report.items()
+             if isinstance(v, dict) and "seconds" in v]
+    if steps:
+        out.append(_grid("Time per step (s)", ["step", "seconds"], steps))
+    return out
+
+
 def render(report: dict[str, Any], figures: list[tuple[str, str]]) -> str:
-    """The page: one table per report section, then the figures (caption, base64 PNG)."""
+    """The page: the summary tables, every report section in full, then the figures."""
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>evtool demo report</title>"
              f"<style>{STYLE}</style></head><body><h1>evtool demo report</h1>"
              "<p>Privacy-preserving visual localization with event cameras, end to end on simulated "
              "data. Every number below is in <code>report.json</code>.</p>"]
+    parts += summary_tables(report)
+    parts.append("<h1>Every section</h1>")
     for section, values in report.items():
         if isinstance(values, dict):
             parts.append(_table(section.replace("_", " "), _skip(values)))
