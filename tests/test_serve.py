@@ -27,7 +27,7 @@ from runtime.sensor_filter import FilterConfig, sensor_filter  # noqa: E402
 from runtime.split_runtime import LocalMiddle  # noqa: E402
 from runtime.voxel import events_to_voxel  # noqa: E402
 from runtime.windows import WindowSpec, iter_blocks, iter_windows  # noqa: E402
-from tests.conftest import REPO  # noqa: E402
+from tests.conftest import REPO, run_concurrently  # noqa: E402
 from tests.test_dependency_rule import BLOCK_TORCH  # noqa: E402
 from toolkit.models.e2vid import E2VIDConfig, E2VIDRecurrent  # noqa: E402
 
@@ -178,22 +178,11 @@ def test_concurrent_sequences_do_not_mix(setup: dict) -> None:  # type: ignore[t
     rng = np.random.default_rng(1)
     starts = sorted(rng.integers(0, len(events) // 2, 8))
     alone = [[b.image for b in rec0.iter_images([events[s:]])][:2] for s in starts]
-    results: dict[int, list[np.ndarray]] = {}
-    errors: list[BaseException] = []
+    def work(i: int) -> list[np.ndarray]:
+        rec = Reconstructor(dev, StreamMiddle(KServeClient(setup["url"], TOKEN)))
+        return [b.image for b in rec.iter_images([events[starts[i]:]])][:2]
 
-    def work(i: int) -> None:
-        try:
-            rec = Reconstructor(dev, StreamMiddle(KServeClient(setup["url"], TOKEN)))
-            results[i] = [b.image for b in rec.iter_images([events[starts[i]:]])][:2]
-        except BaseException as e:  # noqa: BLE001
-            errors.append(e)
-
-    threads = [threading.Thread(target=work, args=(i,)) for i in range(8)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(300)
-    assert not errors, errors
+    results = run_concurrently(work, 8)
     for i in range(8):
         for a, b in zip(results[i], alone[i], strict=True):
             np.testing.assert_allclose(a, b, atol=1e-5)

@@ -22,7 +22,7 @@ from runtime.bundle import load_bundle  # noqa: E402
 from runtime.client import KServeClient, ServerError, StreamMiddle  # noqa: E402
 from runtime.device import Reconstructor  # noqa: E402
 from runtime.split_runtime import LocalMiddle  # noqa: E402
-from tests.conftest import REPO  # noqa: E402
+from tests.conftest import REPO, run_concurrently  # noqa: E402
 from tests.test_serve import _free_port  # noqa: E402
 from toolkit.models.e2vid import E2VIDConfig, E2VIDRecurrent  # noqa: E402
 from toolkit.triton import triton_command, triton_home  # noqa: E402
@@ -81,27 +81,11 @@ def test_evtool_client_reconstructs_through_triton_bitwise(triton: dict, transpo
 
 
 def test_eight_concurrent_sequences_keep_their_states_apart(triton: dict) -> None:  # type: ignore[type-arg]
-    import threading
-
     srv = load_bundle(triton["srv"])
     shape = srv.tensors("middle")["inputs"][0]["shape"]
     rng = np.random.default_rng(7)
     seqs = [[np.abs(rng.normal(0, 1, shape)).astype(np.float16) for _ in range(6)] for _ in range(8)]
-    got: dict[int, list[np.ndarray]] = {}
-    errors: list[Exception] = []
-
-    def work(i: int) -> None:
-        try:
-            got[i] = StreamMiddle(KServeClient(triton["url"])).run_block(seqs[i], True)
-        except Exception as e:  # reported below
-            errors.append(e)
-
-    threads = [threading.Thread(target=work, args=(i,)) for i in range(8)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(120)
-    assert not errors, errors
+    got = run_concurrently(lambda i: StreamMiddle(KServeClient(triton["url"])).run_block(seqs[i], True), 8)
     local = LocalMiddle(srv)
     for i in range(8):
         for a, b in zip(got[i], local.run_block(seqs[i], True), strict=True):
