@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -470,6 +471,7 @@ def test_port_in_use_is_a_one_line_error(setup: dict) -> None:  # type: ignore[t
     assert "cannot listen" in r.stderr and "Traceback" not in r.stderr and "serving" not in r.stderr
 
 
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="no openssl to make a certificate")
 def test_tls_with_a_self_signed_certificate(setup: dict) -> None:  # type: ignore[type-arg]
     tmp = setup["tmp"]
     cert, key = tmp / "cert.pem", tmp / "key.pem"
