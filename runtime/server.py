@@ -410,6 +410,8 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
 
     def parser() -> ProcessPoolExecutor:
         with parse_lock:
+            if parse_pool and getattr(parse_pool[0], "_broken", False):  # the worker died: a new one
+                parse_pool.pop().shutdown(wait=False)
             if not parse_pool:
                 parse_pool.append(ProcessPoolExecutor(
                     1, mp_context=multiprocessing.get_context("spawn"), initializer=parse_worker_init))
