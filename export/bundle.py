@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import shutil
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -50,26 +51,35 @@ class ExportSettings:
     triton_sequences: int = DEFAULT_MAX_SEQUENCES  # live sequences of the python-backend middle
 
 
+def _wire_io(middle: ExportedPart, dims: Callable[[TensorSpec], list[int]]) -> list[str]:
+    """The ``input [...]`` / ``output [...]`` blocks of the middle's wire tensors (states are
+    not I/O) with the dims each backend's batching wants."""
+    lines = []
+    for key, specs, state in (("input", middle.inputs, "state_in."),
+                              ("output", middle.outputs, "state_out.")):
+        lines += [f"{key} [", ",\n".join(
+            f'  {{\n    name: "{s.name}"\n    data_type: {_TRITON_TYPES[s.dtype]}\n'
+            f"    dims: [ {', '.join(map(str, dims(s)))} ]\n  }}"
+            for s in specs if not s.name.startswith(state)), "]"]
+    return lines
+
+
+def _parameters(**values: object) -> list[str]:
+    entries = [f'  {{ key: "{k}" value: {{ string_value: "{v}" }} }}' for k, v in values.items()]
+    return ["parameters [", ",\n".join(entries), "]"]
+
+
 def triton_config(middle: ExportedPart, idle_s: float, export_id: str = "") -> str:
     """``config.pbtxt`` for the middle: the wire tensors as I/O, the recurrent states as
     implicit sequence state initialised to zeros at each sequence start."""
     def dims(spec: TensorSpec) -> str:
         return ", ".join(str(d) for d in spec.shape)
 
-    lines = [f'name: "{TRITON_MODEL}"', 'backend: "onnxruntime"', "max_batch_size: 0"]
-    ins = [s for s in middle.inputs if not s.name.startswith("state_in.")]
-    outs = [s for s in middle.outputs if not s.name.startswith("state_out.")]
-    for key, specs in (("input", ins), ("output", outs)):
-        lines.append(f"{key} [")
-        lines.append(",\n".join(
-            f'  {{\n    name: "{s.name}"\n    data_type: {_TRITON_TYPES[s.dtype]}\n'
-            f"    dims: [ {dims(s)} ]\n  }}" for s in specs))
-        lines.append("]")
-    lines += ["sequence_batching {", f"  max_sequence_idle_microseconds: {int(idle_s * 1e6)}",
-              "  state ["]
-    states = [s for s in middle.inputs if s.name.startswith("state_in.")]
+    lines = [f'name: "{TRITON_MODEL}"', 'backend: "onnxruntime"', "max_batch_size: 0",
+             *_wire_io(middle, lambda s: list(s.shape)),
+             "sequence_batching {", f"  max_sequence_idle_microseconds: {int(idle_s * 1e6)}", "  state ["]
     entries = []
-    for s in states:
+    for s in (s for s in middle.inputs if s.name.startswith("state_in.")):
         name = s.name[len("state_in."):]
         entries.append(
             f'    {{\n      input_name: "state_in.{name}"\n      output_name: "state_out.{name}"\n'
@@ -79,7 +89,7 @@ def triton_config(middle: ExportedPart, idle_s: float, export_id: str = "") -> s
             f'        name: "zeros"\n      }}\n    }}')
     lines.append(",\n".join(entries))
     lines += ["  ]", "}", "instance_group [ { kind: KIND_CPU, count: 1 } ]",
-              f'parameters [ {{ key: "export_id" value: {{ string_value: "{export_id}" }} }} ]', ""]
+              *_parameters(export_id=export_id), ""]
     return "\n".join(lines)
 
 
@@ -90,15 +100,8 @@ def triton_python_config(middle: ExportedPart, idle_s: float, max_sequences: int
     batcher's START / END / CORRID control inputs, the ``oldest`` strategy so that
     ``max_sequences`` sequences are live at once (``direct`` would give one slot per instance
     and batch entry), and the model's own bounds as parameters."""
-    def spec(s: TensorSpec) -> str:
-        return (f'  {{\n    name: "{s.name}"\n    data_type: {_TRITON_TYPES[s.dtype]}\n'
-                f"    dims: [ {', '.join(str(d) for d in s.shape[1:])} ]\n  }}")
-
-    ins = [s for s in middle.inputs if not s.name.startswith("state_in.")]
-    outs = [s for s in middle.outputs if not s.name.startswith("state_out.")]
     lines = [f'name: "{TRITON_MODEL}"', 'backend: "python"', "max_batch_size: 1",
-             "input [", ",\n".join(spec(s) for s in ins), "]",
-             "output [", ",\n".join(spec(s) for s in outs), "]",
+             *_wire_io(middle, lambda s: list(s.shape[1:])),
              "sequence_batching {", f"  max_sequence_idle_microseconds: {int(idle_s * 1e6)}",
              "  control_input [",
              '    { name: "START" control [ { kind: CONTROL_SEQUENCE_START int32_false_true: [ 0, 1 ] } ] },',
@@ -106,30 +109,18 @@ def triton_python_config(middle: ExportedPart, idle_s: float, max_sequences: int
              '    { name: "CORRID" control [ { kind: CONTROL_SEQUENCE_CORRID data_type: TYPE_UINT64 } ] }',
              "  ]", f"  oldest {{ max_candidate_sequences: {max_sequences} }}", "}",
              "instance_group [ { kind: KIND_CPU, count: 1 } ]",
-             "parameters [",
-             f'  {{ key: "max_sequences" value: {{ string_value: "{max_sequences}" }} }},',
-             f'  {{ key: "idle_timeout_s" value: {{ string_value: "{idle_s:g}" }} }},',
-             f'  {{ key: "threads" value: {{ string_value: "{threads}" }} }},',
-             f'  {{ key: "export_id" value: {{ string_value: "{export_id}" }} }}',
-             "]", ""]
+             *_parameters(max_sequences=max_sequences, idle_timeout_s=f"{idle_s:g}", threads=threads,
+                          export_id=export_id), ""]
     return "\n".join(lines)
 
 
 def triton_block_config(middle: ExportedPart, export_id: str = "", max_block: int = 64) -> str:
     """``config.pbtxt`` of ``middle_block``: the same python model without the sequence
     batcher, one block [T, C, h, w] per request (T variable)."""
-    def spec(s: TensorSpec) -> str:
-        return (f'  {{\n    name: "{s.name}"\n    data_type: {_TRITON_TYPES[s.dtype]}\n'
-                f"    dims: [ -1, {', '.join(str(d) for d in s.shape[1:])} ]\n  }}")
-
-    ins = [s for s in middle.inputs if not s.name.startswith("state_in.")]
-    outs = [s for s in middle.outputs if not s.name.startswith("state_out.")]
     return "\n".join([f'name: "{TRITON_BLOCK_MODEL}"', 'backend: "python"', "max_batch_size: 0",
-                      "input [", ",\n".join(spec(s) for s in ins), "]",
-                      "output [", ",\n".join(spec(s) for s in outs), "]",
-                      "instance_group [ { kind: KIND_CPU, count: 1 } ]", "parameters [",
-                      f'  {{ key: "max_block" value: {{ string_value: "{max_block}" }} }},',
-                      f'  {{ key: "export_id" value: {{ string_value: "{export_id}" }} }}', "]", ""])
+                      *_wire_io(middle, lambda s: [-1, *s.shape[1:]]),
+                      "instance_group [ { kind: KIND_CPU, count: 1 } ]",
+                      *_parameters(max_block=max_block, export_id=export_id), ""])
 
 
 def kserve_inference_service(scene_id: str, export_id: str) -> str:

@@ -740,11 +740,6 @@ def _need(module: str, path: Path, what: str) -> Any:
                              "'evtool-privloc[io]'") from None
 
 
-def raw_header(path: Path) -> dict[str, str]:
-    """The ``% key value`` lines at the start of a Prophesee RAW or DAT file."""
-    return _prophesee_header(path)[0]
-
-
 def _prophesee_header(path: Path) -> tuple[dict[str, str], int]:
     """The header's ``key value`` pairs and the byte offset where the payload starts."""
     out: dict[str, str] = {}
@@ -772,12 +767,12 @@ def _raw_geometry(header: dict[str, str]) -> tuple[int, int] | None:
 
 
 def _open_raw(path: Path, size: tuple[int, int] | None, time_unit: str | None) -> EventSource:
-    header = raw_header(path)
+    header, offset = _prophesee_header(path)
     version = header.get("evt") or header.get("format", "").split(";")[0].replace("EVT", "").strip()
     if not version:
         raise EventFileError(path, "not a Prophesee RAW file (no '% evt' or '% format' header line)")
     if version in ("2.0", "2"):
-        return _open_evt2(path, header, size)
+        return _open_evt2(path, header, offset, size)
     if version not in ("3.0", "3"):
         raise EventFileError(path, f"Prophesee RAW EVT {version} is not supported (EVT 2.0 and 3.0 are)")
     evt3 = _need("evt3", path, "Prophesee RAW")
@@ -814,8 +809,8 @@ def evt2_words(words: np.ndarray, time_high: int) -> tuple[tuple[np.ndarray, ...
     return cols, int(highs[last[-1]]) if n and last[-1] >= 0 else time_high
 
 
-def _open_evt2(path: Path, header: dict[str, str], size: tuple[int, int] | None) -> EventSource:
-    _, offset = _prophesee_header(path)
+def _open_evt2(path: Path, header: dict[str, str], offset: int, size: tuple[int, int] | None
+               ) -> EventSource:
     stored = _raw_geometry(header)
     if size is None and stored is None:
         raise EventFileError(path, "EVT 2.0 RAW file without a '% geometry' line; pass --width/--height")

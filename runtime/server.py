@@ -172,10 +172,6 @@ class MiddleModel:
     def ready(self) -> bool:
         return True
 
-    @property
-    def live_sequences(self) -> int:
-        return sum(len(t.seqs) for t in self._tokens.values())
-
     # -- state store (under self._lock)
     def _store(self, client: str) -> _TokenStore:
         return self._tokens.setdefault(client, _TokenStore())

@@ -160,4 +160,4 @@ def test_tritonclient_against_triton(triton: dict) -> None:  # type: ignore[type
 
 def test_triton_logs_no_model_errors(triton: dict) -> None:  # type: ignore[type-arg]
     log = Path(triton["tmp"] / "triton.log").read_text()
-    assert "successfully loaded 'middle'" in log or "loaded 'middle'" in log, log[-2000:]
+    assert "successfully loaded 'middle'" in log and "successfully loaded 'middle_block'" in log, log[-2000:]
