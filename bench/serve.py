@@ -1,12 +1,14 @@
 """Split inference over loopback: latency and throughput of `evtool serve` and of the real
 Triton server on the same bundle (its python-backend repository, `make triton`).
 
-    .venv/bin/python bench/serve.py [--size tiny|e2vid] [--blocks 4] [--concurrency 1,4,16] [--no-triton]
+    .venv/bin/python bench/serve.py [--size tiny|small|e2vid] [--blocks 4] [--concurrency 1,4,16]
+                                    [--max-batch 1,16] [--no-triton]
 
 Exports a random-weight model (timing does not depend on the weights), starts `evtool serve`
 in a subprocess (1 onnxruntime thread per request), and drives it with our stdlib client:
 per-window latency in stream mode, per-block latency in both modes, and windows per second
-with N concurrent sequences (N client threads, each its own sequence). The same client and
+with N concurrent sequences (N client threads, each its own sequence). `evtool serve` runs once
+per --max-batch value (1: no batching), so batching is compared in one run. The same client and
 wires drive both servers, one after the other, in this process.
 """
 
@@ -82,7 +84,8 @@ def _port() -> int:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--size", default="tiny", choices=["tiny", "e2vid"])
+    ap.add_argument("--size", default="tiny", choices=["tiny", "small", "e2vid"])
+    ap.add_argument("--max-batch", default="1,16")
     ap.add_argument("--blocks", type=int, default=4)
     ap.add_argument("--concurrency", default="1,4,16")
     ap.add_argument("--unroll", type=int, default=10)
@@ -103,18 +106,19 @@ def main() -> None:
         wires = [np.abs(rng.normal(0, 1, shape)).astype(np.float16) for _ in range(args.unroll)]
         print(f"{args.size} ({w}x{h}), fp16 wire {np.prod(shape) * 2 / 1e6:.2f} MB per window, "
               f"{args.unroll} windows per block, loopback, 1 onnxruntime thread per request")
-        port = _port()
-        proc = subprocess.Popen([sys.executable, "-m", "toolkit.cli", "serve", str(srv), "--port",
-                                 str(port), "--max-sequences", "64"], cwd=REPO,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                env={**os.environ, "EVTOOL_TOKENS": TOKEN})
-        try:
-            url = f"http://127.0.0.1:{port}"
-            KServeClient(url, TOKEN).wait_ready(120)
-            measure("evtool serve", url, TOKEN, wires, args)
-        finally:
-            proc.terminate()
-            proc.wait(30)
+        for mb in args.max_batch.split(","):
+            port = _port()
+            proc = subprocess.Popen([sys.executable, "-m", "toolkit.cli", "serve", str(srv), "--port",
+                                     str(port), "--max-sequences", "64", "--max-batch", mb], cwd=REPO,
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                    env={**os.environ, "EVTOOL_TOKENS": TOKEN})
+            try:
+                url = f"http://127.0.0.1:{port}"
+                KServeClient(url, TOKEN).wait_ready(120)
+                measure(f"evtool serve --max-batch {mb}", url, TOKEN, wires, args)
+            finally:
+                proc.terminate()
+                proc.wait(30)
         if args.no_triton:
             return
         if triton_home() is None:

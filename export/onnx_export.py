@@ -209,12 +209,25 @@ def apply_receiver_codec(m: onnx.ModelProto, wire: str, codec: str,
     m.graph.input.insert(0, helper.make_tensor_value_info(wire, elem, shape))
 
 
+def dynamic_batch(m: onnx.ModelProto, name: str = "batch") -> None:
+    """Make axis 0 of every graph input and output symbolic, so that a server can stack the
+    windows of several sequences into one call (:mod:`runtime.batcher`). The manifests still
+    record the per-request shape, batch 1. Intermediate shapes are left to onnxruntime."""
+    for v in list(m.graph.input) + list(m.graph.output):
+        d = v.type.tensor_type.shape.dim[0]
+        d.ClearField("dim_value")
+        d.dim_param = name
+    del m.graph.value_info[:]
+
+
 def _specs(vis: list[onnx.ValueInfoProto]) -> list[TensorSpec]:
+    """Tensor specs as a manifest records them: a symbolic (batch) axis is one request's, 1."""
     out = []
     for v in vis:
         t = v.type.tensor_type
         dtype = np.dtype(helper.tensor_dtype_to_np_dtype(t.elem_type)).name
-        out.append(TensorSpec(v.name, tuple(d.dim_value for d in t.shape.dim), dtype))
+        out.append(TensorSpec(v.name, tuple(d.dim_value if d.HasField("dim_value") else 1
+                                            for d in t.shape.dim), dtype))
     return out
 
 
@@ -250,6 +263,7 @@ def export_parts(model: E2VIDRecurrent, split: Split, width: int, height: int, *
             apply_sender_codec(m, WIRE[part], codec, minmax.get(WIRE[part]))
         if part == "middle":
             apply_receiver_codec(m, "front_out", codec, minmax.get("front_out"))
+            dynamic_batch(m)
         if part == "rear":
             apply_receiver_codec(m, "middle_out", codec, minmax.get("middle_out"))
         m.producer_name = "evtool"

@@ -49,8 +49,9 @@ class TritonPythonModel:
         path = Path(args["model_repository"]) / args["model_version"] / "middle.onnx"
         self.sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         self.outputs = [o.name for o in self.sess.get_outputs()]
-        self.zero = {i.name: np.zeros(i.shape, _NP[i.type]) for i in self.sess.get_inputs()
-                     if i.name.startswith("state_in.")}
+        # the batch axis is symbolic in the graph: one sequence's state has batch 1
+        self.zero = {i.name: np.zeros([d if isinstance(d, int) else 1 for d in i.shape], _NP[i.type])
+                     for i in self.sess.get_inputs() if i.name.startswith("state_in.")}
         self.states: OrderedDict[Any, tuple[dict[str, np.ndarray], float]] = OrderedDict()
 
     def _key(self, value: Any) -> Any:

@@ -23,7 +23,7 @@ import numpy as np
 
 from runtime.errors import EvtoolError
 from runtime.sensor_filter import FilterConfig, filter_block
-from runtime.voxel import DEFAULT_BINS, events_to_voxel
+from runtime.voxel import DEFAULT_BINS, events_to_voxel, events_to_voxel_into
 from runtime.watermark import apply_watermark, check_watermark
 from runtime.windows import DEFAULT_UNROLL, WindowSpec, iter_blocks, iter_windows
 
@@ -126,9 +126,9 @@ class BlockStep:
     def volume(self, windows: Sequence[np.ndarray]) -> np.ndarray:
         """The block's unfiltered volume ``[T·B, H, W]``: the windows' grids one after another."""
         b = self.spec.num_bins
-        vol = np.empty((len(windows) * b, self.height, self.width), np.float32)
+        vol = np.zeros((len(windows) * b, self.height, self.width), np.float32)
         for i, w in enumerate(windows):
-            vol[i * b:(i + 1) * b] = self.window_voxels(w)
+            events_to_voxel_into(w, vol[i * b:(i + 1) * b])
         return vol
 
     def from_volume_and_mask(self, volume: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:

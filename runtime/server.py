@@ -34,6 +34,11 @@ connections, the time to send a request head and each body piece, and the infer 
 admitted at once are bounded; large JSON bodies are parsed and JSON answers encoded in a
 worker process, inference runs in a thread pool, so health answers while the server is
 saturated (``bench/load.py``).
+
+Batching (:mod:`runtime.batcher`): the windows of concurrent requests (stream windows of
+different sequences, block windows of different requests) are stacked into one onnxruntime
+call by ``--workers`` runners, at most ``--max-batch`` each; a lone request runs at once, and
+results are bitwise those of unbatched runs.
 """
 
 # no `from __future__ import annotations`: FastAPI resolves the endpoints' annotations
@@ -56,6 +61,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from runtime.batcher import WindowBatcher
 from runtime.bundle import Bundle, load_bundle
 from runtime.errors import EvtoolError
 from runtime.kserve import HEADER, ProtocolError, Tensor, datatype_of, decode, encode, encode_json
@@ -142,6 +148,10 @@ class MiddleModel:
         self.bundle = bundle
         self.name = bundle.model_name
         self.part = PartSession(bundle.path("middle.onnx"), threads)
+        # windows of concurrent sequences share onnxruntime calls (runtime/batcher.py)
+        self.batcher = (WindowBatcher(self.part, "front_out", "middle_out",
+                                      max_batch=limits.max_batch, runners=limits.workers)
+                        if limits.max_batch > 1 else None)
         spec = bundle.tensors("middle")
         self.input = next(t for t in spec["inputs"] if t["name"] == "front_out")
         self.output = next(t for t in spec["outputs"] if t["name"] == "middle_out")
@@ -222,6 +232,14 @@ class MiddleModel:
                 self._forget(store, key, "ended (sequence_end was sent)")
 
     # -- inference
+    def _window(self, x: np.ndarray, states: dict[str, np.ndarray]
+                ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """One window: (wire [1, ...], states) -> (middle output, new states)."""
+        if self.batcher is not None:
+            return self.batcher.run(x, states)
+        o, states = self.part.run({"front_out": x}, states)
+        return o["middle_out"], states
+
     def _check(self, x: np.ndarray, block: bool) -> None:
         want = list(self.input["shape"])
         if x.dtype != self.in_dtype:
@@ -252,23 +270,22 @@ class MiddleModel:
                 raise ProtocolError("parameter 'block_outputs' must be \"last\" or \"all\"")
             self._check(x, block=True)
             outs = run_middle_block(self.part, (x[t:t + 1] for t in range(x.shape[0])),
-                                    outputs == "all")
+                                    outputs == "all", self._window)
             return {"middle_out": np.concatenate(outs)}, {}
         start, end = _flag(params, "sequence_start"), _flag(params, "sequence_end")
         self._check(x, block=False)
         if start:  # the new sequence enters the store only once its first window ran
             seq = _Sequence(self.part.zero_states(), time.monotonic())
-            o, seq.states = self.part.run({"front_out": x}, seq.states)
+            out, seq.states = self._window(x, seq.states)
             if not end:
                 self._begin(client, key, seq)
         else:
             seq = self._held(client, key)
             with seq.lock:
-                o, states = self.part.run({"front_out": x}, seq.states)
-                seq.states = states
+                out, seq.states = self._window(x, seq.states)
             if end:
                 self._end(client, key)
-        return {"middle_out": o["middle_out"]}, {"sequence_id": seq_id}
+        return {"middle_out": out}, {"sequence_id": seq_id}
 
 
 class ModelRegistry:
@@ -399,7 +416,8 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
     token_bytes = [t.encode() for t in tokens]
     max_json_body_bytes = min(16 * max_body_bytes, 256 << 20)
     once = once or LogOnce()
-    pool = ThreadPoolExecutor(limits.workers, thread_name_prefix="infer")
+    # a request thread waits while its windows are batched: enough for every runner's batch
+    pool = ThreadPoolExecutor(limits.workers * max(limits.max_batch, 1), thread_name_prefix="infer")
     parse_pool: list[ProcessPoolExecutor] = []  # started on the first large JSON body
     parse_lock = threading.Lock()
     busy = {"pending": 0}
@@ -416,6 +434,9 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
     async def lifespan(_: Any) -> Any:
         yield
         pool.shutdown(wait=False, cancel_futures=True)
+        for m in registry.models.values():
+            if isinstance(m, MiddleModel) and m.batcher is not None:
+                m.batcher.close()
         for p in parse_pool:
             p.shutdown(wait=True, cancel_futures=True)  # the worker must not outlive us
 

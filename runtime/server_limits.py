@@ -17,7 +17,10 @@ class ServingLimits:
     max_state_bytes: int = 256 << 20  # per token, recurrent state held for its sequences
     idle_timeout_s: float = DEFAULT_IDLE_TIMEOUT_S
     max_block: int = 64  # windows per block-mode request
-    workers: int = 4  # inference threads (onnxruntime releases the GIL)
+    workers: int = 4  # inference runners: batches computed at once (onnxruntime releases the GIL)
+    # windows of different sequences stacked into one onnxruntime call; 1: none. Off by default:
+    # on the CPU provider it measured no faster (bench/serve.py, docs/serve.md)
+    max_batch: int = 1
     max_pending: int = 64  # infer requests admitted at once (running or waiting); beyond: 503
     max_connections: int = 256  # open sockets; beyond: closed at once
     header_timeout_s: float = 10.0  # a connection must send a complete request head this fast

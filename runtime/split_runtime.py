@@ -9,7 +9,7 @@ block start.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Protocol
 
@@ -33,7 +33,9 @@ class PartSession:
         opts.log_severity_level = 3
         self.path = path
         self.sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-        self.inputs = {i.name: (tuple(i.shape), _NP[i.type]) for i in self.sess.get_inputs()}
+        # a symbolic axis (the middle's batch axis, export/onnx_export.py) is one request's: 1
+        self.inputs = {i.name: (tuple(d if isinstance(d, int) else 1 for d in i.shape), _NP[i.type])
+                       for i in self.sess.get_inputs()}
         self.outputs = [o.name for o in self.sess.get_outputs()]
         self.state_names = [n[len("state_in."):] for n in self.inputs if n.startswith("state_in.")]
 
@@ -62,15 +64,24 @@ class Middle(Protocol):
     def run_block(self, wires: list[np.ndarray], every_window: bool) -> list[np.ndarray]: ...
 
 
-def run_middle_block(part: PartSession, wires: Iterable[np.ndarray], every_window: bool
-                     ) -> list[np.ndarray]:
+WindowFn = Callable[[np.ndarray, dict[str, np.ndarray]], tuple[np.ndarray, dict[str, np.ndarray]]]
+
+
+def run_middle_block(part: PartSession, wires: Iterable[np.ndarray], every_window: bool,
+                     window: WindowFn | None = None) -> list[np.ndarray]:
     """The middle over one block's wire tensors, states from zero: the middle output of every
-    window, or of the last only. Shared by :class:`LocalMiddle` and the server's block mode."""
+    window, or of the last only. Shared by :class:`LocalMiddle` and the server's block mode,
+    whose ``window`` (wire, states) -> (output, states) goes through its batcher."""
+    if window is None:
+        def window(w: np.ndarray, s: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+            o, s = part.run({"front_out": w}, s)
+            return o["middle_out"], s
+
     states = part.zero_states()
     outs = []
     for w in wires:
-        o, states = part.run({"front_out": w}, states)
-        outs.append(o["middle_out"])
+        o, states = window(w, states)
+        outs.append(o)
     return outs if every_window else outs[-1:]
 
 

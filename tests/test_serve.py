@@ -78,7 +78,7 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, object
     scene = simulate_scene(tmp / "scene", preset_config("people", duration_s=0.8, width=W, height=H,
                                                         seed=2), txt=False)
     port = _free_port()
-    proc = _start(srv, port)
+    proc = _start(srv, port, "--max-batch", "8")  # every test here goes through the batcher
     yield {"model": model, "wm": wm, "dev": dev, "srv": srv, "scene": scene, "port": port,
            "url": f"http://127.0.0.1:{port}", "tmp": tmp}
     proc.terminate()
@@ -186,7 +186,59 @@ def test_concurrent_sequences_do_not_mix(setup: dict) -> None:  # type: ignore[t
     results = run_concurrently(work, 8)
     for i in range(8):
         for a, b in zip(results[i], alone[i], strict=True):
-            np.testing.assert_allclose(a, b, atol=1e-5)
+            np.testing.assert_array_equal(a, b)  # batched on the server, bitwise all the same
+
+
+def test_batched_windows_equal_unbatched_bitwise(setup: dict) -> None:  # type: ignore[type-arg]
+    from runtime.batcher import WindowBatcher, _Item
+    from runtime.server import MiddleModel
+    from runtime.server_limits import ServingLimits
+    from runtime.split_runtime import PartSession
+
+    srv = load_bundle(setup["srv"])
+    part = PartSession(srv.path("middle.onnx"))
+    shape = srv.tensors("middle")["inputs"][0]["shape"]
+    wires = [[_wire(shape, seed=10 * s + t) for t in range(3)] for s in range(8)]
+    serial = []
+    for seq in wires:
+        states, outs = part.zero_states(), []
+        for w in seq:
+            o, states = part.run({"front_out": w}, states)
+            outs.append(o["middle_out"])
+        serial.append(outs)
+    # one batch of 8, deterministically: the windows wait in the queue before the runner starts
+    batcher = WindowBatcher(part, "front_out", "middle_out", max_batch=8)
+    items = [_Item(seq[0], part.zero_states()) for seq in wires]
+    for it in items:
+        batcher._queue.put(it)
+    batcher._start()
+    for it, want in zip(items, serial, strict=True):
+        assert it.done.wait(60) and it.error is None
+        np.testing.assert_array_equal(it.out, want[0])
+    assert batcher.batch_sizes == {8: 1}
+    batcher.close()
+    # the server's model: 8 stream sequences and 8 block requests at once, every answer bitwise
+    model = MiddleModel(srv, limits=ServingLimits(max_batch=8, workers=1))
+
+    def stream(i: int) -> list[np.ndarray]:
+        out = []
+        for t, w in enumerate(wires[i]):
+            o, _ = model.infer({"front_out": w}, {"sequence_id": i + 1, "sequence_start": t == 0},
+                               "tok")
+            out.append(o["middle_out"])
+        return out
+
+    def block(i: int) -> np.ndarray:
+        o, _ = model.infer({"front_out": np.concatenate(wires[i])}, {"block_outputs": "all"}, "tok")
+        return o["middle_out"]
+
+    got = run_concurrently(lambda i: stream(i) if i < 8 else block(i - 8), 16)
+    for i in range(8):
+        for a, b in zip(got[i], serial[i], strict=True):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(got[8 + i], np.concatenate(serial[i]))
+    assert model.batcher is not None and sum(model.batcher.batch_sizes.values()) < 48
+    model.batcher.close()
 
 
 def _raw(url: str, method: str, path: str, body: bytes | None = None,

@@ -328,7 +328,11 @@ def serve(
     token_file: Annotated[Path | None, typer.Option(
         "--token-file", help="One token per line (keep it 0600).")] = None,
     threads: Annotated[int, typer.Option(min=1, help="onnxruntime threads per request.")] = 1,
-    workers: Annotated[int | None, typer.Option(min=1, help="Inference threads (default 4).")] = None,
+    workers: Annotated[int | None, typer.Option(
+        min=1, help="Inference runners: batches computed at once (default 4).")] = None,
+    max_batch: Annotated[int | None, typer.Option(
+        "--max-batch", min=1, help="Windows of different sequences stacked into one onnxruntime "
+        "call (default 1: no batching; results are identical either way).")] = None,
     max_sequences: Annotated[int | None, typer.Option(
         "--max-sequences", min=1, help="Live stream sequences per token (default 64).")] = None,
     max_state_mb: Annotated[float | None, typer.Option(
@@ -352,7 +356,8 @@ def serve(
 
     limits = ServingLimits(**_given(
         max_sequences=max_sequences, idle_timeout_s=idle_timeout, workers=workers,
-        max_pending=max_pending, max_connections=max_connections, header_timeout_s=header_timeout,
+        max_batch=max_batch, max_pending=max_pending, max_connections=max_connections,
+        header_timeout_s=header_timeout,
         max_state_bytes=None if max_state_mb is None else int(max_state_mb * 1e6)))
     run(server_bundle, host=host, port=port, tokens=_tokens(token, token_file), threads=threads,
         limits=limits, ssl_certfile=ssl_certfile, ssl_keyfile=ssl_keyfile)
