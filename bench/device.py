@@ -9,8 +9,9 @@ voxel grids of the 10 windows, the sensor filter on the 50-bin volume (default v
 10 fronts and 1 rear (onnxruntime and numba single-threaded). The middle runs in-process and is
 not counted. Prints the median over --blocks blocks and the compute per second of events
 (sum of the medians / the block's median event time span), for each device-side variant
-(fp32 graphs, int8 QDQ graphs) measured in this process, with its reconstruction error
-against the fp32 graphs.
+(the default export; its rear with the upsample-conv decoder not folded, i.e. before
+toolkit/models/fold.py; int8 QDQ front and rear) measured in this process, with its
+reconstruction error against the default graphs.
 """
 
 from __future__ import annotations
@@ -109,7 +110,11 @@ def main() -> None:
             return np.concatenate([normalize_voxel(events_to_voxel(x, b, w, h, normalize=False))
                                    for x in windows])
 
-        sessions = {"fp32": (rt.front, rt.rear)}
+        unfolded, _ = export_bundles(model, tmp / "dev-unfolded", tmp / "srv-unfolded",
+                                     ExportSettings(width=w, height=h, fold_decoders=False),
+                                     calibration=calib)
+        sessions = {"fp32": (rt.front, rt.rear),
+                    "fp32, rear not folded": (rt.front, DeviceRuntime(load_bundle(unfolded)).rear)}
         fronts = [{"voxel": rt.prepare(v)} for v in step(blocks[0])]
         q_front, q_rear = tmp / "front-int8.onnx", tmp / "rear-int8.onnx"
         quantize_int8(rt.front.path, q_front, fronts)
@@ -166,7 +171,7 @@ def main() -> None:
         print(f"  sensor filter              {m['filter'] * 1e3:7.2f} ms")
         for name in sessions:
             total = m["voxel"] + m["filter"] + m[f"front {name}"] + m[f"rear {name}"]
-            print(f"  {name:8s} 10 x front {m[f'front {name}'] * 1e3:7.2f} ms, 1 x rear "
+            print(f"  {name:21s} 10 x front {m[f'front {name}'] * 1e3:7.2f} ms, 1 x rear "
                   f"{m[f'rear {name}'] * 1e3:6.2f} ms -> device {total * 1e3:6.1f} ms per block = "
                   f"{total / span:.2f} s per second of events (image MAE vs fp32 "
                   f"{med(err[name]):.4f})")

@@ -49,6 +49,7 @@ class ExportSettings:
     scene_id: str = "scene"
     sequence_idle_s: float = DEFAULT_IDLE_TIMEOUT_S
     triton_sequences: int = DEFAULT_MAX_SEQUENCES  # live sequences of the python-backend middle
+    fold_decoders: bool = True  # the rear's upsample-conv decoders as one conv (models/fold.py)
 
 
 def _wire_io(middle: ExportedPart, dims: Callable[[TensorSpec], list[int]]) -> list[str]:
@@ -159,7 +160,7 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
     k, j = settings.split
     split = make_split(model, k, j)
     parts = export_parts(model, split, settings.width, settings.height, codec=settings.codec,
-                         calibration=calibration)
+                         calibration=calibration, fold=settings.fold_decoders)
     pad = Padding.for_size(settings.width, settings.height, model.cfg.pad_multiple)
     export_id = uuid.uuid4().hex
     common: dict[str, Any] = {

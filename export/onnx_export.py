@@ -35,6 +35,7 @@ from onnx import TensorProto, helper, numpy_helper
 
 from runtime.errors import EvtoolError
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
+from toolkit.models.fold import fold_decoders
 from toolkit.models.split import PartModule, Split, state_shapes
 
 OPSET = 17
@@ -232,12 +233,15 @@ def _specs(vis: list[onnx.ValueInfoProto]) -> list[TensorSpec]:
 
 
 def export_parts(model: E2VIDRecurrent, split: Split, width: int, height: int, *,
-                 codec: str = "fp16", calibration: np.ndarray | None = None
-                 ) -> dict[str, ExportedPart]:
+                 codec: str = "fp16", calibration: np.ndarray | None = None,
+                 fold: bool = True) -> dict[str, ExportedPart]:
     """Export front, middle and rear of ``model`` for a ``width`` x ``height`` sensor.
 
     ``calibration`` [T, B, H, W] voxels (sensor size) set the int8 scales; without them, a
-    block of random sparse normalised voxels is used."""
+    block of random sparse normalised voxels is used. ``fold``: the rear's upsample-conv
+    decoders are exported folded (:mod:`toolkit.models.fold`: the same function in 64% of the
+    MACs, measured 1.2x faster on the device). The middle keeps them as they are: its graph
+    has a dynamic batch axis, and folding gained it 3% (bench/device.py, docs/split.md)."""
     if codec not in CODECS:
         raise EvtoolError(f"unknown codec {codec!r} (expected one of {', '.join(CODECS)})")
     model = model.eval()
@@ -251,6 +255,7 @@ def export_parts(model: E2VIDRecurrent, split: Split, width: int, height: int, *
             calibration[rng.random(calibration.shape) > 0.15] = 0
         vox = pad.pad(torch.from_numpy(np.ascontiguousarray(calibration, np.float32))).numpy()
         minmax = calibrate_scales(model, split, pad, vox)
+    rear_model = fold_decoders(model) if fold else model
     parts: dict[str, ExportedPart] = {}
     for part in ("front", "middle", "rear"):
         ins, outs = _part_io(model, split, part, pad, wire_shapes, skip_shapes)
@@ -258,7 +263,8 @@ def export_parts(model: E2VIDRecurrent, split: Split, width: int, height: int, *
             m = _identity_graph(ins[0][0], outs[0], ins[0][1])
         else:
             args = tuple(torch.zeros(s) for _, s in ins)
-            m = _to_onnx(PartModule(model, split, part), args, [n for n, _ in ins], outs)
+            m = _to_onnx(PartModule(rear_model if part == "rear" else model, split, part), args,
+                         [n for n, _ in ins], outs)
         if part in WIRE:
             apply_sender_codec(m, WIRE[part], codec, minmax.get(WIRE[part]))
         if part == "middle":
@@ -267,7 +273,8 @@ def export_parts(model: E2VIDRecurrent, split: Split, width: int, height: int, *
         if part == "rear":
             apply_receiver_codec(m, "middle_out", codec, minmax.get("middle_out"))
         m.producer_name = "evtool"
-        m.doc_string = f"evtool {part} part, split k={split.k} j={split.j}, codec {codec}"
+        m.doc_string = (f"evtool {part} part, split k={split.k} j={split.j}, codec {codec}"
+                        + (", decoders folded" if fold and part == "rear" else ""))
         onnx.checker.check_model(m, full_check=True)
         parts[part] = ExportedPart(part, m, _specs(list(m.graph.input)), _specs(list(m.graph.output)))
     return parts

@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import onnx
 import pytest
 import yaml
 
@@ -238,3 +239,34 @@ def test_kserve_manifest_is_an_inference_service(tmp_path: Path) -> None:
     assert doc["apiVersion"] == "serving.kserve.io/v1beta1" and doc["kind"] == "InferenceService"
     assert doc["metadata"]["annotations"]["evtool/export-id"] == load_bundle(srv).manifest["export_id"]
     assert "storageUri" in doc["spec"]["predictor"]["triton"]
+
+
+@pytest.mark.parametrize("kernel", [3, 5])
+@pytest.mark.parametrize("size", [(3, 4), (4, 3), (7, 6), (23, 30)])
+def test_folded_decoder_equals_upsample_then_conv(kernel: int, size: tuple[int, int]) -> None:
+    from toolkit.models.e2vid import UpsampleConvLayer
+    from toolkit.models.fold import FoldedUpsampleConvLayer
+
+    torch.manual_seed(kernel)
+    layer = UpsampleConvLayer(6, 4, kernel, kernel // 2).eval()
+    x = torch.randn(2, 6, *size)
+    with torch.no_grad():
+        want, got = layer(x), FoldedUpsampleConvLayer(layer)(x)
+    assert got.shape == want.shape == (2, 4, 2 * size[0], 2 * size[1])
+    # the same function; only the rounding differs (borders included: they are recomputed)
+    np.testing.assert_allclose(got.numpy(), want.numpy(), atol=2e-6 * float(want.abs().max()))
+
+
+def test_folded_rear_has_fewer_macs_and_the_same_image(tmp_path: Path) -> None:
+    from export.onnx_export import conv_macs
+
+    m = _model()
+    vox = _voxels()
+    imgs, macs = {}, {}
+    for fold in (False, True):
+        dev, srv = export_bundles(m, tmp_path / f"d{fold}", tmp_path / f"s{fold}",
+                                  ExportSettings(width=W, height=H, codec="fp32", fold_decoders=fold))
+        imgs[fold] = _onnx_image(dev, srv, vox)
+        macs[fold] = conv_macs(onnx.load(str(dev / "rear.onnx")))
+    np.testing.assert_allclose(imgs[True], imgs[False], atol=1e-5)
+    assert macs[True] < 0.9 * macs[False]  # 0.83 here, 0.69 at 240x180: the border strips weigh less
