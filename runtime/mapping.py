@@ -58,6 +58,13 @@ class MapInfo:
     num_points3D: int
     registered: list[str]
 
+    @classmethod
+    def read(cls, root: str | Path) -> MapInfo:
+        """The counts of a map written by :func:`build_map` (its ``map.yaml``)."""
+        meta = yaml.safe_load((Path(root) / "map.yaml").read_text())
+        return cls(Path(root), int(meta["num_images"]), int(meta["num_registered"]),
+                   int(meta["num_points3D"]), list(meta["registered"]))
+
 
 def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Path, *,
               matcher: str = DEFAULT_MATCHER, overlap: int = 10, max_features: int = 2000,

@@ -32,6 +32,7 @@ from runtime.events import open_events
 from runtime.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE, MapInfo, build_map
 from runtime.scene import load_scene
 from runtime.sensor_filter import FilterConfig
+from toolkit.baselines import Representation
 from toolkit.models.e2vid import E2VIDRecurrent
 
 MODES = tuple(m.value for m in ProtectionMode)
@@ -59,7 +60,8 @@ def mode_settings(mode: str, spec: BlockSpec, watermark: np.ndarray | None
 
 
 class EventImages:
-    """Blocks of windows -> images with the chosen mode, through the one block step.
+    """Blocks of windows -> images with the chosen mode, through the one block step (or, with
+    ``representation``, a structure-based baseline image of each block's events, no network).
 
     The paper's protocol (its ``localize.py``): the sensor filter protects the device's live
     view, so it runs on the query blocks; the map is built from unfiltered reconstructions
@@ -67,11 +69,14 @@ class EventImages:
     ``exclude_filtered`` the query features are kept out of the filter's blend mask (measured:
     the mask is scattered over textured pixels, so too few features remain; off by default)."""
 
-    def __init__(self, model: E2VIDRecurrent, mode: str, watermark: np.ndarray | None = None,
+    def __init__(self, model: E2VIDRecurrent | None, mode: str, watermark: np.ndarray | None = None,
                  spec: BlockSpec | None = None, *, filter_reference: bool = False,
-                 exclude_filtered: bool = False) -> None:
-        base = spec or BlockSpec(num_bins=model.cfg.num_bins)
-        self.model, self.mode = model, mode
+                 exclude_filtered: bool = False, representation: Representation | None = None
+                 ) -> None:
+        if (model is None) == (representation is None):
+            raise EvtoolError("give either a network or an event representation")
+        base = spec or BlockSpec(num_bins=model.cfg.num_bins if model is not None else 5)
+        self.model, self.mode, self.representation = model, mode, representation
         self.spec, self.watermark = mode_settings(mode, base, watermark)
         self.filter_reference = filter_reference
         self.exclude_filtered = exclude_filtered
@@ -90,34 +95,57 @@ class EventImages:
         ``fraction`` of the sequence, at most ``max_reference`` of them evenly spaced (the ones
         :func:`make_map` keeps; the others are never reconstructed), and non-overlapping query
         blocks after it."""
+        return (self.references(scene, fraction, stride, max_reference),
+                self.queries(scene, fraction))
+
+    def _windows(self, scene: Path, fraction: float
+                 ) -> tuple[list[np.ndarray], float, int, int]:
         src = open_events(scene)
-        ref_step, query_step = self.steps(src.width, src.height)
         ev = src.read().events
         t_cut = ev["t"][0] + fraction * (ev["t"][-1] - ev["t"][0])
-        wins = list(query_step.windows([ev]))
-        ref, qry = Images([], [], []), Images([], [], [])
+        _, query_step = self.steps(src.width, src.height)
+        return list(query_step.windows([ev])), t_cut, src.width, src.height
+
+    def _image(self, step: BlockStep, wins: list[np.ndarray], width: int, height: int
+               ) -> tuple[np.ndarray, np.ndarray | None]:
+        if self.representation is not None:  # a structure-based baseline: no network
+            return self.representation(np.concatenate(wins), width, height), None
+        assert self.model is not None
+        vox, mask = step.with_mask(wins)
+        return self.model.reconstruct_block(torch.from_numpy(vox)).numpy(), mask
+
+    def references(self, scene: Path, fraction: float, stride: int,
+                   max_reference: int | None = DEFAULT_MAX_REFERENCE) -> Images:
+        """The reference part's images (see :meth:`reference_and_queries`)."""
+        wins, t_cut, w, h = self._windows(scene, fraction)
+        ref_step, _ = self.steps(w, h)
         u = self.spec.unroll
-
-        def image(step: BlockStep, i: int) -> tuple[np.ndarray, np.ndarray | None]:
-            vox, mask = step.with_mask(wins[i:i + u])
-            return self.model.reconstruct_block(torch.from_numpy(vox)).numpy(), mask
-
         starts = [i for i in range(0, len(wins) - u + 1, stride) if wins[i + u - 1]["t"][-1] <= t_cut]
         if max_reference is not None:
             starts = [starts[k] for k in evenly_spaced(len(starts), max_reference)]
+        ref = Images([], [], [])
         for i in starts:
             ref.names.append(f"ref_{i:05d}.png")
             ref.times_us.append(int(wins[i + u - 1]["t"][-1]))
-            ref.images.append(image(ref_step, i)[0])
+            ref.images.append(self._image(ref_step, wins[i:i + u], w, h)[0])
+        return ref
+
+    def queries(self, scene: Path, fraction: float) -> Images:
+        """The query part's images, one per non-overlapping block (see
+        :meth:`reference_and_queries`)."""
+        wins, t_cut, w, h = self._windows(scene, fraction)
+        _, query_step = self.steps(w, h)
+        u = self.spec.unroll
         first_q = next((i for i, x in enumerate(wins) if x["t"][0] > t_cut), len(wins))
-        qry.excluded = []
+        qry = Images([], [], [], [])
         for i in range(first_q, len(wins) - u + 1, u):
             qry.names.append(f"query_{i:05d}.png")
             qry.times_us.append(int(wins[i + u - 1]["t"][-1]))
-            img, mask = image(query_step, i)
+            img, mask = self._image(query_step, wins[i:i + u], w, h)
             qry.images.append(img)
+            assert qry.excluded is not None
             qry.excluded.append(mask if self.exclude_filtered else None)
-        return ref, qry
+        return qry
 
 
 def evenly_spaced(n: int, k: int) -> list[int]:

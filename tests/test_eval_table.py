@@ -1,0 +1,92 @@
+"""`evtool eval table`: the intervals on inputs with known answers, and the runner end to end on
+a small scene (cached by content, a baseline without information localizing worse)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from toolkit.eval_table import Cell, bootstrap_interval, to_markdown
+
+
+def test_interval_of_certain_outcomes_is_a_point() -> None:
+    assert bootstrap_interval([np.ones(30)]) == (1.0, 1.0)
+    assert bootstrap_interval([np.zeros(5), np.zeros(9)]) == (0.0, 0.0)
+
+
+def test_interval_over_queries_matches_the_binomial_width() -> None:
+    rng = np.random.default_rng(0)
+    g = (rng.random(400) < 0.5).astype(float)
+    lo, hi = bootstrap_interval([g])
+    half = 1.96 * np.sqrt(g.mean() * (1 - g.mean()) / len(g))  # normal approximation
+    assert lo < g.mean() < hi
+    assert abs((hi - lo) / 2 - half) < 0.15 * half
+
+
+def test_interval_over_scenes_carries_their_disagreement() -> None:
+    # two scenes that disagree completely: pooled 0.5, but one scene drawn twice is as likely
+    # as both, so the interval spans [0, 1]; the query-only view would say 0.5 +- 0.1
+    lo, hi = bootstrap_interval([np.ones(50), np.zeros(50)])
+    assert lo == 0.0 and hi == 1.0
+    lo1, hi1 = bootstrap_interval([np.r_[np.ones(50), np.zeros(50)]])
+    assert 0.35 < lo1 < 0.5 < hi1 < 0.65
+
+
+def test_cell_summary_pools_queries_and_counts_failures() -> None:
+    ok = {"status": "ok", "t_err_m": 0.02, "r_err_deg": 1.0}
+    far = {"status": "ok", "t_err_m": 0.5, "r_err_deg": 1.0}
+    failed = {"status": "pnp failed", "t_err_m": float("inf"), "r_err_deg": float("inf")}
+    c = Cell("none", "room", ["a", "b"], [[ok, ok, far], [failed]])
+    s = c.summary()
+    assert s["accuracy"] == 0.5 and s["localized"] == 0.75
+    assert s["num_queries"] == 4 and s["num_scenes"] == 2
+    assert s["per_scene_accuracy"] == [2 / 3, 0.0]
+    assert s["t_err_median_m"] == pytest.approx(0.26)
+
+
+def test_table_end_to_end_on_a_small_scene(tmp_path: Path) -> None:
+    pytest.importorskip("torch")
+    from toolkit.eval_table import Network, TableRunner, run_table
+    from toolkit.models.checkpoint import load_checkpoint
+    from toolkit.simulator import preset_config, simulate_scene
+    from tests.conftest import REPO
+
+    scene = simulate_scene(tmp_path / "room", preset_config("room", duration_s=6.0, width=160,
+                                                            height=120, seed=5), txt=False)
+    net = load_checkpoint(REPO / "models" / "base-small.safetensors")[0].eval()
+
+    def noise(events: np.ndarray, width: int, height: int) -> np.ndarray:
+        # carries no information about the scene: must not localize like the reconstruction
+        return np.random.default_rng(len(events)).random((height, width)).astype(np.float32)
+
+    def runner() -> TableRunner:
+        return TableRunner(tmp_path / "work", Network(net), max_reference=20, fraction=0.6,
+                           representations={"noise": noise})
+
+    from toolkit import eval_table
+
+    eval_table.TABLES["test"] = ("test", ("intensity", "none", "sensor", "noise"))
+    try:
+        r = runner()
+        report = run_table([scene], r, ["test", "c"], progress_enabled=False)
+        cells = {c["method"]: c for c in report["cells"]}
+        assert cells["none"]["num_queries"] >= 6
+        assert cells["intensity"]["num_queries"] > cells["none"]["num_queries"]
+        assert cells["none"]["accuracy"] >= 0.5, cells["none"]
+        assert cells["noise"]["accuracy"] < cells["none"]["accuracy"]
+        assert not cells["network"]["available"] and cells["network"]["num_queries"] == 0
+        # none and sensor share the references: one map for both (and one for the frames,
+        # one attempt for the noise)
+        assert r.built["refs"] == 3 and r.built["maps"] <= 3
+        text = to_markdown(report)
+        assert "not run" in text and "intensity camera" in text
+        # a second run recomputes nothing and gives the same numbers
+        r2 = runner()
+        again = run_table([scene], r2, ["test", "c"], progress_enabled=False)
+        assert r2.built == {"refs": 0, "queries": 0, "maps": 0, "results": 0}
+        assert json.dumps(again["cells"]) == json.dumps(report["cells"])
+    finally:
+        del eval_table.TABLES["test"]

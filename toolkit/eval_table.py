@@ -1,0 +1,404 @@
+"""``evtool eval table``: the paper's localization tables over several scenes per condition,
+with 95% intervals.
+
+Tables (paper, Table loc_eval):
+
+- (b) events against an intensity camera: ``intensity`` (the scene's frames) and ``none``;
+- (c) the protection modes ``none`` / ``sensor`` / ``network`` / ``joint`` (the last two from a
+  retrain run, ``--run``; without one their cells say "not run");
+- (a) structure-based baselines through the same map-and-localize path: the binary event
+  image, the timestamp image and direct integration (:data:`toolkit.baselines.REPRESENTATIONS`),
+  next to the reconstruction (``none``).
+
+Columns are conditions, read from each scene's ``scene.yaml`` (its simulator preset: ``room``
+normal, ``dark`` low light, ``fast`` fast motion, ``people``); several scenes of one condition
+(other seeds) pool into one cell. Per cell: accuracy at 0.1 m / 5° (failed queries count as
+misses), median translation / rotation error, localized share, the number of queries and of
+scenes, and a 95% interval for the accuracy from a two-level bootstrap (scenes resampled with
+replacement, then queries within each: :func:`bootstrap_interval`), so a cell with few scenes or
+few queries shows how little it says.
+
+Everything is cached by content under ``--work`` (:class:`TableRunner`): the reference images of
+a (scene, network, block settings) are made once and shared by the rows whose references are
+the same (``none`` and ``sensor`` filter only the queries, as the paper's code does; ``network``
+and ``joint`` likewise), each map is built once per set of reference images, and a rerun (or a
+table with one more row) recomputes only what is new.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from runtime.blocks import BlockSpec
+from runtime.errors import EvtoolError
+from runtime.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE, MapInfo
+from toolkit.baselines import REPRESENTATIONS, Representation
+from toolkit.eval_localize import AlignedMap, align_map, score_queries
+from toolkit.models.e2vid import E2VIDRecurrent
+from toolkit.reference_map import EventImages, Images, evenly_spaced, frame_images, make_map
+
+CONDITIONS = {"room": "normal", "dark": "low light", "fast": "fast motion", "people": "people"}
+
+
+@dataclass(frozen=True)
+class Method:
+    key: str
+    label: str
+    source: str  # frames | public | private | representation
+    mode: str = "none"
+
+
+METHODS = {m.key: m for m in (
+    Method("intensity", "intensity camera", "frames"),
+    Method("none", "events (reconstruction)", "public"),
+    Method("sensor", "events, sensor filter", "public", "sensor"),
+    Method("network", "events, private network", "private", "network"),
+    Method("joint", "events, both", "private", "joint"),
+    Method("binary", "binary event image", "representation"),
+    Method("timestamp", "timestamp image", "representation"),
+    Method("integration", "direct integration", "representation"),
+)}
+TABLES = {
+    "b": ("(b) events vs an intensity camera", ("intensity", "none")),
+    "c": ("(c) protection modes", ("none", "sensor", "network", "joint")),
+    "a": ("(a) structure-based baselines, same localizer", ("binary", "timestamp", "integration",
+                                                            "none")),
+}
+
+
+# ---- statistics -----------------------------------------------------------------------------
+
+
+def bootstrap_interval(groups: Sequence[np.ndarray], level: float = 0.95, n_boot: int = 4000,
+                       seed: int = 0) -> tuple[float, float]:
+    """Percentile interval of the pooled mean of ``groups`` (one array of per-query successes
+    per scene) under a two-level bootstrap: scenes drawn with replacement, then queries within
+    each drawn scene. With one scene it is the query bootstrap; empty groups are skipped."""
+    groups = [np.asarray(g, np.float64) for g in groups if len(g)]
+    if not groups:
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    k = len(groups)
+    means = np.empty(n_boot)
+    for b in range(n_boot):
+        picks = rng.integers(0, k, k)
+        total = count = 0.0
+        for g in (groups[i] for i in picks):
+            total += g[rng.integers(0, len(g), len(g))].sum()
+            count += len(g)
+        means[b] = total / count
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
+
+
+@dataclass
+class Cell:
+    """One (method, condition) cell: its scenes' per-query rows pooled."""
+
+    method: str
+    condition: str
+    scenes: list[str] = field(default_factory=list)
+    per_scene: list[list[dict[str, Any]]] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        rows = [q for qs in self.per_scene for q in qs]
+        if not rows:
+            return {"method": self.method, "condition": self.condition, "num_queries": 0,
+                    "num_scenes": len(self.scenes)}
+        te = np.array([q["t_err_m"] for q in rows], np.float64)
+        re = np.array([q["r_err_deg"] for q in rows], np.float64)
+        ok = [np.array([(q["t_err_m"] < 0.1) and (q["r_err_deg"] < 5.0) for q in qs], np.float64)
+              for qs in self.per_scene]
+        lo, hi = bootstrap_interval(ok)
+        return {"method": self.method, "condition": self.condition,
+                "accuracy": float(np.mean(np.concatenate(ok))), "accuracy_95": [lo, hi],
+                "t_err_median_m": float(np.median(te)), "r_err_median_deg": float(np.median(re)),
+                "localized": float(np.mean([q["status"] == "ok" for q in rows])),
+                "num_queries": len(rows), "num_scenes": len(self.scenes), "scenes": self.scenes,
+                "per_scene_accuracy": [float(o.mean()) if len(o) else None for o in ok]}
+
+
+# ---- content keys -------------------------------------------------------------------------
+
+
+def _digest(*parts: object) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        if isinstance(p, np.ndarray):
+            h.update(str((p.dtype, p.shape)).encode())
+            h.update(np.ascontiguousarray(p).tobytes())
+        elif isinstance(p, bytes):
+            h.update(p)
+        else:
+            h.update(json.dumps(p, sort_keys=True, default=str).encode())
+        h.update(b"\0")
+    return h.hexdigest()[:24]
+
+
+def _file_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def scene_digest(scene: Path) -> str:
+    """The scene's content: every file in it (events, ground truth, calibration, frames)."""
+    files = sorted(p for p in scene.rglob("*") if p.is_file() and "eval" not in p.parts[-2])
+    return _digest(*[(str(p.relative_to(scene)), _file_digest(p)) for p in files])
+
+
+def model_digest(model: E2VIDRecurrent, watermark: np.ndarray | None) -> str:
+    state = model.state_dict()
+    return _digest(*[(k, v.detach().cpu().numpy()) for k, v in sorted(state.items())],
+                   watermark if watermark is not None else "no watermark")
+
+
+def scene_condition(scene: Path) -> str:
+    meta = scene / "scene.yaml"
+    if meta.is_file():
+        cfg = (yaml.safe_load(meta.read_text()) or {}).get("config") or {}
+        if cfg.get("preset"):
+            return str(cfg["preset"])
+    return scene.name
+
+
+# ---- the runner --------------------------------------------------------------------------
+
+
+def _save_images(path: Path, imgs: Images) -> None:
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, names=np.array(imgs.names), times=np.array(imgs.times_us, np.int64),
+                        images=np.stack(imgs.images).astype(np.float32) if imgs.images
+                        else np.zeros((0, 1, 1), np.float32))
+    os.replace(tmp, path)
+
+
+def _load_images(path: Path) -> Images:
+    with np.load(path, allow_pickle=False) as z:
+        return Images([str(n) for n in z["names"]], [int(t) for t in z["times"]], list(z["images"]))
+
+
+@dataclass(frozen=True)
+class Network:
+    """A network for the event rows, with its watermark (private runs) and block settings."""
+
+    model: E2VIDRecurrent
+    watermark: np.ndarray | None = None
+    spec: BlockSpec | None = None
+
+
+class TableRunner:
+    """Images, maps and scores per (scene, method), each cached under ``work`` by content."""
+
+    def __init__(self, work: Path, public: Network, private: Network | None = None, *,
+                 fraction: float = 0.7, stride: int = 3, max_reference: int = DEFAULT_MAX_REFERENCE,
+                 matcher: str = DEFAULT_MATCHER,
+                 representations: dict[str, Representation] | None = None) -> None:
+        self.work = Path(work)
+        for d in ("refs", "queries", "maps", "results"):
+            (self.work / d).mkdir(parents=True, exist_ok=True)
+        self.public, self.private = public, private
+        self.fraction, self.stride, self.max_reference = fraction, stride, max_reference
+        self.matcher = matcher
+        self.representations = {**REPRESENTATIONS, **(representations or {})}
+        self._scene_keys: dict[Path, str] = {}
+        self._net_keys: dict[int, str] = {}
+        self.timings: dict[str, float] = {"images_s": 0.0, "maps_s": 0.0, "scoring_s": 0.0}
+        self.built = {"refs": 0, "queries": 0, "maps": 0, "results": 0}
+
+    def available(self, method: str) -> bool:
+        m = METHODS.get(method)
+        if m is None:
+            return method in self.representations
+        return m.source != "private" or self.private is not None
+
+    def _scene_key(self, scene: Path) -> str:
+        if scene not in self._scene_keys:
+            self._scene_keys[scene] = scene_digest(scene)
+        return self._scene_keys[scene]
+
+    def _net_key(self, net: Network) -> str:
+        if id(net) not in self._net_keys:
+            self._net_keys[id(net)] = model_digest(net.model, net.watermark)
+        return self._net_keys[id(net)]
+
+    def _event_images(self, method: str) -> tuple[EventImages, str]:
+        m = METHODS.get(method, Method(method, method, "representation"))
+        if m.source == "representation":
+            return EventImages(None, "none", representation=self.representations[method]), method
+        net = self.private if m.source == "private" else self.public
+        if net is None:
+            raise EvtoolError(f"row {method!r} needs a retrain run (--run)")
+        ei = EventImages(net.model, m.mode, net.watermark, net.spec)
+        return ei, self._net_key(net)
+
+    def images(self, scene: Path, method: str) -> tuple[Images, Images, str, str]:
+        """Reference and query images of ``method`` on ``scene``, and their content keys."""
+        scene_key = self._scene_key(scene)
+        t0 = time.perf_counter()
+        if method == "intensity":
+            ref_key = _digest("frames", scene_key, self.fraction, self.max_reference)
+            qry_key = _digest("frames-q", scene_key, self.fraction)
+            paths = self.work / "refs" / f"{ref_key}.npz", self.work / "queries" / f"{qry_key}.npz"
+            if not all(p.is_file() for p in paths):
+                ref, qry = frame_images(scene, self.fraction)
+                keep = evenly_spaced(len(ref.names), self.max_reference)
+                ref = Images([ref.names[i] for i in keep], [ref.times_us[i] for i in keep],
+                             [ref.images[i].astype(np.float32) / 255 for i in keep])
+                qry.images = [x.astype(np.float32) / 255 for x in qry.images]
+                _save_images(paths[0], ref)
+                _save_images(paths[1], qry)
+                self.built["refs"] += 1
+                self.built["queries"] += 1
+        else:
+            ei, source_key = self._event_images(method)
+            qry_step = ei.spec
+            ref_step = qry_step if ei.filter_reference else qry_step.with_filter(None)
+            # a representation ignores the block settings' filter and watermark: keyed by name
+            ref_key = _digest("events", scene_key, source_key, ref_step.to_manifest(),
+                              self.fraction, self.stride, self.max_reference)
+            qry_key = _digest("events-q", scene_key, source_key, qry_step.to_manifest(),
+                              self.fraction)
+            paths = self.work / "refs" / f"{ref_key}.npz", self.work / "queries" / f"{qry_key}.npz"
+            if not paths[0].is_file():
+                _save_images(paths[0], ei.references(scene, self.fraction, self.stride,
+                                                     self.max_reference))
+                self.built["refs"] += 1
+            if not paths[1].is_file():
+                _save_images(paths[1], ei.queries(scene, self.fraction))
+                self.built["queries"] += 1
+        self.timings["images_s"] += time.perf_counter() - t0
+        return _load_images(paths[0]), _load_images(paths[1]), ref_key, qry_key
+
+    def aligned_map(self, scene: Path, ref: Images, ref_key: str) -> AlignedMap:
+        """The map of these reference images, built once (a new directory replaces the old
+        only when complete), and its Sim3 to the scene's ground truth."""
+        key = _digest("map", ref_key, self.matcher, self.max_reference)
+        out = self.work / "maps" / key
+        t0 = time.perf_counter()
+        if not (out / "localizer.npz").is_file():
+            tmp = out.with_name(key + ".building")
+            shutil.rmtree(tmp, ignore_errors=True)
+            make_map(scene, ref, tmp, self.matcher, self.max_reference, guided=True, overwrite=True)
+            shutil.rmtree(out, ignore_errors=True)
+            os.replace(tmp, out)
+            self.built["maps"] += 1
+        self.timings["maps_s"] += time.perf_counter() - t0
+        s, r, t, te, re = align_map(out, ref, scene)
+        return AlignedMap(out, MapInfo.read(out), s, r, t, te, re)
+
+    def scene_result(self, scene: Path, method: str) -> dict[str, Any]:
+        """Per-query rows and the map's summary of ``method`` on ``scene`` (cached)."""
+        ref, qry, ref_key, qry_key = self.images(scene, method)
+        map_key = _digest("map", ref_key, self.matcher, self.max_reference)
+        res_path = self.work / "results" / f"{_digest('result', map_key, qry_key)}.json"
+        if res_path.is_file():
+            return dict(json.loads(res_path.read_text()))
+        try:
+            amap = self.aligned_map(scene, ref, ref_key)
+        except EvtoolError as e:  # no map (e.g. images without structure): every query fails
+            out = {"scene": str(scene), "method": method, "map_error": str(e),
+                   "num_queries": len(qry.names), "num_localized": 0, "accuracy": 0.0,
+                   "queries": [{"name": n, "t_us": t, "status": "no map", "inliers": 0,
+                                "t_err_m": float("inf"), "r_err_deg": float("inf")}
+                               for n, t in zip(qry.names, qry.times_us, strict=True)]}
+        else:
+            t0 = time.perf_counter()
+            scored = score_queries(amap, scene, qry)
+            self.timings["scoring_s"] += time.perf_counter() - t0
+            out = {**scored, **amap.summary(), "method": method, "scene": str(scene)}
+        tmp = res_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(out))
+        os.replace(tmp, res_path)
+        self.built["results"] += 1
+        return out
+
+
+def run_table(scenes: Iterable[Path], runner: TableRunner, tables: Sequence[str] = ("b", "c", "a"),
+              progress_enabled: bool | None = None) -> dict[str, Any]:
+    """Every cell of ``tables`` over ``scenes`` (grouped by condition); the JSON report."""
+    from runtime.progress import progress
+
+    scenes = [Path(s) for s in scenes]
+    for s in scenes:
+        if not (s / "scene.yaml").is_file() and not (s / "groundtruth.txt").is_file():
+            raise EvtoolError(f"{s}: not a scene directory (no scene.yaml / groundtruth.txt)")
+    for t in tables:
+        if t not in TABLES:
+            raise EvtoolError(f"unknown table {t!r} (expected some of {', '.join(TABLES)})")
+    methods = list(dict.fromkeys(m for t in tables for m in TABLES[t][1]))
+    conditions = list(dict.fromkeys(scene_condition(s) for s in scenes))
+    conditions.sort(key=lambda c: list(CONDITIONS).index(c) if c in CONDITIONS else len(CONDITIONS))
+    cells = {(m, c): Cell(m, c) for m in methods for c in conditions}
+    per_scene: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    todo = [(s, m) for s in scenes for m in methods if runner.available(m)]
+    with progress("eval table", total=len(todo), unit="cells", enabled=progress_enabled) as bar:
+        for scene, method in todo:
+            res = runner.scene_result(scene, method)
+            cell = cells[(method, scene_condition(scene))]
+            cell.scenes.append(scene.name)
+            cell.per_scene.append(res["queries"])
+            per_scene.append({k: v for k, v in res.items() if k not in ("queries",
+                                                                        "reference_centers")})
+            bar.advance()
+    return {"tables": {t: {"title": TABLES[t][0], "methods": list(TABLES[t][1])} for t in tables},
+            "conditions": conditions,
+            "cells": [cells[k].summary() | {"available": runner.available(k[0])} for k in cells],
+            "per_scene": per_scene, "seconds": round(time.perf_counter() - t0, 1),
+            "timings": {k: round(v, 1) for k, v in runner.timings.items()},
+            "built": dict(runner.built),
+            "settings": {"fraction": runner.fraction, "stride": runner.stride,
+                         "max_reference": runner.max_reference, "matcher": runner.matcher}}
+
+
+def _cell_text(c: dict[str, Any]) -> str:
+    if not c.get("available", True):
+        return "not run"
+    if not c.get("num_queries"):
+        return "—"
+    lo, hi = c["accuracy_95"]
+    return f"{c['accuracy']:.2f} [{lo:.2f}, {hi:.2f}] ({c['num_queries']} q, {c['num_scenes']} s)"
+
+
+def to_markdown(report: dict[str, Any]) -> str:
+    """The report's tables: accuracy [95% interval] (queries, scenes) per cell, then the median
+    errors and localized share."""
+    conds = report["conditions"]
+    cells = {(c["method"], c["condition"]): c for c in report["cells"]}
+    head = "| | " + " | ".join(f"{CONDITIONS.get(c, c)} (`{c}`)" for c in conds) + " |"
+    rule = "| --- |" + " --- |" * len(conds)
+    out = []
+    for t in report["tables"].values():
+        out += [f"### {t['title']}", "", "accuracy at 0.1 m / 5° [95% interval] (queries, scenes)",
+                "", head, rule]
+        for m in t["methods"]:
+            out.append(f"| {METHODS[m].label if m in METHODS else m} | "
+                       + " | ".join(_cell_text(cells[(m, c)]) for c in conds) + " |")
+        out.append("")
+    out += ["### median t / R error, localized share", "", head, rule]
+    for m in dict.fromkeys(m for t in report["tables"].values() for m in t["methods"]):
+        row = []
+        for c in conds:
+            x = cells[(m, c)]
+            row.append(f"{x['t_err_median_m']:.3f} m / {x['r_err_median_deg']:.2f}° / "
+                       f"{x['localized']:.2f}" if x.get("num_queries") else "—")
+        out.append(f"| {METHODS[m].label if m in METHODS else m} | " + " | ".join(row) + " |")
+    tm = report["timings"]
+    out += ["", f"{len(report['per_scene'])} scene × method runs in {report['seconds']:.0f} s "
+            f"(images {tm['images_s']:.0f} s, maps {tm['maps_s']:.0f} s, scoring "
+            f"{tm['scoring_s']:.0f} s; built now: {report['built']})", ""]
+    return "\n".join(out)
