@@ -115,7 +115,10 @@ def _sharpness(sc_path: Path) -> tuple[float, float, float]:
 
 def test_presets_differ_as_claimed(scenes: dict[str, Path]) -> None:
     room, fast, dark = (_sharpness(scenes[p]) for p in ("room", "fast", "dark"))
-    assert dark[1] < 0.4 * room[1] and dark[2] < 0.5 * room[2]  # low mean and contrast
+    # a tenth of the light: the APS meters it with a 9.5x longer exposure (aps_model "photon"),
+    # so the frames keep their level but blur; the events see the dimmer scene
+    assert 0.6 * room[1] < dark[1] < 1.4 * room[1]  # other frame times: other views
+    assert dark[0] < 0.9 * room[0]  # measured 0.78: 47.5 ms of blur at walking speed
     n_room = len(read_events(scenes["room"]))
     n_fast = len(read_events(scenes["fast"]))
     assert n_fast > 1.5 * n_room  # faster motion, more events per second

@@ -51,6 +51,12 @@ class SimConfig:
     illumination: float = 1.0  # scene radiance scale seen by both sensors
     aps_gain: float = 1.0
     aps_noise: float = 0.004  # std of additive read noise on APS frames
+    # "photon": the APS as a sensor (see _aps_photon_frame): auto-exposure up to the frame
+    # period, then analog gain, shot noise of the collected electrons, read noise, saturation
+    aps_model: str = "additive"
+    aps_full_well_e: float = 20000.0
+    aps_dynamic_range_db: float = 51.0  # DAVIS240C APS (Brandli et al., JSSC 2014)
+    aps_max_exposure: float = 0.95  # of the frame period (readout takes the rest)
     speed: float = 1.0
     faces: int = 0
     room_size: tuple[float, float, float] = (6.0, 5.0, 3.0)
@@ -68,8 +74,10 @@ class SimConfig:
 PRESETS: dict[str, SimConfig] = {
     "room": SimConfig(preset="room"),
     "fast": SimConfig(preset="fast", speed=3.0, fps_render=500.0, exposure_ms=40.0),
-    "dark": SimConfig(preset="dark", illumination=0.1, aps_gain=2.0, aps_noise=0.03,
-                      exposure_ms=20.0, sensor=SensorModel(contrast=0.25, contrast_spread=0.05,
+    # a tenth of the room's light; the APS meters it as a camera does (aps_model "photon": the
+    # 5 ms exposure of the room becomes min(50 ms, 0.95 frame period) = 47.5 ms, gain 1.05)
+    "dark": SimConfig(preset="dark", illumination=0.1, aps_model="photon",
+                      sensor=SensorModel(contrast=0.25, contrast_spread=0.05,
                                                            noise_rate_hz=1.0, hot_pixels=6)),
     "people": SimConfig(preset="people", faces=2),
 }
@@ -112,7 +120,8 @@ def simulate(config: SimConfig, *, show_progress: bool | None = None) -> SimResu
     n_render = int(round(c.duration_s * c.fps_render)) + 1
     render_t = np.arange(n_render) / c.fps_render  # seconds
     step = max(1, int(round(c.fps_render / c.aps_fps)))
-    half_exp = max(0, int(round(c.exposure_ms * 1e-3 * c.fps_render / 2)))
+    exposure_ms, gain = aps_exposure(c)
+    half_exp = max(0, int(round(exposure_ms * 1e-3 * c.fps_render / 2)))
     aps_idx = np.arange(half_exp, n_render - half_exp, step)
     aps_slot = {int(i): j for j, i in enumerate(aps_idx)}
     frames = np.zeros((len(aps_idx), c.height, c.width), np.uint8)
@@ -144,7 +153,9 @@ def simulate(config: SimConfig, *, show_progress: bool | None = None) -> SimResu
                     masks[aps_slot[i]] = mask
             done = i - half_exp
             if done in aps_slot:
-                frames[aps_slot[done]] = _aps_frame(np.mean(exposure.pop(done), 0), c, rng)
+                mean = np.mean(exposure.pop(done), 0)
+                frames[aps_slot[done]] = (_aps_photon_frame(mean, c, exposure_ms, gain, rng)
+                                          if c.aps_model == "photon" else _aps_frame(mean, c, rng))
             bar.advance(1)
     ev = np.concatenate(chunks)
     return SimResult(
@@ -153,6 +164,34 @@ def simulate(config: SimConfig, *, show_progress: bool | None = None) -> SimResu
         sharp=sharp, masks=masks, pose_times_us=np.rint(render_t * 1e6).astype(np.int64),
         positions=positions, quats=rotmat_to_quat(rots),
         markers=np.stack([m.position for m in room.markers]))
+
+
+def aps_exposure(c: SimConfig) -> tuple[float, float]:
+    """(exposure ms, analog gain) of the intensity camera. ``additive``: the preset's. ``photon``:
+    auto-exposure as a camera meters it: the exposure that collects what ``exposure_ms`` collects
+    at illumination 1, capped at ``aps_max_exposure`` of the frame period; the shortfall made
+    up by analog gain (which amplifies the noise with the signal)."""
+    if c.aps_model == "additive":
+        return c.exposure_ms, c.aps_gain
+    if c.aps_model != "photon":
+        raise EvtoolError(f"aps_model must be additive or photon, got {c.aps_model!r}")
+    want = c.exposure_ms / max(c.illumination, 1e-9)
+    exposure = min(want, c.aps_max_exposure * 1000.0 / c.aps_fps)
+    return exposure, max(1.0, want / exposure) * c.aps_gain
+
+
+def _aps_photon_frame(radiance: np.ndarray, c: SimConfig, exposure_ms: float, gain: float,
+                      rng: np.random.Generator) -> np.ndarray:
+    """Intensity-camera frame from collected electrons: radiance 1 at illumination 1 and the
+    reference exposure (``exposure_ms``) fills 80% of the well; Poisson shot noise (Gaussian
+    approximation), read noise = full well / 10^(DR/20) (51 dB: 56 e- of 20,000), saturation at
+    the full well, analog gain, 8-bit quantisation of the same scale as the additive model."""
+    white = 0.8 * c.aps_full_well_e  # electrons for radiance 1 at the reference exposure
+    e = radiance * (exposure_ms / c.exposure_ms) * white  # radiance already holds illumination
+    read = c.aps_full_well_e / 10 ** (c.aps_dynamic_range_db / 20)
+    e = e + rng.normal(0.0, 1.0, e.shape) * np.sqrt(np.maximum(e, 0) + read ** 2)
+    e = np.minimum(e, c.aps_full_well_e)
+    return np.clip(np.rint(e * gain / white * 255), 0, 255).astype(np.uint8)
 
 
 def _aps_frame(radiance: np.ndarray, c: SimConfig, rng: np.random.Generator) -> np.ndarray:
