@@ -137,8 +137,11 @@ def calibrate_scales(model: E2VIDRecurrent, split: Split, pad: Padding, voxels: 
 
 
 def _rename_output(m: onnx.ModelProto, old: str, new: str) -> None:
+    """Rename a graph output where it is produced and wherever it is read inside the graph
+    (at split 1,1 the head's output is both the wire and, through an Identity, the skip)."""
     for node in m.graph.node:
         node.output[:] = [new if o == old else o for o in node.output]
+        node.input[:] = [new if i == old else i for i in node.input]
     for o in m.graph.output:
         if o.name == old:
             o.name = new

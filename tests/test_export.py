@@ -71,12 +71,14 @@ def test_convgru_bn_transposed_model_exports(tmp_path: Path) -> None:
     np.testing.assert_allclose(_onnx_image(*_export(tmp_path, m), vox), ref, atol=1e-4)
 
 
+@pytest.mark.parametrize("split", [(2, 2), (1, 1)])  # at 1,1 the wire is also the head's skip
 @pytest.mark.parametrize(("codec", "max_err", "mean_err"), [("fp16", 5e-3, 5e-4), ("int8", 0.08, 0.01)])
-def test_codecs_within_tolerance(tmp_path: Path, codec: str, max_err: float, mean_err: float) -> None:
+def test_codecs_within_tolerance(tmp_path: Path, codec: str, max_err: float, mean_err: float,
+                                 split: tuple[int, int]) -> None:
     m = _model()
     vox = _voxels()
     ref = m.reconstruct_block(torch.from_numpy(vox)).numpy()
-    dev, srv = _export(tmp_path, m, codec=codec)
+    dev, srv = _export(tmp_path, m, split, codec=codec)
     man = load_bundle(dev).manifest
     up = man["wire"]["up"]
     assert up["dtype"] == {"fp16": "float16", "int8": "uint8"}[codec]
