@@ -132,8 +132,9 @@ def main() -> None:
         print(f"{scene.name}: {w}x{h}, block = 10 windows = {n_ev:,.0f} events over "
               f"{span * 1e3:.1f} ms ({n_ev / span / 1e6:.2f} Mev/s); median of {len(blocks)} "
               f"blocks spread over the recording")
-        t: dict[str, list[float]] = {k: [] for k in ("naive voxel", "voxel", "filter", *(f"front {s}" for s in sessions),
-                             *(f"rear {s}" for s in sessions))}
+        keys = ("naive voxel", "voxel", "filter", *(f"front {s}" for s in sessions),
+                *(f"rear {s}" for s in sessions))
+        t: dict[str, list[float]] = {k: [] for k in keys}
         err: dict[str, list[float]] = {s: [] for s in sessions}
         for bl in blocks:
             t0 = time.perf_counter()

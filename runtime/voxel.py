@@ -28,6 +28,17 @@ DEFAULT_BINS = 5
 
 
 @numba.njit(cache=True, nogil=True)
+def _mean_and_inverse_std(nnz: int, s: float, s2: float) -> tuple[float, float]:
+    """E2VID's normalisation from the nonzero entries' count, sum and sum of squares."""
+    mean = s / nnz
+    var = s2 / nnz - mean * mean
+    std = np.sqrt(var) if var > 0 else 0.0
+    if std < 1e-12:  # E2VID divides by zero here; we keep the centred values (all zero)
+        std = 1.0
+    return mean, 1.0 / std
+
+
+@numba.njit(cache=True, nogil=True)
 def _accumulate(t: np.ndarray, x: np.ndarray, y: np.ndarray, p: np.ndarray,
                 acc: np.ndarray, normalize: bool) -> None:
     # Same arithmetic and order as E2VID's events_to_voxel_grid (float64 weights added into a
@@ -85,12 +96,7 @@ def _accumulate(t: np.ndarray, x: np.ndarray, y: np.ndarray, p: np.ndarray,
             s2 += e * e
     if nnz == 0:
         return  # every touched cell cancelled to zero: the grid is all zeros
-    mean = s / nnz
-    var = s2 / nnz - mean * mean
-    std = np.sqrt(var) if var > 0 else 0.0
-    if std < 1e-12:  # E2VID divides by zero here; we keep the centred values (all zero)
-        std = 1.0
-    inv = 1.0 / std
+    mean, inv = _mean_and_inverse_std(nnz, s, s2)
     for k in range(m):
         c = touched[k]
         e = flat[c]
@@ -116,12 +122,7 @@ def _normalize(acc: np.ndarray, out: np.ndarray) -> None:
         for i in range(a.shape[0]):
             o[i] = 0.0
         return
-    mean = s / nnz
-    var = s2 / nnz - mean * mean
-    std = np.sqrt(var) if var > 0 else 0.0
-    if std < 1e-12:  # E2VID divides by zero here; we keep the centred values (all zero)
-        std = 1.0
-    inv = 1.0 / std
+    mean, inv = _mean_and_inverse_std(nnz, s, s2)
     for i in range(a.shape[0]):
         e = a[i]
         o[i] = (e - mean) * inv if e != 0 else 0.0

@@ -49,10 +49,10 @@ def test_cell_summary_pools_queries_and_counts_failures() -> None:
 
 def test_table_end_to_end_on_a_small_scene(tmp_path: Path) -> None:
     pytest.importorskip("torch")
+    from tests.conftest import REPO
     from toolkit.eval_table import Network, TableRunner, run_table
     from toolkit.models.checkpoint import load_checkpoint
     from toolkit.simulator import preset_config, simulate_scene
-    from tests.conftest import REPO
 
     scene = simulate_scene(tmp_path / "room", preset_config("room", duration_s=6.0, width=160,
                                                             height=120, seed=5), txt=False)
