@@ -71,6 +71,8 @@ def _zero_pad(x: Tensor, pads: tuple[int, int, int, int]) -> Tensor:
 class FoldedUpsampleConvLayer(nn.Module):
     """:class:`~toolkit.models.e2vid.UpsampleConvLayer` computed without the upsampled tensor."""
 
+    folded: Tensor  # [4 C_out, C_in, S, S]: the four phases' kernels (a buffer)
+
     def __init__(self, layer: UpsampleConvLayer) -> None:
         super().__init__()
         conv = layer.conv2d
