@@ -47,12 +47,13 @@ class WindowBatcher:
         self.max_batch = max_batch
         self.batch_sizes: dict[int, int] = {}
         self._queue: queue.SimpleQueue[_Item | None] = queue.SimpleQueue()
-        self._count_lock = threading.Lock()
+        self._lock = threading.Lock()
         self._runners = runners
         self._threads: list[threading.Thread] = []  # started on the first window
+        self._closed = False
 
     def _start(self) -> None:
-        with self._count_lock:
+        with self._lock:
             if not self._threads:
                 self._threads = [threading.Thread(target=self._loop, name=f"batch-{i}", daemon=True)
                                  for i in range(self._runners)]
@@ -62,6 +63,8 @@ class WindowBatcher:
     def run(self, wire: np.ndarray, states: dict[str, np.ndarray]
             ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """One window ([1, ...] wire tensor, its states) -> (output [1, ...], new states)."""
+        if self._closed:
+            raise RuntimeError("the batcher is closed")
         if not self._threads:
             self._start()
         item = _Item(wire, states)
@@ -74,6 +77,7 @@ class WindowBatcher:
 
     def close(self) -> None:
         """Stops the runners once the windows already queued have run."""
+        self._closed = True
         for _ in self._threads:
             self._queue.put(None)
         for t in self._threads:
@@ -98,7 +102,7 @@ class WindowBatcher:
 
     def _run(self, items: list[_Item]) -> None:
         n = len(items)
-        with self._count_lock:
+        with self._lock:
             self.batch_sizes[n] = self.batch_sizes.get(n, 0) + 1
         try:
             if n == 1:
