@@ -155,8 +155,10 @@ def _file_digest(path: Path) -> str:
 
 
 def scene_digest(scene: Path) -> str:
-    """The scene's content: every file in it (events, ground truth, calibration, frames)."""
-    files = sorted(p for p in scene.rglob("*") if p.is_file() and "eval" not in p.parts[-2])
+    """The scene's content: every file in it (events, ground truth, calibration, frames), not
+    what evaluations wrote into it (``eval-localize/`` and the like)."""
+    files = sorted(p for p in scene.rglob("*")
+                   if p.is_file() and not p.relative_to(scene).parts[0].startswith("eval"))
     return _digest(*[(str(p.relative_to(scene)), _file_digest(p)) for p in files])
 
 
