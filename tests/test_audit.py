@@ -58,6 +58,25 @@ def test_face_measures_and_summary() -> None:
     assert summarize_faces([])["face_blocks"] == 0
 
 
+def test_face_detector_finds_a_face_and_not_its_blur() -> None:
+    pytest.importorskip("dlib")
+    from toolkit.audit_sensor import detect_faces, detection_measures, face_detector
+    from toolkit.simulator.people import FaceSprite, draw_faces
+
+    det = face_detector()
+    face = FaceSprite(cx=120, cy=90, vx=0, vy=0, radius=28, skin=0.75, freq=0.5, phase=0.0)
+    img, mask = draw_faces(np.full((180, 240), 0.3, np.float32), [face], 0.0)
+    boxes = detect_faces(det, img)
+    assert len(boxes) == 1
+    x0, y0, x1, y1 = boxes[0]
+    assert mask[(y0 + y1) // 2, (x0 + x1) // 2]  # on the face
+    blurred = cv2.GaussianBlur(img, (0, 0), 6.0)
+    assert detect_faces(det, blurred) == []
+    m = detection_measures(det, img, blurred, mask > 0)
+    assert m["faces_detected"] == 0 and m["sharp_det_filtered"] < 0.5 * m["sharp_det_unfiltered"]
+    assert detect_faces(det, np.full((180, 240), 0.3, np.float32)) == []
+
+
 @pytest.fixture(scope="module")
 def people(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from toolkit.simulator import preset_config, simulate_scene

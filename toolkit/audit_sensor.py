@@ -17,9 +17,14 @@ every block is reconstructed by the public network from unfiltered and from filt
   next to the unfiltered queries.
 
 Face detection: the paper counts faces with MTCNN (FaceNet). OpenCV 5 (the version installed
-here) no longer ships the Haar cascades the issue suggested, and no detector weights can be
-fetched at run time, so the audit scores the ground-truth masks; the protocol the paper uses for
-sharpness (crops from detections on the unfiltered image) is what the masks give exactly.
+here) no longer ships the Haar cascades the issue suggested (``CascadeClassifier`` is gone), so
+the audit uses dlib's HOG frontal-face detector (the ``audit`` extra; its model is built into
+dlib, nothing is fetched): per variant, the faces it finds in the reconstructions of the blocks
+with a face (and how many of them lie on a ground-truth face), and the sharpness ratio on crops
+of the detections in the *unfiltered* reconstruction (the paper's protocol), next to the ratio
+on the ground-truth masks. On the simulator's sharp intensity frames it finds 63 faces where
+the masks hold 66 (``people`` scene, 33 frames): it fires on these sprites. Without dlib the
+detector columns are left out.
 
 Output: a dict (and ``--json``) with one row per variant, and with ``figures`` side-by-side face
 crops (unfiltered | each variant) as PNGs.
@@ -102,12 +107,61 @@ def summarize_faces(per_block: list[dict[str, float]]) -> dict[str, float]:
         vals = [b[key] for b in per_block if np.isfinite(b[key])]
         return float(np.mean(vals)) if vals else float("inf")  # PSNR of identical images
 
-    out: dict[str, float] = {k: mean(k) for k in per_block[0]}
+    out: dict[str, float] = {k: mean(k) for k in per_block[0] if not k.startswith("faces_")}
+    for k in per_block[0]:
+        if k.startswith("faces_"):  # counts: summed over the blocks
+            out[k] = float(sum(b[k] for b in per_block))
+    if "sharp_det_unfiltered" in out:
+        out["detection_sharpness_ratio"] = (out["sharp_det_filtered"]
+                                            / max(out["sharp_det_unfiltered"], 1e-12))
     out["face_blocks"] = len(per_block)
     out["sharpness_ratio"] = out["sharp_face_filtered"] / max(out["sharp_face_unfiltered"], 1e-12)
     out["bg_sharpness_ratio"] = out["sharp_bg_filtered"] / max(out["sharp_bg_unfiltered"], 1e-12)
     out["ssim_gap"] = out["ssim_bg"] - out["ssim_face"]
     return out
+
+
+def face_detector() -> Any | None:
+    """dlib's HOG frontal-face detector, or None when dlib is not installed."""
+    try:
+        import dlib
+    except ImportError:
+        return None
+    return dlib.get_frontal_face_detector()
+
+
+def detect_faces(detector: Any, image: np.ndarray, upsample: int = 1) -> list[tuple[int, int, int, int]]:
+    """Face boxes (x0, y0, x1, y1) in an [H, W] image in [0, 1]; upsampled once, so faces of
+    ~40 px (the simulator's at 240x180) are in the detector's range."""
+    from runtime.features import to_uint8
+
+    h, w = image.shape
+    boxes = []
+    for r in detector(to_uint8(image), upsample):
+        x0, y0 = max(0, r.left()), max(0, r.top())
+        x1, y1 = min(w, r.right() + 1), min(h, r.bottom() + 1)
+        if x1 > x0 and y1 > y0:
+            boxes.append((x0, y0, x1, y1))
+    return boxes
+
+
+def box_mask(boxes: list[tuple[int, int, int, int]], shape: tuple[int, int]) -> np.ndarray:
+    m = np.zeros(shape, bool)
+    for x0, y0, x1, y1 in boxes:
+        m[y0:y1, x0:x1] = True
+    return m
+
+
+def detection_measures(detector: Any, unfiltered: np.ndarray, filtered: np.ndarray,
+                       mask: np.ndarray) -> dict[str, float]:
+    """Faces found in the filtered image (and how many lie on a ground-truth face), and the
+    sharpness of the unfiltered image's detections in both images."""
+    found = detect_faces(detector, filtered)
+    on_face = sum(1 for x0, y0, x1, y1 in found if mask[(y0 + y1) // 2, (x0 + x1) // 2])
+    crops = box_mask(detect_faces(detector, unfiltered), mask.shape)
+    return {"faces_detected": float(len(found)), "faces_detected_on_mask": float(on_face),
+            "sharp_det_unfiltered": im.sharpness(unfiltered, crops) if crops.any() else float("nan"),
+            "sharp_det_filtered": im.sharpness(filtered, crops) if crops.any() else float("nan")}
 
 
 def _crop_box(mask: np.ndarray, margin: int = 4) -> tuple[slice, slice]:
@@ -180,14 +234,18 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
             recon[v.label], blend[v.label] = images(v.config)
             bar.advance(1)
     plain = recon[variants[0].label] if variants[0].config is None else images(None)[0]
+    detector = face_detector()
     face_idx = [i for i, m in enumerate(masks) if m.sum() >= MIN_FACE_PIXELS]
     q = [i for i, t in enumerate(starts) if wins[t]["t"][0] > t_cut]  # the query blocks
     names, times = [f"query_{starts[i]:05d}.png" for i in q], [ends[i] for i in q]
     for v in variants:
         row: dict[str, Any] = {"variant": v.label,
                                "filter": None if v.config is None else v.config.__dict__.copy()}
-        row.update(summarize_faces([face_measures(plain[i], recon[v.label][i], masks[i])
-                                    for i in face_idx]))
+        per = [face_measures(plain[i], recon[v.label][i], masks[i]) for i in face_idx]
+        if detector is not None:
+            for p, i in zip(per, face_idx, strict=True):
+                p.update(detection_measures(detector, plain[i], recon[v.label][i], masks[i]))
+        row.update(summarize_faces(per))
         if amap is not None:
             imgs = [recon[v.label][i] for i in q]
             loc = score_queries(amap, scene, Images(names, times, imgs))
@@ -210,6 +268,7 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
             "left to right: unfiltered, " + ", ".join(v.label for v in variants if v.config) + "\n")
     result = {"scene": str(scene), "map_scene": str(map_scene or scene), "blocks": len(starts),
               "face_blocks": len(face_idx), "min_face_pixels": MIN_FACE_PIXELS,
+              "face_detector": "dlib HOG (upsample 1)" if detector is not None else None,
               "map": amap.summary() if amap is not None else None, "rows": rows,
               "seconds": round(time.perf_counter() - t0, 1)}
     (work / "audit_sensor.json").write_text(json.dumps(result, indent=2, default=float))
@@ -229,5 +288,10 @@ def format_table(result: dict[str, Any]) -> list[list[str]]:
                      f"{r['psnr_face']:.1f} / {r['psnr_bg']:.1f}"]
         else:
             faces = ["-", "-", "-"]
+        if "faces_detected" in r:
+            faces.append(f"{r['faces_detected']:.0f} ({r['faces_detected_on_mask']:.0f}), "
+                         f"{r.get('detection_sharpness_ratio', float('nan')):.2f}")
+        else:
+            faces.append("- (pip install '.[audit]')")
         out.append([r["variant"], loc, errs, *faces])
     return out

@@ -678,7 +678,8 @@ def audit_sensor_cmd(
         json_out.write_text(json.dumps(res, indent=2, default=float))
     _print_rows(f"{scene}: {res['face_blocks']} of {res['blocks']} blocks with a face",
                 ["variant", "accuracy (localized)", "t / R error", "face sharpness filt/unfilt",
-                 "SSIM face / bg", "PSNR face / bg"], format_table(res))
+                 "SSIM face / bg", "PSNR face / bg", "faces detected (on a face), sharpness"],
+                format_table(res))
 
 
 @audit_app.command("network")
