@@ -60,7 +60,8 @@ def test_table_end_to_end_on_a_small_scene(tmp_path: Path) -> None:
 
     def noise(events: np.ndarray, width: int, height: int) -> np.ndarray:
         # carries no information about the scene: must not localize like the reconstruction
-        return np.random.default_rng(len(events)).random((height, width)).astype(np.float32)
+        # (and finds no features, so the map fails fast)
+        return np.full((height, width), 0.5, np.float32)
 
     def runner() -> TableRunner:
         return TableRunner(tmp_path / "work", Network(net), max_reference=20, fraction=0.6,

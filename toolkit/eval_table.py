@@ -285,10 +285,13 @@ class TableRunner:
         self.timings["images_s"] += time.perf_counter() - t0
         return _load_images(paths[0]), _load_images(paths[1]), ref_key, qry_key
 
+    def _map_key(self, ref_key: str) -> str:
+        return _digest("map", ref_key, self.matcher, self.max_reference)
+
     def aligned_map(self, scene: Path, ref: Images, ref_key: str) -> AlignedMap:
         """The map of these reference images, built once (a new directory replaces the old
         only when complete), and its Sim3 to the scene's ground truth."""
-        key = _digest("map", ref_key, self.matcher, self.max_reference)
+        key = self._map_key(ref_key)
         out = self.work / "maps" / key
         t0 = time.perf_counter()
         if not (out / "localizer.npz").is_file():
@@ -305,10 +308,9 @@ class TableRunner:
     def scene_result(self, scene: Path, method: str) -> dict[str, Any]:
         """Per-query rows and the map's summary of ``method`` on ``scene`` (cached)."""
         ref, qry, ref_key, qry_key = self.images(scene, method)
-        map_key = _digest("map", ref_key, self.matcher, self.max_reference)
-        res_path = self.work / "results" / f"{_digest('result', map_key, qry_key)}.json"
-        if res_path.is_file():
-            return dict(json.loads(res_path.read_text()))
+        res_path = self.work / "results" / f"{_digest('result', self._map_key(ref_key), qry_key)}.json"
+        if res_path.is_file():  # the same content under another path is the same result
+            return {**json.loads(res_path.read_text()), "scene": str(scene)}
         try:
             amap = self.aligned_map(scene, ref, ref_key)
         except EvtoolError as e:  # no map (e.g. images without structure): every query fails
