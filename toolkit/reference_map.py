@@ -80,6 +80,7 @@ class EventImages:
         self.spec, self.watermark = mode_settings(mode, base, watermark)
         self.filter_reference = filter_reference
         self.exclude_filtered = exclude_filtered
+        self._read: tuple[tuple[Path, float], tuple[list[np.ndarray], float, int, int]] | None = None
 
     def steps(self, width: int, height: int) -> tuple[BlockStep, BlockStep]:
         """The block steps of the reference and of the query blocks."""
@@ -100,11 +101,16 @@ class EventImages:
 
     def _windows(self, scene: Path, fraction: float
                  ) -> tuple[list[np.ndarray], float, int, int]:
-        src = open_events(scene)
-        ev = src.read().events
-        t_cut = ev["t"][0] + fraction * (ev["t"][-1] - ev["t"][0])
-        _, query_step = self.steps(src.width, src.height)
-        return list(query_step.windows([ev])), t_cut, src.width, src.height
+        """The scene's windows, its reference/query cut and sensor size (read once for the
+        references and the queries of the same scene)."""
+        key = (Path(scene).resolve(), fraction)
+        if self._read is None or self._read[0] != key:
+            src = open_events(scene)
+            ev = src.read().events
+            t_cut = ev["t"][0] + fraction * (ev["t"][-1] - ev["t"][0])
+            _, query_step = self.steps(src.width, src.height)
+            self._read = (key, (list(query_step.windows([ev])), t_cut, src.width, src.height))
+        return self._read[1]
 
     def _image(self, step: BlockStep, wins: list[np.ndarray], width: int, height: int
                ) -> tuple[np.ndarray, np.ndarray | None]:
