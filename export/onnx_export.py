@@ -242,9 +242,10 @@ def export_parts(model: E2VIDRecurrent, split: Split, width: int, height: int, *
 
     ``calibration`` [T, B, H, W] voxels (sensor size) set the int8 scales; without them, a
     block of random sparse normalised voxels is used. ``fold``: the rear's upsample-conv
-    decoders are exported folded (:mod:`toolkit.models.fold`: the same function in 64% of the
-    MACs, measured 1.2x faster on the device). The middle keeps them as they are: its graph
-    has a dynamic batch axis, and folding gained it 3% (bench/device.py, docs/split.md)."""
+    decoders are exported folded (:mod:`toolkit.models.fold`: the same function in 69% of the
+    rear's MACs at 240x180, 1.2x faster on one core: bench/device.py). The middle keeps them as
+    they are: its graph has a dynamic batch axis, which the folded layer's static reshape would
+    pin to 1 (and folding gained the middle 3% in a hand measurement)."""
     if codec not in CODECS:
         raise EvtoolError(f"unknown codec {codec!r} (expected one of {', '.join(CODECS)})")
     model = model.eval()

@@ -66,7 +66,7 @@ from runtime.bundle import Bundle, load_bundle
 from runtime.errors import EvtoolError
 from runtime.kserve import HEADER, ProtocolError, Tensor, datatype_of, decode, encode, encode_json
 from runtime.server_limits import DEFAULT_LIMITS, ServingLimits
-from runtime.split_runtime import PartSession, run_middle_block
+from runtime.split_runtime import PartSession, middle_window, run_middle_block
 
 log = logging.getLogger("evtool.server")
 
@@ -237,8 +237,7 @@ class MiddleModel:
         """One window: (wire [1, ...], states) -> (middle output, new states)."""
         if self.batcher is not None:
             return self.batcher.run(x, states)
-        o, states = self.part.run({"front_out": x}, states)
-        return o["middle_out"], states
+        return middle_window(self.part, x, states)
 
     def _check(self, x: np.ndarray, block: bool) -> None:
         want = list(self.input["shape"])

@@ -67,20 +67,22 @@ class Middle(Protocol):
 WindowFn = Callable[[np.ndarray, dict[str, np.ndarray]], tuple[np.ndarray, dict[str, np.ndarray]]]
 
 
+def middle_window(part: PartSession, wire: np.ndarray, states: dict[str, np.ndarray]
+                  ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """One window through the middle: (wire, states) -> (middle output, new states)."""
+    o, states = part.run({"front_out": wire}, states)
+    return o["middle_out"], states
+
+
 def run_middle_block(part: PartSession, wires: Iterable[np.ndarray], every_window: bool,
                      window: WindowFn | None = None) -> list[np.ndarray]:
     """The middle over one block's wire tensors, states from zero: the middle output of every
     window, or of the last only. Shared by :class:`LocalMiddle` and the server's block mode,
     whose ``window`` (wire, states) -> (output, states) goes through its batcher."""
-    if window is None:
-        def window(w: np.ndarray, s: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-            o, s = part.run({"front_out": w}, s)
-            return o["middle_out"], s
-
     states = part.zero_states()
     outs = []
     for w in wires:
-        o, states = window(w, states)
+        o, states = window(w, states) if window is not None else middle_window(part, w, states)
         outs.append(o)
     return outs if every_window else outs[-1:]
 
