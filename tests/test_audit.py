@@ -60,12 +60,17 @@ def test_face_measures_and_summary() -> None:
 
 def test_face_detector_finds_a_face_and_not_its_blur() -> None:
     pytest.importorskip("dlib")
+    from runtime.geometry import intrinsics_matrix
     from toolkit.audit_sensor import detect_faces, detection_measures, face_detector
-    from toolkit.simulator.people import FaceSprite, draw_faces
+    from toolkit.simulator.people import Person, draw_faces
 
     det = face_detector()
-    face = FaceSprite(cx=120, cy=90, vx=0, vy=0, radius=28, skin=0.75, freq=0.5, phase=0.0)
-    img, mask = draw_faces(np.full((180, 240), 0.3, np.float32), [face], 0.0)
+    # a head 1 m in front of a camera at the origin looking along +z: 28 px radius at f = 200
+    face = Person(anchor=(0.0, 0.0, 1.0), heading=(1.0, 0.0, 0.0), speed=0.0, span=0.5,
+                  radius=0.14, skin=0.75, freq=0.5, phase=0.0)
+    k = intrinsics_matrix(200.0, 200.0, 119.5, 89.5)
+    img, mask = draw_faces(np.full((180, 240), 0.3, np.float32), [face], 0.0, np.eye(3),
+                           np.zeros(3), k)
     boxes = detect_faces(det, img)
     assert len(boxes) == 1
     x0, y0, x1, y1 = boxes[0]

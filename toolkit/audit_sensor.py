@@ -22,9 +22,9 @@ the audit uses dlib's HOG frontal-face detector (the ``audit`` extra; its model 
 dlib, nothing is fetched): per variant, the faces it finds in the reconstructions of the blocks
 with a face (and how many of them lie on a ground-truth face), and the sharpness ratio on crops
 of the detections in the *unfiltered* reconstruction (the paper's protocol), next to the ratio
-on the ground-truth masks. On the simulator's sharp intensity frames it finds 63 faces where
-the masks hold 66 (``people`` scene, 33 frames): it fires on these sprites. Without dlib the
-detector columns are left out.
+on the ground-truth masks. On the simulator's intensity frames it finds 37 faces, all on a
+face, where the masks hold 41 (``people`` scene, seed 8, every fifth of its 161 frames): it
+fires on these faces. Without dlib the detector columns are left out.
 
 Output: a dict (and ``--json``) with one row per variant, and with ``figures`` side-by-side face
 crops (unfiltered | each variant) as PNGs.

@@ -1,5 +1,5 @@
 """Event-camera simulator: a textured 3D room, smooth 6DoF trajectories, ESIM-style events,
-intensity frames, face sprites, written in the ECD / DAVIS240C layout (numpy + opencv only).
+intensity frames, people's faces, written in the ECD / DAVIS240C layout (numpy + opencv only).
 """
 
 from toolkit.simulator.simulate import (

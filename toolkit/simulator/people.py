@@ -1,14 +1,22 @@
-"""Moving, deforming, curvy face-like sprites composited in front of the room.
+"""Bystanders: face-like heads standing and walking in the room, composited into its render.
 
-Each sprite is a face: an ellipse with shaded skin, two eyes, brows and a mouth, all curved.
-It drifts across the image on a smooth path (people move independently of the camera),
-breathes (its axes oscillate), turns (the features slide sideways) and talks (the mouth
-opens and closes). Its mask is known exactly at every render frame, so the privacy
-evaluation can measure what the sensor filter does where faces are.
+Each person is a head in the room's world frame (metres): a face-on disc of skin with two
+eyes, brows, a nose and a mouth, all curved. It walks back and forth along a line in the floor
+plane, bobs as it walks, breathes (its axes oscillate), turns (the features slide sideways)
+and talks (the mouth opens and closes). It is projected with the camera's pose at every render
+frame, so it moves across the image with the camera's rotation, with the parallax of its depth
+(people stand nearer than the walls) and with its own walk, as a real bystander does; the room
+occludes it where a surface is nearer. Its mask is known exactly at every render frame, so the
+privacy evaluation can measure what the sensor filter does where faces are.
+
+Until 2026-12-15 the faces were sprites drifting in *image* coordinates (at most 25 px/s), so
+the camera's motion (gaze sweeps of ~180 px/s at 240 px wide) never moved them: they carried
+half the events per pixel of the background and no event-density mask could find them.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -16,50 +24,80 @@ import numpy as np
 
 
 @dataclass(frozen=True)
-class FaceSprite:
-    cx: float
-    cy: float
-    vx: float  # px/s
-    vy: float
-    radius: float  # px
+class Person:
+    anchor: tuple[float, float, float]  # world m, the head's centre at the middle of its walk
+    heading: tuple[float, float, float]  # unit walking direction (floor plane)
+    speed: float  # m/s
+    span: float  # m, walks ±span around the anchor
+    radius: float  # m, head size (the face is 0.8 x 1.05 of it)
     skin: float
-    freq: float  # Hz of deformation
+    freq: float  # Hz of deformation (breathing, turning, talking)
     phase: float
 
-    def state(self, t: float, width: int, height: int) -> tuple[float, float, float, float, float]:
-        # bounce inside the image
-        def bounce(p: float, v: float, lo: float, hi: float) -> float:
-            span = hi - lo
-            q = (p - lo + v * t) % (2 * span)
-            return lo + (q if q < span else 2 * span - q)
+    def position(self, t: float) -> np.ndarray:
+        """Head centre (world, m) at ``t`` s: a triangle-wave walk plus a bob at each step."""
+        q = (self.speed * t / (2 * self.span) + self.phase / (2 * np.pi)) % 2.0
+        s = self.span * (2 * q - 1 if q < 1 else 3 - 2 * q)
+        step_hz = 1.8 * self.speed / 0.7  # ~1.8 steps per second at 0.7 m/s
+        bob = 0.015 * np.sin(2 * np.pi * step_hz * t + self.phase)
+        return (np.asarray(self.anchor) + s * np.asarray(self.heading)
+                + np.array([0.0, 0.0, bob]))
 
-        x = bounce(self.cx, self.vx, self.radius, width - self.radius)
-        y = bounce(self.cy, self.vy, self.radius, height - self.radius)
+    def state(self, t: float, r_cw: np.ndarray, t_cw: np.ndarray, k: np.ndarray
+              ) -> tuple[float, float, float, float, float, float] | None:
+        """(x, y, ax, ay, turn, depth) on the image at ``t``, or None behind the camera."""
+        pc = r_cw @ self.position(t) + t_cw
+        z = float(pc[2])
+        if z < 0.2:
+            return None
+        x = k[0, 0] * pc[0] / z + k[0, 2]
+        y = k[1, 1] * pc[1] / z + k[1, 2]
+        r = k[0, 0] * self.radius / z
         w = 2 * np.pi * self.freq * t + self.phase
-        ax = self.radius * (0.8 + 0.12 * np.sin(w))
-        ay = self.radius * (1.05 + 0.12 * np.cos(1.3 * w))
-        turn = 0.25 * np.sin(0.7 * w)
-        return x, y, ax, ay, turn
+        ax = r * (0.8 + 0.12 * np.sin(w))
+        ay = r * (1.05 + 0.12 * np.cos(1.3 * w))
+        return float(x), float(y), float(ax), float(ay), float(0.25 * np.sin(0.7 * w)), z
 
 
-def make_faces(n: int, width: int, height: int, rng: np.random.Generator) -> list[FaceSprite]:
-    scale = width / 240
-    return [FaceSprite(cx=float(rng.uniform(0.25, 0.75) * width),
-                       cy=float(rng.uniform(0.3, 0.7) * height),
-                       vx=float(rng.uniform(-25, 25) * scale), vy=float(rng.uniform(-12, 12) * scale),
-                       radius=float(rng.uniform(22, 32) * scale), skin=float(rng.uniform(0.55, 0.85)),
-                       freq=float(rng.uniform(0.4, 0.9)), phase=float(rng.uniform(0, 2 * np.pi)))
-            for _ in range(n)]
+def make_people(n: int, gaze: Callable[[float], tuple[np.ndarray, np.ndarray]],
+                duration_s: float, room_size: tuple[float, float, float],
+                rng: np.random.Generator) -> list[Person]:
+    """``n`` people, each standing where the camera looks at a random moment of the recording
+    (``gaze(t)`` = world_from_cam (R_wc, centre)), 0.9–1.6 m in front of it, walking across the
+    view at 0.2–0.6 m/s."""
+    lo = np.array([0.3, 0.3, 1.2])
+    hi = np.asarray(room_size, float) - np.array([0.3, 0.3, 0.9])
+    people = []
+    for _ in range(n):
+        r_wc, c = gaze(float(rng.uniform(0.15, 0.85) * duration_s))
+        d = r_wc[:, 2].copy()
+        d[2] = 0.0
+        d /= max(np.linalg.norm(d), 1e-9)
+        head = c + float(rng.uniform(0.9, 1.6)) * d
+        head[2] = c[2] + float(rng.uniform(-0.05, 0.15))
+        heading = np.array([-d[1], d[0], 0.0]) * (1 if rng.uniform() < 0.5 else -1)
+        people.append(Person(anchor=tuple(np.clip(head, lo, hi)), heading=tuple(heading),
+                             speed=float(rng.uniform(0.2, 0.6)), span=float(rng.uniform(0.3, 0.6)),
+                             radius=float(rng.uniform(0.11, 0.14)), skin=float(rng.uniform(0.55, 0.85)),
+                             freq=float(rng.uniform(0.4, 0.9)), phase=float(rng.uniform(0, 2 * np.pi))))
+    return people
 
 
-def draw_faces(img: np.ndarray, faces: list[FaceSprite], t: float) -> tuple[np.ndarray, np.ndarray]:
-    """Composite the faces at time ``t`` (s) over ``img`` [H, W]; returns image and mask."""
+def draw_faces(img: np.ndarray, people: list[Person], t: float, r_cw: np.ndarray,
+               t_cw: np.ndarray, k: np.ndarray, depth: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Composite the people's faces at time ``t`` (s) seen from ``cam_from_world`` (r_cw, t_cw)
+    over ``img`` [H, W] (nearest first: the room's ``depth`` occludes them); image and mask."""
     h, w = img.shape
     out = img.copy()
     mask = np.zeros((h, w), np.uint8)
     sub = 16  # cv2 fixed-point shift 4 for sub-pixel drawing
-    for f in faces:
-        x, y, ax, ay, turn = f.state(t, w, h)
+    states = [s for p in people if (s := p.state(t, r_cw, t_cw, k)) is not None]
+    # far to near, so a nearer face covers a farther one
+    for (x, y, ax, ay, turn, z), f in sorted(zip(states, people, strict=False),
+                                              key=lambda sp: -sp[0][5]):
+        if x + ax < -2 or x - ax > w + 2 or y + ay < -2 or y - ay > h + 2 or ax < 1:
+            continue
 
         def P(dx: float, dy: float, x: float = x, y: float = y) -> tuple[int, int]:
             return (int(round((x + dx) * sub)), int(round((y + dy) * sub)))
@@ -87,6 +125,8 @@ def draw_faces(img: np.ndarray, faces: list[FaceSprite], t: float) -> tuple[np.n
                     0, 180, 0.12, -1, cv2.LINE_AA, 4)
         cv2.ellipse(layer, P(off * 0.8, 0.1 * ay), S(0.08 * ax, 0.15 * ay), 0, 300, 420, 0.3, 1,
                     cv2.LINE_AA, 4)
+        if depth is not None:
+            m[depth < z] = 0  # a surface of the room is nearer
         alpha = m.astype(np.float32) / 255
         out = out * (1 - alpha) + layer * alpha
         mask = np.maximum(mask, m)

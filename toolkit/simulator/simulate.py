@@ -31,7 +31,7 @@ from runtime.geometry import intrinsics_matrix, rotmat_to_quat
 from runtime.progress import progress
 from toolkit.config import from_preset
 from toolkit.simulator.esim import EventSensor, SensorModel
-from toolkit.simulator.people import draw_faces, make_faces
+from toolkit.simulator.people import draw_faces, make_people
 from toolkit.simulator.scene import Room, pixel_rays
 from toolkit.simulator.trajectory import Trajectory, TrajectorySpec
 
@@ -116,7 +116,8 @@ def simulate(config: SimConfig, *, show_progress: bool | None = None) -> SimResu
     k = c.intrinsics
     rays = pixel_rays(k, c.width, c.height)
     sensor = EventSensor(c.width, c.height, c.sensor, np.random.default_rng(c.seed + 1))
-    faces = make_faces(c.faces, c.width, c.height, np.random.default_rng(c.seed + 2))
+    faces = make_people(c.faces, traj.world_from_cam, c.duration_s, c.room_size,
+                        np.random.default_rng(c.seed + 2))
     n_render = int(round(c.duration_s * c.fps_render)) + 1
     render_t = np.arange(n_render) / c.fps_render  # seconds
     step = max(1, int(round(c.fps_render / c.aps_fps)))
@@ -137,10 +138,11 @@ def simulate(config: SimConfig, *, show_progress: bool | None = None) -> SimResu
             r_wc, center = traj.world_from_cam(t)
             positions[i], rots[i] = center, r_wc
             r_cw = r_wc.T
-            img, _ = room.render(r_cw, -r_cw @ center, k, c.width, c.height, rays)
+            t_cw = -r_cw @ center
+            img, depth = room.render(r_cw, t_cw, k, c.width, c.height, rays)
             mask = None
             if faces:
-                img, mask = draw_faces(img, faces, t)
+                img, mask = draw_faces(img, faces, t, r_cw, t_cw, k, depth)
             img = img * c.illumination
             chunks.append(sensor.step(img, t * 1e6))
             # exposures this frame contributes to
