@@ -32,6 +32,7 @@ from runtime.sensor_filter import (  # noqa: E402
     FilterConfig,
     blend_mask,
     max_reflection,
+    reference_code_filter,
     sensor_filter,
     temporal_median,
 )
@@ -112,6 +113,18 @@ def compare_published(v: np.ndarray, repeat: int) -> None:
     print(f"  reference-code (ours)    {ours[0]:8.2f} / {ours[1]:6.2f}   (the published algorithm)")
     print(f"  published, direct scipy  {t_pub:8.0f}            ({t_pub / ours[0]:,.0f}x slower; "
           f"max |diff| {err:.1e})")
+    from runtime.face_mask import DEFAULT_MODEL, face_masker
+
+    if DEFAULT_MODEL.is_file():  # the published filter on the learned face mask
+        masker = face_masker("", 0.5, 7)
+        net = timings(lambda: masker(v, 5), repeat)
+        on_faces = FilterConfig.for_variant("reference-code", mask="faces")
+        both = timings(lambda: sensor_filter(v, on_faces), repeat)
+        whole = timings(lambda: reference_code_filter(v, on_faces, masker(v, 5), v.copy(),
+                                                      crop=False), repeat)
+        print(f"  reference-code, face mask {both[0]:7.2f} / {both[1]:6.2f}   (the mask net "
+              f"{net[0]:.2f} / {net[1]:.2f}; {masker(v, 5).mean():.1%} of pixels; whole-frame "
+              f"computation {whole[0]:.2f} / {whole[1]:.2f})")
 
 
 def make_block(events: np.ndarray, w: int, h: int, per_window: int) -> tuple[np.ndarray, int]:

@@ -29,13 +29,18 @@ from toolkit.simulator import preset_config, simulate_scene
 BASE = Path(__file__).resolve().parents[1] / "models" / "base-small.safetensors"
 
 
-def variants(all_rows: bool) -> list[Variant]:
+def variants(all_rows: bool, face_mask: str = "") -> list[Variant]:
     if all_rows:
         return paper_variants()
     fc = FilterConfig.for_variant
     return [Variant("no filter", None), Variant("paper (13/23)", fc("paper")),
             Variant("reference-code (published)", fc("reference-code")),
-            Variant("reference-code, no mean pre-filter", fc("reference-code", prefilter=1))]
+            Variant("reference-code, no mean pre-filter", fc("reference-code", prefilter=1)),
+            Variant("reference-code, mask k = 2", fc("reference-code", mad_k=2.0)),
+            Variant("reference-code, mask k = 3", fc("reference-code", mad_k=3.0)),
+            Variant("reference-code, face mask", fc("reference-code", mask="faces",
+                                                    mask_model=face_mask)),
+            Variant("paper, face mask", fc("paper", mask="faces", mask_model=face_mask))]
 
 
 def main() -> None:
@@ -44,12 +49,18 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=None)
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--presets", default="people,room,fast,dark")
+    ap.add_argument("--rows", default="", help="only the rows whose label contains one of these "
+                    "comma-separated strings (the no-filter row always)")
+    ap.add_argument("--face-mask", default="", help="face mask model (default: the shipped one)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     work = args.work or Path(tempfile.mkdtemp(prefix="sensor-privacy-"))
     model, _ = load_checkpoint(BASE)
     seeds = {"people": 9104, "room": 9101, "fast": 9102, "dark": 9103}
-    rows = variants(args.all)
+    rows = variants(args.all, args.face_mask)
+    if args.rows:
+        keep = args.rows.split(",")
+        rows = [r for r in rows if r.config is None or any(k in r.label for k in keep)]
     results = {}
     for preset in args.presets.split(","):
         seed = seeds[preset]

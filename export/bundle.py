@@ -25,6 +25,8 @@ from runtime.blocks import BlockSpec
 from runtime.bundle import MANIFEST, MIDDLE_MODEL, write_manifest
 from runtime.choices import WireCodec
 from runtime.errors import EvtoolError
+from runtime.face_mask import DEFAULT_MODEL as DEFAULT_FACE_MASK
+from runtime.face_mask import FACE_MASK_FILE
 from runtime.outputs import make_private, prepare_output_dir
 from runtime.server_limits import DEFAULT_IDLE_TIMEOUT_S, DEFAULT_MAX_SEQUENCES
 from runtime.watermark import WATERMARK_FILE, check_watermark, save_watermark
@@ -163,13 +165,21 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
                          calibration=calibration, fold=settings.fold_decoders)
     pad = Padding.for_size(settings.width, settings.height, model.cfg.pad_multiple)
     export_id = uuid.uuid4().hex
+    blocks = settings.blocks.resolved(settings.width, settings.height)
+    face_mask = None  # the learned face mask travels in the device bundle, by a relative name
+    if blocks.sensor_filter is not None and blocks.sensor_filter.mask == "faces":
+        face_mask = Path(blocks.sensor_filter.mask_model or DEFAULT_FACE_MASK)
+        if not face_mask.is_file():
+            raise EvtoolError(f"face mask model {face_mask} not found")
+        blocks = blocks.with_filter(dataclasses.replace(blocks.sensor_filter,
+                                                        mask_model=FACE_MASK_FILE))
     common: dict[str, Any] = {
         "scene_id": settings.scene_id,
         "export_id": export_id,
         "sensor": {"width": settings.width, "height": settings.height},
         "padding": {"left": pad.left, "right": pad.right, "top": pad.top, "bottom": pad.bottom,
                     "padded_width": pad.padded_width, "padded_height": pad.padded_height},
-        **settings.blocks.resolved(settings.width, settings.height).to_manifest(),
+        **blocks.to_manifest(),
         "split": {"k": k, "j": j, "front": [x.name for x in split.front],
                   "middle": [x.name for x in split.middle], "rear": [x.name for x in split.rear]},
         "codec": settings.codec,
@@ -184,6 +194,9 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
     if watermark is not None:
         save_watermark(device_dir / WATERMARK_FILE, watermark)
         device_files.append(WATERMARK_FILE)
+    if face_mask is not None:
+        shutil.copyfile(face_mask, device_dir / FACE_MASK_FILE)
+        device_files.append(FACE_MASK_FILE)
     tensors = {p: {"inputs": [s.to_dict() for s in parts[p].inputs],
                    "outputs": [s.to_dict() for s in parts[p].outputs]} for p in parts}
     write_manifest(device_dir, {"kind": "device", **common, "source": source, "files": device_files,

@@ -17,12 +17,13 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from runtime.errors import EvtoolError
-from runtime.sensor_filter import FilterConfig, filter_block
+from runtime.sensor_filter import FilterConfig, default_filter, filter_block
 from runtime.voxel import DEFAULT_BINS, events_to_voxel, events_to_voxel_into
 from runtime.watermark import apply_watermark, check_watermark
 from runtime.windows import DEFAULT_UNROLL, WindowSpec, iter_blocks, iter_windows
@@ -59,11 +60,12 @@ class BlockSpec:
                                   else dataclasses.asdict(self.sensor_filter))}
 
     @classmethod
-    def from_manifest(cls, manifest: dict[str, Any], sensor_filter_on: bool | None = None
-                      ) -> BlockSpec:
+    def from_manifest(cls, manifest: dict[str, Any], sensor_filter_on: bool | None = None,
+                      root: Path | None = None) -> BlockSpec:
         """The spec a bundle was exported with. ``sensor_filter_on``: None keeps the bundle's
         setting, False turns the filter off, True turns it on (the bundle's settings, else the
-        defaults)."""
+        default filter). ``root``: the bundle's directory, against which a relative face mask model
+        (the filter's ``mask_model``) is found."""
         w = manifest.get("window") or {}
         if w.get("ms"):
             window = WindowSpec(duration_us=int(round(float(w["ms"]) * 1000)))
@@ -76,8 +78,11 @@ class BlockSpec:
             filt = None
         elif saved:
             filt = FilterConfig(**saved)
+            if filt.mask == "faces" and filt.mask_model and root is not None \
+                    and not Path(filt.mask_model).is_absolute():
+                filt = dataclasses.replace(filt, mask_model=str(root / filt.mask_model))
         else:
-            filt = FilterConfig() if sensor_filter_on else None
+            filt = default_filter() if sensor_filter_on else None
         return cls(window=window, num_bins=int(manifest["voxel"]["num_bins"]),
                    unroll=int(manifest["unroll"]), sensor_filter=filt)
 
@@ -137,7 +142,7 @@ class BlockStep:
         b = self.spec.num_bins
         mask = None
         if self.spec.sensor_filter is not None and len(volume):
-            res = filter_block(volume, self.spec.sensor_filter)
+            res = filter_block(volume, self.spec.sensor_filter, self.spec.num_bins)
             volume, mask = res.voxels, res.mask
         vox = volume.reshape(len(volume) // b, b, self.height, self.width)
         return (vox if self.watermark is None else apply_watermark(vox, self.watermark)), mask

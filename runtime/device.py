@@ -54,7 +54,8 @@ class Reconstructor:
         self.runtime = DeviceRuntime(bundle, threads)
         self.middle = middle
         w, h = bundle.sensor_size
-        self.step = BlockStep(BlockSpec.from_manifest(bundle.manifest, sensor_filter_on), w, h,
+        self.step = BlockStep(BlockSpec.from_manifest(bundle.manifest, sensor_filter_on,
+                                                       bundle.root), w, h,
                               bundle.watermark())
 
     def iter_images(self, chunks: Iterable[np.ndarray]) -> Iterator[BlockImage]:

@@ -30,13 +30,21 @@ variant            averaged voxels / blending                                  t
 ``no-reflect``     E_med where U                                               ablation
 ``gaussian``       5x5x5 Gaussian (OpenCV's sigma for 5 taps, 1.1) where U      A.2
 ``mean``           5x5x5 box mean where U                                      A.2
-``reference-code``  the published code's variant as DESIGN §3 describes it:    (code)
-                   3x3 mean pre-filter, median window 5, U from
-                   E_s > median + 3·MAD dilated by 5x5, blended with E
+``reference-code``  the published ``apply_voxel_weight`` as DESIGN §3 describes  (code)
+                   it: 5x5 mean pre-filter, temporal median 5 (replicated
+                   borders), patch flips around local maxima, U from
+                   E_s > median + 1·MAD of the nonzero E_s dilated by 3x3
 =================  =========================================================  ===========
 
-The ``reference-code`` row is our reading of DESIGN §3's description (the published code is
-not available here); its parameters are options.
+The ``reference-code`` row follows DESIGN §3's step-by-step description of the published code;
+its parameters are options.
+
+**Where the filter acts** (``mask``): ``events`` (default) is each variant's own mask from
+event density (above); ``faces`` replaces it, for every variant but ``no-blend``, by the
+learned face mask of :mod:`runtime.face_mask` (an onnxruntime model, ``mask_model``; the
+shipped one when empty), thresholded at ``mask_threshold`` and dilated by ``mask_dilate``.
+Event-density masks select the room about as often as faces (docs/privacy.md): the filter
+then blurs both.
 
 Non-finite input (NaN, inf) is refused with an EvtoolError; sensors up to 65534 x 32767.
 
@@ -61,8 +69,11 @@ import numpy as np
 
 from runtime.choices import FilterVariant
 from runtime.errors import EvtoolError
+from runtime.face_mask import face_masker
+from runtime.voxel import DEFAULT_BINS
 
 VARIANTS = tuple(v.value for v in FilterVariant)
+MASKS = ("events", "faces")
 
 
 # the paper's Table A.3 sizes; the published code's EvHumans settings (DESIGN §3)
@@ -73,7 +84,9 @@ DEFAULT_MEDIAN, DEFAULT_REFLECT = 13, 23
 @dataclass(frozen=True)
 class FilterConfig:
     """One filter's settings. ``median`` left out (None) takes the variant's default: 13 bins
-    (paper) or 5 (``reference-code``, the published code)."""
+    (paper) or 5 (``reference-code``, the published code). ``FilterConfig()`` is the paper's
+    formula with its Table A.3 sizes; what evtool applies when nothing is configured is
+    :func:`default_filter`."""
 
     variant: str = "paper"
     median: int | None = None  # full temporal window (bins)
@@ -84,6 +97,11 @@ class FilterConfig:
     prefilter: int = 5  # mean pre-filter, spatial size
     mad_k: float = 1.0  # mask: E_s > median + mad_k * MAD (over the nonzero E_s)
     dilate: int = 3  # mask dilation, square size
+    # where the filter acts: "events" (the variant's own mask) or "faces" (runtime/face_mask.py)
+    mask: str = "events"
+    mask_model: str = ""  # the face mask's ONNX file ("": the shipped models/face-mask.onnx)
+    mask_threshold: float = 0.5
+    mask_dilate: int = 7
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -91,7 +109,13 @@ class FilterConfig:
                               f"(expected one of {', '.join(VARIANTS)})")
         if self.median is None:
             object.__setattr__(self, "median", _DEFAULT_MEDIAN.get(self.variant, DEFAULT_MEDIAN))
-        for name in ("median", "reflect", "smooth", "prefilter", "dilate"):
+        if self.mask not in MASKS:
+            raise EvtoolError(f"unknown filter mask {self.mask!r} (expected one of {', '.join(MASKS)})")
+        if self.mask == "faces" and self.variant == "no-blend":
+            raise EvtoolError("the no-blend variant filters every pixel: it takes no mask")
+        if not 0.0 < self.mask_threshold < 1.0:
+            raise EvtoolError(f"mask_threshold must be in (0, 1), got {self.mask_threshold}")
+        for name in ("median", "reflect", "smooth", "prefilter", "dilate", "mask_dilate"):
             v = getattr(self, name)
             if v < 1 or v % 2 == 0:
                 raise EvtoolError(f"filter window {name}={v} must be a positive odd number")
@@ -104,6 +128,15 @@ class FilterConfig:
     def median_window(self) -> int:
         assert self.median is not None  # set in __post_init__
         return self.median
+
+
+def default_filter() -> FilterConfig:
+    """The filter evtool applies where none is configured (``--mode sensor|joint``, a device's
+    ``--sensor-filter`` on a bundle exported without one, the demo): the published filter on
+    the learned face mask, chosen from the audit's numbers (docs/privacy.md: on held-out
+    ``people`` scenes it blurs faces to 0.60 of their sharpness and hides every face from a
+    detector, on scenes without people it touches < 1% of the pixels)."""
+    return FilterConfig(variant="reference-code", mask="faces")
 
 
 # ---- temporal median: selection networks, pixel-parallel -----------------------------------
@@ -578,15 +611,29 @@ def _patch_flips(src: np.ndarray, mask: np.ndarray, window: int) -> np.ndarray:
 
 
 def reference_code_filter(volume: np.ndarray, cfg: FilterConfig, mask: np.ndarray,
-                          out: np.ndarray) -> np.ndarray:
+                          out: np.ndarray, crop: bool = True) -> np.ndarray:
     """The published ``apply_voxel_weight`` (DESIGN §3) on a [T, H, W] volume, written into
     ``out`` (a copy of the volume): with ``mask`` its median/MAD mask (dilated), the temporal
     median with replicated borders and the patch flips around local maxima, both of the
-    mean-pre-filtered input, averaged where the mask is set; the original voxels elsewhere."""
+    mean-pre-filtered input, averaged where the mask is set; the original voxels elsewhere.
+
+    ``crop``: compute only on the mask's bounding box grown by the reach of the patches and the
+    pre-filter (``reflect + prefilter`` pixels; the sensor's edges stay edges), the same result
+    for a small mask (a face) at a fraction of the cost."""
     t, h, w = volume.shape
     pix = np.flatnonzero(mask)
     if not len(pix):
         return out
+    if crop:
+        ys, xs = np.divmod(pix, w)
+        m = cfg.reflect + cfg.prefilter
+        y0, y1 = max(0, int(ys.min()) - m), min(h, int(ys.max()) + m + 1)
+        x0, x1 = max(0, int(xs.min()) - m), min(w, int(xs.max()) + m + 1)
+        if (y1 - y0) * (x1 - x0) < 0.8 * h * w:
+            box = (slice(None), slice(y0, y1), slice(x0, x1))
+            out[box] = reference_code_filter(volume[box], cfg, mask[box[1:]],
+                                             np.ascontiguousarray(out[box]), crop=False)
+            return out
     src = _box2d(volume, cfg.prefilter) if cfg.prefilter > 1 else np.ascontiguousarray(volume)
     med = _median_nearest(src, pix, cfg.median_window)
     ref = (_patch_flips(src, mask, cfg.reflect) if cfg.reflect > 1 else src).reshape(t, h * w)
@@ -606,14 +653,17 @@ class Filtered:
     mask: np.ndarray
 
 
-def sensor_filter(volume: np.ndarray, config: FilterConfig | None = None) -> np.ndarray:
-    """Apply the sensor-level privacy filter to one block volume ``[T, H, W]``.
+def sensor_filter(volume: np.ndarray, config: FilterConfig | None = None,
+                  num_bins: int = DEFAULT_BINS) -> np.ndarray:
+    """Apply the sensor-level privacy filter to one block volume ``[T, H, W]`` (windows of
+    ``num_bins`` bins: the face mask summarises it per window).
 
     Returns a new float32 array; ``volume`` is not modified."""
-    return filter_block(volume, config).voxels
+    return filter_block(volume, config, num_bins).voxels
 
 
-def filter_block(volume: np.ndarray, config: FilterConfig | None = None) -> Filtered:
+def filter_block(volume: np.ndarray, config: FilterConfig | None = None,
+                 num_bins: int = DEFAULT_BINS) -> Filtered:
     """:func:`sensor_filter` that also returns the blend mask (the device uses it to keep
     local features out of the filtered regions)."""
     cfg = config or FilterConfig()
@@ -629,13 +679,16 @@ def filter_block(volume: np.ndarray, config: FilterConfig | None = None) -> Filt
     _copy_abs_sum(v.reshape(t, h * w), out.reshape(t, h * w), es)
     if not np.isfinite(es).all():
         raise EvtoolError("sensor filter input contains NaN or infinite values")
-    if cfg.variant == "reference-code":
+    if cfg.mask == "faces":
+        mask = face_masker(cfg.mask_model, cfg.mask_threshold, cfg.mask_dilate)(v, num_bins)
+    elif cfg.variant == "reference-code":
         mask = _mad_mask(es.reshape(h, w), cfg.mad_k, cfg.dilate)
-        return Filtered(reference_code_filter(v, cfg, mask, out), mask)
-    if cfg.variant == "no-blend":
+    elif cfg.variant == "no-blend":
         mask = np.ones((h, w), bool)
     else:
         mask = _threshold(es).reshape(h, w)
+    if cfg.variant == "reference-code":
+        return Filtered(reference_code_filter(v, cfg, mask, out), mask)
     return Filtered(_blend_filter(v, cfg, mask, out), mask)
 
 

@@ -21,7 +21,8 @@ def warm_up(width: int = 240, height: int = 180, events: int = 150_000, bins: in
     ev = random_recording(events, width, height, t_span_us=500_000).events
     t0 = time.perf_counter()
     vox = np.concatenate([events_to_voxel(ev[i::windows], bins, width, height) for i in range(windows)])
-    sensor_filter(vox, FilterConfig())
+    for variant in ("paper", "reference-code"):  # the kernels of both filter families
+        sensor_filter(vox, FilterConfig(variant=variant))
     return time.perf_counter() - t0
 
 

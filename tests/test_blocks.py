@@ -19,7 +19,7 @@ from runtime.device import Reconstructor  # noqa: E402
 from runtime.errors import EvtoolError  # noqa: E402
 from runtime.events import read_events  # noqa: E402
 from runtime.outputs import prepare_output_dir, write_private  # noqa: E402
-from runtime.sensor_filter import FilterConfig, sensor_filter  # noqa: E402
+from runtime.sensor_filter import FilterConfig, default_filter, sensor_filter  # noqa: E402
 from runtime.split_runtime import LocalMiddle  # noqa: E402
 from runtime.voxel import events_to_voxel  # noqa: E402
 from runtime.watermark import apply_watermark, make_test_watermark  # noqa: E402
@@ -69,7 +69,7 @@ def test_manifest_round_trip() -> None:
                  BlockSpec(window=WindowSpec(duration_us=25_000))):
         assert BlockSpec.from_manifest(spec.to_manifest()) == spec
     on = BlockSpec.from_manifest(BlockSpec().to_manifest(), sensor_filter_on=True)
-    assert on.sensor_filter == FilterConfig()
+    assert on.sensor_filter == default_filter()
     off = BlockSpec.from_manifest(BlockSpec(sensor_filter=FilterConfig()).to_manifest(), False)
     assert off.sensor_filter is None
 

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +11,7 @@ from runtime.sensor_filter import (
     VARIANTS,
     FilterConfig,
     blend_mask,
+    default_filter,
     max_reflection,
     selection_network,
     sensor_filter,
@@ -218,7 +220,8 @@ def test_cli_filter(tmp_path: Path) -> None:
     p = write_events(tmp_path / "e.npz", rec)
     out = tmp_path / "f.npz"
     r = CliRunner().invoke(app, ["filter", str(p), "--out", str(out), "--window-events", "1000",
-                                 "--unroll", "4", "--median", "5", "--reflect", "7"])
+                                 "--unroll", "4", "--median", "5", "--reflect", "7",
+                                 "--variant", "paper"])
     assert r.exit_code == 0, r.output
     with np.load(out) as z:
         voxels, raw = z["voxels"], z["raw"]
@@ -226,6 +229,14 @@ def test_cli_filter(tmp_path: Path) -> None:
     assert voxels.dtype == np.float32
     np.testing.assert_allclose(voxels[2], sensor_filter(raw[2], FilterConfig(median=5, reflect=7)))
     assert not np.array_equal(voxels, raw)
+    # without --variant: the default filter (the published one on the face mask)
+    r = CliRunner().invoke(app, ["filter", str(p), "--out", str(out), "--window-events", "1000",
+                                 "--unroll", "4", "--reflect", "7"])
+    assert r.exit_code == 0, r.output
+    with np.load(out) as z:
+        voxels, raw = z["voxels"], z["raw"]
+    want = dataclasses.replace(default_filter(), reflect=7)
+    np.testing.assert_array_equal(voxels[2], sensor_filter(raw[2], want))
 
 
 def test_reference_code_variant_follows_the_published_algorithm() -> None:
@@ -241,3 +252,23 @@ def test_reference_code_variant_follows_the_published_algorithm() -> None:
     np.testing.assert_allclose(ours, ref, atol=1e-5)
     changed = np.abs(ours - v).sum(0) > 1e-6
     assert changed.any() and not changed.all()  # it filters the mask, keeps the rest
+
+
+@pytest.mark.parametrize("where", ["centre", "corner"])
+def test_reference_code_on_a_small_mask_computes_only_around_it(where: str) -> None:
+    """The cropped computation (the mask's box grown by the patches' and pre-filter's reach)
+    equals the whole-frame one, also where the box meets the sensor's edge."""
+    from runtime.sensor_filter import reference_code_filter
+
+    rng = np.random.default_rng(3)
+    v = rng.normal(0, 1, (10, 90, 120)).astype(np.float32)
+    mask = np.zeros((90, 120), bool)
+    if where == "centre":
+        mask[40:52, 50:66] = True
+    else:
+        mask[2:14, 100:118] = True
+    cfg = FilterConfig.for_variant("reference-code")
+    whole = reference_code_filter(v, cfg, mask, v.copy(), crop=False)
+    cropped = reference_code_filter(v, cfg, mask, v.copy())
+    np.testing.assert_array_equal(cropped, whole)
+    assert not np.array_equal(whole, v)

@@ -19,12 +19,12 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from export.bundle import ExportSettings, export_bundles  # noqa: E402
-from runtime.blocks import BlockSpec  # noqa: E402
+from runtime.blocks import BlockSpec, BlockStep  # noqa: E402
 from runtime.bundle import load_bundle  # noqa: E402
 from runtime.client import BlockMiddle, KServeClient, ServerError, StreamMiddle  # noqa: E402
 from runtime.device import Reconstructor  # noqa: E402
 from runtime.kserve import HEADER, Tensor, encode  # noqa: E402
-from runtime.sensor_filter import FilterConfig, sensor_filter  # noqa: E402
+from runtime.sensor_filter import FilterConfig, default_filter, sensor_filter  # noqa: E402
 from runtime.split_runtime import LocalMiddle  # noqa: E402
 from runtime.voxel import events_to_voxel  # noqa: E402
 from runtime.windows import WindowSpec, iter_blocks, iter_windows  # noqa: E402
@@ -85,33 +85,40 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, object
     proc.wait(10)
 
 
-def _torch_images(setup: dict, filt: bool) -> list[np.ndarray]:  # type: ignore[type-arg]
+def _torch_images(setup: dict, filt: FilterConfig | None) -> list[np.ndarray]:  # type: ignore[type-arg]
     from runtime.events import read_events
 
     rec = read_events(setup["scene"])
     out = []
     for block in iter_blocks(iter_windows([rec.events], WindowSpec().resolved(W, H)), 4):
         vox = [events_to_voxel(x, 5, W, H) for x in block]
-        if filt:
-            vol = sensor_filter(np.concatenate(vox), FilterConfig())  # independent of BlockStep
+        if filt is not None:
+            vol = sensor_filter(np.concatenate(vox), filt, 5)  # independent of BlockStep
             vox = [vol[i * 5:(i + 1) * 5] for i in range(len(vox))]
         v = torch.from_numpy(np.stack(vox) + setup["wm"])
         out.append(setup["model"].reconstruct_block(v).numpy())
     return out
 
 
-@pytest.mark.parametrize(("mode", "filt"), [("block", False), ("stream", False), ("stream", True)])
-def test_end_to_end_equals_torch(setup: dict, mode: str, filt: bool) -> None:  # type: ignore[type-arg]
+@pytest.mark.parametrize(("mode", "filt"), [("block", None), ("stream", None), ("stream", "paper"),
+                                            ("stream", "default")])
+def test_end_to_end_equals_torch(setup: dict, mode: str, filt: str | None) -> None:  # type: ignore[type-arg]
     client = KServeClient(setup["url"], TOKEN)
     middle = BlockMiddle(client) if mode == "block" else StreamMiddle(client)
-    rec = Reconstructor(load_bundle(setup["dev"]), middle, sensor_filter_on=filt or None)
+    # "default": the device's --sensor-filter on a bundle exported without one (default_filter();
+    # its face mask finds nothing in a 64x48 scene); "paper": the device filtering every block
+    rec = Reconstructor(load_bundle(setup["dev"]), middle, sensor_filter_on=(filt == "default") or None)
+    cfg = {None: None, "default": default_filter(), "paper": FilterConfig()}[filt]
+    if filt == "paper":
+        rec.step = BlockStep(rec.step.spec.with_filter(cfg), W, H, rec.step.watermark)
+    assert rec.step.spec.sensor_filter is not None or filt is None
     ours = [b.image for b in rec.iter_file(setup["scene"])]
-    ref = _torch_images(setup, filt)
+    ref = _torch_images(setup, cfg)
     assert len(ours) == len(ref) >= 2
     for a, b in zip(ours, ref, strict=True):
         np.testing.assert_allclose(a, b, atol=5e-3)  # fp16 wire
-    if filt:
-        unfiltered = _torch_images(setup, False)
+    if filt == "paper":
+        unfiltered = _torch_images(setup, None)
         assert np.abs(ours[0] - unfiltered[0]).max() > 1e-3  # the filter did something
 
 
@@ -130,7 +137,7 @@ def test_cli_client_without_torch(setup: dict) -> None:  # type: ignore[type-arg
     import cv2
 
     lines = (out / "images.txt").read_text().splitlines()
-    ref = _torch_images(setup, False)
+    ref = _torch_images(setup, None)
     assert len(lines) == len(ref)
     img = cv2.imread(str(out / lines[0].split()[1]), 0).astype(np.float32) / 255
     np.testing.assert_allclose(img, ref[0], atol=2.5 / 255)

@@ -61,13 +61,17 @@ class Variant:
     config: FilterConfig | None  # None: no filter (the reference row)
 
 
-def paper_variants() -> list[Variant]:
-    """The rows of Tables sensor_eval (a), A.2 and A.3, plus the published code's filter."""
+def paper_variants(face_mask: str = "") -> list[Variant]:
+    """The rows of Tables sensor_eval (a), A.2 and A.3, plus the published code's filter, on
+    its own mask and on the learned face mask (``face_mask``: its ONNX; "" the shipped one)."""
     fc = FilterConfig.for_variant
     return [
         Variant("no filter", None),
         Variant("paper (median 13, reflect 23)", fc("paper")),
         Variant("reference-code (published)", fc("reference-code")),
+        Variant("reference-code on the face mask", fc("reference-code", mask="faces",
+                                                      mask_model=face_mask)),
+        Variant("paper on the face mask", fc("paper", mask="faces", mask_model=face_mask)),
         Variant("w/o blending", fc("no-blend")),
         Variant("w/o max reflection", fc("no-reflect")),
         Variant("w/o median", fc("no-median")),
@@ -80,9 +84,11 @@ def paper_variants() -> list[Variant]:
     ]
 
 
-def default_variants() -> list[Variant]:
-    """The reference row and the two candidate defaults (the paper's formula, the code's)."""
-    return [v for v in paper_variants() if v.label.startswith(("no filter", "paper", "reference"))]
+def default_variants(face_mask: str = "") -> list[Variant]:
+    """The reference row, the paper's formula and the published code's filter, each on its own
+    mask and on the learned face mask."""
+    return [v for v in paper_variants(face_mask)
+            if v.label.startswith(("no filter", "paper", "reference"))]
 
 
 def face_measures(unfiltered: np.ndarray, filtered: np.ndarray, mask: np.ndarray) -> dict[str, float]:

@@ -8,6 +8,7 @@ and exit code 2, never a traceback.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import sys
@@ -126,14 +127,19 @@ def voxel(
 def filter_cmd(
     file: Annotated[Path, typer.Argument(help="Event file or scene directory.")],
     out: Annotated[Path, typer.Option("--out", help="Output .npz: voxels [blocks, unroll*B, H, W].")],
-    variant: Annotated[FilterVariant, typer.Option(help="Filter variant (paper tables).")
-                       ] = FilterVariant.PAPER,
+    variant: Annotated[FilterVariant | None, typer.Option(
+        help="Filter variant (paper tables; default: reference-code on the face mask).")] = None,
     median: Annotated[int | None, typer.Option(
         help="Temporal median window (bins, odd; default: the variant's).")] = None,
     reflect: Annotated[int | None, typer.Option(
         help="Maximum-reflection window (pixels, odd; default: the variant's).")] = None,
     prefilter: Annotated[int | None, typer.Option(
         help="reference-code: mean pre-filter size (odd; 5; 1 = off).")] = None,
+    mask: Annotated[str | None, typer.Option(
+        help="Where the filter acts: events (the variant's event-density mask) or faces (the "
+             "learned face mask).")] = None,
+    mask_model: Annotated[Path | None, typer.Option(
+        "--mask-model", help="Face mask ONNX (default: models/face-mask.onnx).")] = None,
     bins: Annotated[int | None, typer.Option(min=1, help="Temporal bins B per window.")] = None,
     unroll: Annotated[int | None, typer.Option(min=1, help="Windows per block.")] = None,
     window_events: Annotated[int | None, typer.Option(
@@ -144,11 +150,13 @@ def filter_cmd(
 ) -> None:
     """Sensor-level privacy filter: write filtered block voxels (and the raw ones)."""
     from runtime.pipeline import write_filtered_blocks
-    from runtime.sensor_filter import FilterConfig
+    from runtime.sensor_filter import FilterConfig, default_filter
     from runtime.windows import WindowSpec
 
-    cfg = FilterConfig.for_variant(variant.value, **_given(median=median, reflect=reflect,
-                                                           prefilter=prefilter))
+    given = _given(median=median, reflect=reflect, prefilter=prefilter, mask=mask,
+                   mask_model=None if mask_model is None else str(mask_model))
+    cfg = (dataclasses.replace(default_filter(), **given) if variant is None
+           else FilterConfig.for_variant(variant.value, **given))
     n = write_filtered_blocks(file, out, cfg, spec=WindowSpec(num_events=window_events),
                               format=format, **_given(num_bins=bins, unroll=unroll),
                               **_size(width, height))
@@ -658,6 +666,9 @@ def audit_sensor_cmd(
                            ] = False,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the results as JSON.")] = None,
     figures: Annotated[Path | None, typer.Option(help="Save side-by-side face crops here.")] = None,
+    mask_model: Annotated[Path | None, typer.Option(
+        "--mask-model", help="Face mask ONNX for the face-mask rows (default: models/face-mask.onnx).")
+                          ] = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
 ) -> None:
     """Does the sensor filter blur faces and keep localization? (paper Table sensor_eval)."""
@@ -665,13 +676,14 @@ def audit_sensor_cmd(
     from toolkit.audit_sensor import Variant, audit_sensor, default_variants, format_table, paper_variants
 
     net, _ = _load_model(model, None, unsafe_load)
+    fm = "" if mask_model is None else str(mask_model)
     if all_variants:
-        rows = paper_variants()
+        rows = paper_variants(fm)
     elif variant:
         rows = [Variant("no filter", None)] + [Variant(v.value, FilterConfig.for_variant(v.value))
                                                for v in variant]
     else:
-        rows = default_variants()
+        rows = default_variants(fm)
     res = audit_sensor(scene, net, variants=rows, map_scene=map_scene, localize=not no_localize,
                        figures=figures)
     if json_out is not None:
@@ -680,6 +692,31 @@ def audit_sensor_cmd(
                 ["variant", "accuracy (localized)", "t / R error", "face sharpness filt/unfilt",
                  "SSIM face / bg", "PSNR face / bg", "faces detected (on a face), sharpness"],
                 format_table(res))
+
+
+face_mask_app = typer.Typer(help="The sensor filter's learned face mask.", no_args_is_help=True)
+app.add_typer(face_mask_app, name="face-mask")
+
+
+@face_mask_app.command("train")
+def face_mask_train_cmd(
+    scenes: Annotated[list[Path], typer.Argument(
+        help="Training scenes: people scenes (with face masks) and others (negatives).")],
+    out: Annotated[Path, typer.Option("--out", help="ONNX file to write (and OUT.json).")],
+    val: Annotated[list[Path] | None, typer.Option(help="Held-out scenes to score (repeatable).")
+                   ] = None,
+    steps: Annotated[int, typer.Option(min=1)] = 1500,
+    seed: Annotated[int, typer.Option()] = 0,
+) -> None:
+    """Train the face mask on simulated scenes and export it for the device (onnxruntime)."""
+    from toolkit.face_mask import train_face_mask
+
+    rep = train_face_mask(scenes, out, steps=steps, seed=seed, val=val or [])
+    for k, v in rep.items():
+        if isinstance(v, dict):
+            typer.echo(f"{k}: face pixels covered {v['face_cover']:.2f}, background {v['bg_cover']:.3f}, "
+                       f"IoU {v['iou']:.2f}")
+    typer.echo(f"wrote {out} ({rep['parameters']} parameters, {rep['minutes']} min)")
 
 
 @audit_app.command("network")

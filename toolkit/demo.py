@@ -144,17 +144,17 @@ def _filter_people(scene: Path, base: Any, out: Path) -> dict[str, Any]:
     map): face sharpness and SSIM faces vs background for the default filter, and its speed."""
     from runtime.blocks import BlockSpec, BlockStep
     from runtime.events import read_events
-    from runtime.sensor_filter import FilterConfig
+    from runtime.sensor_filter import default_filter
     from runtime.windows import iter_blocks
     from toolkit.audit_sensor import Variant, audit_sensor
 
-    res = audit_sensor(scene, base, variants=[Variant("no filter", None),
-                                              Variant("default", FilterConfig())],
+    filt = default_filter()
+    res = audit_sensor(scene, base, variants=[Variant("no filter", None), Variant("default", filt)],
                        localize=False, work=out / "audit-sensor", figures=out / "audit-sensor" / "fig",
                        show_progress=False)
     row = res["rows"][1]
     ev = read_events(scene).events
-    step = BlockStep(BlockSpec(sensor_filter=FilterConfig()), 240, 180)
+    step = BlockStep(BlockSpec(sensor_filter=filt), 240, 180)
     times = []
     for block in iter_blocks(step.windows([ev]), step.spec.unroll):
         vol = step.volume(block)
@@ -162,7 +162,7 @@ def _filter_people(scene: Path, base: Any, out: Path) -> dict[str, Any]:
         step.from_volume(vol)
         times.append(time.perf_counter() - t0)
     warm = times[1:] or times  # the first call also loads the compiled kernels
-    return {"filter": FilterConfig().variant, "face_blocks": row["face_blocks"],
+    return {"filter": f"{filt.variant}, mask {filt.mask}", "face_blocks": row["face_blocks"],
             "face_sharpness_ratio": round(row["sharpness_ratio"], 3),
             "ssim_faces": round(row["ssim_face"], 3), "ssim_background": round(row["ssim_bg"], 3),
             "ms_per_block": round(1e3 * float(np.median(warm)), 2),

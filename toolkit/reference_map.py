@@ -31,7 +31,7 @@ from runtime.errors import EvtoolError
 from runtime.events import open_events
 from runtime.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE, MapInfo, build_map
 from runtime.scene import load_scene
-from runtime.sensor_filter import FilterConfig
+from runtime.sensor_filter import default_filter
 from toolkit.baselines import Representation
 from toolkit.models.e2vid import E2VIDRecurrent
 
@@ -55,7 +55,7 @@ def mode_settings(mode: str, spec: BlockSpec, watermark: np.ndarray | None
         raise EvtoolError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     if mode in ("network", "joint") and watermark is None:
         raise EvtoolError(f"mode {mode} needs a retrain run (private network + watermark)")
-    filt = (spec.sensor_filter or FilterConfig()) if mode in ("sensor", "joint") else None
+    filt = (spec.sensor_filter or default_filter()) if mode in ("sensor", "joint") else None
     return spec.with_filter(filt), (watermark if mode in ("network", "joint") else None)
 
 
