@@ -74,7 +74,7 @@ def main() -> None:
     from runtime.blocks import BlockSpec, BlockStep
     from runtime.bundle import load_bundle
     from runtime.events import open_events
-    from runtime.sensor_filter import FilterConfig
+    from runtime.sensor_filter import default_filter
     from runtime.split_runtime import DeviceRuntime, LocalMiddle, PartSession
     from runtime.voxel import events_to_voxel, normalize_voxel
     from runtime.windows import iter_blocks
@@ -91,7 +91,7 @@ def main() -> None:
         src = open_events(scene)
         w, h = src.sensor_size
         model = load_checkpoint(args.base)[0].eval()
-        spec = BlockSpec(sensor_filter=FilterConfig())
+        spec = BlockSpec(sensor_filter=default_filter())  # what the device runs
         step = BlockStep(spec, w, h)
         every = list(iter_blocks(step.windows(src.chunks()), spec.unroll))
         # blocks spread over the whole recording: its event rate, not its first half second's

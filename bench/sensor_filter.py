@@ -177,7 +177,7 @@ def bench_block(v: np.ndarray, n_events: int, label: str, cfg: FilterConfig, rep
     dense = timings(lambda: sensor_filter(v, FilterConfig(sparse=False)), 3)
     print(f"\nblock {v.shape} [{label}]: {n_events:,} events, {u.mean():.1%} of pixels in "
           f"the blend mask")
-    print(f"  ours, sparse (default)   {ours[0]:8.2f} / {ours[1]:6.2f}")
+    print(f"  paper, sparse            {ours[0]:8.2f} / {ours[1]:6.2f}   (FilterConfig())")
     print(f"    temporal median        {med[0]:8.2f} / {med[1]:6.2f}   (masked pixels)")
     print(f"    maximum reflection     {ref[0]:8.2f} / {ref[1]:6.2f}   (masked pixels)")
     print(f"    blend mask (numpy)     {mask[0]:8.2f} / {mask[1]:6.2f}   (fused with the "

@@ -42,6 +42,7 @@ import yaml
 
 from runtime.blocks import BlockSpec
 from runtime.errors import EvtoolError
+from runtime.face_mask import DEFAULT_MODEL as DEFAULT_FACE_MASK
 from runtime.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE, MapInfo
 from toolkit.baselines import REPRESENTATIONS, Representation
 from toolkit.eval_localize import AlignedMap, align_map, score_queries
@@ -269,11 +270,15 @@ class TableRunner:
             ei, source_key = self._event_images(method)
             qry_step = ei.spec
             ref_step = qry_step if ei.filter_reference else qry_step.with_filter(None)
+            filt = qry_step.sensor_filter  # a learned face mask is keyed by its content
+            mask_key = (_file_digest(Path(filt.mask_model or DEFAULT_FACE_MASK))
+                        if filt is not None and filt.mask == "faces" else None)
             # a representation ignores the block settings' filter and watermark: keyed by name
             ref_key = _digest("events", scene_key, source_key, ref_step.to_manifest(),
-                              self.fraction, self.stride, self.max_reference)
+                              self.fraction, self.stride, self.max_reference,
+                              mask_key if ref_step.sensor_filter is not None else None)
             qry_key = _digest("events-q", scene_key, source_key, qry_step.to_manifest(),
-                              self.fraction)
+                              self.fraction, mask_key)
             paths = self.work / "refs" / f"{ref_key}.npz", self.work / "queries" / f"{qry_key}.npz"
             if not paths[0].is_file():
                 _save_images(paths[0], ei.references(scene, self.fraction, self.stride,
