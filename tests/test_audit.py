@@ -98,13 +98,17 @@ def test_sensor_audit_end_to_end(people: Path, tmp_path: Path) -> None:
     model, _ = load_checkpoint(BASE)
     res = audit_sensor(people, model, variants=default_variants(), localize=False,
                        work=tmp_path / "work", figures=tmp_path / "fig", show_progress=False)
-    rows = {r["variant"].split(" ")[0]: r for r in res["rows"]}
+    rows = {r["variant"]: r for r in res["rows"]}
     assert res["face_blocks"] >= 2
-    assert rows["no"]["sharpness_ratio"] == pytest.approx(1.0)
-    assert rows["no"]["ssim_face"] == pytest.approx(1.0)
-    # the published filter scrambles the masked voxels: the faces lose sharpness
-    assert rows["reference-code"]["sharpness_ratio"] < 0.95
-    assert rows["reference-code"]["ssim_face"] < 0.95
+    assert rows["no filter"]["sharpness_ratio"] == pytest.approx(1.0)
+    assert rows["no filter"]["ssim_face"] == pytest.approx(1.0)
+    # the published filter scrambles the masked voxels: the faces lose sharpness (measured 0.34)
+    published = rows["reference-code (published)"]
+    assert published["sharpness_ratio"] < 0.95 and published["ssim_face"] < 0.95
+    # on the learned face mask it changes the faces and leaves the room (measured at this small
+    # size, faces of ~8 px radius: SSIM faces 0.73, background 0.98)
+    on_faces = rows["reference-code on the face mask"]
+    assert on_faces["ssim_bg"] > 0.95 and on_faces["ssim_bg"] - on_faces["ssim_face"] > 0.1
     assert list((tmp_path / "fig").glob("faces_*.png"))
     assert (tmp_path / "work" / "audit_sensor.json").is_file()
 
