@@ -25,8 +25,8 @@ from runtime.blocks import BlockSpec
 from runtime.bundle import MANIFEST, MIDDLE_MODEL, write_manifest
 from runtime.choices import WireCodec
 from runtime.errors import EvtoolError
-from runtime.face_mask import DEFAULT_MODEL as DEFAULT_FACE_MASK
 from runtime.face_mask import FACE_MASK_FILE
+from runtime.face_mask import model_path as face_mask_path
 from runtime.outputs import make_private, prepare_output_dir
 from runtime.server_limits import DEFAULT_IDLE_TIMEOUT_S, DEFAULT_MAX_SEQUENCES
 from runtime.watermark import WATERMARK_FILE, check_watermark, save_watermark
@@ -168,7 +168,7 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
     blocks = settings.blocks.resolved(settings.width, settings.height)
     face_mask = None  # the learned face mask travels in the device bundle, by a relative name
     if blocks.sensor_filter is not None and blocks.sensor_filter.mask == "faces":
-        face_mask = Path(blocks.sensor_filter.mask_model or DEFAULT_FACE_MASK)
+        face_mask = face_mask_path(blocks.sensor_filter.mask_model)
         if not face_mask.is_file():
             raise EvtoolError(f"face mask model {face_mask} not found")
         blocks = blocks.with_filter(dataclasses.replace(blocks.sensor_filter,

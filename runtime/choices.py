@@ -20,6 +20,13 @@ class FilterVariant(str, Enum):
     REFERENCE_CODE = "reference-code"
 
 
+class FilterMask(str, Enum):
+    """Where the sensor filter acts: its variant's event-density mask, or the learned face mask."""
+
+    EVENTS = "events"
+    FACES = "faces"
+
+
 class WireCodec(str, Enum):
     """How the wire tensors travel (DESIGN §5): fp16 by default, int8 with per-channel scales."""
 

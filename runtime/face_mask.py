@@ -31,6 +31,11 @@ DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "face-mask.onnx
 FACE_MASK_FILE = "face_mask.onnx"  # its name in a device bundle
 
 
+def model_path(mask_model: str | Path) -> Path:
+    """The face mask model a filter setting names (``""``: the shipped one)."""
+    return Path(mask_model) if str(mask_model) else DEFAULT_MODEL
+
+
 def mask_features(volume: np.ndarray, num_bins: int) -> np.ndarray:
     """``[4, H, W]`` float32 summaries of a ``[unroll·num_bins, H, W]`` block volume."""
     t, h, w = volume.shape
@@ -83,4 +88,4 @@ class FaceMasker:
 @lru_cache(maxsize=4)
 def face_masker(path: str, threshold: float, dilate: int) -> FaceMasker:
     """One session per (model, threshold, dilation) in a process."""
-    return FaceMasker(path or DEFAULT_MODEL, threshold, dilate)
+    return FaceMasker(model_path(path), threshold, dilate)

@@ -56,6 +56,17 @@ class Scene:
             raise EvtoolError(f"{self.mask_paths[i]}: cannot read mask")
         return img > 0
 
+    def mask_during(self, t0_us: float, t1_us: float) -> np.ndarray:
+        """Every pixel a face covered in ``[t0_us, t1_us]`` (the union of the masks inside it;
+        the mask nearest ``t1_us`` when none is): what a block's filter has to cover."""
+        inside = np.flatnonzero((self.mask_times_us >= t0_us) & (self.mask_times_us <= t1_us))
+        if not len(inside):
+            return self.mask_at(t1_us)
+        out = np.zeros((self.height, self.width), bool)
+        for i in inside:
+            out |= self.mask_at(float(self.mask_times_us[i]))
+        return out
+
     def frame(self, i: int) -> np.ndarray:
         img = cv2.imread(str(self.frame_paths[i]), cv2.IMREAD_GRAYSCALE)
         if img is None:

@@ -67,13 +67,13 @@ import cv2
 import numba
 import numpy as np
 
-from runtime.choices import FilterVariant
+from runtime.choices import FilterMask, FilterVariant
 from runtime.errors import EvtoolError
 from runtime.face_mask import face_masker
 from runtime.voxel import DEFAULT_BINS
 
 VARIANTS = tuple(v.value for v in FilterVariant)
-MASKS = ("events", "faces")
+MASKS = tuple(m.value for m in FilterMask)
 
 
 # the paper's Table A.3 sizes; the published code's EvHumans settings (DESIGN §3)
@@ -663,9 +663,10 @@ def sensor_filter(volume: np.ndarray, config: FilterConfig | None = None,
 
 
 def filter_block(volume: np.ndarray, config: FilterConfig | None = None,
-                 num_bins: int = DEFAULT_BINS) -> Filtered:
+                 num_bins: int = DEFAULT_BINS, mask: np.ndarray | None = None) -> Filtered:
     """:func:`sensor_filter` that also returns the blend mask (the device uses it to keep
-    local features out of the filtered regions)."""
+    local features out of the filtered regions). ``mask`` [H, W] bool, when given, is where the
+    filter acts instead of the configured mask (the audit's bound: the true face masks)."""
     cfg = config or FilterConfig()
     if volume.ndim != 3:
         raise EvtoolError(f"sensor filter expects a [T, H, W] block volume, got shape {volume.shape}")
@@ -679,7 +680,11 @@ def filter_block(volume: np.ndarray, config: FilterConfig | None = None,
     _copy_abs_sum(v.reshape(t, h * w), out.reshape(t, h * w), es)
     if not np.isfinite(es).all():
         raise EvtoolError("sensor filter input contains NaN or infinite values")
-    if cfg.mask == "faces":
+    if mask is not None:
+        if mask.shape != (h, w):
+            raise EvtoolError(f"filter mask of shape {mask.shape} for a {h}x{w} block")
+        mask = np.asarray(mask, bool)
+    elif cfg.mask == "faces":
         mask = face_masker(cfg.mask_model, cfg.mask_threshold, cfg.mask_dilate)(v, num_bins)
     elif cfg.variant == "reference-code":
         mask = _mad_mask(es.reshape(h, w), cfg.mad_k, cfg.dilate)

@@ -92,11 +92,11 @@ def people(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_sensor_audit_end_to_end(people: Path, tmp_path: Path) -> None:
-    from toolkit.audit_sensor import audit_sensor, default_variants
+    from toolkit.audit_sensor import audit_sensor, default_variants, true_mask_bound
     from toolkit.models.checkpoint import load_checkpoint
 
     model, _ = load_checkpoint(BASE)
-    res = audit_sensor(people, model, variants=default_variants(), localize=False,
+    res = audit_sensor(people, model, variants=[*default_variants(), true_mask_bound()], localize=False,
                        work=tmp_path / "work", figures=tmp_path / "fig", show_progress=False)
     rows = {r["variant"]: r for r in res["rows"]}
     assert res["face_blocks"] >= 2
@@ -109,6 +109,12 @@ def test_sensor_audit_end_to_end(people: Path, tmp_path: Path) -> None:
     # size, faces of ~8 px radius: SSIM faces 0.73, background 0.98)
     on_faces = rows["reference-code on the face mask"]
     assert on_faces["ssim_bg"] > 0.95 and on_faces["ssim_bg"] - on_faces["ssim_face"] > 0.1
+    # the bound acts on every face pixel (the true masks, dilated) and on little of the room;
+    # the published filter's own mask acts on the room about as much as on the faces
+    bound = rows["reference-code on the true face masks (bound)"]
+    assert bound["mask_face_cover"] == pytest.approx(1.0)
+    assert bound["mask_bg_cover"] < 0.5 * published["mask_bg_cover"]
+    assert bound["ssim_bg"] - bound["ssim_face"] > published["ssim_bg"] - published["ssim_face"]
     assert list((tmp_path / "fig").glob("faces_*.png"))
     assert (tmp_path / "work" / "audit_sensor.json").is_file()
 

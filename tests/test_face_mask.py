@@ -76,6 +76,24 @@ def test_exported_mask_matches_torch(tmp_path: Path) -> None:
     np.testing.assert_allclose(got, want, atol=1e-5)
 
 
+def test_filter_acts_only_where_told(people: Path) -> None:
+    """An explicit mask (the audit's true-mask bound) replaces the configured one; a block's face
+    mask is the union of the masks inside it."""
+    from runtime.scene import load_scene
+
+    sc = load_scene(people)
+    t0, t1 = int(sc.mask_times_us[2]), int(sc.mask_times_us[6])
+    during = sc.mask_during(t0, t1)
+    assert (during >= sc.mask_at(t0)).all() and (during >= sc.mask_at(t1)).all()
+    vol = np.random.default_rng(4).normal(0, 1, (50, 180, 240)).astype(np.float32)
+    res = filter_block(vol, FilterConfig(variant="reference-code", mask="faces"), mask=during)
+    np.testing.assert_array_equal(res.mask, during)
+    changed = np.any(res.voxels != vol, axis=0)
+    assert changed[during].mean() > 0.9 and not changed[~during].any()
+    with pytest.raises(EvtoolError, match="shape"):
+        filter_block(vol, FilterConfig(), mask=during[:10])
+
+
 def test_filter_acts_only_inside_the_face_mask(people: Path) -> None:
     ev = read_events(people).events
     step = BlockStep(BlockSpec(), 240, 180)

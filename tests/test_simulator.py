@@ -133,21 +133,14 @@ def test_presets_differ_as_claimed(scenes: dict[str, Path]) -> None:
 def test_people_move_with_the_world(scenes: dict[str, Path]) -> None:
     """Bystanders stand in the room: the camera's motion sweeps their faces across the image
     as it sweeps the walls (plus their nearer parallax and their walk), so a face makes about as
-    many events per pixel as the textured background or more: median over frames 0.98 here,
-    1.63 on an 8 s scene (seed 8); faces drawn in image coordinates made 0.45 there, and no
-    event-density mask could find them."""
-    people = load_scene(scenes["people"])
-    ev = read_events(scenes["people"]).events
-    ratios = []
-    for i, t in enumerate(people.frame_times_us):
-        m = cv2.imread(str(people.root / f"masks/mask_{i:08d}.png"), 0) > 127
-        if m.mean() < 0.01:
-            continue
-        near = ev[(ev["t"] > t - 20_000) & (ev["t"] <= t + 20_000)]
-        on_face = m[near["y"], near["x"]]
-        ratios.append((on_face.sum() / m.sum()) / ((~on_face).sum() / (~m).sum()))
-    assert len(ratios) > 5
-    assert np.median(ratios) > 0.8
+    many events per pixel as the textured background or more: median over frames 1.15 here,
+    1.85 on an 8 s scene (seed 8; bench/people_scene.py); faces drawn in image coordinates made
+    0.61 there, and no event-density mask could find them."""
+    from toolkit.audit_sensor import face_event_ratio
+
+    ratio, frames = face_event_ratio(scenes["people"])
+    assert frames > 5
+    assert ratio > 0.8
 
 
 def test_deterministic_for_a_seed() -> None:

@@ -23,8 +23,8 @@ dlib, nothing is fetched): per variant, the faces it finds in the reconstruction
 with a face (and how many of them lie on a ground-truth face), and the sharpness ratio on crops
 of the detections in the *unfiltered* reconstruction (the paper's protocol), next to the ratio
 on the ground-truth masks. On the simulator's intensity frames it finds 37 faces, all on a
-face, where the masks hold 41 (``people`` scene, seed 8, every fifth of its 161 frames): it
-fires on these faces. Without dlib the detector columns are left out.
+face, where the masks hold 41 (``people`` scene, seed 8, every fifth of its 161 frames;
+``bench/people_scene.py``): it fires on these faces. Without dlib the detector columns are left out.
 
 Output: a dict (and ``--json``) with one row per variant, and with ``figures`` side-by-side face
 crops (unfiltered | each variant) as PNGs.
@@ -38,6 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 
@@ -46,7 +47,7 @@ from runtime.errors import EvtoolError
 from runtime.events import open_events
 from runtime.progress import progress
 from runtime.scene import load_scene
-from runtime.sensor_filter import FilterConfig
+from runtime.sensor_filter import FilterConfig, filter_block
 from toolkit import image_metrics as im
 from toolkit.eval_localize import build_aligned_map, score_queries
 from toolkit.models.e2vid import E2VIDRecurrent
@@ -59,6 +60,16 @@ MIN_FACE_PIXELS = 150  # a block counts as "with a face" when its mask covers th
 class Variant:
     label: str
     config: FilterConfig | None  # None: no filter (the reference row)
+    # acts on the scene's true face masks (union over the block, dilated by the config's
+    # mask_dilate) instead of its own mask: the bound a perfect face mask would reach
+    true_masks: bool = False
+
+
+def true_mask_bound(variant: str = "reference-code") -> Variant:
+    """The published filter (or ``variant``) on the true face masks: what a face mask that made no
+    mistake would give (needs a scene with masks)."""
+    return Variant(f"{variant} on the true face masks (bound)",
+                   FilterConfig.for_variant(variant, mask="faces"), true_masks=True)
 
 
 def paper_variants(face_mask: str = "") -> list[Variant]:
@@ -170,6 +181,41 @@ def detection_measures(detector: Any, unfiltered: np.ndarray, filtered: np.ndarr
             "sharp_det_filtered": im.sharpness(filtered, crops) if crops.any() else float("nan")}
 
 
+def face_event_ratio(scene: str | Path, half_window_us: int = 20_000) -> tuple[float, int]:
+    """Events per face pixel over events per room pixel, ±``half_window_us`` around each frame
+    whose mask covers ≥ 1% of the image: the median over those frames, and their number. An
+    event-density mask can find faces only where this is well above 1."""
+    sc = load_scene(scene)
+    ev = open_events(scene).read().events
+    ratios = []
+    for t in sc.frame_times_us:
+        m = sc.mask_at(float(t))
+        if m.mean() < 0.01:
+            continue
+        near = ev[(ev["t"] > t - half_window_us) & (ev["t"] <= t + half_window_us)]
+        on_face = m[near["y"], near["x"]]
+        ratios.append((on_face.sum() / m.sum()) / max((~on_face).sum() / (~m).sum(), 1e-12))
+    if not ratios:
+        raise EvtoolError(f"{scene}: no frame with a face")
+    return float(np.median(ratios)), len(ratios)
+
+
+def detector_on_frames(detector: Any, scene: str | Path, every: int = 5) -> dict[str, int]:
+    """How well the face detector fires on a scene's intensity frames (every ``every``-th):
+    faces in the masks (components of ≥ 200 px), detections, detections on a face."""
+    sc = load_scene(scene)
+    faces = found = on = 0
+    for i in range(0, len(sc.frame_paths), every):
+        m = sc.mask_at(float(sc.frame_times_us[i]))
+        _, _, stats, _ = cv2.connectedComponentsWithStats(m.astype(np.uint8))
+        faces += int((stats[1:, cv2.CC_STAT_AREA] >= 200).sum())
+        boxes = detect_faces(detector, sc.frame(i).astype(np.float32) / 255)
+        found += len(boxes)
+        on += sum(1 for x0, y0, x1, y1 in boxes if m[(y0 + y1) // 2, (x0 + x1) // 2])
+    return {"frames": len(range(0, len(sc.frame_paths), every)), "faces": faces,
+            "detections": found, "detections_on_a_face": on}
+
+
 def _crop_box(mask: np.ndarray, margin: int = 4) -> tuple[slice, slice]:
     ys, xs = np.nonzero(mask)
     h, w = mask.shape
@@ -178,8 +224,6 @@ def _crop_box(mask: np.ndarray, margin: int = 4) -> tuple[slice, slice]:
 
 
 def _save_crops(path: Path, unfiltered: np.ndarray, filtered: list[np.ndarray], mask: np.ndarray) -> None:
-    import cv2
-
     sy, sx = _crop_box(mask)
     tiles = [unfiltered[sy, sx]] + [f[sy, sx] for f in filtered]
     gap = np.ones((tiles[0].shape[0], 3), np.float32)
@@ -219,12 +263,24 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
     masks = ([sc.mask_at(t) for t in ends] if sc.has_masks
              else [np.zeros((h, w), bool) for _ in ends])  # no faces to score: localization only
     vols = [base_step.volume(wins[i:i + u]) for i in starts]
+    during = ([sc.mask_during(int(wins[i]["t"][0]), e) for i, e in zip(starts, ends, strict=True)]
+              if sc.has_masks else masks)  # every pixel a face covered during each block
 
-    def images(config: FilterConfig | None) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
-        step = BlockStep(spec.with_filter(config), w, h)
-        out, blends = [], []
-        for v in vols:
-            vox, m = step.from_volume_and_mask(v)
+    def images(v: Variant) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
+        step = BlockStep(spec.with_filter(v.config), w, h)
+        out: list[np.ndarray] = []
+        blends: list[np.ndarray | None] = []
+        for vol, face in zip(vols, during, strict=True):
+            m: np.ndarray | None
+            if v.true_masks and v.config is not None:
+                if not sc.has_masks:
+                    raise EvtoolError(f"{scene}: the true-mask bound needs face masks")
+                d = v.config.mask_dilate
+                truth = cv2.dilate(face.astype(np.uint8), np.ones((d, d), np.uint8)).astype(bool)
+                res = filter_block(vol, v.config, spec.num_bins, mask=truth)
+                vox, m = res.voxels.reshape(-1, spec.num_bins, h, w), res.mask
+            else:
+                vox, m = step.from_volume_and_mask(vol)
             out.append(model.reconstruct_block(torch.from_numpy(vox)).numpy())
             blends.append(m)
         return out, blends
@@ -237,9 +293,9 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
     rows, recon, blend = [], {}, {}
     with progress("sensor audit", total=len(variants), unit="variants", enabled=show_progress) as bar:
         for v in variants:
-            recon[v.label], blend[v.label] = images(v.config)
+            recon[v.label], blend[v.label] = images(v)
             bar.advance(1)
-    plain = recon[variants[0].label] if variants[0].config is None else images(None)[0]
+    plain = recon[variants[0].label] if variants[0].config is None else images(Variant("", None))[0]
     detector = face_detector()
     face_idx = [i for i, m in enumerate(masks) if m.sum() >= MIN_FACE_PIXELS]
     q = [i for i, t in enumerate(starts) if wins[t]["t"][0] > t_cut]  # the query blocks
@@ -252,6 +308,10 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
             for p, i in zip(per, face_idx, strict=True):
                 p.update(detection_measures(detector, plain[i], recon[v.label][i], masks[i]))
         row.update(summarize_faces(per))
+        acted = [(b, during[i]) for i in face_idx if (b := blend[v.label][i]) is not None]
+        if acted:  # where the filter acted: on the faces, on the room
+            row["mask_face_cover"] = float(np.mean([b[f].mean() for b, f in acted]))
+            row["mask_bg_cover"] = float(np.mean([b[~f].mean() for b, f in acted]))
         if amap is not None:
             imgs = [recon[v.label][i] for i in q]
             loc = score_queries(amap, scene, Images(names, times, imgs))

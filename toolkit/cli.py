@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from runtime.choices import FilterVariant, ProtectionMode, Transport, WireCodec
+from runtime.choices import FilterMask, FilterVariant, ProtectionMode, Transport, WireCodec
 from runtime.errors import EvtoolError
 from toolkit.choices import ModelPreset, RetrainPreset, SimPreset
 
@@ -135,7 +135,7 @@ def filter_cmd(
         help="Maximum-reflection window (pixels, odd; default: the variant's).")] = None,
     prefilter: Annotated[int | None, typer.Option(
         help="reference-code: mean pre-filter size (odd; 5; 1 = off).")] = None,
-    mask: Annotated[str | None, typer.Option(
+    mask: Annotated[FilterMask | None, typer.Option(
         help="Where the filter acts: events (the variant's event-density mask) or faces (the "
              "learned face mask).")] = None,
     mask_model: Annotated[Path | None, typer.Option(
@@ -153,7 +153,8 @@ def filter_cmd(
     from runtime.sensor_filter import FilterConfig, default_filter
     from runtime.windows import WindowSpec
 
-    given = _given(median=median, reflect=reflect, prefilter=prefilter, mask=mask,
+    given = _given(median=median, reflect=reflect, prefilter=prefilter,
+                   mask=None if mask is None else mask.value,
                    mask_model=None if mask_model is None else str(mask_model))
     cfg = (dataclasses.replace(default_filter(), **given) if variant is None
            else FilterConfig.for_variant(variant.value, **given))

@@ -42,7 +42,7 @@ import yaml
 
 from runtime.blocks import BlockSpec
 from runtime.errors import EvtoolError
-from runtime.face_mask import DEFAULT_MODEL as DEFAULT_FACE_MASK
+from runtime.face_mask import model_path as face_mask_path
 from runtime.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE, MapInfo
 from toolkit.baselines import REPRESENTATIONS, Representation
 from toolkit.eval_localize import AlignedMap, align_map, score_queries
@@ -271,7 +271,7 @@ class TableRunner:
             qry_step = ei.spec
             ref_step = qry_step if ei.filter_reference else qry_step.with_filter(None)
             filt = qry_step.sensor_filter  # a learned face mask is keyed by its content
-            mask_key = (_file_digest(Path(filt.mask_model or DEFAULT_FACE_MASK))
+            mask_key = (_file_digest(face_mask_path(filt.mask_model))
                         if filt is not None and filt.mask == "faces" else None)
             # a representation ignores the block settings' filter and watermark: keyed by name
             ref_key = _digest("events", scene_key, source_key, ref_step.to_manifest(),

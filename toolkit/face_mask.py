@@ -58,18 +58,12 @@ def scene_samples(scene: str | Path, spec: BlockSpec | None = None) -> tuple[np.
     step = BlockStep(spec, src.width, src.height)
     wins = list(step.windows([src.read().events]))
     u = spec.unroll
-    ft = np.asarray(sc.frame_times_us)
     xs, ys = [], []
     for i in range(0, len(wins) - u + 1, u):
         block = wins[i:i + u]
         xs.append(mask_features(step.volume(block), spec.num_bins))
-        target = np.zeros((src.height, src.width), bool)
-        if sc.has_masks:
-            t0, t1 = int(block[0]["t"][0]), int(block[-1]["t"][-1])
-            inside = np.flatnonzero((ft >= t0) & (ft <= t1))
-            for j in (inside if len(inside) else [int(np.argmin(np.abs(ft - t1)))]):
-                target |= sc.mask_at(int(ft[j]))
-        ys.append(target)
+        ys.append(sc.mask_during(int(block[0]["t"][0]), int(block[-1]["t"][-1])) if sc.has_masks
+                  else np.zeros((src.height, src.width), bool))
     if not xs:
         raise EvtoolError(f"{scene}: fewer than {u} windows")
     return np.stack(xs), np.stack(ys).astype(np.uint8)

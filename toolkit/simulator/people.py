@@ -11,7 +11,8 @@ privacy evaluation can measure what the sensor filter does where faces are.
 
 Until 2026-12-15 the faces were sprites drifting in *image* coordinates (at most 25 px/s), so
 the camera's motion (gaze sweeps of ~180 px/s at 240 px wide) never moved them: they carried
-half the events per pixel of the background and no event-density mask could find them.
+0.61× the events per pixel of the background (now 1.85×; bench/people_scene.py, seed 8) and no
+event-density mask could find them.
 """
 
 from __future__ import annotations
