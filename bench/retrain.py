@@ -7,7 +7,8 @@ combinations of the adversarial loss, forward and backward (the paper's loss), w
 shipped base as the frozen Θ. Levers, each timed against the `quick` preset's step in this
 run: the shared prefix of the three paths (vs three separate passes), crop size (vs whole
 240x180 frames), batch size, torch threads (1 vs 2), channels_last, bfloat16 autocast (the
-CPU has AVX512-BF16 and AMX), and the loss without the adversarial terms. The teacher F_Θ(E)
+CPU has AVX512-BF16 and AMX), the loss without the adversarial terms, and with the learned
+rear R_ψ (``--rev-weight``: its adversarial path and its own fit). The teacher F_Θ(E)
 is computed once per run and cached (its cost is printed once). What the levers do to
 *learning* (initialisation, schedule, watermark scale) is measured by training runs, not
 here: docs/privacy.md.
@@ -109,7 +110,8 @@ def main() -> None:
 
         def fn() -> torch.Tensor:
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                return tr.losses(v, te, wmb)["total"]
+                terms = tr.losses(v, te, wmb)
+            return terms["total"] + terms.get("rear_fit", 0.0)  # R_ψ's fit: its own graph
 
         return time_step(fn, opt, args.repeat)
 
@@ -120,6 +122,8 @@ def main() -> None:
         "unshared paths (before)": lambda: step_for(quick, quick.crop, quick.batch_size, unshared=True),
         "no adversarial terms": lambda: step_for(dataclasses.replace(quick, adv=False), quick.crop,
                                                  quick.batch_size),
+        "learned rear (rev 1)": lambda: step_for(dataclasses.replace(quick, rev_weight=1.0),
+                                                 quick.crop, quick.batch_size),
         "crop 96": lambda: step_for(quick, 96, quick.batch_size),
         "whole frames": lambda: step_for(quick, None, quick.batch_size),
         "batch 4": lambda: step_for(quick, quick.crop, 4),

@@ -100,9 +100,12 @@ def test_training_seed_does_not_fix_the_watermark(data: dict[str, Path]) -> None
     assert wa is not None and wb is not None and not np.array_equal(wa, wb)
 
 
-def test_resume_after_interruption_gives_the_same_weights(data: dict[str, Path]) -> None:
-    cfg = retrain_config("tiny", seed=1, test_watermark_seed=1, epochs=2)
-    a, b = data["tmp"] / "resume-a", data["tmp"] / "resume-b"
+@pytest.mark.parametrize("rev_weight", [0.0, 1.0])
+def test_resume_after_interruption_gives_the_same_weights(data: dict[str, Path], rev_weight: float) -> None:
+    import stat
+
+    cfg = retrain_config("tiny", seed=1, test_watermark_seed=1, epochs=2, rev_weight=rev_weight)
+    a, b = data["tmp"] / f"resume-a{rev_weight}", data["tmp"] / f"resume-b{rev_weight}"
     retrain(data["scene"], data["base"], a, cfg, show_progress=False)
     retrain(data["scene"], data["base"], b, cfg, show_progress=False, stop_after_steps=5)  # mid-epoch 2
     assert len(_log(b)) == 1
@@ -111,6 +114,12 @@ def test_resume_after_interruption_gives_the_same_weights(data: dict[str, Path])
     for (k, x), y in zip(ma.state_dict().items(), mb.state_dict().values(), strict=True):
         assert torch.equal(x, y), k
     assert len(_log(b)) == 2
+    state = torch.load(b / "train_state.pt", weights_only=True)
+    if rev_weight:  # the learned rear R_ψ resumes too (bit-exact weights above need it), kept 0600
+        assert "rear" in state and stat.S_IMODE((b / "train_state.pt").stat().st_mode) == 0o600
+        assert all(e["rev"] > 0 and e["rear_fit"] > 0 for e in _log(a))  # both terms logged
+    else:
+        assert "rear" not in state
     with pytest.raises(EvtoolError, match="already holds a run"):
         retrain(data["scene"], data["base"], a, cfg, show_progress=False)
 
@@ -178,3 +187,33 @@ def test_cli_exports_a_run_at_its_own_size_and_the_client_takes_the_bundles(
                                  "--server-bundle", str(tmp / "s3")])
     assert r.exit_code != 0 and "--overwrite" in str(r.exception)
     assert (tmp / "notes" / "a.txt").read_text() == "keep"
+
+
+def test_learned_rear_sees_no_head_skip_and_trains_apart(data: dict[str, Path]) -> None:
+    """R_ψ decodes the middle's output alone (the server's view: no device skip); its
+    adversarial term trains Θ' only, its fit trains ψ only."""
+    from toolkit.models.split import make_split, part_prefixes, run_layers
+    from toolkit.retrain import LearnedRear
+
+    torch.manual_seed(3)
+    public, private = E2VIDRecurrent(PRESETS["tiny"]), E2VIDRecurrent(PRESETS["tiny"])
+    split = make_split(public, 2, 2)
+    rear = LearnedRear(public, split, lr=1e-2)
+    x = torch.randn(2, 5, 32, 32)
+    f = run_layers(private, *split.bounds("front"), x, {}, skips := {})
+    m = run_layers(private, *split.bounds("middle"), f, {}, skips)
+    assert "head" in skips  # the device's skip exists, and R_ψ does not use it
+    img = rear.image(m)
+    assert torch.equal(img, run_layers(rear.net, *split.bounds("rear"), m, {}, {}))
+    before = {n: p.detach().clone() for n, p in rear.net.named_parameters()}
+    img.mean().backward()
+    grads = [p.grad for p in private.parameters() if p.grad is not None]
+    assert grads and any(float(g.abs().sum()) > 0 for g in grads)  # the adversarial term reaches Θ'
+    for p in private.parameters():
+        p.grad = None
+    rear.fit((rear.fit_image(m) - 0.5).abs().mean())
+    assert all(p.grad is None for p in private.parameters())  # ψ's fit never reaches Θ'
+    changed = [n for n, p in rear.net.named_parameters() if not torch.equal(p, before[n])]
+    rear_layers = part_prefixes(public, split, "rear")
+    assert rear_layers == ("unetrecurrent.decoders.2.", "unetrecurrent.pred.")
+    assert changed and all(n.startswith(rear_layers) for n in changed)

@@ -61,7 +61,7 @@ from toolkit.config import from_preset
 from toolkit.losses import l1_ssim
 from toolkit.models.checkpoint import load_checkpoint, load_run, load_run_config, load_run_watermark
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
-from toolkit.models.split import DEFAULT_SPLIT, Split, layers, make_split, run_layers
+from toolkit.models.split import DEFAULT_SPLIT, Split, layers, make_split, part_prefixes, run_layers
 from toolkit.retrain import teacher_outputs
 
 ATTACKS = ("inversion", "swap", "reverse")
@@ -230,8 +230,7 @@ def train_reverse(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Split,
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     ls = layers(public)
-    lo, hi = split.bounds("middle")
-    middle = tuple(_param_prefix(ls[i]) for i in range(lo, hi))
+    middle = part_prefixes(public, split, "middle")
     net = copy.deepcopy(private)
     fresh = E2VIDRecurrent(public.cfg).state_dict()
     own = net.state_dict()
@@ -259,21 +258,6 @@ def train_reverse(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Split,
             opt.step()
             bar.advance(1)
     return net.eval()
-
-
-def _param_prefix(layer: Any) -> str:
-    """The state-dict prefix of a layer of :func:`toolkit.models.split.layers`."""
-    if layer.kind == "head":
-        return "unetrecurrent.head."
-    if layer.kind == "conv":
-        return f"unetrecurrent.encoders.{layer.index}.conv."
-    if layer.kind in ("lstm", "gru"):
-        return f"unetrecurrent.encoders.{layer.index}.recurrent_block."
-    if layer.kind == "res":
-        return f"unetrecurrent.resblocks.{layer.index}."
-    if layer.kind == "dec":
-        return f"unetrecurrent.decoders.{layer.index}."
-    return "unetrecurrent.pred."
 
 
 # ---- scoring --------------------------------------------------------------------------------

@@ -481,6 +481,9 @@ def retrain(
     adv_weight: Annotated[float | None, typer.Option("--adv-weight")] = None,
     adv_start: Annotated[float | None, typer.Option(
         "--adv-start", help="Fraction of the steps before the adversarial loss starts.")] = None,
+    rev_weight: Annotated[float | None, typer.Option(
+        "--rev-weight", min=0.0,
+        help="Learned-rear term against reverse engineering (0: off; docs/privacy.md).")] = None,
     distance: Annotated[str | None, typer.Option(help="l1ssim | lpips")] = None,
     no_adv: Annotated[bool, typer.Option("--no-adv", help="Ablation: no adversarial loss.")] = False,
     no_watermark: Annotated[bool, typer.Option("--no-watermark", help="Ablation: no watermark.")] = False,
@@ -500,8 +503,9 @@ def retrain(
                          steps=steps,
                          lr=lr, batch_size=batch_size, crop=crop, stride=stride,
                          max_sequences=max_sequences, reference_fraction=reference_fraction,
-                         init=init, adv_weight=adv_weight, adv_start=adv_start, distance=distance,
-                         adv=False if no_adv else None, watermark=False if no_watermark else None,
+                         init=init, adv_weight=adv_weight, adv_start=adv_start, rev_weight=rev_weight,
+                         distance=distance, adv=False if no_adv else None,
+                         watermark=False if no_watermark else None,
                          watermark_std=watermark_std, seed=seed, device=device)
     path = run(scene, base, out, cfg, resume=resume, allow_unsafe=unsafe_load)
     typer.echo(f"wrote {path} (watermark: {out / 'watermark.npy'}, keep it on the device)")

@@ -21,6 +21,14 @@ The teacher F_Θ(E) runs once on whole frames and is cached; training takes rand
 voxels, teacher and watermark at the same place (the network is fully convolutional, so the
 device's full-frame watermark still matches).
 
+Learned rear (``--rev-weight λ_rev``, off by default; not in the paper): the audit's strongest
+reverse engineering trains a rear on the private middle's output, which carries the view
+whatever the public rear does with it. With λ_rev > 0 a rear R_ψ (the rear layers of a fresh
+network) is trained alongside on F²_Θ'∘F¹_Θ'(Ẽ) *without* the device's head skip, to match
+F_Θ(E) on the room itself (a stronger attacker than the server, which has no room data), and Θ'
+gets ``+ λ_rev s(R_ψ(F²_Θ'∘F¹_Θ'(Ẽ)))`` from the adversarial phase on: the middle's output has
+to be useless to any rear that lacks the device's skip. docs/privacy.md measures it.
+
 Ablations: ``--no-adv`` (λ = 0: "w/o adversarial loss"), ``--no-watermark`` (E_noise = 0: "w/o
 noise watermark"), both ("vanilla re-training").
 
@@ -60,7 +68,7 @@ from toolkit.config import from_preset
 from toolkit.losses import l1_ssim, sobel_sharpness
 from toolkit.models.checkpoint import RUN_CONFIG, RUN_MODEL, load_checkpoint, load_run_config, save_checkpoint
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
-from toolkit.models.split import DEFAULT_SPLIT, Split, make_split, run_layers
+from toolkit.models.split import DEFAULT_SPLIT, Split, make_split, part_prefixes, run_layers
 
 RUN_STATE = "train_state.pt"
 
@@ -73,6 +81,10 @@ class RetrainConfig:
     batch_size: int = 2
     adv_weight: float = 1.0
     adv_start: float = 0.0  # fraction of the steps trained on the reconstruction loss alone first
+    # λ_rev of the learned-rear term (not in the paper; docs/privacy.md): a rear R_ψ trained alongside
+    # on the private middle's output without the device's head skip (the reverse-engineering
+    # attacker's decoder, given the room's own data) and Θ' penalised by its sharpness. 0: off.
+    rev_weight: float = 0.0
     distance: str = "l1ssim"
     adv: bool = True
     watermark: bool = True
@@ -174,12 +186,14 @@ class SplitPaths:
 
     def step(self, x: Tensor, swaps: bool = True) -> dict[str, Tensor]:
         """``x`` [N, B, h, w] (watermarked) -> images: ``private``, and with ``swaps``
-        ``swap_rear`` (F³_Θ ∘ F²_Θ' ∘ F¹_Θ') and ``swap_front`` (F³_Θ ∘ F²_Θ ∘ F¹_Θ')."""
+        ``swap_rear`` (F³_Θ ∘ F²_Θ' ∘ F¹_Θ') and ``swap_front`` (F³_Θ ∘ F²_Θ ∘ F¹_Θ'); ``middle``
+        is the private middle's output (what the server returns)."""
         sp, pv, pb = self.split, self.private, self.public
         skips: dict[str, Tensor] = {}
         f = run_layers(pv, *sp.bounds("front"), x, self.st["private"], skips)
         m = run_layers(pv, *sp.bounds("middle"), f, self.st["private"], skips)
-        out = {"private": run_layers(pv, *sp.bounds("rear"), m, self.st["private"], dict(skips))}
+        out = {"private": run_layers(pv, *sp.bounds("rear"), m, self.st["private"], dict(skips)),
+               "middle": m}
         if swaps:
             out["swap_rear"] = run_layers(pb, *sp.bounds("rear"), m, self.st["public_rear_a"],
                                           dict(skips))
@@ -189,20 +203,59 @@ class SplitPaths:
         return out
 
 
+class LearnedRear:
+    """R_ψ: the rear layers of a fresh network, trained on the private middle's output without
+    the device's head skip to match F_Θ(E), the decoder a reverse-engineering server would
+    train (here on the room's own data, which no attacker has: a stronger one). Its own
+    optimizer; ``image`` with the middle attached is the adversarial path, ``fit_loss`` with
+    it detached is R_ψ's training loss."""
+
+    def __init__(self, public: E2VIDRecurrent, split: Split, lr: float) -> None:
+        self.net = E2VIDRecurrent(public.cfg)
+        self.bounds = split.bounds("rear")
+        prefixes = part_prefixes(public, split, "rear")
+        self.params = [p for n, p in self.net.named_parameters() if n.startswith(prefixes)]
+        for n, p in self.net.named_parameters():
+            p.requires_grad_(n.startswith(prefixes))
+        self.opt = torch.optim.Adam(self.params, lr=lr)
+        self.reset()
+
+    def reset(self) -> None:
+        self.st_adv: dict[int, tuple[Tensor, ...]] = {}
+        self.st_fit: dict[int, tuple[Tensor, ...]] = {}
+
+    def image(self, middle: Tensor) -> Tensor:
+        return run_layers(self.net, *self.bounds, middle, self.st_adv, {})  # no head skip
+
+    def fit_image(self, middle: Tensor) -> Tensor:
+        return run_layers(self.net, *self.bounds, middle.detach(), self.st_fit, {})
+
+    def fit(self, loss: Tensor) -> None:
+        """One step of R_ψ at the run's base rate (no decay: the attacker keeps learning)."""
+        self.opt.zero_grad()  # drops what the adversarial term left in ψ
+        loss.backward()
+        self.opt.step()
+
+
 class _Trainer:
     def __init__(self, public: E2VIDRecurrent, private: E2VIDRecurrent, split: Split,
                  cfg: RetrainConfig) -> None:
         self.cfg = cfg
         self.d = _distance(cfg.distance)
         self.paths = SplitPaths(public, private, split)
+        self.rear = LearnedRear(public, split, cfg.lr) if cfg.rev_weight > 0 else None
 
     def losses(self, vox: Tensor, teacher: Tensor, wm: Tensor, adv: bool = True) -> dict[str, Tensor]:
         """vox [T, N, B, h, w] clean voxels, teacher [T, N, 1, h, w], wm [N, B, h, w];
-        ``adv`` False skips the adversarial terms (the reconstruction-only phase)."""
+        ``adv`` False skips the adversarial terms (the reconstruction-only phase). With the
+        learned rear, ``rear_fit`` is R_ψ's own loss (for :meth:`LearnedRear.fit`)."""
         need_adv = adv and self.cfg.adv and self.cfg.adv_weight > 0
+        need_rev = adv and self.rear is not None
         self.paths.reset()
+        if self.rear is not None:
+            self.rear.reset()
         zero = vox.new_zeros(())
-        recon, adv_f, adv_r, sharp = zero, zero, zero, zero
+        recon, adv_f, adv_r, sharp, rev, fit = zero, zero, zero, zero, zero, zero
         for t in range(vox.shape[0]):
             out = self.paths.step(vox[t] + wm, swaps=need_adv)
             recon = recon + self.d(out["private"], teacher[t])
@@ -210,11 +263,19 @@ class _Trainer:
             if need_adv:
                 adv_f = adv_f + sobel_sharpness(out["swap_front"])
                 adv_r = adv_r + sobel_sharpness(out["swap_rear"])
+            if self.rear is not None:
+                fit = fit + self.d(self.rear.fit_image(out["middle"]), teacher[t])
+                if need_rev:
+                    rev = rev + sobel_sharpness(self.rear.image(out["middle"]))
         n = vox.shape[0]
         res = {"recon": recon / n, "adv_front": adv_f / n, "adv_rear": adv_r / n,
                "sharp_private": sharp / n}
         res["total"] = res["recon"] + (self.cfg.adv_weight * (res["adv_front"] + res["adv_rear"])
                                        if need_adv else 0.0)
+        if self.rear is not None:
+            res["rev"] = rev / n
+            res["rear_fit"] = fit / n
+            res["total"] = res["total"] + self.cfg.rev_weight * res["rev"]
         return res
 
 
@@ -278,6 +339,8 @@ def privacy_measures(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Spl
             for k in range(t):
                 out = paths.step(px[k:k + 1], swaps=feed == "wm")
             for name, img in out.items():
+                if name == "middle":
+                    continue
                 key = name if feed == "wm" else "private_no_wm"
                 img = pad.crop(img)
                 acc.setdefault(f"sharp_{key}", []).append(float(sobel_sharpness(img)))
@@ -362,6 +425,9 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
         opt.load_state_dict(st["optimizer"])
         epoch, step_in_epoch, run_seed = int(st["epoch"]), int(st["step_in_epoch"]), int(st["run_seed"])
     trainer = _Trainer(public, private, split, cfg)
+    if resume and trainer.rear is not None:
+        trainer.rear.net.load_state_dict(st["rear"])
+        trainer.rear.opt.load_state_dict(st["rear_optimizer"])
     steps_per_epoch = max(1, int(np.ceil(len(seqs) / cfg.batch_size)))
     total_steps = cfg.steps or cfg.epochs * steps_per_epoch
     epochs = int(np.ceil(total_steps / steps_per_epoch))
@@ -371,8 +437,11 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
 
     def save_state() -> None:
         buf = io.BytesIO()
-        torch.save({"model": private.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch,
-                    "step_in_epoch": step_in_epoch, "run_seed": run_seed}, buf)
+        state = {"model": private.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch,
+                 "step_in_epoch": step_in_epoch, "run_seed": run_seed}
+        if trainer.rear is not None:  # R_ψ is trained on the room: as secret as Θ'
+            state |= {"rear": trainer.rear.net.state_dict(), "rear_optimizer": trainer.rear.opt.state_dict()}
+        torch.save(state, buf)
         write_private(state_path, buf.getvalue())
         save_checkpoint(private, out / RUN_MODEL, private=True,
                         extra={"epoch": epoch, "step_in_epoch": step_in_epoch, **provenance})
@@ -401,6 +470,8 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
                     if cfg.grad_clip:
                         torch.nn.utils.clip_grad_norm_(private.parameters(), cfg.grad_clip)
                     opt.step()
+                    if trainer.rear is not None:
+                        trainer.rear.fit(terms["rear_fit"])
                     for k, v in terms.items():
                         sums[k] = sums.get(k, 0.0) + float(v.detach() if isinstance(v, Tensor) else v)
                     step_in_epoch += 1

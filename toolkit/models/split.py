@@ -123,6 +123,28 @@ def make_split(model: E2VIDRecurrent, k: int, j: int) -> Split:
                  tuple(device_skips), middle_adds)
 
 
+def param_prefix(layer: Layer) -> str:
+    """The state-dict prefix of ``layer``'s parameters in :class:`E2VIDRecurrent`."""
+    if layer.kind == "head":
+        return "unetrecurrent.head."
+    if layer.kind == "conv":
+        return f"unetrecurrent.encoders.{layer.index}.conv."
+    if layer.kind in ("lstm", "gru"):
+        return f"unetrecurrent.encoders.{layer.index}.recurrent_block."
+    if layer.kind == "res":
+        return f"unetrecurrent.resblocks.{layer.index}."
+    if layer.kind == "dec":
+        return f"unetrecurrent.decoders.{layer.index}."
+    return "unetrecurrent.pred."
+
+
+def part_prefixes(model: E2VIDRecurrent, split: Split, part: str) -> tuple[str, ...]:
+    """The state-dict prefixes of one part's parameters (``front``, ``middle`` or ``rear``)."""
+    lo, hi = split.bounds(part)
+    ls = layers(model)
+    return tuple(param_prefix(ls[i]) for i in range(lo, hi))
+
+
 def run_layer(model: E2VIDRecurrent, layer: Layer, x: Tensor, state: tuple[Tensor, ...]
               ) -> tuple[Tensor, tuple[Tensor, ...]]:
     """One layer on its (skip-summed) input; ``state`` is () or the layer's state tensors."""
