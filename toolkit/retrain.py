@@ -207,8 +207,8 @@ class LearnedRear:
     """R_ψ: the rear layers of a fresh network, trained on the private middle's output without
     the device's head skip to match F_Θ(E), the decoder a reverse-engineering server would
     train (here on the room's own data, which no attacker has: a stronger one). Its own
-    optimizer; ``image`` with the middle attached is the adversarial path, ``fit_loss`` with
-    it detached is R_ψ's training loss."""
+    optimizer; ``image`` (the middle attached) is the adversarial path, ``fit_image`` (the
+    middle detached) feeds R_ψ's own training loss, trained from the first step."""
 
     def __init__(self, public: E2VIDRecurrent, split: Split, lr: float) -> None:
         self.net = E2VIDRecurrent(public.cfg)
