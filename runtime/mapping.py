@@ -31,6 +31,12 @@ from runtime.retrieval import vlad, vlad_vocabulary
 
 DEFAULT_MATCHER = "exhaustive"  # with at most DEFAULT_MAX_REFERENCE images (quadratic cost)
 DEFAULT_MAX_REFERENCE = 80
+# inliers an image needs to register, first try: at COLMAP's own default (30), 5 of 12 maps of
+# an 8 s room bent by up to 12 cm (a few frames posed off, the sweep's start following); at 60
+# none of 13 did (docs/localization.md, "Registration threshold"; bench/event_maps.py). Maps
+# with fewer features (160x120, 20 images) leave images out at 60: the retries use COLMAP's.
+DEFAULT_MIN_INLIERS = 60
+COLMAP_MIN_INLIERS = 30
 MAP_MARKER = "database.db"  # a directory holding it is a map build_map may replace
 
 
@@ -69,7 +75,8 @@ class MapInfo:
 def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Path, *,
               matcher: str = DEFAULT_MATCHER, overlap: int = 10, max_features: int = 2000,
               min_model_size: int = 5, threads: int = -1, guided: bool = True,
-              mapping_retries: int = 2, overwrite: bool = False) -> MapInfo:
+              min_inliers: int = DEFAULT_MIN_INLIERS, mapping_retries: int = 2,
+              overwrite: bool = False) -> MapInfo:
     """Map ``images`` ([(name, [H, W] uint8 or float in [0, 1])]) with intrinsics ``k`` (OpenCV).
 
     ``guided``: COLMAP's guided matching (after a pair's two-view geometry is verified, its
@@ -79,8 +86,15 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
     accuracy 0.875-1.0, against 2.8-16 cm and 0.0-1.0 without. With several threads COLMAP is
     not deterministic, so maps still differ a little from run to run.
 
+    ``min_inliers``: the 2D-3D inliers an image needs to register in the first mapping attempt
+    (COLMAP's ``abs_pose_min_num_inliers``). An image registered on few inliers can take a
+    wrong pose that later bundle adjustment does not undo: the map bends
+    (:data:`DEFAULT_MIN_INLIERS`).
+
     ``mapping_retries``: when the largest model leaves images out, incremental mapping runs
-    again (new seed, same matches) up to this many times; the model with the most images wins.
+    again (new seed, same matches, at most :data:`COLMAP_MIN_INLIERS` inliers) up to this many
+    times; the model with the most images wins, the earlier on a tie. ``map.yaml`` records
+    the attempts and the winner's threshold.
 
     ``out`` is replaced when it is an earlier map; another non-empty directory is refused
     unless ``overwrite``."""
@@ -139,11 +153,14 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
     opts.min_model_size = min_model_size
     opts.num_threads = threads
     sparse = out / "sparse"
-    best, n_models, attempts = None, 0, 0
-    for attempt in range(1 + mapping_retries):
-        # a map that leaves images out (COLMAP started a second model) is mapped again with
-        # another seed (it happened in one of seven runs on the same 80 frames here)
+    best, n_models, attempts, best_inliers = None, 0, 0, min_inliers
+    retry_inliers = min(min_inliers, COLMAP_MIN_INLIERS)
+    for attempt, inliers in enumerate([min_inliers] + [retry_inliers] * mapping_retries):
+        # a map that leaves images out (COLMAP started a second model, or the threshold was
+        # too strict for these features) is mapped again with another seed (it happened in one
+        # of seven runs on the same 80 frames here at 30 inliers)
         opts.random_seed = attempt
+        opts.mapper.abs_pose_min_num_inliers = inliers
         attempts += 1
         (sparse / str(attempt)).mkdir(parents=True)
         models = pycolmap.incremental_mapping(db_path, img_dir, sparse / str(attempt), opts)
@@ -151,7 +168,7 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
             continue
         cand = max(models.values(), key=lambda r: r.num_reg_images())
         if best is None or cand.num_reg_images() > best.num_reg_images():
-            best, n_models = cand, len(models)
+            best, n_models, best_inliers = cand, len(models), inliers
         if best.num_reg_images() == len(images):
             break
     if best is None:
@@ -169,6 +186,7 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
         "num_images": len(images), "num_registered": info.num_registered,
         "num_points3D": info.num_points3D, "models_found": n_models,
         "mapping_attempts": attempts, "matcher": matcher, "guided_matching": guided,
+        "min_inliers": best_inliers,
         "registered": registered}, sort_keys=False))
     return info
 

@@ -89,6 +89,9 @@ def test_room_mapped_from_frames_localizes_accurately(room: Path) -> None:
     res = evaluate(room, baseline="intensity", out=room.parent / "eval", max_reference=80)
     assert res["num_registered"] >= 0.9 * res["num_reference"]
     assert res["num_queries"] >= 20
+    # a straight map: at COLMAP's default registration threshold (30 inliers) 5 of 12 maps of
+    # this scene bent by up to 12 cm at the start of the sweep (runtime/mapping.py)
+    assert res["map_t_err_max_m"] < 0.05, res
     assert res["accuracy"] >= 0.9, res
     assert res["t_err_median_m"] < 0.1 and res["r_err_median_deg"] < 3.0
 
@@ -113,6 +116,24 @@ def test_fragmented_map_is_retried_and_keeps_the_largest_model(room: Path, tmp_p
     assert 5 <= info.num_registered <= len(plain)
     assert all(n.startswith("a") for n in info.registered) or all(
         n.startswith("b") for n in info.registered)
+
+
+def test_too_strict_a_registration_threshold_falls_back_to_colmaps(room: Path, tmp_path: Path
+                                                                   ) -> None:
+    import yaml
+
+    from runtime.mapping import COLMAP_MIN_INLIERS, build_map
+    from runtime.scene import load_scene
+
+    sc = load_scene(room)
+    frames = [(f"a{i:03d}.png", sc.frame(i)) for i in range(0, 36, 3)]
+    # no image can register on 10**6 inliers beyond the initial pair: the first attempt finds
+    # no model of 5 images, the retry at COLMAP's threshold registers them all
+    info = build_map(frames, sc.k, tmp_path / "map", matcher="exhaustive", min_inliers=10**6,
+                     mapping_retries=1)
+    meta = yaml.safe_load((tmp_path / "map" / "map.yaml").read_text())
+    assert meta["mapping_attempts"] == 2 and meta["min_inliers"] == COLMAP_MIN_INLIERS
+    assert info.num_registered == len(frames)
 
 
 def test_localizer_served_over_http(room: Path, tmp_path: Path) -> None:

@@ -24,7 +24,7 @@ from runtime.errors import EvtoolError
 from runtime.features import extract_sift
 from runtime.geometry import align_sim3_with_rotations, invert_pose, pose_errors, qvec_wxyz_to_rotmat
 from runtime.localizer import Localizer
-from runtime.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE, MapInfo
+from runtime.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE, DEFAULT_MIN_INLIERS, MapInfo
 from runtime.scene import load_scene
 from toolkit.models.e2vid import E2VIDRecurrent
 from toolkit.reference_map import EventImages, Images, frame_images, make_map
@@ -118,11 +118,11 @@ class AlignedMap:
 
 def build_aligned_map(scene: Path, ref: Images, out: Path, *, matcher: str = DEFAULT_MATCHER,
                       max_reference: int = DEFAULT_MAX_REFERENCE, guided: bool = True,
-                      overwrite: bool = False) -> AlignedMap:
+                      overwrite: bool = False, min_inliers: int = DEFAULT_MIN_INLIERS
+                      ) -> AlignedMap:
     """Map ``ref`` (images of ``scene``'s reference part) and align it to the ground truth."""
-    info = make_map(scene, ref, out, matcher, max_reference, guided, overwrite)
-    s, r_sim, t_sim, map_t, map_r = align_map(out, ref, scene)
-    return AlignedMap(out, info, s, r_sim, t_sim, map_t, map_r)
+    info = make_map(scene, ref, out, matcher, max_reference, guided, overwrite, min_inliers)
+    return AlignedMap(out, info, *align_map(out, ref, scene))
 
 
 def score_queries(amap: AlignedMap, scene: Path, qry: Images) -> dict[str, Any]:
@@ -163,10 +163,12 @@ def score_queries(amap: AlignedMap, scene: Path, qry: Images) -> dict[str, Any]:
 
 def evaluate_images(scene: Path, ref: Images, qry: Images, work: Path, *,
                     matcher: str = DEFAULT_MATCHER, max_reference: int = DEFAULT_MAX_REFERENCE,
-                    guided: bool = True) -> dict[str, Any]:
+                    guided: bool = True, min_inliers: int = DEFAULT_MIN_INLIERS
+                    ) -> dict[str, Any]:
     """Map ``ref``, localize ``qry``, and score both against the scene's ground truth."""
     amap = build_aligned_map(scene, ref, work / "map", matcher=matcher,
-                             max_reference=max_reference, guided=guided, overwrite=True)
+                             max_reference=max_reference, guided=guided, overwrite=True,
+                             min_inliers=min_inliers)
     scored = score_queries(amap, scene, qry)
     queries = scored.pop("queries")
     return {**scored, **amap.summary(), "queries": queries}

@@ -43,7 +43,7 @@ import yaml
 from runtime.blocks import BlockSpec
 from runtime.errors import EvtoolError
 from runtime.face_mask import model_path as face_mask_path
-from runtime.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE, MapInfo
+from runtime.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE, DEFAULT_MIN_INLIERS, MapInfo
 from toolkit.baselines import REPRESENTATIONS, Representation
 from toolkit.eval_localize import AlignedMap, align_map, score_queries
 from toolkit.models.e2vid import E2VIDRecurrent
@@ -291,7 +291,8 @@ class TableRunner:
         return _load_images(paths[0]), _load_images(paths[1]), ref_key, qry_key
 
     def _map_key(self, ref_key: str) -> str:
-        return _digest("map", ref_key, self.matcher, self.max_reference)
+        # every mapping setting that changes a map (a new registration threshold, new maps)
+        return _digest("map", ref_key, self.matcher, self.max_reference, DEFAULT_MIN_INLIERS)
 
     def aligned_map(self, scene: Path, ref: Images, ref_key: str) -> AlignedMap:
         """The map of these reference images, built once (a new directory replaces the old
@@ -307,8 +308,7 @@ class TableRunner:
             os.replace(tmp, out)
             self.built["maps"] += 1
         self.timings["maps_s"] += time.perf_counter() - t0
-        s, r, t, te, re = align_map(out, ref, scene)
-        return AlignedMap(out, MapInfo.read(out), s, r, t, te, re)
+        return AlignedMap(out, MapInfo.read(out), *align_map(out, ref, scene))
 
     def scene_result(self, scene: Path, method: str) -> dict[str, Any]:
         """Per-query rows and the map's summary of ``method`` on ``scene`` (cached)."""

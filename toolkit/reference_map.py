@@ -29,7 +29,7 @@ from runtime.blocks import BlockSpec, BlockStep
 from runtime.choices import ProtectionMode
 from runtime.errors import EvtoolError
 from runtime.events import open_events
-from runtime.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE, MapInfo, build_map
+from runtime.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE, DEFAULT_MIN_INLIERS, MapInfo, build_map
 from runtime.scene import load_scene
 from runtime.sensor_filter import default_filter
 from toolkit.baselines import Representation
@@ -182,7 +182,7 @@ def frame_images(scene: Path, fraction: float, stride: int = 1) -> tuple[Images,
 
 def make_map(scene: Path, ref: Images, out: str | Path, matcher: str = DEFAULT_MATCHER,
              max_reference: int = DEFAULT_MAX_REFERENCE, guided: bool = True,
-             overwrite: bool = False) -> MapInfo:
+             overwrite: bool = False, min_inliers: int = DEFAULT_MIN_INLIERS) -> MapInfo:
     """Map ``ref`` (subsampled to ``max_reference``) with the scene's intrinsics."""
     if len(ref.names) > max_reference:  # exhaustive matching is quadratic: subsample evenly
         keep = evenly_spaced(len(ref.names), max_reference)
@@ -191,7 +191,7 @@ def make_map(scene: Path, ref: Images, out: str | Path, matcher: str = DEFAULT_M
         ref.images[:] = [ref.images[i] for i in keep]
     sc = load_scene(scene)
     return build_map(list(zip(ref.names, ref.images, strict=True)), sc.k, out, matcher=matcher,
-                     guided=guided, overwrite=overwrite)
+                     guided=guided, min_inliers=min_inliers, overwrite=overwrite)
 
 
 def load_mode_model(source: Path | None, *, allow_unsafe: bool = False
