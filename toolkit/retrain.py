@@ -184,23 +184,22 @@ class SplitPaths:
         self.st: dict[str, dict[int, tuple[Tensor, ...]]] = {
             k: {} for k in ("private", "public_middle", "public_rear_a", "public_rear_b")}
 
-    def step(self, x: Tensor, swaps: bool = True) -> dict[str, Tensor]:
-        """``x`` [N, B, h, w] (watermarked) -> images: ``private``, and with ``swaps``
-        ``swap_rear`` (F³_Θ ∘ F²_Θ' ∘ F¹_Θ') and ``swap_front`` (F³_Θ ∘ F²_Θ ∘ F¹_Θ'); ``middle``
-        is the private middle's output (what the server returns)."""
+    def step(self, x: Tensor, swaps: bool = True) -> tuple[dict[str, Tensor], Tensor]:
+        """``x`` [N, B, h, w] (watermarked) -> (images, middle). Images: ``private``, and with
+        ``swaps`` ``swap_rear`` (F³_Θ ∘ F²_Θ' ∘ F¹_Θ') and ``swap_front`` (F³_Θ ∘ F²_Θ ∘ F¹_Θ');
+        ``middle`` is the private middle's output (what the server returns)."""
         sp, pv, pb = self.split, self.private, self.public
         skips: dict[str, Tensor] = {}
         f = run_layers(pv, *sp.bounds("front"), x, self.st["private"], skips)
         m = run_layers(pv, *sp.bounds("middle"), f, self.st["private"], skips)
-        out = {"private": run_layers(pv, *sp.bounds("rear"), m, self.st["private"], dict(skips)),
-               "middle": m}
+        out = {"private": run_layers(pv, *sp.bounds("rear"), m, self.st["private"], dict(skips))}
         if swaps:
             out["swap_rear"] = run_layers(pb, *sp.bounds("rear"), m, self.st["public_rear_a"],
                                           dict(skips))
             sk = dict(skips)
             mp = run_layers(pb, *sp.bounds("middle"), f, self.st["public_middle"], sk)
             out["swap_front"] = run_layers(pb, *sp.bounds("rear"), mp, self.st["public_rear_b"], sk)
-        return out
+        return out, m
 
 
 class LearnedRear:
@@ -257,16 +256,16 @@ class _Trainer:
         zero = vox.new_zeros(())
         recon, adv_f, adv_r, sharp, rev, fit = zero, zero, zero, zero, zero, zero
         for t in range(vox.shape[0]):
-            out = self.paths.step(vox[t] + wm, swaps=need_adv)
+            out, middle = self.paths.step(vox[t] + wm, swaps=need_adv)
             recon = recon + self.d(out["private"], teacher[t])
             sharp = sharp + sobel_sharpness(out["private"].detach())
             if need_adv:
                 adv_f = adv_f + sobel_sharpness(out["swap_front"])
                 adv_r = adv_r + sobel_sharpness(out["swap_rear"])
             if self.rear is not None:
-                fit = fit + self.d(self.rear.fit_image(out["middle"]), teacher[t])
+                fit = fit + self.d(self.rear.fit_image(middle), teacher[t])
                 if need_rev:
-                    rev = rev + sobel_sharpness(self.rear.image(out["middle"]))
+                    rev = rev + sobel_sharpness(self.rear.image(middle))
         n = vox.shape[0]
         res = {"recon": recon / n, "adv_front": adv_f / n, "adv_rear": adv_r / n,
                "sharp_private": sharp / n}
@@ -337,10 +336,8 @@ def privacy_measures(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Spl
             paths.reset()
             px = pad.pad(inp)
             for k in range(t):
-                out = paths.step(px[k:k + 1], swaps=feed == "wm")
+                out, _ = paths.step(px[k:k + 1], swaps=feed == "wm")
             for name, img in out.items():
-                if name == "middle":
-                    continue
                 key = name if feed == "wm" else "private_no_wm"
                 img = pad.crop(img)
                 acc.setdefault(f"sharp_{key}", []).append(float(sobel_sharpness(img)))
