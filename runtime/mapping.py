@@ -33,8 +33,9 @@ DEFAULT_MATCHER = "exhaustive"  # with at most DEFAULT_MAX_REFERENCE images (qua
 DEFAULT_MAX_REFERENCE = 80
 # inliers an image needs to register, first try: at COLMAP's own default (30), 5 of 12 maps of
 # an 8 s room bent by up to 12 cm (a few frames posed off, the sweep's start following); at 60
-# none of 13 did (a later one bent to 14 cm: rarer, not ruled out; docs/localization.md, "Registration threshold"; bench/event_maps.py). Maps
-# with fewer features (160x120, 20 images) leave images out at 60: the retries use COLMAP's.
+# none of 13 did, a later one bent to 14 cm: rarer, not ruled out (docs/localization.md,
+# "Registration threshold"; bench/event_maps.py). Maps with fewer features (160x120, 20
+# images) leave images out at 60: the retries use COLMAP's.
 DEFAULT_MIN_INLIERS = 60
 COLMAP_MIN_INLIERS = 30
 MAP_MARKER = "database.db"  # a directory holding it is a map build_map may replace
