@@ -31,6 +31,7 @@ from runtime.blocks import BlockSpec, BlockStep  # noqa: E402
 from runtime.sensor_filter import (  # noqa: E402
     FilterConfig,
     blend_mask,
+    default_filter,
     max_reflection,
     reference_code_filter,
     sensor_filter,
@@ -125,6 +126,9 @@ def compare_published(v: np.ndarray, repeat: int) -> None:
         print(f"  reference-code, face mask {both[0]:7.2f} / {both[1]:6.2f}   (the mask net "
               f"{net[0]:.2f} / {net[1]:.2f}; {masker(v, 5).mean():.1%} of pixels; whole-frame "
               f"computation {whole[0]:.2f} / {whole[1]:.2f})")
+        dflt = timings(lambda: sensor_filter(v, default_filter()), repeat)
+        print(f"  default (pre-filter 9)    {dflt[0]:7.2f} / {dflt[1]:6.2f}   (the face-mask row "
+              f"with a 9x9 mean pre-filter)")
 
 
 def make_block(events: np.ndarray, w: int, h: int, per_window: int) -> tuple[np.ndarray, int]:

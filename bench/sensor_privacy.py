@@ -2,6 +2,7 @@
 held-out simulated scenes (paper Table sensor_eval (a), (b); Tables A.2 / A.3 with --all).
 
     .venv/bin/python bench/sensor_privacy.py [--all] [--work DIR] [--json OUT]
+    .venv/bin/python bench/sensor_privacy.py --sweep --presets people --people 9104:8,9201:12
 
 Scenes (8 s, 240x180, seeds the base never saw): `people` (faces with masks; its map comes from
 the `room` recording of the same seed: same room, same path, no people, as the paper maps its
@@ -11,8 +12,11 @@ queries, and on `people` the face sharpness ratio and SSIM faces / background be
 filtered and unfiltered reconstructions, the share of the face and of the room pixels the
 filter acted on, and the faces a detector still finds; the last row acts on the true face
 masks (the bound a perfect face mask would reach). `--rows "face mask"` keeps the face-mask
-rows and the bound. Goals (issue): ratio <= 0.6, SSIM gap >= 0.2, accuracy
-within 0.1 of the unfiltered queries in every preset.
+rows and the bound. `--sweep` replaces the ablations by the default filter, the published sizes
+on the face mask, and the published sizes with one setting changed per row (mask threshold and
+dilation, temporal median, mean pre-filter), next to the bound. `--people SEED:SECONDS,...`
+chooses the held-out `people` scenes (default 9104:8). Goals (issue): ratio <= 0.6, SSIM gap
+>= 0.2, accuracy within 0.1 of the unfiltered queries in every preset.
 """
 
 from __future__ import annotations
@@ -20,11 +24,12 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 
-from runtime.sensor_filter import FilterConfig
+from runtime.sensor_filter import FilterConfig, default_filter
 from toolkit.audit_sensor import (
     Variant,
     audit_sensor,
@@ -52,6 +57,30 @@ def variants(all_rows: bool, face_mask: str = "") -> list[Variant]:
             true_mask_bound()]
 
 
+def sweep_variants(face_mask: str = "") -> list[Variant]:
+    """The default filter (the published one with a 9x9 mean pre-filter, on the face mask), the
+    published sizes on the face mask, and the published sizes with one setting changed per row:
+    the mask's threshold and dilation, the temporal median's length and the pre-filter's size;
+    the bound at the default mask dilation and at a wider one."""
+    default = replace(default_filter(), mask_model=face_mask)
+    published = replace(default, prefilter=5)
+    rows = [Variant("no filter", None),
+            Variant("default (pre-filter 9)", default),
+            Variant("published sizes (pre-filter 5)", published)]
+    for label, kw in (("mask threshold 0.3", {"mask_threshold": 0.3}),
+                      ("mask dilate 11", {"mask_dilate": 11}),
+                      ("mask dilate 15", {"mask_dilate": 15}),
+                      ("median 9", {"median": 9}),
+                      ("median 9, mask dilate 11", {"median": 9, "mask_dilate": 11}),
+                      ("pre-filter 9, median 9", {"prefilter": 9, "median": 9})):
+        rows.append(Variant(f"published sizes, {label}", replace(published, **kw)))
+    bound = true_mask_bound()
+    rows.append(bound)
+    rows.append(Variant("reference-code on the true face masks dilated 11 (bound)",
+                        replace(bound.config, mask_dilate=11), true_masks=True))
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--all", action="store_true", help="every row of Tables A.2 and A.3")
@@ -61,30 +90,36 @@ def main() -> None:
     ap.add_argument("--rows", default="", help="only the rows whose label contains one of these "
                     "comma-separated strings (the no-filter row always)")
     ap.add_argument("--face-mask", default="", help="face mask model (default: the shipped one)")
+    ap.add_argument("--sweep", action="store_true", help="face-mask settings and median lengths")
+    ap.add_argument("--people", default="9104:8", help="people scenes as SEED:SECONDS,...")
     args = ap.parse_args()
     torch.set_num_threads(1)
     work = args.work or Path(tempfile.mkdtemp(prefix="sensor-privacy-"))
     model, _ = load_checkpoint(BASE)
-    seeds = {"people": 9104, "room": 9101, "fast": 9102, "dark": 9103}
-    rows = variants(args.all, args.face_mask)
+    scenes = [(preset, seed, 8.0) for preset, seed in
+              (("room", 9101), ("fast", 9102), ("dark", 9103))]
+    people = [(int(s), float(d)) for s, d in (x.split(":") for x in args.people.split(","))]
+    scenes += [("people", seed, dur) for seed, dur in people]
+    rows = sweep_variants(args.face_mask) if args.sweep else variants(args.all, args.face_mask)
     if args.rows:
         keep = args.rows.split(",")
         rows = [r for r in rows if r.config is None or any(k in r.label for k in keep)]
     results = {}
-    for preset in args.presets.split(","):
-        seed = seeds[preset]
+    wanted = args.presets.split(",")
+    for preset, seed, duration in sorted((s for s in scenes if s[0] in wanted),
+                                         key=lambda s: wanted.index(s[0])):
         scene = work / f"{preset}{seed}"
         if not (scene / "scene.yaml").exists():
-            simulate_scene(scene, preset_config(preset, duration_s=8.0, seed=seed), txt=False)
+            simulate_scene(scene, preset_config(preset, duration_s=duration, seed=seed), txt=False)
         map_scene = None
         if preset == "people":
             map_scene = work / f"room{seed}"
             if not (map_scene / "scene.yaml").exists():
-                simulate_scene(map_scene, preset_config("room", duration_s=8.0, seed=seed), txt=False)
+                simulate_scene(map_scene, preset_config("room", duration_s=duration, seed=seed), txt=False)
         here = rows if preset == "people" else [r for r in rows if not r.true_masks]
-        res = audit_sensor(scene, model, variants=here, map_scene=map_scene, work=work / f"audit-{preset}",
-                           show_progress=False)
-        results[preset] = res
+        res = audit_sensor(scene, model, variants=here, map_scene=map_scene,
+                           work=work / f"audit-{preset}{seed}", show_progress=False)
+        results[f"{preset}{seed}"] = res
         print(f"\n{preset} (seed {seed}): {res['face_blocks']} face blocks of {res['blocks']}; map "
               f"{res['map']['num_registered']}/{res['map']['num_reference']} registered")
         print(f"  {'variant':46s} {'accuracy':>14s} {'t / R err':>14s} {'face sharp':>10s} "

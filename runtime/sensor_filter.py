@@ -130,13 +130,20 @@ class FilterConfig:
         return self.median
 
 
+# the default filter's mean pre-filter (the published code's is 5x5): on held-out `people`
+# scenes the published sizes left faces at 0.60 / 0.65 of their sharpness, and so did the true
+# face masks (0.60 / 0.63: the mask was not the limit); 9x9 gives 0.44 / 0.50 (docs/privacy.md)
+FACE_PREFILTER = 9
+
+
 def default_filter() -> FilterConfig:
     """The filter evtool applies where none is configured (``--mode sensor|joint``, a device's
-    ``--sensor-filter`` on a bundle exported without one, the demo): the published filter on
-    the learned face mask, chosen from the audit's numbers (docs/privacy.md: on held-out
-    ``people`` scenes it blurs faces to 0.60 of their sharpness and hides every face from a
-    detector, on scenes without people it touches < 1% of the pixels)."""
-    return FilterConfig(variant="reference-code", mask="faces")
+    ``--sensor-filter`` on a bundle exported without one, the demo): the published filter with a
+    9x9 mean pre-filter (:data:`FACE_PREFILTER`; the published 5x5 left faces too sharp) on the
+    learned face mask, chosen from the audit's numbers (docs/privacy.md: on two held-out
+    ``people`` scenes it blurs faces to 0.44 / 0.50 of their sharpness and a detector finds
+    one face of 90; on scenes without people it touches < 1% of the pixels)."""
+    return FilterConfig(variant="reference-code", mask="faces", prefilter=FACE_PREFILTER)
 
 
 # ---- temporal median: selection networks, pixel-parallel -----------------------------------

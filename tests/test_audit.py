@@ -109,6 +109,10 @@ def test_sensor_audit_end_to_end(people: Path, tmp_path: Path) -> None:
     # size, faces of ~8 px radius: SSIM faces 0.73, background 0.98)
     on_faces = rows["reference-code on the face mask"]
     assert on_faces["ssim_bg"] > 0.95 and on_faces["ssim_bg"] - on_faces["ssim_face"] > 0.1
+    # the default's wider mean pre-filter blurs the same faces more, the room no more
+    default = rows["default (reference-code, pre-filter 9, on the face mask)"]
+    assert default["sharpness_ratio"] < on_faces["sharpness_ratio"]
+    assert default["ssim_bg"] > 0.95
     # the bound acts on every face pixel (the true masks, dilated) and on little of the room;
     # the published filter's own mask acts on the room about as much as on the faces
     bound = rows["reference-code on the true face masks (bound)"]

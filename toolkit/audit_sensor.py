@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -47,7 +47,7 @@ from runtime.errors import EvtoolError
 from runtime.events import open_events
 from runtime.progress import progress
 from runtime.scene import load_scene
-from runtime.sensor_filter import FilterConfig, filter_block
+from runtime.sensor_filter import FilterConfig, default_filter, filter_block
 from toolkit import image_metrics as im
 from toolkit.eval_localize import build_aligned_map, score_queries
 from toolkit.models.e2vid import E2VIDRecurrent
@@ -82,6 +82,8 @@ def paper_variants(face_mask: str = "") -> list[Variant]:
         Variant("reference-code (published)", fc("reference-code")),
         Variant("reference-code on the face mask", fc("reference-code", mask="faces",
                                                       mask_model=face_mask)),
+        Variant("default (reference-code, pre-filter 9, on the face mask)",
+                replace(default_filter(), mask_model=face_mask)),
         Variant("paper on the face mask", fc("paper", mask="faces", mask_model=face_mask)),
         Variant("w/o blending", fc("no-blend")),
         Variant("w/o max reflection", fc("no-reflect")),
@@ -97,9 +99,9 @@ def paper_variants(face_mask: str = "") -> list[Variant]:
 
 def default_variants(face_mask: str = "") -> list[Variant]:
     """The reference row, the paper's formula and the published code's filter, each on its own
-    mask and on the learned face mask."""
+    mask and on the learned face mask, and evtool's default filter."""
     return [v for v in paper_variants(face_mask)
-            if v.label.startswith(("no filter", "paper", "reference"))]
+            if v.label.startswith(("no filter", "paper", "reference", "default"))]
 
 
 def face_measures(unfiltered: np.ndarray, filtered: np.ndarray, mask: np.ndarray) -> dict[str, float]:
@@ -357,7 +359,9 @@ def format_table(result: dict[str, Any]) -> list[list[str]]:
         if "faces_detected" in r:
             faces.append(f"{r['faces_detected']:.0f} ({r['faces_detected_on_mask']:.0f}), "
                          f"{r.get('detection_sharpness_ratio', float('nan')):.2f}")
-        else:
+        elif r.get("face_blocks"):  # faces to detect, and no detector installed
             faces.append("- (pip install '.[audit]')")
+        else:
+            faces.append("-")
         out.append([r["variant"], loc, errs, *faces])
     return out
