@@ -142,7 +142,7 @@ def default_filter() -> FilterConfig:
     9x9 mean pre-filter (:data:`FACE_PREFILTER`; the published 5x5 left faces too sharp) on the
     learned face mask, chosen from the audit's numbers (docs/privacy.md: on two held-out
     ``people`` scenes it blurs faces to 0.44 / 0.50 of their sharpness and a detector finds
-    one face of 90; on scenes without people it touches < 1% of the pixels)."""
+    none of their 90 faces; on scenes without people it touches 0.8–1.5% of the pixels)."""
     return FilterConfig(variant="reference-code", mask="faces", prefilter=FACE_PREFILTER)
 
 
