@@ -90,7 +90,7 @@ def main() -> None:
     ap.add_argument("--rows", default="", help="only the rows whose label contains one of these "
                     "comma-separated strings (the no-filter row always)")
     ap.add_argument("--face-mask", default="", help="face mask model (default: the shipped one)")
-    ap.add_argument("--sweep", action="store_true", help="face-mask settings and median lengths")
+    ap.add_argument("--sweep", action="store_true", help="face-mask settings, median and pre-filter sizes")
     ap.add_argument("--people", default="9104:8", help="people scenes as SEED:SECONDS,...")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -98,7 +98,10 @@ def main() -> None:
     model, _ = load_checkpoint(BASE)
     scenes = [(preset, seed, 8.0) for preset, seed in
               (("room", 9101), ("fast", 9102), ("dark", 9103))]
-    people = [(int(s), float(d)) for s, d in (x.split(":") for x in args.people.split(","))]
+    try:
+        people = [(int(s), float(d)) for s, d in (x.split(":") for x in args.people.split(","))]
+    except ValueError:
+        ap.error(f"--people takes SEED:SECONDS,... (e.g. 9104:8,9201:12), got {args.people!r}")
     scenes += [("people", seed, dur) for seed, dur in people]
     rows = sweep_variants(args.face_mask) if args.sweep else variants(args.all, args.face_mask)
     if args.rows:
