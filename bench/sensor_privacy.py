@@ -63,10 +63,10 @@ def sweep_variants(face_mask: str = "") -> list[Variant]:
     the mask's threshold and dilation, the temporal median's length and the pre-filter's size;
     the bound at the default mask dilation and at a wider one."""
     default = replace(default_filter(), mask_model=face_mask)
-    published = replace(default, prefilter=5)
+    published = FilterConfig.for_variant("reference-code", mask="faces", mask_model=face_mask)
     rows = [Variant("no filter", None),
-            Variant("default (pre-filter 9)", default),
-            Variant("published sizes (pre-filter 5)", published)]
+            Variant(f"default (pre-filter {default.prefilter})", default),
+            Variant(f"published sizes (pre-filter {published.prefilter})", published)]
     for label, kw in (("mask threshold 0.3", {"mask_threshold": 0.3}),
                       ("mask dilate 11", {"mask_dilate": 11}),
                       ("mask dilate 15", {"mask_dilate": 15}),
@@ -96,21 +96,20 @@ def main() -> None:
     torch.set_num_threads(1)
     work = args.work or Path(tempfile.mkdtemp(prefix="sensor-privacy-"))
     model, _ = load_checkpoint(BASE)
-    scenes = [(preset, seed, 8.0) for preset, seed in
-              (("room", 9101), ("fast", 9102), ("dark", 9103))]
     try:
         people = [(int(s), float(d)) for s, d in (x.split(":") for x in args.people.split(","))]
     except ValueError:
         ap.error(f"--people takes SEED:SECONDS,... (e.g. 9104:8,9201:12), got {args.people!r}")
-    scenes += [("people", seed, dur) for seed, dur in people]
+    scenes = {"room": [(9101, 8.0)], "fast": [(9102, 8.0)], "dark": [(9103, 8.0)], "people": people}
+    wanted = args.presets.split(",")
+    if unknown := set(wanted) - set(scenes):
+        ap.error(f"unknown presets {sorted(unknown)} (expected some of {', '.join(scenes)})")
     rows = sweep_variants(args.face_mask) if args.sweep else variants(args.all, args.face_mask)
     if args.rows:
         keep = args.rows.split(",")
         rows = [r for r in rows if r.config is None or any(k in r.label for k in keep)]
     results = {}
-    wanted = args.presets.split(",")
-    for preset, seed, duration in sorted((s for s in scenes if s[0] in wanted),
-                                         key=lambda s: wanted.index(s[0])):
+    for preset, seed, duration in ((p, *sd) for p in wanted for sd in scenes[p]):
         scene = work / f"{preset}{seed}"
         if not (scene / "scene.yaml").exists():
             simulate_scene(scene, preset_config(preset, duration_s=duration, seed=seed), txt=False)

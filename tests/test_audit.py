@@ -92,7 +92,7 @@ def people(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_sensor_audit_end_to_end(people: Path, tmp_path: Path) -> None:
-    from toolkit.audit_sensor import audit_sensor, default_variants, true_mask_bound
+    from toolkit.audit_sensor import DEFAULT_ROW, audit_sensor, default_variants, true_mask_bound
     from toolkit.models.checkpoint import load_checkpoint
 
     model, _ = load_checkpoint(BASE)
@@ -110,7 +110,7 @@ def test_sensor_audit_end_to_end(people: Path, tmp_path: Path) -> None:
     on_faces = rows["reference-code on the face mask"]
     assert on_faces["ssim_bg"] > 0.95 and on_faces["ssim_bg"] - on_faces["ssim_face"] > 0.1
     # the default's wider mean pre-filter blurs the same faces more, the room no more
-    default = rows["default (reference-code, pre-filter 9, on the face mask)"]
+    default = rows[DEFAULT_ROW]
     assert default["sharpness_ratio"] < on_faces["sharpness_ratio"]
     assert default["ssim_bg"] > 0.95
     # the bound acts on every face pixel (the true masks, dilated) and on little of the room;

@@ -47,7 +47,7 @@ from runtime.errors import EvtoolError
 from runtime.events import open_events
 from runtime.progress import progress
 from runtime.scene import load_scene
-from runtime.sensor_filter import FilterConfig, default_filter, filter_block
+from runtime.sensor_filter import FACE_PREFILTER, FilterConfig, default_filter, filter_block
 from toolkit import image_metrics as im
 from toolkit.eval_localize import build_aligned_map, score_queries
 from toolkit.models.e2vid import E2VIDRecurrent
@@ -72,6 +72,9 @@ def true_mask_bound(variant: str = "reference-code") -> Variant:
                    FilterConfig.for_variant(variant, mask="faces"), true_masks=True)
 
 
+DEFAULT_ROW = f"default (reference-code, pre-filter {FACE_PREFILTER}, on the face mask)"
+
+
 def paper_variants(face_mask: str = "") -> list[Variant]:
     """The rows of Tables sensor_eval (a), A.2 and A.3, plus the published code's filter, on
     its own mask and on the learned face mask (``face_mask``: its ONNX; "" the shipped one)."""
@@ -82,8 +85,7 @@ def paper_variants(face_mask: str = "") -> list[Variant]:
         Variant("reference-code (published)", fc("reference-code")),
         Variant("reference-code on the face mask", fc("reference-code", mask="faces",
                                                       mask_model=face_mask)),
-        Variant("default (reference-code, pre-filter 9, on the face mask)",
-                replace(default_filter(), mask_model=face_mask)),
+        Variant(DEFAULT_ROW, replace(default_filter(), mask_model=face_mask)),
         Variant("paper on the face mask", fc("paper", mask="faces", mask_model=face_mask)),
         Variant("w/o blending", fc("no-blend")),
         Variant("w/o max reflection", fc("no-reflect")),
