@@ -86,7 +86,7 @@ class AttackConfig:
 
 ATTACK_PRESETS: dict[str, AttackConfig] = {
     "quick": AttackConfig(),
-    "tiny": AttackConfig(inversion_steps=60, reverse_steps=60, crop=32, windows=4,
+    "tiny": AttackConfig(inversion_steps=200, reverse_steps=60, crop=32, windows=4,
                          held_out_blocks=6),
 }
 
@@ -197,7 +197,13 @@ def _cosine(opt: torch.optim.Optimizer, step: int, total: int, base: list[float]
 
 def train_inversion(public: E2VIDRecurrent, split: Split, data: Sequences, cfg: AttackConfig,
                     seed: int, show_progress: bool | None = None) -> InversionNet:
-    """G_Φ on public data: the public front's activations -> the voxels they came from."""
+    """G_Φ on public data: the public front's activations -> the voxels they came from.
+
+    Squared error, not L1: about 90% of the normalised voxels are exactly zero, so the L1
+    optimum where the front leaves any doubt is the median, zero; trained with L1, G_Φ output
+    a flat zero grid even from the public base's own activations (voxel error 1.000 of the
+    zero grid's, F_Θ of it correlating −0.06 with F_Θ(E), 240×180, 600 steps). The mean keeps
+    the events (correlation 0.96 on the same blocks; docs/privacy.md)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     lo, hi = split.bounds("front")
@@ -214,7 +220,7 @@ def train_inversion(public: E2VIDRecurrent, split: Split, data: Sequences, cfg: 
             x = vox.reshape(-1, *vox.shape[2:])  # windows are independent here
             with torch.no_grad():
                 act = run_layers(public, lo, hi, x, {}, {})
-            loss = (g(act) - x).abs().mean()
+            loss = (g(act) - x).square().mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
