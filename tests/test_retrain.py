@@ -78,6 +78,16 @@ def test_watermark_secret_and_ablation(runs: dict[str, Path], data: dict[str, Pa
     for name in ("watermark.npy", "model.safetensors", "train_state.pt", "checkpoints/epoch_001.safetensors"):
         assert stat.S_IMODE((runs["full"] / name).stat().st_mode) == 0o600, name
     assert load_run_watermark(runs["no_wm"]) is None  # nothing secret to export
+    # ... yet it is a private run: the network modes take it (a zero watermark), not a checkpoint
+    from runtime.blocks import BlockSpec
+    from toolkit.reference_map import load_mode_model, mode_settings
+
+    _, zero, _ = load_mode_model(runs["no_wm"])
+    assert zero is not None and zero.shape == wm.shape and not zero.any()
+    assert mode_settings("network", BlockSpec(), zero)[1] is zero
+    _, none, _ = load_mode_model(data["base"])
+    with pytest.raises(EvtoolError, match="needs a retrain run"):
+        mode_settings("network", BlockSpec(), none)
     # the watermark comes from os.urandom: two draws differ; only the test helper is reproducible
     from runtime.watermark import make_test_watermark, make_watermark
 

@@ -197,8 +197,10 @@ def make_map(scene: Path, ref: Images, out: str | Path, matcher: str = DEFAULT_M
 def load_mode_model(source: Path | None, *, allow_unsafe: bool = False
                     ) -> tuple[E2VIDRecurrent | None, np.ndarray | None, BlockSpec | None]:
     """A checkpoint or retrain run for the protection modes: the network, the run's watermark
-    (None for a checkpoint) and the block settings it was trained with (a run's, else None for
-    the defaults). ``None`` in, ``None`` out (the intensity baseline needs no network)."""
+    (None for a checkpoint; zeros for a run trained without one, ``--no-watermark``, so that
+    the network modes still know it is a private run) and the block settings it was trained
+    with (a run's, else None for the defaults). ``None`` in, ``None`` out (the intensity
+    baseline needs no network)."""
     if source is None:
         return None, None, None
     from toolkit.models.checkpoint import load_checkpoint, load_run, load_run_config, load_run_watermark
@@ -206,8 +208,13 @@ def load_mode_model(source: Path | None, *, allow_unsafe: bool = False
     if not source.is_dir():
         return load_checkpoint(source, allow_unsafe=allow_unsafe)[0], None, None
     model, _ = load_run(source, allow_unsafe=allow_unsafe)
-    blocks = load_run_config(source).get("blocks") if (source / "config.yaml").is_file() else None
-    return model, load_run_watermark(source), BlockSpec.from_manifest(blocks) if blocks else None
+    conf = load_run_config(source) if (source / "config.yaml").is_file() else {}
+    blocks = conf.get("blocks")
+    wm = load_run_watermark(source)
+    if wm is None and conf.get("retrain", {}).get("watermark") is False:
+        width, height = (int(v) for v in conf["sensor"])
+        wm = np.zeros((model.cfg.num_bins, height, width), np.float32)
+    return model, wm, BlockSpec.from_manifest(blocks) if blocks else None
 
 
 def map_scene(scene: str | Path, out: str | Path, *, model: Path | None = None, mode: str = "none",
