@@ -157,7 +157,7 @@ def test_network_audit_attacks_work_on_the_unprotected_base(rooms: dict[str, Pat
     assert vanilla["swap"]["mae"] < 0.5 * const["mae"] and vanilla["swap"]["corr"] > 0.8
     assert vanilla["validated"]["swap"]
     # G_Φ inverts the public front: its voxels through F_Θ keep the view (an L1-trained G_Φ
-    # output a flat zero grid here, scoring as the constant image)
+    # output a flat zero grid at 240x180, scoring like the constant image)
     assert vanilla["inversion"]["mae"] < const["mae"] and vanilla["inversion"]["corr"] > 0.5
     assert vanilla["validated"]["inversion"]
     assert not vanilla["effective"]  # an unprotected network is not a protection

@@ -16,7 +16,8 @@ F_Θ(E), next to two references that make the numbers readable:
 Attacks (each trained on public data only):
 
 1. **frontal inversion**: a small UNet G_Φ regresses the voxel grid from the *public* front's
-   activations F¹_Θ(E); applied to the client's activations, its voxels go through F_Θ;
+   activations F¹_Θ(E) (squared error); applied to the client's activations, its voxels go
+   through F_Θ;
 2. **weight swapping**: every combination the server can compute from what it receives: the
    private middle's first layers up to a cut, public layers after it (cut at the middle's start =
    public middle and rear; at its end = private middle, public rear). The device's skip from the
