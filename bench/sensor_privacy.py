@@ -31,6 +31,7 @@ import torch
 
 from runtime.sensor_filter import FilterConfig, default_filter
 from toolkit.audit_sensor import (
+    DEFAULT_ROW,
     Variant,
     audit_sensor,
     default_variants,
@@ -65,7 +66,7 @@ def sweep_variants(face_mask: str = "") -> list[Variant]:
     default = replace(default_filter(), mask_model=face_mask)
     published = FilterConfig.for_variant("reference-code", mask="faces", mask_model=face_mask)
     rows = [Variant("no filter", None),
-            Variant(f"default (pre-filter {default.prefilter})", default),
+            Variant(DEFAULT_ROW, default),
             Variant(f"published sizes (pre-filter {published.prefilter})", published)]
     for label, kw in (("mask threshold 0.3", {"mask_threshold": 0.3}),
                       ("mask dilate 11", {"mask_dilate": 11}),

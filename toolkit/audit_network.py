@@ -200,11 +200,10 @@ def train_inversion(public: E2VIDRecurrent, split: Split, data: Sequences, cfg: 
                     seed: int, show_progress: bool | None = None) -> InversionNet:
     """G_Φ on public data: the public front's activations -> the voxels they came from.
 
-    Squared error, not L1: about 90% of the normalised voxels are exactly zero, so the L1
-    optimum where the front leaves any doubt is the median, zero; trained with L1, G_Φ output
-    a flat zero grid even from the public base's own activations (voxel error 1.000 of the
-    zero grid's, F_Θ of it correlating −0.06 with F_Θ(E), 240×180, 600 steps). The mean keeps
-    the events (correlation 0.96 on the same blocks; docs/privacy.md)."""
+    Squared error, not L1: most normalised voxels are exactly zero, so the L1 optimum where the
+    front leaves any doubt is the median, zero; trained with L1, G_Φ output the zero grid even
+    from the public base's own activations (the quick audit's vanilla inversion correlated
+    −0.03 with F_Θ(E) at 240×180). The mean keeps the events (0.96; docs/privacy.md)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     lo, hi = split.bounds("front")
