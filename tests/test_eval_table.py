@@ -8,7 +8,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
+from runtime.errors import EvtoolError
 from toolkit.eval_table import Cell, bootstrap_interval, to_markdown
 
 
@@ -91,3 +93,43 @@ def test_table_end_to_end_on_a_small_scene(tmp_path: Path) -> None:
         assert json.dumps(again["cells"]) == json.dumps(report["cells"])
     finally:
         del eval_table.TABLES["test"]
+
+
+def _fake_scene(path: Path, preset: str, payload: bytes) -> Path:
+    path.mkdir(parents=True)
+    (path / "scene.yaml").write_text(yaml.safe_dump({"config": {"preset": preset}}))
+    (path / "events.bin").write_bytes(payload)
+    return path
+
+
+def test_runs_are_used_only_on_their_own_room(tmp_path: Path) -> None:
+    pytest.importorskip("torch")
+    from tests.conftest import REPO
+    from toolkit.eval_table import Network, TableRunner, runs_by_scene
+    from toolkit.models.checkpoint import RUN_CONFIG, load_checkpoint
+
+    a = _fake_scene(tmp_path / "room-a", "room", b"a")
+    b = _fake_scene(tmp_path / "room-b", "room", b"b")
+    copy = _fake_scene(tmp_path / "elsewhere" / "room-a", "room", b"a")  # a's content, moved
+
+    def run(name: str, scene: Path) -> Path:
+        (tmp_path / name).mkdir()
+        (tmp_path / name / RUN_CONFIG).write_text(yaml.safe_dump({"scene": str(scene),
+                                                                  "retrain": {}}))
+        return tmp_path / name
+
+    ra, rcopy = run("run-a", a), run("run-copy", copy)
+    assert runs_by_scene([a, b], [ra]) == {a: ra}
+    assert runs_by_scene([b, a], [rcopy]) == {a: rcopy}  # matched by content
+    with pytest.raises(EvtoolError, match="not among the table's scenes"):
+        runs_by_scene([b], [ra])
+    with pytest.raises(EvtoolError, match="both runs of"):
+        runs_by_scene([a, b], [ra, rcopy])
+
+    net = load_checkpoint(REPO / "models" / "base-small.safetensors")[0].eval()
+    r = TableRunner(tmp_path / "work", Network(net), {a: Network(net)})
+    assert r.available("network") and r.available("joint", a)
+    assert not r.available("network", b) and r.available("none", b)
+    with pytest.raises(EvtoolError, match="needs that room's retrain run"):
+        r.images(b, "network")
+    assert not TableRunner(tmp_path / "work", Network(net)).available("network")

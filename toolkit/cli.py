@@ -573,8 +573,9 @@ def eval_localize(
 def eval_table(
     scenes: Annotated[list[Path], typer.Argument(help="Scene directories (several seeds per condition).")],
     model: Annotated[Path, typer.Option("--model", help="The public network (checkpoint).")],
-    run: Annotated[Path | None, typer.Option(
-        "--run", help="Retrain run for the network / joint rows (else: not run).")] = None,
+    run: Annotated[list[Path] | None, typer.Option(
+        "--run", help="Retrain run for the network / joint rows, used on the scene it was trained "
+                      "on (repeat: one per room; else: not run).")] = None,
     tables: Annotated[str, typer.Option(help="Which of the paper's tables: b, c, a.")] = "b,c,a",
     work: Annotated[Path, typer.Option(
         "--work", help="Cache of images, maps and scores (reused by content).")] = Path("eval-table"),
@@ -584,19 +585,19 @@ def eval_table(
 ) -> None:
     """The paper's localization tables (loc_eval a, b, c) with 95% intervals over queries and
     scenes."""
-    from toolkit.eval_table import Network, TableRunner, run_table, to_markdown
+    from toolkit.eval_table import Network, TableRunner, run_table, runs_by_scene, to_markdown
     from toolkit.reference_map import load_mode_model
 
     net, _, spec = load_mode_model(model, allow_unsafe=unsafe_load)
     assert net is not None
-    private = None
-    if run is not None:
-        pnet, wm, pspec = load_mode_model(run, allow_unsafe=unsafe_load)
+    private = {}
+    for scene, r in runs_by_scene(scenes, run or []).items():
+        pnet, wm, pspec = load_mode_model(r, allow_unsafe=unsafe_load)
         if wm is None:
-            raise EvtoolError(f"{run}: not a retrain run (no watermark): --run takes `evtool "
+            raise EvtoolError(f"{r}: not a retrain run (no watermark): --run takes `evtool "
                               "retrain`'s output directory")
         assert pnet is not None
-        private = Network(pnet, wm, pspec)
+        private[scene] = Network(pnet, wm, pspec)
     runner = TableRunner(work, Network(net, None, spec), private)
     report = run_table(scenes, runner, [t.strip() for t in tables.split(",") if t.strip()])
     text = to_markdown(report)

@@ -4,8 +4,10 @@ with 95% intervals.
 Tables (paper, Table loc_eval):
 
 - (b) events against an intensity camera: ``intensity`` (the scene's frames) and ``none``;
-- (c) the protection modes ``none`` / ``sensor`` / ``network`` / ``joint`` (the last two from a
-  retrain run, ``--run``; without one their cells say "not run");
+- (c) the protection modes ``none`` / ``sensor`` / ``network`` / ``joint`` (the last two from
+  retrain runs, ``--run``, one per room: a run is used only on the scene it was trained on,
+  :func:`runs_by_scene`; a scene without one adds nothing to those cells, and a condition with
+  none says "not run");
 - (a) structure-based baselines through the same map-and-localize path: the binary event
   image, the timestamp image and direct integration (:data:`toolkit.baselines.REPRESENTATIONS`),
   next to the reconstruction (``none``).
@@ -46,6 +48,7 @@ from runtime.face_mask import model_path as face_mask_path
 from runtime.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE, DEFAULT_MIN_INLIERS, MapInfo
 from toolkit.baselines import REPRESENTATIONS, Representation
 from toolkit.eval_localize import AlignedMap, align_map, score_queries
+from toolkit.models.checkpoint import load_run_config
 from toolkit.models.e2vid import E2VIDRecurrent
 from toolkit.reference_map import EventImages, Images, evenly_spaced, frame_images, make_map
 
@@ -178,6 +181,36 @@ def scene_condition(scene: Path) -> str:
     return scene.name
 
 
+def runs_by_scene(scenes: Sequence[Path], runs: Sequence[Path]) -> dict[Path, Path]:
+    """Each retrain run under the table scene it was trained on (its ``config.yaml``'s scene:
+    the same path, or a scene with the same content when the run's path is another copy).
+
+    A private network is retrained per room, so a run on any other scene would score a network
+    outside the paper's protocol: a run whose scene is not in the table is an error, as are two
+    runs of one scene."""
+    by_path = {Path(s).resolve(): Path(s) for s in scenes}
+    digests: dict[Path, str] = {}
+    out: dict[Path, Path] = {}
+    for run in runs:
+        recorded = Path(str(load_run_config(run).get("scene", "")))
+        scene = by_path.get(recorded.resolve())
+        if scene is None and recorded.is_dir():
+            d = scene_digest(recorded)
+            for s in scenes:
+                if Path(s) not in digests:
+                    digests[Path(s)] = scene_digest(Path(s))
+                if digests[Path(s)] == d:
+                    scene = Path(s)
+                    break
+        if scene is None:
+            raise EvtoolError(f"{run} was retrained on {recorded}, which is not among the table's "
+                              "scenes (a private network belongs to its room)")
+        if scene in out:
+            raise EvtoolError(f"{out[scene]} and {run} are both runs of {scene}: pass one")
+        out[scene] = Path(run)
+    return out
+
+
 # ---- the runner --------------------------------------------------------------------------
 
 
@@ -206,14 +239,16 @@ class Network:
 class TableRunner:
     """Images, maps and scores per (scene, method), each cached under ``work`` by content."""
 
-    def __init__(self, work: Path, public: Network, private: Network | None = None, *,
+    def __init__(self, work: Path, public: Network, private: dict[Path, Network] | None = None, *,
                  fraction: float = 0.7, stride: int = 3, max_reference: int = DEFAULT_MAX_REFERENCE,
                  matcher: str = DEFAULT_MATCHER,
                  representations: dict[str, Representation] | None = None) -> None:
         self.work = Path(work)
         for d in ("refs", "queries", "maps", "results"):
             (self.work / d).mkdir(parents=True, exist_ok=True)
-        self.public, self.private = public, private
+        self.public = public
+        # the private network of each room, keyed by its scene's resolved path
+        self.private = {Path(k).resolve(): v for k, v in (private or {}).items()}
         self.fraction, self.stride, self.max_reference = fraction, stride, max_reference
         self.matcher = matcher
         self.representations = {**REPRESENTATIONS, **(representations or {})}
@@ -222,11 +257,15 @@ class TableRunner:
         self.timings: dict[str, float] = {"images_s": 0.0, "maps_s": 0.0, "scoring_s": 0.0}
         self.built = {"refs": 0, "queries": 0, "maps": 0, "results": 0}
 
-    def available(self, method: str) -> bool:
+    def available(self, method: str, scene: Path | None = None) -> bool:
+        """Whether ``method`` can run on ``scene`` (on some scene, when None): the private rows
+        only where that room has its run."""
         m = METHODS.get(method)
         if m is None:
             return method in self.representations
-        return m.source != "private" or self.private is not None
+        if m.source != "private":
+            return True
+        return bool(self.private) if scene is None else Path(scene).resolve() in self.private
 
     def _scene_key(self, scene: Path) -> str:
         if scene not in self._scene_keys:
@@ -238,13 +277,13 @@ class TableRunner:
             self._net_keys[id(net)] = model_digest(net.model, net.watermark)
         return self._net_keys[id(net)]
 
-    def _event_images(self, method: str) -> tuple[EventImages, str]:
+    def _event_images(self, method: str, scene: Path) -> tuple[EventImages, str]:
         m = METHODS.get(method, Method(method, method, "representation"))
         if m.source == "representation":
             return EventImages(None, "none", representation=self.representations[method]), method
-        net = self.private if m.source == "private" else self.public
+        net = self.private.get(Path(scene).resolve()) if m.source == "private" else self.public
         if net is None:
-            raise EvtoolError(f"row {method!r} needs a retrain run (--run)")
+            raise EvtoolError(f"row {method!r} on {scene} needs that room's retrain run (--run)")
         ei = EventImages(net.model, m.mode, net.watermark, net.spec)
         return ei, self._net_key(net)
 
@@ -267,7 +306,7 @@ class TableRunner:
                 self.built["refs"] += 1
                 self.built["queries"] += 1
         else:
-            ei, source_key = self._event_images(method)
+            ei, source_key = self._event_images(method, scene)
             qry_step = ei.spec
             ref_step = qry_step if ei.filter_reference else qry_step.with_filter(None)
             filt = qry_step.sensor_filter  # a learned face mask is keyed by its content
@@ -354,7 +393,7 @@ def run_table(scenes: Iterable[Path], runner: TableRunner, tables: Sequence[str]
     cells = {(m, c): Cell(m, c) for m in methods for c in conditions}
     per_scene: list[dict[str, Any]] = []
     t0 = time.perf_counter()
-    todo = [(s, m) for s in scenes for m in methods if runner.available(m)]
+    todo = [(s, m) for s in scenes for m in methods if runner.available(m, s)]
     with progress("eval table", total=len(todo), unit="cells", enabled=progress_enabled) as bar:
         for scene, method in todo:
             res = runner.scene_result(scene, method)
@@ -366,7 +405,9 @@ def run_table(scenes: Iterable[Path], runner: TableRunner, tables: Sequence[str]
             bar.advance()
     return {"tables": {t: {"title": TABLES[t][0], "methods": list(TABLES[t][1])} for t in tables},
             "conditions": conditions,
-            "cells": [cells[k].summary() | {"available": runner.available(k[0])} for k in cells],
+            "cells": [cells[(m, c)].summary()
+                      | {"available": any(runner.available(m, s) for s in scenes
+                                          if scene_condition(s) == c)} for m, c in cells],
             "per_scene": per_scene, "seconds": round(time.perf_counter() - t0, 1),
             "timings": {k: round(v, 1) for k, v in runner.timings.items()},
             "built": dict(runner.built),
