@@ -184,3 +184,21 @@ def test_a_subset_of_attacks_is_reported_as_such() -> None:
     assert not table[1]["effective"] and "not a full audit" in table[1]["why_not"][-1]
     rows = format_table({"reference": {"constant": const}, "rows": table})
     assert rows[2][3] == "not run" and rows[2][5] == "0.300 / 0.05"
+
+
+def test_attacker_noise_is_a_fixed_pattern_per_sample() -> None:
+    torch = pytest.importorskip("torch")
+    from toolkit.audit_network import attack_config, with_attacker_noise
+
+    vox = torch.zeros(6, 3, 5, 32, 32)  # [T, N, B, h, w]
+    rng = np.random.default_rng(0)
+    assert with_attacker_noise(vox, rng, 0.0) is vox
+    noisy = with_attacker_noise(vox, rng, 0.5)
+    assert noisy.shape == vox.shape and vox.abs().max() == 0  # the input is not modified
+    # the same pattern in every window (the device's watermark does not change over time) ...
+    assert torch.equal(noisy[0], noisy[5])
+    # ... a different one per sample, at the requested scale
+    assert not torch.equal(noisy[0, 0], noisy[0, 1])
+    assert abs(float(noisy[0].std()) - 0.5) < 0.02
+    assert attack_config("tiny", attacker_noise=1.0).attacker_noise == 1.0
+    assert attack_config("quick").attacker_noise == 0.0

@@ -27,6 +27,8 @@ Attacks (each trained on public data only):
    initialised to F²_Θ' and fine-tuned (the paper found fine-tuning stronger), on public data
    without the watermark, to match F_Θ; the client's activations are decoded through the trained
    middle and rear (and, as a second try, through the untouched F²_Θ' and the trained rear).
+   ``attacker_noise`` (``--attacker-noise``) makes it an attacker who knows the recipe: it adds
+   its own N(0, σ²) pattern to its training voxels, as the device adds its secret one.
 
 Rows (paper Table network_eval): ``vanilla`` (Θ' = Θ: the public base split without any
 protection, which also validates that each attack works), then each retrain run given, labelled
@@ -82,6 +84,9 @@ class AttackConfig:
     seeds: int = 1  # attacker seeds: every attack is trained this many times, the strongest kept
     held_out_blocks: int = 24  # held-out room blocks scored (evenly spaced)
     reference_fraction: float | None = None  # None: the run's (the room's training part)
+    # std of the attacker's own noise on its training voxels in reverse engineering (0: the
+    # paper's attacker, without a watermark); one who knows the recipe adds N(0, σ²) like it
+    attacker_noise: float = 0.0
     attacks: tuple[str, ...] = ("inversion", "swap", "reverse")  # which to run (ATTACKS)
 
 
@@ -190,6 +195,15 @@ def _crops(data: Sequences, rng: np.random.Generator, n: int, crop: int, windows
     return torch.from_numpy(vox), torch.from_numpy(tea)
 
 
+def with_attacker_noise(vox: Tensor, rng: np.random.Generator, std: float) -> Tensor:
+    """``vox`` [T, N, B, h, w] plus the attacker's stand-in for a watermark: N(0, std²) per
+    sample, the same in every window, as the device's watermark is (``std`` 0: unchanged)."""
+    if std <= 0:
+        return vox
+    noise = rng.standard_normal((1, *vox.shape[1:]), dtype=np.float32) * np.float32(std)
+    return vox + torch.from_numpy(noise)
+
+
 def _cosine(opt: torch.optim.Optimizer, step: int, total: int, base: list[float]) -> None:
     f = 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * step / max(1, total)))
     for g, lr in zip(opt.param_groups, base, strict=True):
@@ -232,7 +246,8 @@ def train_reverse(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Split,
                   cfg: AttackConfig, seed: int, show_progress: bool | None = None) -> E2VIDRecurrent:
     """A network whose middle starts at F²_Θ' (fine-tuned) and whose front and rear start at
     random, trained on public data without the watermark to match F_Θ; the head skip is dropped
-    between front and middle, as it is at attack time."""
+    between front and middle, as it is at attack time. With ``cfg.attacker_noise`` the attacker
+    trains on its own noise of that scale instead (it knows the recipe, not the watermark)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     ls = layers(public)
@@ -253,6 +268,7 @@ def train_reverse(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Split,
         for step in range(cfg.reverse_steps):
             _cosine(opt, step, cfg.reverse_steps, [cfg.lr, cfg.middle_lr])
             vox, tea = _crops(data, rng, cfg.batch_size, cfg.crop, cfg.windows)
+            vox = with_attacker_noise(vox, rng, cfg.attacker_noise)
             states: dict[int, tuple[Tensor, ...]] = {}
             loss = vox.new_zeros(())
             for t in range(vox.shape[0]):

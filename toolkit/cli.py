@@ -735,6 +735,10 @@ def audit_network_cmd(
     attacks: Annotated[str | None, typer.Option(
         help="Comma-separated subset of inversion,swap,reverse (default: all three; a subset is "
              "never reported effective).")] = None,
+    attacker_noise: Annotated[float | None, typer.Option(
+        min=0.0, help="Reverse engineering trains on the attacker's own N(0, σ²) noise of this std "
+                      "(an attacker who knows the recipe, not the watermark; default 0: the "
+                      "paper's attacker).")] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the results as JSON.")] = None,
     figures: Annotated[Path | None, typer.Option(help="Save example images per attack here.")] = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
@@ -743,7 +747,7 @@ def audit_network_cmd(
     from toolkit.audit_network import attack_config, audit_network, format_table
 
     chosen = None if attacks is None else tuple(a.strip() for a in attacks.split(",") if a.strip())
-    cfg = attack_config(preset, **_given(seeds=seeds, attacks=chosen))
+    cfg = attack_config(preset, **_given(seeds=seeds, attacks=chosen, attacker_noise=attacker_noise))
     res = audit_network(runs, public, base=base, cfg=cfg,
                         figures=figures, allow_unsafe=unsafe_load)
     if json_out is not None:
