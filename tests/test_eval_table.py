@@ -125,6 +125,10 @@ def test_runs_are_used_only_on_their_own_room(tmp_path: Path) -> None:
         runs_by_scene([b], [ra])
     with pytest.raises(EvtoolError, match="both runs of"):
         runs_by_scene([a, b], [ra, rcopy])
+    (tmp_path / "run-none").mkdir()
+    (tmp_path / "run-none" / RUN_CONFIG).write_text(yaml.safe_dump({"retrain": {}}))
+    with pytest.raises(EvtoolError, match="names no scene"):
+        runs_by_scene([a], [tmp_path / "run-none"])
 
     net = load_checkpoint(REPO / "models" / "base-small.safetensors")[0].eval()
     r = TableRunner(tmp_path / "work", Network(net), {a: Network(net)})

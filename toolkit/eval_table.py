@@ -48,7 +48,7 @@ from runtime.face_mask import model_path as face_mask_path
 from runtime.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE, DEFAULT_MIN_INLIERS, MapInfo
 from toolkit.baselines import REPRESENTATIONS, Representation
 from toolkit.eval_localize import AlignedMap, align_map, score_queries
-from toolkit.models.checkpoint import load_run_config
+from toolkit.models.checkpoint import RUN_CONFIG, load_run_config
 from toolkit.models.e2vid import E2VIDRecurrent
 from toolkit.reference_map import EventImages, Images, evenly_spaced, frame_images, make_map
 
@@ -192,7 +192,10 @@ def runs_by_scene(scenes: Sequence[Path], runs: Sequence[Path]) -> dict[Path, Pa
     digests: dict[Path, str] = {}
     out: dict[Path, Path] = {}
     for run in runs:
-        recorded = Path(str(load_run_config(run).get("scene", "")))
+        named = load_run_config(run).get("scene")
+        if not named:
+            raise EvtoolError(f"{run}: its {RUN_CONFIG} names no scene")
+        recorded = Path(str(named))
         scene = by_path.get(recorded.resolve())
         if scene is None and recorded.is_dir():
             d = scene_digest(recorded)
