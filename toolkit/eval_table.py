@@ -29,6 +29,7 @@ table with one more row) recomputes only what is new.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -189,7 +190,7 @@ def runs_by_scene(scenes: Sequence[Path], runs: Sequence[Path]) -> dict[Path, Pa
     outside the paper's protocol: a run whose scene is not in the table is an error, as are two
     runs of one scene."""
     by_path = {Path(s).resolve(): Path(s) for s in scenes}
-    digests: dict[Path, str] = {}
+    digest = functools.cache(scene_digest)  # each scene hashed at most once
     out: dict[Path, Path] = {}
     for run in runs:
         named = load_run_config(run).get("scene")
@@ -197,14 +198,8 @@ def runs_by_scene(scenes: Sequence[Path], runs: Sequence[Path]) -> dict[Path, Pa
             raise EvtoolError(f"{run}: its {RUN_CONFIG} names no scene")
         recorded = Path(str(named))
         scene = by_path.get(recorded.resolve())
-        if scene is None and recorded.is_dir():
-            d = scene_digest(recorded)
-            for s in scenes:
-                if Path(s) not in digests:
-                    digests[Path(s)] = scene_digest(Path(s))
-                if digests[Path(s)] == d:
-                    scene = Path(s)
-                    break
+        if scene is None and recorded.is_dir():  # a copy of a table scene, by content
+            scene = next((Path(s) for s in scenes if digest(Path(s)) == digest(recorded)), None)
         if scene is None:
             raise EvtoolError(f"{run} was retrained on {recorded}, which is not among the table's "
                               "scenes (a private network belongs to its room)")
@@ -391,16 +386,18 @@ def run_table(scenes: Iterable[Path], runner: TableRunner, tables: Sequence[str]
         if t not in TABLES:
             raise EvtoolError(f"unknown table {t!r} (expected some of {', '.join(TABLES)})")
     methods = list(dict.fromkeys(m for t in tables for m in TABLES[t][1]))
-    conditions = list(dict.fromkeys(scene_condition(s) for s in scenes))
+    condition = {s: scene_condition(s) for s in scenes}
+    conditions = list(dict.fromkeys(condition.values()))
     conditions.sort(key=lambda c: list(CONDITIONS).index(c) if c in CONDITIONS else len(CONDITIONS))
     cells = {(m, c): Cell(m, c) for m in methods for c in conditions}
     per_scene: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     todo = [(s, m) for s in scenes for m in methods if runner.available(m, s)]
+    runnable = {(m, condition[s]) for s, m in todo}  # a cell with none of its scenes: "not run"
     with progress("eval table", total=len(todo), unit="cells", enabled=progress_enabled) as bar:
         for scene, method in todo:
             res = runner.scene_result(scene, method)
-            cell = cells[(method, scene_condition(scene))]
+            cell = cells[(method, condition[scene])]
             cell.scenes.append(scene.name)
             cell.per_scene.append(res["queries"])
             per_scene.append({k: v for k, v in res.items() if k not in ("queries",
@@ -408,9 +405,7 @@ def run_table(scenes: Iterable[Path], runner: TableRunner, tables: Sequence[str]
             bar.advance()
     return {"tables": {t: {"title": TABLES[t][0], "methods": list(TABLES[t][1])} for t in tables},
             "conditions": conditions,
-            "cells": [cells[(m, c)].summary()
-                      | {"available": any(runner.available(m, s) for s in scenes
-                                          if scene_condition(s) == c)} for m, c in cells],
+            "cells": [cells[k].summary() | {"available": k in runnable} for k in cells],
             "per_scene": per_scene, "seconds": round(time.perf_counter() - t0, 1),
             "timings": {k: round(v, 1) for k, v in runner.timings.items()},
             "built": dict(runner.built),
