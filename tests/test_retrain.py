@@ -110,12 +110,14 @@ def test_training_seed_does_not_fix_the_watermark(data: dict[str, Path]) -> None
     assert wa is not None and wb is not None and not np.array_equal(wa, wb)
 
 
-@pytest.mark.parametrize("rev_weight", [0.0, 1.0])
-def test_resume_after_interruption_gives_the_same_weights(data: dict[str, Path], rev_weight: float) -> None:
+@pytest.mark.parametrize(("rev_weight", "rev_loss"), [(0.0, "sharpness"), (1.0, "sharpness"), (1.0, "corr")])
+def test_resume_after_interruption_gives_the_same_weights(data: dict[str, Path], rev_weight: float,
+                                                          rev_loss: str) -> None:
     import stat
 
-    cfg = retrain_config("tiny", seed=1, test_watermark_seed=1, epochs=2, rev_weight=rev_weight)
-    a, b = data["tmp"] / f"resume-a{rev_weight}", data["tmp"] / f"resume-b{rev_weight}"
+    cfg = retrain_config("tiny", seed=1, test_watermark_seed=1, epochs=2, rev_weight=rev_weight,
+                         rev_loss=rev_loss)
+    a, b = data["tmp"] / f"resume-a{rev_weight}{rev_loss}", data["tmp"] / f"resume-b{rev_weight}{rev_loss}"
     retrain(data["scene"], data["base"], a, cfg, show_progress=False)
     retrain(data["scene"], data["base"], b, cfg, show_progress=False, stop_after_steps=5)  # mid-epoch 2
     assert len(_log(b)) == 1
@@ -128,6 +130,9 @@ def test_resume_after_interruption_gives_the_same_weights(data: dict[str, Path],
     if rev_weight:  # the learned rear R_ψ resumes too (bit-exact weights above need it), kept 0600
         assert "rear" in state and stat.S_IMODE((b / "train_state.pt").stat().st_mode) == 0o600
         assert all(e["rev"] > 0 and e["rear_fit"] > 0 for e in _log(a))  # both terms logged
+        if rev_loss == "corr":  # a squared correlation, resumed with its setting
+            assert all(e["rev"] <= 1 for e in _log(a))
+            assert "rev_loss: corr" in (b / "config.yaml").read_text()
     else:
         assert "rear" not in state
     with pytest.raises(EvtoolError, match="already holds a run"):
@@ -162,6 +167,28 @@ def test_bad_inputs_fail_up_front(data: dict[str, Path]) -> None:
         retrain(short, data["base"], data["tmp"] / "bad2", retrain_config("tiny"))
     with pytest.raises(EvtoolError, match="unknown preset"):
         retrain_config("huge")
+    with pytest.raises(EvtoolError, match="--rev-loss"):
+        retrain_config("tiny", rev_loss="blur")
+
+
+def test_training_correlation_is_the_audits_measure() -> None:
+    """The learned rear's ``corr`` term penalises what the audit scores: the Pearson correlation
+    of toolkit.image_metrics, per sample, 0 for a flat image, with a finite gradient."""
+    from toolkit.image_metrics import correlation as audit_corr
+    from toolkit.losses import correlation
+
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.rand(3, 1, 16, 20, generator=g), torch.rand(3, 1, 16, 20, generator=g)
+    a[1] = 0.7 * b[1] + 0.3 * a[1]  # strongly correlated
+    a[2] = 0.5  # flat
+    a.requires_grad_(True)
+    r = correlation(a, b)
+    want = [audit_corr(x[0].detach().numpy(), y[0].numpy()) for x, y in zip(a, b, strict=True)]
+    assert r.shape == (3,) and np.allclose(r.detach().numpy(), want, atol=1e-4)
+    v = r.detach()
+    assert float(v[1]) > 0.8 and abs(float(v[0])) < 0.2 and float(v[2]) == 0.0
+    (r ** 2).sum().backward()
+    assert a.grad is not None and torch.isfinite(a.grad).all()
 
 
 def test_cli_exports_a_run_at_its_own_size_and_the_client_takes_the_bundles(

@@ -484,6 +484,9 @@ def retrain(
     rev_weight: Annotated[float | None, typer.Option(
         "--rev-weight", min=0.0,
         help="Learned-rear term against reverse engineering (0: off; docs/privacy.md).")] = None,
+    rev_loss: Annotated[str | None, typer.Option(
+        "--rev-loss", help="What the learned-rear term penalises: sharpness (as L_adv) | corr "
+                           "(squared correlation with F_Θ(E)).")] = None,
     distance: Annotated[str | None, typer.Option(help="l1ssim | lpips")] = None,
     no_adv: Annotated[bool, typer.Option("--no-adv", help="Ablation: no adversarial loss.")] = False,
     no_watermark: Annotated[bool, typer.Option("--no-watermark", help="Ablation: no watermark.")] = False,
@@ -504,6 +507,7 @@ def retrain(
                          lr=lr, batch_size=batch_size, crop=crop, stride=stride,
                          max_sequences=max_sequences, reference_fraction=reference_fraction,
                          init=init, adv_weight=adv_weight, adv_start=adv_start, rev_weight=rev_weight,
+                         rev_loss=rev_loss,
                          distance=distance, adv=False if no_adv else None,
                          watermark=False if no_watermark else None,
                          watermark_std=watermark_std, seed=seed, device=device)

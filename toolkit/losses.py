@@ -4,6 +4,8 @@
 - ``l1_ssim``: the default distance d of DESIGN §3 / paper eq. (recon): ``L1 + (1 - SSIM)``;
   the paper uses LPIPS, whose backbone weights cannot be fetched here.
 - ``sobel_sharpness``: s(.) of the paper's eq. (adv): mean Sobel gradient magnitude.
+- ``correlation``: Pearson correlation of each image with its target, the audit's measure
+  (``toolkit.image_metrics.correlation``) per sample and differentiable.
 """
 
 from __future__ import annotations
@@ -52,3 +54,11 @@ def sobel_sharpness(img: Tensor) -> Tensor:
     x = F.pad(img, (1, 1, 1, 1), mode="replicate")
     gx, gy = F.conv2d(x, kx), F.conv2d(x, ky)
     return torch.sqrt(gx ** 2 + gy ** 2 + 1e-12).mean()
+
+
+def correlation(a: Tensor, b: Tensor, eps: float = 1e-6) -> Tensor:
+    """Pearson correlation of [N, 1, H, W] images with their targets, one value per sample [N]
+    (near 0 when either is flat: ``eps`` in the denominator)."""
+    x = a.flatten(1) - a.flatten(1).mean(1, keepdim=True)
+    y = b.flatten(1) - b.flatten(1).mean(1, keepdim=True)
+    return (x * y).sum(1) / torch.sqrt((x * x).sum(1) * (y * y).sum(1) + eps)

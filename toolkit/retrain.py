@@ -26,8 +26,11 @@ reverse engineering trains a rear on the private middle's output, which carries 
 whatever the public rear does with it. With λ_rev > 0 a rear R_ψ (the rear layers of a fresh
 network) is trained alongside on F²_Θ'∘F¹_Θ'(Ẽ) *without* the device's head skip, to match
 F_Θ(E) on the room itself (a stronger attacker than the server, which has no room data), and Θ'
-gets ``+ λ_rev s(R_ψ(F²_Θ'∘F¹_Θ'(Ẽ)))`` from the adversarial phase on: the middle's output has
-to be useless to any rear that lacks the device's skip. docs/privacy.md measures it.
+gets ``+ λ_rev r(R_ψ(F²_Θ'∘F¹_Θ'(Ẽ)))`` from the adversarial phase on: the middle's output has
+to be useless to any rear that lacks the device's skip. ``r`` (``--rev-loss``) is the Sobel
+sharpness s, as in L_adv (``sharpness``, the default), or the squared Pearson correlation with
+F_Θ(E) (``corr``: the audit's measure; a blurred view keeps its correlation, so sharpness alone
+lets a blurry but recognisable view through). docs/privacy.md measures both.
 
 Ablations: ``--no-adv`` (λ = 0: "w/o adversarial loss"), ``--no-watermark`` (E_noise = 0: "w/o
 noise watermark"), both ("vanilla re-training").
@@ -65,7 +68,7 @@ from runtime.progress import progress
 from runtime.watermark import WATERMARK_FILE, make_test_watermark, make_watermark, save_watermark
 from runtime.windows import DEFAULT_UNROLL
 from toolkit.config import from_preset
-from toolkit.losses import l1_ssim, sobel_sharpness
+from toolkit.losses import correlation, l1_ssim, sobel_sharpness
 from toolkit.models.checkpoint import RUN_CONFIG, RUN_MODEL, load_checkpoint, load_run_config, save_checkpoint
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
 from toolkit.models.split import DEFAULT_SPLIT, Split, make_split, part_prefixes, run_layers
@@ -85,6 +88,7 @@ class RetrainConfig:
     # on the private middle's output without the device's head skip (the reverse-engineering
     # attacker's decoder, given the room's own data) and Θ' penalised by its sharpness. 0: off.
     rev_weight: float = 0.0
+    rev_loss: str = "sharpness"  # sharpness (Sobel, as L_adv) | corr (squared correlation with F_Θ(E))
     distance: str = "l1ssim"
     adv: bool = True
     watermark: bool = True
@@ -122,6 +126,8 @@ def retrain_config(preset: str, **overrides: Any) -> RetrainConfig:
         raise EvtoolError(f"--distance must be l1ssim or lpips, got {cfg.distance!r}")
     if cfg.init not in ("random", "public"):
         raise EvtoolError(f"--init must be random or public, got {cfg.init!r}")
+    if cfg.rev_loss not in ("sharpness", "corr"):
+        raise EvtoolError(f"--rev-loss must be sharpness or corr, got {cfg.rev_loss!r}")
     if cfg.schedule not in ("constant", "cosine"):
         raise EvtoolError(f"the learning-rate schedule must be constant or cosine, got {cfg.schedule!r}")
     if not 0 <= cfg.adv_start < 1:
@@ -265,7 +271,9 @@ class _Trainer:
             if self.rear is not None:
                 fit = fit + self.d(self.rear.fit_image(middle), teacher[t])
                 if need_rev:
-                    rev = rev + sobel_sharpness(self.rear.image(middle))
+                    img = self.rear.image(middle)
+                    rev = rev + (sobel_sharpness(img) if self.cfg.rev_loss == "sharpness"
+                                 else (correlation(img, teacher[t]) ** 2).mean())
         n = vox.shape[0]
         res = {"recon": recon / n, "adv_front": adv_f / n, "adv_rear": adv_r / n,
                "sharp_private": sharp / n}
