@@ -86,7 +86,8 @@ class RetrainConfig:
     adv_start: float = 0.0  # fraction of the steps trained on the reconstruction loss alone first
     # λ_rev of the learned-rear term (not in the paper; docs/privacy.md): a rear R_ψ trained alongside
     # on the private middle's output without the device's head skip (the reverse-engineering
-    # attacker's decoder, given the room's own data) and Θ' penalised by its sharpness. 0: off.
+    # attacker's decoder, given the room's own data) and Θ' penalised by its sharpness or its
+    # correlation with F_Θ(E) (rev_loss). 0: off.
     rev_weight: float = 0.0
     rev_loss: str = "sharpness"  # sharpness (Sobel, as L_adv) | corr (squared correlation with F_Θ(E))
     distance: str = "l1ssim"
