@@ -111,10 +111,11 @@ class RetrainConfig:
 
 
 RETRAIN_PRESETS: dict[str, RetrainConfig] = {
-    # the default: 33 minutes measured on this 2-core CPU, 30 s room at 240x180 (docs/privacy.md): 64 px
-    # random crops, Adam 1e-3 with warm-up and cosine decay, 1000 steps, the adversarial loss from step
-    # 600 on (from the start it stalls the reconstruction: docs/privacy.md)
-    "quick": RetrainConfig(steps=1000, lr=1e-3, batch_size=2, crop=64, warmup_steps=20,
+    # the default: 32 minutes measured alone on this 2-core CPU, 30 s room at 240x180 (docs/privacy.md):
+    # 64 px random crops, Adam 1e-3 with warm-up and cosine decay, 2000 steps (1000 until 2026-12-18:
+    # legitimate output 0.62x the constant image there, 0.42x here), the adversarial loss from step
+    # 1200 on (from the start it stalls the reconstruction: docs/privacy.md)
+    "quick": RetrainConfig(steps=2000, lr=1e-3, batch_size=2, crop=64, warmup_steps=20,
                            schedule="cosine", grad_clip=1.0, adv_start=0.6),
     "paper": RetrainConfig(),  # Adam 1e-4, batch 2, 10 epochs (paper, Appendix C)
     "tiny": RetrainConfig(epochs=10, lr=1e-3, batch_size=2, unroll=4, crop=32, max_sequences=8),
