@@ -7,7 +7,8 @@ combinations of the adversarial loss, forward and backward (the paper's loss), w
 shipped base as the frozen Θ. Levers, each timed against the `quick` preset's step in this
 run: the shared prefix of the three paths (vs three separate passes), crop size (vs whole
 240x180 frames), batch size, torch threads (1 vs 2), channels_last, bfloat16 autocast (the
-CPU has AVX512-BF16 and AMX), the loss without the adversarial terms, and with the learned
+brief said AVX512-BF16 and AMX; /proc/cpuinfo of this 2-core AMD EPYC lists AVX2 only, so bf16
+is emulated), the loss without the adversarial terms, and with the learned
 rear R_ψ (``--rev-weight``: its adversarial path and its own fit). The teacher F_Θ(E)
 is computed once per run and cached (its cost is printed once). What the levers do to
 *learning* (initialisation, schedule, watermark scale) is measured by training runs, not

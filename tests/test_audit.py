@@ -165,6 +165,15 @@ def test_network_audit_attacks_work_on_the_unprotected_base(rooms: dict[str, Pat
     assert not barely["effective"]
     assert any("legitimate output is not useful" in w for w in barely["why_not"])
     assert list((rooms["tmp"] / "fig").glob("attacks_*.png"))
+    # the row's own network with a wrong key is scored (not an attack: not in the verdict)
+    assert set(barely["wrong_key"]) == {"none", "fresh", "shifted"} and "wrong_key" not in vanilla
+    assert isinstance(barely["needs_own_watermark"], bool)
+    # a swap-only audit reads no public data, but a missing public scene is still an error
+    from runtime.errors import EvtoolError
+
+    with pytest.raises(EvtoolError, match="public scene not found"):
+        audit_network([run], [rooms["tmp"] / "nope"], cfg=attack_config("tiny", attacks=("swap",)),
+                      show_progress=False)
 
 
 def test_a_subset_of_attacks_is_reported_as_such() -> None:
@@ -183,7 +192,39 @@ def test_a_subset_of_attacks_is_reported_as_such() -> None:
     assert table[0]["validated"] == {"reverse": True}
     assert not table[1]["effective"] and "not a full audit" in table[1]["why_not"][-1]
     rows = format_table({"reference": {"constant": const}, "rows": table})
-    assert rows[2][3] == "not run" and rows[2][5] == "0.300 / 0.05"
+    assert rows[2][3] == "-" and rows[2][4] == "not run" and rows[2][6] == "0.300 / 0.05"
+    assert "needs_own_watermark" not in table[1]  # no wrong-key scores, no verdict on them
+
+
+def test_wrong_key_feeds_the_private_network_another_watermark(rooms: dict[str, Path]) -> None:
+    """The wrong-key scores run the row's own network without its watermark and with a fresh
+    draw: on Θ' = Θ with a watermark, "none" is F_Θ(E) itself while its own and the fresh
+    draw (another pattern, the same std) are both changed by the noise, differently."""
+    from runtime.watermark import make_test_watermark
+    from toolkit.audit_network import WRONG_KEY_SEED, Row, _attack_images, _row_result, _verdicts
+    from toolkit.audit_network import scene_sequences as sequences
+    from toolkit.models.checkpoint import load_checkpoint
+    from toolkit.models.split import make_split
+
+    public = load_checkpoint(BASE)[0].eval()
+    held = sequences(rooms["room"], public, 4, start_fraction=0.7, max_sequences=2)
+    teacher = [held.teacher[i, -1, 0] for i in range(len(held.teacher))]
+    wm = make_test_watermark(public.cfg.num_bins, 48, 64, seed=WRONG_KEY_SEED + 1, std=0.5)
+    outs = _attack_images(Row("noisy public", public, wm, None), public, make_split(public, 2, 2),
+                          held, [], [], swap=False)
+    res = _row_result(outs, teacher)
+    own, none, fresh = res["legitimate"], res["wrong_key"]["none"], res["wrong_key"]["fresh"]
+    assert none["mae"] < 1e-6 and own["mae"] > 0.01 and fresh["mae"] > 0.01
+    assert not np.allclose(outs["key:fresh"][0], outs["legitimate"][0], atol=1e-3)
+    assert not np.allclose(outs["key:shifted"][0], outs["legitimate"][0], atol=1e-3)
+    # judged as an attack is: a fresh draw as close as the constant image, or correlating, works
+    const = {"mae": 0.14, "ssim": 0.3, "corr": 0.2}
+    far, near = {"mae": 0.3, "ssim": 0.1, "corr": 0.05}, {"mae": 0.3, "ssim": 0.1, "corr": 0.4}
+    table = [{"row": "vanilla", "legitimate": none, "swap": none}] + [
+        {"row": "r", "legitimate": own, "swap": far, "wrong_key": {"none": none, "fresh": f, "shifted": m}}
+        for f, m in ((far, far), (near, far), (far, near), (fresh, res["wrong_key"]["shifted"]))]
+    _verdicts(table, const)
+    assert [r["needs_own_watermark"] for r in table[1:]] == [True, False, False, False]
 
 
 def test_attacker_noise_is_a_fixed_pattern_per_sample() -> None:

@@ -13,8 +13,9 @@ from runtime.blocks import BlockSpec  # noqa: E402
 from runtime.bundle import load_bundle  # noqa: E402
 from runtime.errors import EvtoolError  # noqa: E402
 from runtime.split_runtime import DeviceRuntime, LocalMiddle  # noqa: E402
-from toolkit.models.checkpoint import load_run, load_run_watermark, save_checkpoint  # noqa: E402
+from toolkit.models.checkpoint import load_checkpoint, load_run, load_run_watermark, save_checkpoint  # noqa: E402
 from toolkit.models.e2vid import PRESETS, E2VIDRecurrent  # noqa: E402
+from toolkit.models.split import make_split  # noqa: E402
 from toolkit.retrain import reference_voxels, retrain, retrain_config  # noqa: E402
 
 
@@ -110,13 +111,14 @@ def test_training_seed_does_not_fix_the_watermark(data: dict[str, Path]) -> None
     assert wa is not None and wb is not None and not np.array_equal(wa, wb)
 
 
-@pytest.mark.parametrize(("rev_weight", "rev_loss"), [(0.0, "sharpness"), (1.0, "sharpness"), (1.0, "corr")])
+@pytest.mark.parametrize(("rev_weight", "rev_loss", "key_weight"),
+                         [(0.0, "sharpness", 0.0), (1.0, "sharpness", 0.0), (1.0, "corr", 1.0)])
 def test_resume_after_interruption_gives_the_same_weights(data: dict[str, Path], rev_weight: float,
-                                                          rev_loss: str) -> None:
+                                                          rev_loss: str, key_weight: float) -> None:
     import stat
 
     cfg = retrain_config("tiny", seed=1, test_watermark_seed=1, epochs=2, rev_weight=rev_weight,
-                         rev_loss=rev_loss)
+                         rev_loss=rev_loss, key_weight=key_weight)
     a, b = data["tmp"] / f"resume-a{rev_weight}{rev_loss}", data["tmp"] / f"resume-b{rev_weight}{rev_loss}"
     retrain(data["scene"], data["base"], a, cfg, show_progress=False)
     retrain(data["scene"], data["base"], b, cfg, show_progress=False, stop_after_steps=5)  # mid-epoch 2
@@ -135,6 +137,9 @@ def test_resume_after_interruption_gives_the_same_weights(data: dict[str, Path],
             assert "rev_loss: corr" in (b / "config.yaml").read_text()
     else:
         assert "rear" not in state
+    # the wrong-key term (a squared correlation, its draws from the step's seed) resumes too
+    assert all(0 < e["key"] <= 1 for e in _log(a)) if key_weight else all("key" not in e for e in _log(a))
+    assert all("mae_private_fresh_wm" in e for e in _log(a))  # the log asks whether Θ' needs its own key
     with pytest.raises(EvtoolError, match="already holds a run"):
         retrain(data["scene"], data["base"], a, cfg, show_progress=False)
 
@@ -169,6 +174,41 @@ def test_bad_inputs_fail_up_front(data: dict[str, Path]) -> None:
         retrain_config("huge")
     with pytest.raises(EvtoolError, match="--rev-loss"):
         retrain_config("tiny", rev_loss="blur")
+    with pytest.raises(EvtoolError, match="--key-weight"):
+        retrain_config("tiny", key_weight=1.0, watermark=False)
+
+
+def test_wrong_key_term_is_the_squared_correlation_under_a_fresh_draw(data: dict[str, Path]) -> None:
+    """``key`` is corr(F_Θ'(E + W'), F_Θ(E))² averaged over windows, computed independently here
+    with the whole network and the audit's correlation; the reconstruction term is untouched."""
+    from toolkit.image_metrics import correlation as audit_corr
+    from toolkit.retrain import RetrainConfig, _Trainer
+
+    public = load_checkpoint(data["base"])[0].eval()
+    for p in public.parameters():
+        p.requires_grad_(False)
+    torch.manual_seed(3)
+    private = type(public)(public.cfg).eval()
+    split = make_split(public, 2, 2)
+    seqs, _ = reference_voxels(data["scene"], BlockSpec(unroll=3), 1.0)
+    vox = torch.from_numpy(seqs[:2, :, :, :32, :32]).transpose(0, 1).contiguous()  # [T, N, B, h, w]
+    teacher = torch.rand(vox.shape[0], 2, 1, 32, 32, generator=torch.Generator().manual_seed(1))
+    g = torch.Generator().manual_seed(2)
+    wm, wrong = torch.randn(2, 5, 32, 32, generator=g), torch.randn(2, 5, 32, 32, generator=g)
+    on = _Trainer(public, private, split, RetrainConfig(key_weight=2.0, adv=False))
+    off = _Trainer(public, private, split, RetrainConfig(adv=False))
+    with torch.no_grad():
+        a, b = on.losses(vox, teacher, wm, wrong_wm=wrong), off.losses(vox, teacher, wm)
+        states = None
+        ref = []
+        for t in range(vox.shape[0]):
+            img, states = private(vox[t] + wrong, states)
+            ref += [audit_corr(img[i, 0].numpy(), teacher[t, i, 0].numpy()) ** 2 for i in range(2)]
+    assert float(a["key"]) == pytest.approx(float(np.mean(ref)), abs=1e-4)
+    assert float(a["recon"]) == pytest.approx(float(b["recon"]), abs=1e-6) and "key" not in b
+    assert float(a["total"]) == pytest.approx(float(b["total"]) + 2.0 * float(a["key"]), abs=1e-5)
+    with pytest.raises(ValueError, match="wrong_wm"):
+        on.losses(vox, teacher, wm)
 
 
 def test_training_correlation_is_the_audits_measure() -> None:

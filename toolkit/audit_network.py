@@ -33,6 +33,13 @@ Attacks (each trained on public data only):
 Rows (paper Table network_eval): ``vanilla`` (Θ' = Θ: the public base split without any
 protection, which also validates that each attack works), then each retrain run given, labelled
 by its ablation (``full``, ``w/o adversarial loss``, ``w/o watermark``, ``vanilla retraining``).
+Wrong key (not an attack: the server has neither the device's front nor its rear): each row
+with a watermark is also scored with the *legitimate* network fed no watermark, a fresh draw
+of the same std, and its own watermark shifted by a few pixels in place of its own
+(``wrong_key``). The watermark can only stop a server that
+lacks it if Θ' needs *its* watermark; when these score like the legitimate output, the secret
+carries nothing an attacker who knows the recipe lacks (docs/privacy.md measures it).
+
 An attack that does not beat the constant image on the vanilla row is marked unvalidated: its
 failure against a protection then means nothing. A protection counts as effective when the
 legitimate output's MAE is at most half the constant image's and every validated attack is no
@@ -70,6 +77,8 @@ from toolkit.retrain import teacher_outputs
 ATTACKS = ("inversion", "swap", "reverse")
 CORRELATION_LIMIT = 0.2  # an attack output correlating less than this with F_Θ(E) shows ~nothing
 LEGIT_LIMIT = 0.5  # the legitimate output must be within half the constant image's MAE
+WRONG_KEY_SEED = 0x0DD  # the auditor's own watermark draw (any draw has the same statistics)
+WRONG_KEY_SHIFT = (7, 11)  # the secret itself, rolled by (rows, columns): does *where* matter?
 
 
 @dataclass(frozen=True)
@@ -314,10 +323,19 @@ def _attack_images(row: Row, public: E2VIDRecurrent, split: Split, held: Sequenc
     def add(name: str, img: Tensor) -> None:
         outs.setdefault(name, []).append(pad.crop(img)[0, 0].numpy())
 
+    wrong: dict[str, np.ndarray | None] = {}
+    if row.watermark is not None:  # the legitimate network with a wrong key (module docstring)
+        std = np.float32(row.watermark.std())
+        fresh = np.random.default_rng(WRONG_KEY_SEED).standard_normal(row.watermark.shape, dtype=np.float32)
+        shifted = np.roll(row.watermark, WRONG_KEY_SHIFT, axis=(1, 2)).copy()  # its own, moved
+        wrong = {"none": None, "fresh": fresh * std, "shifted": shifted}
     for i in range(s):
         noisy = apply_watermark(held.voxels[i], row.watermark)
         x = pad.pad(torch.from_numpy(noisy))[:, None]  # [T, 1, B, Hp, Wp]
         add("legitimate", run_chain([(row.private, 0, n)], x))
+        for name, key in wrong.items():
+            xk = pad.pad(torch.from_numpy(apply_watermark(held.voxels[i], key)))[:, None]
+            add(f"key:{name}", run_chain([(row.private, 0, n)], xk))
         front_states: dict[int, tuple[Tensor, ...]] = {}
         acts = torch.stack([run_layers(row.private, 0, k, x[j], front_states, {}) for j in range(t)])
         for cut in range(k, m_end + 1) if swap else ():  # private layers [k, cut), public [cut, n)
@@ -333,7 +351,11 @@ def _attack_images(row: Row, public: E2VIDRecurrent, split: Split, held: Sequenc
 
 def _row_result(outs: dict[str, list[np.ndarray]], teacher: list[np.ndarray]) -> dict[str, Any]:
     scored = {name: _scores(imgs, teacher) for name, imgs in outs.items()}
-    res: dict[str, Any] = {"legitimate": scored.pop("legitimate"), "details": scored}
+    res: dict[str, Any] = {"legitimate": scored.pop("legitimate")}
+    keys = {n.removeprefix("key:"): scored.pop(n) for n in list(scored) if n.startswith("key:")}
+    if keys:
+        res["wrong_key"] = keys
+    res["details"] = scored
     for attack, prefix in (("swap", "swap@"), ("inversion", "inversion#"), ("reverse", "reverse")):
         cands = {n: v for n, v in scored.items() if n.startswith(prefix)}
         if not cands:  # not run (--attacks)
@@ -360,6 +382,9 @@ def audit_network(runs: list[Path], public_scenes: list[Path], *, base: Path | N
     cfg = cfg or AttackConfig()
     if not runs:
         raise EvtoolError("give at least one retrain run")
+    missing = [str(p) for p in public_scenes if not Path(p).exists()]
+    if missing:
+        raise EvtoolError(f"public scene not found: {', '.join(missing)}")
     t0 = time.perf_counter()
     confs = [load_run_config(r) for r in runs]
     scene = Path(confs[0]["scene"])
@@ -378,8 +403,11 @@ def audit_network(runs: list[Path], public_scenes: list[Path], *, base: Path | N
     unroll = int(confs[0]["retrain"].get("unroll", 10))
     held = scene_sequences(scene, public, unroll, start_fraction=frac,
                            max_sequences=cfg.held_out_blocks)
-    pub = [scene_sequences(p, public, cfg.windows) for p in public_scenes]
-    pub_data = Sequences(np.concatenate([p.voxels for p in pub]), np.concatenate([p.teacher for p in pub]))
+    pub_data = Sequences(np.zeros(0), np.zeros(0))  # the swap trains nothing: no public data
+    if {"inversion", "reverse"} & set(cfg.attacks):
+        pub = [scene_sequences(p, public, cfg.windows) for p in public_scenes]
+        pub_data = Sequences(np.concatenate([p.voxels for p in pub]),
+                             np.concatenate([p.teacher for p in pub]))
     teacher = [held.teacher[i, -1, 0] for i in range(len(held.teacher))]
     const = im.best_constant_image(np.stack(teacher))
     reference = {"constant": _scores([const] * len(teacher), teacher)}
@@ -433,6 +461,11 @@ def _verdicts(table: list[dict[str, Any]], const: dict[str, float]) -> None:
             reasons.append(f"only {', '.join(run)} run: not a full audit")
         row["effective"] = not reasons
         row["why_not"] = reasons
+        keys = row.get("wrong_key")
+        if keys:  # each judged as an attack is: Θ' needs its own key when every wrong one fails
+            row["needs_own_watermark"] = not any(
+                keys[k]["mae"] < const["mae"] or keys[k]["corr"] >= CORRELATION_LIMIT
+                for k in ("fresh", "shifted"))
 
 
 def _save_examples(folder: Path, label: str, outs: dict[str, list[np.ndarray]],
@@ -452,12 +485,14 @@ def _save_examples(folder: Path, label: str, outs: dict[str, list[np.ndarray]],
 
 def format_table(result: dict[str, Any]) -> list[list[str]]:
     c = result["reference"]["constant"]
-    out = [["constant image", "-", f"{c['mae']:.3f} / {c['corr']:.2f}", "-", "-", "-", "-"]]
+    out = [["constant image", "-", f"{c['mae']:.3f} / {c['corr']:.2f}", "-", "-", "-", "-", "-"]]
     for r in result["rows"]:
         def cell(x: dict[str, float] | None) -> str:
             return "not run" if x is None else f"{x['mae']:.3f} / {x['corr']:.2f}"
 
-        out.append([r["row"], cell(r["legitimate"]), "", cell(r.get("inversion")), cell(r.get("swap")),
-                    cell(r.get("reverse")), "yes" if r["effective"] else "no"])
+        fresh = (r.get("wrong_key") or {}).get("fresh")
+        out.append([r["row"], cell(r["legitimate"]), "", "-" if fresh is None else cell(fresh),
+                    cell(r.get("inversion")), cell(r.get("swap")), cell(r.get("reverse")),
+                    "yes" if r["effective"] else "no"])
     return out
 

@@ -487,6 +487,10 @@ def retrain(
     rev_loss: Annotated[str | None, typer.Option(
         "--rev-loss", help="What the learned-rear term penalises: sharpness (as L_adv) | corr "
                            "(squared correlation with F_Θ(E)).")] = None,
+    key_weight: Annotated[float | None, typer.Option(
+        "--key-weight", min=0.0,
+        help="Wrong-key term: penalise the output's correlation with F_Θ(E) under a fresh "
+             "watermark draw (0: off; docs/privacy.md).")] = None,
     distance: Annotated[str | None, typer.Option(help="l1ssim | lpips")] = None,
     no_adv: Annotated[bool, typer.Option("--no-adv", help="Ablation: no adversarial loss.")] = False,
     no_watermark: Annotated[bool, typer.Option("--no-watermark", help="Ablation: no watermark.")] = False,
@@ -507,7 +511,7 @@ def retrain(
                          lr=lr, batch_size=batch_size, crop=crop, stride=stride,
                          max_sequences=max_sequences, reference_fraction=reference_fraction,
                          init=init, adv_weight=adv_weight, adv_start=adv_start, rev_weight=rev_weight,
-                         rev_loss=rev_loss,
+                         rev_loss=rev_loss, key_weight=key_weight,
                          distance=distance, adv=False if no_adv else None,
                          watermark=False if no_watermark else None,
                          watermark_std=watermark_std, seed=seed, device=device)
@@ -758,11 +762,20 @@ def audit_network_cmd(
         json_out.write_text(json.dumps(res, indent=2))
     _print_rows(f"attacks on {res['scene']} ({res['held_out_blocks']} held-out blocks; MAE / "
                 "correlation with F_Θ(E))",
-                ["row", "legitimate", "", "inversion", "swap (best cut)", "reverse eng.",
-                 "effective"], format_table(res))
+                ["row", "legitimate", "", "legit., fresh watermark", "inversion", "swap (best cut)",
+                 "reverse eng.", "effective"], format_table(res))
     for r in res["rows"]:
         for why in r["why_not"]:
             typer.echo(f"{r['row']}: {why}")
+        keys = r.get("wrong_key")
+        if keys:
+            f, z, m = keys["fresh"], keys["none"], keys["shifted"]
+            verdict = ("it needs its own watermark" if r["needs_own_watermark"] else
+                       "it works without its own watermark: the secret adds nothing an attacker "
+                       "who knows the recipe lacks")
+            typer.echo(f"{r['row']}: the private network fed a fresh watermark draw scores MAE "
+                       f"{f['mae']:.3f} / corr {f['corr']:.2f}, its own shifted {m['mae']:.3f} / "
+                       f"{m['corr']:.2f}, none {z['mae']:.3f} / {z['corr']:.2f}: {verdict}")
 
 
 def _parse_size(size: str) -> tuple[int, int]:

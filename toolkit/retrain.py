@@ -32,6 +32,12 @@ sharpness s, as in L_adv (``sharpness``, the default), or the squared Pearson co
 F_Θ(E) (``corr``: the audit's measure; a blurred view keeps its correlation, so sharpness alone
 lets a blurry but recognisable view through). docs/privacy.md measures both.
 
+Wrong key (``--key-weight λ_key``, off by default; not in the paper): the watermark can only
+stop an attacker if Θ' needs *its* watermark, but a convolutional network sees a fixed iid
+pattern only through its statistics, and measured, a trained Θ' gives the same output with its
+own watermark, a fresh draw, a shifted copy or none (docs/privacy.md). With λ_key > 0 every step
+also runs Θ' on E plus a fresh N(0, std²) draw and adds ``λ_key corr(F_Θ'(E + W'), F_Θ(E))²``.
+
 Ablations: ``--no-adv`` (λ = 0: "w/o adversarial loss"), ``--no-watermark`` (E_noise = 0: "w/o
 noise watermark"), both ("vanilla re-training").
 
@@ -90,6 +96,11 @@ class RetrainConfig:
     # correlation with F_Θ(E) (rev_loss). 0: off.
     rev_weight: float = 0.0
     rev_loss: str = "sharpness"  # sharpness (Sobel, as L_adv) | corr (squared correlation with F_Θ(E))
+    # λ_key of the wrong-key term (not in the paper; docs/privacy.md): Θ' fed E plus a fresh
+    # N(0, std²) draw instead of its own watermark (what an attacker who knows the recipe can
+    # add) is penalised by its output's squared correlation with F_Θ(E), from the first step.
+    # 0: off. Without it a trained Θ' gives the same output whatever noise it gets.
+    key_weight: float = 0.0
     distance: str = "l1ssim"
     adv: bool = True
     watermark: bool = True
@@ -128,6 +139,9 @@ def retrain_config(preset: str, **overrides: Any) -> RetrainConfig:
         raise EvtoolError(f"--distance must be l1ssim or lpips, got {cfg.distance!r}")
     if cfg.init not in ("random", "public"):
         raise EvtoolError(f"--init must be random or public, got {cfg.init!r}")
+    if cfg.key_weight < 0 or (cfg.key_weight > 0 and not cfg.watermark):
+        raise EvtoolError("--key-weight must be >= 0, and needs the watermark (it penalises "
+                          "the output under a wrong one)")
     if cfg.rev_loss not in ("sharpness", "corr"):
         raise EvtoolError(f"--rev-loss must be sharpness or corr, got {cfg.rev_loss!r}")
     if cfg.schedule not in ("constant", "cosine"):
@@ -251,20 +265,31 @@ class _Trainer:
         self.d = _distance(cfg.distance)
         self.paths = SplitPaths(public, private, split)
         self.rear = LearnedRear(public, split, cfg.lr) if cfg.rev_weight > 0 else None
+        self.key_paths = SplitPaths(public, private, split) if cfg.key_weight > 0 else None
 
-    def losses(self, vox: Tensor, teacher: Tensor, wm: Tensor, adv: bool = True) -> dict[str, Tensor]:
+    def losses(self, vox: Tensor, teacher: Tensor, wm: Tensor, adv: bool = True,
+               wrong_wm: Tensor | None = None) -> dict[str, Tensor]:
         """vox [T, N, B, h, w] clean voxels, teacher [T, N, 1, h, w], wm [N, B, h, w];
         ``adv`` False skips the adversarial terms (the reconstruction-only phase). With the
-        learned rear, ``rear_fit`` is R_ψ's own loss (for :meth:`LearnedRear.fit`)."""
+        learned rear, ``rear_fit`` is R_ψ's own loss (for :meth:`LearnedRear.fit`). With the
+        wrong-key term, ``wrong_wm`` (like ``wm``) is this step's fresh draw."""
         need_adv = adv and self.cfg.adv and self.cfg.adv_weight > 0
         need_rev = adv and self.rear is not None
+        key_paths = self.key_paths
+        if key_paths is not None and wrong_wm is None:
+            raise ValueError("the wrong-key term needs this step's wrong_wm")
+        if key_paths is not None:
+            key_paths.reset()
         self.paths.reset()
         if self.rear is not None:
             self.rear.reset()
         zero = vox.new_zeros(())
-        recon, adv_f, adv_r, sharp, rev, fit = zero, zero, zero, zero, zero, zero
+        recon, adv_f, adv_r, sharp, rev, fit, key = zero, zero, zero, zero, zero, zero, zero
         for t in range(vox.shape[0]):
             out, middle = self.paths.step(vox[t] + wm, swaps=need_adv)
+            if key_paths is not None and wrong_wm is not None:
+                wrong, _ = key_paths.step(vox[t] + wrong_wm, swaps=False)
+                key = key + (correlation(wrong["private"], teacher[t]) ** 2).mean()
             recon = recon + self.d(out["private"], teacher[t])
             sharp = sharp + sobel_sharpness(out["private"].detach())
             if need_adv:
@@ -285,6 +310,9 @@ class _Trainer:
             res["rev"] = rev / n
             res["rear_fit"] = fit / n
             res["total"] = res["total"] + self.cfg.rev_weight * res["rev"]
+        if key_paths is not None:
+            res["key"] = key / n
+            res["total"] = res["total"] + self.cfg.key_weight * res["key"]
         return res
 
 
@@ -330,25 +358,31 @@ def privacy_measures(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Spl
                      ) -> dict[str, float]:
     """On whole frames of a few training sequences: MAE to the public network and Sobel
     sharpness of the private output, of both swapped combinations and of the private network
-    fed voxels without the watermark, and the MAE of the best constant image (the per-pixel
-    median of the public outputs) for scale."""
+    fed voxels without the watermark (``private_no_wm``) and with a fresh draw of the same std
+    in its place (``private_fresh_wm``, a fixed draw: does Θ' need *its* watermark?), and the MAE
+    of the best constant image (the per-pixel median of the public outputs) for scale."""
     paths = SplitPaths(public, private, split)
     s, t, b, h, w = seqs.shape
     pad = Padding.for_size(w, h, public.cfg.pad_multiple)
     acc: dict[str, list[float]] = {}
     wmt = torch.from_numpy(wm)
+    std = float(wm.std())
+    feeds = [("wm", wmt), ("no_wm", None)]
+    if std > 0:  # not the "w/o watermark" ablation
+        fresh = np.random.default_rng(0).standard_normal(wm.shape, dtype=np.float32) * np.float32(std)
+        feeds.append(("fresh_wm", torch.from_numpy(fresh)))
     n = min(s, max_seq)
     last = torch.from_numpy(teacher[:n, -1])  # [n, 1, H, W]
     const = last.median(dim=0).values
     for i in range(n):
         x = torch.from_numpy(seqs[i])
-        for feed, inp in (("wm", x + wmt), ("no_wm", x)):
+        for feed, noise in feeds:
             paths.reset()
-            px = pad.pad(inp)
+            px = pad.pad(x if noise is None else x + noise)
             for k in range(t):
                 out, _ = paths.step(px[k:k + 1], swaps=feed == "wm")
             for name, img in out.items():
-                key = name if feed == "wm" else "private_no_wm"
+                key = name if feed == "wm" else f"private_{feed}"
                 img = pad.crop(img)
                 acc.setdefault(f"sharp_{key}", []).append(float(sobel_sharpness(img)))
                 acc.setdefault(f"mae_{key}", []).append(float((img - last[i:i + 1]).abs().mean()))
@@ -471,7 +505,12 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
                     step = epoch * steps_per_epoch + step_in_epoch
                     for g in opt.param_groups:
                         g["lr"] = _lr(cfg, step, total_steps)
-                    terms = trainer.losses(vox, tea, wmb, adv=step >= cfg.adv_start * total_steps)
+                    wrong = None  # drawn after the crops: runs without the term keep their stream
+                    if cfg.key_weight > 0:
+                        wrong = torch.from_numpy(rng.standard_normal(tuple(wmb.shape), dtype=np.float32)
+                                                 * np.float32(cfg.watermark_std))
+                    terms = trainer.losses(vox, tea, wmb, adv=step >= cfg.adv_start * total_steps,
+                                           wrong_wm=wrong)
                     opt.zero_grad()
                     terms["total"].backward()
                     if cfg.grad_clip:
