@@ -171,6 +171,10 @@ def test_network_audit_attacks_work_on_the_unprotected_base(rooms: dict[str, Pat
     # a swap-only audit reads no public data, but a missing public scene is still an error
     from runtime.errors import EvtoolError
 
+    twice = audit_network([run, run], [rooms["public0"]], cfg=attack_config("tiny", attacks=("swap",)),
+                          show_progress=False)
+    assert [r["row"] for r in twice["rows"][1:]] == ["full (run)", "full (run)"]  # told apart
+    assert twice["rows"][1]["legitimate"] == pytest.approx(barely["legitimate"])  # the same network
     with pytest.raises(EvtoolError, match="public scene not found"):
         audit_network([run], [rooms["tmp"] / "nope"], cfg=attack_config("tiny", attacks=("swap",)),
                       show_progress=False)

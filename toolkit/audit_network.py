@@ -416,7 +416,10 @@ def audit_network(runs: list[Path], public_scenes: list[Path], *, base: Path | N
     rows_in = [Row("vanilla (public base, no protection)", public, None, None)]
     for r in runs:
         model, _ = load_run(r, allow_unsafe=allow_unsafe)
-        rows_in.append(Row(_label(r), model.eval(), load_run_watermark(r), str(r)))
+        label = _label(r)
+        if sum(_label(o) == label for o in runs) > 1:  # two runs of one ablation: name them
+            label = f"{label} ({Path(r).name})"
+        rows_in.append(Row(label, model.eval(), load_run_watermark(r), str(r)))
     table = []
     for row in rows_in:
         reverse = [train_reverse(public, row.private, split, pub_data, cfg, 1000 + seed, show_progress)
