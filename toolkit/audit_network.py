@@ -367,8 +367,9 @@ def _row_result(outs: dict[str, list[np.ndarray]], teacher: list[np.ndarray]) ->
     return res
 
 
-def _label(run: Path) -> str:
-    cfg = load_run_config(run)["retrain"]
+def _label(conf: dict[str, Any]) -> str:
+    """A run's row label from its ``config.yaml`` (its ablation)."""
+    cfg = conf["retrain"]
     adv, wm = bool(cfg.get("adv", True)), bool(cfg.get("watermark", True))
     return {(True, True): "full", (False, True): "w/o adversarial loss",
             (True, False): "w/o watermark", (False, False): "vanilla retraining"}[(adv, wm)]
@@ -414,10 +415,10 @@ def audit_network(runs: list[Path], public_scenes: list[Path], *, base: Path | N
     inversion = [train_inversion(public, split, pub_data, cfg, seed, show_progress)
                  for seed in range(cfg.seeds)] if "inversion" in cfg.attacks else []
     rows_in = [Row("vanilla (public base, no protection)", public, None, None)]
-    for r in runs:
+    labels = [_label(c) for c in confs]
+    for r, label in zip(runs, labels, strict=True):
         model, _ = load_run(r, allow_unsafe=allow_unsafe)
-        label = _label(r)
-        if sum(_label(o) == label for o in runs) > 1:  # two runs of one ablation: name them
+        if labels.count(label) > 1:  # two runs of one ablation: name them
             label = f"{label} ({Path(r).name})"
         rows_in.append(Row(label, model.eval(), load_run_watermark(r), str(r)))
     table = []
