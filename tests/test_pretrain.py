@@ -50,3 +50,52 @@ def test_affine_match_and_eval_recon_runs(tmp_path: Path) -> None:
     assert res["blocks"] >= 1
     for k in ("direct_integration", "leaky_integration"):
         assert 0 < res[k]["ssim"] <= 1 and 0 <= res[k]["mae"] < 0.5
+
+
+def test_low_light_share_draws_the_low_light_dvs_from_its_own_stream() -> None:
+    from runtime.errors import EvtoolError
+    from toolkit.simulator.simulate import LOW_LIGHT_DVS
+    from toolkit.simulator.training import LOW_LIGHT_RANGE, training_sensor
+
+    low = 0
+    for seed in range(200):
+        plain, plain_illum = training_sensor(np.random.default_rng(seed), seed, 0.0)
+        mixed, mixed_illum = training_sensor(np.random.default_rng(seed), seed, 0.5)
+        assert plain.bandwidth_hz == 0 and plain.shot_noise_hz == 0 and 0.3 <= plain_illum <= 1
+        # the recipe's own draws do not move when low-light sequences are mixed in
+        assert (mixed.contrast, mixed.noise_rate_hz, mixed.hot_pixels) == (
+            plain.contrast, plain.noise_rate_hz, plain.hot_pixels)
+        if mixed.bandwidth_hz > 0:
+            low += 1
+            assert LOW_LIGHT_RANGE[0] <= mixed_illum <= LOW_LIGHT_RANGE[1]
+            assert 0.5 <= mixed.bandwidth_hz / LOW_LIGHT_DVS.bandwidth_hz <= 2.0
+            assert 0 <= mixed.shot_noise_hz <= 2 * LOW_LIGHT_DVS.shot_noise_hz
+            assert 3e-4 <= mixed.log_eps <= 1e-2
+        else:
+            assert (mixed, mixed_illum) == (plain, plain_illum)
+    assert 80 <= low <= 120, low  # binomial(200, 0.5): 4 sigma
+    assert all(training_sensor(np.random.default_rng(s), s, 1.0)[0].shot_noise_hz > 0
+               for s in range(20))
+    with pytest.raises(EvtoolError, match="low_light_share"):
+        training_sensor(np.random.default_rng(0), 0, 1.5)
+
+
+def test_pretrain_init_starts_from_the_given_weights(tmp_path: Path) -> None:
+    from runtime.errors import EvtoolError
+    from toolkit.models.checkpoint import save_checkpoint
+    from toolkit.models.e2vid import PRESETS, E2VIDRecurrent
+
+    first = pretrain(tmp_path / "a", pretrain_config("tiny", steps=4), show_progress=False)
+    # a zero learning rate leaves the initial weights as they are: they must be first's
+    pretrain(tmp_path / "b", pretrain_config("tiny", steps=1, init=str(first), lr=0.0, lr_min=0.0,
+                                             low_light_share=1.0), show_progress=False)
+    a, b = load_run(tmp_path / "a")[0].state_dict(), load_run(tmp_path / "b")[0].state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert load_run(tmp_path / "b")[1]["extra"]["pretrain"]["low_light_share"] == 1.0
+    fresh = E2VIDRecurrent(PRESETS["tiny"]).state_dict()
+    assert not all(torch.equal(a[k], fresh[k]) for k in a)
+    other = tmp_path / "small.safetensors"
+    save_checkpoint(E2VIDRecurrent(PRESETS["small"]), other)
+    with pytest.raises(EvtoolError, match="architecture"):
+        pretrain(tmp_path / "c", pretrain_config("tiny", steps=1, init=str(other)),
+                 show_progress=False)

@@ -275,12 +275,22 @@ def pretrain(
     seed: Annotated[int | None, typer.Option(help="Random seed.")] = None,
     device: Annotated[str, typer.Option(help="cpu | cuda")] = "cpu",
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out.")] = False,
+    init: Annotated[Path | None, typer.Option(
+        "--init", help="Start from this base's weights (same preset) instead of random ones.")] = None,
+    low_light_share: Annotated[float | None, typer.Option(
+        "--low-light-share", min=0.0, max=1.0,
+        help="Share of training sequences seen by the low-light DVS (default 0).")] = None,
+    lr: Annotated[float | None, typer.Option(
+        "--lr", min=0.0, help="Peak learning rate; the cosine decays to a tenth of it.")] = None,
 ) -> None:
     """Train the public base network on simulated sequences (E2VID's recipe)."""
     from toolkit.pretrain import pretrain as run
     from toolkit.pretrain import pretrain_config
 
-    cfg = pretrain_config(preset.value, steps=steps, minutes=minutes, seed=seed, device=device)
+    cfg = pretrain_config(preset.value, steps=steps, minutes=minutes, seed=seed, device=device,
+                          init=str(init) if init is not None else None,
+                          low_light_share=low_light_share, lr=lr,
+                          lr_min=lr / 10 if lr is not None else None)
     path = run(out, cfg, resume=resume)
     typer.echo(f"wrote {path}")
 

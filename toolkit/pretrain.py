@@ -6,6 +6,8 @@ random room, trajectory, sensor and illumination; every step trains on ``batch_s
 sequences. Loss: L1 + (1 - SSIM) against the sharp frame at each window's end, summed over the
 windows of a sequence with truncated back-propagation through the whole sequence (state reset
 at the sequence start, as at a block start). Adam with a cosine decay from ``lr`` to ``lr_min``.
+``init`` starts from a trained base's weights (a fine-tune, e.g. onto ``low_light_share``'s
+low-light sequences) instead of random ones.
 
 The run directory holds ``config.yaml``, ``model.safetensors`` (latest weights),
 ``train_state.pt`` (optimizer, step, RNG states, pool seeds: ``--resume`` rebuilds the same
@@ -30,7 +32,7 @@ from runtime.errors import EvtoolError
 from runtime.progress import progress
 from toolkit.config import from_preset
 from toolkit.losses import l1_ssim
-from toolkit.models.checkpoint import RUN_MODEL, save_checkpoint
+from toolkit.models.checkpoint import RUN_MODEL, load_checkpoint, save_checkpoint
 from toolkit.models.e2vid import PRESETS, E2VIDRecurrent
 from toolkit.simulator.training import training_sequence
 
@@ -52,6 +54,8 @@ class PretrainConfig:
     checkpoint_every: int = 100
     device: str = "cpu"
     minutes: float | None = None  # stop (and save) after this wall time
+    low_light_share: float = 0.0  # share of sequences seen by the low-light DVS (training.py)
+    init: str | None = None  # start from this checkpoint's weights instead of random ones
 
 
 PRETRAIN_PRESETS: dict[str, PretrainConfig] = {
@@ -78,7 +82,7 @@ class _Pool:
     def _make(self, seed: int) -> tuple[np.ndarray, np.ndarray]:
         c = self.cfg
         return training_sequence(np.random.default_rng(seed), c.sim_width, c.sim_height,
-                                 c.num_windows)
+                                 c.num_windows, low_light_share=c.low_light_share)
 
     def replace(self, i: int, seed: int) -> None:
         self.seeds[i] = seed
@@ -119,6 +123,17 @@ def _lr(cfg: PretrainConfig, step: int) -> float:
     return cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + math.cos(math.pi * progress_))
 
 
+def _initial_model(cfg: PretrainConfig) -> E2VIDRecurrent:
+    """Random weights, or ``cfg.init``'s (which must have the preset's architecture)."""
+    if cfg.init is None:
+        return E2VIDRecurrent(PRESETS[cfg.model]).to(cfg.device)
+    model, _ = load_checkpoint(cfg.init)
+    if model.cfg != PRESETS[cfg.model]:
+        raise EvtoolError(f"{cfg.init}: its architecture is not preset {cfg.model!r}'s; "
+                          "choose the preset it was trained with")
+    return model.to(cfg.device)
+
+
 def pretrain(out: str | Path, cfg: PretrainConfig, *, resume: bool = False,
              show_progress: bool | None = None) -> Path:
     """Train (or resume) into run directory ``out``; returns the model path."""
@@ -129,7 +144,7 @@ def pretrain(out: str | Path, cfg: PretrainConfig, *, resume: bool = False,
                           "another --out")
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
-    model = E2VIDRecurrent(PRESETS[cfg.model]).to(cfg.device)
+    model = _initial_model(cfg)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
     step = 0
