@@ -16,21 +16,22 @@ LOG_EVERY_S = 60.0
 
 class _Bar:
     def __init__(self, progress: Any = None, task: Any = None, *, log_as: str | None = None,
-                 total: float | None = None, unit: str = "") -> None:
+                 total: float | None = None, unit: str = "", completed: float = 0.0) -> None:
         self._progress = progress
         self._task = task
         self._log_as, self._total, self._unit = log_as, total, unit
-        self._done = 0.0
+        self._done = float(completed)  # work done before (a resumed run): not in the rate
         self._t0 = self._last = time.monotonic()
-        self._start: float | None = None  # count when advance() first ran (resumed work)
+        self._start = self._done
+        self._started = False  # the rate's clock starts at the first advance (after setup)
 
     def advance(self, n: float = 1) -> None:
         if self._progress is not None:
             self._progress.advance(self._task, n)
         if self._log_as is None:
             return
-        if self._start is None:
-            self._start = self._done
+        if not self._started:
+            self._started, self._start = True, self._done
             self._t0 = time.monotonic()
         self._done += n
         now = time.monotonic()
@@ -51,11 +52,12 @@ class _Bar:
 
 @contextmanager
 def progress(description: str, total: float | None = None, unit: str = "",
-             enabled: bool | None = None) -> Iterator[_Bar]:
+             enabled: bool | None = None, completed: float = 0.0) -> Iterator[_Bar]:
     """``with progress("training", total=n) as bar: bar.advance()``. ``enabled`` None: a bar on
-    a terminal, log lines elsewhere; False: silent."""
+    a terminal, log lines elsewhere; False: silent. ``completed``: work a resumed run did before,
+    shown in the count but not in the rate the time left comes from."""
     if enabled is None and not sys.stderr.isatty():
-        yield _Bar(log_as=description, total=total, unit=unit)
+        yield _Bar(log_as=description, total=total, unit=unit, completed=completed)
         return
     if not enabled and enabled is not None:
         yield _Bar()
@@ -74,5 +76,5 @@ def progress(description: str, total: float | None = None, unit: str = "",
                TextColumn(unit), TimeElapsedColumn(), TimeRemainingColumn(),
                TextColumn("{task.fields[info]}")]
     with Progress(*columns, console=Console(stderr=True), transient=False) as p:
-        task = p.add_task(description, total=total, info="")
+        task = p.add_task(description, total=total, completed=completed, info="")
         yield _Bar(p, task)

@@ -179,8 +179,8 @@ def pretrain(out: str | Path, cfg: PretrainConfig, *, resume: bool = False,
 
     running = None
     try:
-        with progress("pretrain", total=cfg.steps, unit="steps", enabled=show_progress) as bar:
-            bar.advance(step)
+        with progress("pretrain", total=cfg.steps, unit="steps", enabled=show_progress,
+                      completed=step) as bar:
             while step < cfg.steps:
                 model.train()
                 for g in opt.param_groups:
