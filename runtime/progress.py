@@ -76,5 +76,5 @@ def progress(description: str, total: float | None = None, unit: str = "",
                TextColumn(unit), TimeElapsedColumn(), TimeRemainingColumn(),
                TextColumn("{task.fields[info]}")]
     with Progress(*columns, console=Console(stderr=True), transient=False) as p:
-        task = p.add_task(description, total=total, completed=completed, info="")
+        task = p.add_task(description, total=total, completed=int(completed), info="")
         yield _Bar(p, task)
