@@ -55,3 +55,27 @@ def test_event_pipeline_with_the_base_maps_and_localizes(tmp_path: Path) -> None
     # and 0.0-0.125). COLMAP's multithreaded mapping varies between runs, hence the margins.
     assert res["map_t_err_median_m"] < 0.05, summary
     assert res["accuracy"] >= 0.5, summary
+
+
+LOWLIGHT = REPO / "models" / "base-small-lowlight.safetensors"
+
+
+@pytest.mark.skipif(not LOWLIGHT.exists(), reason="no shipped low-light base")
+def test_low_light_base_reconstructs_the_dark_preset_better(tmp_path: Path) -> None:
+    """models/README.md: fine-tuned from the shipped base on half low-light-DVS sequences, it
+    beats the shipped base in `dark` (the low-light DVS) and stays as good in `room`."""
+    from toolkit.eval_recon import eval_recon
+    from toolkit.models.checkpoint import load_checkpoint
+    from toolkit.simulator import preset_config, simulate_scene
+
+    base, _ = load_checkpoint(BASE)
+    low, meta = load_checkpoint(LOWLIGHT)
+    assert meta["extra"]["pretrain"]["init"] == "models/base-small.safetensors"
+    assert meta["extra"]["pretrain"]["low_light_share"] == 0.5
+    ssim = {}
+    for preset, seed in (("dark", 4322), ("room", 4321)):
+        scene = simulate_scene(tmp_path / preset, preset_config(preset, duration_s=1.6, seed=seed),
+                               txt=False)
+        ssim[preset] = [eval_recon(scene, m, max_blocks=3)["network"]["ssim"] for m in (base, low)]
+    assert ssim["dark"][1] > ssim["dark"][0] + 0.03, ssim
+    assert ssim["room"][1] > ssim["room"][0] - 0.02, ssim
