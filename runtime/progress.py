@@ -21,17 +21,16 @@ class _Bar:
         self._task = task
         self._log_as, self._total, self._unit = log_as, total, unit
         self._done = float(completed)  # work done before (a resumed run): not in the rate
-        self._t0 = self._last = time.monotonic()
         self._start = self._done
-        self._started = False  # the rate's clock starts at the first advance (after setup)
+        self._last = time.monotonic()
+        self._t0: float | None = None  # the rate's clock starts at the first advance (after setup)
 
     def advance(self, n: float = 1) -> None:
         if self._progress is not None:
             self._progress.advance(self._task, n)
         if self._log_as is None:
             return
-        if not self._started:
-            self._started, self._start = True, self._done
+        if self._t0 is None:
             self._t0 = time.monotonic()
         self._done += n
         now = time.monotonic()

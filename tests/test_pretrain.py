@@ -99,3 +99,19 @@ def test_pretrain_init_starts_from_the_given_weights(tmp_path: Path) -> None:
     with pytest.raises(EvtoolError, match="architecture"):
         pretrain(tmp_path / "c", pretrain_config("tiny", steps=1, init=str(other)),
                  show_progress=False)
+
+
+def test_publish_base_stores_the_run_in_float16_with_its_provenance(tmp_path: Path) -> None:
+    from toolkit.models.checkpoint import load_checkpoint
+    from toolkit.pretrain import publish_base
+
+    pretrain(tmp_path / "run", pretrain_config("tiny", steps=2), show_progress=False)
+    path = publish_base(tmp_path / "run", tmp_path / "base.safetensors", name="b", produced_by="x",
+                        hardware="cpu", wall_time_min=1.5)
+    shipped, meta = load_checkpoint(path)
+    run, run_meta = load_run(tmp_path / "run")
+    assert meta["extra"] == {**run_meta["extra"], "name": "b", "produced_by": "x",
+                             "hardware": "cpu", "wall_time_min": 1.5}
+    got, want = shipped.state_dict(), run.state_dict()
+    assert all(torch.equal(got[k], want[k].half().float()) for k in want)
+    assert path.stat().st_size < 0.6 * (tmp_path / "run/model.safetensors").stat().st_size

@@ -214,3 +214,16 @@ def pretrain(out: str | Path, cfg: PretrainConfig, *, resume: bool = False,
         log.close()
     model.eval()
     return out / RUN_MODEL
+
+
+def publish_base(run: str | Path, out: str | Path, *, name: str, produced_by: str,
+                 hardware: str, wall_time_min: float) -> Path:
+    """Store a pretrain run's model as a shipped base (models/README.md): float16, with the
+    run's provenance (``trained_steps``, ``pretrain`` settings) and how it was made in the
+    header."""
+    from toolkit.models.checkpoint import load_run
+
+    model, info = load_run(run)
+    extra = {**info["extra"], "name": name, "produced_by": produced_by, "hardware": hardware,
+             "wall_time_min": wall_time_min}
+    return save_checkpoint(model, out, extra=extra, half=True)
