@@ -111,14 +111,16 @@ def test_training_seed_does_not_fix_the_watermark(data: dict[str, Path]) -> None
     assert wa is not None and wb is not None and not np.array_equal(wa, wb)
 
 
-@pytest.mark.parametrize(("rev_weight", "rev_loss", "key_weight"),
-                         [(0.0, "sharpness", 0.0), (1.0, "sharpness", 0.0), (1.0, "corr", 1.0)])
+@pytest.mark.parametrize(("rev_weight", "rev_loss", "key_weight", "adv_cuts"),
+                         [(0.0, "sharpness", 0.0, "ends"), (1.0, "sharpness", 0.0, "ends"),
+                          (1.0, "corr", 1.0, "every")])
 def test_resume_after_interruption_gives_the_same_weights(data: dict[str, Path], rev_weight: float,
-                                                          rev_loss: str, key_weight: float) -> None:
+                                                          rev_loss: str, key_weight: float,
+                                                          adv_cuts: str) -> None:
     import stat
 
     cfg = retrain_config("tiny", seed=1, test_watermark_seed=1, epochs=2, rev_weight=rev_weight,
-                         rev_loss=rev_loss, key_weight=key_weight)
+                         rev_loss=rev_loss, key_weight=key_weight, adv_cuts=adv_cuts)
     a, b = data["tmp"] / f"resume-a{rev_weight}{rev_loss}", data["tmp"] / f"resume-b{rev_weight}{rev_loss}"
     retrain(data["scene"], data["base"], a, cfg, show_progress=False)
     retrain(data["scene"], data["base"], b, cfg, show_progress=False, stop_after_steps=5)  # mid-epoch 2
@@ -140,6 +142,9 @@ def test_resume_after_interruption_gives_the_same_weights(data: dict[str, Path],
     # the wrong-key term (a squared correlation, its draws from the step's seed) resumes too
     assert all(0 < e["key"] <= 1 for e in _log(a)) if key_weight else all("key" not in e for e in _log(a))
     assert all("mae_private_fresh_wm" in e for e in _log(a))  # the log asks whether Θ' needs its own key
+    # the interior cut (drawn from the step's seed) resumes too, and its term is logged
+    assert all(e["adv_cut"] > 0 for e in _log(a)) if adv_cuts == "every" else all(
+        "adv_cut" not in e for e in _log(a))
     with pytest.raises(EvtoolError, match="already holds a run"):
         retrain(data["scene"], data["base"], a, cfg, show_progress=False)
 
@@ -176,6 +181,8 @@ def test_bad_inputs_fail_up_front(data: dict[str, Path]) -> None:
         retrain_config("tiny", rev_loss="blur")
     with pytest.raises(EvtoolError, match="--key-weight"):
         retrain_config("tiny", key_weight=1.0, watermark=False)
+    with pytest.raises(EvtoolError, match="--adv-cuts"):
+        retrain_config("tiny", adv_cuts="middle")
 
 
 def test_wrong_key_term_is_the_squared_correlation_under_a_fresh_draw(data: dict[str, Path]) -> None:
@@ -294,3 +301,85 @@ def test_learned_rear_sees_no_head_skip_and_trains_apart(data: dict[str, Path]) 
     rear_layers = part_prefixes(public, split, "rear")
     assert rear_layers == ("unetrecurrent.decoders.2.", "unetrecurrent.pred.")
     assert changed and all(n.startswith(rear_layers) for n in changed)
+
+
+def test_every_cut_term_is_the_audits_swap_at_that_cut(data: dict[str, Path]) -> None:
+    """With ``adv_cuts`` "every" the extra swap is, at each interior cut, the image the audit
+    scores there (its own chain: private middle up to the cut, public layers after, no head
+    skip); ``adv_cut`` is its mean sharpness over the windows and adds to the total; the other
+    terms are those of the paper's two ends, whether the middle runs split or whole."""
+    from toolkit.audit_network import run_chain
+    from toolkit.losses import sobel_sharpness
+    from toolkit.models.split import layers, run_layers
+    from toolkit.retrain import RetrainConfig, _Trainer
+
+    public = load_checkpoint(data["base"])[0].eval()
+    for p in public.parameters():
+        p.requires_grad_(False)
+    torch.manual_seed(4)
+    private = type(public)(public.cfg).eval()
+    split = make_split(public, 2, 2)
+    n, (k, m_end) = len(layers(public)), split.bounds("middle")
+    seqs, _ = reference_voxels(data["scene"], BlockSpec(unroll=3), 1.0)
+    vox = torch.from_numpy(seqs[:2, :, :, :32, :32]).transpose(0, 1).contiguous()  # [T, N, B, h, w]
+    teacher = torch.rand(vox.shape[0], 2, 1, 32, 32, generator=torch.Generator().manual_seed(1))
+    wm = torch.randn(2, 5, 32, 32, generator=torch.Generator().manual_seed(2))
+    every = _Trainer(public, private, split, RetrainConfig(adv_cuts="every"))
+    ends = _Trainer(public, private, split, RetrainConfig())
+    assert list(every.paths.interior_cuts()) == list(range(k + 1, m_end))
+    with torch.no_grad():
+        b = ends.losses(vox, teacher, wm)
+        front: dict[int, tuple[torch.Tensor, ...]] = {}
+        acts = torch.stack([run_layers(private, 0, k, vox[t] + wm, front, {}) for t in range(vox.shape[0])])
+        for cut in every.paths.interior_cuts():
+            a = every.losses(vox, teacher, wm, cut=cut)
+            ref = [float(sobel_sharpness(run_chain([(private, k, cut), (public, cut, n)], acts[:t + 1])))
+                   for t in range(vox.shape[0])]
+            assert float(a["adv_cut"]) == pytest.approx(float(np.mean(ref)), rel=1e-5), cut
+            for term in ("recon", "adv_front", "adv_rear"):
+                assert float(a[term]) == pytest.approx(float(b[term]), rel=1e-5), (cut, term)
+            assert float(a["total"]) == pytest.approx(float(b["total"]) + float(a["adv_cut"]), rel=1e-5)
+        assert "adv_cut" not in b
+        off = every.losses(vox, teacher, wm, adv=False, cut=k + 1)  # the reconstruction-only phase
+        assert float(off["adv_cut"]) == 0 and float(off["total"]) == pytest.approx(float(b["recon"]))
+        with pytest.raises(ValueError, match="not inside the middle"):
+            every.paths.step(vox[0] + wm, cut=k)
+
+
+def test_run_check_scores_every_cut_as_the_audit_does(data: dict[str, Path], runs: dict[str, Path]) -> None:
+    """The last epoch's check reports the swap at the interior cut that correlates most with
+    F_Θ(E); recomputed here with the audit's chain and its numpy correlation, cut by cut."""
+    from toolkit.audit_network import run_chain
+    from toolkit.image_metrics import correlation as audit_corr
+    from toolkit.models.e2vid import Padding
+    from toolkit.models.split import layers, run_layers
+    from toolkit.retrain import privacy_measures, teacher_outputs
+
+    log = _log(runs["full"])
+    assert all("corr_swap_cut" not in e for e in log[:-1])  # only the last epoch pays for it
+    assert {"corr_swap_cut", "mae_swap_cut", "swap_cut_layer", "corr_swap_rear"} <= set(log[-1])
+    public = load_checkpoint(data["base"])[0].eval()
+    private, _ = load_run(runs["full"])
+    wm = load_run_watermark(runs["full"])
+    split = make_split(public, 2, 2)
+    n, (k, m_end) = len(layers(public)), split.bounds("middle")
+    seqs, _ = reference_voxels(data["scene"], BlockSpec(unroll=4), 1.0)
+    seqs = seqs[:2]
+    teacher = teacher_outputs(public, seqs)
+    got = privacy_measures(public, private.eval(), split, seqs, teacher, wm, every_cut=True)
+    s, t, _, h, w = seqs.shape
+    pad = Padding.for_size(w, h, public.cfg.pad_multiple)
+    ref = {}
+    with torch.no_grad():
+        for cut in range(k + 1, m_end):
+            vals = []
+            for i in range(s):
+                x = pad.pad(torch.from_numpy(seqs[i] + wm))[:, None]
+                front: dict[int, tuple[torch.Tensor, ...]] = {}
+                acts = torch.stack([run_layers(private, 0, k, x[j], front, {}) for j in range(t)])
+                img = pad.crop(run_chain([(private, k, cut), (public, cut, n)], acts))[0, 0].numpy()
+                vals.append(audit_corr(img, teacher[i, -1, 0]))
+            ref[layers(public)[cut].name] = float(np.mean(vals))
+    best = max(ref, key=lambda c: ref[c])
+    assert got["swap_cut_layer"] == best
+    assert got["corr_swap_cut"] == pytest.approx(ref[best], abs=1e-4)

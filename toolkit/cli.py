@@ -491,6 +491,9 @@ def retrain(
     adv_weight: Annotated[float | None, typer.Option("--adv-weight")] = None,
     adv_start: Annotated[float | None, typer.Option(
         "--adv-start", help="Fraction of the steps before the adversarial loss starts.")] = None,
+    adv_cuts: Annotated[str | None, typer.Option(
+        "--adv-cuts", help="Swaps the adversarial loss penalises: ends (the paper's two) | every "
+                           "(also one random cut inside the middle per step; docs/privacy.md).")] = None,
     rev_weight: Annotated[float | None, typer.Option(
         "--rev-weight", min=0.0,
         help="Learned-rear term against reverse engineering (0: off; docs/privacy.md).")] = None,
@@ -520,7 +523,8 @@ def retrain(
                          steps=steps,
                          lr=lr, batch_size=batch_size, crop=crop, stride=stride,
                          max_sequences=max_sequences, reference_fraction=reference_fraction,
-                         init=init, adv_weight=adv_weight, adv_start=adv_start, rev_weight=rev_weight,
+                         init=init, adv_weight=adv_weight, adv_start=adv_start, adv_cuts=adv_cuts,
+                         rev_weight=rev_weight,
                          rev_loss=rev_loss, key_weight=key_weight,
                          distance=distance, adv=False if no_adv else None,
                          watermark=False if no_watermark else None,

@@ -21,6 +21,13 @@ The teacher F_Θ(E) runs once on whole frames and is cached; training takes rand
 voxels, teacher and watermark at the same place (the network is fully convolutional, so the
 device's full-frame watermark still matches).
 
+Every cut (``--adv-cuts every``; the paper's two, ``ends``, by default): the server can cut the
+swap anywhere inside the middle (the audit tries every cut), and the two terms of L_adv say
+nothing about the cuts between them; measured in a dark room, those kept the view (correlation
+0.43–0.47, docs/privacy.md) while both ends were flat. With ``every`` each step also draws one
+interior cut c and adds ``s(F_Θ[c:] ∘ F_Θ'[:c](Ẽ))`` (private layers up to c, public ones after,
+without the head skip the device keeps) to L_adv.
+
 Learned rear (``--rev-weight λ_rev``, off by default; not in the paper): the audit's strongest
 reverse engineering trains a rear on the private middle's output, which carries the view
 whatever the public rear does with it. With λ_rev > 0 a rear R_ψ (the rear layers of a fresh
@@ -77,7 +84,7 @@ from toolkit.config import from_preset
 from toolkit.losses import correlation, l1_ssim, sobel_sharpness
 from toolkit.models.checkpoint import RUN_CONFIG, RUN_MODEL, load_checkpoint, load_run_config, save_checkpoint
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
-from toolkit.models.split import DEFAULT_SPLIT, Split, make_split, part_prefixes, run_layers
+from toolkit.models.split import DEFAULT_SPLIT, Split, layers, make_split, part_prefixes, run_layers
 
 RUN_STATE = "train_state.pt"
 
@@ -90,6 +97,10 @@ class RetrainConfig:
     batch_size: int = 2
     adv_weight: float = 1.0
     adv_start: float = 0.0  # fraction of the steps trained on the reconstruction loss alone first
+    # which weight swaps L_adv penalises: "ends" (the paper's two: public middle and rear, public
+    # rear) or "every" (also, each step, one cut inside the middle drawn at random: the private
+    # middle up to it, public layers after it, no device head skip, as the audit's swap)
+    adv_cuts: str = "ends"
     # λ_rev of the learned-rear term (not in the paper; docs/privacy.md): a rear R_ψ trained alongside
     # on the private middle's output without the device's head skip (the reverse-engineering
     # attacker's decoder, given the room's own data) and Θ' penalised by its sharpness or its
@@ -121,6 +132,8 @@ class RetrainConfig:
     device: str = "cpu"
 
 
+ADV_CUTS = ("ends", "every")
+
 RETRAIN_PRESETS: dict[str, RetrainConfig] = {
     # the default: 32 minutes measured alone on this 2-core CPU, 30 s room at 240x180 (docs/privacy.md):
     # 64 px random crops, Adam 1e-3 with warm-up and cosine decay, 2000 steps (1000 until 2026-12-18:
@@ -142,6 +155,8 @@ def retrain_config(preset: str, **overrides: Any) -> RetrainConfig:
     if cfg.key_weight < 0 or (cfg.key_weight > 0 and not cfg.watermark):
         raise EvtoolError("--key-weight must be >= 0, and needs the watermark (it penalises "
                           "the output under a wrong one)")
+    if cfg.adv_cuts not in ADV_CUTS:
+        raise EvtoolError(f"--adv-cuts must be one of {', '.join(ADV_CUTS)}, got {cfg.adv_cuts!r}")
     if cfg.rev_loss not in ("sharpness", "corr"):
         raise EvtoolError(f"--rev-loss must be sharpness or corr, got {cfg.rev_loss!r}")
     if cfg.schedule not in ("constant", "cosine"):
@@ -194,8 +209,8 @@ def _distance(name: str) -> Any:
 
 
 class SplitPaths:
-    """One window at a time through the private network and the two swapped combinations of
-    the adversarial loss, sharing their common prefix (the private front feeds all three, the
+    """One window at a time through the private network and the swapped combinations of the
+    adversarial loss, sharing their common prefix (the private front feeds all of them, the
     private middle feeds the private and the public rear). States reset with :meth:`reset`."""
 
     def __init__(self, public: E2VIDRecurrent, private: E2VIDRecurrent, split: Split) -> None:
@@ -204,22 +219,43 @@ class SplitPaths:
 
     def reset(self) -> None:
         self.st: dict[str, dict[int, tuple[Tensor, ...]]] = {
-            k: {} for k in ("private", "public_middle", "public_rear_a", "public_rear_b")}
+            k: {} for k in ("private", "public_middle", "public_rear_a", "public_rear_b", "public_cut")}
 
-    def step(self, x: Tensor, swaps: bool = True) -> tuple[dict[str, Tensor], Tensor]:
+    def interior_cuts(self) -> range:
+        """Layer indices strictly inside the middle: a cut there runs the private middle up to
+        it and public layers from it on."""
+        lo, hi = self.split.bounds("middle")
+        return range(lo + 1, hi)
+
+    def step(self, x: Tensor, swaps: bool = True, cut: int | None = None
+             ) -> tuple[dict[str, Tensor], Tensor]:
         """``x`` [N, B, h, w] (watermarked) -> (images, middle). Images: ``private``, and with
         ``swaps`` ``swap_rear`` (F³_Θ ∘ F²_Θ' ∘ F¹_Θ') and ``swap_front`` (F³_Θ ∘ F²_Θ ∘ F¹_Θ');
-        ``middle`` is the private middle's output (what the server returns)."""
+        with ``cut`` (one of :meth:`interior_cuts`) also ``swap_cut``: private layers up to the
+        cut, public ones from it, without the skips the device's front produces (the server
+        never gets them: the audit's swap). ``middle`` is the private middle's output (what the
+        server returns)."""
         sp, pv, pb = self.split, self.private, self.public
         skips: dict[str, Tensor] = {}
         f = run_layers(pv, *sp.bounds("front"), x, self.st["private"], skips)
-        m = run_layers(pv, *sp.bounds("middle"), f, self.st["private"], skips)
-        out = {"private": run_layers(pv, *sp.bounds("rear"), m, self.st["private"], dict(skips))}
+        lo, hi = sp.bounds("middle")
+        front_skips = set(skips)
+        out: dict[str, Tensor] = {}
+        if cut is not None:
+            if cut not in self.interior_cuts():
+                raise ValueError(f"cut {cut} is not inside the middle {lo}..{hi}")
+            a = run_layers(pv, lo, cut, f, self.st["private"], skips)
+            server = {k: v for k, v in skips.items() if k not in front_skips}
+            out["swap_cut"] = run_layers(pb, cut, len(layers(pb)), a, self.st["public_cut"], server)
+            m = run_layers(pv, cut, hi, a, self.st["private"], skips)
+        else:
+            m = run_layers(pv, lo, hi, f, self.st["private"], skips)
+        out["private"] = run_layers(pv, *sp.bounds("rear"), m, self.st["private"], dict(skips))
         if swaps:
             out["swap_rear"] = run_layers(pb, *sp.bounds("rear"), m, self.st["public_rear_a"],
                                           dict(skips))
-            sk = dict(skips)
-            mp = run_layers(pb, *sp.bounds("middle"), f, self.st["public_middle"], sk)
+            sk = {k: v for k, v in skips.items() if k in front_skips}
+            mp = run_layers(pb, lo, hi, f, self.st["public_middle"], sk)
             out["swap_front"] = run_layers(pb, *sp.bounds("rear"), mp, self.st["public_rear_b"], sk)
         return out, m
 
@@ -268,12 +304,16 @@ class _Trainer:
         self.key_paths = SplitPaths(public, private, split) if cfg.key_weight > 0 else None
 
     def losses(self, vox: Tensor, teacher: Tensor, wm: Tensor, adv: bool = True,
-               wrong_wm: Tensor | None = None) -> dict[str, Tensor]:
+               wrong_wm: Tensor | None = None, cut: int | None = None) -> dict[str, Tensor]:
         """vox [T, N, B, h, w] clean voxels, teacher [T, N, 1, h, w], wm [N, B, h, w];
         ``adv`` False skips the adversarial terms (the reconstruction-only phase). With the
         learned rear, ``rear_fit`` is R_ψ's own loss (for :meth:`LearnedRear.fit`). With the
-        wrong-key term, ``wrong_wm`` (like ``wm``) is this step's fresh draw."""
+        wrong-key term, ``wrong_wm`` (like ``wm``) is this step's fresh draw. ``cut`` (with
+        ``adv_cuts`` "every": this step's interior cut) adds ``adv_cut``, the sharpness of the
+        swap there, to L_adv."""
         need_adv = adv and self.cfg.adv and self.cfg.adv_weight > 0
+        if not need_adv:
+            cut = None
         need_rev = adv and self.rear is not None
         key_paths = self.key_paths
         if key_paths is not None and wrong_wm is None:
@@ -284,9 +324,9 @@ class _Trainer:
         if self.rear is not None:
             self.rear.reset()
         zero = vox.new_zeros(())
-        recon, adv_f, adv_r, sharp, rev, fit, key = zero, zero, zero, zero, zero, zero, zero
+        recon, adv_f, adv_r, adv_c, sharp, rev, fit, key = (zero,) * 8
         for t in range(vox.shape[0]):
-            out, middle = self.paths.step(vox[t] + wm, swaps=need_adv)
+            out, middle = self.paths.step(vox[t] + wm, swaps=need_adv, cut=cut)
             if key_paths is not None and wrong_wm is not None:
                 wrong, _ = key_paths.step(vox[t] + wrong_wm, swaps=False)
                 key = key + (correlation(wrong["private"], teacher[t]) ** 2).mean()
@@ -295,6 +335,8 @@ class _Trainer:
             if need_adv:
                 adv_f = adv_f + sobel_sharpness(out["swap_front"])
                 adv_r = adv_r + sobel_sharpness(out["swap_rear"])
+                if cut is not None:
+                    adv_c = adv_c + sobel_sharpness(out["swap_cut"])
             if self.rear is not None:
                 fit = fit + self.d(self.rear.fit_image(middle), teacher[t])
                 if need_rev:
@@ -304,7 +346,10 @@ class _Trainer:
         n = vox.shape[0]
         res = {"recon": recon / n, "adv_front": adv_f / n, "adv_rear": adv_r / n,
                "sharp_private": sharp / n}
-        res["total"] = res["recon"] + (self.cfg.adv_weight * (res["adv_front"] + res["adv_rear"])
+        if self.cfg.adv_cuts == "every":
+            res["adv_cut"] = adv_c / n
+        res["total"] = res["recon"] + (self.cfg.adv_weight * (res["adv_front"] + res["adv_rear"]
+                                                              + res.get("adv_cut", zero))
                                        if need_adv else 0.0)
         if self.rear is not None:
             res["rev"] = rev / n
@@ -354,13 +399,17 @@ def _crop_batch(seqs: np.ndarray, teacher: np.ndarray, wm: np.ndarray, idx: np.n
 
 @torch.no_grad()
 def privacy_measures(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Split,
-                     seqs: np.ndarray, teacher: np.ndarray, wm: np.ndarray, max_seq: int = 4
-                     ) -> dict[str, float]:
-    """On whole frames of a few training sequences: MAE to the public network and Sobel
-    sharpness of the private output, of both swapped combinations and of the private network
-    fed voxels without the watermark (``private_no_wm``) and with a fresh draw of the same std
-    in its place (``private_fresh_wm``, a fixed draw: does Θ' need *its* watermark?), and the MAE
-    of the best constant image (the per-pixel median of the public outputs) for scale."""
+                     seqs: np.ndarray, teacher: np.ndarray, wm: np.ndarray, max_seq: int = 4,
+                     every_cut: bool = False) -> dict[str, Any]:
+    """On whole frames of a few training sequences: MAE to the public network, Pearson
+    correlation with it (the audit's measure: a swap far in MAE can keep the view at a wrong
+    contrast) and Sobel sharpness of the private output, of both swapped combinations and of the
+    private network fed voxels without the watermark (``private_no_wm``) and with a fresh draw of
+    the same std in its place (``private_fresh_wm``, a fixed draw: does Θ' need *its* watermark?);
+    with ``every_cut`` (the run's last epoch: it costs more than the rest) the swap at every cut
+    inside the middle (the audit's, no head skip), reported at the cut that correlates most
+    (``corr_swap_cut``, ``mae_swap_cut``, ``swap_cut_layer``); and the MAE of the best constant
+    image (the per-pixel median of the public outputs) for scale."""
     paths = SplitPaths(public, private, split)
     s, t, b, h, w = seqs.shape
     pad = Padding.for_size(w, h, public.cfg.pad_multiple)
@@ -374,6 +423,15 @@ def privacy_measures(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Spl
     n = min(s, max_seq)
     last = torch.from_numpy(teacher[:n, -1])  # [n, 1, H, W]
     const = last.median(dim=0).values
+    cuts: dict[int, dict[str, list[float]]] = {c: {"corr": [], "mae": []}
+                                               for c in (paths.interior_cuts() if every_cut else ())}
+
+    def score(key: str, img: Tensor, i: int) -> None:
+        img = pad.crop(img)
+        acc.setdefault(f"sharp_{key}", []).append(float(sobel_sharpness(img)))
+        acc.setdefault(f"mae_{key}", []).append(float((img - last[i:i + 1]).abs().mean()))
+        acc.setdefault(f"corr_{key}", []).append(float(correlation(img, last[i:i + 1])[0]))
+
     for i in range(n):
         x = torch.from_numpy(seqs[i])
         for feed, noise in feeds:
@@ -382,13 +440,22 @@ def privacy_measures(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Spl
             for k in range(t):
                 out, _ = paths.step(px[k:k + 1], swaps=feed == "wm")
             for name, img in out.items():
-                key = name if feed == "wm" else f"private_{feed}"
-                img = pad.crop(img)
-                acc.setdefault(f"sharp_{key}", []).append(float(sobel_sharpness(img)))
-                acc.setdefault(f"mae_{key}", []).append(float((img - last[i:i + 1]).abs().mean()))
+                score(name if feed == "wm" else f"private_{feed}", img, i)
+        px = pad.pad(x + wmt)
+        for c, cell in cuts.items():
+            paths.reset()
+            for k in range(t):
+                out, _ = paths.step(px[k:k + 1], swaps=False, cut=c)
+            img = pad.crop(out["swap_cut"])
+            cell["corr"].append(float(correlation(img, last[i:i + 1])[0]))
+            cell["mae"].append(float((img - last[i:i + 1]).abs().mean()))
         acc.setdefault("mae_constant", []).append(float((const - last[i]).abs().mean()))
-    res = {k: float(np.mean(v)) for k, v in acc.items()}
+    res: dict[str, Any] = {k: float(np.mean(v)) for k, v in acc.items()}
     res["sharp_public"] = float(np.mean([float(sobel_sharpness(last[i:i + 1])) for i in range(n)]))
+    if cuts:
+        c = max(cuts, key=lambda c: float(np.mean(cuts[c]["corr"])))
+        res |= {"corr_swap_cut": float(np.mean(cuts[c]["corr"])),
+                "mae_swap_cut": float(np.mean(cuts[c]["mae"])), "swap_cut_layer": layers(public)[c].name}
     return res
 
 
@@ -509,8 +576,12 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
                     if cfg.key_weight > 0:
                         wrong = torch.from_numpy(rng.standard_normal(tuple(wmb.shape), dtype=np.float32)
                                                  * np.float32(cfg.watermark_std))
+                    cut = None  # drawn last, for the same reason
+                    if cfg.adv_cuts == "every":
+                        cuts = trainer.paths.interior_cuts()
+                        cut = cuts[int(rng.integers(len(cuts)))]
                     terms = trainer.losses(vox, tea, wmb, adv=step >= cfg.adv_start * total_steps,
-                                           wrong_wm=wrong)
+                                           wrong_wm=wrong, cut=cut)
                     opt.zero_grad()
                     terms["total"].backward()
                     if cfg.grad_clip:
@@ -529,7 +600,8 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
                         save_state()
                         return out / RUN_MODEL
                 private.eval()
-                measures = privacy_measures(public, private, split, seqs, teacher, wm)
+                measures = privacy_measures(public, private, split, seqs, teacher, wm,
+                                            every_cut=epoch + 1 == epochs)
                 entry = {"epoch": epoch + 1, "steps": epoch * steps_per_epoch + in_epoch,
                          **{k: v / max(1, in_epoch) for k, v in sums.items()},
                          **measures, "elapsed_s": round(time.perf_counter() - t0, 1)}
