@@ -26,7 +26,8 @@ swap anywhere inside the middle (the audit tries every cut), and the two terms o
 nothing about the cuts between them; measured in a dark room, those kept the view (correlation
 0.43–0.47, docs/privacy.md) while both ends were flat. With ``every`` each step also draws one
 interior cut c and adds ``s(F_Θ[c:] ∘ F_Θ'[:c](Ẽ))`` (private layers up to c, public ones after,
-without the head skip the device keeps) to L_adv.
+without the head skip the device keeps) to L_adv; in that dark room the strongest cut then
+correlated 0.10, farther than the constant image at every cut (+12% time per adversarial step).
 
 Learned rear (``--rev-weight λ_rev``, off by default; not in the paper): the audit's strongest
 reverse engineering trains a rear on the private middle's output, which carries the view
