@@ -109,9 +109,12 @@ def main() -> None:
         if unshared:
             return time_step(lambda: unshared_losses(tr, v, te, wmb), opt, args.repeat)
 
+        cuts = tr.paths.interior_cuts()  # "every": one interior cut a step (the middle one here)
+        cut = cuts[len(cuts) // 2] if cfg.adv_cuts == "every" else None
+
         def fn() -> torch.Tensor:
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                terms = tr.losses(v, te, wmb)
+                terms = tr.losses(v, te, wmb, cut=cut)
             return terms["total"] + terms.get("rear_fit", 0.0)  # R_ψ's fit: its own graph
 
         return time_step(fn, opt, args.repeat)
@@ -121,6 +124,8 @@ def main() -> None:
           f"shared paths): {base:.2f} s -> {quick.steps} steps = {base * (quick.steps or 0) / 60:.0f} min")
     levers: dict[str, Callable[[], float]] = {
         "unshared paths (before)": lambda: step_for(quick, quick.crop, quick.batch_size, unshared=True),
+        "the paper's two cuts (ends)": lambda: step_for(dataclasses.replace(quick, adv_cuts="ends"),
+                                                        quick.crop, quick.batch_size),
         "no adversarial terms": lambda: step_for(dataclasses.replace(quick, adv=False), quick.crop,
                                                  quick.batch_size),
         "learned rear (rev 1)": lambda: step_for(dataclasses.replace(quick, rev_weight=1.0),

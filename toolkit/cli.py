@@ -493,7 +493,8 @@ def retrain(
         "--adv-start", help="Fraction of the steps before the adversarial loss starts.")] = None,
     adv_cuts: Annotated[str | None, typer.Option(
         "--adv-cuts", help="Swaps the adversarial loss penalises: ends (the paper's two) | every "
-                           "(also one random cut inside the middle per step; docs/privacy.md).")] = None,
+                           "(also one random cut inside the middle per step; quick's default; "
+                           "docs/privacy.md).")] = None,
     rev_weight: Annotated[float | None, typer.Option(
         "--rev-weight", min=0.0,
         help="Learned-rear term against reverse engineering (0: off; docs/privacy.md).")] = None,

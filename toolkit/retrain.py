@@ -21,7 +21,8 @@ The teacher F_Θ(E) runs once on whole frames and is cached; training takes rand
 voxels, teacher and watermark at the same place (the network is fully convolutional, so the
 device's full-frame watermark still matches).
 
-Every cut (``--adv-cuts every``; the paper's two, ``ends``, by default): the server can cut the
+Every cut (``--adv-cuts every``, the ``quick`` preset's; the paper's two, ``ends``, in
+``paper`` and ``tiny``): the server can cut the
 swap anywhere inside the middle (the audit tries every cut), and the two terms of L_adv say
 nothing about the cuts between them; measured in a dark room, those kept the view (correlation
 0.43–0.47, docs/privacy.md) while both ends were flat. With ``every`` each step also draws one
@@ -99,8 +100,9 @@ class RetrainConfig:
     adv_weight: float = 1.0
     adv_start: float = 0.0  # fraction of the steps trained on the reconstruction loss alone first
     # which weight swaps L_adv penalises: "ends" (the paper's two: public middle and rear, public
-    # rear) or "every" (also, each step, one cut inside the middle drawn at random: the private
-    # middle up to it, public layers after it, no device head skip, as the audit's swap)
+    # rear; the dataclass default, so "paper" is the paper's) or "every" (the "quick" preset's:
+    # also, each step, one cut inside the middle drawn at random: the private middle up to it,
+    # public layers after it, no device head skip, as the audit's swap)
     adv_cuts: str = "ends"
     # λ_rev of the learned-rear term (not in the paper; docs/privacy.md): a rear R_ψ trained alongside
     # on the private middle's output without the device's head skip (the reverse-engineering
@@ -139,9 +141,11 @@ RETRAIN_PRESETS: dict[str, RetrainConfig] = {
     # the default: 32 minutes measured alone on this 2-core CPU, 30 s room at 240x180 (docs/privacy.md):
     # 64 px random crops, Adam 1e-3 with warm-up and cosine decay, 2000 steps (1000 until 2026-12-18:
     # legitimate output 0.62x the constant image there, 0.42x here), the adversarial loss from step
-    # 1200 on (from the start it stalls the reconstruction: docs/privacy.md)
+    # 1200 on (from the start it stalls the reconstruction: docs/privacy.md), at every swap cut
+    # (since 2026-12-20: the paper's two ends left a dark room's interior cuts open; 39 minutes
+    # alone for the normal room with it)
     "quick": RetrainConfig(steps=2000, lr=1e-3, batch_size=2, crop=64, warmup_steps=20,
-                           schedule="cosine", grad_clip=1.0, adv_start=0.6),
+                           schedule="cosine", grad_clip=1.0, adv_start=0.6, adv_cuts="every"),
     "paper": RetrainConfig(),  # Adam 1e-4, batch 2, 10 epochs (paper, Appendix C)
     "tiny": RetrainConfig(epochs=10, lr=1e-3, batch_size=2, unroll=4, crop=32, max_sequences=8),
 }
