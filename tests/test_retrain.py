@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -185,21 +186,28 @@ def test_bad_inputs_fail_up_front(data: dict[str, Path]) -> None:
         retrain_config("tiny", adv_cuts="middle")
 
 
+def _loss_inputs(data: dict[str, Path], seed: int) -> tuple[E2VIDRecurrent, E2VIDRecurrent, Any, torch.Tensor,
+                                                            torch.Tensor]:
+    """The frozen public base, a fresh private net (``seed``), the default split, 2 sequences of
+    3 windows of 32 px voxels [T, N, B, h, w] and random targets: inputs to ``_Trainer.losses``."""
+    public = load_checkpoint(data["base"])[0].eval()
+    for p in public.parameters():
+        p.requires_grad_(False)
+    torch.manual_seed(seed)
+    private = type(public)(public.cfg).eval()
+    seqs, _ = reference_voxels(data["scene"], BlockSpec(unroll=3), 1.0)
+    vox = torch.from_numpy(seqs[:2, :, :, :32, :32]).transpose(0, 1).contiguous()
+    teacher = torch.rand(vox.shape[0], 2, 1, 32, 32, generator=torch.Generator().manual_seed(1))
+    return public, private, make_split(public, 2, 2), vox, teacher
+
+
 def test_wrong_key_term_is_the_squared_correlation_under_a_fresh_draw(data: dict[str, Path]) -> None:
     """``key`` is corr(F_Θ'(E + W'), F_Θ(E))² averaged over windows, computed independently here
     with the whole network and the audit's correlation; the reconstruction term is untouched."""
     from toolkit.image_metrics import correlation as audit_corr
     from toolkit.retrain import RetrainConfig, _Trainer
 
-    public = load_checkpoint(data["base"])[0].eval()
-    for p in public.parameters():
-        p.requires_grad_(False)
-    torch.manual_seed(3)
-    private = type(public)(public.cfg).eval()
-    split = make_split(public, 2, 2)
-    seqs, _ = reference_voxels(data["scene"], BlockSpec(unroll=3), 1.0)
-    vox = torch.from_numpy(seqs[:2, :, :, :32, :32]).transpose(0, 1).contiguous()  # [T, N, B, h, w]
-    teacher = torch.rand(vox.shape[0], 2, 1, 32, 32, generator=torch.Generator().manual_seed(1))
+    public, private, split, vox, teacher = _loss_inputs(data, seed=3)
     g = torch.Generator().manual_seed(2)
     wm, wrong = torch.randn(2, 5, 32, 32, generator=g), torch.randn(2, 5, 32, 32, generator=g)
     on = _Trainer(public, private, split, RetrainConfig(key_weight=2.0, adv=False))
@@ -313,16 +321,8 @@ def test_every_cut_term_is_the_audits_swap_at_that_cut(data: dict[str, Path]) ->
     from toolkit.models.split import layers, run_layers
     from toolkit.retrain import RetrainConfig, _Trainer
 
-    public = load_checkpoint(data["base"])[0].eval()
-    for p in public.parameters():
-        p.requires_grad_(False)
-    torch.manual_seed(4)
-    private = type(public)(public.cfg).eval()
-    split = make_split(public, 2, 2)
+    public, private, split, vox, teacher = _loss_inputs(data, seed=4)
     n, (k, m_end) = len(layers(public)), split.bounds("middle")
-    seqs, _ = reference_voxels(data["scene"], BlockSpec(unroll=3), 1.0)
-    vox = torch.from_numpy(seqs[:2, :, :, :32, :32]).transpose(0, 1).contiguous()  # [T, N, B, h, w]
-    teacher = torch.rand(vox.shape[0], 2, 1, 32, 32, generator=torch.Generator().manual_seed(1))
     wm = torch.randn(2, 5, 32, 32, generator=torch.Generator().manual_seed(2))
     every = _Trainer(public, private, split, RetrainConfig(adv_cuts="every"))
     ends = _Trainer(public, private, split, RetrainConfig())
