@@ -261,8 +261,8 @@ def export_source(source: str | Path, device_dir: str | Path, server_dir: str | 
                   codec: str | None = None, split: tuple[int, int] | None = None,
                   size: tuple[int, int] | None = None, unroll: int | None = None,
                   scene_id: str | None = None, overwrite: bool = False,
-                  allow_unsafe: bool = False, triton_sequences: int | None = None
-                  ) -> tuple[Path, Path, bool]:
+                  allow_unsafe: bool = False, triton_sequences: int | None = None,
+                  denoise_us: int | None = None) -> tuple[Path, Path, bool]:
     """``evtool export``: a checkpoint or a retrain run -> device and server bundles.
 
     A run exports at its own sensor size, split, block settings and with its watermark; a
@@ -285,6 +285,8 @@ def export_source(source: str | Path, device_dir: str | Path, server_dir: str | 
         blocks = BlockSpec(num_bins=model.cfg.num_bins)
     if unroll is not None:
         blocks = dataclasses.replace(blocks, unroll=unroll)
+    if denoise_us is not None:  # the device's background-activity filter (a run's is kept)
+        blocks = blocks.with_denoise(denoise_us)
     run_split = (run_cfg.get("retrain") or {}).get("split") or extra.get("split")
     k_j = split or (tuple(run_split) if run_split else DEFAULT_SPLIT)
     watermark = load_run_watermark(source) if is_run else None

@@ -1,5 +1,5 @@
-"""The one block step (DESIGN §3): events -> windows -> voxel grids -> sensor filter ->
-watermark -> block voxels ``[unroll, B, H, W]``.
+"""The one block step (DESIGN §3): events -> (background-activity filter) -> windows -> voxel
+grids -> sensor filter -> watermark -> block voxels ``[unroll, B, H, W]``.
 
 Every consumer goes through :class:`BlockStep`: the device runtime, the map and the
 localization evaluation, the retrain data, the reconstruction evaluation, the demo and the
@@ -9,7 +9,10 @@ restores (:meth:`BlockSpec.from_manifest`).
 
 Order (the published code's, DESIGN §3): each window's voxel grid is normalised on its own
 (E2VID), the sensor filter runs on the block's ``[unroll·B, H, W]`` volume, and the watermark
-is added to every window's (filtered) grid last.
+is added to every window's (filtered) grid last. The background-activity filter
+(:mod:`runtime.denoise`, off unless ``denoise_us`` is set; not in the paper) runs on the event
+stream before it is cut into windows, so a window still holds E2VID's number of events, now
+fewer of them noise.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from runtime.denoise import denoise_chunks
 from runtime.errors import EvtoolError
 from runtime.sensor_filter import FilterConfig, default_filter, filter_block
 from runtime.voxel import DEFAULT_BINS, events_to_voxel, events_to_voxel_into
@@ -31,16 +35,21 @@ from runtime.windows import DEFAULT_UNROLL, WindowSpec, iter_blocks, iter_window
 
 @dataclass(frozen=True)
 class BlockSpec:
-    """How events become block voxels: windows, bins, unroll and the sensor filter (None: off)."""
+    """How events become block voxels: windows, bins, unroll, the sensor filter (None: off) and
+    the background-activity filter's ``dt`` in µs (``denoise_us``; None: off)."""
 
     window: WindowSpec = WindowSpec()
     num_bins: int = DEFAULT_BINS
     unroll: int = DEFAULT_UNROLL
     sensor_filter: FilterConfig | None = None
+    denoise_us: int | None = None
 
     def __post_init__(self) -> None:
         if self.num_bins < 1 or self.unroll < 1:
             raise EvtoolError(f"bins ({self.num_bins}) and unroll ({self.unroll}) must be >= 1")
+        if self.denoise_us is not None and self.denoise_us <= 0:
+            raise EvtoolError(f"the background-activity filter's dt must be positive, got "
+                              f"{self.denoise_us} us")
 
     def resolved(self, width: int, height: int) -> BlockSpec:
         """This spec with E2VID's window size filled in for the sensor."""
@@ -49,15 +58,24 @@ class BlockSpec:
     def with_filter(self, config: FilterConfig | None) -> BlockSpec:
         return dataclasses.replace(self, sensor_filter=config)
 
+    def with_denoise(self, dt_us: int | None) -> BlockSpec:
+        return dataclasses.replace(self, denoise_us=dt_us)
+
     def to_manifest(self) -> dict[str, Any]:
-        """The manifest entries (DESIGN §4) that restore this spec."""
+        """The manifest entries (DESIGN §4) that restore this spec. ``denoise`` is written only
+        when the filter is on, so a spec without it has the manifest (and the content keys of
+        ``evtool eval table``'s cache) it had before the filter existed."""
         w = self.window
-        return {"window": {"events": w.num_events,
-                           "ms": None if w.duration_us is None else w.duration_us / 1000.0},
-                "voxel": {"num_bins": self.num_bins, "normalize": "e2vid"},
-                "unroll": self.unroll,
-                "sensor_filter": (None if self.sensor_filter is None
-                                  else dataclasses.asdict(self.sensor_filter))}
+        out: dict[str, Any] = {
+            "window": {"events": w.num_events,
+                       "ms": None if w.duration_us is None else w.duration_us / 1000.0},
+            "voxel": {"num_bins": self.num_bins, "normalize": "e2vid"},
+            "unroll": self.unroll,
+            "sensor_filter": (None if self.sensor_filter is None
+                              else dataclasses.asdict(self.sensor_filter))}
+        if self.denoise_us is not None:
+            out["denoise"] = {"background_activity_us": self.denoise_us}
+        return out
 
     @classmethod
     def from_manifest(cls, manifest: dict[str, Any], sensor_filter_on: bool | None = None,
@@ -83,8 +101,11 @@ class BlockSpec:
                 filt = dataclasses.replace(filt, mask_model=str(root / filt.mask_model))
         else:
             filt = default_filter() if sensor_filter_on else None
+        denoise = manifest.get("denoise") or {}
+        dt = denoise.get("background_activity_us")
         return cls(window=window, num_bins=int(manifest["voxel"]["num_bins"]),
-                   unroll=int(manifest["unroll"]), sensor_filter=filt)
+                   unroll=int(manifest["unroll"]), sensor_filter=filt,
+                   denoise_us=None if dt is None else int(dt))
 
 
 @dataclass(frozen=True)
@@ -160,7 +181,10 @@ class BlockStep:
         return self.from_volume_and_mask(self.volume(windows))
 
     def windows(self, chunks: Iterable[np.ndarray]) -> Iterator[np.ndarray]:
-        """The complete windows of an event stream."""
+        """The complete windows of an event stream (after the background-activity filter, when
+        the spec has one: one filter state per call, i.e. per stream)."""
+        if self.spec.denoise_us is not None:
+            chunks = denoise_chunks(chunks, self.width, self.height, self.spec.denoise_us)
         return iter_windows(chunks, self.spec.window)
 
     def blocks(self, chunks: Iterable[np.ndarray]) -> Iterator[Block]:

@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 
+from runtime.denoise import BackgroundActivityFilter
 from runtime.events import random_recording
 from runtime.sensor_filter import FilterConfig, sensor_filter
 from runtime.voxel import events_to_voxel
@@ -17,9 +18,11 @@ from runtime.voxel import events_to_voxel
 
 def warm_up(width: int = 240, height: int = 180, events: int = 150_000, bins: int = 5,
             windows: int = 10) -> float:
-    """One block of random events through the voxel grid and the sensor filter; seconds."""
+    """One block of random events through the background-activity filter, the voxel grid and
+    the sensor filter; seconds."""
     ev = random_recording(events, width, height, t_span_us=500_000).events
     t0 = time.perf_counter()
+    BackgroundActivityFilter(width, height, 5000).keep(ev)
     vox = np.concatenate([events_to_voxel(ev[i::windows], bins, width, height) for i in range(windows)])
     for variant in ("paper", "reference-code"):  # the kernels of both filter families
         sensor_filter(vox, FilterConfig(variant=variant))

@@ -74,12 +74,14 @@ def test_manifest_round_trip() -> None:
     assert off.sensor_filter is None
 
 
-@pytest.mark.parametrize("filtered", [False, True])
+@pytest.mark.parametrize(("filtered", "denoise_us"), [(False, None), (True, None), (False, 3000)])
 def test_device_map_eval_and_retrain_see_identical_voxels(scene: Path, tmp_path: Path,
-                                                         filtered: bool) -> None:
+                                                         filtered: bool, denoise_us: int | None) -> None:
     """For one bundle the device, the map / localization evaluation and the retrain data go
-    through the same block step: bit-identical voxels."""
-    spec = BlockSpec(unroll=4, sensor_filter=FilterConfig(median=5, reflect=7) if filtered else None)
+    through the same block step: bit-identical voxels (with the background-activity filter
+    too, which the bundle's manifest carries to the device)."""
+    spec = BlockSpec(unroll=4, sensor_filter=FilterConfig(median=5, reflect=7) if filtered else None,
+                     denoise_us=denoise_us)
     model, dev, srv, wm = _bundle(tmp_path, spec)
     bundle = load_bundle(dev)
     device = Reconstructor(bundle, LocalMiddle(load_bundle(srv))).step
@@ -94,6 +96,9 @@ def test_device_map_eval_and_retrain_see_identical_voxels(scene: Path, tmp_path:
     assert len(device_blocks) == len(eval_blocks) >= 2
     for a, b in zip(device_blocks, eval_blocks, strict=True):
         np.testing.assert_array_equal(a, b)
+    if denoise_us is not None:  # the filter ran: other windows than the raw stream's
+        raw = list(BlockStep(saved.with_denoise(None), W, H, wm).windows([ev]))
+        assert len(raw) > len(wins)
     if not filtered:  # the retrain data: unfiltered voxels, the watermark added per crop
         seqs, _ = reference_voxels(scene, saved, 1.0)
         for a, b in zip(device_blocks, seqs, strict=False):

@@ -43,3 +43,18 @@ def test_export_command(tmp_path: Path) -> None:
                                    "--server-bundle", str(tmp_path / "s"), "--split", "2,4",
                                    "--size", "64x48"])
     assert bad.exit_code != 0 and "first rear layer" in str(bad.exception)
+
+
+def test_export_carries_the_background_activity_filter_to_the_device(tmp_path: Path) -> None:
+    from runtime.blocks import BlockSpec
+    from toolkit.models.checkpoint import save_checkpoint
+    from toolkit.models.e2vid import PRESETS, E2VIDRecurrent
+
+    ck = save_checkpoint(E2VIDRecurrent(PRESETS["tiny"]), tmp_path / "m.safetensors")
+    args = ["export", str(ck), "--device-bundle", str(tmp_path / "dev"), "--server-bundle",
+            str(tmp_path / "srv"), "--size", "64x48", "--codec", "fp32"]
+    r = CliRunner().invoke(app, [*args, "--denoise-ms", "5"])
+    assert r.exit_code == 0, r.output
+    assert BlockSpec.from_manifest(load_bundle(tmp_path / "dev").manifest).denoise_us == 5000
+    bad = CliRunner().invoke(app, [*args, "--denoise-ms", "0", "--overwrite"])
+    assert bad.exit_code == 2 and "--denoise-ms" in bad.output

@@ -181,3 +181,29 @@ def test_a_scene_at_another_light_level_is_its_own_condition(tmp_path: Path) -> 
     (tmp_path / "d4" / "scene.yaml").write_text(yaml.safe_dump(old))
     assert scene_condition(tmp_path / "d4") == \
         "dark+bandwidth_hz=0+noise_rate_hz=1+shot_noise_hz=0"
+
+
+def test_the_denoise_setting_reaches_every_event_row(tmp_path: Path) -> None:
+    """``--denoise-ms`` puts the background-activity filter into every event row's block
+    settings (the baselines' too, so they see the same events) and into their cache keys;
+    without it each network keeps its own (a run trained with the filter keeps it)."""
+    pytest.importorskip("torch")
+    from runtime.blocks import BlockSpec
+    from toolkit.eval_table import Network, TableRunner
+    from toolkit.models.e2vid import PRESETS, E2VIDRecurrent
+
+    net = E2VIDRecurrent(PRESETS["tiny"])
+    scene = tmp_path / "room"
+    wm = np.zeros((5, 4, 4), np.float32)
+    rows = ("none", "sensor", "network", "joint", "binary", "timestamp")
+    for denoise, run_denoise, expect_public, expect_run in ((5000, None, 5000, 5000),
+                                                           (None, 3000, None, 3000),
+                                                           (None, None, None, None)):
+        r = TableRunner(tmp_path / "work", Network(net),
+                        {scene: Network(net, wm, BlockSpec(denoise_us=run_denoise))},
+                        denoise_us=denoise)
+        for m in rows:
+            ei, _ = r._event_images(m, scene)
+            private = m in ("network", "joint")
+            assert ei.spec.denoise_us == (expect_run if private else expect_public), (m, denoise)
+    assert "denoise" not in BlockSpec().to_manifest()  # the old rows' cache keys are unchanged

@@ -383,3 +383,19 @@ def test_run_check_scores_every_cut_as_the_audit_does(data: dict[str, Path], run
     best = max(ref, key=lambda c: ref[c])
     assert got["swap_cut_layer"] == best
     assert got["corr_swap_cut"] == pytest.approx(ref[best], abs=1e-4)
+
+
+def test_a_run_records_its_background_activity_filter(data: dict[str, Path]) -> None:
+    """``--denoise-ms``: the run's block settings (the ones its training data went through)
+    carry the filter, so the eval rows and the exported device run it too."""
+    from toolkit.reference_map import load_mode_model
+
+    out = data["tmp"] / "denoise"
+    retrain(data["scene"], data["base"], out,
+            retrain_config("tiny", seed=0, test_watermark_seed=0, steps=1, denoise_us=4000),
+            show_progress=False)
+    _, _, spec = load_mode_model(out)
+    assert spec is not None and spec.denoise_us == 4000
+    raw, _ = reference_voxels(data["scene"], spec.with_denoise(None), 0.7)
+    filtered, _ = reference_voxels(data["scene"], spec, 0.7)
+    assert len(filtered) < len(raw)  # fewer events: fewer windows of E2VID's size

@@ -43,6 +43,10 @@ log = logging.getLogger("evtool")
 WidthOpt = Annotated[int | None, typer.Option("--width", help="Sensor width (overrides the file).")]
 HeightOpt = Annotated[int | None, typer.Option("--height", help="Sensor height (overrides the file).")]
 FormatOpt = Annotated[str | None, typer.Option("--format", help="ecd|dat|h5|aedat4|npz (default: detect).")]
+DenoiseOpt = Annotated[float | None, typer.Option(
+    "--denoise-ms", min=0.001,
+    help="Background-activity filter on the events first: keep an event only if a neighbour "
+         "fired within this many ms before it (off by default; docs/localization.md measures 5).")]
 
 
 @app.callback()
@@ -55,6 +59,10 @@ def _main(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug l
 def _given(**options: Any) -> dict[str, Any]:
     """The options the user gave (None = "keep the library's default")."""
     return {k: v for k, v in options.items() if v is not None}
+
+
+def _denoise_us(ms: float | None) -> int | None:
+    return None if ms is None else max(1, int(round(ms * 1000)))
 
 
 def _size(width: int | None, height: int | None) -> dict[str, Any]:
@@ -251,6 +259,7 @@ def export_cmd(
         "(default 64).")] = None,
     overwrite: Annotated[bool, typer.Option(
         "--overwrite", help="Replace non-empty directories that are not bundles.")] = False,
+    denoise_ms: DenoiseOpt = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load", help="Allow full unpickling.")] = False,
 ) -> None:
     """Write the device bundle (front/rear ONNX + watermark) and the server bundle (middle ONNX +
@@ -261,7 +270,7 @@ def export_cmd(
         source, device_bundle, server_bundle, codec=codec.value if codec else None,
         split=_parse_split(split) if split else None, size=_parse_size(size) if size else None,
         unroll=unroll, scene_id=scene_id, overwrite=overwrite, allow_unsafe=unsafe_load,
-        triton_sequences=triton_sequences)
+        triton_sequences=triton_sequences, denoise_us=_denoise_us(denoise_ms))
     typer.echo(f"device bundle: {dev}  (watermark: {'yes' if wm else 'no'})")
     typer.echo(f"server bundle: {srv}")
 
@@ -513,6 +522,7 @@ def retrain(
     seed: Annotated[int | None, typer.Option(
         help="Seed for order and crops (the watermark stays secret: os.urandom).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out.")] = False,
+    denoise_ms: DenoiseOpt = None,
     device: Annotated[str | None, typer.Option(help="cpu | cuda")] = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load", help="Allow full unpickling.")] = False,
 ) -> None:
@@ -529,7 +539,8 @@ def retrain(
                          rev_loss=rev_loss, key_weight=key_weight,
                          distance=distance, adv=False if no_adv else None,
                          watermark=False if no_watermark else None,
-                         watermark_std=watermark_std, seed=seed, device=device)
+                         watermark_std=watermark_std, seed=seed, device=device,
+                         denoise_us=_denoise_us(denoise_ms))
     path = run(scene, base, out, cfg, resume=resume, allow_unsafe=unsafe_load)
     typer.echo(f"wrote {path} (watermark: {out / 'watermark.npy'}, keep it on the device)")
 
@@ -548,13 +559,15 @@ def map_cmd(
     fraction: Annotated[float | None, typer.Option(help="Reference part of the sequence (0.7).")] = None,
     overwrite: Annotated[bool, typer.Option(
         "--overwrite", help="Replace a non-empty directory that is not a map.")] = False,
+    denoise_ms: DenoiseOpt = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
 ) -> None:
     """Build the server's COLMAP map from a scene's reference part."""
     from toolkit.reference_map import map_scene
 
     info = map_scene(scene, out, model=model, mode=mode.value, from_frames=from_frames,
-                     overwrite=overwrite, allow_unsafe=unsafe_load, **_given(fraction=fraction))
+                     overwrite=overwrite, allow_unsafe=unsafe_load, denoise_us=_denoise_us(denoise_ms),
+                     **_given(fraction=fraction))
     typer.echo(f"map {out}: {info.num_registered} of {info.num_images} reference images registered, "
                f"{info.num_points3D} points")
 
@@ -566,13 +579,17 @@ def eval_localize(
     mode: Annotated[ProtectionMode, typer.Option(help="Protection mode.")] = ProtectionMode.NONE,
     baseline: Annotated[str | None, typer.Option(help="intensity: localize the frames.")] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the results as JSON.")] = None,
+    denoise_ms: DenoiseOpt = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
 ) -> None:
     """The paper's localization table: median errors and accuracy (0.1 m, 5°) per scene."""
+    from runtime.blocks import BlockSpec
     from toolkit.eval_localize import evaluate
     from toolkit.reference_map import load_mode_model
 
     net, wm, spec = load_mode_model(model, allow_unsafe=unsafe_load)
+    if denoise_ms is not None and net is not None:
+        spec = (spec or BlockSpec(num_bins=net.cfg.num_bins)).with_denoise(_denoise_us(denoise_ms))
     results = [evaluate(s, model=net, mode=mode.value, watermark=wm, spec=spec, baseline=baseline)
                for s in scenes]
     if json_out is not None:
@@ -604,6 +621,7 @@ def eval_table(
         "--work", help="Cache of images, maps and scores (reused by content).")] = Path("eval-table"),
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the report as JSON.")] = None,
     markdown: Annotated[Path | None, typer.Option("--markdown", help="Write the tables as Markdown.")] = None,
+    denoise_ms: DenoiseOpt = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
 ) -> None:
     """The paper's localization tables (loc_eval a, b, c) with 95% intervals over queries and
@@ -621,7 +639,7 @@ def eval_table(
                               "retrain`'s output directory")
         assert pnet is not None
         private[scene] = Network(pnet, wm, pspec)
-    runner = TableRunner(work, Network(net, None, spec), private)
+    runner = TableRunner(work, Network(net, None, spec), private, denoise_us=_denoise_us(denoise_ms))
     report = run_table(scenes, runner, [t.strip() for t in tables.split(",") if t.strip()])
     text = to_markdown(report)
     if json_out is not None:

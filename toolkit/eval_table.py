@@ -282,7 +282,8 @@ class TableRunner:
     def __init__(self, work: Path, public: Network, private: dict[Path, Network] | None = None, *,
                  fraction: float = 0.7, stride: int = 3, max_reference: int = DEFAULT_MAX_REFERENCE,
                  matcher: str = DEFAULT_MATCHER,
-                 representations: dict[str, Representation] | None = None) -> None:
+                 representations: dict[str, Representation] | None = None,
+                 denoise_us: int | None = None) -> None:
         self.work = Path(work)
         for d in ("refs", "queries", "maps", "results"):
             (self.work / d).mkdir(parents=True, exist_ok=True)
@@ -291,6 +292,8 @@ class TableRunner:
         self.private = {Path(k).resolve(): v for k, v in (private or {}).items()}
         self.fraction, self.stride, self.max_reference = fraction, stride, max_reference
         self.matcher = matcher
+        # the background-activity filter for every event row (None: each network's own spec)
+        self.denoise_us = denoise_us
         self.representations = {**REPRESENTATIONS, **(representations or {})}
         self._scene_keys: dict[Path, str] = {}
         self._net_keys: dict[int, str] = {}
@@ -317,14 +320,20 @@ class TableRunner:
             self._net_keys[id(net)] = model_digest(net.model, net.watermark)
         return self._net_keys[id(net)]
 
+    def _spec(self, spec: BlockSpec | None, num_bins: int) -> BlockSpec | None:
+        if self.denoise_us is None:
+            return spec
+        return (spec or BlockSpec(num_bins=num_bins)).with_denoise(self.denoise_us)
+
     def _event_images(self, method: str, scene: Path) -> tuple[EventImages, str]:
         m = METHODS.get(method, Method(method, method, "representation"))
         if m.source == "representation":
-            return EventImages(None, "none", representation=self.representations[method]), method
+            return EventImages(None, "none", spec=self._spec(None, 5),
+                               representation=self.representations[method]), method
         net = self.private.get(Path(scene).resolve()) if m.source == "private" else self.public
         if net is None:
             raise EvtoolError(f"row {method!r} on {scene} needs that room's retrain run (--run)")
-        ei = EventImages(net.model, m.mode, net.watermark, net.spec)
+        ei = EventImages(net.model, m.mode, net.watermark, self._spec(net.spec, net.model.cfg.num_bins))
         return ei, self._net_key(net)
 
     def images(self, scene: Path, method: str) -> tuple[Images, Images, str, str]:
@@ -452,7 +461,8 @@ def run_table(scenes: Iterable[Path], runner: TableRunner, tables: Sequence[str]
             "timings": {k: round(v, 1) for k, v in runner.timings.items()},
             "built": dict(runner.built),
             "settings": {"fraction": runner.fraction, "stride": runner.stride,
-                         "max_reference": runner.max_reference, "matcher": runner.matcher}}
+                         "max_reference": runner.max_reference, "matcher": runner.matcher,
+                         "denoise_us": runner.denoise_us}}
 
 
 def _cell_text(c: dict[str, Any]) -> str:
@@ -503,6 +513,9 @@ def to_markdown(report: dict[str, Any]) -> str:
                        f"{x['localized']:.2f}" if x.get("num_queries") else "—")
         out.append(f"| {METHODS[m].label if m in METHODS else m} | " + " | ".join(row) + " |")
     tm = report["timings"]
+    dn = report.get("settings", {}).get("denoise_us")
+    if dn is not None:
+        out += ["", f"event rows after the background-activity filter (dt {dn / 1000:g} ms)"]
     out += ["", f"{len(report['per_scene'])} scene × method runs in {report['seconds']:.0f} s "
             f"(images {tm['images_s']:.0f} s, maps {tm['maps_s']:.0f} s, scoring "
             f"{tm['scoring_s']:.0f} s; built now: {report['built']})", ""]

@@ -226,6 +226,21 @@ def sensor_filter_loops(e: np.ndarray, variant: str = "paper", median: int | Non
     return np.where(u[None], avg, e)
 
 
+def background_activity_brute(t: np.ndarray, x: np.ndarray, y: np.ndarray, dt_us: int
+                              ) -> np.ndarray:
+    """keep(i) = some earlier event j (j < i) at one of the 8 neighbours of (x_i, y_i), not the
+    pixel itself, with t_i - t_j <= dt: every pair compared (O(N²); a few thousand events)."""
+    t, x, y = (np.asarray(a, np.int64) for a in (t, x, y))
+    n = len(t)
+    keep = np.zeros(n, bool)
+    for i in range(n):
+        j = np.arange(i)
+        near = (np.abs(x[j] - x[i]) <= 1) & (np.abs(y[j] - y[i]) <= 1) \
+            & ((x[j] != x[i]) | (y[j] != y[i]))
+        keep[i] = bool(np.any(near & (t[i] - t[j] <= dt_us)))
+    return keep
+
+
 def evt3_reference(data: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Prophesee EVT 3.0, word by word from the format's specification (one 16-bit
     little-endian word at a time, type in the top 4 bits): t (µs), x, y, p of the CD events.

@@ -219,7 +219,8 @@ def load_mode_model(source: Path | None, *, allow_unsafe: bool = False
 
 def map_scene(scene: str | Path, out: str | Path, *, model: Path | None = None, mode: str = "none",
               from_frames: bool = False, fraction: float = 0.7, stride: int = 3,
-              overwrite: bool = False, allow_unsafe: bool = False) -> MapInfo:
+              overwrite: bool = False, allow_unsafe: bool = False,
+              denoise_us: int | None = None) -> MapInfo:
     """``evtool map``: the server's map of ``scene`` from its reference part, made of the
     intensity frames or of the chosen mode's reconstructions; returns what COLMAP registered."""
     scene = Path(scene)
@@ -229,5 +230,7 @@ def map_scene(scene: str | Path, out: str | Path, *, model: Path | None = None, 
         net, wm, spec = load_mode_model(model, allow_unsafe=allow_unsafe)
         if net is None:
             raise EvtoolError("give --model (or --from-frames)")
+        if denoise_us is not None:
+            spec = (spec or BlockSpec(num_bins=net.cfg.num_bins)).with_denoise(denoise_us)
         ref, _ = EventImages(net, mode, wm, spec).reference_and_queries(scene, fraction, stride)
     return make_map(scene, ref, out, overwrite=overwrite)

@@ -123,6 +123,9 @@ class RetrainConfig:
     reference_fraction: float = 0.7
     unroll: int = DEFAULT_UNROLL
     stride: int | None = None  # windows between training sequences (None: unroll, no overlap)
+    # the background-activity filter's dt on the room's events (runtime/denoise.py; None: off);
+    # recorded in the run's block settings, so the exported device runs it too
+    denoise_us: int | None = None
     crop: int | None = None  # random square crops (None: whole frames)
     max_sequences: int | None = None  # cap on training sequences per epoch
     init: str = "random"  # random (the paper) | public (start from Θ)
@@ -494,7 +497,7 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
     for p in public.parameters():
         p.requires_grad_(False)
     public.eval()
-    spec = BlockSpec(num_bins=public.cfg.num_bins, unroll=cfg.unroll)
+    spec = BlockSpec(num_bins=public.cfg.num_bins, unroll=cfg.unroll, denoise_us=cfg.denoise_us)
     seqs, (w, h) = reference_voxels(scene, spec, cfg.reference_fraction, cfg.stride)
     trained_size = (base_meta.get("extra") or {}).get("sensor")
     if trained_size and tuple(trained_size) != (w, h):

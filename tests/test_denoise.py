@@ -1,0 +1,110 @@
+"""The background-activity filter against its brute-force definition, its noise statistics and
+its place in the one block step."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from runtime.blocks import BlockSpec, BlockStep
+from runtime.denoise import BackgroundActivityFilter, denoise_chunks
+from runtime.errors import EvtoolError
+from runtime.events import EVENT_DTYPE, random_recording
+from runtime.windows import WindowSpec, iter_windows
+from toolkit.reference import background_activity_brute
+
+
+def _events(n: int, w: int, h: int, span_us: int, seed: int) -> np.ndarray:
+    return random_recording(n, w, h, seed=seed, t_span_us=span_us).events
+
+
+@pytest.mark.parametrize("dt_us", [1, 700, 5000])
+def test_kernel_is_the_brute_force_definition(dt_us: int) -> None:
+    # a small sensor and many ties in time, so neighbours, the pixel itself and equal
+    # timestamps all occur; the border pixels have fewer neighbours
+    ev = _events(3000, 9, 7, 40_000, seed=dt_us)
+    ev["t"] //= 50
+    ev["t"] *= 50
+    keep = BackgroundActivityFilter(9, 7, dt_us).keep(ev)
+    expect = background_activity_brute(ev["t"], ev["x"], ev["y"], dt_us)
+    assert 0 < expect.sum() < len(ev)
+    np.testing.assert_array_equal(keep, expect)
+
+
+def test_streaming_is_independent_of_the_chunking() -> None:
+    ev = _events(20_000, 32, 24, 2_000_000, seed=1)
+    whole = BackgroundActivityFilter(32, 24, 3000)(ev)
+    rng = np.random.default_rng(0)
+    cuts = np.sort(rng.choice(len(ev), 7, replace=False))
+    chunks = np.split(ev, cuts) + [ev[:0]]
+    streamed = np.concatenate(list(denoise_chunks(chunks, 32, 24, 3000)))
+    np.testing.assert_array_equal(streamed, whole)
+    assert ev.dtype == EVENT_DTYPE and len(whole) < len(ev)
+
+
+def test_iid_noise_passes_as_the_poisson_formula_says() -> None:
+    """Uniform noise at r Hz/pixel: an event passes when one of 8 neighbours fired in the last
+    dt, probability 1 - exp(-8 r dt) away from the border (independent reference)."""
+    w, h, rate, span_s, dt_us = 80, 60, 5.0, 4.0, 5000
+    n = int(rate * w * h * span_s)
+    ev = _events(n, w, h, int(span_s * 1e6), seed=7)
+    keep = BackgroundActivityFilter(w, h, dt_us).keep(ev)
+    inner = (ev["x"] > 0) & (ev["x"] < w - 1) & (ev["y"] > 0) & (ev["y"] < h - 1) \
+        & (ev["t"] > dt_us)
+    expect = 1 - np.exp(-8 * rate * dt_us * 1e-6)
+    share = keep[inner].mean()
+    assert abs(share - expect) < 0.01, (share, expect)
+
+
+def test_a_moving_edge_survives_and_noise_does_not() -> None:
+    """A vertical edge sweeping one pixel per ms fires every pixel of its column together;
+    with as many noise events the filter keeps the edge and drops the noise but for what the
+    Poisson formula lets through, plus the few noise events the edge itself supports (the ~3
+    columns around it within dt: 3 / 64 of them)."""
+    w, h = 64, 48
+    rows = []
+    for k in range(w):  # column k fires at k ms, each row 10 µs after the last
+        t = k * 1000 + np.arange(h) * 10
+        rows.append(np.stack([t, np.full(h, k), np.arange(h)], 1))
+    edge = np.concatenate(rows)
+    noise_n = len(edge)
+    rng = np.random.default_rng(3)
+    noise = np.stack([rng.integers(0, w * 1000, noise_n), rng.integers(0, w, noise_n),
+                      rng.integers(0, h, noise_n)], 1)
+    both = np.concatenate([edge, noise])
+    order = np.argsort(both[:, 0], kind="stable")
+    ev = np.zeros(len(both), EVENT_DTYPE)
+    ev["t"], ev["x"], ev["y"] = both[order, 0], both[order, 1], both[order, 2]
+    ev["p"] = 1
+    is_edge = order < len(edge)
+    keep = BackgroundActivityFilter(w, h, 2000).keep(ev)
+    assert keep[is_edge].mean() > 0.97
+    rate = noise_n / (w * h * w * 1e-3)
+    assert keep[~is_edge].mean() < 1 - np.exp(-8 * rate * 2000e-6) + 3 / w
+
+
+def test_block_step_filters_before_the_windows() -> None:
+    ev = _events(60_000, 32, 24, 3_000_000, seed=2)
+    spec = BlockSpec(window=WindowSpec(num_events=2000), unroll=3, denoise_us=4000)
+    step = BlockStep(spec, 32, 24)
+    kept = BackgroundActivityFilter(32, 24, 4000)(ev)
+    got = list(step.windows([ev[:25_000], ev[25_000:]]))
+    expect = list(iter_windows([kept], spec.window))
+    assert 0 < len(got) == len(expect) < len(list(iter_windows([ev], spec.window)))
+    for a, b in zip(got, expect, strict=True):
+        np.testing.assert_array_equal(a, b)
+    # a spec without the filter keeps the manifest it had before the filter existed
+    assert "denoise" not in BlockSpec().to_manifest()
+    assert BlockSpec.from_manifest(spec.to_manifest()) == spec
+
+
+def test_bad_settings_are_refused() -> None:
+    with pytest.raises(EvtoolError, match="dt must be positive"):
+        BlockSpec(denoise_us=0)
+    with pytest.raises(EvtoolError, match="dt must be positive"):
+        BackgroundActivityFilter(8, 8, -1)
+    ev = _events(10, 8, 8, 1000, seed=0)
+    with pytest.raises(EvtoolError, match="outside the 4x8 sensor"):
+        BackgroundActivityFilter(4, 8, 100).keep(ev)
+    with pytest.raises(EvtoolError, match="dtype"):
+        BackgroundActivityFilter(8, 8, 100).keep(np.zeros(3, np.int64))
