@@ -178,6 +178,18 @@ def test_network_audit_attacks_work_on_the_unprotected_base(rooms: dict[str, Pat
     with pytest.raises(EvtoolError, match="public scene not found"):
         audit_network([run], [rooms["tmp"] / "nope"], cfg=attack_config("tiny", attacks=("swap",)),
                       show_progress=False)
+    # a run trained on background-activity filtered events is audited on them; runs that saw
+    # different events cannot share one audit
+    filtered = rooms["tmp"] / "run-denoise"
+    retrain(rooms["room"], BASE, filtered, retrain_config("tiny", seed=0, steps=1, max_sequences=2,
+                                                          denoise_us=4000), show_progress=False)
+    with pytest.raises(EvtoolError, match="background-activity filters differ"):
+        audit_network([run, filtered], [rooms["public0"]],
+                      cfg=attack_config("tiny", attacks=("swap",)), show_progress=False)
+    alone = audit_network([filtered], [rooms["public0"]], cfg=attack_config("tiny", attacks=("swap",)),
+                          show_progress=False)
+    # the held-out blocks are other events: the teacher's images, so the constant image, differ
+    assert alone["reference"]["constant"] != twice["reference"]["constant"]
 
 
 def test_a_subset_of_attacks_is_reported_as_such() -> None:

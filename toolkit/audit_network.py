@@ -127,11 +127,13 @@ class Sequences:
 
 
 def scene_sequences(scene: Path, public: E2VIDRecurrent, windows: int, *, start_fraction: float = 0.0,
-                    max_sequences: int | None = None) -> Sequences:
-    """Non-overlapping sequences of ``windows`` windows (through the one block step) from the
-    part of ``scene`` after ``start_fraction``, with the public network's outputs."""
+                    max_sequences: int | None = None, denoise_us: int | None = None) -> Sequences:
+    """Non-overlapping sequences of ``windows`` windows (through the one block step, with the
+    runs' background-activity filter when they were trained with one) from the part of
+    ``scene`` after ``start_fraction``, with the public network's outputs."""
     src = open_events(scene)
-    step = BlockStep(BlockSpec(num_bins=public.cfg.num_bins, unroll=windows), src.width, src.height)
+    step = BlockStep(BlockSpec(num_bins=public.cfg.num_bins, unroll=windows, denoise_us=denoise_us),
+                     src.width, src.height)
     rec = src.read()
     t0 = rec.t_start_us + start_fraction * (rec.t_end_us - rec.t_start_us)
     ev = rec.events[rec.events["t"] >= t0] if start_fraction > 0 else rec.events
@@ -394,6 +396,12 @@ def audit_network(runs: list[Path], public_scenes: list[Path], *, base: Path | N
         if Path(c["scene"]) != scene or Path(c["base"]) != Path(base):
             raise EvtoolError(f"{r}: trained on {c['scene']} from {c['base']}; every run of one "
                               f"audit must share the room ({scene}) and the base ({base})")
+    denoise = {BlockSpec.from_manifest(c["blocks"]).denoise_us if c.get("blocks") else None
+               for c in confs}
+    if len(denoise) > 1:
+        raise EvtoolError("every run of one audit must see the same events: their "
+                          f"background-activity filters differ ({sorted(map(str, denoise))})")
+    denoise_us = denoise.pop()
     public, _ = load_checkpoint(base, allow_unsafe=allow_unsafe)
     public.eval()
     for p in public.parameters():
@@ -403,10 +411,10 @@ def audit_network(runs: list[Path], public_scenes: list[Path], *, base: Path | N
     frac = cfg.reference_fraction or float(confs[0]["retrain"].get("reference_fraction", 0.7))
     unroll = int(confs[0]["retrain"].get("unroll", 10))
     held = scene_sequences(scene, public, unroll, start_fraction=frac,
-                           max_sequences=cfg.held_out_blocks)
+                           max_sequences=cfg.held_out_blocks, denoise_us=denoise_us)
     pub_data = Sequences(np.zeros(0), np.zeros(0))  # the swap trains nothing: no public data
     if {"inversion", "reverse"} & set(cfg.attacks):
-        pub = [scene_sequences(p, public, cfg.windows) for p in public_scenes]
+        pub = [scene_sequences(p, public, cfg.windows, denoise_us=denoise_us) for p in public_scenes]
         pub_data = Sequences(np.concatenate([p.voxels for p in pub]),
                              np.concatenate([p.teacher for p in pub]))
     teacher = [held.teacher[i, -1, 0] for i in range(len(held.teacher))]

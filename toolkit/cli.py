@@ -583,13 +583,12 @@ def eval_localize(
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
 ) -> None:
     """The paper's localization table: median errors and accuracy (0.1 m, 5°) per scene."""
-    from runtime.blocks import BlockSpec
     from toolkit.eval_localize import evaluate
-    from toolkit.reference_map import load_mode_model
+    from toolkit.reference_map import denoised_spec, load_mode_model
 
     net, wm, spec = load_mode_model(model, allow_unsafe=unsafe_load)
-    if denoise_ms is not None and net is not None:
-        spec = (spec or BlockSpec(num_bins=net.cfg.num_bins)).with_denoise(_denoise_us(denoise_ms))
+    if net is not None:
+        spec = denoised_spec(spec, net.cfg.num_bins, _denoise_us(denoise_ms))
     results = [evaluate(s, model=net, mode=mode.value, watermark=wm, spec=spec, baseline=baseline)
                for s in scenes]
     if json_out is not None:

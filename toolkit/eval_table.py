@@ -54,7 +54,7 @@ from toolkit.baselines import REPRESENTATIONS, Representation
 from toolkit.eval_localize import AlignedMap, align_map, score_queries
 from toolkit.models.checkpoint import RUN_CONFIG, load_run_config
 from toolkit.models.e2vid import E2VIDRecurrent
-from toolkit.reference_map import EventImages, Images, evenly_spaced, frame_images, make_map
+from toolkit.reference_map import EventImages, Images, denoised_spec, evenly_spaced, frame_images, make_map
 
 CONDITIONS = {"room": "normal", "dark": "low light", "hdr": "low light, one lamp", "fast": "fast motion",
               "people": "people"}
@@ -321,9 +321,7 @@ class TableRunner:
         return self._net_keys[id(net)]
 
     def _spec(self, spec: BlockSpec | None, num_bins: int) -> BlockSpec | None:
-        if self.denoise_us is None:
-            return spec
-        return (spec or BlockSpec(num_bins=num_bins)).with_denoise(self.denoise_us)
+        return denoised_spec(spec, num_bins, self.denoise_us)
 
     def _event_images(self, method: str, scene: Path) -> tuple[EventImages, str]:
         m = METHODS.get(method, Method(method, method, "representation"))

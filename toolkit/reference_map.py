@@ -194,6 +194,16 @@ def make_map(scene: Path, ref: Images, out: str | Path, matcher: str = DEFAULT_M
                      guided=guided, min_inliers=min_inliers, overwrite=overwrite)
 
 
+def denoised_spec(spec: BlockSpec | None, num_bins: int, denoise_us: int | None
+                  ) -> BlockSpec | None:
+    """``spec`` (None: the defaults for ``num_bins``) with the background-activity filter set
+    to ``denoise_us``; ``spec`` itself when that is None (a run keeps the filter it was trained
+    with)."""
+    if denoise_us is None:
+        return spec
+    return (spec or BlockSpec(num_bins=num_bins)).with_denoise(denoise_us)
+
+
 def load_mode_model(source: Path | None, *, allow_unsafe: bool = False
                     ) -> tuple[E2VIDRecurrent | None, np.ndarray | None, BlockSpec | None]:
     """A checkpoint or retrain run for the protection modes: the network, the run's watermark
@@ -230,7 +240,6 @@ def map_scene(scene: str | Path, out: str | Path, *, model: Path | None = None, 
         net, wm, spec = load_mode_model(model, allow_unsafe=allow_unsafe)
         if net is None:
             raise EvtoolError("give --model (or --from-frames)")
-        if denoise_us is not None:
-            spec = (spec or BlockSpec(num_bins=net.cfg.num_bins)).with_denoise(denoise_us)
+        spec = denoised_spec(spec, net.cfg.num_bins, denoise_us)
         ref, _ = EventImages(net, mode, wm, spec).reference_and_queries(scene, fraction, stride)
     return make_map(scene, ref, out, overwrite=overwrite)
