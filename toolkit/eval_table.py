@@ -27,6 +27,10 @@ a (scene, network, block settings) are made once and shared by the rows whose re
 the same (``none`` and ``sensor`` filter only the queries, as the paper's code does; ``network``
 and ``joint`` likewise), each map is built once per set of reference images, and a rerun (or a
 table with one more row) recomputes only what is new.
+
+``denoise_us`` (``--denoise-ms``) sends every event row's events (the baselines' too) through the
+background-activity filter first (:mod:`runtime.denoise`); without it each network keeps its
+own block settings (a run trained with the filter keeps it).
 """
 
 from __future__ import annotations
