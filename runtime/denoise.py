@@ -59,8 +59,6 @@ class BackgroundActivityFilter:
             raise EvtoolError(f"the background-activity filter's dt must be positive, got {dt_us} us")
         self.width, self.height, self.dt_us = width, height, int(dt_us)
         self._last = np.full((height + 2, width + 2), _NEVER, np.int64)
-        self.seen = 0
-        self.kept = 0
 
     def keep(self, events: np.ndarray) -> np.ndarray:
         """The mask of the events of this chunk that pass (the chunk follows the previous one)."""
@@ -71,18 +69,11 @@ class BackgroundActivityFilter:
             if int(events["x"].max()) >= self.width or int(events["y"].max()) >= self.height:
                 raise EvtoolError(f"events outside the {self.width}x{self.height} sensor")
             _support(events["t"], events["x"], events["y"], self._last, self.dt_us, mask)
-        self.seen += len(events)
-        self.kept += int(mask.sum())
         return mask
 
     def __call__(self, events: np.ndarray) -> np.ndarray:
         """The events of this chunk that pass (a copy; the input is not modified)."""
         return events[self.keep(events)]
-
-    @property
-    def kept_share(self) -> float:
-        """Share of the events seen so far that passed (1.0 before any)."""
-        return self.kept / self.seen if self.seen else 1.0
 
 
 def denoise_chunks(chunks: Iterable[np.ndarray], width: int, height: int, dt_us: int
