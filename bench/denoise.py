@@ -12,6 +12,7 @@ scaled; both masks are compared on that part. All measured in this process.
 from __future__ import annotations
 
 import argparse
+import time
 
 import numpy as np
 from _timing import best_of
@@ -41,11 +42,10 @@ def main() -> None:
     ev = random_recording(n, w, h, t_span_us=1_000_000).events
     ours = best_of(lambda: BackgroundActivityFilter(w, h, dt).keep(ev), args.repeat)
     part = ev[: max(1, n // 20)]
-    loop = best_of(lambda: python_loop(part["t"], part["x"].astype(np.int64),
-                                       part["y"].astype(np.int64), w, h, dt), 1)
-    same = np.array_equal(BackgroundActivityFilter(w, h, dt).keep(part),
-                          python_loop(part["t"], part["x"].astype(np.int64),
-                                      part["y"].astype(np.int64), w, h, dt))
+    t0 = time.perf_counter()  # one run: it takes seconds, and its mask is the one compared
+    loop_mask = python_loop(part["t"], part["x"].astype(np.int64), part["y"].astype(np.int64), w, h, dt)
+    loop = time.perf_counter() - t0
+    same = np.array_equal(BackgroundActivityFilter(w, h, dt).keep(part), loop_mask)
     block = ev[:151_200]  # one block of E2VID's windows at 240x180 (10 x 0.35·W·H events)
     filt_block = best_of(lambda: BackgroundActivityFilter(w, h, dt).keep(block), args.repeat)
     vox_block = best_of(lambda: [events_to_voxel(block[i::10], 5, w, h) for i in range(10)], args.repeat)

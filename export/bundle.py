@@ -285,7 +285,7 @@ def export_source(source: str | Path, device_dir: str | Path, server_dir: str | 
         blocks = BlockSpec(num_bins=model.cfg.num_bins)
     if unroll is not None:
         blocks = dataclasses.replace(blocks, unroll=unroll)
-    if denoise_us is not None:  # the device's background-activity filter (a run's is kept)
+    if denoise_us is not None:  # the device's background-activity filter (else the run's own)
         blocks = blocks.with_denoise(denoise_us)
     run_split = (run_cfg.get("retrain") or {}).get("split") or extra.get("split")
     k_j = split or (tuple(run_split) if run_split else DEFAULT_SPLIT)

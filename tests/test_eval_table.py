@@ -185,8 +185,9 @@ def test_a_scene_at_another_light_level_is_its_own_condition(tmp_path: Path) -> 
 
 def test_the_denoise_setting_reaches_every_event_row(tmp_path: Path) -> None:
     """``--denoise-ms`` puts the background-activity filter into every event row's block
-    settings (the baselines' too, so they see the same events) and into their cache keys;
-    without it each network keeps its own (a run trained with the filter keeps it)."""
+    settings (the baselines' too, so they see the same events) and so into the manifest their
+    cache keys hash; without it each network keeps its own (a run trained with the filter
+    keeps it)."""
     pytest.importorskip("torch")
     from runtime.blocks import BlockSpec
     from toolkit.eval_table import Network, TableRunner
@@ -205,5 +206,7 @@ def test_the_denoise_setting_reaches_every_event_row(tmp_path: Path) -> None:
         for m in rows:
             ei, _ = r._event_images(m, scene)
             private = m in ("network", "joint")
-            assert ei.spec.denoise_us == (expect_run if private else expect_public), (m, denoise)
+            want = expect_run if private else expect_public
+            assert ei.spec.denoise_us == want, (m, denoise)
+            assert ("denoise" in ei.spec.to_manifest()) == (want is not None), (m, denoise)
     assert "denoise" not in BlockSpec().to_manifest()  # the old rows' cache keys are unchanged
