@@ -4,9 +4,11 @@ a real headless browser (Chromium via playwright, when installed) every image lo
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from html.parser import HTMLParser
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -89,19 +91,48 @@ def _chromium() -> str | None:
     return None
 
 
-@pytest.mark.skipif(_chromium() is None, reason="no Chromium (apt-get install chromium)")
-def test_report_renders_in_a_headless_browser(demo_out: Path) -> None:
+# flags that keep Chromium off the network this machine does not have (it tries Google's
+# hosts at every start otherwise) and off the GPU it does not have
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+def _render(page_file: Path, shot: Path) -> tuple[list[list[Any]], int]:
+    """Open the page in headless Chromium: each image's (loaded, natural width) and the tables."""
     sync_api = pytest.importorskip("playwright.sync_api")
-    page_file = write_demo_report(demo_out)
     with sync_api.sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=_chromium(), args=["--no-sandbox"])
+        browser = pw.chromium.launch(executable_path=_chromium(), args=CHROMIUM_ARGS)
         page = browser.new_page(viewport={"width": 1200, "height": 900})
         page.goto(page_file.as_uri())
         page.wait_for_load_state("load")
         images = page.evaluate("Array.from(document.images).map(i => [i.complete, i.naturalWidth])")
         tables = page.evaluate("document.querySelectorAll('table').length")
         ARTIFACTS.mkdir(exist_ok=True)
-        page.screenshot(path=str(ARTIFACTS / "report.png"), full_page=True)
+        page.screenshot(path=str(shot), full_page=True)
         browser.close()
+    return images, tables
+
+
+@pytest.mark.skipif(_chromium() is None, reason="no Chromium (apt-get install chromium)")
+def test_report_renders_in_a_headless_browser(demo_out: Path) -> None:
+    images, tables = _render(write_demo_report(demo_out), ARTIFACTS / "report.png")
     assert len(images) == 4 and all(done and width > 100 for done, width in images), images
     assert tables == 6
+
+
+DEMO_OUT = os.environ.get("EVTOOL_DEMO_OUT")
+
+
+@pytest.mark.skipif(DEMO_OUT is None or _chromium() is None,
+                    reason="the real demo's output: EVTOOL_DEMO_OUT=demo-out after `make demo` "
+                           "(.ci/run), and Chromium")
+def test_the_demo_out_renders_in_a_headless_browser() -> None:
+    """What `make demo` wrote, every step present, its page whole in a real browser."""
+    out = Path(DEMO_OUT or "")
+    report = json.loads((out / "report.json").read_text())
+    for step in ("simulate", "reconstruction_quality", "split_inference", "localization",
+                 "sensor_filter", "network_protection"):
+        assert step in report, step
+    images, tables = _render(out / "report.html", ARTIFACTS / "demo-report.png")
+    assert len(images) >= 5 and all(done and width > 100 for done, width in images), images
+    assert tables >= 5

@@ -227,6 +227,7 @@ def _private_mechanics(scene: Path, out: Path) -> dict[str, Any]:
     secrets = weights_of(dev / "front.onnx") + weights_of(dev / "rear.onnx")
     blobs = [p.read_bytes() for p in srv.rglob("*") if p.is_file()]
     leaked = any(s in b for s in secrets for b in blobs) or any(wm.tobytes()[:256] in b for b in blobs)
-    return {"epochs": len(log), "last_epoch": {k: round(v, 4) for k, v in log[-1].items()},
+    return {"epochs": len(log), "last_epoch": {k: round(v, 4) if isinstance(v, float) else v
+                                               for k, v in log[-1].items()},
             "server_bundle_holds_device_secrets": leaked, "device_bundle": str(dev),
             "server_bundle": str(srv)}
