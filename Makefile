@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[all]'
-	$(PY) -m runtime.warmup  # numba's cache, written at install (runtime/warmup.py)
+	$(PY) -m runtime.device.warmup  # numba's cache, written at install (runtime/device/warmup.py)
 	rm -f $(VENV)/.installed-*; touch $@
 
 demo: $(STAMP)

@@ -7,7 +7,7 @@ Several ``--model`` are scored on the same scenes, in one run.
 
 Scenes: 3 s at 240x180, seeds 9001.. (never used in training: training sequences come from
 random rooms of the pretrain seed stream). Metrics after the best affine intensity match
-(toolkit/eval_recon.py): mean SSIM and MAE over the first --blocks blocks.
+(toolkit/eval/recon.py): mean SSIM and MAE over the first --blocks blocks.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import json
 import tempfile
 from pathlib import Path
 
-from toolkit.eval_recon import eval_recon
+from toolkit.eval.recon import eval_recon
 from toolkit.models.checkpoint import load_checkpoint
 
 

@@ -22,7 +22,7 @@ REPO = Path(__file__).resolve().parents[1]
 CHILD = r"""
 import json, time
 t0 = time.perf_counter()
-from runtime.warmup import warm_up
+from runtime.device.warmup import warm_up
 t_import = time.perf_counter() - t0
 first = warm_up()
 print(json.dumps({"import_s": t_import, "first_s": first, "second_s": warm_up()}))

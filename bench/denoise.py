@@ -17,9 +17,9 @@ import time
 import numpy as np
 from _timing import best_of
 
-from runtime.denoise import BackgroundActivityFilter
-from runtime.events import random_recording
-from runtime.voxel import events_to_voxel
+from runtime.device.denoise import BackgroundActivityFilter
+from runtime.device.voxel import events_to_voxel
+from runtime.io import random_recording
 
 
 def python_loop(t: np.ndarray, x: np.ndarray, y: np.ndarray, w: int, h: int, dt: int) -> np.ndarray:

@@ -71,13 +71,13 @@ def main() -> None:
     logging.getLogger().setLevel(logging.ERROR)  # onnxruntime.quantization's advice lines
 
     from export.bundle import ExportSettings, export_bundles
-    from runtime.blocks import BlockSpec, BlockStep
     from runtime.bundle import load_bundle
-    from runtime.events import open_events
-    from runtime.sensor_filter import default_filter
+    from runtime.device.blocks import BlockSpec, BlockStep
+    from runtime.device.sensor_filter import default_filter
+    from runtime.device.voxel import events_to_voxel, normalize_voxel
+    from runtime.device.windows import iter_blocks
+    from runtime.io import open_events
     from runtime.split_runtime import DeviceRuntime, LocalMiddle, PartSession
-    from runtime.voxel import events_to_voxel, normalize_voxel
-    from runtime.windows import iter_blocks
     from toolkit.models.checkpoint import load_checkpoint
 
     with tempfile.TemporaryDirectory() as d:

@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from toolkit.eval_localize import evaluate_images
+from toolkit.eval.localize import evaluate_images
+from toolkit.eval.reference_map import EventImages, frame_images
 from toolkit.models.checkpoint import load_checkpoint
-from toolkit.reference_map import EventImages, frame_images
 from toolkit.simulator import preset_config, simulate_scene
 
 BASE = Path(__file__).resolve().parents[1] / "models" / "base-small.safetensors"

@@ -31,9 +31,9 @@ import numpy as np
 import torch
 
 from export.bundle import ExportSettings, export_bundles
-from runtime.blocks import BlockSpec
 from runtime.bundle import MIDDLE_MODEL, load_bundle
-from runtime.client import KServeClient, ServerError
+from runtime.device.blocks import BlockSpec
+from runtime.device.client import KServeClient, ServerError
 from runtime.split_runtime import LocalMiddle
 
 TOKENS = ["load-token-a-0123456789abcdef", "load-token-b-0123456789abcdef"]

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from runtime.features import extract_sift
-from runtime.localizer import Localizer
-from toolkit.eval_localize import frame_images, make_map
+from runtime.server.localizer import Localizer
+from toolkit.eval.localize import frame_images, make_map
 
 
 def main() -> None:

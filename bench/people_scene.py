@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from toolkit.audit_sensor import detector_on_frames, face_detector, face_event_ratio
+from toolkit.audit.sensor import detector_on_frames, face_detector, face_event_ratio
 
 
 def main() -> None:

@@ -26,11 +26,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from toolkit.losses import l1_ssim, sobel_sharpness
 from toolkit.models.checkpoint import load_checkpoint
 from toolkit.models.e2vid import E2VIDRecurrent
 from toolkit.models.split import make_split
-from toolkit.retrain import RetrainConfig, _Trainer, retrain_config, teacher_outputs
+from toolkit.train.losses import l1_ssim, sobel_sharpness
+from toolkit.train.retrain import RetrainConfig, _Trainer, retrain_config, teacher_outputs
 
 BASE = Path(__file__).resolve().parents[1] / "models" / "base-small.safetensors"
 

@@ -30,14 +30,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from runtime.blocks import BlockSpec, BlockStep
-from runtime.events import open_events
-from runtime.watermark import make_test_watermark
+from runtime.device.blocks import BlockSpec, BlockStep
+from runtime.device.watermark import make_test_watermark
+from runtime.io import open_events
 from toolkit import image_metrics as im
 from toolkit.models.checkpoint import load_checkpoint
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
 from toolkit.models.split import make_split
-from toolkit.retrain import _crop_batch, _Trainer, retrain_config, teacher_outputs
+from toolkit.train.retrain import _crop_batch, _Trainer, retrain_config, teacher_outputs
 
 BASE = Path(__file__).resolve().parents[1] / "models" / "base-small.safetensors"
 RECIPES = {  # name: (watermark std, adversarial loss, init, lr)

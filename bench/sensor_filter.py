@@ -27,8 +27,8 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from _timing import best_and_median  # noqa: E402
 
-from runtime.blocks import BlockSpec, BlockStep  # noqa: E402
-from runtime.sensor_filter import (  # noqa: E402
+from runtime.device.blocks import BlockSpec, BlockStep  # noqa: E402
+from runtime.device.sensor_filter import (  # noqa: E402
     FilterConfig,
     blend_mask,
     default_filter,
@@ -37,7 +37,7 @@ from runtime.sensor_filter import (  # noqa: E402
     sensor_filter,
     temporal_median,
 )
-from runtime.windows import WindowSpec  # noqa: E402
+from runtime.device.windows import WindowSpec  # noqa: E402
 from toolkit.reference import sensor_filter_loops  # noqa: E402
 
 REAL = Path(__file__).resolve().parents[2] / "shared/data/real/dvxplorer-sample.aedat4"
@@ -114,7 +114,7 @@ def compare_published(v: np.ndarray, repeat: int) -> None:
     print(f"  reference-code (ours)    {ours[0]:8.2f} / {ours[1]:6.2f}   (the published algorithm)")
     print(f"  published, direct scipy  {t_pub:8.0f}            ({t_pub / ours[0]:,.0f}x slower; "
           f"max |diff| {err:.1e})")
-    from runtime.face_mask import DEFAULT_MODEL, face_masker
+    from runtime.device.face_mask import DEFAULT_MODEL, face_masker
 
     if DEFAULT_MODEL.is_file():  # the published filter on the learned face mask
         masker = face_masker("", 0.5, 7)
@@ -162,7 +162,7 @@ def main() -> None:
             compare_naive(v, cfg, ours)
             compare_published(v, args.repeat)
     if args.real.exists():
-        from runtime.events import read_events
+        from runtime.io import read_events
 
         rec = read_events(args.real)
         v, n_events = make_block(rec.events, rec.width, rec.height, 5000)

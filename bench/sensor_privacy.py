@@ -29,8 +29,8 @@ from pathlib import Path
 
 import torch
 
-from runtime.sensor_filter import FilterConfig, default_filter
-from toolkit.audit_sensor import (
+from runtime.device.sensor_filter import FilterConfig, default_filter
+from toolkit.audit.sensor import (
     DEFAULT_ROW,
     Variant,
     audit_sensor,

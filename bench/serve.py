@@ -28,9 +28,9 @@ import numpy as np
 import torch
 
 from export.bundle import ExportSettings, export_bundles
-from runtime.blocks import BlockSpec
 from runtime.bundle import MIDDLE_MODEL, load_bundle
-from runtime.client import BlockMiddle, KServeClient, StreamMiddle
+from runtime.device.blocks import BlockSpec
+from runtime.device.client import BlockMiddle, KServeClient, StreamMiddle
 
 TOKEN = "bench-token-0123456789abcdef"
 REPO = Path(__file__).resolve().parents[1]

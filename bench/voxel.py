@@ -13,8 +13,8 @@ import argparse
 import numpy as np
 from _timing import best_of
 
-from runtime.events import random_recording
-from runtime.voxel import events_to_voxel
+from runtime.device.voxel import events_to_voxel
+from runtime.io import random_recording
 from toolkit.reference import events_to_voxel_addat
 
 

@@ -21,15 +21,15 @@ import numpy as np
 import onnx
 
 from export.onnx_export import ExportedPart, TensorSpec, conv_macs, export_parts, save_onnx
-from runtime.blocks import BlockSpec
-from runtime.bundle import MANIFEST, MIDDLE_MODEL, write_manifest
+from runtime.bundle import MANIFEST, MIDDLE_MODEL, WATERMARK_FILE, write_manifest
 from runtime.choices import WireCodec
+from runtime.device.blocks import BlockSpec
+from runtime.device.face_mask import FACE_MASK_FILE
+from runtime.device.face_mask import model_path as face_mask_path
+from runtime.device.watermark import check_watermark, save_watermark
 from runtime.errors import EvtoolError
-from runtime.face_mask import FACE_MASK_FILE
-from runtime.face_mask import model_path as face_mask_path
 from runtime.outputs import make_private, prepare_output_dir
-from runtime.server_limits import DEFAULT_IDLE_TIMEOUT_S, DEFAULT_MAX_SEQUENCES
-from runtime.watermark import WATERMARK_FILE, check_watermark, save_watermark
+from runtime.server.server_limits import DEFAULT_IDLE_TIMEOUT_S, DEFAULT_MAX_SEQUENCES
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
 from toolkit.models.split import DEFAULT_SPLIT, make_split
 

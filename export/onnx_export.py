@@ -215,7 +215,7 @@ def apply_receiver_codec(m: onnx.ModelProto, wire: str, codec: str,
 
 def dynamic_batch(m: onnx.ModelProto, name: str = "batch") -> None:
     """Make axis 0 of every graph input and output symbolic, so that a server can stack the
-    windows of several sequences into one call (:mod:`runtime.batcher`). The manifests still
+    windows of several sequences into one call (:mod:`runtime.server.batcher`). The manifests still
     record the per-request shape, batch 1. Intermediate shapes are left to onnxruntime."""
     for v in list(m.graph.input) + list(m.graph.output):
         d = v.type.tensor_type.shape.dim[0]

@@ -16,8 +16,8 @@ import torch
 from torch import Tensor, nn
 
 from export.onnx_export import _to_onnx, conv_macs
+from runtime.device.windows import DEFAULT_UNROLL
 from runtime.errors import EvtoolError
-from runtime.windows import DEFAULT_UNROLL
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
 from toolkit.models.split import Layer, layers, make_split, run_layer
 

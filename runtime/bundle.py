@@ -26,10 +26,10 @@ import yaml
 
 from runtime.errors import EvtoolError
 from runtime.outputs import read_yaml_mapping
-from runtime.watermark import WATERMARK_FILE, load_watermark
 
 FORMAT_VERSION = 2  # 2: manifest_sha256, every file listed, the watermark flag
 MANIFEST = "manifest.yaml"
+WATERMARK_FILE = "watermark.npy"  # the device's secret (runtime.device.watermark reads and writes it)
 MIDDLE_MODEL = "middle"  # the middle's model name on the wire (evtool serve and Triton)
 DIGEST = "manifest_sha256"
 LATER = {"server": ("map",)}  # directories added after export (not in the manifest)
@@ -87,6 +87,8 @@ class Bundle:
         """The device's secret watermark [B, H, W], if the manifest lists one."""
         if not self.manifest.get("watermark"):
             return None
+        from runtime.device.watermark import load_watermark  # device code: the server never asks
+
         w, h = self.sensor_size
         return load_watermark(self.root / WATERMARK_FILE, (self.num_bins, h, w))
 

@@ -2,7 +2,7 @@
 
 Reconstructions from events have low contrast in places; a percentile contrast stretch
 before SIFT finds more repeatable features (DESIGN §8). Keypoints use OpenCV's pixel
-convention (centre of the top-left pixel at 0, 0); :mod:`runtime.mapping` adds COLMAP's +0.5.
+convention (centre of the top-left pixel at 0, 0); :mod:`runtime.server.mapping` adds COLMAP's +0.5.
 Descriptors are SIFT's 128 values rounded to uint8 (COLMAP's database type).
 """
 

@@ -4,7 +4,7 @@ A request or response body is a JSON header, optionally followed by raw little-e
 bytes; ``Inference-Header-Content-Length`` gives the JSON header's length. Each binary tensor
 says its byte count in ``parameters.binary_data_size``, in the order of the JSON list.
 
-Shared by the server (:mod:`runtime.server`) and the stdlib client (:mod:`runtime.client`);
+Shared by the server (:mod:`runtime.server.app`) and the stdlib client (:mod:`runtime.device.client`);
 ``tritonclient`` speaks the same bytes (``tests/test_serve.py`` proves it).
 """
 

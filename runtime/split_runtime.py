@@ -1,6 +1,6 @@
 """Split inference on onnxruntime: the device's front and rear, and a middle to call.
 
-Per window the device pads the (watermarked, :mod:`runtime.blocks`) voxel with E2VID's centred
+Per window the device pads the (watermarked, :mod:`runtime.device.blocks`) voxel with E2VID's centred
 zero padding, runs the front and hands the wire tensor to the middle, which keeps its own
 recurrent state. The rear runs once per block on the last window's middle output when it
 holds no recurrent layer (the paper's split), else once per window. States reset at each

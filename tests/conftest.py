@@ -6,7 +6,7 @@ from typing import TypeVar
 
 import pytest
 
-from runtime.events import Recording, random_recording
+from runtime.io import Recording, random_recording
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"

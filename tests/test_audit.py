@@ -42,7 +42,7 @@ def test_measures_have_the_known_answers() -> None:
 
 
 def test_face_measures_and_summary() -> None:
-    from toolkit.audit_sensor import face_measures, summarize_faces
+    from toolkit.audit.sensor import face_measures, summarize_faces
 
     a = _texture()
     mask = np.zeros(a.shape, bool)
@@ -61,7 +61,7 @@ def test_face_measures_and_summary() -> None:
 def test_face_detector_finds_a_face_and_not_its_blur() -> None:
     pytest.importorskip("dlib")
     from runtime.geometry import intrinsics_matrix
-    from toolkit.audit_sensor import detect_faces, detection_measures, face_detector
+    from toolkit.audit.sensor import detect_faces, detection_measures, face_detector
     from toolkit.simulator.people import Person, draw_faces
 
     det = face_detector()
@@ -92,7 +92,7 @@ def people(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_sensor_audit_end_to_end(people: Path, tmp_path: Path) -> None:
-    from toolkit.audit_sensor import DEFAULT_ROW, audit_sensor, default_variants, true_mask_bound
+    from toolkit.audit.sensor import DEFAULT_ROW, audit_sensor, default_variants, true_mask_bound
     from toolkit.models.checkpoint import load_checkpoint
 
     model, _ = load_checkpoint(BASE)
@@ -139,8 +139,8 @@ def rooms(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 def test_network_audit_attacks_work_on_the_unprotected_base(rooms: dict[str, Path]) -> None:
-    from toolkit.audit_network import attack_config, audit_network
-    from toolkit.retrain import retrain, retrain_config
+    from toolkit.audit.network import attack_config, audit_network
+    from toolkit.train.retrain import retrain, retrain_config
 
     run = rooms["tmp"] / "run"
     retrain(rooms["room"], BASE, run, retrain_config("tiny", seed=0, epochs=1, max_sequences=2),
@@ -194,7 +194,7 @@ def test_network_audit_attacks_work_on_the_unprotected_base(rooms: dict[str, Pat
 
 def test_a_subset_of_attacks_is_reported_as_such() -> None:
     from runtime.errors import EvtoolError
-    from toolkit.audit_network import _verdicts, attack_config, format_table
+    from toolkit.audit.network import _verdicts, attack_config, format_table
 
     with pytest.raises(EvtoolError, match="unknown attack"):
         attack_config("tiny", attacks=("inversion", "bogus"))
@@ -216,9 +216,9 @@ def test_wrong_key_feeds_the_private_network_another_watermark(rooms: dict[str, 
     """The wrong-key scores run the row's own network without its watermark and with a fresh
     draw: on Θ' = Θ with a watermark, "none" is F_Θ(E) itself while its own and the fresh
     draw (another pattern, the same std) are both changed by the noise, differently."""
-    from runtime.watermark import make_test_watermark
-    from toolkit.audit_network import WRONG_KEY_SEED, Row, _attack_images, _row_result, _verdicts
-    from toolkit.audit_network import scene_sequences as sequences
+    from runtime.device.watermark import make_test_watermark
+    from toolkit.audit.network import WRONG_KEY_SEED, Row, _attack_images, _row_result, _verdicts
+    from toolkit.audit.network import scene_sequences as sequences
     from toolkit.models.checkpoint import load_checkpoint
     from toolkit.models.split import make_split
 
@@ -245,7 +245,7 @@ def test_wrong_key_feeds_the_private_network_another_watermark(rooms: dict[str, 
 
 def test_attacker_noise_is_a_fixed_pattern_per_sample() -> None:
     torch = pytest.importorskip("torch")
-    from toolkit.audit_network import attack_config, with_attacker_noise
+    from toolkit.audit.network import attack_config, with_attacker_noise
 
     vox = torch.zeros(6, 3, 5, 32, 32)  # [T, N, B, h, w]
     rng = np.random.default_rng(0)

@@ -15,7 +15,7 @@ BASE = REPO / "models" / "base-small.safetensors"
 
 @pytest.mark.skipif(not BASE.exists(), reason="no shipped base yet")
 def test_shipped_base_beats_classical_baselines(tmp_path: Path) -> None:
-    from toolkit.eval_recon import eval_recon
+    from toolkit.eval.recon import eval_recon
     from toolkit.models.checkpoint import load_checkpoint
     from toolkit.simulator import preset_config, simulate_scene
 
@@ -38,7 +38,7 @@ def test_shipped_base_beats_classical_baselines(tmp_path: Path) -> None:
 @pytest.mark.skipif(not BASE.exists(), reason="no shipped base yet")
 def test_event_pipeline_with_the_base_maps_and_localizes(tmp_path: Path) -> None:
     """Reconstructions of a held-out room map in COLMAP and localize most queries."""
-    from toolkit.eval_localize import evaluate
+    from toolkit.eval.localize import evaluate
     from toolkit.models.checkpoint import load_checkpoint
     from toolkit.simulator import preset_config, simulate_scene
 
@@ -64,7 +64,7 @@ LOWLIGHT = REPO / "models" / "base-small-lowlight.safetensors"
 def test_low_light_base_reconstructs_the_dark_preset_better(tmp_path: Path) -> None:
     """models/README.md: fine-tuned from the shipped base on half low-light-DVS sequences, it
     beats the shipped base in `dark` (the low-light DVS) and stays as good in `room`."""
-    from toolkit.eval_recon import eval_recon
+    from toolkit.eval.recon import eval_recon
     from toolkit.models.checkpoint import load_checkpoint
     from toolkit.simulator import preset_config, simulate_scene
 

@@ -13,20 +13,20 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from export.bundle import ExportSettings, export_bundles  # noqa: E402
-from runtime.blocks import BlockSpec, BlockStep  # noqa: E402
 from runtime.bundle import load_bundle  # noqa: E402
-from runtime.device import Reconstructor  # noqa: E402
+from runtime.device.blocks import BlockSpec, BlockStep  # noqa: E402
+from runtime.device.reconstructor import Reconstructor  # noqa: E402
+from runtime.device.sensor_filter import FilterConfig, default_filter, sensor_filter  # noqa: E402
+from runtime.device.voxel import events_to_voxel  # noqa: E402
+from runtime.device.watermark import apply_watermark, make_test_watermark  # noqa: E402
+from runtime.device.windows import WindowSpec, iter_blocks, iter_windows  # noqa: E402
 from runtime.errors import EvtoolError  # noqa: E402
-from runtime.events import read_events  # noqa: E402
+from runtime.io import read_events  # noqa: E402
 from runtime.outputs import prepare_output_dir, write_private  # noqa: E402
-from runtime.sensor_filter import FilterConfig, default_filter, sensor_filter  # noqa: E402
 from runtime.split_runtime import LocalMiddle  # noqa: E402
-from runtime.voxel import events_to_voxel  # noqa: E402
-from runtime.watermark import apply_watermark, make_test_watermark  # noqa: E402
-from runtime.windows import WindowSpec, iter_blocks, iter_windows  # noqa: E402
+from toolkit.eval.reference_map import EventImages  # noqa: E402
 from toolkit.models.e2vid import PRESETS, E2VIDRecurrent  # noqa: E402
-from toolkit.reference_map import EventImages  # noqa: E402
-from toolkit.retrain import reference_voxels  # noqa: E402
+from toolkit.train.retrain import reference_voxels  # noqa: E402
 
 W, H = 64, 48
 
@@ -143,13 +143,13 @@ def test_private_files_are_0600_from_creation(tmp_path: Path) -> None:
 
 def test_choices_match_the_tables_they_name() -> None:
     from runtime.choices import FilterVariant, ProtectionMode
-    from runtime.sensor_filter import VARIANTS
+    from runtime.device.sensor_filter import VARIANTS
     from toolkit.choices import ModelPreset, RetrainPreset, SimPreset
+    from toolkit.eval.reference_map import MODES
     from toolkit.models.e2vid import PRESETS as MODELS
-    from toolkit.pretrain import PRETRAIN_PRESETS
-    from toolkit.reference_map import MODES
-    from toolkit.retrain import RETRAIN_PRESETS
     from toolkit.simulator import PRESETS as SIMS
+    from toolkit.train.pretrain import PRETRAIN_PRESETS
+    from toolkit.train.retrain import RETRAIN_PRESETS
 
     assert tuple(v.value for v in FilterVariant) == VARIANTS
     assert tuple(m.value for m in ProtectionMode) == MODES
@@ -159,7 +159,7 @@ def test_choices_match_the_tables_they_name() -> None:
 
 
 def test_images_of_a_failed_run_never_replace_the_old_ones(tmp_path: Path) -> None:
-    from runtime.device import BlockImage, write_images
+    from runtime.device.reconstructor import BlockImage, write_images
 
     def blocks(fail_at: int | None) -> Iterator[BlockImage]:
         for i in range(4):

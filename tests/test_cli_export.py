@@ -46,7 +46,7 @@ def test_export_command(tmp_path: Path) -> None:
 
 
 def test_export_carries_the_background_activity_filter_to_the_device(tmp_path: Path) -> None:
-    from runtime.blocks import BlockSpec
+    from runtime.device.blocks import BlockSpec
     from toolkit.models.checkpoint import save_checkpoint
     from toolkit.models.e2vid import PRESETS, E2VIDRecurrent
 

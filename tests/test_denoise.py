@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from runtime.blocks import BlockSpec, BlockStep
-from runtime.denoise import BackgroundActivityFilter, denoise_chunks
+from runtime.device.blocks import BlockSpec, BlockStep
+from runtime.device.denoise import BackgroundActivityFilter, denoise_chunks
+from runtime.device.windows import WindowSpec, iter_windows
 from runtime.errors import EvtoolError
-from runtime.events import EVENT_DTYPE, random_recording
-from runtime.windows import WindowSpec, iter_windows
+from runtime.io import EVENT_DTYPE, random_recording
 from toolkit.reference import background_activity_brute
 
 

@@ -13,7 +13,7 @@ import pytest
 import yaml
 
 from runtime.errors import EvtoolError
-from toolkit.eval_table import Cell, bootstrap_interval, to_markdown
+from toolkit.eval.table import Cell, bootstrap_interval, to_markdown
 
 
 def test_interval_of_certain_outcomes_is_a_point() -> None:
@@ -54,7 +54,7 @@ def test_cell_summary_pools_queries_and_counts_failures() -> None:
 def test_table_end_to_end_on_a_small_scene(tmp_path: Path) -> None:
     pytest.importorskip("torch")
     from tests.conftest import REPO
-    from toolkit.eval_table import Network, TableRunner, run_table
+    from toolkit.eval.table import Network, TableRunner, run_table
     from toolkit.models.checkpoint import load_checkpoint
     from toolkit.simulator import preset_config, simulate_scene
 
@@ -71,7 +71,7 @@ def test_table_end_to_end_on_a_small_scene(tmp_path: Path) -> None:
         return TableRunner(tmp_path / "work", Network(net), max_reference=20, fraction=0.6,
                            representations={"noise": noise})
 
-    from toolkit import eval_table
+    from toolkit.eval import table as eval_table
 
     eval_table.TABLES["test"] = ("test", ("intensity", "none", "sensor", "noise"))
     try:
@@ -115,7 +115,7 @@ def _fake_scene(path: Path, preset: str, payload: bytes, **config: Any) -> Path:
 def test_runs_are_used_only_on_their_own_room(tmp_path: Path) -> None:
     pytest.importorskip("torch")
     from tests.conftest import REPO
-    from toolkit.eval_table import Network, TableRunner, runs_by_scene
+    from toolkit.eval.table import Network, TableRunner, runs_by_scene
     from toolkit.models.checkpoint import RUN_CONFIG, load_checkpoint
 
     a = _fake_scene(tmp_path / "room-a", "room", b"a")
@@ -150,7 +150,7 @@ def test_runs_are_used_only_on_their_own_room(tmp_path: Path) -> None:
 
 
 def test_a_scene_at_another_light_level_is_its_own_condition(tmp_path: Path) -> None:
-    from toolkit.eval_table import condition_label, scene_condition
+    from toolkit.eval.table import condition_label, scene_condition
 
     assert scene_condition(_fake_scene(tmp_path / "d1", "dark", b"", illumination=0.1)) == "dark"
     lights_off = _fake_scene(tmp_path / "d2", "dark", b"", illumination=0.01)
@@ -189,8 +189,8 @@ def test_the_denoise_setting_reaches_every_event_row(tmp_path: Path) -> None:
     cache keys hash; without it each network keeps its own (a run trained with the filter
     keeps it)."""
     pytest.importorskip("torch")
-    from runtime.blocks import BlockSpec
-    from toolkit.eval_table import Network, TableRunner
+    from runtime.device.blocks import BlockSpec
+    from toolkit.eval.table import Network, TableRunner
     from toolkit.models.e2vid import PRESETS, E2VIDRecurrent
 
     net = E2VIDRecurrent(PRESETS["tiny"])

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from runtime.errors import EventFileError
-from runtime.events import (
+from runtime.io import (
     EVENT_DTYPE,
     EventValidator,
     Recording,

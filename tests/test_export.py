@@ -14,9 +14,9 @@ onnx = pytest.importorskip("onnx")
 
 from export.bundle import ExportSettings, export_bundles, weights_of  # noqa: E402
 from runtime.bundle import check_pair, load_bundle  # noqa: E402
+from runtime.device.watermark import apply_watermark  # noqa: E402
 from runtime.errors import EvtoolError  # noqa: E402
 from runtime.split_runtime import DeviceRuntime, LocalMiddle  # noqa: E402
-from runtime.watermark import apply_watermark  # noqa: E402
 from toolkit.models.e2vid import E2VIDConfig, E2VIDRecurrent  # noqa: E402
 
 W, H = 61, 45  # odd sizes: exercises E2VID's centred padding (to 64 x 48)

@@ -12,16 +12,16 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from export.bundle import ExportSettings, export_bundles  # noqa: E402
-from runtime.blocks import BlockSpec, BlockStep  # noqa: E402
 from runtime.bundle import load_bundle  # noqa: E402
-from runtime.device import Reconstructor  # noqa: E402
+from runtime.device.blocks import BlockSpec, BlockStep  # noqa: E402
+from runtime.device.face_mask import DEFAULT_MODEL, FACE_MASK_FILE, FaceMasker, mask_features  # noqa: E402
+from runtime.device.reconstructor import Reconstructor  # noqa: E402
+from runtime.device.sensor_filter import FilterConfig, filter_block  # noqa: E402
 from runtime.errors import EvtoolError  # noqa: E402
-from runtime.events import read_events  # noqa: E402
-from runtime.face_mask import DEFAULT_MODEL, FACE_MASK_FILE, FaceMasker, mask_features  # noqa: E402
-from runtime.sensor_filter import FilterConfig, filter_block  # noqa: E402
+from runtime.io import read_events  # noqa: E402
 from runtime.split_runtime import LocalMiddle  # noqa: E402
-from toolkit.face_mask import FaceMaskNet, export_face_mask, mask_scores, scene_samples  # noqa: E402
 from toolkit.models.e2vid import PRESETS, E2VIDRecurrent  # noqa: E402
+from toolkit.train.face_mask import FaceMaskNet, export_face_mask, mask_scores, scene_samples  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -79,7 +79,7 @@ def test_exported_mask_matches_torch(tmp_path: Path) -> None:
 def test_filter_acts_only_where_told(people: Path) -> None:
     """An explicit mask (the audit's true-mask bound) replaces the configured one; a block's face
     mask is the union of the masks inside it."""
-    from runtime.scene import load_scene
+    from runtime.io.scene import load_scene
 
     sc = load_scene(people)
     t0, t1 = int(sc.mask_times_us[2]), int(sc.mask_times_us[6])

@@ -21,9 +21,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from runtime.errors import EventFileError
-from runtime.events import MAX_SENSOR_SIDE, open_events, read_events
+from runtime.io import MAX_SENSOR_SIDE, open_events, read_events
 from runtime.kserve import DATATYPES, HEADER, ProtocolError, Tensor, decode, encode
-from runtime.server import requested_outputs, sequence_key
+from runtime.server.app import requested_outputs, sequence_key
 from tests.conftest import REPO
 
 FUZZ = settings(max_examples=int(os.environ.get("EVTOOL_FUZZ_EXAMPLES", "150")), deadline=None,

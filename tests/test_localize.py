@@ -17,8 +17,8 @@ from runtime.geometry import (  # noqa: E402
     rotmat_to_quat,
     umeyama_sim3,
 )
-from runtime.localizer import mutual_ratio_matches  # noqa: E402
-from runtime.mapping import vlad  # noqa: E402
+from runtime.server.localizer import mutual_ratio_matches  # noqa: E402
+from runtime.server.mapping import vlad  # noqa: E402
 
 
 def _rand_rot(rng: np.random.Generator) -> np.ndarray:
@@ -84,14 +84,14 @@ def room(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_room_mapped_from_frames_localizes_accurately(room: Path) -> None:
-    from toolkit.eval_localize import evaluate
+    from toolkit.eval.localize import evaluate
 
     res = evaluate(room, baseline="intensity", out=room.parent / "eval", max_reference=80)
     assert res["num_registered"] >= 0.9 * res["num_reference"]
     assert res["num_queries"] >= 20
     # not a broken map: at COLMAP's default registration threshold (30 inliers) one map of this
     # scene had its cameras 0.26 m (median) off; bent ones (up to 14 cm max, even at 60) stay
-    # within 2.1 cm median (runtime/mapping.py)
+    # within 2.1 cm median (runtime/server/mapping.py)
     assert res["map_t_err_median_m"] < 0.05, res
     assert res["accuracy"] >= 0.9, res
     assert res["t_err_median_m"] < 0.1 and res["r_err_median_deg"] < 3.0
@@ -101,8 +101,8 @@ def test_fragmented_map_is_retried_and_keeps_the_largest_model(room: Path, tmp_p
                                                                ) -> None:
     import yaml
 
-    from runtime.mapping import build_map
-    from runtime.scene import load_scene
+    from runtime.io.scene import load_scene
+    from runtime.server.mapping import build_map
 
     sc = load_scene(room)
     # mirrored frames cannot match the originals (SIFT is not mirror-invariant), so no model
@@ -123,8 +123,8 @@ def test_too_strict_a_registration_threshold_falls_back_to_colmaps(room: Path, t
                                                                    ) -> None:
     import yaml
 
-    from runtime.mapping import COLMAP_MIN_INLIERS, build_map
-    from runtime.scene import load_scene
+    from runtime.io.scene import load_scene
+    from runtime.server.mapping import COLMAP_MIN_INLIERS, build_map
 
     sc = load_scene(room)
     frames = [(f"a{i:03d}.png", sc.frame(i)) for i in range(0, 36, 3)]
@@ -142,11 +142,11 @@ def test_localizer_served_over_http(room: Path, tmp_path: Path) -> None:
     import shutil
 
     from export.bundle import ExportSettings, export_bundles
-    from runtime.client import KServeClient, ServerError
-    from runtime.device import BlockImage
-    from runtime.localize_client import localize_stream, write_poses
-    from runtime.localizer import Localizer
-    from runtime.scene import load_scene
+    from runtime.device.client import KServeClient, ServerError
+    from runtime.device.localize_client import localize_stream, write_poses
+    from runtime.device.reconstructor import BlockImage
+    from runtime.io.scene import load_scene
+    from runtime.server.localizer import Localizer
     from tests.test_serve import TOKEN, _free_port, _start
     from toolkit.models.e2vid import PRESETS, E2VIDRecurrent
 

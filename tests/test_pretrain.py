@@ -8,9 +8,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from toolkit.eval_recon import affine_match, eval_recon  # noqa: E402
+from toolkit.eval.recon import affine_match, eval_recon  # noqa: E402
 from toolkit.models.checkpoint import load_run  # noqa: E402
-from toolkit.pretrain import _batch, _Pool, pretrain, pretrain_config, sequence_loss  # noqa: E402
+from toolkit.train.pretrain import _batch, _Pool, pretrain, pretrain_config, sequence_loss  # noqa: E402
 
 
 def test_tiny_pretrain_lowers_loss_and_resumes(tmp_path: Path) -> None:
@@ -103,7 +103,7 @@ def test_pretrain_init_starts_from_the_given_weights(tmp_path: Path) -> None:
 
 def test_publish_base_stores_the_run_in_float16_with_its_provenance(tmp_path: Path) -> None:
     from toolkit.models.checkpoint import load_checkpoint
-    from toolkit.pretrain import publish_base
+    from toolkit.train.pretrain import publish_base
 
     pretrain(tmp_path / "run", pretrain_config("tiny", steps=2), show_progress=False)
     path = publish_base(tmp_path / "run", tmp_path / "base.safetensors", name="b", produced_by="x",

@@ -10,14 +10,14 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from export.bundle import ExportSettings, export_bundles, weights_of  # noqa: E402
-from runtime.blocks import BlockSpec  # noqa: E402
 from runtime.bundle import load_bundle  # noqa: E402
+from runtime.device.blocks import BlockSpec  # noqa: E402
 from runtime.errors import EvtoolError  # noqa: E402
 from runtime.split_runtime import DeviceRuntime, LocalMiddle  # noqa: E402
 from toolkit.models.checkpoint import load_checkpoint, load_run, load_run_watermark, save_checkpoint  # noqa: E402
 from toolkit.models.e2vid import PRESETS, E2VIDRecurrent  # noqa: E402
 from toolkit.models.split import make_split  # noqa: E402
-from toolkit.retrain import reference_voxels, retrain, retrain_config  # noqa: E402
+from toolkit.train.retrain import reference_voxels, retrain, retrain_config  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -81,8 +81,8 @@ def test_watermark_secret_and_ablation(runs: dict[str, Path], data: dict[str, Pa
         assert stat.S_IMODE((runs["full"] / name).stat().st_mode) == 0o600, name
     assert load_run_watermark(runs["no_wm"]) is None  # nothing secret to export
     # ... yet it is a private run: the network modes take it (a zero watermark), not a checkpoint
-    from runtime.blocks import BlockSpec
-    from toolkit.reference_map import load_mode_model, mode_settings
+    from runtime.device.blocks import BlockSpec
+    from toolkit.eval.reference_map import load_mode_model, mode_settings
 
     _, zero, _ = load_mode_model(runs["no_wm"])
     assert zero is not None and zero.shape == wm.shape and not zero.any()
@@ -91,7 +91,7 @@ def test_watermark_secret_and_ablation(runs: dict[str, Path], data: dict[str, Pa
     with pytest.raises(EvtoolError, match="needs a retrain run"):
         mode_settings("network", BlockSpec(), none)
     # the watermark comes from os.urandom: two draws differ; only the test helper is reproducible
-    from runtime.watermark import make_test_watermark, make_watermark
+    from runtime.device.watermark import make_test_watermark, make_watermark
 
     assert not np.array_equal(make_watermark(5, 4, 4), make_watermark(5, 4, 4))
     np.testing.assert_array_equal(make_test_watermark(5, 4, 4, 3), make_test_watermark(5, 4, 4, 3))
@@ -205,7 +205,7 @@ def test_wrong_key_term_is_the_squared_correlation_under_a_fresh_draw(data: dict
     """``key`` is corr(F_Θ'(E + W'), F_Θ(E))² averaged over windows, computed independently here
     with the whole network and the audit's correlation; the reconstruction term is untouched."""
     from toolkit.image_metrics import correlation as audit_corr
-    from toolkit.retrain import RetrainConfig, _Trainer
+    from toolkit.train.retrain import RetrainConfig, _Trainer
 
     public, private, split, vox, teacher = _loss_inputs(data, seed=3)
     g = torch.Generator().manual_seed(2)
@@ -230,7 +230,7 @@ def test_training_correlation_is_the_audits_measure() -> None:
     """The learned rear's ``corr`` term penalises what the audit scores: the Pearson correlation
     of toolkit.image_metrics, per sample, 0 for a flat image, with a finite gradient."""
     from toolkit.image_metrics import correlation as audit_corr
-    from toolkit.losses import correlation
+    from toolkit.train.losses import correlation
 
     g = torch.Generator().manual_seed(0)
     a, b = torch.rand(3, 1, 16, 20, generator=g), torch.rand(3, 1, 16, 20, generator=g)
@@ -252,7 +252,7 @@ def test_cli_exports_a_run_at_its_own_size_and_the_client_takes_the_bundles(
     reconstructs at the bundle's size."""
     from typer.testing import CliRunner
 
-    from runtime.events import read_events, write_events
+    from runtime.io import read_events, write_events
     from toolkit.cli import app
 
     tmp = data["tmp"] / "cli"
@@ -285,7 +285,7 @@ def test_learned_rear_sees_no_head_skip_and_trains_apart(data: dict[str, Path]) 
     """R_ψ decodes the middle's output alone (the server's view: no device skip); its
     adversarial term trains Θ' only, its fit trains ψ only."""
     from toolkit.models.split import make_split, part_prefixes, run_layers
-    from toolkit.retrain import LearnedRear
+    from toolkit.train.retrain import LearnedRear
 
     torch.manual_seed(3)
     public, private = E2VIDRecurrent(PRESETS["tiny"]), E2VIDRecurrent(PRESETS["tiny"])
@@ -316,10 +316,10 @@ def test_every_cut_term_is_the_audits_swap_at_that_cut(data: dict[str, Path]) ->
     scores there (its own chain: private middle up to the cut, public layers after, no head
     skip); ``adv_cut`` is its mean sharpness over the windows and adds to the total; the other
     terms are those of the paper's two ends, whether the middle runs split or whole."""
-    from toolkit.audit_network import run_chain
-    from toolkit.losses import sobel_sharpness
+    from toolkit.audit.network import run_chain
     from toolkit.models.split import layers, run_layers
-    from toolkit.retrain import RetrainConfig, _Trainer
+    from toolkit.train.losses import sobel_sharpness
+    from toolkit.train.retrain import RetrainConfig, _Trainer
 
     public, private, split, vox, teacher = _loss_inputs(data, seed=4)
     n, (k, m_end) = len(layers(public)), split.bounds("middle")
@@ -349,11 +349,11 @@ def test_every_cut_term_is_the_audits_swap_at_that_cut(data: dict[str, Path]) ->
 def test_run_check_scores_every_cut_as_the_audit_does(data: dict[str, Path], runs: dict[str, Path]) -> None:
     """The last epoch's check reports the swap at the interior cut that correlates most with
     F_Θ(E); recomputed here with the audit's chain and its numpy correlation, cut by cut."""
-    from toolkit.audit_network import run_chain
+    from toolkit.audit.network import run_chain
     from toolkit.image_metrics import correlation as audit_corr
     from toolkit.models.e2vid import Padding
     from toolkit.models.split import layers, run_layers
-    from toolkit.retrain import privacy_measures, teacher_outputs
+    from toolkit.train.retrain import privacy_measures, teacher_outputs
 
     log = _log(runs["full"])
     assert all("corr_swap_cut" not in e for e in log[:-1])  # only the last epoch pays for it
@@ -388,7 +388,7 @@ def test_run_check_scores_every_cut_as_the_audit_does(data: dict[str, Path], run
 def test_a_run_records_its_background_activity_filter(data: dict[str, Path]) -> None:
     """``--denoise-ms``: the run's block settings (the ones its training data went through)
     carry the filter, so the eval rows and the exported device run it too."""
-    from toolkit.reference_map import load_mode_model
+    from toolkit.eval.reference_map import load_mode_model
 
     out = data["tmp"] / "denoise"
     retrain(data["scene"], data["base"], out,

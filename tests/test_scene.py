@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from runtime.errors import EvtoolError
-from runtime.events import read_events
 from runtime.geometry import quat_to_rotmat
-from runtime.scene import load_scene
+from runtime.io import read_events
+from runtime.io.scene import load_scene
 
 h5py = pytest.importorskip("h5py")
 

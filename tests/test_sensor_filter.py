@@ -6,8 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime.errors import EvtoolError
-from runtime.sensor_filter import (
+from runtime.device.sensor_filter import (
     VARIANTS,
     FilterConfig,
     blend_mask,
@@ -17,6 +16,7 @@ from runtime.sensor_filter import (
     sensor_filter,
     temporal_median,
 )
+from runtime.errors import EvtoolError
 from toolkit.reference import blend_mask_loops, max_reflection_loops, median_filter_loops, sensor_filter_loops
 
 
@@ -212,7 +212,7 @@ def test_curved_deforming_blob_is_changed() -> None:
 def test_cli_filter(tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
-    from runtime.events import write_events
+    from runtime.io import write_events
     from tests.conftest import random_recording
     from toolkit.cli import app
 
@@ -258,7 +258,7 @@ def test_reference_code_variant_follows_the_published_algorithm() -> None:
 def test_reference_code_on_a_small_mask_computes_only_around_it(where: str) -> None:
     """The cropped computation (the mask's box grown by the patches' and pre-filter's reach)
     equals the whole-frame one, also where the box meets the sensor's edge."""
-    from runtime.sensor_filter import reference_code_filter
+    from runtime.device.sensor_filter import reference_code_filter
 
     rng = np.random.default_rng(3)
     v = rng.normal(0, 1, (10, 90, 120)).astype(np.float32)

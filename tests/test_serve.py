@@ -19,15 +19,15 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from export.bundle import ExportSettings, export_bundles  # noqa: E402
-from runtime.blocks import BlockSpec, BlockStep  # noqa: E402
 from runtime.bundle import load_bundle  # noqa: E402
-from runtime.client import BlockMiddle, KServeClient, ServerError, StreamMiddle  # noqa: E402
-from runtime.device import Reconstructor  # noqa: E402
+from runtime.device.blocks import BlockSpec, BlockStep  # noqa: E402
+from runtime.device.client import BlockMiddle, KServeClient, ServerError, StreamMiddle  # noqa: E402
+from runtime.device.reconstructor import Reconstructor  # noqa: E402
+from runtime.device.sensor_filter import FilterConfig, default_filter, sensor_filter  # noqa: E402
+from runtime.device.voxel import events_to_voxel  # noqa: E402
+from runtime.device.windows import WindowSpec, iter_blocks, iter_windows  # noqa: E402
 from runtime.kserve import HEADER, Tensor, encode  # noqa: E402
-from runtime.sensor_filter import FilterConfig, default_filter, sensor_filter  # noqa: E402
 from runtime.split_runtime import LocalMiddle  # noqa: E402
-from runtime.voxel import events_to_voxel  # noqa: E402
-from runtime.windows import WindowSpec, iter_blocks, iter_windows  # noqa: E402
 from tests.conftest import REPO, run_concurrently  # noqa: E402
 from tests.test_dependency_rule import BLOCK_TORCH  # noqa: E402
 from toolkit.models.e2vid import E2VIDConfig, E2VIDRecurrent  # noqa: E402
@@ -86,7 +86,7 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, object
 
 
 def _torch_images(setup: dict, filt: FilterConfig | None) -> list[np.ndarray]:  # type: ignore[type-arg]
-    from runtime.events import read_events
+    from runtime.io import read_events
 
     rec = read_events(setup["scene"])
     out = []
@@ -180,7 +180,7 @@ def test_tritonclient_talks_to_our_server(setup: dict) -> None:  # type: ignore[
 def test_concurrent_sequences_do_not_mix(setup: dict) -> None:  # type: ignore[type-arg]
     dev = load_bundle(setup["dev"])
     rec0 = Reconstructor(dev, LocalMiddle(load_bundle(setup["srv"])))
-    from runtime.events import read_events
+    from runtime.io import read_events
 
     events = read_events(setup["scene"]).events
     rng = np.random.default_rng(1)
@@ -197,9 +197,9 @@ def test_concurrent_sequences_do_not_mix(setup: dict) -> None:  # type: ignore[t
 
 
 def test_batched_windows_equal_unbatched_bitwise(setup: dict) -> None:  # type: ignore[type-arg]
-    from runtime.batcher import WindowBatcher, _Item
-    from runtime.server import MiddleModel
-    from runtime.server_limits import ServingLimits
+    from runtime.server.app import MiddleModel
+    from runtime.server.batcher import WindowBatcher, _Item
+    from runtime.server.server_limits import ServingLimits
     from runtime.split_runtime import PartSession
 
     srv = load_bundle(setup["srv"])
@@ -565,7 +565,7 @@ def test_tls_with_a_self_signed_certificate(setup: dict) -> None:  # type: ignor
 
 
 def test_client_refuses_a_server_of_another_export(setup: dict) -> None:  # type: ignore[type-arg]
-    from runtime.client import check_server
+    from runtime.device.client import check_server
     from runtime.errors import EvtoolError
 
     tmp = setup["tmp"]
@@ -611,7 +611,7 @@ def _asgi_post(app: object, path: str, body: bytes, headers: dict[str, str]
 
 def test_a_server_bug_is_a_json_500_and_the_server_keeps_serving(setup: dict,  # type: ignore[type-arg]
                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
-    from runtime.server import build_registry, create_app
+    from runtime.server.app import build_registry, create_app
 
     reg = build_registry(setup["srv"])
     app = create_app(reg, [TOKEN])

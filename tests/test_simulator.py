@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from runtime.errors import EvtoolError
-from runtime.events import read_events
 from runtime.geometry import invert_pose, project
-from runtime.scene import load_scene
+from runtime.io import read_events
+from runtime.io.scene import load_scene
 from toolkit.simulator import preset_config, simulate, write_scene
 from toolkit.simulator.esim import EventSensor, SensorModel
 
@@ -138,7 +138,7 @@ def test_people_move_with_the_world(scenes: dict[str, Path]) -> None:
     many events per pixel as the textured background or more: median over frames 1.15 here,
     1.85 on an 8 s scene (seed 8; bench/people_scene.py); faces drawn in image coordinates made
     0.61 there, and no event-density mask could find them."""
-    from toolkit.audit_sensor import face_event_ratio
+    from toolkit.audit.sensor import face_event_ratio
 
     ratio, frames = face_event_ratio(scenes["people"])
     assert frames > 5

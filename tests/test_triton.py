@@ -17,10 +17,10 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from export.bundle import ExportSettings, export_bundles  # noqa: E402
-from runtime.blocks import BlockSpec  # noqa: E402
 from runtime.bundle import load_bundle  # noqa: E402
-from runtime.client import KServeClient, ServerError, StreamMiddle  # noqa: E402
-from runtime.device import Reconstructor  # noqa: E402
+from runtime.device.blocks import BlockSpec  # noqa: E402
+from runtime.device.client import KServeClient, ServerError, StreamMiddle  # noqa: E402
+from runtime.device.reconstructor import Reconstructor  # noqa: E402
 from runtime.split_runtime import LocalMiddle  # noqa: E402
 from tests.conftest import REPO, run_concurrently  # noqa: E402
 from tests.test_serve import _free_port  # noqa: E402
@@ -109,7 +109,7 @@ def test_interleaved_sequences_and_a_lost_one(triton: dict) -> None:  # type: ig
     for sid, wires in ((11, a), (12, b)):
         for got, ref in zip(outs[sid], local.run_block(wires, True), strict=True):
             np.testing.assert_array_equal(got, ref)
-    from runtime.client import lost_sequence
+    from runtime.device.client import lost_sequence
 
     with pytest.raises(ServerError) as e:  # never started: the device is told to restart
         client.infer("middle", {"front_out": a[0]}, {"sequence_id": 999})
@@ -133,7 +133,7 @@ def test_interleaved_sequences_and_a_lost_one(triton: dict) -> None:  # type: ig
 
 
 def test_the_device_checks_it_is_the_same_export(triton: dict) -> None:  # type: ignore[type-arg]
-    from runtime.client import check_server
+    from runtime.device.client import check_server
     from runtime.errors import EvtoolError
 
     client = KServeClient(triton["url"])

@@ -5,8 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime.events import EVENT_DTYPE, Recording, write_events
-from runtime.voxel import events_to_voxel, normalize_voxel
+from runtime.device.voxel import events_to_voxel, normalize_voxel
+from runtime.io import EVENT_DTYPE, Recording, write_events
 from tests.conftest import random_recording
 from toolkit.reference import events_to_voxel_addat, events_to_voxel_loops
 

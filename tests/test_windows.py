@@ -3,8 +3,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from runtime.device.windows import WindowSpec, default_window_events, iter_blocks, iter_windows
 from runtime.errors import EvtoolError
-from runtime.windows import WindowSpec, default_window_events, iter_blocks, iter_windows
 from tests.conftest import random_recording
 
 

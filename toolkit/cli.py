@@ -25,8 +25,8 @@ if TYPE_CHECKING:
     from collections.abc import Iterator
 
     from runtime.bundle import Bundle
-    from runtime.client import KServeClient
-    from runtime.device import BlockImage
+    from runtime.device.client import KServeClient
+    from runtime.device.reconstructor import BlockImage
     from runtime.split_runtime import Middle
     from toolkit.models.e2vid import E2VIDRecurrent
 
@@ -80,7 +80,7 @@ def info(
     format: FormatOpt = None,
 ) -> None:
     """Format, event count, duration, rate, sensor size and polarity balance of an event file."""
-    from runtime.events import open_events, summarize
+    from runtime.io import open_events, summarize
 
     stats = summarize(open_events(file, format=format, **_size(width, height)))
     if as_json:
@@ -121,8 +121,8 @@ def voxel(
     no_normalize: Annotated[bool, typer.Option("--no-normalize", help="Skip E2VID normalisation.")] = False,
 ) -> None:
     """Cut events into windows and write their E2VID voxel grids."""
-    from runtime.pipeline import write_voxels
-    from runtime.windows import WindowSpec
+    from runtime.device.pipeline import write_voxels
+    from runtime.device.windows import WindowSpec
 
     spec = WindowSpec(num_events=window_events,
                       duration_us=None if window_ms is None else int(round(window_ms * 1000)))
@@ -157,9 +157,9 @@ def filter_cmd(
     format: FormatOpt = None,
 ) -> None:
     """Sensor-level privacy filter: write filtered block voxels (and the raw ones)."""
-    from runtime.pipeline import write_filtered_blocks
-    from runtime.sensor_filter import FilterConfig, default_filter
-    from runtime.windows import WindowSpec
+    from runtime.device.pipeline import write_filtered_blocks
+    from runtime.device.sensor_filter import FilterConfig, default_filter
+    from runtime.device.windows import WindowSpec
 
     given = _given(median=median, reflect=reflect, prefilter=prefilter,
                    mask=None if mask is None else mask.value,
@@ -208,8 +208,8 @@ def plan(
 ) -> None:
     """Device/server MACs, wire bytes and state placement for every candidate split."""
     from export.plan import plan as plan_rows
-    from runtime.events import DAVIS240C_SIZE
-    from runtime.windows import DEFAULT_UNROLL
+    from runtime.device.windows import DEFAULT_UNROLL
+    from runtime.io import DAVIS240C_SIZE
 
     name = preset.value if preset else (ModelPreset.E2VID.value if checkpoint is None else None)
     model, _ = _load_model(checkpoint, name, unsafe_load)
@@ -293,8 +293,8 @@ def pretrain(
         "--lr", min=0.0, help="Peak learning rate; the cosine decays to a tenth of it.")] = None,
 ) -> None:
     """Train the public base network on simulated sequences (E2VID's recipe)."""
-    from toolkit.pretrain import pretrain as run
-    from toolkit.pretrain import pretrain_config
+    from toolkit.train.pretrain import pretrain as run
+    from toolkit.train.pretrain import pretrain_config
 
     cfg = pretrain_config(preset.value, steps=steps, minutes=minutes, seed=seed, device=device,
                           init=str(init) if init is not None else None,
@@ -313,7 +313,7 @@ def eval_recon_cmd(
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load", help="Allow full unpickling.")] = False,
 ) -> None:
     """Reconstruction quality (MAE, SSIM) of a model and two classical baselines."""
-    from toolkit.eval_recon import eval_recon
+    from toolkit.eval.recon import eval_recon
 
     net = _load_model(model, None, unsafe_load)[0] if model is not None else None
     res = eval_recon(scene, net, max_blocks=max_blocks)
@@ -340,7 +340,7 @@ app.add_typer(client_app, name="client")
 def _tokens(token: list[str] | None, token_file: Path | None) -> list[str]:
     import os
 
-    from runtime.server import load_tokens
+    from runtime.server.app import load_tokens
 
     return load_tokens(token, token_file, os.environ.get("EVTOOL_TOKENS"))
 
@@ -379,8 +379,8 @@ def serve(
     ssl_keyfile: Annotated[Path | None, typer.Option("--ssl-keyfile", help="TLS private key (PEM).")] = None,
 ) -> None:
     """Serve the middle part (and the localizer, once mapped) over KServe v2 / HTTP(S)."""
-    from runtime.server import serve as run
-    from runtime.server_limits import ServingLimits
+    from runtime.server.app import serve as run
+    from runtime.server.server_limits import ServingLimits
 
     limits = ServingLimits(**_given(
         max_sequences=max_sequences, idle_timeout_s=idle_timeout, workers=workers,
@@ -430,7 +430,7 @@ def _middle(transport: Transport, dev: Bundle, server: str | None, token: str | 
         return LocalMiddle(srv, threads), None
     if server is None:
         raise EvtoolError(f"--transport {transport.value} needs --server URL")
-    from runtime.client import BlockMiddle, KServeClient, StreamMiddle, check_server
+    from runtime.device.client import BlockMiddle, KServeClient, StreamMiddle, check_server
 
     client = KServeClient(server, token or os.environ.get("EVTOOL_TOKEN"))
     check_server(client, dev)
@@ -456,7 +456,7 @@ def client_reconstruct(
 ) -> None:
     """Reconstruct images from events with split inference against a server."""
     from runtime.bundle import load_bundle
-    from runtime.device import Reconstructor, write_images
+    from runtime.device.reconstructor import Reconstructor, write_images
     from runtime.progress import progress
 
     dev = load_bundle(bundle, kind="device")
@@ -527,8 +527,8 @@ def retrain(
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load", help="Allow full unpickling.")] = False,
 ) -> None:
     """Per-room private re-training with the adversarial loss and the noise watermark."""
-    from toolkit.retrain import retrain as run
-    from toolkit.retrain import retrain_config
+    from toolkit.train.retrain import retrain as run
+    from toolkit.train.retrain import retrain_config
 
     cfg = retrain_config(preset.value, split=_parse_split(split) if split else None, epochs=epochs,
                          steps=steps,
@@ -563,7 +563,7 @@ def map_cmd(
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
 ) -> None:
     """Build the server's COLMAP map from a scene's reference part."""
-    from toolkit.reference_map import map_scene
+    from toolkit.eval.reference_map import map_scene
 
     info = map_scene(scene, out, model=model, mode=mode.value, from_frames=from_frames,
                      overwrite=overwrite, allow_unsafe=unsafe_load, denoise_us=_denoise_us(denoise_ms),
@@ -583,8 +583,8 @@ def eval_localize(
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
 ) -> None:
     """The paper's localization table: median errors and accuracy (0.1 m, 5°) per scene."""
-    from toolkit.eval_localize import evaluate
-    from toolkit.reference_map import denoised_spec, load_mode_model
+    from toolkit.eval.localize import evaluate
+    from toolkit.eval.reference_map import denoised_spec, load_mode_model
 
     net, wm, spec = load_mode_model(model, allow_unsafe=unsafe_load)
     if net is not None:
@@ -625,8 +625,8 @@ def eval_table(
 ) -> None:
     """The paper's localization tables (loc_eval a, b, c) with 95% intervals over queries and
     scenes."""
-    from toolkit.eval_table import Network, TableRunner, run_table, runs_by_scene, to_markdown
-    from toolkit.reference_map import load_mode_model
+    from toolkit.eval.reference_map import load_mode_model
+    from toolkit.eval.table import Network, TableRunner, run_table, runs_by_scene, to_markdown
 
     net, _, spec = load_mode_model(model, allow_unsafe=unsafe_load)
     assert net is not None
@@ -664,8 +664,8 @@ def client_localize(
 ) -> None:
     """Reconstruct each block on the device, send only SIFT keypoints + descriptors, get poses."""
     from runtime.bundle import load_bundle
-    from runtime.device import Reconstructor
-    from runtime.localize_client import localize_stream, write_poses
+    from runtime.device.localize_client import localize_stream, write_poses
+    from runtime.device.reconstructor import Reconstructor
 
     if transport is Transport.LOCAL:
         raise EvtoolError("client localize needs the server's localizer: --transport block or stream")
@@ -718,8 +718,8 @@ def audit_sensor_cmd(
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
 ) -> None:
     """Does the sensor filter blur faces and keep localization? (paper Table sensor_eval)."""
-    from runtime.sensor_filter import FilterConfig
-    from toolkit.audit_sensor import Variant, audit_sensor, default_variants, format_table, paper_variants
+    from runtime.device.sensor_filter import FilterConfig
+    from toolkit.audit.sensor import Variant, audit_sensor, default_variants, format_table, paper_variants
 
     net, _ = _load_model(model, None, unsafe_load)
     fm = "" if mask_model is None else str(mask_model)
@@ -755,7 +755,7 @@ def face_mask_train_cmd(
     seed: Annotated[int, typer.Option()] = 0,
 ) -> None:
     """Train the face mask on simulated scenes and export it for the device (onnxruntime)."""
-    from toolkit.face_mask import train_face_mask
+    from toolkit.train.face_mask import train_face_mask
 
     rep = train_face_mask(scenes, out, steps=steps, seed=seed, val=val or [])
     for k, v in rep.items():
@@ -784,7 +784,7 @@ def audit_network_cmd(
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
 ) -> None:
     """The paper's three attacks (inversion, weight swapping, reverse engineering) per run."""
-    from toolkit.audit_network import attack_config, audit_network, format_table
+    from toolkit.audit.network import attack_config, audit_network, format_table
 
     chosen = None if attacks is None else tuple(a.strip() for a in attacks.split(",") if a.strip())
     cfg = attack_config(preset, **_given(seeds=seeds, attacks=chosen, attacker_noise=attacker_noise))

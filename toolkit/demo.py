@@ -41,8 +41,8 @@ def _step(report: dict[str, Any], name: str, t0: float, **values: Any) -> None:
 def run_demo(*, out: Path, duration_s: float = 8.0, verbose: bool = False) -> dict[str, Any]:
     import torch
 
-    from runtime.mapping import colmap_logs
-    from toolkit.eval_recon import eval_recon
+    from runtime.server.mapping import colmap_logs
+    from toolkit.eval.recon import eval_recon
     from toolkit.models.checkpoint import load_checkpoint
     from toolkit.simulator import preset_config, simulate_scene
 
@@ -72,7 +72,7 @@ def run_demo(*, out: Path, duration_s: float = 8.0, verbose: bool = False) -> di
     print(f"[demo] split_inference: {json.dumps(report['split_inference'])}", flush=True)
 
     t0 = time.perf_counter()
-    from toolkit.eval_localize import evaluate
+    from toolkit.eval.localize import evaluate
 
     loc = evaluate(room, model=base, mode="none", out=out / "localize")
     _step(report, "localization", t0, **{k: loc[k] for k in (
@@ -100,11 +100,11 @@ def _serve_and_reconstruct(base: Any, scene: Path, out: Path, logs: Path | None)
     import torch
 
     from export.bundle import ExportSettings, export_bundles
-    from runtime.blocks import BlockSpec, BlockStep
     from runtime.bundle import load_bundle
-    from runtime.client import KServeClient, StreamMiddle, check_server
-    from runtime.device import Reconstructor, write_images
-    from runtime.events import read_events
+    from runtime.device.blocks import BlockSpec, BlockStep
+    from runtime.device.client import KServeClient, StreamMiddle, check_server
+    from runtime.device.reconstructor import Reconstructor, write_images
+    from runtime.io import read_events
 
     dev, srv = export_bundles(base, out / "bundles" / "device", out / "bundles" / "server",
                               ExportSettings(width=240, height=180, codec="fp16"))
@@ -142,11 +142,11 @@ def _serve_and_reconstruct(base: Any, scene: Path, out: Path, logs: Path | None)
 def _filter_people(scene: Path, base: Any, out: Path) -> dict[str, Any]:
     """The sensor-level audit on the scene with faces (no localization: 2 s are too short to
     map): face sharpness and SSIM faces vs background for the default filter, and its speed."""
-    from runtime.blocks import BlockSpec, BlockStep
-    from runtime.events import read_events
-    from runtime.sensor_filter import default_filter
-    from runtime.windows import iter_blocks
-    from toolkit.audit_sensor import Variant, audit_sensor
+    from runtime.device.blocks import BlockSpec, BlockStep
+    from runtime.device.sensor_filter import default_filter
+    from runtime.device.windows import iter_blocks
+    from runtime.io import read_events
+    from toolkit.audit.sensor import Variant, audit_sensor
 
     filt = default_filter()
     res = audit_sensor(scene, base, variants=[Variant("no filter", None), Variant("default", filt)],
@@ -175,10 +175,10 @@ def _save_views(private: Any, watermark: np.ndarray, scene: Path, folder: Path) 
     figure."""
     import torch
 
-    from runtime.blocks import BlockSpec, BlockStep
-    from runtime.events import read_events
-    from runtime.watermark import apply_watermark
-    from toolkit.audit_network import run_chain
+    from runtime.device.blocks import BlockSpec, BlockStep
+    from runtime.device.watermark import apply_watermark
+    from runtime.io import read_events
+    from toolkit.audit.network import run_chain
     from toolkit.models.checkpoint import load_checkpoint
     from toolkit.models.e2vid import Padding
     from toolkit.models.split import DEFAULT_SPLIT, layers, make_split
@@ -208,7 +208,7 @@ def _save_views(private: Any, watermark: np.ndarray, scene: Path, folder: Path) 
 def _private_mechanics(scene: Path, out: Path) -> dict[str, Any]:
     from export.bundle import ExportSettings, export_bundles, weights_of
     from toolkit.models.checkpoint import load_run, load_run_watermark
-    from toolkit.retrain import retrain, retrain_config
+    from toolkit.train.retrain import retrain, retrain_config
 
     run = out / "retrain-tiny"
     if run.exists():

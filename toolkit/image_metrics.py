@@ -1,7 +1,7 @@
 """Image measures of the privacy audits (numpy + OpenCV), on images in [0, 1].
 
 - :func:`sharpness`: the paper's ``s``: mean Sobel gradient magnitude (3x3 Sobel, as
-  :func:`toolkit.losses.sobel_sharpness`), optionally inside a region;
+  :func:`toolkit.train.losses.sobel_sharpness`), optionally inside a region;
 - :func:`ssim_map`: SSIM per pixel (Gaussian window 11, sigma 1.5, the usual constants), so
   that SSIM can be averaged over a region (paper Table sensor_eval (b): faces vs background);
 - :func:`psnr`, :func:`mae`, :func:`correlation` (Pearson), each optionally inside a region;

@@ -222,8 +222,8 @@ def render(report: dict[str, Any], figures: list[tuple[str, str]]) -> str:
 
 def write_demo_report(out: Path) -> Path:
     """``out/report.html`` from ``out/report.json`` and the files the demo wrote next to it."""
-    from runtime.events import read_events
-    from runtime.windows import WindowSpec, iter_windows
+    from runtime.device.windows import WindowSpec, iter_windows
+    from runtime.io import read_events
 
     report = json.loads((out / "report.json").read_text())
     figures: list[tuple[str, str]] = []

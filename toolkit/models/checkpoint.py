@@ -26,9 +26,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from runtime.bundle import WATERMARK_FILE
+from runtime.device.watermark import load_watermark
 from runtime.errors import EvtoolError
 from runtime.outputs import read_yaml_mapping, write_private
-from runtime.watermark import WATERMARK_FILE, load_watermark
 from toolkit.models.e2vid import E2VIDConfig, E2VIDRecurrent
 
 log = logging.getLogger(__name__)

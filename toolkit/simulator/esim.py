@@ -31,7 +31,7 @@ import numba
 import numpy as np
 
 from runtime.errors import EvtoolError
-from runtime.events import EVENT_DTYPE
+from runtime.io import EVENT_DTYPE
 
 
 @dataclass(frozen=True)

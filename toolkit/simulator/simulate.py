@@ -26,8 +26,8 @@ import cv2
 import numpy as np
 
 from runtime.errors import EvtoolError
-from runtime.events import Recording, write_events
 from runtime.geometry import intrinsics_matrix, rotmat_to_quat
+from runtime.io import Recording, write_events
 from runtime.progress import progress
 from toolkit.config import from_preset
 from toolkit.simulator.esim import EventSensor, SensorModel

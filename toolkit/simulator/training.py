@@ -20,7 +20,7 @@ import dataclasses
 
 import numpy as np
 
-from runtime.blocks import BlockSpec, BlockStep
+from runtime.device.blocks import BlockSpec, BlockStep
 from runtime.errors import EvtoolError
 from runtime.geometry import intrinsics_matrix
 from toolkit.simulator.esim import EventSensor, SensorModel

@@ -1,0 +1,56 @@
+"""Device side of localization: SIFT on each reconstructed block, keypoints + descriptors to
+the server's ``localizer`` model, poses back (TUM file + JSON). The image never leaves the
+device."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from runtime.device.client import KServeClient
+from runtime.device.reconstructor import BlockImage
+from runtime.features import extract_sift
+from runtime.geometry import invert_pose, qvec_wxyz_to_rotmat, rotmat_to_quat
+from runtime.localize_protocol import LOCALIZER_MODEL, LocalizeStatus
+
+
+def localize_stream(images: Iterable[BlockImage], client: KServeClient, model: str = LOCALIZER_MODEL,
+                    *, exclude_filtered: bool = False) -> Iterator[dict[str, Any]]:
+    """Per block: SIFT on the device, the pose from the server. ``exclude_filtered`` keeps the
+    features out of the sensor filter's blend mask (docs/sensor_filter.md: it leaves too few
+    on textured scenes, so it is off by default)."""
+    for b in images:
+        kp, desc = extract_sift(b.image, exclude=b.filtered if exclude_filtered else None)
+        row: dict[str, Any] = {"block": b.index, "t_us": b.t_end_us, "num_keypoints": len(kp)}
+        if len(kp) < 4:
+            row.update(status=LocalizeStatus.NO_FEATURES.message)
+            yield row
+            continue
+        out, _ = client.infer(model, {"keypoints": kp.astype(np.float32), "descriptors": desc})
+        status = LocalizeStatus(int(out["status"][0]))
+        row.update(status=status.message, inliers=int(out["inliers"][0]))
+        if status == LocalizeStatus.OK:
+            row.update(qvec_cam_from_world=out["qvec"].tolist(),
+                       tvec_cam_from_world=out["tvec"].tolist())
+        yield row
+
+
+def write_poses(rows: list[dict[str, Any]], out: str | Path) -> None:
+    """``poses.txt``: TUM ``t tx ty tz qx qy qz qw`` (world_from_cam, map frame) for the
+    localized blocks; ``poses.json``: every block with its status."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    lines = []
+    for r in rows:
+        if r["status"] != "ok":
+            continue
+        r_cw = qvec_wxyz_to_rotmat(np.asarray(r["qvec_cam_from_world"]))
+        r_wc, c = invert_pose(r_cw, np.asarray(r["tvec_cam_from_world"]))
+        q = rotmat_to_quat(r_wc)
+        lines.append(f"{r['t_us'] / 1e6:.6f} " + " ".join(f"{v:.6f}" for v in [*c, *q]))
+    (out / "poses.txt").write_text("\n".join(lines) + ("\n" if lines else ""))
+    (out / "poses.json").write_text(json.dumps(rows, indent=2))

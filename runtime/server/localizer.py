@@ -1,0 +1,182 @@
+"""Server side: localize a query from its keypoints and descriptors against a map.
+
+The paper's structure-based pipeline: retrieval of the top-K (3) reference images by a global
+descriptor (VLAD over the map's SIFT vocabulary: NetVLAD weights cannot be fetched here),
+mutual-nearest-neighbour matching with Lowe's ratio test against each candidate (vectorised),
+the candidate with the most matches (paper) or all top-K (``use_all_topk``), its keypoints'
+3D points, and PnP-RANSAC with refinement (pycolmap, intrinsics fixed). A query that cannot
+be localized gets a status, never an exception.
+
+Pose: ``cam_from_world`` in the map frame, quaternion (qw, qx, qy, qz) and translation,
+COLMAP's convention.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from runtime.errors import EvtoolError
+from runtime.localize_protocol import LOCALIZER_MODEL, LocalizeStatus
+from runtime.server.retrieval import vlad
+
+
+@dataclass(frozen=True)
+class LocalizeResult:
+    status: int
+    qvec: np.ndarray  # (qw, qx, qy, qz), cam_from_world
+    tvec: np.ndarray
+    inliers: int
+    matches: int
+    references: list[int]
+    timings_s: dict[str, float] = field(default_factory=dict)  # retrieval, matching, pnp
+
+    @property
+    def ok(self) -> bool:
+        return self.status == LocalizeStatus.OK
+
+    @property
+    def message(self) -> str:
+        return LocalizeStatus(self.status).message
+
+
+def mutual_ratio_matches(q: np.ndarray, r: np.ndarray, ratio: float = 0.8) -> np.ndarray:
+    """Pairs [M x 2] (query index, reference index): mutual nearest neighbours (L2) that pass
+    the ratio test on the query side."""
+    if len(q) < 2 or len(r) < 2:
+        return np.zeros((0, 2), np.int64)
+    qf, rf = q.astype(np.float32), r.astype(np.float32)
+    d2 = (qf ** 2).sum(1)[:, None] - 2 * qf @ rf.T + (rf ** 2).sum(1)[None]
+    np.maximum(d2, 0, out=d2)
+    two = np.argpartition(d2, 1, axis=1)[:, :2]
+    rows = np.arange(len(q))
+    a, b = d2[rows, two[:, 0]], d2[rows, two[:, 1]]
+    best = np.where(a <= b, two[:, 0], two[:, 1])
+    first, second = np.minimum(a, b), np.maximum(a, b)
+    ok = first < (ratio ** 2) * second
+    back = d2.argmin(0)
+    ok &= back[best] == rows
+    return np.stack([rows[ok], best[ok]], 1)
+
+
+class Localizer:
+    def __init__(self, map_dir: str | Path, *, top_k: int = 3, ratio: float = 0.8,
+                 use_all_topk: bool = False, min_inliers: int = 12, max_error_px: float = 8.0
+                 ) -> None:
+        import pycolmap
+
+        self.root = Path(map_dir)
+        if not (self.root / "localizer.npz").is_file():
+            raise EvtoolError(f"{self.root}: not a map (no localizer.npz; run evtool map)")
+        with np.load(self.root / "localizer.npz", allow_pickle=False) as z:
+            self.data = {k: z[k] for k in z.files}
+        meta = yaml.safe_load((self.root / "map.yaml").read_text())
+        fx, fy, cx, cy = meta["intrinsics_opencv"]
+        self.camera = pycolmap.Camera(model="PINHOLE", width=int(meta["width"]),
+                                      height=int(meta["height"]),
+                                      params=[fx, fy, cx + 0.5, cy + 0.5])
+        self.top_k, self.ratio, self.use_all = top_k, ratio, use_all_topk
+        self.min_inliers, self.max_error_px = min_inliers, max_error_px
+        self.names = [str(n) for n in self.data["names"]]
+        self.offsets = self.data["offsets"]
+
+    def retrieve(self, descriptors: np.ndarray) -> list[int]:
+        g = vlad(descriptors, self.data["vocabulary"])
+        sims = self.data["global_descriptors"] @ g
+        return [int(i) for i in np.argsort(-sims)[: self.top_k]]
+
+    def localize(self, keypoints: np.ndarray, descriptors: np.ndarray) -> LocalizeResult:
+        """``keypoints`` [N x 2] (OpenCV pixel convention), ``descriptors`` [N x 128]."""
+        import pycolmap
+
+        fail = np.array([1.0, 0, 0, 0]), np.zeros(3)
+        timings: dict[str, float] = {}
+        if len(keypoints) < 4:
+            return LocalizeResult(LocalizeStatus.NO_FEATURES, *fail, 0, 0, [], timings)
+        t0 = time.perf_counter()
+        refs = self.retrieve(descriptors)
+        t1 = time.perf_counter()
+        per_ref = []
+        for r in refs:
+            s, e = self.offsets[r], self.offsets[r + 1]
+            m = mutual_ratio_matches(descriptors, self.data["descriptors"][s:e], self.ratio)
+            p3 = self.data["point3D_index"][s:e][m[:, 1]] if len(m) else np.zeros(0, np.int64)
+            keep = p3 >= 0
+            per_ref.append((r, m[keep, 0], p3[keep]))
+        chosen = per_ref if self.use_all else [max(per_ref, key=lambda x: len(x[1]))]
+        q_idx = np.concatenate([c[1] for c in chosen])
+        p_idx = np.concatenate([c[2] for c in chosen])
+        if self.use_all and len(q_idx):  # one 3D point per query keypoint
+            _, first = np.unique(q_idx, return_index=True)
+            q_idx, p_idx = q_idx[first], p_idx[first]
+        t2 = time.perf_counter()
+        timings.update(retrieval=t1 - t0, matching=t2 - t1)
+        used = [c[0] for c in chosen]
+        if len(q_idx) < max(6, self.min_inliers // 2):
+            return LocalizeResult(LocalizeStatus.TOO_FEW_MATCHES, *fail, 0, int(len(q_idx)), used, timings)
+        pts2d = keypoints[q_idx].astype(np.float64) + 0.5  # COLMAP pixel centres
+        pts3d = self.data["points3D"][p_idx]
+        est = pycolmap.AbsolutePoseEstimationOptions()
+        est.ransac.max_error = self.max_error_px
+        est.ransac.random_seed = 0  # deterministic: the same query gives the same pose
+        ref = pycolmap.AbsolutePoseRefinementOptions()
+        ref.refine_focal_length = False
+        ref.refine_extra_params = False
+        res = pycolmap.estimate_and_refine_absolute_pose(pts2d, pts3d, self.camera, est, ref)
+        timings["pnp"] = time.perf_counter() - t2
+        if res is None or int(res["num_inliers"]) < self.min_inliers:
+            n = 0 if res is None else int(res["num_inliers"])
+            return LocalizeResult(LocalizeStatus.PNP_FAILED, *fail, n, int(len(q_idx)), used, timings)
+        cfw = res["cam_from_world"]
+        x, y, z, w = cfw.rotation.quat
+        return LocalizeResult(LocalizeStatus.OK, np.array([w, x, y, z]), np.asarray(cfw.translation, float),
+                              int(res["num_inliers"]), int(len(q_idx)), used, timings)
+
+
+class LocalizerModel:
+    """The ``localizer`` model of ``evtool serve``: keypoints + descriptors in, pose out."""
+
+    platform = "evtool_localizer"
+
+    def __init__(self, map_dir: str | Path, name: str = LOCALIZER_MODEL, max_keypoints: int = 8192,
+                 **kw: Any) -> None:
+        self.name = name
+        self.localizer = Localizer(map_dir, **kw)
+        self.max_keypoints = max_keypoints
+
+    def metadata(self) -> dict[str, Any]:
+        return {"name": self.name, "versions": ["1"], "platform": self.platform,
+                "inputs": [{"name": "keypoints", "datatype": "FP32", "shape": [-1, 2]},
+                           {"name": "descriptors", "datatype": "UINT8", "shape": [-1, 128]}],
+                "outputs": [{"name": "qvec", "datatype": "FP64", "shape": [4]},
+                            {"name": "tvec", "datatype": "FP64", "shape": [3]},
+                            {"name": "inliers", "datatype": "INT32", "shape": [1]},
+                            {"name": "status", "datatype": "INT32", "shape": [1]}]}
+
+    def ready(self) -> bool:
+        return True
+
+    def infer(self, inputs: dict[str, np.ndarray], params: dict[str, Any], client: str
+              ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        from runtime.kserve import ProtocolError
+
+        if set(inputs) != {"keypoints", "descriptors"}:
+            raise ProtocolError(f"model {self.name} takes 'keypoints' and 'descriptors', got "
+                                f"{sorted(inputs)}")
+        kp, desc = inputs["keypoints"], inputs["descriptors"]
+        if kp.ndim != 2 or kp.shape[1] != 2 or kp.dtype != np.float32:
+            raise ProtocolError(f"keypoints must be FP32 [N, 2], got {kp.dtype} {list(kp.shape)}")
+        if desc.ndim != 2 or desc.shape != (kp.shape[0], 128) or desc.dtype != np.uint8:
+            raise ProtocolError(f"descriptors must be UINT8 [N, 128] with N = {kp.shape[0]}, got "
+                                f"{desc.dtype} {list(desc.shape)}")
+        if kp.shape[0] > self.max_keypoints:
+            raise ProtocolError(f"at most {self.max_keypoints} keypoints per query")
+        r = self.localizer.localize(kp, desc)
+        return ({"qvec": r.qvec.astype(np.float64), "tvec": r.tvec.astype(np.float64),
+                 "inliers": np.array([r.inliers], np.int32), "status": np.array([int(r.status)], np.int32)},
+                {"status": r.message})

@@ -1,0 +1,369 @@
+"""``evtool audit sensor``: does the sensor-level filter blur faces while keeping localization?
+(paper Table sensor_eval (a), (b) and Appendix Tables A.2, A.3).
+
+For a scene with people and known face masks (the simulator's ``people`` preset writes them),
+every block is reconstructed by the public network from unfiltered and from filtered voxels
+(each filter variant through the one block step), and compared:
+
+- **face sharpness**: mean Sobel magnitude inside the face mask of the block's last moment,
+  filtered / unfiltered (paper: 0.0475 / 0.0956 = 0.50);
+- **faces vs background**: PSNR, SSIM and MAE between the filtered and the unfiltered
+  reconstruction, inside the face masks and outside them (paper: SSIM 0.36 on faces, 0.67 on the
+  background; the filter should change faces much more than the room);
+- **localization with the filter**, the paper's protocol (its ``localize.py``): the map is built
+  once from unfiltered reconstructions of the reference part (of ``map_scene`` when given, e.g.
+  the same room recorded without people, as the paper's human scenes use references captured in
+  normal conditions), and only the queries are filtered; t/R errors and accuracy per variant
+  next to the unfiltered queries.
+
+Face detection: the paper counts faces with MTCNN (FaceNet). OpenCV 5 (the version installed
+here) no longer ships the Haar cascades the issue suggested (``CascadeClassifier`` is gone), so
+the audit uses dlib's HOG frontal-face detector (the ``audit`` extra; its model is built into
+dlib, nothing is fetched): per variant, the faces it finds in the reconstructions of the blocks
+with a face (and how many of them lie on a ground-truth face), and the sharpness ratio on crops
+of the detections in the *unfiltered* reconstruction (the paper's protocol), next to the ratio
+on the ground-truth masks. On the simulator's intensity frames it finds 37 faces, all on a
+face, where the masks hold 41 (``people`` scene, seed 8, every fifth of its 161 frames;
+``bench/people_scene.py``): it fires on these faces. Without dlib the detector columns are left out.
+
+Output: a dict (and ``--json``) with one row per variant, and with ``figures`` side-by-side face
+crops (unfiltered | each variant) as PNGs.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from runtime.device.blocks import BlockSpec, BlockStep
+from runtime.device.sensor_filter import FACE_PREFILTER, FilterConfig, default_filter, filter_block
+from runtime.errors import EvtoolError
+from runtime.io import open_events
+from runtime.io.scene import load_scene
+from runtime.progress import progress
+from toolkit import image_metrics as im
+from toolkit.eval.localize import build_aligned_map, score_queries
+from toolkit.eval.reference_map import EventImages, Images
+from toolkit.models.e2vid import E2VIDRecurrent
+
+MIN_FACE_PIXELS = 150  # a block counts as "with a face" when its mask covers this many pixels
+
+
+@dataclass(frozen=True)
+class Variant:
+    label: str
+    config: FilterConfig | None  # None: no filter (the reference row)
+    # acts on the scene's true face masks (union over the block, dilated by the config's
+    # mask_dilate) instead of its own mask: the bound a perfect face mask would reach
+    true_masks: bool = False
+
+
+def true_mask_bound(variant: str = "reference-code") -> Variant:
+    """The published filter (or ``variant``) on the true face masks: what a face mask that made no
+    mistake would give (needs a scene with masks)."""
+    return Variant(f"{variant} on the true face masks (bound)",
+                   FilterConfig.for_variant(variant, mask="faces"), true_masks=True)
+
+
+DEFAULT_ROW = f"default (reference-code, pre-filter {FACE_PREFILTER}, on the face mask)"
+
+
+def paper_variants(face_mask: str = "") -> list[Variant]:
+    """The rows of Tables sensor_eval (a), A.2 and A.3, plus the published code's filter, on
+    its own mask and on the learned face mask (``face_mask``: its ONNX; "" the shipped one)."""
+    fc = FilterConfig.for_variant
+    return [
+        Variant("no filter", None),
+        Variant("paper (median 13, reflect 23)", fc("paper")),
+        Variant("reference-code (published)", fc("reference-code")),
+        Variant("reference-code on the face mask", fc("reference-code", mask="faces",
+                                                      mask_model=face_mask)),
+        Variant(DEFAULT_ROW, replace(default_filter(), mask_model=face_mask)),
+        Variant("paper on the face mask", fc("paper", mask="faces", mask_model=face_mask)),
+        Variant("w/o blending", fc("no-blend")),
+        Variant("w/o max reflection", fc("no-reflect")),
+        Variant("w/o median", fc("no-median")),
+        Variant("gaussian 5x5x5", fc("gaussian")),
+        Variant("mean 5x5x5", fc("mean")),
+        Variant("median 21", fc("paper", median=21)),
+        Variant("median 7", fc("paper", median=7)),
+        Variant("reflect 31", fc("paper", reflect=31)),
+        Variant("reflect 11", fc("paper", reflect=11)),
+    ]
+
+
+def default_variants(face_mask: str = "") -> list[Variant]:
+    """The reference row, the paper's formula and the published code's filter, each on its own
+    mask and on the learned face mask, and evtool's default filter."""
+    return [v for v in paper_variants(face_mask)
+            if v.label.startswith(("no filter", "paper", "reference", "default"))]
+
+
+def face_measures(unfiltered: np.ndarray, filtered: np.ndarray, mask: np.ndarray) -> dict[str, float]:
+    """One block: sharpness of the face region in both images, and PSNR / SSIM / MAE between
+    them inside and outside the face mask."""
+    bg = ~mask
+    return {"sharp_face_unfiltered": im.sharpness(unfiltered, mask),
+            "sharp_face_filtered": im.sharpness(filtered, mask),
+            "sharp_bg_unfiltered": im.sharpness(unfiltered, bg),
+            "sharp_bg_filtered": im.sharpness(filtered, bg),
+            "psnr_face": im.psnr(filtered, unfiltered, mask), "psnr_bg": im.psnr(filtered, unfiltered, bg),
+            "ssim_face": im.ssim(filtered, unfiltered, mask), "ssim_bg": im.ssim(filtered, unfiltered, bg),
+            "mae_face": im.mae(filtered, unfiltered, mask), "mae_bg": im.mae(filtered, unfiltered, bg)}
+
+
+def summarize_faces(per_block: list[dict[str, float]]) -> dict[str, float]:
+    """Means over the blocks with a face; the sharpness ratio is a ratio of means (as the
+    paper's table reports mean sharpness per condition)."""
+    if not per_block:
+        return {"face_blocks": 0}
+    def mean(key: str) -> float:
+        vals = [b[key] for b in per_block if np.isfinite(b[key])]
+        return float(np.mean(vals)) if vals else float("inf")  # PSNR of identical images
+
+    out: dict[str, float] = {k: mean(k) for k in per_block[0] if not k.startswith("faces_")}
+    for k in per_block[0]:
+        if k.startswith("faces_"):  # counts: summed over the blocks
+            out[k] = float(sum(b[k] for b in per_block))
+    if "sharp_det_unfiltered" in out:
+        out["detection_sharpness_ratio"] = (out["sharp_det_filtered"]
+                                            / max(out["sharp_det_unfiltered"], 1e-12))
+    out["face_blocks"] = len(per_block)
+    out["sharpness_ratio"] = out["sharp_face_filtered"] / max(out["sharp_face_unfiltered"], 1e-12)
+    out["bg_sharpness_ratio"] = out["sharp_bg_filtered"] / max(out["sharp_bg_unfiltered"], 1e-12)
+    out["ssim_gap"] = out["ssim_bg"] - out["ssim_face"]
+    return out
+
+
+def face_detector() -> Any | None:
+    """dlib's HOG frontal-face detector, or None when dlib is not installed."""
+    try:
+        import dlib
+    except ImportError:
+        return None
+    return dlib.get_frontal_face_detector()
+
+
+def detect_faces(detector: Any, image: np.ndarray, upsample: int = 1) -> list[tuple[int, int, int, int]]:
+    """Face boxes (x0, y0, x1, y1) in an [H, W] image in [0, 1]; upsampled once, so faces of
+    ~40 px (the simulator's at 240x180) are in the detector's range."""
+    from runtime.features import to_uint8
+
+    h, w = image.shape
+    boxes = []
+    for r in detector(to_uint8(image), upsample):
+        x0, y0 = max(0, r.left()), max(0, r.top())
+        x1, y1 = min(w, r.right() + 1), min(h, r.bottom() + 1)
+        if x1 > x0 and y1 > y0:
+            boxes.append((x0, y0, x1, y1))
+    return boxes
+
+
+def box_mask(boxes: list[tuple[int, int, int, int]], shape: tuple[int, int]) -> np.ndarray:
+    m = np.zeros(shape, bool)
+    for x0, y0, x1, y1 in boxes:
+        m[y0:y1, x0:x1] = True
+    return m
+
+
+def detection_measures(detector: Any, unfiltered: np.ndarray, filtered: np.ndarray,
+                       mask: np.ndarray) -> dict[str, float]:
+    """Faces found in the filtered image (and how many lie on a ground-truth face), and the
+    sharpness of the unfiltered image's detections in both images."""
+    found = detect_faces(detector, filtered)
+    on_face = sum(1 for x0, y0, x1, y1 in found if mask[(y0 + y1) // 2, (x0 + x1) // 2])
+    crops = box_mask(detect_faces(detector, unfiltered), mask.shape)
+    return {"faces_detected": float(len(found)), "faces_detected_on_mask": float(on_face),
+            "sharp_det_unfiltered": im.sharpness(unfiltered, crops) if crops.any() else float("nan"),
+            "sharp_det_filtered": im.sharpness(filtered, crops) if crops.any() else float("nan")}
+
+
+def face_event_ratio(scene: str | Path, half_window_us: int = 20_000) -> tuple[float, int]:
+    """Events per face pixel over events per room pixel, ±``half_window_us`` around each frame
+    whose mask covers ≥ 1% of the image: the median over those frames, and their number. An
+    event-density mask can find faces only where this is well above 1."""
+    sc = load_scene(scene)
+    ev = open_events(scene).read().events
+    ratios = []
+    for t in sc.frame_times_us:
+        m = sc.mask_at(float(t))
+        if m.mean() < 0.01:
+            continue
+        near = ev[(ev["t"] > t - half_window_us) & (ev["t"] <= t + half_window_us)]
+        on_face = m[near["y"], near["x"]]
+        ratios.append((on_face.sum() / m.sum()) / max((~on_face).sum() / (~m).sum(), 1e-12))
+    if not ratios:
+        raise EvtoolError(f"{scene}: no frame with a face")
+    return float(np.median(ratios)), len(ratios)
+
+
+def detector_on_frames(detector: Any, scene: str | Path, every: int = 5) -> dict[str, int]:
+    """How well the face detector fires on a scene's intensity frames (every ``every``-th):
+    faces in the masks (components of ≥ 200 px), detections, detections on a face."""
+    sc = load_scene(scene)
+    faces = found = on = 0
+    for i in range(0, len(sc.frame_paths), every):
+        m = sc.mask_at(float(sc.frame_times_us[i]))
+        _, _, stats, _ = cv2.connectedComponentsWithStats(m.astype(np.uint8))
+        faces += int((stats[1:, cv2.CC_STAT_AREA] >= 200).sum())
+        boxes = detect_faces(detector, sc.frame(i).astype(np.float32) / 255)
+        found += len(boxes)
+        on += sum(1 for x0, y0, x1, y1 in boxes if m[(y0 + y1) // 2, (x0 + x1) // 2])
+    return {"frames": len(range(0, len(sc.frame_paths), every)), "faces": faces,
+            "detections": found, "detections_on_a_face": on}
+
+
+def _crop_box(mask: np.ndarray, margin: int = 4) -> tuple[slice, slice]:
+    ys, xs = np.nonzero(mask)
+    h, w = mask.shape
+    return (slice(max(0, ys.min() - margin), min(h, ys.max() + margin + 1)),
+            slice(max(0, xs.min() - margin), min(w, xs.max() + margin + 1)))
+
+
+def _save_crops(path: Path, unfiltered: np.ndarray, filtered: list[np.ndarray], mask: np.ndarray) -> None:
+    sy, sx = _crop_box(mask)
+    tiles = [unfiltered[sy, sx]] + [f[sy, sx] for f in filtered]
+    gap = np.ones((tiles[0].shape[0], 3), np.float32)
+    row = np.concatenate([x for t in tiles for x in (t, gap)][:-1], axis=1)
+    big = cv2.resize(row, None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST)
+    cv2.imwrite(str(path), np.clip(np.rint(big * 255), 0, 255).astype(np.uint8))
+
+
+def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Variant] | None = None,
+                 map_scene: str | Path | None = None, work: str | Path | None = None,
+                 figures: str | Path | None = None, localize: bool = True, fraction: float = 0.7,
+                 max_blocks: int | None = None, show_progress: bool | None = None,
+                 exclude_check: bool = False) -> dict[str, Any]:
+    """Run the sensor-level audit; returns the rows (one per variant) and the settings.
+    ``exclude_check``: also localize with the device's features kept out of the blend mask."""
+    scene = Path(scene)
+    sc = load_scene(scene)
+    if not sc.has_masks and not localize:
+        raise EvtoolError(f"{scene}: without face masks (masks.txt; the simulator's people preset "
+                          "writes them) only the localization cost can be audited")
+    variants = variants or default_variants()
+    work = Path(work) if work is not None else scene / "audit-sensor"
+    work.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    src = open_events(scene)
+    w, h = src.width, src.height
+    ev = src.read().events
+    spec = BlockSpec(num_bins=model.cfg.num_bins)
+    base_step = BlockStep(spec, w, h)
+    wins = list(base_step.windows([ev]))
+    u = base_step.spec.unroll
+    starts = list(range(0, len(wins) - u + 1, u))[:max_blocks]
+    if not starts:
+        raise EvtoolError(f"{scene}: fewer than {u} windows")
+    t_cut = ev["t"][0] + fraction * (ev["t"][-1] - ev["t"][0])
+    ends = [int(wins[i + u - 1]["t"][-1]) for i in starts]
+    masks = ([sc.mask_at(t) for t in ends] if sc.has_masks
+             else [np.zeros((h, w), bool) for _ in ends])  # no faces to score: localization only
+    vols = [base_step.volume(wins[i:i + u]) for i in starts]
+    during = ([sc.mask_during(int(wins[i]["t"][0]), e) for i, e in zip(starts, ends, strict=True)]
+              if sc.has_masks else masks)  # every pixel a face covered during each block
+
+    def images(v: Variant) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
+        step = BlockStep(spec.with_filter(v.config), w, h)
+        out: list[np.ndarray] = []
+        blends: list[np.ndarray | None] = []
+        for vol, face in zip(vols, during, strict=True):
+            m: np.ndarray | None
+            if v.true_masks and v.config is not None:
+                if not sc.has_masks:
+                    raise EvtoolError(f"{scene}: the true-mask bound needs face masks")
+                d = v.config.mask_dilate
+                truth = cv2.dilate(face.astype(np.uint8), np.ones((d, d), np.uint8)).astype(bool)
+                res = filter_block(vol, v.config, spec.num_bins, mask=truth)
+                vox, m = res.voxels.reshape(-1, spec.num_bins, h, w), res.mask
+            else:
+                vox, m = step.from_volume_and_mask(vol)
+            out.append(model.reconstruct_block(torch.from_numpy(vox)).numpy())
+            blends.append(m)
+        return out, blends
+
+    amap = None
+    if localize:
+        mscene = Path(map_scene) if map_scene is not None else scene
+        ref, _ = EventImages(model, "none").reference_and_queries(mscene, fraction, 3)
+        amap = build_aligned_map(mscene, ref, work / "map", overwrite=True)
+    rows, recon, blend = [], {}, {}
+    with progress("sensor audit", total=len(variants), unit="variants", enabled=show_progress) as bar:
+        for v in variants:
+            recon[v.label], blend[v.label] = images(v)
+            bar.advance(1)
+    plain = recon[variants[0].label] if variants[0].config is None else images(Variant("", None))[0]
+    detector = face_detector()
+    face_idx = [i for i, m in enumerate(masks) if m.sum() >= MIN_FACE_PIXELS]
+    q = [i for i, t in enumerate(starts) if wins[t]["t"][0] > t_cut]  # the query blocks
+    names, times = [f"query_{starts[i]:05d}.png" for i in q], [ends[i] for i in q]
+    for v in variants:
+        row: dict[str, Any] = {"variant": v.label,
+                               "filter": None if v.config is None else v.config.__dict__.copy()}
+        per = [face_measures(plain[i], recon[v.label][i], masks[i]) for i in face_idx]
+        if detector is not None:
+            for p, i in zip(per, face_idx, strict=True):
+                p.update(detection_measures(detector, plain[i], recon[v.label][i], masks[i]))
+        row.update(summarize_faces(per))
+        acted = [(b, during[i]) for i in face_idx if (b := blend[v.label][i]) is not None]
+        if acted:  # where the filter acted: on the faces, on the room
+            row["mask_face_cover"] = float(np.mean([b[f].mean() for b, f in acted]))
+            row["mask_bg_cover"] = float(np.mean([b[~f].mean() for b, f in acted]))
+        if amap is not None:
+            imgs = [recon[v.label][i] for i in q]
+            loc = score_queries(amap, scene, Images(names, times, imgs))
+            row.update({k: loc[k] for k in ("num_queries", "num_localized", "t_err_median_m",
+                                            "r_err_median_deg", "accuracy")})
+            row["blend_mask_coverage"] = float(np.mean([m.mean() for m in blend[v.label] if m is not None])
+                                               if v.config is not None else 0.0)
+            if v.config is not None and exclude_check:  # features kept out of the blend mask
+                outside = score_queries(amap, scene, Images(names, times, imgs,
+                                                            [blend[v.label][i] for i in q]))
+                row["accuracy_features_outside_mask"] = outside["accuracy"]
+        rows.append(row)
+    if figures is not None:
+        fig = Path(figures)
+        fig.mkdir(parents=True, exist_ok=True)
+        for n, i in enumerate(face_idx[:: max(1, len(face_idx) // 6)][:6]):
+            _save_crops(fig / f"faces_{n}.png", plain[i], [recon[v.label][i] for v in variants
+                                                           if v.config is not None], masks[i])
+        (fig / "faces_legend.txt").write_text(
+            "left to right: unfiltered, " + ", ".join(v.label for v in variants if v.config) + "\n")
+    result = {"scene": str(scene), "map_scene": str(map_scene or scene), "blocks": len(starts),
+              "face_blocks": len(face_idx), "min_face_pixels": MIN_FACE_PIXELS,
+              "face_detector": "dlib HOG (upsample 1)" if detector is not None else None,
+              "map": amap.summary() if amap is not None else None, "rows": rows,
+              "seconds": round(time.perf_counter() - t0, 1)}
+    (work / "audit_sensor.json").write_text(json.dumps(result, indent=2, default=float))
+    return result
+
+
+def format_table(result: dict[str, Any]) -> list[list[str]]:
+    """Rows for printing: variant, localization, face sharpness ratio, SSIM faces / background."""
+    out = []
+    for r in result["rows"]:
+        loc = (f"{r['accuracy']:.2f} ({r['num_localized']}/{r['num_queries']})"
+               if "accuracy" in r else "-")
+        errs = (f"{r['t_err_median_m']:.3f} / {r['r_err_median_deg']:.2f}"
+                if "t_err_median_m" in r else "-")
+        if r.get("face_blocks"):
+            faces = [f"{r['sharpness_ratio']:.2f}", f"{r['ssim_face']:.2f} / {r['ssim_bg']:.2f}",
+                     f"{r['psnr_face']:.1f} / {r['psnr_bg']:.1f}"]
+        else:
+            faces = ["-", "-", "-"]
+        if "faces_detected" in r:
+            faces.append(f"{r['faces_detected']:.0f} ({r['faces_detected_on_mask']:.0f}), "
+                         f"{r.get('detection_sharpness_ratio', float('nan')):.2f}")
+        elif r.get("face_blocks"):  # faces to detect, and no detector installed
+            faces.append("- (pip install '.[audit]')")
+        else:
+            faces.append("-")
+        out.append([r["variant"], loc, errs, *faces])
+    return out

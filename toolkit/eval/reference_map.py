@@ -1,0 +1,251 @@
+"""``evtool map``: the server's COLMAP map of a room, from its reference images.
+
+Reference = the first 70% of a sequence (paper, Appendix D); the rest are queries, which
+:mod:`toolkit.eval.localize` scores. Images come from the events (blocks of ``unroll`` windows
+through the chosen mode's network, via the one block step :class:`runtime.device.blocks.BlockStep`)
+or, for the ``intensity`` baseline, from the scene's intensity frames. Reference blocks
+overlap (a new block every ``stride`` windows) so the map gets enough views; query blocks do
+not.
+
+Modes (DESIGN §1): ``none`` (public network), ``sensor`` (sensor filter on the queries, public
+network), ``network`` (private network of a retrain run, with its watermark), ``joint``
+(both).
+
+Matching is exhaustive over at most ``max_reference`` (80) evenly spaced reference images:
+a sweep revisits its views, and sequential matching (no loop closure without a vocabulary
+tree) fragmented such maps and let them drift here (81 of 113 frames registered, 4.7°
+systematic error, against 56 of 56 and 1.5° exhaustive on the same scene).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from runtime.choices import ProtectionMode
+from runtime.device.blocks import BlockSpec, BlockStep
+from runtime.device.sensor_filter import default_filter
+from runtime.errors import EvtoolError
+from runtime.io import open_events
+from runtime.io.scene import load_scene
+from runtime.server.mapping import (
+    DEFAULT_MATCHER,
+    DEFAULT_MAX_REFERENCE,
+    DEFAULT_MIN_INLIERS,
+    MapInfo,
+    build_map,
+)
+from toolkit.eval.baselines import Representation
+from toolkit.models.e2vid import E2VIDRecurrent
+
+MODES = tuple(m.value for m in ProtectionMode)
+
+
+@dataclass
+class Images:
+    names: list[str]
+    times_us: list[int]
+    images: list[np.ndarray]
+    excluded: list[np.ndarray | None] | None = None  # per image: no local features there
+
+
+def mode_settings(mode: str, spec: BlockSpec, watermark: np.ndarray | None
+                  ) -> tuple[BlockSpec, np.ndarray | None]:
+    """The block spec and watermark of a protection mode: the sensor filter for ``sensor`` and
+    ``joint`` (the spec's filter settings, else the defaults), the watermark for ``network``
+    and ``joint``."""
+    if mode not in MODES:
+        raise EvtoolError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if mode in ("network", "joint") and watermark is None:
+        raise EvtoolError(f"mode {mode} needs a retrain run (private network + watermark)")
+    filt = (spec.sensor_filter or default_filter()) if mode in ("sensor", "joint") else None
+    return spec.with_filter(filt), (watermark if mode in ("network", "joint") else None)
+
+
+class EventImages:
+    """Blocks of windows -> images with the chosen mode, through the one block step (or, with
+    ``representation``, a structure-based baseline image of each block's events, no network).
+
+    The paper's protocol (its ``localize.py``): the sensor filter protects the device's live
+    view, so it runs on the query blocks; the map is built from unfiltered reconstructions
+    unless ``filter_reference``. The watermark (network modes) goes into both. With
+    ``exclude_filtered`` the query features are kept out of the filter's blend mask (measured:
+    the mask is scattered over textured pixels, so too few features remain; off by default)."""
+
+    def __init__(self, model: E2VIDRecurrent | None, mode: str, watermark: np.ndarray | None = None,
+                 spec: BlockSpec | None = None, *, filter_reference: bool = False,
+                 exclude_filtered: bool = False, representation: Representation | None = None
+                 ) -> None:
+        if (model is None) == (representation is None):
+            raise EvtoolError("give either a network or an event representation")
+        base = spec or BlockSpec(num_bins=model.cfg.num_bins if model is not None else 5)
+        self.model, self.mode, self.representation = model, mode, representation
+        self.spec, self.watermark = mode_settings(mode, base, watermark)
+        self.filter_reference = filter_reference
+        self.exclude_filtered = exclude_filtered
+        self._read: tuple[tuple[Path, float], tuple[list[np.ndarray], float, int, int]] | None = None
+
+    def steps(self, width: int, height: int) -> tuple[BlockStep, BlockStep]:
+        """The block steps of the reference and of the query blocks."""
+        query = BlockStep(self.spec, width, height, self.watermark)
+        ref = (query if self.filter_reference
+               else BlockStep(self.spec.with_filter(None), width, height, self.watermark))
+        return ref, query
+
+    def reference_and_queries(self, scene: Path, fraction: float, stride: int,
+                              max_reference: int | None = DEFAULT_MAX_REFERENCE
+                              ) -> tuple[Images, Images]:
+        """Reference blocks (a new one every ``stride`` windows) ending in the first
+        ``fraction`` of the sequence, at most ``max_reference`` of them evenly spaced (the ones
+        :func:`make_map` keeps; the others are never reconstructed), and non-overlapping query
+        blocks after it."""
+        return (self.references(scene, fraction, stride, max_reference),
+                self.queries(scene, fraction))
+
+    def _windows(self, scene: Path, fraction: float
+                 ) -> tuple[list[np.ndarray], float, int, int]:
+        """The scene's windows, its reference/query cut and sensor size (read once for the
+        references and the queries of the same scene)."""
+        key = (Path(scene).resolve(), fraction)
+        if self._read is None or self._read[0] != key:
+            src = open_events(scene)
+            ev = src.read().events
+            t_cut = ev["t"][0] + fraction * (ev["t"][-1] - ev["t"][0])
+            _, query_step = self.steps(src.width, src.height)
+            self._read = (key, (list(query_step.windows([ev])), t_cut, src.width, src.height))
+        return self._read[1]
+
+    def _image(self, step: BlockStep, wins: list[np.ndarray], width: int, height: int
+               ) -> tuple[np.ndarray, np.ndarray | None]:
+        if self.representation is not None:  # a structure-based baseline: no network
+            return self.representation(np.concatenate(wins), width, height), None
+        assert self.model is not None
+        vox, mask = step.with_mask(wins)
+        return self.model.reconstruct_block(torch.from_numpy(vox)).numpy(), mask
+
+    def references(self, scene: Path, fraction: float, stride: int,
+                   max_reference: int | None = DEFAULT_MAX_REFERENCE) -> Images:
+        """The reference part's images (see :meth:`reference_and_queries`)."""
+        wins, t_cut, w, h = self._windows(scene, fraction)
+        ref_step, _ = self.steps(w, h)
+        u = self.spec.unroll
+        starts = [i for i in range(0, len(wins) - u + 1, stride) if wins[i + u - 1]["t"][-1] <= t_cut]
+        if max_reference is not None:
+            starts = [starts[k] for k in evenly_spaced(len(starts), max_reference)]
+        ref = Images([], [], [])
+        for i in starts:
+            ref.names.append(f"ref_{i:05d}.png")
+            ref.times_us.append(int(wins[i + u - 1]["t"][-1]))
+            ref.images.append(self._image(ref_step, wins[i:i + u], w, h)[0])
+        return ref
+
+    def queries(self, scene: Path, fraction: float) -> Images:
+        """The query part's images, one per non-overlapping block (see
+        :meth:`reference_and_queries`)."""
+        wins, t_cut, w, h = self._windows(scene, fraction)
+        _, query_step = self.steps(w, h)
+        u = self.spec.unroll
+        first_q = next((i for i, x in enumerate(wins) if x["t"][0] > t_cut), len(wins))
+        qry = Images([], [], [], [])
+        for i in range(first_q, len(wins) - u + 1, u):
+            qry.names.append(f"query_{i:05d}.png")
+            qry.times_us.append(int(wins[i + u - 1]["t"][-1]))
+            img, mask = self._image(query_step, wins[i:i + u], w, h)
+            qry.images.append(img)
+            assert qry.excluded is not None
+            qry.excluded.append(mask if self.exclude_filtered else None)
+        return qry
+
+
+def evenly_spaced(n: int, k: int) -> list[int]:
+    """At most ``k`` of the indices ``0..n-1``, evenly spaced, first and last included."""
+    if n <= k:
+        return list(range(n))
+    return [int(i) for i in np.linspace(0, n - 1, k).round().astype(int)]
+
+
+def frame_images(scene: Path, fraction: float, stride: int = 1) -> tuple[Images, Images]:
+    """The intensity-camera baseline: frames of the first ``fraction`` as reference (every
+    ``stride``-th), all later frames as queries."""
+    sc = load_scene(scene)
+    t = sc.frame_times_us
+    t_cut = t[0] + fraction * (t[-1] - t[0])
+    ref, qry = Images([], [], []), Images([], [], [])
+    for i, ti in enumerate(t):
+        if ti <= t_cut and i % stride == 0:
+            ref.names.append(f"ref_{i:05d}.png")
+            ref.times_us.append(int(ti))
+            ref.images.append(sc.frame(i))
+        elif ti > t_cut:
+            qry.names.append(f"query_{i:05d}.png")
+            qry.times_us.append(int(ti))
+            qry.images.append(sc.frame(i))
+    return ref, qry
+
+
+def make_map(scene: Path, ref: Images, out: str | Path, matcher: str = DEFAULT_MATCHER,
+             max_reference: int = DEFAULT_MAX_REFERENCE, guided: bool = True,
+             overwrite: bool = False, min_inliers: int = DEFAULT_MIN_INLIERS) -> MapInfo:
+    """Map ``ref`` (subsampled to ``max_reference``) with the scene's intrinsics."""
+    if len(ref.names) > max_reference:  # exhaustive matching is quadratic: subsample evenly
+        keep = evenly_spaced(len(ref.names), max_reference)
+        ref.names[:] = [ref.names[i] for i in keep]
+        ref.times_us[:] = [ref.times_us[i] for i in keep]
+        ref.images[:] = [ref.images[i] for i in keep]
+    sc = load_scene(scene)
+    return build_map(list(zip(ref.names, ref.images, strict=True)), sc.k, out, matcher=matcher,
+                     guided=guided, min_inliers=min_inliers, overwrite=overwrite)
+
+
+def denoised_spec(spec: BlockSpec | None, num_bins: int, denoise_us: int | None
+                  ) -> BlockSpec | None:
+    """``spec`` (None: the defaults for ``num_bins``) with the background-activity filter set
+    to ``denoise_us``; ``spec`` itself when that is None (a run keeps the filter it was trained
+    with)."""
+    if denoise_us is None:
+        return spec
+    return (spec or BlockSpec(num_bins=num_bins)).with_denoise(denoise_us)
+
+
+def load_mode_model(source: Path | None, *, allow_unsafe: bool = False
+                    ) -> tuple[E2VIDRecurrent | None, np.ndarray | None, BlockSpec | None]:
+    """A checkpoint or retrain run for the protection modes: the network, the run's watermark
+    (None for a checkpoint; zeros for a run trained without one, ``--no-watermark``, so that
+    the network modes still know it is a private run) and the block settings it was trained
+    with (a run's, else None for the defaults). ``None`` in, ``None`` out (the intensity
+    baseline needs no network)."""
+    if source is None:
+        return None, None, None
+    from toolkit.models.checkpoint import load_checkpoint, load_run, load_run_config, load_run_watermark
+
+    if not source.is_dir():
+        return load_checkpoint(source, allow_unsafe=allow_unsafe)[0], None, None
+    model, _ = load_run(source, allow_unsafe=allow_unsafe)
+    conf = load_run_config(source) if (source / "config.yaml").is_file() else {}
+    blocks = conf.get("blocks")
+    wm = load_run_watermark(source)
+    if wm is None and conf.get("retrain", {}).get("watermark") is False:
+        width, height = (int(v) for v in conf["sensor"])
+        wm = np.zeros((model.cfg.num_bins, height, width), np.float32)
+    return model, wm, BlockSpec.from_manifest(blocks) if blocks else None
+
+
+def map_scene(scene: str | Path, out: str | Path, *, model: Path | None = None, mode: str = "none",
+              from_frames: bool = False, fraction: float = 0.7, stride: int = 3,
+              overwrite: bool = False, allow_unsafe: bool = False,
+              denoise_us: int | None = None) -> MapInfo:
+    """``evtool map``: the server's map of ``scene`` from its reference part, made of the
+    intensity frames or of the chosen mode's reconstructions; returns what COLMAP registered."""
+    scene = Path(scene)
+    if from_frames:
+        ref, _ = frame_images(scene, fraction)
+    else:
+        net, wm, spec = load_mode_model(model, allow_unsafe=allow_unsafe)
+        if net is None:
+            raise EvtoolError("give --model (or --from-frames)")
+        spec = denoised_spec(spec, net.cfg.num_bins, denoise_us)
+        ref, _ = EventImages(net, mode, wm, spec).reference_and_queries(scene, fraction, stride)
+    return make_map(scene, ref, out, overwrite=overwrite)
