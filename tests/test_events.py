@@ -6,6 +6,7 @@ import subprocess
 import sys
 import zipfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -398,3 +399,113 @@ def test_prophesee_dat(tmp_path: Path, rec: Recording) -> None:
     path.write_bytes(path.read_bytes()[:-3])
     with pytest.raises(EventFileError, match="truncated"):
         open_events(path)
+
+
+def test_prophesee_evt2_raw_takes_its_sensor_from_the_plugin_name(tmp_path: Path) -> None:
+    """No '% geometry' line: the header's plugin names the sensor (OpenEB's table; Gen3 is
+    640x480), as the EVT 3.0 path does; --width/--height still override; an unknown plugin is
+    one line that says what to pass."""
+    rec = random_recording(4000, width=640, height=480, seed=5)
+    payload = _evt2_bytes(rec.events)
+    path = tmp_path / "gen3.raw"
+    path.write_bytes(b"% date 2020-09-14 09:03:25\n% plugin_name hal_plugin_gen3_fx3\n% system_ID 21\n"
+                     b"% evt 2.0\n% end\n" + payload)
+    src = open_events(path)
+    assert (src.format, src.sensor_size) == ("raw", (640, 480))
+    np.testing.assert_array_equal(src.read().events, rec.events)
+    r = subprocess.run([sys.executable, "-m", "toolkit.cli", "info", str(path), "--json"], cwd=REPO,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    assert (info["width"], info["height"], info["count"]) == (640, 480, len(rec))
+    assert open_events(path, width=1280, height=720).sensor_size == (1280, 720)  # the override
+    odd = tmp_path / "odd.raw"
+    odd.write_bytes(b"% plugin_name hal_plugin_someone_else\n% evt 2.0\n% end\n" + payload)
+    with pytest.raises(EventFileError, match="hal_plugin_someone_else.*--width/--height"):
+        open_events(odd)
+
+
+def _event_typestore() -> Any:
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)  # the packages' .msg files (event_camera_msgs, dvs_msgs)
+    store.register({
+        **get_types_from_msg("std_msgs/Header header\nuint32 height\nuint32 width\nuint64 seq\n"
+                             "uint64 time_base\nstring encoding\nbool is_bigendian\nuint8[] events\n",
+                             "event_camera_msgs/msg/EventPacket"),
+        **get_types_from_msg("uint16 x\nuint16 y\nbuiltin_interfaces/Time ts\nbool polarity\n",
+                             "dvs_msgs/msg/Event"),
+        **get_types_from_msg("std_msgs/Header header\nuint32 height\nuint32 width\n"
+                             "dvs_msgs/Event[] events\n", "dvs_msgs/msg/EventArray")})
+    return store
+
+
+def _write_ros2_bag(folder: Path, rec: Recording, storage: str, msgtype: str) -> Path:
+    """A rosbag2 recording written by rosbags' own writer, as the ROS2 drivers record it: an
+    IMU topic beside the events topic, the events in packets of ~700."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from toolkit.reference import evt3_encode
+
+    store = _event_typestore()
+    header, stamp = store.types["std_msgs/msg/Header"], store.types["builtin_interfaces/msg/Time"]
+    ev = rec.events
+    plugin = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}[storage]
+    with Writer(folder, version=9, storage_plugin=plugin) as w:
+        w.add_connection("/imu", "std_msgs/msg/String", typestore=store)
+        conn = w.add_connection("/event_camera/events", msgtype, typestore=store)
+        for k, i in enumerate(range(0, len(ev), 700)):
+            part = ev[i:i + 700]
+            hdr = header(stamp=stamp(sec=0, nanosec=0), frame_id="camera")
+            if msgtype.startswith("event_camera_msgs"):
+                payload = evt3_encode(part["t"], part["x"], part["y"], (part["p"] > 0).astype(np.int64))
+                msg = store.types[msgtype](header=hdr, height=rec.height, width=rec.width, seq=k, time_base=0,
+                                           encoding="evt3", is_bigendian=False,
+                                           events=np.frombuffer(payload, np.uint8))
+            else:
+                event = store.types["dvs_msgs/msg/Event"]
+                msg = store.types[msgtype](header=hdr, height=rec.height, width=rec.width, events=[
+                    event(x=int(e["x"]), y=int(e["y"]), ts=stamp(sec=int(e["t"]) // 10 ** 6,
+                                                                   nanosec=int(e["t"]) % 10 ** 6 * 1000),
+                          polarity=bool(e["p"] > 0)) for e in part])
+            w.write(conn, int(part["t"][-1]) * 1000 + 1, store.serialize_cdr(msg, msgtype))
+    return folder
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+@pytest.mark.parametrize("msgtype", ["event_camera_msgs/msg/EventPacket", "dvs_msgs/msg/EventArray"])
+def test_ros2_bag_directory_and_its_storage_file(tmp_path: Path, storage: str, msgtype: str) -> None:
+    """A rosbag2 directory (metadata.yaml + .mcap or .db3) reads as a bag, so does its storage
+    file alone, and `evtool info` says so; every event comes back as written."""
+    pytest.importorskip("rosbags.rosbag2")
+    if msgtype.startswith("event_camera_msgs"):
+        pytest.importorskip("evt3")
+    rec = random_recording(3000, width=320, height=240, seed=9, t_span_us=40_000_000)  # > a 24-bit wrap
+    bag = _write_ros2_bag(tmp_path / "rec", rec, storage, msgtype)
+    files = [p for p in bag.iterdir() if p.suffix in (".mcap", ".db3")]
+    assert (bag / "metadata.yaml").is_file() and len(files) == 1
+    for path in (bag, files[0]):
+        src = open_events(path)
+        assert (src.format, src.sensor_size) == ("bag", (320, 240)), path
+        np.testing.assert_array_equal(src.read().events, rec.events)
+        r = subprocess.run([sys.executable, "-m", "toolkit.cli", "info", str(path), "--json"], cwd=REPO,
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        assert json.loads(r.stdout)["count"] == len(rec)
+
+
+def test_ros2_metadata_without_a_storage_identifier(tmp_path: Path) -> None:
+    """Some recorders leave storage_identifier empty: the directory is read through its storage
+    files (rosbags alone refuses it)."""
+    pytest.importorskip("rosbags.rosbag2")
+    import yaml
+
+    rec = random_recording(1500, width=64, height=48, seed=4)
+    bag = _write_ros2_bag(tmp_path / "rec", rec, "mcap", "dvs_msgs/msg/EventArray")
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())
+    meta["rosbag2_bagfile_information"]["storage_identifier"] = ""
+    (bag / "metadata.yaml").write_text(yaml.safe_dump(meta))
+    np.testing.assert_array_equal(read_events(bag).events, rec.events)
+    (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: [not, a, mapping]\n")
+    with pytest.raises(EventFileError, match="metadata"):
+        open_events(bag)

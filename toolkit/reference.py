@@ -279,3 +279,19 @@ def evt3_reference(data: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
             t_high = last_high = v
     cols = np.asarray(out, np.int64).reshape(-1, 4)
     return cols[:, 0], cols[:, 1], cols[:, 2], cols[:, 3]
+
+
+def evt3_encode(t: np.ndarray, x: np.ndarray, y: np.ndarray, p: np.ndarray) -> bytes:
+    """CD events (t µs sorted, x, y, p in {0, 1}) as a Prophesee EVT 3.0 word stream, the plain
+    way: an EVT_TIME_HIGH word whenever the 12 high bits change (and after a 24-bit wrap), then
+    per event EVT_TIME_LOW, EVT_ADDR_Y and EVT_ADDR_X (no vectors). Test data for the readers that
+    take EVT3 payloads (ROS ``EventPacket``); :func:`evt3_reference` decodes it back."""
+    words: list[int] = []
+    last_high = last_wrap = -1
+    for ti, xi, yi, pi in zip(t.tolist(), x.tolist(), y.tolist(), p.tolist(), strict=True):
+        wrap, high, low = ti >> 24, (ti >> 12) & 0xFFF, ti & 0xFFF
+        if high != last_high or wrap != last_wrap:
+            words.append(0x8000 | high)
+            last_high, last_wrap = high, wrap
+        words += [0x6000 | low, 0x0000 | (yi & 0x7FF), 0x2000 | ((pi & 1) << 11) | (xi & 0x7FF)]
+    return np.asarray(words, "<u2").tobytes()

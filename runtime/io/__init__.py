@@ -26,11 +26,14 @@ name        layout                                                     time unit
 ``npz``     numpy ``.npz`` with ``t x y p`` (+ ``width``, ``height``)  µs (int64)
 ``raw``     Prophesee RAW, EVT 3.0 (``% evt 3.0`` header; via          µs
             ``evt3``) or EVT 2.0 (ours, vectorised); sensor size from
-            ``% geometry`` / ``% format``
+            ``% geometry`` / ``% format``, else the ``% plugin_name``'s
+            sensor (OpenEB's table: Gen3 640x480, Gen4.1 1280x720)
 ``dat``     also Prophesee's older DAT (``% `` header, CD events)     µs
-``bag``     ROS1 bag (via ``rosbags``): the first topic of             µs
-            ``dvs_msgs/EventArray`` or ``event_camera_msgs/EventPacket``
-            (``evt3`` payloads); sensor size from the messages
+``bag``     ROS1 ``.bag``, ROS2 rosbag2 directory (``metadata.yaml``)   µs
+            or its ``.mcap`` / ``.db3`` alone (via ``rosbags``): the
+            first topic of ``dvs_msgs/EventArray`` or
+            ``event_camera_msgs/EventPacket`` (``evt3`` payloads);
+            sensor size from the messages
 ==========  ========================================================  =====================
 
 ``raw`` and ``bag`` need the ``io`` extra (``evt3``: MIT, Rust, a streaming decoder that
@@ -41,8 +44,9 @@ Modules: :mod:`~runtime.io.text` (``ecd``, ``dat``), :mod:`~runtime.io.hdf5`,
 :mod:`~runtime.io.aedat`, :mod:`~runtime.io.npz`, :mod:`~runtime.io.prophesee` (``raw``,
 Prophesee ``dat``), :mod:`~runtime.io.rosbag`; :mod:`~runtime.io.formats` detects and opens.
 
-A directory is read as a scene: its ``events.npz``, else ``events.txt`` / ``events.zip``, with
-the sensor size from its ``scene.yaml`` when present.
+A directory is read as a ROS2 recording when it holds a ``metadata.yaml``, else as a scene: its
+``events.npz``, else ``events.txt`` / ``events.zip``, with the sensor size from its
+``scene.yaml`` when present.
 """
 
 from runtime.io.core import (

@@ -13,6 +13,7 @@ import numpy as np
 
 from runtime.errors import EventFileError
 from runtime.io.core import DEFAULT_CHUNK, TIME_SCALE, UNREADABLE, EventSource, Recording, check_sensor_size
+from runtime.io.rosbag import is_rosbag2_dir
 
 FORMATS = ("ecd", "dat", "h5", "aedat4", "npz", "raw", "bag")
 
@@ -42,7 +43,7 @@ def detect_format(path: Path) -> str:
     if name.endswith((".txt", ".txt.gz", ".csv")):
         return "ecd"
     by_ext = {".dat": "dat", ".h5": "h5", ".hdf5": "h5", ".hdf": "h5", ".aedat4": "aedat4",
-              ".raw": "raw", ".bag": "bag",
+              ".raw": "raw", ".bag": "bag", ".mcap": "bag", ".db3": "bag",
               ".npz": "npz", ".zip": "ecd"}
     for ext, fmt in by_ext.items():
         if name.endswith(ext):
@@ -51,7 +52,7 @@ def detect_format(path: Path) -> str:
             return fmt
     with open(path, "rb") as f:
         head = f.read(16)
-    if head.startswith(b"#ROSBAG"):
+    if head.startswith((b"#ROSBAG", b"\x89MCAP")):  # ROS1, and a ROS2 recording's MCAP storage
         return "bag"
     if head.startswith(b"% "):
         return "raw"
@@ -97,7 +98,8 @@ def _scene_file(directory: Path) -> tuple[Path, tuple[int, int] | None]:
     if mvsec:
         return mvsec[0], size
     raise EventFileError(directory, "directory holds no events file (events.npz, events.txt, "
-                         "events.zip, events.h5, events.aedat4 or events.dat)")
+                         "events.zip, events.h5, events.aedat4 or events.dat) and is not a rosbag2 "
+                         "recording (metadata.yaml)")
 
 
 def open_events(
@@ -117,7 +119,9 @@ def open_events(
     path = Path(path)
     if not path.exists():
         raise EventFileError(path, "no such file")
-    if path.is_dir():
+    if path.is_dir() and is_rosbag2_dir(path):  # a ROS2 recording: metadata.yaml + storage files
+        format = format or "bag"
+    elif path.is_dir():
         path, scene_size = _scene_file(path)
         if scene_size is not None and width is None and height is None:
             width, height = scene_size

@@ -29,14 +29,33 @@ def _prophesee_header(path: Path) -> tuple[dict[str, str], int]:
             out[key] = value.strip()
 
 
+# OpenEB's HAL plugins and the sensors they drive (raw_constants.h of its hal_psee_plugins, read
+# 2026-12-21): what a RAW file without a geometry line was recorded on, as OpenEB reads it
+PLUGIN_SENSORS = {
+    "hal_plugin_gen3_fx3": (640, 480), "hal_plugin_gen31_fx3": (640, 480),
+    "hal_plugin_gen31_evk2": (640, 480), "hal_plugin_gen31_evk3": (640, 480),
+    "hal_plugin_gen4_fx3": (1280, 720), "hal_plugin_gen4_evk2": (1280, 720),
+    "hal_plugin_gen41_evk2": (1280, 720), "hal_plugin_gen41_evk3": (1280, 720),
+}
+
+
 def _raw_geometry(header: dict[str, str]) -> tuple[int, int] | None:
+    """The sensor size a Prophesee header states: ``% geometry WxH``, else the ``% format``
+    line's ``width``/``height``, else the sensor of its ``% plugin_name`` (OpenEB's table)."""
     if "geometry" in header:  # "1280x720"
         w, _, h = header["geometry"].partition("x")
         return int(w), int(h)
     fmt = dict(kv.partition("=")[::2] for kv in header.get("format", "").split(";")[1:])
     if "width" in fmt and "height" in fmt:
         return int(fmt["width"]), int(fmt["height"])
-    return None
+    return PLUGIN_SENSORS.get(header.get("plugin_name", "").removesuffix("_raw"))
+
+
+def _unknown_size(header: dict[str, str]) -> str:
+    plugin = header.get("plugin_name")
+    named = (f"names plugin {plugin[:80]!r}, whose sensor evtool does not know" if plugin
+             else "names no plugin")
+    return f"no '% geometry' line and it {named}; pass --width/--height"
 
 
 def open_raw(path: Path, size: tuple[int, int] | None, time_unit: str | None) -> EventSource:
@@ -86,7 +105,7 @@ def _open_evt2(path: Path, header: dict[str, str], offset: int, size: tuple[int,
                ) -> EventSource:
     stored = _raw_geometry(header)
     if size is None and stored is None:
-        raise EventFileError(path, "EVT 2.0 RAW file without a '% geometry' line; pass --width/--height")
+        raise EventFileError(path, f"EVT 2.0 RAW file with {_unknown_size(header)}")
     w, h = size or stored  # type: ignore[misc]
     check_sensor_size(path, w, h)
     payload = path.stat().st_size - offset

@@ -1,5 +1,14 @@
-"""ROS bags (via ``rosbags``, Apache-2.0, pure Python, no ROS install): the first topic of
-``dvs_msgs/EventArray`` or ``event_camera_msgs/EventPacket`` (``evt3`` payloads)."""
+"""ROS bags (via ``rosbags``, Apache-2.0, pure Python, no ROS install): ROS1 ``.bag`` files and
+ROS2 recordings (a rosbag2 directory with ``metadata.yaml``, or one of its ``.mcap`` / ``.db3``
+storage files on its own), the first topic of ``dvs_msgs/EventArray`` or
+``event_camera_msgs/EventPacket`` (``evt3`` payloads, as the Metavision and libcaer ROS drivers
+and ``event_camera_py`` write them).
+
+Message types come from the bag's own definitions where it embeds them (ROS1, MCAP); where it
+does not (a ``.db3`` from older rosbag2), from the two packages' ``.msg`` definitions below. A
+rosbag2 ``metadata.yaml`` whose ``storage_identifier`` is empty (some recorders leave it so) is
+read through its storage files directly.
+"""
 
 from __future__ import annotations
 
@@ -13,6 +22,58 @@ from runtime.errors import EventFileError
 from runtime.io.core import EventSource, EventValidator, check_sensor_size, need_module
 
 BAG_EVENT_TYPES = ("dvs_msgs/msg/EventArray", "event_camera_msgs/msg/EventPacket")
+ROS2_STORAGE = (".mcap", ".db3")
+ROS2_METADATA = "metadata.yaml"
+
+# the packages' message definitions (rpg_dvs_ros dvs_msgs; ros-event-camera event_camera_msgs),
+# for bags that carry none
+_MSG_DEFINITIONS = {
+    "dvs_msgs/msg/Event": "uint16 x\nuint16 y\nbuiltin_interfaces/Time ts\nbool polarity\n",
+    "dvs_msgs/msg/EventArray": "std_msgs/Header header\nuint32 height\nuint32 width\n"
+                               "dvs_msgs/Event[] events\n",
+    "event_camera_msgs/msg/EventPacket": "std_msgs/Header header\nuint32 height\nuint32 width\n"
+                                         "uint64 seq\nuint64 time_base\nstring encoding\n"
+                                         "bool is_bigendian\nuint8[] events\n",
+}
+
+
+def is_rosbag2_dir(path: Path) -> bool:
+    return path.is_dir() and (path / ROS2_METADATA).is_file()
+
+
+def _typestore(ros2: bool) -> Any:
+    """ROS's standard types plus the two event message types."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE if ros2 else Stores.ROS1_NOETIC)
+    types: dict[str, Any] = {}
+    for name, text in _MSG_DEFINITIONS.items():
+        types.update(get_types_from_msg(text if ros2 else text.replace("builtin_interfaces/Time", "time"),
+                                        name))
+    store.register(types)
+    return store
+
+
+def _bag_paths(path: Path) -> list[Path]:
+    """What to hand ``AnyReader``: the file, the rosbag2 directory, or, where its metadata names
+    no storage plugin, the directory's storage files."""
+    if not path.is_dir():
+        return [path]
+    import yaml
+
+    try:
+        meta = yaml.safe_load((path / ROS2_METADATA).read_text()) or {}
+        info = meta["rosbag2_bagfile_information"]
+        storage = info.get("storage_identifier")
+        files = [path / Path(f).name for f in info.get("relative_file_paths") or []]
+    except (yaml.YAMLError, OSError, UnicodeDecodeError, KeyError, TypeError, AttributeError) as e:
+        raise EventFileError(path / ROS2_METADATA, f"not a rosbag2 metadata file ({str(e)[:200]})") from None
+    if storage:
+        return [path]
+    files = [f for f in files if f.is_file()] or sorted(p for p in path.iterdir() if p.suffix in ROS2_STORAGE)
+    if not files:
+        raise EventFileError(path, f"rosbag2 directory without storage files ({', '.join(ROS2_STORAGE)})")
+    return files
 
 
 def _bag_columns(msg: Any, decoder: Any, msgtype: str, path: Path) -> tuple[np.ndarray, ...]:
@@ -34,24 +95,29 @@ def _bag_columns(msg: Any, decoder: Any, msgtype: str, path: Path) -> tuple[np.n
 
 def open_bag(path: Path, size: tuple[int, int] | None, time_unit: str | None) -> EventSource:
     highlevel = need_module("rosbags.highlevel", path, "ROS bags")
+    paths = _bag_paths(path)
+    store = _typestore(ros2=paths[0].suffix != ".bag")
 
-    def events_topic(reader: Any) -> list[Any]:
-        conns = [c for c in reader.connections if c.msgtype in BAG_EVENT_TYPES]
+    def reader() -> Any:
+        return highlevel.AnyReader(paths, default_typestore=store)
+
+    def events_topic(r: Any) -> list[Any]:
+        conns = [c for c in r.connections if c.msgtype in BAG_EVENT_TYPES]
         if not conns:
-            types = sorted({c.msgtype for c in reader.connections})
+            types = sorted({c.msgtype for c in r.connections})
             raise EventFileError(path, f"bag has no events topic ({' or '.join(BAG_EVENT_TYPES)}); "
                                  f"it has {', '.join(types) or 'no topics'}")
         return [c for c in conns if c.topic == conns[0].topic]
 
     bad_bag = highlevel.AnyReaderError
     try:
-        with highlevel.AnyReader([path]) as reader:
-            conns = events_topic(reader)
+        with reader() as r:
+            conns = events_topic(r)
             topic, msgtype = conns[0].topic, conns[0].msgtype
-            first = next(reader.messages(connections=conns), None)
+            first = next(r.messages(connections=conns), None)
             if first is None:
                 raise EventFileError(path, f"topic {topic} holds no messages")
-            msg = reader.deserialize(first[2], msgtype)
+            msg = r.deserialize(first[2], msgtype)
             stored = (int(msg.width), int(msg.height))
     except bad_bag as e:
         raise EventFileError(path, f"not a readable ROS bag ({e})") from None
@@ -65,9 +131,9 @@ def open_bag(path: Path, size: tuple[int, int] | None, time_unit: str | None) ->
         pending: list[np.ndarray] = []
         count = 0
         try:
-            with highlevel.AnyReader([path]) as reader:
-                for conn, _, raw in reader.messages(connections=events_topic(reader)):
-                    cols = _bag_columns(reader.deserialize(raw, conn.msgtype), decoder, msgtype, path)
+            with reader() as r:
+                for conn, _, raw in r.messages(connections=events_topic(r)):
+                    cols = _bag_columns(r.deserialize(raw, conn.msgtype), decoder, msgtype, path)
                     if len(cols[0]):
                         pending.append(v(*cols))
                         count += len(cols[0])
@@ -80,4 +146,3 @@ def open_bag(path: Path, size: tuple[int, int] | None, time_unit: str | None) ->
             yield np.concatenate(pending)
 
     return EventSource(path, "bag", w, h, chunker)
-
