@@ -168,8 +168,8 @@ def test_exported_retrained_run_is_exact_and_private(runs: dict[str, Path], data
 
 
 def test_bad_inputs_fail_up_front(data: dict[str, Path]) -> None:
-    with pytest.raises(EvtoolError, match="crop"):
-        retrain(data["scene"], data["base"], data["tmp"] / "bad1", retrain_config("tiny", crop=96))
+    with pytest.raises(EvtoolError, match="multiple of"):
+        retrain(data["scene"], data["base"], data["tmp"] / "bad1", retrain_config("tiny", crop=30))
     from toolkit.simulator import preset_config, simulate_scene
 
     short = simulate_scene(data["tmp"] / "short", preset_config("room", duration_s=0.05, width=64,
@@ -399,3 +399,58 @@ def test_a_run_records_its_background_activity_filter(data: dict[str, Path]) -> 
     raw, _ = reference_voxels(data["scene"], spec.with_denoise(None), 0.7)
     filtered, _ = reference_voxels(data["scene"], spec, 0.7)
     assert len(filtered) < len(raw)  # fewer events: fewer windows of E2VID's size
+
+
+def test_a_crop_larger_than_the_sensor_is_clamped_and_said(data: dict[str, Path],
+                                                             caplog: pytest.LogCaptureFixture) -> None:
+    """The default recipe's 64 px crops on a 64x48 sensor: trained on 48 px crops (the largest
+    multiple of the network's padding that fits), said in the log and kept in config.yaml."""
+    import logging
+
+    import yaml
+
+    out = data["tmp"] / "clamped"
+    with caplog.at_level(logging.WARNING, logger="evtool"):
+        retrain(data["scene"], data["base"], out, retrain_config("quick", seed=0, test_watermark_seed=0,
+                                                                 steps=2), show_progress=False)
+    assert any("crop 64" in r.getMessage() and "48" in r.getMessage() for r in caplog.records)
+    assert yaml.safe_load((out / "config.yaml").read_text())["retrain"]["crop"] == 48
+    assert len(_log(out)) >= 1
+
+
+def test_client_reconstructs_a_short_clip_with_fewer_windows_per_block(data: dict[str, Path]) -> None:
+    """A recording shorter than one block (here 4 windows) gives no image: the client says how
+    many events it held, how many a block needs and which option helps; with --unroll 2 it
+    reconstructs without re-exporting, and equals the network run on the same 2-window block."""
+    from typer.testing import CliRunner
+
+    from runtime.device.blocks import BlockStep
+    from runtime.io import read_events, write_events
+    from toolkit.cli import app
+
+    tmp = data["tmp"] / "short-clip"
+    model, _ = load_checkpoint(data["base"])
+    dev, srv = export_bundles(model, tmp / "dev", tmp / "srv",
+                              ExportSettings(width=64, height=48, codec="fp32", blocks=BlockSpec(unroll=4)))
+    rec = read_events(data["scene"])
+    per_window = BlockStep(BlockSpec(), 64, 48).window.num_events
+    assert per_window == round(0.35 * 64 * 48)
+    clip = write_events(tmp / "clip.npz", type(rec)(rec.events[:int(2.5 * per_window)], 64, 48))
+    argv = ["client", "reconstruct", "--bundle", str(dev), "--events", str(clip), "--out", str(tmp / "img"),
+            "--transport", "local", "--server-bundle", str(srv)]
+    r = CliRunner().invoke(app, argv)
+    assert r.exit_code != 0 and not (tmp / "img").exists()
+    msg = str(r.exception)
+    assert f"{int(2.5 * per_window):,} events" in msg and f"{4 * per_window:,}" in msg and "--unroll 2" in msg
+    r = CliRunner().invoke(app, argv + ["--unroll", "2"])
+    assert r.exit_code == 0, r.output
+    lines = (tmp / "img" / "images.txt").read_text().splitlines()
+    assert len(lines) == 1
+    import cv2
+
+    got = cv2.imread(str(tmp / "img" / lines[0].split()[1]), 0).astype(np.float32) / 255
+    step = BlockStep(BlockSpec(unroll=2), 64, 48, load_bundle(dev).watermark())
+    blk = next(step.blocks([read_events(clip).events]))
+    with torch.no_grad():
+        want = model.reconstruct_block(torch.from_numpy(blk.voxels)).numpy()
+    np.testing.assert_allclose(got, want, atol=1.5 / 255)

@@ -9,6 +9,7 @@ and exit code 2, never a traceback.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import logging
 import sys
@@ -43,6 +44,12 @@ log = logging.getLogger("evtool")
 WidthOpt = Annotated[int | None, typer.Option("--width", help="Sensor width (overrides the file).")]
 HeightOpt = Annotated[int | None, typer.Option("--height", help="Sensor height (overrides the file).")]
 FormatOpt = Annotated[str | None, typer.Option("--format", help="ecd|dat|h5|aedat4|npz (default: detect).")]
+UnrollOpt = Annotated[int | None, typer.Option(
+    "--unroll", min=1, help="Windows per block instead of the bundle's (a short clip; no re-export).")]
+WindowEventsOpt = Annotated[int | None, typer.Option(
+    "--window-events", min=1, help="Events per window instead of the bundle's (default 0.35*W*H).")]
+BaseOpt = Annotated[Path | None, typer.Option(
+    "--model", help="Checkpoint or retrain run (default: the shipped base, models/base-small.safetensors).")]
 DenoiseOpt = Annotated[float | None, typer.Option(
     "--denoise-ms", min=0.001,
     help="Background-activity filter on the events first: keep an event only if a neighbour "
@@ -59,6 +66,12 @@ def _main(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug l
 def _given(**options: Any) -> dict[str, Any]:
     """The options the user gave (None = "keep the library's default")."""
     return {k: v for k, v in options.items() if v is not None}
+
+
+def _shipped_base(model: Path | None) -> Path:
+    from toolkit.models.checkpoint import SHIPPED_BASE
+
+    return SHIPPED_BASE if model is None else model
 
 
 def _denoise_us(ms: float | None) -> int | None:
@@ -307,7 +320,7 @@ def pretrain(
 @app.command("eval-recon")
 def eval_recon_cmd(
     scene: Annotated[Path, typer.Argument(help="Scene directory (ECD layout with frames).")],
-    model: Annotated[Path | None, typer.Option("--model", help="Checkpoint or run dir.")] = None,
+    model: BaseOpt = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the results as JSON.")] = None,
     max_blocks: Annotated[int | None, typer.Option("--max-blocks", min=1)] = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load", help="Allow full unpickling.")] = False,
@@ -315,7 +328,7 @@ def eval_recon_cmd(
     """Reconstruction quality (MAE, SSIM) of a model and two classical baselines."""
     from toolkit.eval.recon import eval_recon
 
-    net = _load_model(model, None, unsafe_load)[0] if model is not None else None
+    net = _load_model(_shipped_base(model), None, unsafe_load)[0]
     res = eval_recon(scene, net, max_blocks=max_blocks)
     if json_out is not None:
         json_out.write_text(json.dumps(res, indent=2))
@@ -451,6 +464,8 @@ def client_reconstruct(
         "--server-bundle", help="For --transport local: run the middle in-process.")] = None,
     sensor_filter: Annotated[bool, typer.Option("--sensor-filter", help="Apply the sensor filter.")] = False,
     threads: Annotated[int, typer.Option(min=1)] = 1,
+    unroll: UnrollOpt = None,
+    window_events: WindowEventsOpt = None,
     width: WidthOpt = None,
     height: HeightOpt = None,
 ) -> None:
@@ -462,7 +477,8 @@ def client_reconstruct(
     dev = load_bundle(bundle, kind="device")
     _size(width, height)
     middle, client = _middle(transport, dev, server, token, server_bundle, threads)
-    rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None, threads=threads)
+    rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None, threads=threads,
+                        unroll=unroll, window_events=window_events)
 
     def images() -> Iterator[BlockImage]:
         with progress("reconstructing", unit="blocks") as bar:
@@ -471,7 +487,11 @@ def client_reconstruct(
                 yield b
 
     try:
-        n = write_images(images(), out)
+        blocks = images()
+        first = next(blocks, None)
+        if first is None:  # nothing to write: say why, and leave --out as it was
+            raise EvtoolError(rec.too_short(events, width, height))
+        n = write_images(itertools.chain([first], blocks), out)
     finally:
         if client is not None:
             client.close()
@@ -481,8 +501,10 @@ def client_reconstruct(
 @app.command()
 def retrain(
     scene: Annotated[Path, typer.Option("--scene", help="Scene directory or event file of the room.")],
-    base: Annotated[Path, typer.Option("--base", help="Public base checkpoint (Θ).")],
     out: Annotated[Path, typer.Option("--out", help="Run directory.")],
+    base: Annotated[Path | None, typer.Option(
+        "--base", help="Public base checkpoint Θ (default: the shipped base, models/base-small.safetensors).")
+                    ] = None,
     preset: Annotated[RetrainPreset, typer.Option(help="Recipe.")] = RetrainPreset.QUICK,
     split: Annotated[str | None, typer.Option(help="k,j (default 2,2).")] = None,
     steps: Annotated[int | None, typer.Option(min=1, help="Optimizer steps (sets the epochs).")] = None,
@@ -541,7 +563,7 @@ def retrain(
                          watermark=False if no_watermark else None,
                          watermark_std=watermark_std, seed=seed, device=device,
                          denoise_us=_denoise_us(denoise_ms))
-    path = run(scene, base, out, cfg, resume=resume, allow_unsafe=unsafe_load)
+    path = run(scene, _shipped_base(base), out, cfg, resume=resume, allow_unsafe=unsafe_load)
     typer.echo(f"wrote {path} (watermark: {out / 'watermark.npy'}, keep it on the device)")
 
 
@@ -553,7 +575,7 @@ app.add_typer(eval_app, name="eval")
 def map_cmd(
     scene: Annotated[Path, typer.Argument(help="Scene directory.")],
     out: Annotated[Path, typer.Option("--out", help="Map directory (e.g. SERVER_BUNDLE/map).")],
-    model: Annotated[Path | None, typer.Option("--model", help="Checkpoint or retrain run.")] = None,
+    model: BaseOpt = None,
     mode: Annotated[ProtectionMode, typer.Option(help="Protection mode.")] = ProtectionMode.NONE,
     from_frames: Annotated[bool, typer.Option("--from-frames", help="Map the intensity frames.")] = False,
     fraction: Annotated[float | None, typer.Option(help="Reference part of the sequence (0.7).")] = None,
@@ -565,7 +587,8 @@ def map_cmd(
     """Build the server's COLMAP map from a scene's reference part."""
     from toolkit.eval.reference_map import map_scene
 
-    info = map_scene(scene, out, model=model, mode=mode.value, from_frames=from_frames,
+    info = map_scene(scene, out, model=None if from_frames else _shipped_base(model), mode=mode.value,
+                     from_frames=from_frames,
                      overwrite=overwrite, allow_unsafe=unsafe_load, denoise_us=_denoise_us(denoise_ms),
                      **_given(fraction=fraction))
     typer.echo(f"map {out}: {info.num_registered} of {info.num_images} reference images registered, "
@@ -575,7 +598,7 @@ def map_cmd(
 @eval_app.command("localize")
 def eval_localize(
     scenes: Annotated[list[Path], typer.Argument(help="Scene directories.")],
-    model: Annotated[Path | None, typer.Option("--model", help="Checkpoint or retrain run.")] = None,
+    model: BaseOpt = None,
     mode: Annotated[ProtectionMode, typer.Option(help="Protection mode.")] = ProtectionMode.NONE,
     baseline: Annotated[str | None, typer.Option(help="intensity: localize the frames.")] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the results as JSON.")] = None,
@@ -586,7 +609,7 @@ def eval_localize(
     from toolkit.eval.localize import evaluate
     from toolkit.eval.reference_map import denoised_spec, load_mode_model
 
-    net, wm, spec = load_mode_model(model, allow_unsafe=unsafe_load)
+    net, wm, spec = load_mode_model(None if baseline else _shipped_base(model), allow_unsafe=unsafe_load)
     if net is not None:
         spec = denoised_spec(spec, net.cfg.num_bins, _denoise_us(denoise_ms))
     results = [evaluate(s, model=net, mode=mode.value, watermark=wm, spec=spec, baseline=baseline)
@@ -611,7 +634,9 @@ def eval_localize(
 @eval_app.command("table")
 def eval_table(
     scenes: Annotated[list[Path], typer.Argument(help="Scene directories (several seeds per condition).")],
-    model: Annotated[Path, typer.Option("--model", help="The public network (checkpoint).")],
+    model: Annotated[Path | None, typer.Option(
+        "--model", help="The public network (default: the shipped base, models/base-small.safetensors).")
+                     ] = None,
     run: Annotated[list[Path] | None, typer.Option(
         "--run", help="Retrain run for the network / joint rows, used on the scene it was trained "
                       "on (repeat: one per room; else: not run).")] = None,
@@ -621,14 +646,18 @@ def eval_table(
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the report as JSON.")] = None,
     markdown: Annotated[Path | None, typer.Option("--markdown", help="Write the tables as Markdown.")] = None,
     denoise_ms: DenoiseOpt = None,
+    verbose: Annotated[bool, typer.Option(
+        "--verbose", help="COLMAP's log lines on the terminal, not in WORK/logs/.")] = False,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
 ) -> None:
     """The paper's localization tables (loc_eval a, b, c) with 95% intervals over queries and
     scenes."""
+    from runtime.server.mapping import colmap_logs
     from toolkit.eval.reference_map import load_mode_model
     from toolkit.eval.table import Network, TableRunner, run_table, runs_by_scene, to_markdown
 
-    net, _, spec = load_mode_model(model, allow_unsafe=unsafe_load)
+    colmap_logs(None if verbose else work / "logs")
+    net, _, spec = load_mode_model(_shipped_base(model), allow_unsafe=unsafe_load)
     assert net is not None
     private = {}
     for scene, r in runs_by_scene(scenes, run or []).items():
@@ -659,6 +688,8 @@ def client_localize(
         help="How to reach the middle (block or stream; the localizer is always remote).")
                          ] = Transport.BLOCK,
     sensor_filter: Annotated[bool, typer.Option("--sensor-filter")] = False,
+    unroll: UnrollOpt = None,
+    window_events: WindowEventsOpt = None,
     width: WidthOpt = None,
     height: HeightOpt = None,
 ) -> None:
@@ -674,8 +705,11 @@ def client_localize(
     middle, client = _middle(transport, dev, server, token, None, 1)
     assert client is not None
     with client:
-        rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None)
+        rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None, unroll=unroll,
+                            window_events=window_events)
         poses = list(localize_stream(rec.iter_file(events, width, height), client))
+    if not poses:
+        raise EvtoolError(rec.too_short(events, width, height))
     write_poses(poses, out)
     ok = sum(p["status"] == "ok" for p in poses)
     typer.echo(f"localized {ok} of {len(poses)} blocks; poses in {out}")
@@ -701,7 +735,7 @@ def _print_rows(title: str, columns: list[str], rows: list[list[str]]) -> None:
 @audit_app.command("sensor")
 def audit_sensor_cmd(
     scene: Annotated[Path, typer.Argument(help="Scene with face masks (simulator preset people).")],
-    model: Annotated[Path, typer.Option("--model", help="Public base checkpoint.")],
+    model: BaseOpt = None,
     variant: Annotated[list[FilterVariant] | None, typer.Option(
         help="Filter variants to audit (repeatable; default: paper and reference-code).")] = None,
     all_variants: Annotated[bool, typer.Option(
@@ -721,7 +755,7 @@ def audit_sensor_cmd(
     from runtime.device.sensor_filter import FilterConfig
     from toolkit.audit.sensor import Variant, audit_sensor, default_variants, format_table, paper_variants
 
-    net, _ = _load_model(model, None, unsafe_load)
+    net, _ = _load_model(_shipped_base(model), None, unsafe_load)
     fm = "" if mask_model is None else str(mask_model)
     if all_variants:
         rows = paper_variants(fm)
@@ -781,6 +815,9 @@ def audit_network_cmd(
                       "paper's attacker).")] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the results as JSON.")] = None,
     figures: Annotated[Path | None, typer.Option(help="Save example images per attack here.")] = None,
+    save_attackers: Annotated[Path | None, typer.Option(
+        "--save-attackers", help="Save each row's reverse-engineering network here (safetensors).")
+                              ] = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
 ) -> None:
     """The paper's three attacks (inversion, weight swapping, reverse engineering) per run."""
@@ -788,8 +825,8 @@ def audit_network_cmd(
 
     chosen = None if attacks is None else tuple(a.strip() for a in attacks.split(",") if a.strip())
     cfg = attack_config(preset, **_given(seeds=seeds, attacks=chosen, attacker_noise=attacker_noise))
-    res = audit_network(runs, public, base=base, cfg=cfg,
-                        figures=figures, allow_unsafe=unsafe_load)
+    res = audit_network(runs, public, base=base, cfg=cfg, figures=figures, allow_unsafe=unsafe_load,
+                        save_attackers=save_attackers)
     if json_out is not None:
         json_out.write_text(json.dumps(res, indent=2))
     _print_rows(f"attacks on {res['scene']} ({res['held_out_blocks']} held-out blocks; MAE / "

@@ -9,6 +9,7 @@ bundle's manifest (:meth:`BlockSpec.from_manifest`); the filter can be forced on
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +18,7 @@ import numpy as np
 
 from runtime.bundle import Bundle
 from runtime.device.blocks import BlockSpec, BlockStep
+from runtime.device.windows import WindowSpec
 from runtime.errors import EvtoolError
 from runtime.io import EventSource, open_events
 from runtime.split_runtime import DeviceRuntime, Middle
@@ -46,17 +48,25 @@ def open_for_bundle(path: str | Path, bundle: Bundle, width: int | None = None,
 
 
 class Reconstructor:
-    """Events in, images out, for one device bundle and one middle (local or remote)."""
+    """Events in, images out, for one device bundle and one middle (local or remote).
+
+    ``unroll`` and ``window_events`` override the bundle's windows per block and events per
+    window (a short clip: the network is recurrent, so a block of 2 windows runs the same
+    graphs; the server sees only more or fewer windows per block, block mode accepts any count
+    up to its limit). Neither needs a re-export."""
 
     def __init__(self, bundle: Bundle, middle: Middle, *, sensor_filter_on: bool | None = None,
-                 threads: int = 1) -> None:
+                 threads: int = 1, unroll: int | None = None, window_events: int | None = None) -> None:
         self.bundle = bundle
         self.runtime = DeviceRuntime(bundle, threads)
         self.middle = middle
         w, h = bundle.sensor_size
-        self.step = BlockStep(BlockSpec.from_manifest(bundle.manifest, sensor_filter_on,
-                                                       bundle.root), w, h,
-                              bundle.watermark())
+        spec = BlockSpec.from_manifest(bundle.manifest, sensor_filter_on, bundle.root)
+        if unroll is not None:
+            spec = dataclasses.replace(spec, unroll=unroll)
+        if window_events is not None:
+            spec = dataclasses.replace(spec, window=WindowSpec(num_events=window_events))
+        self.step = BlockStep(spec, w, h, bundle.watermark())
 
     def iter_images(self, chunks: Iterable[np.ndarray]) -> Iterator[BlockImage]:
         for blk in self.step.blocks(chunks):
@@ -66,6 +76,29 @@ class Reconstructor:
     def iter_file(self, path: str | Path, width: int | None = None, height: int | None = None
                   ) -> Iterator[BlockImage]:
         yield from self.iter_images(open_for_bundle(path, self.bundle, width, height).chunks())
+
+    def too_short(self, path: str | Path, width: int | None = None, height: int | None = None) -> str:
+        """Why a recording gave no block, and the option that would: the events it holds, the
+        complete windows they make (after the background-activity filter, when the bundle runs
+        one), what one block needs, and the ``--unroll`` (or ``--window-events``) that fits."""
+        src = open_for_bundle(path, self.bundle, width, height)
+        spec = self.step.spec
+        count = sum(len(c) for c in src.chunks())
+        windows = sum(1 for _ in self.step.windows(src.chunks()))
+        if spec.window.num_events is None:  # fixed-duration windows
+            assert spec.window.duration_us is not None
+            ms = spec.window.duration_us / 1000
+            fix = f"reconstruct it with --unroll {windows}" if windows else "it is shorter than one window"
+            return (f"{path}: {count:,} events in {windows} windows of {ms:g} ms, fewer than one block "
+                    f"of {spec.unroll}; {fix}")
+        n = spec.window.num_events
+        fix = (f"reconstruct it with --unroll {windows} (windows per block; the bundle says "
+               f"{spec.unroll}), "
+               "or export the bundle with --unroll" if windows >= 2 else
+               f"reconstruct it with --window-events {max(1, count // 2):,} --unroll 2 (windows smaller "
+               "than the base was trained on: expect a weaker image)")
+        return (f"{path}: {count:,} events ({windows} windows of {n:,}), fewer than one block needs "
+                f"({spec.unroll} windows = {spec.unroll * n:,} events); {fix}")
 
 
 IMAGES_LIST = "images.txt"

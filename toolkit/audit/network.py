@@ -380,8 +380,14 @@ def _label(conf: dict[str, Any]) -> str:
 def audit_network(runs: list[Path], public_scenes: list[Path], *, base: Path | None = None,
                   cfg: AttackConfig | None = None, work: Path | None = None,
                   figures: Path | None = None, show_progress: bool | None = None,
-                  allow_unsafe: bool = False) -> dict[str, Any]:
-    """The attacks against the public base (``vanilla``) and every run; returns the table."""
+                  allow_unsafe: bool = False, save_attackers: Path | None = None) -> dict[str, Any]:
+    """The attacks against the public base (``vanilla``) and every run; returns the table.
+
+    ``save_attackers``: also write each row's strongest reverse-engineering network there
+    (``<row>-reverse.safetensors``, float16: the attacker's front, fine-tuned middle and rear,
+    with the attack's settings and scores in its header), to look at or to replay its views. It
+    holds nothing of the device: its front and rear were trained from random init on public
+    data, its middle started from the server bundle's."""
     cfg = cfg or AttackConfig()
     if not runs:
         raise EvtoolError("give at least one retrain run")
@@ -436,6 +442,9 @@ def audit_network(runs: list[Path], public_scenes: list[Path], *, base: Path | N
         outs = _attack_images(row, public, split, held, inversion, reverse, "swap" in cfg.attacks)
         res = _row_result(outs, teacher)
         table.append({"row": row.label, "run": row.run, **res})
+        if save_attackers is not None and reverse:
+            table[-1]["attacker"] = str(_save_attacker(Path(save_attackers), row.label, reverse, res,
+                                                       cfg, split_kj))
         if figures is not None:
             _save_examples(Path(figures), row.label, outs, teacher, const)
     _verdicts(table, reference["constant"])
@@ -447,6 +456,27 @@ def audit_network(runs: list[Path], public_scenes: list[Path], *, base: Path | N
         Path(work).mkdir(parents=True, exist_ok=True)
         (Path(work) / "audit_network.json").write_text(json.dumps(result, indent=2))
     return result
+
+
+def _slug(label: str) -> str:
+    return "".join(ch if ch.isalnum() else "_" for ch in label)[:40]
+
+
+def _save_attacker(folder: Path, label: str, reverse: list[E2VIDRecurrent], res: dict[str, Any],
+                   cfg: AttackConfig, split: tuple[int, ...]) -> Path:
+    """The reverse-engineering network of the strongest attacker seed (by correlation)."""
+    from toolkit.models.checkpoint import save_checkpoint
+
+    best = str(res["reverse"]["best"])  # "reverse#i" or "reverse-frozen#i"
+    net = reverse[int(best.rsplit("#", 1)[1])]
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{_slug(label)}-reverse.safetensors"
+    save_checkpoint(net, path, extra={"kind": "reverse-engineering attacker", "row": label,
+                                      "decode": "own middle and rear" if best.startswith("reverse#")
+                                      else "the server's middle, own rear",
+                                      "split": list(split), "scores": res["reverse"],
+                                      "attack": dataclasses.asdict(cfg)}, half=True)
+    return path
 
 
 def _verdicts(table: list[dict[str, Any]], const: dict[str, float]) -> None:
@@ -489,7 +519,7 @@ def _save_examples(folder: Path, label: str, outs: dict[str, list[np.ndarray]],
     i = len(teacher) // 2
     tiles = [teacher[i], const] + [np.clip(outs[n][i], 0, 1) for n in names]
     row = np.concatenate([np.pad(x, 2, constant_values=1.0) for x in tiles], axis=1)
-    slug = "".join(ch if ch.isalnum() else "_" for ch in label)[:40]
+    slug = _slug(label)
     cv2.imwrite(str(folder / f"attacks_{slug}.png"), np.clip(np.rint(row * 255), 0, 255).astype(np.uint8))
     (folder / f"attacks_{slug}.txt").write_text(
         "left to right: F_Θ(E), best constant image, " + ", ".join(names) + "\n")
@@ -508,3 +538,36 @@ def format_table(result: dict[str, Any]) -> list[list[str]]:
                     "yes" if r["effective"] else "no"])
     return out
 
+
+
+@torch.no_grad()
+def replay(run: Path, attacker: Path, *, scene: Path | None = None, blocks: int = 8,
+           allow_unsafe: bool = False) -> dict[str, Any]:
+    """A run and a saved reverse-engineering attacker (``audit network --save-attackers``) on
+    held-out blocks of the run's room (``scene`` overrides where the room is), without training
+    anything: MAE / SSIM / correlation to F_Θ(E) of the legitimate output, the weight swap at
+    its strongest cut, the attacker's decoding and the best constant image, as the audit scores
+    them, and one block's images of each (the demo report's figure)."""
+    conf = load_run_config(run)
+    public, _ = load_checkpoint(Path(conf["base"]), allow_unsafe=allow_unsafe)
+    public.eval()
+    private, _ = load_run(run, allow_unsafe=allow_unsafe)
+    attack_net, _ = load_checkpoint(attacker, allow_unsafe=allow_unsafe)
+    split = make_split(public, *(int(v) for v in conf["retrain"].get("split") or DEFAULT_SPLIT))
+    denoise = BlockSpec.from_manifest(conf["blocks"]).denoise_us if conf.get("blocks") else None
+    held = scene_sequences(Path(scene or conf["scene"]), public, int(conf["retrain"].get("unroll", 10)),
+                           start_fraction=float(conf["retrain"].get("reference_fraction", 0.7)),
+                           max_sequences=blocks, denoise_us=denoise)
+    teacher = [held.teacher[i, -1, 0] for i in range(len(held.teacher))]
+    const = im.best_constant_image(np.stack(teacher))
+    row = Row("full", private.eval(), load_run_watermark(run), str(run))
+    outs = _attack_images(row, public, split, held, [], [attack_net.eval()], swap=True)
+    res = _row_result(outs, teacher)
+    i = len(teacher) // 2
+    views = {"public network F_Θ(E)": teacher[i], "best constant image": const,
+             "private network (the user's)": outs["legitimate"][i],
+             f"weight swap ({res['swap']['best'].removeprefix('swap@')})": outs[res["swap"]["best"]][i],
+             "reverse engineering (the server's own decoder)": outs[res["reverse"]["best"]][i]}
+    return {"blocks": len(teacher), "constant": _scores([const] * len(teacher), teacher),
+            "legitimate": res["legitimate"], "swap": res["swap"], "reverse": res["reverse"],
+            "wrong_key": res.get("wrong_key"), "views": {k: np.clip(v, 0, 1) for k, v in views.items()}}

@@ -148,6 +148,9 @@ def save_published_layout(model: E2VIDRecurrent, path: str | Path) -> Path:
     return path
 
 
+SHIPPED_BASE = Path(__file__).resolve().parents[2] / "models" / "base-small.safetensors"
+"""The public base every command defaults to (models/README.md has its provenance)."""
+
 RUN_MODEL = "model.safetensors"
 RUN_CONFIG = "config.yaml"
 

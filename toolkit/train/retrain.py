@@ -63,6 +63,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import logging
 import math
 import os
 import time
@@ -90,6 +91,7 @@ from toolkit.models.split import DEFAULT_SPLIT, Split, layers, make_split, part_
 from toolkit.train.losses import correlation, l1_ssim, sobel_sharpness
 
 RUN_STATE = "train_state.pt"
+logger = logging.getLogger("evtool")
 
 
 @dataclass(frozen=True)
@@ -503,9 +505,15 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
     trained_size = (base_meta.get("extra") or {}).get("sensor")
     if trained_size and tuple(trained_size) != (w, h):
         raise EvtoolError(f"base {base} was trained for sensor {trained_size}, the scene is {w}x{h}")
-    if cfg.crop is not None and (cfg.crop > min(w, h) or cfg.crop % public.cfg.pad_multiple):
-        raise EvtoolError(f"crop {cfg.crop} must fit the {w}x{h} sensor and be a multiple of "
-                          f"{public.cfg.pad_multiple}")
+    m = public.cfg.pad_multiple
+    if cfg.crop is not None and cfg.crop % m:
+        raise EvtoolError(f"crop {cfg.crop} must be a multiple of {m} (the network's padding)")
+    if cfg.crop is not None and cfg.crop > min(w, h):
+        fit = min(w, h) // m * m
+        if fit < m:
+            raise EvtoolError(f"the {w}x{h} sensor is smaller than the network's {m} px padding multiple")
+        logger.warning("crop %d does not fit the %dx%d sensor: training on %d px crops", cfg.crop, w, h, fit)
+        cfg = dataclasses.replace(cfg, crop=fit)
     split = make_split(public, *cfg.split)
     out.mkdir(parents=True, exist_ok=True)
     (out / "checkpoints").mkdir(exist_ok=True)
