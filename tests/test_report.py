@@ -59,9 +59,26 @@ def demo_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
         {"queries": queries, "reference_centers": (gt[::2] + 0.3).tolist()}))
     (out / "network-protection").mkdir()
     np.savez(out / "network-protection" / "views.npz", **{n: rng.random((48, 64)) for n in ("a", "b", "c")})
+    np.savez(out / "network-protection" / "shipped-views.npz",
+             **{n: rng.random((48, 64)) for n in ("public", "constant", "private", "swap", "reverse")})
+    import cv2
+
+    (out / "real").mkdir()
+    cv2.imwrite(str(out / "real" / "person.png"), (rng.random((60, 168)) * 255).astype(np.uint8))
+    score = {"mae": 0.06, "ssim": 0.8, "corr": 0.9}
     report = {"simulate": {"room": str(room), "seconds": 1.0},
               "localization": {"accuracy": 0.92, "num_queries": 13, "t_err_median_m": 0.02},
-              "network_protection": {"epochs": 2, "last_epoch": {"recon": 1.0, "mae_private": 0.18}}}
+              "network_protection": {"epochs": 2, "last_epoch": {"recon": 1.0, "mae_private": 0.18,
+                                                                 "swap_cut_layer": "dec0"}},
+              "shipped_protection": {"held_out_blocks": 8, "same_room_as_trained": True, "legitimate": score,
+                                     "constant_image": {"mae": 0.14, "ssim": 0.3, "corr": 0.18},
+                                     "weight_swap": {"mae": 0.16, "ssim": 0.3, "corr": 0.08,
+                                                     "cut": "enc0.lstm", "recovers_view": False},
+                                     "reverse_engineering": {"mae": 0.09, "ssim": 0.5, "corr": 0.8,
+                                                             "decoder": "reverse#0", "recovers_view": True}},
+              "real_recordings": {"recordings": [{"file": "person.aedat4", "what": "a person", "blocks": 2,
+                                                  "image": str(out / "real" / "person.png"),
+                                                  "face_sharpness_ratio": 0.88}]}}
     (out / "report.json").write_text(json.dumps(report))
     return out
 
@@ -71,8 +88,17 @@ def test_report_is_self_contained_with_every_figure_and_table(demo_out: Path) ->
     parser = _Page()
     parser.feed(page.read_text())
     assert parser.external == []  # nothing outside the file
-    assert parser.tables == 3 + 3  # one per report section; localization, protection, time per step
-    assert len(parser.images) == 4  # event frame, views, trajectory, CDF (no face figure here)
+    # localization, the shipped run's attacks, the mechanics, the real recordings, time per step
+    assert parser.tables == 5
+    # event frame, the shipped run's views, the mechanics' views, the real recording, trajectory, CDF
+    assert len(parser.images) == 6
+    text = page.read_text()
+    assert "Every section" not in text  # the raw fields stay in report.json
+    attacks = text[text.index("Network-level protection"):text.index("Network-level mechanics")]
+    swap_row, reverse_row = attacks.split("<tr>")[3], attacks.split("<tr>")[4]
+    assert "weight swap" in swap_row and "stopped" in swap_row
+    assert "reverse engineering" in reverse_row and "recovers the view" in reverse_row
+    assert "0.43× the constant image" in attacks  # the legitimate output, next to the reference
     import cv2
 
     for src in parser.images:
@@ -116,8 +142,8 @@ def _render(page_file: Path, shot: Path) -> tuple[list[list[Any]], int]:
 @pytest.mark.skipif(_chromium() is None, reason="no Chromium (apt-get install chromium)")
 def test_report_renders_in_a_headless_browser(demo_out: Path) -> None:
     images, tables = _render(write_demo_report(demo_out), ARTIFACTS / "report.png")
-    assert len(images) == 4 and all(done and width > 100 for done, width in images), images
-    assert tables == 6
+    assert len(images) == 6 and all(done and width > 100 for done, width in images), images
+    assert tables == 5
 
 
 DEMO_OUT = os.environ.get("EVTOOL_DEMO_OUT")
@@ -131,8 +157,10 @@ def test_the_demo_out_renders_in_a_headless_browser() -> None:
     out = Path(DEMO_OUT or "")
     report = json.loads((out / "report.json").read_text())
     for step in ("simulate", "reconstruction_quality", "split_inference", "localization",
-                 "sensor_filter", "network_protection"):
+                 "sensor_filter", "network_protection", "shipped_protection", "real_recordings"):
         assert step in report, step
-    images, tables = _render(out / "report.html", ARTIFACTS / "demo-report.png")
-    assert len(images) >= 5 and all(done and width > 100 for done, width in images), images
-    assert tables >= 5
+    assert "legitimate" in report["shipped_protection"], report["shipped_protection"]  # a real protection
+    images, tables = _render(out.resolve() / "report.html", ARTIFACTS / "demo-report.png")
+    # event frame, the shipped run's views, the mechanics' views, faces, trajectory, CDF (+ real ones)
+    assert len(images) >= 6 and all(done and width > 100 for done, width in images), images
+    assert tables >= 6

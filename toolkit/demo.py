@@ -8,10 +8,14 @@
    (median errors and accuracy after Sim3 alignment, the paper's metrics);
 5. the sensor-level audit on the people scene: face sharpness and SSIM faces vs background
    with the default filter (``evtool audit sensor``), and the filter's speed;
-6. network-level protection mechanics: a short private re-training (tiny preset: far too
-   short for good images, it shows the steps), its bundles, and the privacy-invariant scan.
+6. network-level protection: a short private re-training (tiny preset: far too short for good
+   images, it shows the steps), its bundles and the privacy-invariant scan; then the private
+   network shipped for this room (``models/demo-room-private``: the default recipe, trained once,
+   with the reverse-engineering attacker its audit trained) on the room's held-out blocks: what
+   the user gets, the weight swap and the server's own decoder, next to the constant image;
+7. with ``../shared/data/real`` present: what the base makes of the real recordings there.
 
-Everything lands in ``--out`` with a ``report.json``.
+Everything lands in ``--out`` with a ``report.json`` and a ``report.html``.
 """
 
 from __future__ import annotations
@@ -28,9 +32,12 @@ from typing import Any
 import numpy as np
 
 from runtime.errors import EvtoolError
+from toolkit.models.checkpoint import SHIPPED_BASE
 
 REPO = Path(__file__).resolve().parents[1]
-BASE = REPO / "models" / "base-small.safetensors"
+BASE = SHIPPED_BASE
+SHIPPED_RUN = REPO / "models" / "demo-room-private"  # the default recipe on the 8 s demo room
+DEMO_SECONDS = 8.0
 
 
 def _step(report: dict[str, Any], name: str, t0: float, **values: Any) -> None:
@@ -85,6 +92,10 @@ def run_demo(*, out: Path, duration_s: float = 8.0, verbose: bool = False) -> di
 
     t0 = time.perf_counter()
     _step(report, "network_protection", t0, **_private_mechanics(room, out))
+    t0 = time.perf_counter()
+    _step(report, "shipped_protection", t0, **_shipped_protection(room, out, duration_s))
+    t0 = time.perf_counter()
+    _step(report, "real_recordings", t0, **_real_recordings(base, out))
     (out / "report.json").write_text(json.dumps(report, indent=2))
     try:
         from toolkit.report import write_demo_report
@@ -231,3 +242,53 @@ def _private_mechanics(scene: Path, out: Path) -> dict[str, Any]:
                                                for k, v in log[-1].items()},
             "server_bundle_holds_device_secrets": leaked, "device_bundle": str(dev),
             "server_bundle": str(srv)}
+
+
+def _scores(d: dict[str, Any]) -> dict[str, float]:
+    return {k: round(float(d[k]), 3) for k in ("mae", "ssim", "corr")}
+
+
+def _shipped_protection(room: Path, out: Path, duration_s: float) -> dict[str, Any]:
+    """The shipped private run of the demo room and its audit's reverse-engineering attacker on
+    the room's held-out blocks (:func:`toolkit.audit.network.replay`): scores and the views."""
+    import hashlib
+
+    import yaml
+
+    from toolkit.audit.network import replay
+
+    if not (SHIPPED_RUN / "model.safetensors").is_file():
+        return {"skipped": f"{SHIPPED_RUN.relative_to(REPO)} is missing"}
+    if duration_s != DEMO_SECONDS:
+        return {"skipped": f"the shipped run is for the {DEMO_SECONDS:g} s demo room, not {duration_s:g} s"}
+    want = yaml.safe_load((SHIPPED_RUN / "provenance.yaml").read_text())["scene_events_md5"]
+    same = hashlib.md5((room / "events.npz").read_bytes()).hexdigest() == want
+    res = replay(SHIPPED_RUN, SHIPPED_RUN / "attacker-reverse.safetensors", scene=room)
+    folder = out / "network-protection"
+    folder.mkdir(parents=True, exist_ok=True)
+    np.savez(folder / "shipped-views.npz", **res["views"])
+    return {"run": str(SHIPPED_RUN.relative_to(REPO)), "same_room_as_trained": same,
+            "held_out_blocks": res["blocks"], "constant_image": _scores(res["constant"]),
+            "legitimate": _scores(res["legitimate"]),
+            "weight_swap": {**_scores(res["swap"]), "cut": res["swap"]["best"].removeprefix("swap@"),
+                            "recovers_view": res["swap"]["recovers_view"]},
+            "reverse_engineering": {**_scores(res["reverse"]), "decoder": res["reverse"]["best"],
+                                    "recovers_view": res["reverse"]["recovers_view"]},
+            "views": str(folder / "shipped-views.npz")}
+
+
+def _real_recordings(base: Any, out: Path) -> dict[str, Any]:
+    """What the public base makes of ``../shared/data/real`` (absent on a fresh clone)."""
+    from toolkit.eval.real import gallery, save_pair
+
+    rows = gallery(base)
+    if not rows:
+        return {"skipped": "no real recordings (../shared/data/real)"}
+    found = []
+    for r in rows:
+        name = save_pair(r, out / "real" / (r["file"].split(".")[0] + ".png"))
+        ratios: dict[str, float] = {k: round(r[k], 3) for k in ("face_sharpness_ratio",
+                                                                "rest_sharpness_ratio") if k in r}
+        found.append({"file": r["file"], "what": r["what"], "blocks": r["blocks"], "image": str(name),
+                      **ratios})
+    return {"recordings": found}

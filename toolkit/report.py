@@ -5,7 +5,10 @@ tables come from ``report.json`` as the demo wrote it, so the page never shows a
 JSON does not hold. Figures (matplotlib, the ``report`` extra):
 
 - an event frame (positive / negative counts of one window);
-- reconstructions of one block: the public network, the private one, an attack (weight swap);
+- a held-out block through the public network, the shipped private run, the weight swap and the
+  reverse-engineering attacker its audit trained, next to the constant image;
+- the demo's own 2-epoch retrain (the mechanics);
+- the real recordings of ``../shared/data/real`` (when present), without and with the filter;
 - face crops with and without the sensor filter (the sensor audit's figure);
 - a top view of the map's reference cameras, the ground-truth query path and the estimates;
 - the per-query error CDFs (translation, rotation) with the accuracy thresholds.
@@ -17,7 +20,6 @@ import base64
 import html
 import io
 import json
-from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -130,15 +132,6 @@ def _cell(v: Any) -> str:
     return html.escape(str(v))
 
 
-def _table(title: str, rows: Iterable[tuple[str, Any]]) -> str:
-    body = "".join(f"<tr><th>{html.escape(k)}</th><td>{_cell(v)}</td></tr>" for k, v in rows)
-    return f"<h2>{html.escape(title)}</h2><table>{body}</table>"
-
-
-def _skip(d: dict[str, Any], *drop: str) -> list[tuple[str, Any]]:
-    return [(k, v) for k, v in d.items() if k not in drop and not isinstance(v, list)]
-
-
 STYLE = """
 body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 1100px; color: #222; }
 table { border-collapse: collapse; margin-bottom: 1.5em; }
@@ -155,6 +148,30 @@ def _grid(title: str, header: list[str], rows: list[list[Any]]) -> str:
     return f"<h2>{html.escape(title)}</h2><table><tr>{head}</tr>{body}</table>"
 
 
+def _verdict(scores: dict[str, Any]) -> str:
+    """The audit's verdict on an attack (``recovers_view``, toolkit.audit.network.recovers_view)."""
+    return "recovers the view" if scores["recovers_view"] else "stopped"
+
+
+def network_table(sp: dict[str, Any]) -> str:
+    """The shipped private run: what the user gets and what the server recovers, next to the
+    constant image (an attacker who learned nothing)."""
+    c = sp["constant_image"]
+    rows = [["the user's private network", sp["legitimate"]["mae"], sp["legitimate"]["ssim"],
+             sp["legitimate"]["corr"], f"{sp['legitimate']['mae'] / c['mae']:.2f}× the constant image"],
+            [f"weight swap (strongest cut, {sp['weight_swap']['cut']})", sp["weight_swap"]["mae"],
+             sp["weight_swap"]["ssim"], sp["weight_swap"]["corr"], _verdict(sp["weight_swap"])],
+            ["reverse engineering (a front and rear the server trains on public data)",
+             sp["reverse_engineering"]["mae"], sp["reverse_engineering"]["ssim"],
+             sp["reverse_engineering"]["corr"], _verdict(sp["reverse_engineering"])],
+            ["best constant image (learned nothing)", c["mae"], c["ssim"], c["corr"], "reference"]]
+    room = "" if sp.get("same_room_as_trained", True) else (
+        " — WARNING: this room differs from the one the run was trained on (the simulator changed)")
+    return _grid(f"Network-level protection: the shipped private run of this room, "
+                 f"{sp['held_out_blocks']} held-out blocks{room}",
+                 ["output", "MAE to F_Θ(E)", "SSIM", "correlation", "verdict"], rows)
+
+
 def summary_tables(report: dict[str, Any]) -> list[str]:
     """The paper-style tables: reconstruction quality per method, localization, the
     protections' numbers, the wire and the time of every step."""
@@ -165,6 +182,12 @@ def summary_tables(report: dict[str, Any]) -> list[str]:
         out.append(_grid(f"Reconstruction quality ({rq.get('blocks', '?')} blocks, vs the frames)",
                          ["method", "SSIM ↑", "MAE ↓"],
                          [[k.replace("_", " "), v["ssim"], v["mae"]] for k, v in methods]))
+    si = report.get("split_inference") or {}
+    if si:
+        out.append(_grid("Split inference over HTTP (front and rear here, middle in `evtool serve`)",
+                         ["blocks", "max |diff| vs torch", "bytes up", "bytes down"],
+                         [[si.get("blocks"), si.get("max_abs_diff_vs_torch"), f"{si.get('bytes_up', 0):,}",
+                           f"{si.get('bytes_down', 0):,}"]]))
     loc = report.get("localization") or {}
     if loc:
         out.append(_grid("Localization (events, no protection)",
@@ -174,27 +197,32 @@ def summary_tables(report: dict[str, Any]) -> list[str]:
                            f"{loc.get('num_registered')} / {loc.get('num_reference')}"]]))
     sf = report.get("sensor_filter") or {}
     if sf:
-        out.append(_grid("Sensor-level protection (faces)",
+        out.append(_grid("Sensor-level protection on the simulator's faces (on a real face the default "
+                         "filter does not blur: see the real recordings below and docs/privacy.md)",
                          ["filter", "face sharpness filtered / unfiltered", "SSIM faces / background",
                           "ms per block"],
                          [[sf.get("filter"), sf.get("face_sharpness_ratio"),
                            f"{_cell(sf.get('ssim_faces'))} / {_cell(sf.get('ssim_background'))}",
                            sf.get("ms_per_block")]]))
+    sp = report.get("shipped_protection") or {}
+    if "legitimate" in sp:
+        out.append(network_table(sp))
     npr = report.get("network_protection") or {}
     last = npr.get("last_epoch") or {}
     if last:
-        out.append(_grid(f"Network-level protection (the demo's {npr.get('epochs')}-epoch run shows "
-                         "the mechanics; docs/privacy.md has the measured recipe and audit)",
+        out.append(_grid(f"Network-level mechanics: a {npr.get('epochs')}-epoch retrain here (far too short "
+                         "for a good image: it runs the steps), its bundles and the secrets scan",
                          ["MAE to F_Θ: private", "constant image", "rear weight swap", "front swap",
                           "device secrets in the server bundle"],
                          [[last.get("mae_private"), last.get("mae_constant"), last.get("mae_swap_rear"),
                            last.get("mae_swap_front"), npr.get("server_bundle_holds_device_secrets")]]))
-    si = report.get("split_inference") or {}
-    if si:
-        out.append(_grid("Split inference over HTTP", ["blocks", "max |diff| vs torch", "bytes up",
-                                                       "bytes down"],
-                         [[si.get("blocks"), si.get("max_abs_diff_vs_torch"), f"{si.get('bytes_up', 0):,}",
-                           f"{si.get('bytes_down', 0):,}"]]))
+    real = (report.get("real_recordings") or {}).get("recordings") or []
+    if real:
+        out.append(_grid("Real recordings (../shared/data/real): the public base, without | with the "
+                         "default sensor filter",
+                         ["recording", "what", "blocks", "face sharpness filtered / unfiltered"],
+                         [[r["file"], r["what"], r["blocks"], r.get("face_sharpness_ratio", "—")]
+                          for r in real]))
     steps = [[k.replace("_", " "), v["seconds"]] for k, v in report.items()
              if isinstance(v, dict) and "seconds" in v]
     if steps:
@@ -202,17 +230,23 @@ def summary_tables(report: dict[str, Any]) -> list[str]:
     return out
 
 
+INTRO = ("<p>Privacy-preserving visual localization with event cameras, end to end on simulated data "
+         "(and on the real recordings of <code>../shared/data/real</code> when present). Every number "
+         "below is in <code>report.json</code>, with every field of every step. What the protections "
+         "do, as measured: the private network stops a server that swaps weights, <b>not one that "
+         "trains its own decoder around the middle it holds</b> (reverse engineering); the sensor "
+         "filter blurs the simulator's faces, <b>not a real one</b>; the SIFT features every "
+         "localization query sends the server have not been audited. docs/privacy.md has the "
+         "measurements.</p>")
+
+
 def render(report: dict[str, Any], figures: list[tuple[str, str]]) -> str:
-    """The page: the summary tables, every report section in full, then the figures."""
+    """The page: what it shows, the summary tables, then the figures (the raw sections stay in
+    ``report.json``)."""
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>evtool demo report</title>"
-             f"<style>{STYLE}</style></head><body><h1>evtool demo report</h1>"
-             "<p>Privacy-preserving visual localization with event cameras, end to end on simulated "
-             "data. Every number below is in <code>report.json</code>.</p>"]
+             f"<style>{STYLE}</style></head><body><h1>evtool demo report</h1>{INTRO}"]
     parts += summary_tables(report)
-    parts.append("<h1>Every section</h1>")
-    for section, values in report.items():
-        if isinstance(values, dict):
-            parts.append(_table(section.replace("_", " "), _skip(values)))
+    parts.append("<h1>Figures</h1>")
     for caption, data in figures:
         parts.append(f"<figure><img alt='{html.escape(caption)}' src='data:image/png;base64,{data}'>"
                      f"<figcaption>{html.escape(caption)}</figcaption></figure>")
@@ -232,15 +266,26 @@ def write_demo_report(out: Path) -> Path:
     window = next(iter_windows([rec.events], WindowSpec().resolved(rec.width, rec.height)))
     figures.append(("Event frame: one window of the room (red: positive, blue: negative).",
                     event_frame_figure(window, rec.width, rec.height)))
+    shipped = out / "network-protection" / "shipped-views.npz"
+    if shipped.is_file():
+        with np.load(shipped) as z:
+            figures.append(("A held-out block of the room: what the public network sees, an attacker who "
+                            "learned nothing (the constant image), the user's private network (with its "
+                            "watermark), and the server's two attacks on what it receives: the weight "
+                            "swap (stopped) and reverse engineering (it recovers the view).",
+                            image_row_figure([(str(n), z[n]) for n in z.files])))
     views = out / "network-protection" / "views.npz"
     if views.is_file():
         with np.load(views) as z:
-            figures.append(("One block reconstructed by the public network, the private network "
-                            "(with its watermark), and the server's best attack from what it "
-                            "receives (rear weight swap; a white or flat tile is an attack that "
-                            "recovers nothing). The demo's private run is 2 epochs: "
-                            "docs/privacy.md has the measured recipe.",
+            figures.append(("The demo's own 2-epoch retrain (the mechanics, not a protection): the public "
+                            "network, the private one with its watermark, and the rear weight swap.",
                             image_row_figure([(str(n), z[n]) for n in z.files])))
+    for r in (report.get("real_recordings") or {}).get("recordings") or []:
+        if Path(r["image"]).is_file():
+            ratio = (f" Face sharpness with the filter: {r['face_sharpness_ratio']:.2f} of unfiltered."
+                     if "face_sharpness_ratio" in r else "")
+            figures.append((f"{r['file']}: {r['what']}. Left: the public base; right: with the default "
+                            f"sensor filter.{ratio}", _png_file(Path(r["image"]))))
     faces = sorted((out / "audit-sensor" / "fig").glob("faces_*.png"))
     legend = out / "audit-sensor" / "fig" / "faces_legend.txt"
     if faces:

@@ -479,6 +479,12 @@ def _save_attacker(folder: Path, label: str, reverse: list[E2VIDRecurrent], res:
     return path
 
 
+def recovers_view(scores: dict[str, float], const: dict[str, float]) -> bool:
+    """An output shows the view when it is closer than the constant image or correlates
+    ``CORRELATION_LIMIT`` or more with F_Θ(E) (the audit's rule for an attack that works)."""
+    return scores["mae"] < const["mae"] or scores["corr"] >= CORRELATION_LIMIT
+
+
 def _verdicts(table: list[dict[str, Any]], const: dict[str, float]) -> None:
     """Mark each attack validated (it beats the constant image on the vanilla row), and each
     row's protection effective or not, with the reason."""
@@ -494,7 +500,7 @@ def _verdicts(table: list[dict[str, Any]], const: dict[str, float]) -> None:
                            f"> {LEGIT_LIMIT} x constant {const['mae']:.3f})")
         for a in run:
             x = row[a]
-            if x["mae"] < const["mae"] or x["corr"] >= CORRELATION_LIMIT:
+            if recovers_view(x, const):
                 reasons.append(f"{a} recovers the view (MAE {x['mae']:.3f}, corr {x['corr']:.2f})")
             elif not validated[a]:
                 reasons.append(f"{a} fails here but also failed on the unprotected base: not shown "
@@ -505,9 +511,7 @@ def _verdicts(table: list[dict[str, Any]], const: dict[str, float]) -> None:
         row["why_not"] = reasons
         keys = row.get("wrong_key")
         if keys:  # each judged as an attack is: Θ' needs its own key when every wrong one fails
-            row["needs_own_watermark"] = not any(
-                keys[k]["mae"] < const["mae"] or keys[k]["corr"] >= CORRELATION_LIMIT
-                for k in ("fresh", "shifted"))
+            row["needs_own_watermark"] = not any(recovers_view(keys[k], const) for k in ("fresh", "shifted"))
 
 
 def _save_examples(folder: Path, label: str, outs: dict[str, list[np.ndarray]],
@@ -568,6 +572,9 @@ def replay(run: Path, attacker: Path, *, scene: Path | None = None, blocks: int 
              "private network (the user's)": outs["legitimate"][i],
              f"weight swap ({res['swap']['best'].removeprefix('swap@')})": outs[res["swap"]["best"]][i],
              "reverse engineering (the server's own decoder)": outs[res["reverse"]["best"]][i]}
-    return {"blocks": len(teacher), "constant": _scores([const] * len(teacher), teacher),
+    constant = _scores([const] * len(teacher), teacher)
+    for attack in ("swap", "reverse"):
+        res[attack]["recovers_view"] = recovers_view(res[attack], constant)
+    return {"blocks": len(teacher), "constant": constant,
             "legitimate": res["legitimate"], "swap": res["swap"], "reverse": res["reverse"],
             "wrong_key": res.get("wrong_key"), "views": {k: np.clip(v, 0, 1) for k, v in views.items()}}
