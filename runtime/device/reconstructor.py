@@ -83,8 +83,15 @@ class Reconstructor:
         one), what one block needs, and the ``--unroll`` (or ``--window-events``) that fits."""
         src = open_for_bundle(path, self.bundle, width, height)
         spec = self.step.spec
-        count = sum(len(c) for c in src.chunks())
-        windows = sum(1 for _ in self.step.windows(src.chunks()))
+        sizes: list[int] = []
+
+        def counted() -> Iterator[np.ndarray]:  # one pass: the events and the windows they make
+            for c in src.chunks():
+                sizes.append(len(c))
+                yield c
+
+        windows = sum(1 for _ in self.step.windows(counted()))
+        count = sum(sizes)
         if spec.window.num_events is None:  # fixed-duration windows
             assert spec.window.duration_us is not None
             ms = spec.window.duration_us / 1000
