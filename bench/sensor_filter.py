@@ -126,9 +126,18 @@ def compare_published(v: np.ndarray, repeat: int) -> None:
         print(f"  reference-code, face mask {both[0]:7.2f} / {both[1]:6.2f}   (the mask net "
               f"{net[0]:.2f} / {net[1]:.2f}; {masker(v, 5).mean():.1%} of pixels; whole-frame "
               f"computation {whole[0]:.2f} / {whole[1]:.2f})")
-        dflt = timings(lambda: sensor_filter(v, default_filter()), repeat)
-        print(f"  default (pre-filter 9)    {dflt[0]:7.2f} / {dflt[1]:6.2f}   (the face-mask row "
-              f"with a 9x9 mean pre-filter)")
+    from runtime.device.face_detect import detector_mask, integrated_image
+
+    img = timings(lambda: integrated_image(v), repeat)
+    det = timings(lambda: detector_mask(v), repeat)
+    on_det = FilterConfig.for_variant("reference-code", mask="detector", prefilter=9)
+    both = timings(lambda: sensor_filter(v, on_det), repeat)
+    print(f"  reference-code, detector  {both[0]:7.2f} / {both[1]:6.2f}   (the mask: integrated "
+          f"image {img[0]:.2f} / {img[1]:.2f}, MTCNN on it {det[0] - img[0]:.2f}; "
+          f"{detector_mask(v).mean():.1%} of pixels)")
+    dflt = timings(lambda: sensor_filter(v, default_filter()), repeat)
+    print(f"  default                   {dflt[0]:7.2f} / {dflt[1]:6.2f}   ({default_filter().mask} mask, "
+          f"pre-filter {default_filter().prefilter})")
 
 
 def make_block(events: np.ndarray, w: int, h: int, per_window: int) -> tuple[np.ndarray, int]:

@@ -24,6 +24,9 @@ from export.onnx_export import ExportedPart, TensorSpec, conv_macs, export_parts
 from runtime.bundle import MANIFEST, MIDDLE_MODEL, WATERMARK_FILE, write_manifest
 from runtime.choices import WireCodec
 from runtime.device.blocks import BlockSpec
+from runtime.device.face_detect import DEFAULT_DIR as DETECTOR_GRAPHS
+from runtime.device.face_detect import DETECTOR_DIR
+from runtime.device.face_detect import NETS as DETECTOR_NETS
 from runtime.device.face_mask import FACE_MASK_FILE
 from runtime.device.face_mask import model_path as face_mask_path
 from runtime.device.watermark import check_watermark, save_watermark
@@ -173,6 +176,13 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
             raise EvtoolError(f"face mask model {face_mask} not found")
         blocks = blocks.with_filter(dataclasses.replace(blocks.sensor_filter,
                                                         mask_model=FACE_MASK_FILE))
+    detector = None  # the face detector's graphs likewise, in their folder
+    if blocks.sensor_filter is not None and blocks.sensor_filter.mask in ("detector", "people"):
+        detector = Path(blocks.sensor_filter.detect_model or DETECTOR_GRAPHS)
+        missing = [n for n in DETECTOR_NETS if not (detector / f"{n}.onnx").is_file()]
+        if missing:
+            raise EvtoolError(f"face detector graphs {', '.join(missing)} not found in {detector}")
+        blocks = blocks.with_filter(dataclasses.replace(blocks.sensor_filter, detect_model=DETECTOR_DIR))
     common: dict[str, Any] = {
         "scene_id": settings.scene_id,
         "export_id": export_id,
@@ -197,6 +207,11 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
     if face_mask is not None:
         shutil.copyfile(face_mask, device_dir / FACE_MASK_FILE)
         device_files.append(FACE_MASK_FILE)
+    if detector is not None:
+        (device_dir / DETECTOR_DIR).mkdir(exist_ok=True)
+        for n in DETECTOR_NETS:
+            shutil.copyfile(detector / f"{n}.onnx", device_dir / DETECTOR_DIR / f"{n}.onnx")
+            device_files.append(f"{DETECTOR_DIR}/{n}.onnx")
     tensors = {p: {"inputs": [s.to_dict() for s in parts[p].inputs],
                    "outputs": [s.to_dict() for s in parts[p].outputs]} for p in parts}
     write_manifest(device_dir, {"kind": "device", **common, "source": source, "files": device_files,

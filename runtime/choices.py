@@ -21,10 +21,14 @@ class FilterVariant(str, Enum):
 
 
 class FilterMask(str, Enum):
-    """Where the sensor filter acts: its variant's event-density mask, or the learned face mask."""
+    """Where the sensor filter acts: its variant's event-density mask, the learned face mask, the
+    boxes of a face detector trained on real faces, or ``people`` (the default: the detector's
+    boxes and, under a still camera, whatever moves)."""
 
     EVENTS = "events"
     FACES = "faces"
+    DETECTOR = "detector"
+    PEOPLE = "people"
 
 
 class WireCodec(str, Enum):

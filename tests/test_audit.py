@@ -8,6 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
+from runtime.device.sensor_filter import FilterConfig
+from runtime.errors import EvtoolError
 from toolkit import image_metrics as im
 
 torch = pytest.importorskip("torch")
@@ -92,7 +94,13 @@ def people(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_sensor_audit_end_to_end(people: Path, tmp_path: Path) -> None:
-    from toolkit.audit.sensor import DEFAULT_ROW, audit_sensor, default_variants, true_mask_bound
+    from toolkit.audit.sensor import (
+        DEFAULT_ROW,
+        LEARNED_MASK_ROW,
+        audit_sensor,
+        default_variants,
+        true_mask_bound,
+    )
     from toolkit.models.checkpoint import load_checkpoint
 
     model, _ = load_checkpoint(BASE)
@@ -109,10 +117,12 @@ def test_sensor_audit_end_to_end(people: Path, tmp_path: Path) -> None:
     # size, faces of ~8 px radius: SSIM faces 0.73, background 0.98)
     on_faces = rows["reference-code on the face mask"]
     assert on_faces["ssim_bg"] > 0.95 and on_faces["ssim_bg"] - on_faces["ssim_face"] > 0.1
-    # the default's wider mean pre-filter blurs the same faces more, the room no more
-    default = rows[DEFAULT_ROW]
-    assert default["sharpness_ratio"] < on_faces["sharpness_ratio"]
-    assert default["ssim_bg"] > 0.95
+    # the old default's wider mean pre-filter blurs the same faces more, the room no more
+    old = rows[LEARNED_MASK_ROW]
+    assert old["sharpness_ratio"] < on_faces["sharpness_ratio"]
+    assert old["ssim_bg"] > 0.95
+    # the default (a detector of real faces; the camera moves) leaves the room as it is
+    assert rows[DEFAULT_ROW]["ssim_bg"] > 0.95 and rows[DEFAULT_ROW]["mask_cover"] < 0.1
     # the bound acts on every face pixel (the true masks, dilated) and on little of the room;
     # the published filter's own mask acts on the room about as much as on the faces
     bound = rows["reference-code on the true face masks (bound)"]
@@ -259,3 +269,55 @@ def test_attacker_noise_is_a_fixed_pattern_per_sample() -> None:
     assert abs(float(noisy[0].std()) - 0.5) < 0.02
     assert attack_config("tiny", attacker_noise=1.0).attacker_noise == 1.0
     assert attack_config("quick").attacker_noise == 0.0
+
+
+def test_face_labels_parse_and_refuse(tmp_path: Path) -> None:
+    from toolkit.audit.sensor import FaceLabel, labels_mask, load_face_labels
+
+    f = tmp_path / "faces.txt"
+    f.write_text("# two faces\n10 5 30 25\n0.5 1.0  40 10 60 40  # only then\n\n")
+    labels = load_face_labels(f)
+    assert labels == [FaceLabel((10, 5, 30, 25)), FaceLabel((40, 10, 60, 40), 0.5, 1.0)]
+    assert labels_mask(labels, 0.1, (48, 64)).sum() == 400
+    assert labels_mask(labels, 0.7, (48, 64)).sum() == 400 + 600
+    for bad, why in (("10 5 30", "expected"), ("a b c d", "numbers"), ("30 5 10 25", "empty"),
+                     ("2 1 0 0 5 5", "empty"), ("# nothing\n", "no face")):
+        f.write_text(bad + "\n")
+        with pytest.raises(EvtoolError, match=why):
+            load_face_labels(f)
+    f.write_bytes(b"\xff\xfe\x00")
+    with pytest.raises(EvtoolError, match="cannot read"):
+        load_face_labels(f)
+
+
+def test_sensor_audit_on_a_recording_with_labels(people: Path, tmp_path: Path) -> None:
+    """A bare recording (no scene around it) scored on hand-written face boxes: the rows a
+    scene's masks give, without localization."""
+    from runtime.io.scene import load_scene
+    from toolkit.audit.sensor import Variant, audit_sensor
+    from toolkit.models.checkpoint import load_checkpoint
+
+    sc = load_scene(people)
+    union = np.zeros((72, 96), bool)
+    for t in sc.mask_times_us:
+        union |= sc.mask_at(float(t))
+    ys, xs = np.nonzero(union)
+    labels = tmp_path / "faces.txt"
+    labels.write_text(f"{xs.min()} {ys.min()} {xs.max() + 1} {ys.max() + 1}\n")
+    rec = tmp_path / "rec.npz"
+    rec.write_bytes((people / "events.npz").read_bytes())
+    model, _ = load_checkpoint(BASE)
+    on_box = FilterConfig.for_variant("reference-code", mask="detector")
+    published = FilterConfig.for_variant("reference-code")
+    res = audit_sensor(rec, model, variants=[Variant("no filter", None), Variant("detector", on_box),
+                                             Variant("published", published)],
+                       labels=labels, unroll=5, work=tmp_path / "w", show_progress=False)
+    assert res["map"] is None and res["labels"] == str(labels) and res["unroll"] == 5
+    assert res["face_blocks"] == res["blocks"] >= 2  # the box is there the whole time
+    rows = {r["variant"]: r for r in res["rows"]}
+    assert "accuracy" not in rows["no filter"]
+    assert rows["no filter"]["sharpness_ratio"] == pytest.approx(1.0)
+    assert rows["no filter"]["ssim_image"] == pytest.approx(1.0) and rows["no filter"]["mask_cover"] == 0
+    assert rows["published"]["sharpness_ratio"] < 0.95 and rows["published"]["ssim_image"] < 1.0
+    with pytest.raises(EvtoolError, match="scene"):
+        audit_sensor(rec, model, variants=[Variant("no filter", None)], work=tmp_path / "w2")

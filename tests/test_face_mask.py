@@ -132,3 +132,35 @@ def test_device_bundle_carries_the_face_mask(people: Path, tmp_path: Path) -> No
     assert len(a) == 2
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x, y)
+
+
+def test_device_bundle_carries_the_face_detector(people: Path, tmp_path: Path) -> None:
+    """The detector mask's three graphs travel in the device bundle, by a relative folder,
+    and the device then filters exactly as the shipped graphs do."""
+    from runtime.device.face_detect import DEFAULT_DIR, DETECTOR_DIR, NETS
+
+    torch.manual_seed(0)
+    model = E2VIDRecurrent(PRESETS["tiny"]).eval()
+    spec = BlockSpec(unroll=4, sensor_filter=FilterConfig(variant="reference-code", mask="detector"))
+    dev, srv = export_bundles(model, tmp_path / "dev", tmp_path / "srv",
+                              ExportSettings(width=240, height=180, codec="fp32", blocks=spec),
+                              source="/home/someone/private/run")
+    manifest = load_bundle(dev).manifest
+    assert manifest["sensor_filter"]["detect_model"] == DETECTOR_DIR
+    for n in NETS:
+        assert (dev / DETECTOR_DIR / f"{n}.onnx").read_bytes() == (DEFAULT_DIR / f"{n}.onnx").read_bytes()
+        assert f"{DETECTOR_DIR}/{n}.onnx" in manifest["files"]
+        assert not list(srv.rglob(f"{n}.onnx"))  # the server gets none of it
+    rec = Reconstructor(load_bundle(dev), LocalMiddle(load_bundle(srv)))
+    assert rec.step.spec.sensor_filter is not None
+    assert rec.step.spec.sensor_filter.detect_model == str(dev / DETECTOR_DIR)
+    ev = read_events(people).events
+    ours = BlockStep(spec.resolved(240, 180), 240, 180)
+    a = [b.voxels for b in rec.step.blocks([ev])][:2]
+    b = [blk.voxels for blk in ours.blocks([ev])][:2]
+    assert len(a) == 2
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    (dev / DETECTOR_DIR / "rnet.onnx").unlink()
+    with pytest.raises(EvtoolError):
+        load_bundle(dev)

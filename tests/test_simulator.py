@@ -323,3 +323,37 @@ def test_the_dvs_slows_and_gets_noisier_as_the_light_falls() -> None:
     assert rates[0] == pytest.approx(5.0, rel=0.05) and rates[1] == pytest.approx(1.25, rel=0.1)
     with pytest.raises(EvtoolError, match="bandwidth"):
         SensorModel(bandwidth_hz=-1.0)
+
+
+def test_real_face_photographs_in_the_people_preset(tmp_path: Path) -> None:
+    """people-real shows the shipped face photographs inside the heads' masks; the drawn
+    people preset is unchanged by the option (same draws, same frames)."""
+    from runtime.geometry import intrinsics_matrix
+    from toolkit.simulator.people import Person, draw_faces, load_face_set
+
+    photos = load_face_set("real")
+    assert len(photos) == 7 and all(p.dtype == np.float32 and p.max() <= 1 for p in photos)
+    assert load_face_set("drawn") == []
+    (tmp_path / "two").mkdir()
+    for i in range(2):
+        cv2.imwrite(str(tmp_path / "two" / f"{i}.png"), (photos[i] * 255).astype(np.uint8))
+    assert len(load_face_set(str(tmp_path / "two"))) == 2
+    with pytest.raises(EvtoolError, match="face set"):
+        load_face_set(str(tmp_path / "nope"))
+    with pytest.raises(EvtoolError, match="face set"):
+        preset_config("people", face_set="nope")
+    # one head 1 m before the camera: the mask's pixels are the photograph's, scaled
+    head = Person(anchor=(0.0, 0.0, 1.0), heading=(1.0, 0.0, 0.0), speed=0.0, span=0.5,
+                  radius=0.14, skin=0.75, freq=0.5, phase=0.0, texture=3)
+    k = intrinsics_matrix(200.0, 200.0, 119.5, 89.5)
+    img, mask = draw_faces(np.full((180, 240), 0.3, np.float32), [head], 0.0, np.eye(3), np.zeros(3),
+                           k, photos=photos)
+    ys, xs = np.nonzero(mask == 255)
+    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+    want = cv2.resize(photos[3], (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+    inside = mask[y0:y1, x0:x1] == 255
+    assert np.corrcoef(img[y0:y1, x0:x1][inside], want[inside])[0, 1] > 0.75  # 0.82: box vs ellipse
+    assert np.all(img[mask == 0] == np.float32(0.3))
+    drawn, dmask = draw_faces(np.full((180, 240), 0.3, np.float32), [head], 0.0, np.eye(3), np.zeros(3), k)
+    assert np.array_equal(dmask, mask)
+    assert np.corrcoef(drawn[y0:y1, x0:x1][inside], want[inside])[0, 1] < 0.5

@@ -12,6 +12,7 @@ class SimPreset(str, Enum):
     DARK = "dark"
     HDR = "hdr"
     PEOPLE = "people"
+    PEOPLE_REAL = "people-real"
 
 
 class ModelPreset(str, Enum):

@@ -149,7 +149,7 @@ def filter_cmd(
     file: Annotated[Path, typer.Argument(help="Event file or scene directory.")],
     out: Annotated[Path, typer.Option("--out", help="Output .npz: voxels [blocks, unroll*B, H, W].")],
     variant: Annotated[FilterVariant | None, typer.Option(
-        help="Filter variant (paper tables; default: reference-code on the face mask).")] = None,
+        help="Filter variant (paper tables; default: evtool's default filter, docs/privacy.md).")] = None,
     median: Annotated[int | None, typer.Option(
         help="Temporal median window (bins, odd; default: the variant's).")] = None,
     reflect: Annotated[int | None, typer.Option(
@@ -157,8 +157,9 @@ def filter_cmd(
     prefilter: Annotated[int | None, typer.Option(
         help="reference-code: mean pre-filter size (odd; 5; 1 = off).")] = None,
     mask: Annotated[FilterMask | None, typer.Option(
-        help="Where the filter acts: events (the variant's event-density mask) or faces (the "
-             "learned face mask).")] = None,
+        help="Where the filter acts: events (the variant's event-density mask), faces (the "
+             "learned face mask) or detector (the boxes of MTCNN, a face detector trained on real "
+             "faces, on the block's integrated events).")] = None,
     mask_model: Annotated[Path | None, typer.Option(
         "--mask-model", help="Face mask ONNX (default: models/face-mask.onnx).")] = None,
     bins: Annotated[int | None, typer.Option(min=1, help="Temporal bins B per window.")] = None,
@@ -734,7 +735,8 @@ def _print_rows(title: str, columns: list[str], rows: list[list[str]]) -> None:
 
 @audit_app.command("sensor")
 def audit_sensor_cmd(
-    scene: Annotated[Path, typer.Argument(help="Scene with face masks (simulator preset people).")],
+    scene: Annotated[Path, typer.Argument(
+        help="Scene with face masks (simulator preset people), or a recording with --labels.")],
     model: BaseOpt = None,
     variant: Annotated[list[FilterVariant] | None, typer.Option(
         help="Filter variants to audit (repeatable; default: paper and reference-code).")] = None,
@@ -749,6 +751,13 @@ def audit_sensor_cmd(
     mask_model: Annotated[Path | None, typer.Option(
         "--mask-model", help="Face mask ONNX for the face-mask rows (default: models/face-mask.onnx).")
                           ] = None,
+    labels: Annotated[Path | None, typer.Option(
+        help="Face boxes of a real recording: lines 'x0 y0 x1 y1' or 't0 t1 x0 y0 x1 y1' (seconds "
+             "after the first event); the faces to score instead of a scene's masks.")] = None,
+    unroll: Annotated[int, typer.Option(min=1, help="Windows per block (10; fewer for short "
+                                                    "recordings).")] = 10,
+    window_events: Annotated[int | None, typer.Option(
+        "--window-events", min=1, help="Events per window (default: E2VID's 0.35·W·H).")] = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
 ) -> None:
     """Does the sensor filter blur faces and keep localization? (paper Table sensor_eval)."""
@@ -765,7 +774,7 @@ def audit_sensor_cmd(
     else:
         rows = default_variants(fm)
     res = audit_sensor(scene, net, variants=rows, map_scene=map_scene, localize=not no_localize,
-                       figures=figures)
+                       figures=figures, labels=labels, unroll=unroll, window_events=window_events)
     if json_out is not None:
         json_out.write_text(json.dumps(res, indent=2, default=float))
     _print_rows(f"{scene}: {res['face_blocks']} of {res['blocks']} blocks with a face",
@@ -870,13 +879,17 @@ def simulate(
              "(default: the preset's; dark 0.1; hdr 1, its lamp at full flux). A scene at "
              "another level than its preset's is its own condition in `eval table` "
              "(e.g. dark@0.01).")] = None,
+    face_set: Annotated[str | None, typer.Option(
+        "--face-set", help="The people's faces: drawn, real (real face photographs, "
+                           "toolkit/simulator/faces/) or a folder of face images (default: the "
+                           "preset's; people-real: real).")] = None,
 ) -> None:
     """Simulate an event camera in a textured room along a known trajectory."""
     from toolkit.simulator import preset_config, simulate_scene
 
     w, h = _parse_size(size) if size else (None, None)
     cfg = preset_config(preset.value, seed=seed, duration_s=duration, width=w, height=h,
-                        fps_render=fps_render, illumination=illumination)
+                        fps_render=fps_render, illumination=illumination, face_set=face_set)
     path = simulate_scene(out_dir, cfg, txt=not no_txt)
     light = "" if cfg.illumination == 1.0 else f", {cfg.illumination:g} of full light"
     typer.echo(f"wrote {cfg.preset} scene ({cfg.duration_s:g} s, {cfg.width}x{cfg.height}, seed "

@@ -62,7 +62,7 @@ def run_demo(*, out: Path, duration_s: float = 8.0, verbose: bool = False) -> di
     report: dict[str, Any] = {}
     t0 = time.perf_counter()
     room = simulate_scene(out / "scene-room", preset_config("room", duration_s=duration_s, seed=7))
-    people = simulate_scene(out / "scene-people", preset_config("people", duration_s=2.0, seed=8),
+    people = simulate_scene(out / "scene-people", preset_config("people-real", duration_s=2.0, seed=8),
                             txt=False)
     _step(report, "simulate", t0, room=str(room), people=str(people))
 

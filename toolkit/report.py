@@ -197,8 +197,8 @@ def summary_tables(report: dict[str, Any]) -> list[str]:
                            f"{loc.get('num_registered')} / {loc.get('num_reference')}"]]))
     sf = report.get("sensor_filter") or {}
     if sf:
-        out.append(_grid("Sensor-level protection on the simulator's faces (on a real face the default "
-                         "filter does not blur: see the real recordings below and docs/privacy.md)",
+        out.append(_grid("Sensor-level protection on real face photographs moved through the "
+                         "simulator's room (the default filter; the real recording of a person is below)",
                          ["filter", "face sharpness filtered / unfiltered", "SSIM faces / background",
                           "ms per block"],
                          [[sf.get("filter"), sf.get("face_sharpness_ratio"),
@@ -235,7 +235,9 @@ INTRO = ("<p>Privacy-preserving visual localization with event cameras, end to e
          "below is in <code>report.json</code>, with every field of every step. What the protections "
          "do, as measured: the private network stops a server that swaps weights, <b>not one that "
          "trains its own decoder around the middle it holds</b> (reverse engineering); the sensor "
-         "filter blurs the simulator's faces, <b>not a real one</b>; the SIFT features every "
+         "filter blurs real faces (real photographs in the simulator's room, a real recording of a "
+         "person) to about half their sharpness, <b>though a face detector still finds 2 in 7 of "
+         "the photographed ones</b>; the SIFT features every "
          "localization query sends the server have not been audited. docs/privacy.md has the "
          "measurements.</p>")
 

@@ -83,7 +83,7 @@ class BlockSpec:
         """The spec a bundle was exported with. ``sensor_filter_on``: None keeps the bundle's
         setting, False turns the filter off, True turns it on (the bundle's settings, else the
         default filter). ``root``: the bundle's directory, against which a relative face mask model
-        (the filter's ``mask_model``) is found."""
+        (the filter's ``mask_model``) or face detector folder (``detect_model``) is found."""
         w = manifest.get("window") or {}
         if w.get("ms"):
             window = WindowSpec(duration_us=int(round(float(w["ms"]) * 1000)))
@@ -99,6 +99,9 @@ class BlockSpec:
             if filt.mask == "faces" and filt.mask_model and root is not None \
                     and not Path(filt.mask_model).is_absolute():
                 filt = dataclasses.replace(filt, mask_model=str(root / filt.mask_model))
+            if filt.mask in ("detector", "people") and filt.detect_model and root is not None \
+                    and not Path(filt.detect_model).is_absolute():
+                filt = dataclasses.replace(filt, detect_model=str(root / filt.detect_model))
         else:
             filt = default_filter() if sensor_filter_on else None
         denoise = manifest.get("denoise") or {}

@@ -68,6 +68,7 @@ import numba
 import numpy as np
 
 from runtime.choices import FilterMask, FilterVariant
+from runtime.device.face_detect import detector_mask
 from runtime.device.face_mask import face_masker
 from runtime.device.voxel import DEFAULT_BINS
 from runtime.errors import EvtoolError
@@ -102,6 +103,16 @@ class FilterConfig:
     mask_model: str = ""  # the face mask's ONNX file ("": the shipped models/face-mask.onnx)
     mask_threshold: float = 0.5
     mask_dilate: int = 7
+    # mask "detector" (runtime/device/face_detect.py): MTCNN on the block's integrated image
+    detect_min_face: int = 20  # pixels
+    detect_threshold: float = 0.4  # every stage's face probability
+    detect_grow: float = 0.3  # each box grown by this share of its width on every side
+    detect_model: str = ""  # folder of the detector's three graphs ("": models/face-detector)
+    # mask "people": the detector's boxes and, where the events cover less than still_share of
+    # the sensor (event_spread; a still camera: what makes events is what moves), the published
+    # density mask dilated by mover_dilate (still_camera_movers)
+    still_share: float = 0.5
+    mover_dilate: int = 9
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -111,11 +122,16 @@ class FilterConfig:
             object.__setattr__(self, "median", _DEFAULT_MEDIAN.get(self.variant, DEFAULT_MEDIAN))
         if self.mask not in MASKS:
             raise EvtoolError(f"unknown filter mask {self.mask!r} (expected one of {', '.join(MASKS)})")
-        if self.mask == "faces" and self.variant == "no-blend":
+        if self.mask != "events" and self.variant == "no-blend":
             raise EvtoolError("the no-blend variant filters every pixel: it takes no mask")
         if not 0.0 < self.mask_threshold < 1.0:
             raise EvtoolError(f"mask_threshold must be in (0, 1), got {self.mask_threshold}")
-        for name in ("median", "reflect", "smooth", "prefilter", "dilate", "mask_dilate"):
+        if not 0.0 < self.detect_threshold < 1.0 or self.detect_min_face < 12 or self.detect_grow < 0:
+            raise EvtoolError(f"detector settings: threshold {self.detect_threshold} must be in (0, 1), "
+                              f"min_face {self.detect_min_face} >= 12 pixels, grow {self.detect_grow} >= 0")
+        if not 0.0 <= self.still_share <= 1.0:
+            raise EvtoolError(f"still_share must be in [0, 1], got {self.still_share}")
+        for name in ("median", "reflect", "smooth", "prefilter", "dilate", "mask_dilate", "mover_dilate"):
             v = getattr(self, name)
             if v < 1 or v % 2 == 0:
                 raise EvtoolError(f"filter window {name}={v} must be a positive odd number")
@@ -140,10 +156,13 @@ def default_filter() -> FilterConfig:
     """The filter evtool applies where none is configured (``--mode sensor|joint``, a device's
     ``--sensor-filter`` on a bundle exported without one, the demo): the published filter with a
     9x9 mean pre-filter (:data:`FACE_PREFILTER`; the published 5x5 left faces too sharp) on the
-    learned face mask, chosen from the audit's numbers (docs/privacy.md: on two held-out
-    ``people`` scenes it blurs faces to 0.44 / 0.50 of their sharpness and a detector finds
-    none of their 90 faces; on scenes without people it touches 0.8–1.5% of the pixels)."""
-    return FilterConfig(variant="reference-code", mask="faces", prefilter=FACE_PREFILTER)
+    ``people`` mask: the boxes of a face detector trained on real faces (MTCNN, every stage at
+    0.4, on the block's integrated events; boxes grown 30%) and, under a still camera
+    (:func:`event_spread` < 0.5), whatever moves (the published density mask, dilated 9 px).
+    Chosen on real faces (issue 41, docs/privacy.md, ``bench/real_faces.py``): the real
+    recording of a person and real face photographs moved through simulated rooms; until
+    2026-12-21 it was the learned face mask, which marks the wall on the real recording."""
+    return FilterConfig(variant="reference-code", mask="people", prefilter=FACE_PREFILTER)
 
 
 # ---- temporal median: selection networks, pixel-parallel -----------------------------------
@@ -479,6 +498,35 @@ def _mad_mask(es: np.ndarray, k: float, dilate: int) -> np.ndarray:
     return u.astype(bool)
 
 
+STILL_GRID = (16, 12)  # the cells (across, down) over which still_camera_movers judges the spread
+
+
+def event_spread(es: np.ndarray) -> float:
+    """How evenly a block's events cover the sensor, from E_s [H, W]: the share of the cells of
+    a 16×12 grid whose share of pixels with an event is at least half the whole image's (0 when
+    there is no event). A moving camera makes events wherever there is texture: 0.86–1.0 in the
+    simulator's rooms, 0.66–0.70 on the real Prophesee street from a moving car; before a still
+    camera only the movers do: 0.33–0.40 on the real recordings of a person and of a figure
+    (docs/notebook/privacy-sensor.md)."""
+    active = (es != 0).astype(np.float32)
+    share = float(active.mean())
+    if share == 0.0:
+        return 0.0
+    cells = cv2.resize(active, STILL_GRID, interpolation=cv2.INTER_AREA)
+    return float((cells >= 0.5 * share).mean())
+
+
+def still_camera_movers(es: np.ndarray, cfg: FilterConfig) -> np.ndarray:
+    """The ``people`` mask's second half, from E_s [H, W]: when the events cover less than
+    ``cfg.still_share`` of the sensor (:func:`event_spread`), the camera is still and what makes
+    events is what moves (people): the published density mask (median + ``mad_k``·MAD), dilated
+    by ``cfg.mover_dilate`` (a face's cheeks make few events; its outline and features many).
+    Under a moving camera this is empty: the density mask would select the room's texture."""
+    if event_spread(es) >= cfg.still_share:
+        return np.zeros(es.shape, bool)
+    return _mad_mask(es, cfg.mad_k, cfg.mover_dilate)
+
+
 def _pixels(shape: tuple[int, int], pixels: np.ndarray | None) -> np.ndarray:
     h, w = shape
     if pixels is None:
@@ -693,6 +741,11 @@ def filter_block(volume: np.ndarray, config: FilterConfig | None = None,
         mask = np.asarray(mask, bool)
     elif cfg.mask == "faces":
         mask = face_masker(cfg.mask_model, cfg.mask_threshold, cfg.mask_dilate)(v, num_bins)
+    elif cfg.mask in ("detector", "people"):
+        mask = detector_mask(v, cfg.detect_min_face, cfg.detect_threshold, cfg.detect_grow,
+                             cfg.detect_model)
+        if cfg.mask == "people":
+            mask |= still_camera_movers(es.reshape(h, w), cfg)
     elif cfg.variant == "reference-code":
         mask = _mad_mask(es.reshape(h, w), cfg.mad_k, cfg.dilate)
     elif cfg.variant == "no-blend":

@@ -26,6 +26,16 @@ on the ground-truth masks. On the simulator's intensity frames it finds 37 faces
 face, where the masks hold 41 (``people`` scene, seed 8, every fifth of its 161 frames;
 ``bench/people_scene.py``): it fires on these faces. Without dlib the detector columns are left out.
 
+**Real recordings** (``labels``, ``evtool audit sensor REC --labels FACES.txt``): any recording
+``open_events`` reads, with a small text file of face boxes a user writes by hand (or with a
+detector on the recording's APS frames), one face per line, ``#`` comments:
+
+    x0 y0 x1 y1              # a face there for the whole recording (pixels, x1/y1 exclusive)
+    t0 t1 x0 y0 x1 y1        # ... only for the blocks that end in [t0, t1] s after the first event
+
+The face rows are scored as on a simulated scene, with the box masks as the faces; there are
+no poses, so there is no localization row.
+
 Output: a dict (and ``--json``) with one row per variant, and with ``figures`` side-by-side face
 crops (unfiltered | each variant) as PNGs.
 """
@@ -34,7 +44,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +54,7 @@ import torch
 
 from runtime.device.blocks import BlockSpec, BlockStep
 from runtime.device.sensor_filter import FACE_PREFILTER, FilterConfig, default_filter, filter_block
+from runtime.device.windows import DEFAULT_UNROLL, WindowSpec
 from runtime.errors import EvtoolError
 from runtime.io import open_events
 from runtime.io.scene import load_scene
@@ -72,7 +83,10 @@ def true_mask_bound(variant: str = "reference-code") -> Variant:
                    FilterConfig.for_variant(variant, mask="faces"), true_masks=True)
 
 
-DEFAULT_ROW = f"default (reference-code, pre-filter {FACE_PREFILTER}, on the face mask)"
+# the default: the published filter, pre-filter 9, on the people mask (detector + still-camera movers)
+DEFAULT_ROW = f"default (people mask, pre-filter {FACE_PREFILTER})"
+# the default until 2026-12-21 (issue 41): the same filter on the learned face mask
+LEARNED_MASK_ROW = f"learned face mask, pre-filter {FACE_PREFILTER} (old default)"
 
 
 def paper_variants(face_mask: str = "") -> list[Variant]:
@@ -85,7 +99,11 @@ def paper_variants(face_mask: str = "") -> list[Variant]:
         Variant("reference-code (published)", fc("reference-code")),
         Variant("reference-code on the face mask", fc("reference-code", mask="faces",
                                                       mask_model=face_mask)),
-        Variant(DEFAULT_ROW, replace(default_filter(), mask_model=face_mask)),
+        Variant(DEFAULT_ROW, default_filter()),
+        Variant(LEARNED_MASK_ROW, fc("reference-code", mask="faces", prefilter=FACE_PREFILTER,
+                                     mask_model=face_mask)),
+        Variant(f"reference-code, pre-filter {FACE_PREFILTER}, on the detector's boxes",
+                fc("reference-code", mask="detector", prefilter=FACE_PREFILTER)),
         Variant("paper on the face mask", fc("paper", mask="faces", mask_model=face_mask)),
         Variant("w/o blending", fc("no-blend")),
         Variant("w/o max reflection", fc("no-reflect")),
@@ -101,9 +119,10 @@ def paper_variants(face_mask: str = "") -> list[Variant]:
 
 def default_variants(face_mask: str = "") -> list[Variant]:
     """The reference row, the paper's formula and the published code's filter, each on its own
-    mask and on the learned face mask, and evtool's default filter."""
+    mask and on the learned face mask, evtool's default filter and its default until 2026-12-21."""
     return [v for v in paper_variants(face_mask)
-            if v.label.startswith(("no filter", "paper", "reference", "default"))]
+            if (v.label.startswith(("no filter", "paper", "reference", "default"))
+                and "detector's boxes" not in v.label) or v.label == LEARNED_MASK_ROW]
 
 
 def face_measures(unfiltered: np.ndarray, filtered: np.ndarray, mask: np.ndarray) -> dict[str, float]:
@@ -164,6 +183,50 @@ def detect_faces(detector: Any, image: np.ndarray, upsample: int = 1) -> list[tu
         if x1 > x0 and y1 > y0:
             boxes.append((x0, y0, x1, y1))
     return boxes
+
+
+@dataclass(frozen=True)
+class FaceLabel:
+    """One labelled face: its box (x0, y0, x1, y1; exclusive ends) and, optionally, the
+    seconds after the recording's first event between which it is there."""
+
+    box: tuple[int, int, int, int]
+    t0_s: float = -np.inf
+    t1_s: float = np.inf
+
+
+def load_face_labels(path: str | Path) -> list[FaceLabel]:
+    """The face boxes of a label file (module docstring); a clear error on any bad line."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise EvtoolError(f"face labels {path}: cannot read it as text ({e})") from None
+    out = []
+    for n, line in enumerate(text.splitlines(), 1):
+        fields = line.split("#", 1)[0].split()
+        if not fields:
+            continue
+        try:
+            vals = [float(f) for f in fields]
+        except ValueError:
+            raise EvtoolError(f"{path}:{n}: expected numbers, got {line.strip()!r}") from None
+        if len(vals) not in (4, 6) or not all(np.isfinite(vals)):
+            raise EvtoolError(f"{path}:{n}: expected 'x0 y0 x1 y1' or 't0 t1 x0 y0 x1 y1', "
+                              f"got {line.strip()!r}")
+        t0, t1 = (vals[0], vals[1]) if len(vals) == 6 else (-np.inf, np.inf)
+        x0, y0, x1, y1 = (int(round(v)) for v in vals[-4:])
+        if x1 <= x0 or y1 <= y0 or min(x0, y0) < 0 or t1 < t0:
+            raise EvtoolError(f"{path}:{n}: an empty box or time range: {line.strip()!r}")
+        out.append(FaceLabel((x0, y0, x1, y1), t0, t1))
+    if not out:
+        raise EvtoolError(f"face labels {path}: no face box in it")
+    return out
+
+
+def labels_mask(labels: list[FaceLabel], t_s: float, shape: tuple[int, int]) -> np.ndarray:
+    """The labelled faces present at ``t_s`` (seconds after the first event) as a mask."""
+    return box_mask([f.box for f in labels if f.t0_s <= t_s <= f.t1_s], shape)
 
 
 def box_mask(boxes: list[tuple[int, int, int, int]], shape: tuple[int, int]) -> np.ndarray:
@@ -240,22 +303,28 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
                  map_scene: str | Path | None = None, work: str | Path | None = None,
                  figures: str | Path | None = None, localize: bool = True, fraction: float = 0.7,
                  max_blocks: int | None = None, show_progress: bool | None = None,
-                 exclude_check: bool = False) -> dict[str, Any]:
+                 exclude_check: bool = False, labels: str | Path | None = None,
+                 unroll: int = DEFAULT_UNROLL, window_events: int | None = None) -> dict[str, Any]:
     """Run the sensor-level audit; returns the rows (one per variant) and the settings.
-    ``exclude_check``: also localize with the device's features kept out of the blend mask."""
+    ``exclude_check``: also localize with the device's features kept out of the blend mask.
+    ``labels``: a face label file (module docstring) for a recording without masks; ``scene``
+    may then be any recording (no localization). ``unroll`` / ``window_events``: the blocks'
+    windows (short real recordings need fewer than the default 10 per block)."""
     scene = Path(scene)
-    sc = load_scene(scene)
-    if not sc.has_masks and not localize:
-        raise EvtoolError(f"{scene}: without face masks (masks.txt; the simulator's people preset "
-                          "writes them) only the localization cost can be audited")
+    faces = load_face_labels(labels) if labels is not None else None
+    sc = load_scene(scene) if faces is None or scene.is_dir() else None
+    if sc is None:
+        localize = False  # a recording: no poses
+    has_faces = faces is not None or (sc is not None and sc.has_masks)
     variants = variants or default_variants()
-    work = Path(work) if work is not None else scene / "audit-sensor"
+    work = Path(work) if work is not None else (scene / "audit-sensor" if sc is not None
+                                                 else Path(f"audit-sensor-{scene.stem.split('.')[0]}"))
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     src = open_events(scene)
     w, h = src.width, src.height
     ev = src.read().events
-    spec = BlockSpec(num_bins=model.cfg.num_bins)
+    spec = BlockSpec(num_bins=model.cfg.num_bins, unroll=unroll, window=WindowSpec(num_events=window_events))
     base_step = BlockStep(spec, w, h)
     wins = list(base_step.windows([ev]))
     u = base_step.spec.unroll
@@ -264,11 +333,16 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
         raise EvtoolError(f"{scene}: fewer than {u} windows")
     t_cut = ev["t"][0] + fraction * (ev["t"][-1] - ev["t"][0])
     ends = [int(wins[i + u - 1]["t"][-1]) for i in starts]
-    masks = ([sc.mask_at(t) for t in ends] if sc.has_masks
-             else [np.zeros((h, w), bool) for _ in ends])  # no faces to score: localization only
+    if faces is not None:
+        masks = [labels_mask(faces, (e - int(ev["t"][0])) * 1e-6, (h, w)) for e in ends]
+    elif sc is not None and sc.has_masks:
+        masks = [sc.mask_at(t) for t in ends]
+    else:
+        masks = [np.zeros((h, w), bool) for _ in ends]  # no faces to score: localization only
     vols = [base_step.volume(wins[i:i + u]) for i in starts]
     during = ([sc.mask_during(int(wins[i]["t"][0]), e) for i, e in zip(starts, ends, strict=True)]
-              if sc.has_masks else masks)  # every pixel a face covered during each block
+              if faces is None and sc is not None and sc.has_masks
+              else masks)  # every pixel a face covered during each block
 
     def images(v: Variant) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
         step = BlockStep(spec.with_filter(v.config), w, h)
@@ -277,7 +351,7 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
         for vol, face in zip(vols, during, strict=True):
             m: np.ndarray | None
             if v.true_masks and v.config is not None:
-                if not sc.has_masks:
+                if not has_faces:
                     raise EvtoolError(f"{scene}: the true-mask bound needs face masks")
                 d = v.config.mask_dilate
                 truth = cv2.dilate(face.astype(np.uint8), np.ones((d, d), np.uint8)).astype(bool)
@@ -312,6 +386,11 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
             for p, i in zip(per, face_idx, strict=True):
                 p.update(detection_measures(detector, plain[i], recon[v.label][i], masks[i]))
         row.update(summarize_faces(per))
+        # every block: how much of the image the filter changed and where it acted (a scene
+        # without people: the cost of the filter's false alarms)
+        row["ssim_image"] = float(np.mean([im.ssim(recon[v.label][i], plain[i]) for i in range(len(plain))]))
+        row["mask_cover"] = float(np.mean([b.mean() if (b := blend[v.label][i]) is not None else 0.0
+                                           for i in range(len(plain))]))
         acted = [(b, during[i]) for i in face_idx if (b := blend[v.label][i]) is not None]
         if acted:  # where the filter acted: on the faces, on the room
             row["mask_face_cover"] = float(np.mean([b[f].mean() for b, f in acted]))
@@ -336,7 +415,9 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
                                                            if v.config is not None], masks[i])
         (fig / "faces_legend.txt").write_text(
             "left to right: unfiltered, " + ", ".join(v.label for v in variants if v.config) + "\n")
-    result = {"scene": str(scene), "map_scene": str(map_scene or scene), "blocks": len(starts),
+    result = {"scene": str(scene), "map_scene": str(map_scene or scene) if localize else None,
+              "labels": None if labels is None else str(labels), "unroll": u,
+              "window_events": window_events, "blocks": len(starts),
               "face_blocks": len(face_idx), "min_face_pixels": MIN_FACE_PIXELS,
               "face_detector": "dlib HOG (upsample 1)" if detector is not None else None,
               "map": amap.summary() if amap is not None else None, "rows": rows,

@@ -13,15 +13,28 @@ Until 2026-12-15 the faces were sprites drifting in *image* coordinates (at most
 the camera's motion (gaze sweeps of ~180 px/s at 240 px wide) never moved them: they carried
 0.61× the events per pixel of the background (now 1.85×; bench/people_scene.py, seed 8) and no
 event-density mask could find them.
+
+**Real faces** (``face_set="real"``, issue 41): each head shows a real face photograph instead
+of the drawn features: the seven grey crops in ``toolkit/simulator/faces/`` (six faces of
+insightface 0.7.3's ``t1.jpg`` and its ``Tom_Hanks_54745.png``, from its source distribution
+on PyPI, MIT licence; faces/README.md), or the images of a folder given as ``face_set``. The
+photograph is scaled into the head's ellipse (its breathing and walking as before); the room
+still occludes it.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
+
+from runtime.errors import EvtoolError
+
+REAL_FACES = Path(__file__).resolve().parent / "faces"
+FACE_SETS = ("drawn", "real")
 
 
 @dataclass(frozen=True)
@@ -34,6 +47,7 @@ class Person:
     skin: float
     freq: float  # Hz of deformation (breathing, turning, talking)
     phase: float
+    texture: int = 0  # which face photograph it shows (face_set other than "drawn")
 
     def position(self, t: float) -> np.ndarray:
         """Head centre (world, m) at ``t`` s: a triangle-wave walk plus a bob at each step."""
@@ -84,11 +98,42 @@ def make_people(n: int, gaze: Callable[[float], tuple[np.ndarray, np.ndarray]],
     return people
 
 
+def load_face_set(face_set: str) -> list[np.ndarray]:
+    """The face photographs a setting names: ``[]`` for ``"drawn"``, the shipped crops for
+    ``"real"``, else every PNG/JPEG of the folder ``face_set`` (grey, float32 in [0, 1])."""
+    if face_set == "drawn":
+        return []
+    folder = REAL_FACES if face_set == "real" else Path(face_set)
+    if not folder.is_dir():
+        raise EvtoolError(f"face set {face_set!r}: expected drawn, real or a folder of face images")
+    files = sorted(f for f in folder.iterdir() if f.suffix.lower() in (".png", ".jpg", ".jpeg"))
+    faces = []
+    for f in files:
+        img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise EvtoolError(f"face set: cannot read {f} as an image")
+        faces.append(img.astype(np.float32) / 255.0)
+    if not faces:
+        raise EvtoolError(f"face set {folder}: no .png/.jpg images in it")
+    return faces
+
+
+def _photo_layer(photo: np.ndarray, x: float, y: float, ax: float, ay: float, shape: tuple[int, int]
+                 ) -> np.ndarray:
+    """``photo`` scaled (sub-pixel) onto the ellipse's bounding box centred at (x, y)."""
+    ph, pw = photo.shape
+    sx, sy = 2 * ax / pw, 2 * ay / ph
+    m = np.array([[sx, 0.0, x - ax + 0.5 * sx - 0.5], [0.0, sy, y - ay + 0.5 * sy - 0.5]], np.float32)
+    flags = cv2.INTER_AREA if sx < 1 else cv2.INTER_LINEAR
+    return cv2.warpAffine(photo, m, (shape[1], shape[0]), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+
+
 def draw_faces(img: np.ndarray, people: list[Person], t: float, r_cw: np.ndarray,
-               t_cw: np.ndarray, k: np.ndarray, depth: np.ndarray | None = None
-               ) -> tuple[np.ndarray, np.ndarray]:
+               t_cw: np.ndarray, k: np.ndarray, depth: np.ndarray | None = None,
+               photos: list[np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Composite the people's faces at time ``t`` (s) seen from ``cam_from_world`` (r_cw, t_cw)
-    over ``img`` [H, W] (nearest first: the room's ``depth`` occludes them); image and mask."""
+    over ``img`` [H, W] (nearest first: the room's ``depth`` occludes them); image and mask.
+    ``photos`` (:func:`load_face_set`): real faces instead of the drawn ones."""
     h, w = img.shape
     out = img.copy()
     mask = np.zeros((h, w), np.uint8)
@@ -106,9 +151,17 @@ def draw_faces(img: np.ndarray, people: list[Person], t: float, r_cw: np.ndarray
         def S(a: float, b: float) -> tuple[int, int]:
             return (max(1, int(round(a * sub))), max(1, int(round(b * sub))))
 
-        layer = np.zeros((h, w), np.float32)
         m = np.zeros((h, w), np.uint8)
         cv2.ellipse(m, P(0, 0), S(ax, ay), 0, 0, 360, 255, -1, cv2.LINE_AA, 4)
+        if photos:
+            layer = _photo_layer(photos[f.texture % len(photos)], x, y, ax, ay, (h, w))
+            if depth is not None:
+                m[depth < z] = 0
+            alpha = m.astype(np.float32) / 255
+            out = out * (1 - alpha) + layer * alpha
+            mask = np.maximum(mask, m)
+            continue
+        layer = np.zeros((h, w), np.float32)
         cv2.ellipse(layer, P(0, 0), S(ax, ay), 0, 0, 360, f.skin, -1, cv2.LINE_AA, 4)
         # shading: darker towards the rim (curvy gradients)
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)

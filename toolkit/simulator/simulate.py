@@ -31,7 +31,7 @@ from runtime.io import Recording, write_events
 from runtime.progress import progress
 from toolkit.config import from_preset
 from toolkit.simulator.esim import EventSensor, SensorModel
-from toolkit.simulator.people import draw_faces, make_people
+from toolkit.simulator.people import FACE_SETS, draw_faces, load_face_set, make_people
 from toolkit.simulator.scene import Room, pixel_rays
 from toolkit.simulator.trajectory import Trajectory, TrajectorySpec
 
@@ -65,6 +65,9 @@ class SimConfig:
     full_light_lux: float = 300.0  # the illuminance that illumination 1 stands for
     speed: float = 1.0
     faces: int = 0
+    # the faces' look: "drawn" (features drawn on a disc), "real" (real face photographs,
+    # toolkit/simulator/faces/) or a folder of face images (people.py)
+    face_set: str = "drawn"
     room_size: tuple[float, float, float] = (6.0, 5.0, 3.0)
     sensor: SensorModel = field(default_factory=SensorModel)
 
@@ -94,6 +97,8 @@ PRESETS: dict[str, SimConfig] = {
     # 5 ms exposure of the room becomes min(50 ms, 0.95 frame period) = 47.5 ms, gain 1.05)
     "dark": SimConfig(preset="dark", illumination=0.1, aps_model="photon", sensor=LOW_LIGHT_DVS),
     "people": SimConfig(preset="people", faces=2),
+    # the people preset with real face photographs (issue 41: the sensor filter's real faces)
+    "people-real": SimConfig(preset="people-real", faces=2, face_set="real"),
     # low light that is dark and uneven (the paper's hdr_* scenes): a reading lamp (800 lm, a
     # 60 W bulb, in a 40° shade) is the room's only light; ~80% of its surfaces get only the
     # indirect ~6 lux (2% of full light), the lamp's patch up to a few hundred; the low-light
@@ -113,6 +118,9 @@ def preset_config(name: str, **overrides: Any) -> SimConfig:
     if c.lamp_flux_lm < 0 or not 0 < c.lamp_half_angle_deg < 90 or c.full_light_lux <= 0:
         raise EvtoolError("lamp flux must be >= 0, its half angle in (0, 90) degrees and "
                           "full light's illuminance positive")
+    if c.face_set not in FACE_SETS and not Path(c.face_set).is_dir():
+        raise EvtoolError(f"face set {c.face_set!r}: expected {', '.join(FACE_SETS)} or a folder of "
+                          "face images")
     if not 0 < c.illumination <= 1:
         raise EvtoolError(f"illumination must be in (0, 1] of full light, got {c.illumination:g}")
     return c
@@ -150,6 +158,10 @@ def simulate(config: SimConfig, *, show_progress: bool | None = None) -> SimResu
     sensor = EventSensor(c.width, c.height, c.sensor, np.random.default_rng(c.seed + 1))
     faces = make_people(c.faces, traj.world_from_cam, c.duration_s, c.room_size,
                         np.random.default_rng(c.seed + 2))
+    photos = load_face_set(c.face_set) if faces else []
+    if photos:  # which photograph each person shows (its own stream: drawn scenes unchanged)
+        pick = np.random.default_rng(c.seed + 3).permutation(max(len(photos), len(faces)))
+        faces = [dataclasses.replace(p, texture=int(i)) for p, i in zip(faces, pick, strict=False)]
     n_render = int(round(c.duration_s * c.fps_render)) + 1
     render_t = np.arange(n_render) / c.fps_render  # seconds
     step = max(1, int(round(c.fps_render / c.aps_fps)))
@@ -177,7 +189,7 @@ def simulate(config: SimConfig, *, show_progress: bool | None = None) -> SimResu
             img, depth = room.render(r_cw, t_cw, k, c.width, c.height, rays)
             mask = None
             if faces:
-                img, mask = draw_faces(img, faces, t, r_cw, t_cw, k, depth)
+                img, mask = draw_faces(img, faces, t, r_cw, t_cw, k, depth, photos)
             img = img * c.illumination
             chunks.append(sensor.step(img, t * 1e6))
             # exposures this frame contributes to

@@ -1,0 +1,118 @@
+"""Issue 41: the sensor filter's masks side by side on real faces (docs/privacy.md's table).
+
+    .venv/bin/python bench/real_faces.py --scenes SCENE... [--face-mask NEW.onnx] [--only LABELS] [--json OUT]
+
+Per test set: the real DVXplorer recording of ``../shared/data/real`` (a real person; its face
+box as a label file, blocks of 2 windows: ``evtool audit sensor REC --labels``) and each
+``SCENE`` (simulated rooms with real face photographs: ``evtool simulate --preset people-real``,
+or with ``--face-set DIR`` for held-out faces; a scene without people gives the no-people rows),
+the audit's measures for every candidate mask (the published density mask, the learned mask,
+the detector, the true-mask bound): face sharpness filtered / unfiltered, SSIM face and
+background, dlib's detections, the share of the room the filter touches. Prints the CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from runtime.device.sensor_filter import FACE_PREFILTER, FilterConfig, default_filter
+from toolkit.audit.sensor import Variant, audit_sensor, true_mask_bound
+from toolkit.eval.real import SAMPLES, real_data_dir
+from toolkit.models.checkpoint import SHIPPED_BASE, load_checkpoint
+
+
+def candidates(face_mask: str | None) -> list[Variant]:
+    fc = FilterConfig.for_variant
+    rows = [Variant("no filter", None),
+            Variant("published (density mask, pre-filter 5)", fc("reference-code")),
+            Variant("published, pre-filter 9, density mask", fc("reference-code", prefilter=FACE_PREFILTER)),
+            Variant("learned mask (shipped until issue 41)", fc("reference-code", mask="faces",
+                                                                prefilter=FACE_PREFILTER))]
+    if face_mask:
+        rows.append(Variant("learned mask, retrained on real faces",
+                            fc("reference-code", mask="faces", prefilter=FACE_PREFILTER,
+                               mask_model=face_mask)))
+    for th in (0.4, 0.5):
+        rows.append(Variant(f"detector (MTCNN, threshold {th})",
+                            fc("reference-code", mask="detector", prefilter=FACE_PREFILTER,
+                               detect_threshold=th)))
+    rows.append(Variant("published, pre-filter 9, density mask dilated 9 (the still-camera movers)",
+                        fc("reference-code", prefilter=FACE_PREFILTER, dilate=9)))
+    rows.append(Variant("default (people mask: detector 0.4 + still-camera movers)", default_filter()))
+    b = true_mask_bound()
+    rows.append(replace(b, config=replace(b.config, prefilter=FACE_PREFILTER)))  # type: ignore[arg-type]
+    return rows
+
+
+def print_set(name: str, res: dict) -> None:
+    print(f"\n## {name}: {res['face_blocks']} of {res['blocks']} blocks with a face")
+    print("| mask | face sharpness filt/unfilt | SSIM face / bg | dlib faces (on a face) | room touched "
+          "| SSIM image |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for r in res["rows"]:
+        sharp = f"{r['sharpness_ratio']:.2f}" if r.get("face_blocks") else "-"
+        ssim = f"{r['ssim_face']:.2f} / {r['ssim_bg']:.2f}" if r.get("face_blocks") else "-"
+        det = (f"{r['faces_detected']:.0f} ({r['faces_detected_on_mask']:.0f})"
+               if "faces_detected" in r else "-")
+        room = f"{r['mask_bg_cover']:.3f}" if "mask_bg_cover" in r else f"{r.get('mask_cover', 0):.3f}"
+        whole = f"{r['ssim_image']:.3f}" if "ssim_image" in r else "-"
+        print(f"| {r['variant']} | {sharp} | {ssim} | {det} | {room} | {whole} |", flush=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scenes", type=Path, nargs="*", default=[])
+    ap.add_argument("--face-mask", default=None, help="a retrained face mask ONNX to compare")
+    ap.add_argument("--model", type=Path, default=SHIPPED_BASE)
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--max-blocks", type=int, default=None)
+    ap.add_argument("--only", default="", help="only the rows whose label holds one of these (a,b)")
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    model, _ = load_checkpoint(args.model)
+    print(f"{platform.processor() or platform.machine()}, torch {torch.__version__}")
+    variants = [v for v in candidates(args.face_mask)
+                if v.config is None or not args.only or any(k in v.label for k in args.only.split(","))]
+    sets: list[tuple[str, dict]] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        real = real_data_dir()
+        if real is not None:
+            s = SAMPLES[0]
+            labels = Path(tmp) / "faces.txt"
+            assert s.face_box is not None
+            labels.write_text("# the person's face, the whole recording\n"
+                              + " ".join(map(str, s.face_box)) + "\n")
+            # the gallery's blocks (2 windows of E2VID's size: 2 blocks), and smaller windows
+            # (8,000 events: 7 blocks) for more looks at the same face
+            for window_events in (s.window_events, 8000):
+                t0 = time.perf_counter()
+                res = audit_sensor(real / s.file, model, variants=variants, labels=labels, unroll=s.unroll,
+                                   window_events=window_events, work=Path(tmp) / "real", show_progress=False)
+                sets.append((f"{s.file} (real person, windows of {window_events or '0.35·W·H'} events)", res))
+                print(f"{s.file}: {time.perf_counter() - t0:.0f} s")
+                print_set(*sets[-1])
+        for scene in args.scenes:
+            t0 = time.perf_counter()
+            faces = (scene / "masks.txt").is_file()  # no faces: no true-mask bound
+            res = audit_sensor(scene, model, variants=[v for v in variants if faces or not v.true_masks],
+                               localize=False, work=Path(tmp) / scene.name,
+                               max_blocks=args.max_blocks, show_progress=False)
+            sets.append((scene.name, res))
+            print(f"{scene.name}: {time.perf_counter() - t0:.0f} s")
+            print_set(*sets[-1])
+            if args.json:
+                args.json.write_text(json.dumps(dict(sets), indent=2, default=float))
+    if args.json:
+        args.json.write_text(json.dumps(dict(sets), indent=2, default=float))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,215 @@
+"""A face detector trained on real faces, on the device: MTCNN's cascade on onnxruntime.
+
+The sensor filter's default mask (``mask="detector"``) is the boxes this detector finds in an
+image of the block (docs/privacy.md says which image and why). The three networks are MTCNN's
+(Zhang et al. 2016) with facenet-pytorch's weights, exported to grey ONNX graphs by
+:mod:`toolkit.models.mtcnn` (``models/face-detector/``; models/README.md has their provenance).
+Nothing here imports torch.
+
+The cascade, as the MTCNN paper and facenet-pytorch run it:
+
+1. **P-Net** on an image pyramid (scales ``12/min_face · factor^k`` down to 12 pixels): every
+   12×12 cell with a face probability ≥ ``thresholds[0]`` proposes a box (stride 2), non-maximum
+   suppression (NMS) at IoU 0.5 per scale and 0.7 over all, box regression, squared;
+2. **R-Net** on 24×24 crops of the proposals (zero outside the image): probability ≥
+   ``thresholds[1]``, NMS 0.7, regression, squared;
+3. **O-Net** on 48×48 crops: probability ≥ ``thresholds[2]``, regression, NMS 0.7 on the
+   intersection over the smaller box.
+
+Input: a grey ``[H, W]`` image in [0, 1] (a reconstruction's range); output: ``[K, 5]`` float32
+boxes ``x1, y1, x2, y2, probability`` in pixels, ``x2``/``y2`` inclusive.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from runtime.errors import EvtoolError
+
+DEFAULT_DIR = Path(__file__).resolve().parents[2] / "models" / "face-detector"
+DETECTOR_DIR = "face_detector"  # its folder in a device bundle
+NETS = ("pnet", "rnet", "onet")
+THRESHOLDS = (0.6, 0.7, 0.7)  # MTCNN's
+FACTOR = 0.709
+MIN_FACE = 20
+
+
+def _session(path: Path, threads: int):  # noqa: ANN202 (onnxruntime's type)
+    import onnxruntime as ort
+
+    if not path.is_file():
+        raise EvtoolError(f"face detector graph {path} not found (models/face-detector/ holds the "
+                          "shipped ones; `python -m toolkit.models.mtcnn` exports them)")
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.log_severity_level = 3
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
+def nms(boxes: np.ndarray, thr: float, mode: str = "union") -> np.ndarray:
+    """Greedy non-maximum suppression of ``[K, >=5]`` boxes (score in column 4): the indices
+    kept, best first. ``mode`` "union" (IoU) or "min" (intersection over the smaller box)."""
+    if not len(boxes):
+        return np.zeros(0, np.int64)
+    x1, y1, x2, y2 = (boxes[:, i] for i in range(4))
+    area = (x2 - x1 + 1) * (y2 - y1 + 1)
+    order = np.argsort(-boxes[:, 4], kind="stable")
+    keep = []
+    while len(order):
+        i, rest = order[0], order[1:]
+        keep.append(i)
+        iw = np.maximum(0.0, np.minimum(x2[i], x2[rest]) - np.maximum(x1[i], x1[rest]) + 1)
+        ih = np.maximum(0.0, np.minimum(y2[i], y2[rest]) - np.maximum(y1[i], y1[rest]) + 1)
+        inter = iw * ih
+        den = np.minimum(area[i], area[rest]) if mode == "min" else area[i] + area[rest] - inter
+        order = rest[inter / den <= thr]
+    return np.asarray(keep, np.int64)
+
+
+def _square(b: np.ndarray) -> np.ndarray:
+    """Boxes grown to squares about their centres (MTCNN's ``rerec``)."""
+    b = b.copy()
+    w, h = b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]
+    side = np.maximum(w, h)
+    b[:, 0] += 0.5 * (w - side)
+    b[:, 1] += 0.5 * (h - side)
+    b[:, 2:4] = b[:, :2] + side[:, None]
+    return b
+
+
+def _regress(b: np.ndarray, off: np.ndarray, plus_one: bool = True) -> np.ndarray:
+    b = b.copy()
+    w = b[:, 2] - b[:, 0] + (1 if plus_one else 0)
+    h = b[:, 3] - b[:, 1] + (1 if plus_one else 0)
+    b[:, :4] += off * np.stack([w, h, w, h], 1)
+    return b
+
+
+def crops(image: np.ndarray, boxes: np.ndarray, size: int) -> np.ndarray:
+    """``[K, 1, size, size]`` float32 crops of integer-rounded boxes, zero outside the image."""
+    h, w = image.shape
+    out = np.zeros((len(boxes), 1, size, size), np.float32)
+    for k, (x1, y1, x2, y2) in enumerate(np.trunc(boxes[:, :4]).astype(np.int64)):
+        bw, bh = x2 - x1 + 1, y2 - y1 + 1
+        if bw < 1 or bh < 1:
+            continue
+        tile = np.zeros((bh, bw), np.float32)
+        sx0, sy0, sx1, sy1 = max(x1, 0), max(y1, 0), min(x2 + 1, w), min(y2 + 1, h)
+        if sx1 > sx0 and sy1 > sy0:
+            tile[sy0 - y1:sy1 - y1, sx0 - x1:sx1 - x1] = image[sy0:sy1, sx0:sx1]
+        out[k, 0] = cv2.resize(tile, (size, size), interpolation=cv2.INTER_AREA)
+    return out
+
+
+class FaceDetector:
+    """MTCNN on onnxruntime: ``detector(image)`` -> ``[K, 5]`` boxes (module docstring)."""
+
+    def __init__(self, folder: str | Path = "", min_face: int = MIN_FACE,
+                 thresholds: tuple[float, float, float] = THRESHOLDS, factor: float = FACTOR,
+                 threads: int = 1) -> None:
+        folder = Path(folder) if str(folder) else DEFAULT_DIR
+        if min_face < 12:
+            raise EvtoolError(f"the face detector's smallest face is 12 pixels, got min_face={min_face}")
+        if not all(0.0 < t < 1.0 for t in thresholds) or not 0.0 < factor < 1.0:
+            raise EvtoolError(f"face detector thresholds {thresholds} and factor {factor} must be in (0, 1)")
+        self.sessions = [_session(folder / f"{n}.onnx", threads) for n in NETS]
+        self.min_face, self.thresholds, self.factor = min_face, thresholds, factor
+
+    def _run(self, k: int, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        off, prob = self.sessions[k].run(None, {"image": x})
+        return off, prob
+
+    def proposals(self, image: np.ndarray) -> np.ndarray:
+        """Stage 1: P-Net's boxes ``[K, 9]`` (box, score, offsets) over the pyramid, merged."""
+        h, w = image.shape
+        scale = 12.0 / self.min_face
+        found = []
+        while min(h, w) * scale >= 12:
+            sh, sw = int(h * scale + 1), int(w * scale + 1)
+            x = cv2.resize(image, (sw, sh), interpolation=cv2.INTER_AREA)[None, None]
+            off, prob = self._run(0, np.ascontiguousarray(x, np.float32))
+            ys, xs = np.nonzero(prob[0, 0] >= self.thresholds[0])
+            if len(ys):
+                cells = np.stack([xs, ys], 1).astype(np.float32)
+                b = np.concatenate([np.floor((2 * cells + 1) / scale), np.floor((2 * cells + 12) / scale),
+                                    prob[0, 0, ys, xs, None], off[0][:, ys, xs].T], 1)
+                found.append(b[nms(b, 0.5)])
+            scale *= self.factor
+        if not found:
+            return np.zeros((0, 9), np.float32)
+        b = np.concatenate(found)
+        return b[nms(b, 0.7)]
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        if image.ndim != 2:
+            raise EvtoolError(f"the face detector takes a grey [H, W] image, got shape {image.shape}")
+        image = np.ascontiguousarray(np.clip(image, 0.0, 1.0), np.float32)
+        b = self.proposals(image)
+        if not len(b):
+            return np.zeros((0, 5), np.float32)
+        b = _square(np.concatenate([_regress(b[:, :4], b[:, 5:9], plus_one=False), b[:, 4:5]], 1))
+        for k, size in ((1, 24), (2, 48)):
+            off, prob = self._run(k, crops(image, b, size))
+            keep = prob >= self.thresholds[k]
+            b = np.concatenate([b[keep, :4], prob[keep, None]], 1)
+            off = off[keep]
+            if k == 1:
+                pick = nms(b, 0.7)
+                b = _square(_regress(b[pick], off[pick]))
+            else:
+                b = _regress(b, off)
+                b = b[nms(b, 0.7, "min")]
+            if not len(b):
+                return np.zeros((0, 5), np.float32)
+        return b.astype(np.float32)
+
+
+@lru_cache(maxsize=4)
+def face_detector(folder: str = "", min_face: int = MIN_FACE, threshold: float | None = None
+                  ) -> FaceDetector:
+    """One detector per (graphs, smallest face, threshold of every stage; None: MTCNN's) in a
+    process."""
+    th = THRESHOLDS if threshold is None else (threshold,) * 3
+    return FaceDetector(folder, min_face, th)
+
+
+# ---- the sensor filter's detector mask ------------------------------------------------------
+
+DECAY = 0.95  # per bin, of the integrated image (a memory of ~20 bins: two windows)
+
+
+def integrated_image(volume: np.ndarray, decay: float = DECAY) -> np.ndarray:
+    """A cheap intensity estimate of a ``[T, H, W]`` block volume for the detector: the voxels
+    summed over the bins with a leaky memory (``decay`` per bin: the log-brightness change of
+    the last ~1/(1-decay) bins, a high-pass integration), mapped to [0, 1] about 0.5 by 4
+    standard deviations and smoothed 3×3."""
+    acc = np.zeros(volume.shape[1:], np.float32)
+    for e in volume:
+        acc *= np.float32(decay)
+        acc += e
+    img = np.clip(0.5 + acc / (4 * float(acc.std()) + 1e-6), 0.0, 1.0).astype(np.float32)
+    return cv2.GaussianBlur(img, (3, 3), 0)
+
+
+def boxes_mask(boxes: np.ndarray, shape: tuple[int, int], grow: float = 0.3) -> np.ndarray:
+    """``[H, W]`` bool: the union of the boxes, each grown by ``grow`` of its width on every side
+    (the filter has to cover the face's motion during the block and its edges)."""
+    h, w = shape
+    out = np.zeros(shape, bool)
+    for x1, y1, x2, y2 in boxes[:, :4]:
+        g = grow * (x2 - x1)
+        out[max(0, int(y1 - g)):min(h, int(y2 + g) + 1), max(0, int(x1 - g)):min(w, int(x2 + g) + 1)] = True
+    return out
+
+
+def detector_mask(volume: np.ndarray, min_face: int = MIN_FACE, threshold: float = 0.4,
+                  grow: float = 0.3, folder: str = "") -> np.ndarray:
+    """Where the sensor filter acts with ``mask="detector"``: the boxes MTCNN finds (every
+    stage at ``threshold``) in :func:`integrated_image` of the block, grown (:func:`boxes_mask`)."""
+    det = face_detector(folder, min_face, threshold)
+    return boxes_mask(det(integrated_image(volume)), volume.shape[1:], grow)

@@ -1,0 +1,150 @@
+"""The device's face detector (MTCNN on onnxruntime) and the sensor filter's detector mask."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from runtime.device.face_detect import FaceDetector, boxes_mask, crops, detector_mask, integrated_image, nms
+from runtime.device.sensor_filter import FilterConfig, filter_block
+from runtime.errors import EvtoolError
+
+FACES = Path(__file__).resolve().parents[1] / "toolkit" / "simulator" / "faces"
+
+
+def _nms_reference(boxes: np.ndarray, thr: float, mode: str) -> list[int]:
+    """Greedy NMS, one pair at a time."""
+    order = sorted(range(len(boxes)), key=lambda i: -boxes[i, 4])
+    keep: list[int] = []
+    for i in order:
+        ok = True
+        for j in keep:
+            a, b = boxes[i], boxes[j]
+            iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]) + 1)
+            ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]) + 1)
+            area_a = (a[2] - a[0] + 1) * (a[3] - a[1] + 1)
+            area_b = (b[2] - b[0] + 1) * (b[3] - b[1] + 1)
+            den = min(area_a, area_b) if mode == "min" else area_a + area_b - iw * ih
+            if iw * ih / den > thr:
+                ok = False
+                break
+        if ok:
+            keep.append(i)
+    return keep
+
+
+@pytest.mark.parametrize("mode", ["union", "min"])
+def test_nms_matches_a_pairwise_reference(mode: str) -> None:
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(0, 100, (200, 2))
+    wh = rng.uniform(5, 40, (200, 2))
+    boxes = np.concatenate([xy, xy + wh, rng.uniform(0, 1, (200, 1))], 1)
+    for thr in (0.3, 0.5, 0.7):
+        assert nms(boxes, thr, mode).tolist() == _nms_reference(boxes, thr, mode)
+    assert nms(np.zeros((0, 5)), 0.5).tolist() == []
+
+
+def test_grey_folding_is_exact() -> None:
+    torch = pytest.importorskip("torch")
+    from toolkit.models.mtcnn import SCALE, SHIFT, fold_grey_input
+
+    conv = torch.nn.Conv2d(3, 10, 3)
+    x = torch.rand(2, 1, 20, 24)
+    ref = conv((SCALE * x + SHIFT).repeat(1, 3, 1, 1))
+    assert torch.allclose(fold_grey_input(conv)(x), ref, atol=1e-5)
+
+
+def test_crops_pad_with_zero_outside_the_image() -> None:
+    img = np.arange(100, dtype=np.float32).reshape(10, 10) / 100
+    c = crops(img, np.array([[-5, -5, 4, 4, 1.0], [2, 3, 5, 6, 1.0]]), 10)
+    assert c.shape == (2, 1, 10, 10)
+    assert (c[0, 0, :5, :5] == 0).all() and np.allclose(c[0, 0, 5:, 5:], img[:5, :5])
+    assert c[1, 0].max() <= img[3:7, 2:6].max() + 1e-6
+
+
+def _photo_on_canvas(name: str, at: tuple[int, int], size: int = 60
+                     ) -> tuple[np.ndarray, tuple[int, int, int, int]]:
+    face = cv2.imread(str(FACES / name), cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255
+    face = cv2.resize(face, (size, round(size * face.shape[0] / face.shape[1])), interpolation=cv2.INTER_AREA)
+    canvas = np.full((180, 240), 0.45, np.float32)
+    x, y = at
+    canvas[y:y + face.shape[0], x:x + face.shape[1]] = face
+    return canvas, (x, y, x + face.shape[1], y + face.shape[0])
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in FACES.glob("*.png")))
+def test_detector_finds_each_real_face_photograph(name: str) -> None:
+    img, (x0, y0, x1, y1) = _photo_on_canvas(name, (90, 30))
+    boxes = FaceDetector()(img)
+    assert len(boxes) == 1, boxes
+    cx, cy = (boxes[0, 0] + boxes[0, 2]) / 2, (boxes[0, 1] + boxes[0, 3]) / 2
+    assert x0 <= cx <= x1 and y0 <= cy <= y1
+    assert 0.5 * (x1 - x0) < boxes[0, 2] - boxes[0, 0] < 1.5 * (x1 - x0)
+
+
+def test_detector_finds_nothing_without_a_face() -> None:
+    det = FaceDetector()
+    assert len(det(np.full((180, 240), 0.5, np.float32))) == 0
+    rng = np.random.default_rng(1)
+    assert len(det(rng.uniform(0, 1, (180, 240)).astype(np.float32))) == 0
+    img, _ = _photo_on_canvas("tom-6.png", (90, 30))
+    assert len(det(cv2.GaussianBlur(img, (0, 0), 8.0))) == 0  # blurred past recognition
+
+
+def test_detector_refuses_bad_input_and_settings() -> None:
+    with pytest.raises(EvtoolError, match="grey"):
+        FaceDetector()(np.zeros((3, 20, 20), np.float32))
+    with pytest.raises(EvtoolError, match="12 pixels"):
+        FaceDetector(min_face=8)
+    with pytest.raises(EvtoolError, match="not found"):
+        FaceDetector(folder="/nonexistent")
+    with pytest.raises(EvtoolError, match="detector settings"):
+        FilterConfig(mask="detector", detect_threshold=1.5)
+
+
+def test_integrated_image_and_boxes_mask() -> None:
+    vol = np.zeros((10, 20, 30), np.float32)
+    vol[:, 5, 5] = 1.0
+    img = integrated_image(vol)
+    assert img.shape == (20, 30) and img.dtype == np.float32
+    assert img[5, 5] > 0.5 and abs(float(img[15, 20]) - 0.5) < 1e-3
+    m = boxes_mask(np.array([[10, 5, 19, 14, 0.9]]), (20, 30), grow=0.0)
+    assert m.sum() == 100 and m[5, 10] and not m[4, 10]
+    assert boxes_mask(np.array([[10, 5, 19, 14, 0.9]]), (20, 30), grow=0.5).sum() > 100
+
+
+def test_detector_mask_drives_the_filter() -> None:
+    # a block whose integrated image is a real face: its events are the face's brightness
+    img, (x0, y0, x1, y1) = _photo_on_canvas("t1-1.png", (100, 40))
+    vol = np.stack([img - 0.45] * 10).astype(np.float32) * 0.2
+    mask = detector_mask(vol)
+    assert mask[(y0 + y1) // 2, (x0 + x1) // 2] and mask.mean() < 0.4
+    res = filter_block(vol, FilterConfig(variant="reference-code", mask="detector"), 5)
+    assert np.array_equal(res.mask, mask)
+    assert np.array_equal(res.voxels[:, ~mask], vol[:, ~mask])  # untouched outside the boxes
+    assert not np.allclose(res.voxels[:, mask], vol[:, mask])
+    empty = np.zeros((10, 180, 240), np.float32)
+    assert not detector_mask(empty).any()
+
+
+def test_people_mask_adds_the_movers_only_under_a_still_camera() -> None:
+    from runtime.device.sensor_filter import default_filter, still_camera_movers
+
+    rng = np.random.default_rng(3)
+    cfg = default_filter()
+    assert cfg.mask == "people"
+    # a still camera: events only where something moves (a blob on 5% of the pixels)
+    still = np.zeros((10, 90, 120), np.float32)
+    still[:, 30:50, 40:70] = rng.normal(0, 1, (10, 20, 30))
+    es = np.abs(still).sum(0)
+    movers = still_camera_movers(es, cfg)
+    assert movers[40, 55] and not movers[5, 5] and movers.mean() < 0.2
+    # a moving camera: events nearly everywhere; the density mask would pick texture, so nothing
+    moving = rng.normal(0, 1, (10, 90, 120)).astype(np.float32)
+    assert not still_camera_movers(np.abs(moving).sum(0), cfg).any()
+    res = filter_block(still, cfg, 5)
+    assert res.mask[40, 55] and np.array_equal(res.voxels[:, ~res.mask], still[:, ~res.mask])
+    assert not filter_block(moving, cfg, 5).mask.any()  # no face in noise, camera moving
