@@ -52,6 +52,26 @@ def candidates(face_mask: str | None) -> list[Variant]:
     return rows
 
 
+def spreads(paths: list[tuple[str, Path, int, int | None]]) -> None:
+    """The people mask's still-camera test per recording: :func:`event_spread` over its first
+    8 blocks (min..max): < 0.5 means a still camera (the density mask joins the detector)."""
+    import numpy as np
+
+    from runtime.device.blocks import BlockSpec, BlockStep
+    from runtime.device.sensor_filter import event_spread
+    from runtime.device.windows import WindowSpec
+    from runtime.io import open_events
+
+    print("\n## event_spread (still camera below 0.5)")
+    for name, path, unroll, window_events in paths:
+        src = open_events(path)
+        step = BlockStep(BlockSpec(unroll=unroll, window=WindowSpec(num_events=window_events)),
+                         src.width, src.height)
+        blocks = step.blocks(src.chunks())
+        vals = [event_spread(np.abs(b.voxels).sum((0, 1))) for _, b in zip(range(8), blocks, strict=False)]
+        print(f"| {name} | {min(vals):.2f}..{max(vals):.2f} |", flush=True)
+
+
 def print_set(name: str, res: dict) -> None:
     print(f"\n## {name}: {res['face_blocks']} of {res['blocks']} blocks with a face")
     print("| mask | face sharpness filt/unfilt | SSIM face / bg | dlib faces (on a face) | room touched "
@@ -74,11 +94,19 @@ def main() -> None:
     ap.add_argument("--model", type=Path, default=SHIPPED_BASE)
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--max-blocks", type=int, default=None)
+    ap.add_argument("--spread", action="store_true", help="only print each recording's event_spread")
     ap.add_argument("--only", default="", help="only the rows whose label holds one of these (a,b)")
     args = ap.parse_args()
     torch.set_num_threads(2)
     model, _ = load_checkpoint(args.model)
     print(f"{platform.processor() or platform.machine()}, torch {torch.__version__}")
+    if args.spread:
+        real = real_data_dir()
+        recs = [(s.file + (f", windows of {we}" if we else ""), real / s.file, s.unroll, we)
+                for s in SAMPLES for we in {s.window_events, 8000 if s.face_box else s.window_events}
+                if real is not None and (real / s.file).is_file()]
+        spreads(recs + [(p.name, p, 10, None) for p in args.scenes])
+        return
     variants = [v for v in candidates(args.face_mask)
                 if v.config is None or not args.only or any(k in v.label for k in args.only.split(","))]
     sets: list[tuple[str, dict]] = []
