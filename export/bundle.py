@@ -24,8 +24,7 @@ from export.onnx_export import ExportedPart, TensorSpec, conv_macs, export_parts
 from runtime.bundle import MANIFEST, MIDDLE_MODEL, WATERMARK_FILE, write_manifest
 from runtime.choices import WireCodec
 from runtime.device.blocks import BlockSpec
-from runtime.device.face_detect import DEFAULT_DIR as DETECTOR_GRAPHS
-from runtime.device.face_detect import DETECTOR_DIR
+from runtime.device.face_detect import DETECTOR_DIR, graphs_dir
 from runtime.device.face_detect import NETS as DETECTOR_NETS
 from runtime.device.face_mask import FACE_MASK_FILE
 from runtime.device.face_mask import model_path as face_mask_path
@@ -178,7 +177,7 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
                                                         mask_model=FACE_MASK_FILE))
     detector = None  # the face detector's graphs likewise, in their folder
     if blocks.sensor_filter is not None and blocks.sensor_filter.mask in ("detector", "people"):
-        detector = Path(blocks.sensor_filter.detect_model or DETECTOR_GRAPHS)
+        detector = graphs_dir(blocks.sensor_filter.detect_model)
         missing = [n for n in DETECTOR_NETS if not (detector / f"{n}.onnx").is_file()]
         if missing:
             raise EvtoolError(f"face detector graphs {', '.join(missing)} not found in {detector}")

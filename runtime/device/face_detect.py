@@ -38,6 +38,11 @@ FACTOR = 0.709
 MIN_FACE = 20
 
 
+def graphs_dir(detect_model: str | Path) -> Path:
+    """The detector's folder a filter setting names (``""``: the shipped models/face-detector)."""
+    return Path(detect_model) if str(detect_model) else DEFAULT_DIR
+
+
 def _session(path: Path, threads: int):  # noqa: ANN202 (onnxruntime's type)
     import onnxruntime as ort
 
@@ -112,7 +117,7 @@ class FaceDetector:
     def __init__(self, folder: str | Path = "", min_face: int = MIN_FACE,
                  thresholds: tuple[float, float, float] = THRESHOLDS, factor: float = FACTOR,
                  threads: int = 1) -> None:
-        folder = Path(folder) if str(folder) else DEFAULT_DIR
+        folder = graphs_dir(folder)
         if min_face < 12:
             raise EvtoolError(f"the face detector's smallest face is 12 pixels, got min_face={min_face}")
         if not all(0.0 < t < 1.0 for t in thresholds) or not 0.0 < factor < 1.0:

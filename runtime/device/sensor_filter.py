@@ -42,9 +42,12 @@ its parameters are options.
 **Where the filter acts** (``mask``): ``events`` (default) is each variant's own mask from
 event density (above); ``faces`` replaces it, for every variant but ``no-blend``, by the
 learned face mask of :mod:`runtime.device.face_mask` (an onnxruntime model, ``mask_model``; the
-shipped one when empty), thresholded at ``mask_threshold`` and dilated by ``mask_dilate``.
-Event-density masks select the room about as often as faces (docs/privacy.md): the filter
-then blurs both.
+shipped one when empty), thresholded at ``mask_threshold`` and dilated by ``mask_dilate``;
+``detector`` by the boxes of :mod:`runtime.device.face_detect` (MTCNN, trained on real faces,
+on the block's integrated events; ``detect_*``); ``people`` (what :func:`default_filter` uses)
+by those boxes and, under a still camera (:func:`event_spread`), the density mask dilated by
+``mover_dilate`` (:func:`still_camera_movers`). Under a moving camera event-density masks
+select the room about as often as faces (docs/privacy.md): the filter then blurs both.
 
 Non-finite input (NaN, inf) is refused with an EvtoolError; sensors up to 65534 x 32767.
 

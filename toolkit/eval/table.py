@@ -51,8 +51,8 @@ import numpy as np
 import yaml
 
 from runtime.device.blocks import BlockSpec
-from runtime.device.face_detect import DEFAULT_DIR as DETECTOR_GRAPHS
 from runtime.device.face_detect import NETS as DETECTOR_NETS
+from runtime.device.face_detect import graphs_dir
 from runtime.device.face_mask import model_path as face_mask_path
 from runtime.errors import EvtoolError
 from runtime.server.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE, DEFAULT_MIN_INLIERS, MapInfo
@@ -374,7 +374,7 @@ class TableRunner:
             if filt is not None and filt.mask == "faces":
                 mask_key = _file_digest(face_mask_path(filt.mask_model))
             elif filt is not None and filt.mask in ("detector", "people"):
-                graphs = Path(filt.detect_model) if filt.detect_model else DETECTOR_GRAPHS
+                graphs = graphs_dir(filt.detect_model)
                 mask_key = _digest(*(_file_digest(graphs / f"{n}.onnx") for n in DETECTOR_NETS))
             # a representation ignores the block settings' filter and watermark: keyed by name
             ref_key = _digest("events", scene_key, source_key, ref_step.to_manifest(),
