@@ -11,6 +11,11 @@ python model when it drops an idle sequence). Tensor names, datatypes and shapes
 The same file serves ``middle_block`` (no sequence batcher): block mode, the windows of a block
 stacked in one request, as ``evtool serve`` does without a ``sequence_id``.
 
+A request parameter ``sequence_index`` (the window's position, as ``evtool serve`` takes it)
+makes a window idempotent: the same index with the same bytes again (resent after its answer
+was lost) gets the stored answer, any other index than the next is refused with a request to
+restart; without it every window advances the state.
+
 Settings come from the config's ``parameters``: ``max_sequences``, ``idle_timeout_s``,
 ``threads``, ``max_block``. A window for a sequence it does not hold is an error whose message asks for
 ``sequence_start`` (the device restarts its block, as after HTTP 409 from ``evtool serve``).
@@ -18,6 +23,7 @@ Settings come from the config's ``parameters``: ``max_sequences``, ``idle_timeou
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from collections import OrderedDict
@@ -52,19 +58,36 @@ class TritonPythonModel:
         # the batch axis is symbolic in the graph: one sequence's state has batch 1
         self.zero = {i.name: np.zeros([d if isinstance(d, int) else 1 for d in i.shape], _NP[i.type])
                      for i in self.sess.get_inputs() if i.name.startswith("state_in.")}
-        self.states: OrderedDict[Any, tuple[dict[str, np.ndarray], float]] = OrderedDict()
+        # per sequence: state, last use, windows applied, the last window's digest and answer
+        self.states: OrderedDict[Any, tuple[Any, ...]] = OrderedDict()
 
     def _key(self, value: Any) -> Any:
         return value.decode() if isinstance(value, bytes) else int(value)
 
-    def _window(self, x: np.ndarray, key: Any, start: bool, end: bool) -> np.ndarray:
+    def _window(self, x: np.ndarray, key: Any, start: bool, end: bool, index: int | None) -> np.ndarray:
         now = time.monotonic()
-        for k in [k for k, (_, used) in self.states.items() if now - used > self.idle_s]:
+        for k in [k for k, (_, used, *_) in self.states.items() if now - used > self.idle_s]:
             del self.states[k]
+        digest = hashlib.blake2b(np.ascontiguousarray(x).data, digest_size=16).digest()
+        held = self.states.get(key)
+        if index is not None and held is not None:
+            _, _, windows, last_digest, last_out = held
+            if start and index == 0 and windows == 1 and last_digest == digest:
+                self.states[key] = (held[0], now, *held[2:])  # the first window again
+                return last_out
+            if not start and index == windows - 1:
+                if last_digest != digest:
+                    raise ValueError(f"window {index} of sequence {key!r} was already applied with "
+                                     "other data; restart it with sequence_start")
+                self.states[key] = (held[0], now, *held[2:])
+                return last_out
+            if not start and index != windows:
+                raise ValueError(f"window {index} of sequence {key!r} is out of order (expected "
+                                 f"{windows}); restart it with sequence_start")
         if start:
-            states = self.zero
-        elif key in self.states:
-            states = self.states[key][0]
+            states, windows = self.zero, 0
+        elif held is not None:
+            states, windows = held[0], held[2]
         else:
             raise ValueError(f"sequence {key!r} is unknown (never started, expired after "
                              f"{self.idle_s:g} s idle, evicted, or the server restarted); restart "
@@ -76,7 +99,8 @@ class TritonPythonModel:
             self.states.pop(key, None)
         else:
             self.states[key] = ({f"state_in.{n[len('state_out.'):]}": v for n, v in res.items()
-                                 if n.startswith("state_out.")}, now)
+                                 if n.startswith("state_out.")}, now, windows + 1, digest,
+                                res["middle_out"])
             self.states.move_to_end(key)
             while len(self.states) > self.max_sequences:
                 self.states.popitem(last=False)
@@ -120,8 +144,12 @@ class TritonPythonModel:
                 start = pb.get_input_tensor_by_name(request, "START").as_numpy().reshape(-1)
                 end = pb.get_input_tensor_by_name(request, "END").as_numpy().reshape(-1)
                 corr = pb.get_input_tensor_by_name(request, "CORRID").as_numpy().reshape(-1)
-                outs = [self._window(x[b:b + 1], self._key(corr[b]), bool(start[b]), bool(end[b]))
-                        for b in range(x.shape[0])]
+                index = json.loads(request.parameters() or "{}").get("sequence_index")
+                if index is not None and (type(index) is not int or index < 0 or x.shape[0] != 1):
+                    raise ValueError("parameter sequence_index must be a non-negative integer, "
+                                     "for one window")
+                outs = [self._window(x[b:b + 1], self._key(corr[b]), bool(start[b]), bool(end[b]),
+                                     index) for b in range(x.shape[0])]
                 responses.append(pb.InferenceResponse([pb.Tensor("middle_out", np.concatenate(outs))]))
             except Exception as e:  # one bad request never takes the others down
                 responses.append(pb.InferenceResponse(error=pb.TritonError(str(e))))

@@ -77,6 +77,7 @@ def encode(header: dict[str, Any], tensors: list[Tensor], key: str) -> tuple[byt
 
 
 MAX_ELEMENTS = 1 << 31  # per tensor; larger shapes are refused before any allocation
+MAX_DIMS = 16  # numpy holds at most 64; no model here takes more than 5
 
 
 def _no_constants(name: str) -> Any:
@@ -96,32 +97,37 @@ def parse_json(data: bytes, what: str = "request header") -> Any:
 def _shape(name: str, shape: Any) -> tuple[list[int], int]:
     if not isinstance(shape, list) or not all(type(d) is int and d >= 0 for d in shape):
         raise ProtocolError(f"tensor {name}: shape must be a list of non-negative integers")
+    if len(shape) > MAX_DIMS:
+        raise ProtocolError(f"tensor {name}: shape has {len(shape)} dimensions, at most {MAX_DIMS}")
     count = math.prod(shape)  # Python ints: no overflow
     if count > MAX_ELEMENTS:
         raise ProtocolError(f"tensor {name}: shape {shape} has more than {MAX_ELEMENTS} elements")
+    if any(d > MAX_ELEMENTS for d in shape):  # [10**20, 0] holds no element but no array has it
+        raise ProtocolError(f"tensor {name}: shape {shape[:MAX_DIMS]} has a dimension above "
+                            f"{MAX_ELEMENTS}")
     return shape, count
 
 
 def _json_data(name: str, data: Any, dt: np.dtype[Any], shape: list[int], count: int) -> np.ndarray:
     """``data`` (flat or nested, row-major) as ``dt``, refusing values ``dt`` cannot hold."""
     try:
+        raw = np.asarray(data)  # JSON numbers only: "1" or [1, "2"] is not a number
+        allowed = "b" if dt.kind == "b" else "iu" if dt.kind in "iu" else "iuf"
+        if raw.size and raw.dtype.kind not in allowed:
+            what = "true/false" if dt.kind == "b" else "numbers"
+            raise ProtocolError(f"tensor {name}: 'data' must be {what} of its datatype {dt.name}")
         if dt.kind == "f":
-            arr = np.asarray(data, dtype=np.float64)
+            arr = raw.astype(np.float64)
             if not np.isfinite(arr).all():
                 raise ProtocolError(f"tensor {name}: 'data' holds non-finite values")
             if arr.size and np.abs(arr).max() > np.finfo(dt).max:
                 raise ProtocolError(f"tensor {name}: 'data' exceeds the range of {dt.name}")
-        elif dt.kind == "b":
-            arr = np.asarray(data)
-            if arr.size and arr.dtype != np.bool_:
-                raise ProtocolError(f"tensor {name}: BOOL 'data' must be true/false")
         else:
-            arr = np.asarray(data)
-            if arr.size and arr.dtype.kind not in "iu":
-                raise ProtocolError(f"tensor {name}: {dt.name} 'data' must be integers")
-            info = np.iinfo(dt)
-            if arr.size and (arr.min() < info.min or arr.max() > info.max):
-                raise ProtocolError(f"tensor {name}: 'data' exceeds the range of {dt.name}")
+            arr = raw
+            if dt.kind in "iu":
+                info = np.iinfo(dt)
+                if arr.size and (arr.min() < info.min or arr.max() > info.max):
+                    raise ProtocolError(f"tensor {name}: 'data' exceeds the range of {dt.name}")
     except ProtocolError:
         raise
     except (ValueError, TypeError, OverflowError):

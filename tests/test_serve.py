@@ -380,7 +380,7 @@ def test_hostile_requests_are_4xx_and_leave_the_sequence_untouched(setup: dict) 
     shape = srv.tensors("middle")["inputs"][0]["shape"]
     w0, w1 = _wire(shape, seed=1), _wire(shape, seed=2)
     seq = {"sequence_id": 4242}
-    status, first = _post(url, {"parameters": {**seq, "sequence_start": True},
+    status, first = _post(url, {"parameters": {**seq, "sequence_start": True, "sequence_index": 0},
                                 "inputs": [_entry(w0)]}, w0.tobytes())
     assert status == 200, first
     nan = w0.copy()
@@ -429,6 +429,29 @@ def test_hostile_requests_are_4xx_and_leave_the_sequence_untouched(setup: dict) 
          "'id'"),
         ("input parameters a list", {"inputs": [{**_entry(w1), "parameters": [1]}]}, w1.tobytes(), 400,
          "parameters"),
+        # issue 42: lax parsing and 500s
+        ("data as strings", {"inputs": [{**one, "data": ["1"]}]}, b"", 400, "numbers"),
+        ("data mixing strings", {"inputs": [{**one, "shape": [2], "data": [1, "2"]}]}, b"", 400,
+         "numbers"),
+        ("bools for FP16", {"inputs": [{**one, "data": [True]}]}, b"", 400, "numbers"),
+        ("17 dimensions", {"inputs": [{**one, "shape": [1] * 17, "data": [1]}]}, b"", 400, "dimensions"),
+        ("70 dimensions, binary", {"inputs": [{**one, "shape": [1] * 70,
+                                                "parameters": {"binary_data_size": 2}}]}, b"\0\0", 400,
+         "dimensions"),
+        ("a huge dimension and a 0", {"inputs": [{**one, "shape": [10 ** 20, 0],
+                                                  "parameters": {"binary_data_size": 0}}]}, b"", 400,
+         "dimension"),
+        ("block_outputs bad, stream", {"parameters": {**seq, "block_outputs": "some"},
+                                       "inputs": [_entry(w1)]}, w1.tobytes(), 400, "block_outputs"),
+        ("sequence_index a string", {"parameters": {**seq, "sequence_index": "1"},
+                                     "inputs": [_entry(w1)]}, w1.tobytes(), 400, "sequence_index"),
+        ("sequence_index ahead", {"parameters": {**seq, "sequence_index": 5},
+                                  "inputs": [_entry(w1)]}, w1.tobytes(), 409, "out of order"),
+        ("sequence_index 0 replayed with other data", {"parameters": {**seq, "sequence_index": 0},
+                                                       "inputs": [_entry(w1)]}, w1.tobytes(), 409,
+         "other data"),
+        ("sequence_start without an id", {"parameters": {"sequence_start": True},
+                                          "inputs": [_entry(w1)]}, w1.tobytes(), 400, "sequence_id"),
     ]
     for name, head, blob, want, word in probes:
         status, payload = _post(url, head, blob)
@@ -664,3 +687,143 @@ def test_the_json_worker_process_dies_with_the_server(setup: dict, how: str) -> 
             break
         time.sleep(0.1)
     assert not any(Path(f"/proc/{p}").exists() for p in workers)
+
+
+# ---- issue 42: correct or nothing, and one token cannot stall another
+
+
+def test_start_and_end_on_a_live_id_ends_the_old_sequence(setup: dict) -> None:  # type: ignore[type-arg]
+    client = KServeClient(setup["url"], TOKEN)
+    shape = load_bundle(setup["srv"]).tensors("middle")["inputs"][0]["shape"]
+    w = _wire(shape, seed=8)
+    client.infer("middle", {"front_out": w}, {"sequence_id": 5150, "sequence_start": True})
+    client.infer("middle", {"front_out": w}, {"sequence_id": 5150, "sequence_start": True,
+                                              "sequence_end": True})
+    with pytest.raises(ServerError) as e:  # the one-window sequence replaced and ended the old one
+        client.infer("middle", {"front_out": w}, {"sequence_id": 5150})
+    assert e.value.status == 409
+
+
+def test_content_length_with_transfer_encoding_is_refused(setup: dict) -> None:  # type: ignore[type-arg]
+    port = setup["port"]
+    body = b'{"inputs": []}'
+    chunked = f"{len(body):x}\r\n".encode() + body + b"\r\n0\r\n\r\n"
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
+        s.sendall(b"POST /v2/models/middle/infer HTTP/1.1\r\nHost: x\r\n"
+                  b"Authorization: Bearer " + TOKEN.encode() + b"\r\n"
+                  b"Content-Length: " + str(len(chunked)).encode() + b"\r\n"
+                  b"Transfer-Encoding: chunked\r\n\r\n" + chunked)
+        answer = s.recv(65536)
+    assert answer.startswith(b"HTTP/1.1 400"), answer[:200]
+
+
+def test_a_lost_answer_is_answered_again_not_applied_twice(setup: dict,  # type: ignore[type-arg]
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    """A proxy drops the third answer after the server applied its window: the client resends
+    the window, and the server answers it again instead of advancing the state twice."""
+    import http.client
+
+    client = KServeClient(setup["url"], TOKEN, backoff_s=0.01)
+    middle = StreamMiddle(client)
+    shape = load_bundle(setup["srv"]).tensors("middle")["inputs"][0]["shape"]
+    wires = [_wire(shape, seed=20 + t) for t in range(5)]
+    real = http.client.HTTPConnection.getresponse
+    calls = [0]
+
+    def lossy(conn: http.client.HTTPConnection) -> http.client.HTTPResponse:
+        resp = real(conn)
+        calls[0] += 1
+        if calls[0] == 3:
+            resp.read()  # the server answered; the answer never reaches the client
+            raise ConnectionResetError("answer lost in transit")
+        return resp
+
+    monkeypatch.setattr(http.client.HTTPConnection, "getresponse", lossy)
+    outs = middle.run_block(wires, True)
+    monkeypatch.undo()
+    assert calls[0] == 6 and middle.restarts == 0  # 5 windows, one sent twice
+    expect = LocalMiddle(load_bundle(setup["srv"])).run_block(wires, True)
+    for got, ref in zip(outs, expect, strict=True):
+        np.testing.assert_array_equal(got, ref)
+
+
+def test_client_rechecks_the_export_when_it_reconnects(setup: dict) -> None:  # type: ignore[type-arg]
+    """The server dies mid-run and comes back on another export: both transports stop with an
+    error instead of writing images of the wrong network."""
+    from runtime.device.client import check_server
+    from runtime.errors import EvtoolError
+
+    tmp = setup["tmp"]
+    _, srv2 = export_bundles(setup["model"], tmp / "dev-other", tmp / "srv-other",
+                             ExportSettings(width=W, height=H, codec="fp16", blocks=BlockSpec(unroll=4)),
+                             watermark=setup["wm"])
+    dev = load_bundle(setup["dev"])
+    shape = dev.tensors("front")["outputs"][0]["shape"]
+    wires = [_wire(shape, seed=30 + t) for t in range(3)]
+    port = _free_port()
+    proc = _start(setup["srv"], port)
+    clients = [KServeClient(f"http://127.0.0.1:{port}", TOKEN, retries=8, backoff_s=0.2) for _ in range(2)]
+    for c in clients:
+        check_server(c, dev)
+    stream, block = StreamMiddle(clients[0]), BlockMiddle(clients[1])
+    stream.run_block(wires, True)
+    block.run_block(wires, True)
+    proc.terminate()
+    proc.wait(10)
+    proc = _start(srv2, port)
+    try:
+        for middle in (stream, block):
+            with pytest.raises(EvtoolError, match="not exported together"):
+                middle.run_block(wires, True)
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def _slow_post(port: int, token: str, length: int = 100_000) -> socket.socket:
+    """A request head and one byte of a ``length``-byte body (the rest never comes quickly)."""
+    s = socket.create_connection(("127.0.0.1", port), timeout=30)
+    s.sendall(b"POST /v2/models/middle/infer HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer "
+              + token.encode() + f"\r\nContent-Length: {length}\r\n\r\n{{".encode())
+    return s
+
+
+def test_a_token_sending_slow_bodies_does_not_stall_another(setup: dict) -> None:  # type: ignore[type-arg]
+    other = "other-token-0123456789abcdef"
+    port = _free_port()
+    proc = _start(setup["srv"], port, "--token", other, "--max-pending", "8",
+                  "--max-pending-per-token", "4", "--body-timeout", "3")
+    shape = load_bundle(setup["srv"]).tensors("middle")["inputs"][0]["shape"]
+    w = _wire(shape, seed=9)
+    slow: list[socket.socket] = []
+    try:
+        t_sent = time.perf_counter()
+        slow = [_slow_post(port, TOKEN) for _ in range(8)]  # as many as the server admits at once
+        time.sleep(0.5)
+        t0 = time.perf_counter()
+        with KServeClient(f"http://127.0.0.1:{port}", other, retries=0) as b:
+            b.infer("middle", {"front_out": w})  # token B is served while A's bodies trickle in
+        assert time.perf_counter() - t0 < 2.0
+        answers = []
+        for s in slow:  # 4 refused at once (A's share), 4 cut off by the whole-body deadline
+            s.settimeout(0.5)
+            while time.perf_counter() - t_sent < 20:
+                try:
+                    data = s.recv(4096)
+                except TimeoutError:
+                    try:
+                        s.sendall(b" ")  # a byte now and then never extends the deadline
+                    except OSError:
+                        pass
+                    continue
+                answers.append((data.split(b" ", 2)[1] if data else b"closed",
+                                time.perf_counter() - t_sent))
+                break
+        codes = sorted(a for a, _ in answers)
+        assert codes == [b"408"] * 4 + [b"503"] * 4, answers
+        assert max(dt for _, dt in answers) < 6.0
+    finally:
+        for s in slow:
+            s.close()
+        proc.terminate()
+        proc.wait(10)

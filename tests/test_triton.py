@@ -132,6 +132,35 @@ def test_interleaved_sequences_and_a_lost_one(triton: dict) -> None:  # type: ig
         np.testing.assert_array_equal(x, ref)
 
 
+def test_a_lost_answer_is_answered_again_not_applied_twice(triton: dict,  # type: ignore[type-arg]
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    """The python-backend middle takes sequence_index as evtool serve does (issue 42)."""
+    import http.client
+
+    srv = load_bundle(triton["srv"])
+    shape = srv.tensors("middle")["inputs"][0]["shape"]
+    rng = np.random.default_rng(5)
+    wires = [np.abs(rng.normal(0, 1, shape)).astype(np.float16) for _ in range(4)]
+    middle = StreamMiddle(KServeClient(triton["url"], backoff_s=0.01))
+    real = http.client.HTTPConnection.getresponse
+    calls = [0]
+
+    def lossy(conn: http.client.HTTPConnection) -> http.client.HTTPResponse:
+        resp = real(conn)
+        calls[0] += 1
+        if calls[0] == 2:
+            resp.read()
+            raise ConnectionResetError("answer lost in transit")
+        return resp
+
+    monkeypatch.setattr(http.client.HTTPConnection, "getresponse", lossy)
+    got = middle.run_block(wires, True)
+    monkeypatch.undo()
+    assert calls[0] == 5 and middle.restarts == 0
+    for x, ref in zip(got, LocalMiddle(srv).run_block(wires, True), strict=True):
+        np.testing.assert_array_equal(x, ref)
+
+
 def test_the_device_checks_it_is_the_same_export(triton: dict) -> None:  # type: ignore[type-arg]
     from runtime.device.client import check_server
     from runtime.errors import EvtoolError

@@ -383,11 +383,17 @@ def serve(
         "--idle-timeout", help="Seconds before an idle sequence is dropped (default 60).")] = None,
     max_pending: Annotated[int | None, typer.Option(
         "--max-pending", min=1, help="Infer requests admitted at once; beyond: 503 (default 64).")] = None,
+    max_pending_per_token: Annotated[int | None, typer.Option(
+        "--max-pending-per-token", min=1, help="Infer requests one token may have in progress; "
+        "beyond: 503, other tokens still served (default 16).")] = None,
     max_connections: Annotated[int | None, typer.Option(
         "--max-connections", min=1, help="Open connections (default 256).")] = None,
     header_timeout: Annotated[float | None, typer.Option(
         "--header-timeout", min=0.1, help="Seconds a connection has to send a request head "
         "(default 10).")] = None,
+    body_timeout: Annotated[float | None, typer.Option(
+        "--body-timeout", min=0.1, help="Seconds a request has to send its whole body after its "
+        "head; beyond: 408 (default 30).")] = None,
     ssl_certfile: Annotated[Path | None, typer.Option(
         "--ssl-certfile", help="TLS certificate (PEM).")] = None,
     ssl_keyfile: Annotated[Path | None, typer.Option("--ssl-keyfile", help="TLS private key (PEM).")] = None,
@@ -399,7 +405,8 @@ def serve(
     limits = ServingLimits(**_given(
         max_sequences=max_sequences, idle_timeout_s=idle_timeout, workers=workers,
         max_batch=max_batch, max_pending=max_pending, max_connections=max_connections,
-        header_timeout_s=header_timeout,
+        max_pending_per_token=max_pending_per_token, header_timeout_s=header_timeout,
+        body_timeout_s=body_timeout,
         max_state_bytes=None if max_state_mb is None else int(max_state_mb * 1e6)))
     run(server_bundle, host=host, port=port, tokens=_tokens(token, token_file), threads=threads,
         limits=limits, ssl_certfile=ssl_certfile, ssl_keyfile=ssl_keyfile)

@@ -19,6 +19,7 @@ import os
 import ssl
 import time
 import uuid
+from collections.abc import Callable
 from typing import Any
 from urllib.parse import urlparse
 
@@ -26,7 +27,7 @@ import numpy as np
 
 from runtime.bundle import MIDDLE_MODEL, Bundle
 from runtime.errors import EvtoolError
-from runtime.kserve import HEADER, Tensor, decode, encode
+from runtime.kserve import HEADER, ProtocolError, Tensor, decode, encode
 
 log = logging.getLogger("evtool.client")
 
@@ -43,15 +44,24 @@ class KServeClient:
                  retries: int = 4, backoff_s: float = 0.25, ca_file: str | None = None) -> None:
         """``ca_file``: certificate(s) to trust for ``https`` (a self-signed server's PEM);
         default: the ``EVTOOL_CA_FILE`` variable, else the system's trust store."""
-        u = urlparse(url)
+        try:
+            u = urlparse(url)
+            port = u.port  # a ValueError for port 99999 or a non-number
+        except ValueError as e:
+            raise EvtoolError(f"server URL {url[:200]!r} is not valid ({e})") from None
         if u.scheme not in ("http", "https") or not u.hostname:
-            raise EvtoolError(f"server URL must look like http://host:port, got {url!r}")
+            raise EvtoolError(f"server URL must look like http://host:port, got {url[:200]!r}")
         self.scheme, self.host = u.scheme, u.hostname
-        self.port = u.port or (443 if u.scheme == "https" else 80)
+        self.port = port or (443 if u.scheme == "https" else 80)
         self.token = token
         self.timeout_s, self.retries, self.backoff_s = timeout_s, retries, backoff_s
         self.ca_file = ca_file or os.environ.get("EVTOOL_CA_FILE") or None
         self._conn: http.client.HTTPConnection | None = None
+        # called on every new connection after the first (the server may have restarted, on
+        # another export: :func:`check_server` is the usual hook); its own requests reuse it
+        self.on_reconnect: Callable[[], None] | None = None
+        self.connections = 0
+        self._in_hook = False
         self.bytes_sent = 0
         self.bytes_received = 0
 
@@ -71,6 +81,15 @@ class KServeClient:
 
     def _connection(self) -> http.client.HTTPConnection:
         if self._conn is None:
+            self.connections += 1
+            if self.connections > 1 and self.on_reconnect is not None and not self._in_hook:
+                self._in_hook = True
+                try:  # before the request that needed the new connection is sent
+                    self.on_reconnect()
+                finally:
+                    self._in_hook = False
+                if self._conn is not None:
+                    return self._conn
             if self.scheme == "https":
                 ctx = ssl.create_default_context(cafile=self.ca_file)  # verifies host and chain
                 self._conn = http.client.HTTPSConnection(self.host, self.port, timeout=self.timeout_s,
@@ -106,9 +125,16 @@ class KServeClient:
 
     def _json(self, method: str, path: str) -> dict[str, Any]:
         status, _, data = self.request(method, path)
-        payload = json.loads(data or b"{}")
+        try:
+            payload = json.loads(data or b"{}")
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            payload = None
+        if not isinstance(payload, dict):
+            what = data[:120].decode(errors="replace")
+            raise ServerError(status, f"not a KServe v2 answer ({what!r}); is this an evtool or "
+                                      "Triton server?")
         if status >= 400:
-            raise ServerError(status, payload.get("error", data.decode(errors="replace")))
+            raise ServerError(status, str(payload.get("error", data[:200].decode(errors="replace"))))
         return payload
 
     def ready(self) -> bool:
@@ -151,13 +177,18 @@ class KServeClient:
                 msg = data[:200].decode(errors="replace")
             raise ServerError(status, msg)
         hl = hdrs.get(HEADER.lower())
-        head, tensors = decode(data, int(hl) if hl is not None else None, "outputs")
+        try:
+            head, tensors = decode(data, int(hl) if hl is not None else None, "outputs")
+        except (ProtocolError, ValueError) as e:
+            raise ServerError(status, f"not a KServe v2 answer ({e})") from None
         return {t.name: t.array for t in tensors}, head.get("parameters") or {}
 
 
 def check_server(client: KServeClient, device: Bundle) -> None:
     """Refuse a server that serves another export's middle than ``device`` was exported with
-    (its model metadata carries the export id; the device's manifest is hash-checked)."""
+    (its model metadata carries the export id; the device's manifest is hash-checked), now and
+    on every later connection: a server restarted on another export is refused too, before
+    any window goes to it."""
     meta = client.model_metadata(device.model_name)
     theirs = (meta.get("parameters") or {}).get("export_id")
     if theirs is None:  # Triton: the model configuration's parameters carry it
@@ -167,6 +198,7 @@ def check_server(client: KServeClient, device: Bundle) -> None:
         raise EvtoolError(f"the server at {client.host}:{client.port} serves export {theirs!r}, the "
                           f"device bundle {device.root} is export {device.manifest.get('export_id')!r}: "
                           "they were not exported together")
+    client.on_reconnect = lambda: check_server(client, device)
 
 
 def lost_sequence(e: ServerError) -> bool:
@@ -190,9 +222,11 @@ class StreamMiddle:
             outs = []
             try:
                 for t, w in enumerate(wires):
+                    # sequence_index: a window resent after its answer was lost is answered
+                    # again, not applied twice
                     o, _ = self.client.infer(self.model, {"front_out": w}, {
                         "sequence_id": seq, "sequence_start": t == 0,
-                        "sequence_end": t == len(wires) - 1})
+                        "sequence_end": t == len(wires) - 1, "sequence_index": t})
                     outs.append(o["middle_out"])
                 return outs if every_window else outs[-1:]
             except ServerError as e:

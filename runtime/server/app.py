@@ -44,6 +44,7 @@ results are bitwise those of unbatched runs.
 # no `from __future__ import annotations`: FastAPI resolves the endpoints' annotations
 # (Request) at definition time, inside create_app
 import asyncio
+import hashlib
 import hmac
 import logging
 import os
@@ -125,9 +126,31 @@ def sequence_key(seq_id: Any) -> tuple[str, Any] | None:
 
 @dataclass
 class _Sequence:
+    """A live stream sequence: its recurrent state, and the last window's index, input digest
+    and answer (a repeated window, e.g. resent after a response was lost, gets that answer
+    again instead of advancing the state twice)."""
+
     states: dict[str, np.ndarray]
     last_used: float
     lock: threading.Lock = field(default_factory=threading.Lock)
+    windows: int = 0  # windows applied so far; the last one's index is windows - 1
+    last_digest: bytes = b""
+    last_out: np.ndarray | None = None
+
+
+def window_digest(x: np.ndarray) -> bytes:
+    """What identifies a window's input: a repeat must carry the same bytes."""
+    return hashlib.blake2b(np.ascontiguousarray(x).data, digest_size=16).digest()
+
+
+def _index(params: dict[str, Any]) -> int | None:
+    """``sequence_index``: the window's position in its sequence (0 for ``sequence_start``)."""
+    v = params.get("sequence_index")
+    if v is None:
+        return None
+    if type(v) is not int or not 0 <= v < 2 ** 63:
+        raise ProtocolError("parameter 'sequence_index' must be a non-negative integer")
+    return v
 
 
 @dataclass
@@ -157,7 +180,10 @@ class MiddleModel:
         self.output = next(t for t in spec["outputs"] if t["name"] == "middle_out")
         self.in_dtype = np.dtype(self.input["dtype"])
         self.limits = limits
-        self.state_bytes = sum(a.nbytes for a in self.part.zero_states().values())
+        # a live sequence holds its recurrent state and its last answer (for a repeated window)
+        answer = int(np.prod([d if isinstance(d, int) else 1 for d in self.output["shape"]]))
+        self.state_bytes = (sum(a.nbytes for a in self.part.zero_states().values())
+                            + answer * np.dtype(self.output["dtype"]).itemsize)
         # per token: the count cap, lowered to what the byte budget holds
         self.max_sequences = max(1, min(limits.max_sequences,
                                         limits.max_state_bytes // max(self.state_bytes, 1)))
@@ -212,6 +238,10 @@ class MiddleModel:
             store.seqs.move_to_end(key)
             return seq
 
+    def _live(self, client: str, key: tuple[str, Any]) -> _Sequence | None:
+        with self._lock:
+            return self._store(client).seqs.get(key)
+
     def _begin(self, client: str, key: tuple[str, Any], seq: _Sequence) -> None:
         with self._lock:
             store = self._store(client)
@@ -263,25 +293,51 @@ class MiddleModel:
         x = inputs["front_out"]
         seq_id = params.get("sequence_id")
         key = sequence_key(seq_id)
+        outputs = params.get("block_outputs", "last")
+        if outputs not in ("last", "all"):
+            raise ProtocolError("parameter 'block_outputs' must be \"last\" or \"all\"")
         if key is None:
-            outputs = params.get("block_outputs", "last")
-            if outputs not in ("last", "all"):
-                raise ProtocolError("parameter 'block_outputs' must be \"last\" or \"all\"")
+            if "sequence_index" in params or params.get("sequence_start") or params.get("sequence_end"):
+                raise ProtocolError("sequence_index, sequence_start and sequence_end need a sequence_id")
             self._check(x, block=True)
             outs = run_middle_block(self.part, (x[t:t + 1] for t in range(x.shape[0])),
                                     outputs == "all", self._window)
             return {"middle_out": np.concatenate(outs)}, {}
         start, end = _flag(params, "sequence_start"), _flag(params, "sequence_end")
+        index = _index(params)
+        if start and index not in (None, 0):
+            raise ProtocolError("sequence_start goes with sequence_index 0")
         self._check(x, block=False)
-        if start:  # the new sequence enters the store only once its first window ran
+        digest = window_digest(x) if index is not None else b""
+        if start:
+            live = self._live(client, key)
+            if live is not None and index == 0:
+                with live.lock:  # the first window again (its answer was lost): the same answer
+                    if live.windows == 1 and live.last_digest == digest and live.last_out is not None:
+                        return {"middle_out": live.last_out}, {"sequence_id": seq_id}
+            # the new sequence enters the store only once its first window ran; a live one
+            # under the same id is replaced (or, with sequence_end, ended)
             seq = _Sequence(self.part.zero_states(), time.monotonic())
             out, seq.states = self._window(x, seq.states)
-            if not end:
+            seq.windows, seq.last_digest, seq.last_out = 1, digest, out
+            if end:
+                self._end(client, key)
+            else:
                 self._begin(client, key, seq)
         else:
             seq = self._held(client, key)
             with seq.lock:
+                if index is not None and index == seq.windows - 1:
+                    if digest != seq.last_digest or seq.last_out is None:
+                        raise ProtocolError(f"window {index} of sequence {seq_id!r} was already "
+                                            "applied with other data; restart the sequence", 409)
+                    return {"middle_out": seq.last_out}, {"sequence_id": seq_id}
+                if index is not None and index != seq.windows:
+                    raise ProtocolError(f"window {index} of sequence {seq_id!r} is out of order "
+                                        f"(the server expects window {seq.windows}); restart the "
+                                        "sequence", 409)
                 out, seq.states = self._window(x, seq.states)
+                seq.windows, seq.last_digest, seq.last_out = seq.windows + 1, digest, out
             if end:
                 self._end(client, key)
         return {"middle_out": out}, {"sequence_id": seq_id}
@@ -419,7 +475,8 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
     pool = ThreadPoolExecutor(limits.workers * max(limits.max_batch, 1), thread_name_prefix="infer")
     parse_pool: list[ProcessPoolExecutor] = []  # started on the first large JSON body
     parse_lock = threading.Lock()
-    busy = {"pending": 0}
+    busy = {"pending": 0}  # admitted infer requests, all tokens
+    per_token: dict[str, int] = {}  # and per token
 
     def parser() -> ProcessPoolExecutor:
         with parse_lock:
@@ -507,7 +564,11 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
         return JSONResponse({"name": name, "ready": ok}, status_code=200 if ok else 503)
 
     async def read_body(request: Request, limit: int) -> bytes:
+        """The whole body within ``body_timeout_s`` of its head (not per piece: a client that
+        trickles one byte at a time is cut off all the same), at most ``limit`` bytes."""
         length = request.headers.get("content-length")
+        if length is not None and "transfer-encoding" in request.headers:
+            raise ProtocolError("a request gives both Content-Length and Transfer-Encoding")
         if length is not None:
             try:
                 n = int(length)
@@ -516,21 +577,22 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
             if n > limit:
                 raise ProtocolError(f"body of {n} bytes exceeds the limit of {limit}", 413)
         chunks, size = [], 0
-        stream = request.stream().__aiter__()
-        while True:
-            try:
-                chunk = await asyncio.wait_for(stream.__anext__(), limits.body_timeout_s)
-            except StopAsyncIteration:
-                break
-            except asyncio.TimeoutError:
-                once("body", "a client sent its body slower than one piece per %g s; such "
-                     "requests get 408", limits.body_timeout_s)
-                raise ProtocolError(f"request body not received within {limits.body_timeout_s:g} s",
-                                    408) from None
-            size += len(chunk)
-            if size > limit:
-                raise ProtocolError(f"body exceeds the limit of {limit} bytes", 413)
-            chunks.append(chunk)
+
+        async def receive() -> None:
+            nonlocal size
+            async for chunk in request.stream():
+                size += len(chunk)
+                if size > limit:
+                    raise ProtocolError(f"body exceeds the limit of {limit} bytes", 413)
+                chunks.append(chunk)
+
+        try:
+            await asyncio.wait_for(receive(), limits.body_timeout_s)
+        except asyncio.TimeoutError:
+            once("body", "a client did not send its whole body within %g s; such requests get 408",
+                 limits.body_timeout_s)
+            raise ProtocolError(f"request body not received within {limits.body_timeout_s:g} s",
+                                408) from None
         return b"".join(chunks)
 
     @app.post("/v2/models/{name}/infer")
@@ -547,7 +609,14 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
             once("pending", "more than %d infer requests at once; the rest get 503",
                  limits.max_pending)
             raise ProtocolError(f"server busy ({limits.max_pending} requests in progress); retry", 503)
+        mine = per_token.get(client, 0)
+        if mine >= limits.max_pending_per_token:
+            once(f"pending:{client}", "a token has %d infer requests in progress; its next ones "
+                 "get 503 (other tokens are still served)", limits.max_pending_per_token)
+            raise ProtocolError(f"this token has {limits.max_pending_per_token} requests in "
+                                "progress; retry", 503)
         busy["pending"] += 1
+        per_token[client] = mine + 1
         try:
             # JSON-only bodies (no binary part) spell each number out: a larger limit
             body = await read_body(request, max_body_bytes if header_length is not None
@@ -557,6 +626,7 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
                 limits.json_offload_bytes)
         finally:
             busy["pending"] -= 1
+            per_token[client] -= 1
         return Response(content=data, media_type=media, headers=headers)
 
     return app

@@ -22,9 +22,11 @@ class ServingLimits:
     # on the CPU provider it measured no faster (bench/serve.py, docs/serve.md)
     max_batch: int = 1
     max_pending: int = 64  # infer requests admitted at once (running or waiting); beyond: 503
+    # and per token: one token (sending slow bodies, say) never takes every admission slot
+    max_pending_per_token: int = 16
     max_connections: int = 256  # open sockets; beyond: closed at once
     header_timeout_s: float = 10.0  # a connection must send a complete request head this fast
-    body_timeout_s: float = 30.0  # and each piece of its body
+    body_timeout_s: float = 30.0  # and its whole body (from the head to the last byte)
     json_offload_bytes: int = 256 << 10  # JSON bodies larger than this are parsed in a process
 
 
