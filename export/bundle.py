@@ -10,6 +10,8 @@ manifest (plus the map later); nothing of the front or rear weights, nothing of 
 from __future__ import annotations
 
 import dataclasses
+import logging
+import os
 import shutil
 import uuid
 from collections.abc import Callable
@@ -30,7 +32,7 @@ from runtime.device.face_mask import FACE_MASK_FILE
 from runtime.device.face_mask import model_path as face_mask_path
 from runtime.device.watermark import check_watermark, save_watermark
 from runtime.errors import EvtoolError
-from runtime.outputs import make_private, prepare_output_dir
+from runtime.outputs import make_private, prepare_output_dir, read_yaml_mapping
 from runtime.server.server_limits import DEFAULT_IDLE_TIMEOUT_S, DEFAULT_MAX_SEQUENCES
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
 from toolkit.models.split import DEFAULT_SPLIT, make_split
@@ -143,6 +145,45 @@ def kserve_inference_service(scene_id: str, export_id: str) -> str:
         '        - "--strict-model-config=false"', "      resources:",
         '        requests: { cpu: "2", memory: 2Gi }', '        limits: { cpu: "4", memory: 4Gi }', ""])
 
+log = logging.getLogger("evtool.export")
+
+
+def _bundle_kind(d: Path) -> str | None:
+    """The kind a directory's bundle manifest says (None: no manifest); a manifest that cannot
+    be read counts as a bundle of unknown kind."""
+    if not (d / MANIFEST).is_file():
+        return None
+    try:
+        return str(read_yaml_mapping(d / MANIFEST, "", "manifest").get("kind", "unknown"))
+    except EvtoolError:
+        return "unknown"
+
+
+def _prepare_bundle_dirs(device_dir: Path, server_dir: Path, scene_id: str, overwrite: bool
+                         ) -> Path | None:
+    """Empty the two bundle directories, refusing (unless ``overwrite``) a directory that is
+    not a bundle of the same kind. A server bundle's ``map/`` (``evtool map`` wrote it) is kept
+    across a re-export of the same scene: returned, moved aside, for the caller to put back."""
+    for d, kind in ((device_dir, "device"), (server_dir, "server")):
+        found = _bundle_kind(d)
+        if found is not None and found != kind and not overwrite:
+            raise EvtoolError(f"{d}: holds a {found} bundle, not a {kind} bundle; choose another "
+                              "directory or pass --overwrite")
+    kept = None
+    old_map = server_dir / "map"
+    if _bundle_kind(server_dir) == "server" and old_map.is_dir():
+        old_scene = read_yaml_mapping(server_dir / MANIFEST, "", "manifest").get("scene_id")
+        if old_scene != scene_id and not overwrite:
+            raise EvtoolError(f"{server_dir}: its map/ is of scene {old_scene!r}, this export is of "
+                              f"{scene_id!r}; choose another directory or pass --overwrite (which "
+                              "deletes the map)")
+        if old_scene == scene_id:
+            kept = server_dir.parent / f".{server_dir.name}.{os.getpid()}.map"
+            os.replace(old_map, kept)
+    for d in (device_dir, server_dir):
+        prepare_output_dir(d, MANIFEST, overwrite=overwrite, what="bundle")
+    return kept
+
 
 def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: str | Path,
                    settings: ExportSettings, *, watermark: np.ndarray | None = None,
@@ -194,8 +235,10 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
         "codec": settings.codec,
         "model": {"arch": "E2VIDRecurrent", **model.cfg.to_dict()},
     }
-    for d in (device_dir, server_dir):
-        prepare_output_dir(d, MANIFEST, overwrite=overwrite, what="bundle")
+    kept_map = _prepare_bundle_dirs(device_dir, server_dir, settings.scene_id, overwrite)
+    if kept_map is not None:  # back at once: a failure below must not lose it
+        os.replace(kept_map, server_dir / "map")
+        log.info("kept the server bundle's map/ (scene %s)", settings.scene_id)
     # device
     device_files = ["front.onnx", "rear.onnx"]
     save_onnx(parts["front"].model, device_dir / "front.onnx")

@@ -9,8 +9,14 @@ voxel / filter settings, the split, every tensor's name, shape and dtype, the wi
 whether the device holds a watermark, the sha256 of every file, and ``manifest_sha256``: the
 sha256 of the canonical (sorted-key JSON) manifest body without that field, so no field can
 change unnoticed. :func:`load_bundle` verifies all of it and refuses a mismatch, a listed
-file that is missing and a file that is not listed (except a server bundle's ``map/``, which
-``evtool map`` adds later and the localizer checks on load).
+file that is missing or outside the bundle (``..``, absolute, through a symbolic link), and a
+file that is not listed (except a server bundle's ``map/``, which ``evtool map`` adds later
+and the localizer checks on load, and the ``__pycache__/`` Triton's stub writes next to a
+listed ``model.py``); the sessions check each graph's tensors against ``tensors``.
+
+The digests are unkeyed: they detect a corrupted or carelessly edited bundle, not a
+deliberate forgery (whoever can write the files can rewrite the manifest and its digest).
+Keep bundles where only their owner can write (``export`` makes the device's files 0600).
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 import numpy as np
@@ -98,12 +104,37 @@ def manifest_digest(manifest: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
-def _present(root: Path, kind: str) -> set[str]:
+def _present(root: Path, kind: str, listed: set[str] | None = None) -> set[str]:
+    """Every file under ``root`` but the manifest, a later directory (a server's ``map/``) and
+    the ``__pycache__/`` that Triton's Python stub writes next to a listed ``model.py``."""
     later = LATER.get(kind, ())
-    return {p.relative_to(root).as_posix() for p in root.rglob("*")
-            if (p.is_file() or p.is_symlink()) and p.name != MANIFEST
-            and p.relative_to(root).parts[0] not in later
-            and "__pycache__" not in p.relative_to(root).parts}  # Triton's stub compiles model.py
+    stubs = {Path(n).parent for n in (listed or ()) if Path(n).name == "model.py"}
+    out = set()
+    for p in root.rglob("*"):
+        rel = p.relative_to(root)
+        if not (p.is_file() or p.is_symlink()) or rel.as_posix() == MANIFEST or rel.parts[0] in later:
+            continue
+        if (len(rel.parts) >= 2 and rel.parts[-2] == "__pycache__" and rel.suffix == ".pyc"
+                and rel.parent.parent in stubs):
+            continue
+        out.add(rel.as_posix())
+    return out
+
+
+def _inside(root: Path, name: object) -> bool:
+    """A ``files:`` entry names a regular file inside the bundle: relative, no ``..``, no
+    symbolic link on the way (a manifest must not make evtool read or hash other files)."""
+    if not isinstance(name, str) or not name or "\\" in name:
+        return False
+    rel = PurePosixPath(name)
+    if rel.is_absolute() or ".." in rel.parts or "." in rel.parts:
+        return False
+    p = root
+    for part in rel.parts:
+        p = p / part
+        if p.is_symlink():
+            return False
+    return True
 
 
 def write_manifest(root: Path, manifest: dict[str, Any]) -> Path:
@@ -114,7 +145,7 @@ def write_manifest(root: Path, manifest: dict[str, Any]) -> Path:
         if not p.is_file():
             raise EvtoolError(f"{root}: bundle file {name} is missing")
         files[name] = sha256_file(p)
-    extra = _present(root, str(manifest["kind"])) - set(files)
+    extra = _present(root, str(manifest["kind"]), set(files)) - set(files)
     if extra:
         raise EvtoolError(f"{root}: files not in the bundle's manifest: {', '.join(sorted(extra))}")
     out = dict(manifest, files=files, format_version=FORMAT_VERSION)
@@ -144,9 +175,13 @@ def load_bundle(root: str | Path, *, kind: str | None = None) -> Bundle:
     files = manifest["files"]
     if not isinstance(files, dict):
         raise EvtoolError(f"{mpath}: 'files' must map names to sha256")
-    extra = _present(root, str(manifest["kind"])) - set(files)
+    outside = [str(n)[:80] for n in files if not _inside(root, n)]
+    if outside:
+        raise EvtoolError(f"{mpath}: 'files' names {outside[0]!r}, not a file inside the bundle "
+                          "(a bundle lists only its own files)")
+    extra = _present(root, str(manifest["kind"]), set(files)) - set(files)
     if extra:
-        raise EvtoolError(f"{root}: files not listed in the manifest: {', '.join(sorted(extra))} "
+        raise EvtoolError(f"{root}: files not listed in the manifest: {', '.join(sorted(extra)[:8])} "
                           "(a bundle is used only as exported)")
     if manifest.get("watermark") and WATERMARK_FILE not in files:
         raise EvtoolError(f"{mpath}: the bundle was exported with a watermark but does not list "

@@ -5,7 +5,9 @@ the YAML mappings of manifests and run configurations.
 hloc's habit: a step writes into its own directory and never silently deletes someone else's
 files. An output directory is *ours* when it holds the marker file of the step that wrote it
 (a bundle's ``manifest.yaml``, a map's ``localizer.npz``, ...); such a directory is replaced.
-A non-empty directory without the marker is refused unless ``overwrite`` is set.
+A non-empty directory without the marker is refused unless ``overwrite`` is set; so is an
+existing output file (:func:`check_output_file`), and an output planned larger than a cap
+(:func:`check_planned_bytes`) before any byte is written.
 """
 
 from __future__ import annotations
@@ -77,7 +79,8 @@ def replace_on_success(path: str | Path, marker: str, *, what: str = "output") -
         raise EvtoolError(f"{path}: not empty and not an evtool {what} (no {marker}); choose "
                           "another path")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    remove_stale_temporaries(path)  # a killed earlier run's, named by its process id
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.", dir=path.parent))
     try:
         yield tmp
     except BaseException:
@@ -85,11 +88,58 @@ def replace_on_success(path: str | Path, marker: str, *, what: str = "output") -
         raise
     old = None
     if path.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old.", dir=path.parent))
+        old = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.old.", dir=path.parent))
         os.replace(path, old / "x")
     os.replace(tmp, path)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+def check_output_file(path: str | Path, *, overwrite: bool = False, what: str = "output") -> Path:
+    """A file to write: refused when it is a directory, or an existing file unless
+    ``overwrite`` (a step never replaces a file it cannot tell is its own)."""
+    path = Path(path)
+    if path.is_dir():
+        raise EvtoolError(f"{path}: is a directory; give the {what} file's path")
+    if path.exists() and not overwrite:
+        raise EvtoolError(f"{path}: exists; choose another {what} path or pass --overwrite")
+    if not path.parent.exists():
+        try:
+            path.parent.mkdir(parents=True)
+        except OSError as e:
+            raise EvtoolError(f"{path.parent}: cannot create the folder ({e.strerror})") from None
+    return path
+
+
+def check_planned_bytes(planned: int, limit: int, what: str, option: str) -> None:
+    """Refuse, before writing anything, an output larger than ``limit`` bytes (``option``
+    raises the cap)."""
+    if planned > limit:
+        raise EvtoolError(f"{what} would be {planned / 1e9:.3g} GB, above the cap of "
+                          f"{limit / 1e9:.3g} GB; pass {option} to allow it")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def remove_stale_temporaries(path: Path) -> list[Path]:
+    """The temporary directories that runs killed before they finished left next to ``path``
+    (``.<name>.<pid>.*`` whose process is gone); returns what was removed."""
+    removed = []
+    for p in path.parent.glob(f".{path.name}.*"):
+        parts = p.name[len(path.name) + 2:].split(".")
+        if p.is_dir() and parts[0].isdigit() and int(parts[0]) != os.getpid() \
+                and not _pid_alive(int(parts[0])):
+            shutil.rmtree(p, ignore_errors=True)
+            removed.append(p)
+    return removed
 
 
 def read_yaml_mapping(path: Path, missing: str, what: str) -> dict[str, Any]:
@@ -98,9 +148,11 @@ def read_yaml_mapping(path: Path, missing: str, what: str) -> dict[str, Any]:
     if not path.is_file():
         raise EvtoolError(missing)
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise EvtoolError(f"{path}: unreadable {what} (not UTF-8 text)") from None
     except yaml.YAMLError as e:
-        raise EvtoolError(f"{path}: unreadable {what} ({e})") from None
+        raise EvtoolError(f"{path}: unreadable {what} ({' '.join(str(e).split())[:300]})") from None
     if not isinstance(data, dict):
         raise EvtoolError(f"{path}: not a {what} (no mapping)")
     return data

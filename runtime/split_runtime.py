@@ -26,6 +26,35 @@ _NP = {"tensor(float)": np.float32, "tensor(float16)": np.float16, "tensor(uint8
 class PartSession:
     """One part's ONNX graph on onnxruntime, with its states as named arrays."""
 
+    @classmethod
+    def of(cls, bundle: Bundle, part: str, threads: int = 1) -> PartSession:
+        """``<part>.onnx`` of a bundle, checked against the tensors its manifest lists."""
+        session = cls(bundle.path(f"{part}.onnx"), threads)
+        session.check(bundle.tensors(part), f"{bundle.root}: {part}.onnx")
+        return session
+
+    def check(self, spec: dict[str, list[dict[str, object]]], where: str) -> None:
+        """Refuse a graph whose inputs or outputs (names, dtypes, fixed dims) are not the ones
+        ``spec`` (a manifest's ``tensors`` entry) lists: a manifest that lies about its graph
+        would otherwise fail later, on a user's data, or not at all."""
+        graph = {"inputs": {i.name: i for i in self.sess.get_inputs()},
+                 "outputs": {o.name: o for o in self.sess.get_outputs()}}
+        for side in ("inputs", "outputs"):
+            listed = {str(t["name"]): t for t in spec.get(side, [])}
+            if set(listed) != set(graph[side]):
+                raise EvtoolError(f"{where}: the manifest lists {side} {sorted(listed)[:6]}, the "
+                                  f"graph has {sorted(graph[side])[:6]}; re-export the bundle")
+            for name, t in listed.items():
+                node = graph[side][name]
+                shape = t.get("shape")
+                fixed = [d for d in node.shape]
+                if (np.dtype(_NP.get(node.type, np.void)) != np.dtype(str(t.get("dtype")))
+                        or not isinstance(shape, list) or len(shape) != len(fixed)
+                        or any(isinstance(g, int) and g != m for g, m in zip(fixed, shape, strict=True))):
+                    raise EvtoolError(f"{where}: {side[:-1]} {name} is {node.type} {fixed} in the "
+                                      f"graph, {t.get('dtype')} {shape} in the manifest; re-export "
+                                      "the bundle")
+
     def __init__(self, path: Path, threads: int = 1) -> None:
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = threads
@@ -91,7 +120,7 @@ class LocalMiddle:
     """The middle part run in-process (offline use and tests)."""
 
     def __init__(self, server: Bundle, threads: int = 1) -> None:
-        self.part = PartSession(server.path("middle.onnx"), threads)
+        self.part = PartSession.of(server, "middle", threads)
 
     def run_block(self, wires: list[np.ndarray], every_window: bool) -> list[np.ndarray]:
         return run_middle_block(self.part, wires, every_window)
@@ -102,8 +131,8 @@ class DeviceRuntime:
 
     def __init__(self, device: Bundle, threads: int = 1) -> None:
         self.bundle = device
-        self.front = PartSession(device.path("front.onnx"), threads)
-        self.rear = PartSession(device.path("rear.onnx"), threads)
+        self.front = PartSession.of(device, "front", threads)
+        self.rear = PartSession.of(device, "rear", threads)
         pad = device.padding
         self.pad = (pad["top"], pad["bottom"], pad["left"], pad["right"])
         self.width, self.height = device.sensor_size

@@ -227,6 +227,76 @@ def test_a_bundle_is_used_only_as_exported(tmp_path: Path, tamper: str) -> None:
         load_bundle(target)
 
 
+@pytest.mark.parametrize("tamper", ["path outside", "absolute path", "symlink out", "stray pycache",
+                                    "tensors disagree with the graph"])
+def test_a_redigested_manifest_still_cannot_point_outside_or_lie(tmp_path: Path, tamper: str) -> None:
+    """Issue 42: the digest is unkeyed, so these manifests are re-digested (as a forger would);
+    what they claim is refused all the same."""
+    from runtime.bundle import DIGEST, manifest_digest, sha256_file
+
+    _, srv = _export(tmp_path, _model())
+    outside = tmp_path / "secret.txt"
+    outside.write_text("not the bundle's\n")
+
+    def redigest(edit: Callable[[dict[str, Any]], None]) -> None:
+        def both(m: dict[str, Any]) -> None:
+            edit(m)
+            m[DIGEST] = manifest_digest(m)
+
+        _rewrite_manifest(srv, both)
+
+    if tamper == "path outside":
+        redigest(lambda m: m["files"].__setitem__("../secret.txt", sha256_file(outside)))
+        want = "inside the bundle"
+    elif tamper == "absolute path":
+        redigest(lambda m: m["files"].__setitem__(str(outside), sha256_file(outside)))
+        want = "inside the bundle"
+    elif tamper == "symlink out":
+        (srv / "link.txt").symlink_to(outside)
+        redigest(lambda m: m["files"].__setitem__("link.txt", sha256_file(outside)))
+        want = "inside the bundle"
+    elif tamper == "stray pycache":  # only next to a listed model.py (Triton's stub) is one exempt
+        (srv / "__pycache__").mkdir()
+        (srv / "__pycache__" / "evil.cpython-311.pyc").write_bytes(b"x")
+        want = "not listed"
+    else:
+        def grow(m: dict[str, Any]) -> None:
+            m["tensors"]["middle"]["inputs"][0]["shape"][1] += 1
+
+        redigest(grow)
+        load_bundle(srv)  # the manifest is self-consistent; the graph is not what it says
+        with pytest.raises(EvtoolError, match="in the graph"):
+            LocalMiddle(load_bundle(srv))
+        return
+    with pytest.raises(EvtoolError, match=want):
+        load_bundle(srv)
+
+
+def test_a_triton_pycache_next_to_model_py_is_allowed(tmp_path: Path) -> None:
+    _, srv = _export(tmp_path, _model())
+    cache = srv / "triton-python" / "middle" / "1" / "__pycache__"
+    cache.mkdir()
+    (cache / "model.cpython-311.pyc").write_bytes(b"x")
+    assert load_bundle(srv).kind == "server"
+
+
+def test_re_export_keeps_the_map_and_never_replaces_the_other_kind(tmp_path: Path) -> None:
+    _, srv = _export(tmp_path, _model())
+    (srv / "map").mkdir()
+    (srv / "map" / "localizer.npz").write_bytes(b"the map")
+    first = load_bundle(srv).manifest["export_id"]
+    _export(tmp_path, _model(seed=1))  # the same room again, a new export
+    assert (srv / "map" / "localizer.npz").read_bytes() == b"the map"
+    assert load_bundle(srv).manifest["export_id"] != first
+    with pytest.raises(EvtoolError, match="holds a server bundle"):  # the device bundle over it
+        export_bundles(_model(), srv, tmp_path / "other-srv", ExportSettings(width=W, height=H))
+    assert (srv / "map" / "localizer.npz").is_file() and load_bundle(srv).kind == "server"
+    with pytest.raises(EvtoolError, match="map/ is of scene"):  # another room's export
+        export_bundles(_model(), tmp_path / "dev3", srv, ExportSettings(width=W, height=H,
+                                                                        scene_id="another-room"))
+    assert (srv / "map" / "localizer.npz").is_file()
+
+
 def test_a_server_bundle_may_gain_a_map(tmp_path: Path) -> None:
     _, srv = _export(tmp_path, _model())
     (srv / "map").mkdir()

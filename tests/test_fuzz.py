@@ -179,7 +179,11 @@ def _ecd(tmp: Path, text: str, name: str = "e.txt") -> Path:
 @pytest.mark.parametrize("case", ["truncated gz", "garbage gz", "garbage zip", "truncated zip",
                                   "npz object array", "npz width array", "h5 scalar", "h5 strings",
                                   "bad scene.yaml", "scene.yaml string size", "x 66000 dat",
-                                  "x 1e9 dat", "t 1e13 s", "negative time", "huge sensor"])
+                                  "x 1e9 dat", "t 1e13 s", "negative time", "huge sensor",
+                                  # issue 42
+                                  "aedat4 garbage body", "npz member not an array",
+                                  "npz header claims 1e14 events", "npz header claims 1e9 events",
+                                  "ecd 1_0", "raw 10 MB header line"])
 def test_bad_event_files_are_one_line_errors(tmp_path: Path, case: str) -> None:
     rows = "".join(f"{i * 0.001:.6f} {i % 7} {i % 5} {i % 2}\n" for i in range(2000)).encode()
     kw: dict[str, Any] = {}
@@ -220,6 +224,31 @@ def test_bad_event_files_are_one_line_errors(tmp_path: Path, case: str) -> None:
         path = tmp_path / "events.dat"
         x = 66000.0 if "66000" in case else 1e9
         np.asarray([[1, 1, 0.0, 1], [x, 2, 0.1, 0]], "<f8").tofile(path)
+    elif case == "aedat4 garbage body":  # a valid magic, then bytes that panic the Rust decoder
+        import random
+
+        rnd = random.Random(18)
+        path = tmp_path / "e.aedat4"
+        path.write_bytes(b"#!AER-DAT4.0\r\n\x0c\t\x00\x00" + bytes(rnd.randrange(256) for _ in range(20000)))
+    elif case == "npz member not an array":
+        path = tmp_path / "e.npz"
+        with zipfile.ZipFile(path, "w") as z:
+            for k in "txyp":
+                z.writestr(k, b"abc")  # np.load hands such members back as bytes
+    elif case.startswith("npz header claims"):
+        n = 10 ** 14 if "1e14" in case else 10 ** 9
+        path = tmp_path / "e.npz"
+        with zipfile.ZipFile(path, "w") as z:
+            for k in "txyp":
+                buf = io.BytesIO()
+                np.lib.format.write_array_header_1_0(buf, {"descr": "<i8", "fortran_order": False,
+                                                           "shape": (n,)})
+                z.writestr(f"{k}.npy", buf.getvalue())  # the header, none of the data
+    elif case == "ecd 1_0":  # Python's float() reads "1_0" as 10
+        path = _ecd(tmp_path, "1_0 1 2 1\n")
+    elif case == "raw 10 MB header line":
+        path = tmp_path / "e.raw"
+        path.write_bytes(b"% evt 3.0\n% " + b"a" * 10_000_000 + b"\n% end\n" + bytes(64))
     elif case == "t 1e13 s":
         path = _ecd(tmp_path, "0.0 1 1 1\n1e13 1 1 0\n")
     elif case == "negative time":
@@ -229,7 +258,12 @@ def test_bad_event_files_are_one_line_errors(tmp_path: Path, case: str) -> None:
         kw = {"width": 10 ** 6, "height": 10 ** 6}
     with pytest.raises(EventFileError) as e:
         open_events(path, **kw).read()
-    assert "\n" not in str(e.value)
+    assert "\n" not in str(e.value) and len(str(e.value)) < 600
+    if case in ("aedat4 garbage body", "npz header claims 1e14 events"):  # nothing else on stderr
+        r = subprocess.run([sys.executable, "-m", "toolkit.cli", "info", str(path)], cwd=REPO,
+                           capture_output=True, text=True, timeout=120,
+                           env={**os.environ, "RUST_BACKTRACE": "1"})
+        assert r.returncode == 2 and r.stderr.strip().count("\n") == 0, r.stderr[-2000:]
     if case == "huge sensor":  # the CLI too: one line, exit 2, no traceback
         r = subprocess.run([sys.executable, "-m", "toolkit.cli", "info", str(path), "--width", "1000000",
                             "--height", "1000000"], cwd=REPO, capture_output=True, text=True, timeout=120)

@@ -90,6 +90,6 @@ def test_cli_voxel(tmp_path: Path) -> None:
     assert v.shape == (3, 5, 24, 32) and v.dtype == np.float32
     ref = events_to_voxel_addat(*_cols(rec.events[3000:6000]), 5, 32, 24)
     np.testing.assert_allclose(v[1], ref, atol=2e-5)
-    r = CliRunner().invoke(app, ["voxel", str(p), "--out", str(out), "--window-ms", "50"])
+    r = CliRunner().invoke(app, ["voxel", str(p), "--out", str(out), "--window-ms", "50", "--overwrite"])
     assert r.exit_code == 0, r.output
     assert np.load(out).shape[0] == 3  # 200 ms of events, last partial window dropped

@@ -50,6 +50,9 @@ WindowEventsOpt = Annotated[int | None, typer.Option(
     "--window-events", min=1, help="Events per window instead of the bundle's (default 0.35*W*H).")]
 BaseOpt = Annotated[Path | None, typer.Option(
     "--model", help="Checkpoint or retrain run (default: the shipped base, models/base-small.safetensors).")]
+OverwriteFileOpt = Annotated[bool, typer.Option("--overwrite", help="Replace an existing --out file.")]
+MaxGbOpt = Annotated[float, typer.Option(
+    "--max-gb", min=0.0, help="Refuse, before writing, an output larger than this many GB.")]
 DenoiseOpt = Annotated[float | None, typer.Option(
     "--denoise-ms", min=0.001,
     help="Background-activity filter on the events first: keep an event only if a neighbour "
@@ -122,8 +125,8 @@ def info(
 def voxel(
     file: Annotated[Path, typer.Argument(help="Event file or scene directory.")],
     out: Annotated[Path, typer.Option("--out", help="Output .npy: [num_windows, B, H, W] float32.")],
-    bins: Annotated[int | None, typer.Option("--bins", min=1, help="Temporal bins B per window (5).")
-                    ] = None,
+    bins: Annotated[int | None, typer.Option("--bins", min=1, max=256,
+                                             help="Temporal bins B per window (5).")] = None,
     window_events: Annotated[int | None, typer.Option(
         "--window-events", min=1, help="Events per window (default 0.35*W*H).")] = None,
     window_ms: Annotated[float | None, typer.Option(
@@ -132,6 +135,8 @@ def voxel(
     height: HeightOpt = None,
     format: FormatOpt = None,
     no_normalize: Annotated[bool, typer.Option("--no-normalize", help="Skip E2VID normalisation.")] = False,
+    overwrite: OverwriteFileOpt = False,
+    max_gb: MaxGbOpt = 4.0,
 ) -> None:
     """Cut events into windows and write their E2VID voxel grids."""
     from runtime.device.pipeline import write_voxels
@@ -140,6 +145,7 @@ def voxel(
     spec = WindowSpec(num_events=window_events,
                       duration_us=None if window_ms is None else int(round(window_ms * 1000)))
     n, shape = write_voxels(file, out, spec=spec, normalize=not no_normalize, format=format,
+                            overwrite=overwrite, max_bytes=int(max_gb * 1e9),
                             **_given(num_bins=bins), **_size(width, height))
     typer.echo(f"wrote {n} windows {shape} to {out}")
 
@@ -162,13 +168,15 @@ def filter_cmd(
              "faces, on the block's integrated events).")] = None,
     mask_model: Annotated[Path | None, typer.Option(
         "--mask-model", help="Face mask ONNX (default: models/face-mask.onnx).")] = None,
-    bins: Annotated[int | None, typer.Option(min=1, help="Temporal bins B per window.")] = None,
-    unroll: Annotated[int | None, typer.Option(min=1, help="Windows per block.")] = None,
+    bins: Annotated[int | None, typer.Option(min=1, max=256, help="Temporal bins B per window.")] = None,
+    unroll: Annotated[int | None, typer.Option(min=1, max=4096, help="Windows per block.")] = None,
     window_events: Annotated[int | None, typer.Option(
         "--window-events", min=1, help="Events per window (default 0.35*W*H).")] = None,
     width: WidthOpt = None,
     height: HeightOpt = None,
     format: FormatOpt = None,
+    overwrite: OverwriteFileOpt = False,
+    max_gb: MaxGbOpt = 4.0,
 ) -> None:
     """Sensor-level privacy filter: write filtered block voxels (and the raw ones)."""
     from runtime.device.pipeline import write_filtered_blocks
@@ -181,7 +189,8 @@ def filter_cmd(
     cfg = (dataclasses.replace(default_filter(), **given) if variant is None
            else FilterConfig.for_variant(variant.value, **given))
     n = write_filtered_blocks(file, out, cfg, spec=WindowSpec(num_events=window_events),
-                              format=format, **_given(num_bins=bins, unroll=unroll),
+                              format=format, overwrite=overwrite, max_bytes=int(max_gb * 1e9),
+                              **_given(num_bins=bins, unroll=unroll),
                               **_size(width, height))
     typer.echo(f"wrote {n} filtered blocks to {out}")
 
@@ -363,7 +372,7 @@ def _tokens(token: list[str] | None, token_file: Path | None) -> list[str]:
 def serve(
     server_bundle: Annotated[Path, typer.Argument(help="Server bundle directory.")],
     host: Annotated[str, typer.Option(help="Address to bind.")] = "127.0.0.1",
-    port: Annotated[int, typer.Option(help="Port.")] = 8000,
+    port: Annotated[int, typer.Option(min=1, max=65535, help="Port.")] = 8000,
     token: Annotated[list[str] | None, typer.Option(
         help="Accepted bearer token (repeatable; visible in `ps`: prefer --token-file or "
              "EVTOOL_TOKENS).")] = None,
@@ -415,9 +424,9 @@ def serve(
 @app.command("triton")
 def triton_cmd(
     server_bundle: Annotated[Path, typer.Argument(help="Server bundle directory.")],
-    http_port: Annotated[int, typer.Option("--http-port")] = 8000,
-    grpc_port: Annotated[int, typer.Option("--grpc-port")] = 8001,
-    metrics_port: Annotated[int, typer.Option("--metrics-port")] = 8002,
+    http_port: Annotated[int, typer.Option("--http-port", min=1, max=65535)] = 8000,
+    grpc_port: Annotated[int, typer.Option("--grpc-port", min=1, max=65535)] = 8001,
+    metrics_port: Annotated[int, typer.Option("--metrics-port", min=1, max=65535)] = 8002,
 ) -> None:
     """Serve the bundle's python-backend repository on the real tritonserver (`make triton`).
 
@@ -864,10 +873,14 @@ def audit_network_cmd(
 
 
 def _parse_size(size: str) -> tuple[int, int]:
+    from runtime.io import MAX_SENSOR_SIDE
+
     try:
         w, h = (int(v) for v in size.lower().split("x"))
     except ValueError:
-        raise EvtoolError(f"--size must look like 240x180, got {size!r}") from None
+        raise EvtoolError(f"--size must look like 240x180, got {size[:40]!r}") from None
+    if not (0 < w <= MAX_SENSOR_SIDE and 0 < h <= MAX_SENSOR_SIDE):
+        raise EvtoolError(f"--size {w}x{h}: each side must be 1..{MAX_SENSOR_SIDE}")
     return w, h
 
 
@@ -881,6 +894,9 @@ def simulate(
     fps_render: Annotated[float | None, typer.Option(
         "--fps-render", help="Render rate (default: the preset's).")] = None,
     no_txt: Annotated[bool, typer.Option("--no-txt", help="Skip events.txt (keep .npz).")] = False,
+    overwrite: Annotated[bool, typer.Option(
+        "--overwrite", help="Write into a non-empty directory that is not a simulated scene "
+                            "(its files of the same names are replaced).")] = False,
     illumination: Annotated[float | None, typer.Option(
         help="The room's light as a fraction of full light, 0 < X <= 1, seen by both sensors "
              "(default: the preset's; dark 0.1; hdr 1, its lamp at full flux). A scene at "
@@ -897,7 +913,7 @@ def simulate(
     w, h = _parse_size(size) if size else (None, None)
     cfg = preset_config(preset.value, seed=seed, duration_s=duration, width=w, height=h,
                         fps_render=fps_render, illumination=illumination, face_set=face_set)
-    path = simulate_scene(out_dir, cfg, txt=not no_txt)
+    path = simulate_scene(out_dir, cfg, txt=not no_txt, overwrite=overwrite)
     light = "" if cfg.illumination == 1.0 else f", {cfg.illumination:g} of full light"
     typer.echo(f"wrote {cfg.preset} scene ({cfg.duration_s:g} s, {cfg.width}x{cfg.height}, seed "
                f"{cfg.seed}{light}) to {path}")
@@ -922,6 +938,14 @@ def main() -> None:
         app()
     except EvtoolError as e:
         typer.echo(f"evtool: error: {e}", err=True)
+        raise SystemExit(2) from None
+    except OSError as e:  # the machine said no (disk full, permissions, a device): not a bug
+        where = f"{e.filename}: " if e.filename else ""
+        typer.echo(f"evtool: error: {where}{e.strerror or e}", err=True)
+        raise SystemExit(2) from None
+    except MemoryError:
+        typer.echo("evtool: error: out of memory (the input is larger than this machine holds)",
+                   err=True)
         raise SystemExit(2) from None
     except KeyboardInterrupt:
         typer.echo("evtool: interrupted", err=True)

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import math
 import zipfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -15,7 +16,52 @@ from runtime.io.core import TIME_SCALE, EventSource, EventValidator, check_senso
 # ---- npz -----------------------------------------------------------------------------------
 
 
+def check_npz_members(path: Path) -> None:
+    """Read every member's .npy header (not its data) and refuse, before anything is
+    allocated, a member that is not an array, an array its member cannot hold (a header that
+    claims 10^14 events), and arrays that together need more memory than this machine has."""
+    total = 0
+    try:
+        with zipfile.ZipFile(path) as zf:
+            for info in zf.infolist():
+                name = info.filename
+                if not name.endswith(".npy"):
+                    raise EventFileError(path, f"member {name[:64]!r} is not a numpy array (.npy)")
+                with zf.open(info) as f:
+                    version = np.lib.format.read_magic(f)
+                    read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                            else np.lib.format.read_array_header_2_0)
+                    shape, _, dtype = read(f)
+                    data_bytes = info.file_size - f.tell()
+                need = math.prod(shape) * dtype.itemsize
+                if need > data_bytes:
+                    raise EventFileError(path, f"member {name[:64]!r} claims shape {shape[:4]} "
+                                         f"({need:,} bytes) but holds {max(data_bytes, 0):,}")
+                total += need
+    except EventFileError:
+        raise
+    except (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile) as e:
+        raise EventFileError(path, f"not a readable .npz file ({' '.join(str(e).split())[:200]})"
+                             ) from None
+    free = available_memory()
+    if free is not None and total > free:
+        raise EventFileError(path, f"its arrays need {total / 2 ** 30:.2f} GiB in memory, more than "
+                             f"the {free / 2 ** 30:.2f} GiB this machine has free")
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available now (Linux: MemAvailable), None where unknown."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
 def open_npz(path: Path, size: tuple[int, int] | None, time_unit: str | None) -> EventSource:
+    check_npz_members(path)
     try:
         z = np.load(path, allow_pickle=False)
     except (ValueError, OSError, zipfile.BadZipFile) as e:

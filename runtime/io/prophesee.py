@@ -12,6 +12,8 @@ import numpy as np
 from runtime.errors import EventFileError
 from runtime.io.core import EventSource, EventValidator, check_sensor_size, need_module
 
+MAX_HEADER_LINE = 4096  # bytes; OpenEB's header lines are under 200
+
 
 def _prophesee_header(path: Path) -> tuple[dict[str, str], int]:
     """The header's ``key value`` pairs and the byte offset where the payload starts."""
@@ -19,9 +21,12 @@ def _prophesee_header(path: Path) -> tuple[dict[str, str], int]:
     with open(path, "rb") as f:
         while True:
             pos = f.tell()
-            line = f.readline()
+            line = f.readline(MAX_HEADER_LINE + 1)
             if not line.startswith(b"% "):
                 return out, pos
+            if len(line) > MAX_HEADER_LINE:
+                raise EventFileError(path, f"header line at byte {pos} is longer than "
+                                     f"{MAX_HEADER_LINE} bytes: not a Prophesee header")
             text = line[2:].decode("ascii", errors="replace").strip()
             if text == "end":
                 return out, f.tell()
@@ -66,7 +71,7 @@ def open_raw(path: Path, size: tuple[int, int] | None, time_unit: str | None) ->
     if version in ("2.0", "2"):
         return _open_evt2(path, header, offset, size)
     if version not in ("3.0", "3"):
-        raise EventFileError(path, f"Prophesee RAW EVT {version} is not supported (EVT 2.0 and 3.0 are)")
+        raise EventFileError(path, f"Prophesee RAW EVT {version[:40]} is not supported (EVT 2.0 and 3.0 are)")
     evt3 = need_module("evt3", path, "Prophesee RAW")
     stored = _raw_geometry(header)
     if stored is None:  # the decoder knows the sensor from the plugin name (Gen4.1: 1280x720)

@@ -23,6 +23,9 @@ import numpy as np
 
 from runtime.errors import EvtoolError
 from runtime.geometry import intrinsics_matrix, quat_to_rotmat
+from runtime.outputs import read_yaml_mapping
+
+SCENE_MARKER = "scene.yaml"  # written by `evtool simulate`: its directories are its own to replace
 
 
 @dataclass(frozen=True)
@@ -88,9 +91,8 @@ def load_scene(root: str | Path) -> Scene:
     for name in ("images.txt", "groundtruth.txt", "calib.txt"):
         if not (root / name).is_file():
             raise EvtoolError(f"{root}: not a scene directory (missing {name})")
-    import yaml
-
-    meta = yaml.safe_load((root / "scene.yaml").read_text()) if (root / "scene.yaml").is_file() else {}
+    meta = (read_yaml_mapping(root / SCENE_MARKER, "", "scene description")
+            if (root / SCENE_MARKER).is_file() else {})
     cal = np.loadtxt(root / "calib.txt", ndmin=1)
     k = intrinsics_matrix(*cal[:4])
     times, paths = _timed_list(root / "images.txt")

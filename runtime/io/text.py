@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import gzip
 import io
+import re
 import warnings
 import zipfile
 from collections.abc import Iterator
@@ -33,6 +34,10 @@ def _open_text_stream(path: Path) -> IO[bytes]:
     return open(path, "rb")
 
 
+_NUMBER = re.compile(rb"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|[+-]?(?:nan|inf|infinity)",
+                     re.IGNORECASE)  # what numpy's text parser reads (non-finite: the validator)
+
+
 def _parse_text_lines(path: Path, data: bytes, first_line: int) -> tuple[np.ndarray, np.ndarray]:
     """Slow, exact parser of text lines: returns values [N x 4] and their line numbers."""
     values: list[list[float]] = []
@@ -47,9 +52,11 @@ def _parse_text_lines(path: Path, data: bytes, first_line: int) -> tuple[np.ndar
             raise EventFileError(path, f"expected 4 columns 't x y p', found {len(parts)}",
                                  row=lineno)
         try:
+            if any(not _NUMBER.fullmatch(v) for v in parts):  # float() takes "1_0" as 10
+                raise ValueError
             values.append([float(v) for v in parts])
         except ValueError:
-            raise EventFileError(path, f"not a number in {line.decode(errors='replace')!r}",
+            raise EventFileError(path, f"not a number in {line[:80].decode(errors='replace')!r}",
                                  row=lineno) from None
         lines.append(lineno)
     return np.asarray(values, dtype=np.float64).reshape(-1, 4), np.asarray(lines, dtype=np.int64)

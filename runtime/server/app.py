@@ -170,7 +170,7 @@ class MiddleModel:
                  once: LogOnce | None = None) -> None:
         self.bundle = bundle
         self.name = bundle.model_name
-        self.part = PartSession(bundle.path("middle.onnx"), threads)
+        self.part = PartSession.of(bundle, "middle", threads)
         # windows of concurrent sequences share onnxruntime calls (runtime/server/batcher.py)
         self.batcher = (WindowBatcher(self.part, "front_out", "middle_out",
                                       max_batch=limits.max_batch, runners=limits.workers)
@@ -368,13 +368,20 @@ def load_tokens(tokens: list[str] | None = None, token_file: Path | None = None,
     if token_file is not None:
         if not token_file.is_file():
             raise EvtoolError(f"{token_file}: no such token file")
-        out += [line.strip() for line in token_file.read_text().splitlines()
+        try:
+            text = token_file.read_text(encoding="utf-8")
+        except UnicodeDecodeError:
+            raise EvtoolError(f"{token_file}: not a token file (not UTF-8 text; one token per "
+                              "line)") from None
+        out += [line.strip() for line in text.splitlines()
                 if line.strip() and not line.startswith("#")]
     if env:
         out += [t.strip() for t in env.split(",") if t.strip()]
     for t in out:
         if len(t) < 16:
             raise EvtoolError("tokens must be at least 16 characters")
+        if len(t) > 4096 or not t.isprintable() or " " in t:
+            raise EvtoolError("tokens must be at most 4096 printable characters without spaces")
     return out
 
 
@@ -703,14 +710,17 @@ def max_body_for(registry: ModelRegistry) -> int:
 
 def listen(host: str, port: int) -> socket.socket:
     """Bind before anything says "serving": a port in use is a one-line error."""
+    if not 0 <= port <= 65535:
+        raise EvtoolError(f"port {port} is not a TCP port (0..65535)")
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         sock.bind((host, port))
-    except OSError as e:
+    except (OSError, OverflowError, UnicodeError) as e:
         sock.close()
-        raise EvtoolError(f"cannot listen on {host}:{port}: {e.strerror or e}") from None
+        raise EvtoolError(f"cannot listen on {host[:100]}:{port}: "
+                          f"{getattr(e, 'strerror', None) or e}") from None
     sock.set_inheritable(True)
     return sock
 
@@ -725,6 +735,15 @@ def serve(server_bundle: str | Path, *, host: str = "127.0.0.1", port: int = 800
     for f in (ssl_certfile, ssl_keyfile):
         if f is not None and not Path(f).is_file():
             raise EvtoolError(f"{f}: no such file")
+    if ssl_certfile is not None:  # a certificate uvicorn cannot load is a one-line error here
+        import ssl
+
+        try:
+            ssl.create_default_context(ssl.Purpose.CLIENT_AUTH).load_cert_chain(ssl_certfile,
+                                                                               ssl_keyfile)
+        except (ssl.SSLError, OSError, ValueError) as e:
+            raise EvtoolError(f"{ssl_certfile}, {ssl_keyfile}: not a usable TLS certificate and key "
+                              f"in PEM ({' '.join(str(e).split())[:200]})") from None
     once = LogOnce()
     # the event loop thread waits for the GIL behind the inference threads' Python parts: hand
     # it over every 1 ms instead of 5 ms so health and admission stay responsive (bench/load.py)

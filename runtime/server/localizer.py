@@ -14,6 +14,7 @@ COLMAP's convention.
 from __future__ import annotations
 
 import time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -73,13 +74,23 @@ class Localizer:
         self.root = Path(map_dir)
         if not (self.root / "localizer.npz").is_file():
             raise EvtoolError(f"{self.root}: not a map (no localizer.npz; run evtool map)")
-        with np.load(self.root / "localizer.npz", allow_pickle=False) as z:
-            self.data = {k: z[k] for k in z.files}
-        meta = yaml.safe_load((self.root / "map.yaml").read_text())
-        fx, fy, cx, cy = meta["intrinsics_opencv"]
-        self.camera = pycolmap.Camera(model="PINHOLE", width=int(meta["width"]),
-                                      height=int(meta["height"]),
-                                      params=[fx, fy, cx + 0.5, cy + 0.5])
+        try:
+            with np.load(self.root / "localizer.npz", allow_pickle=False) as z:
+                self.data = {k: z[k] for k in z.files}
+            meta = yaml.safe_load((self.root / "map.yaml").read_text(encoding="utf-8"))
+            fx, fy, cx, cy = (float(v) for v in meta["intrinsics_opencv"])
+            self.camera = pycolmap.Camera(model="PINHOLE", width=int(meta["width"]),
+                                          height=int(meta["height"]),
+                                          params=[fx, fy, cx + 0.5, cy + 0.5])
+            for key in ("names", "offsets", "vocabulary", "global_descriptors", "descriptors",
+                        "point3D_index", "points3D"):
+                if key not in self.data:
+                    raise KeyError(key)
+        except (OSError, ValueError, TypeError, KeyError, EOFError, zipfile.BadZipFile,
+                yaml.YAMLError) as e:
+            problem = " ".join(f"{type(e).__name__}: {e}".split())[:200]
+            raise EvtoolError(f"{self.root}: not a readable map ({problem}); run evtool map "
+                              "again") from None
         self.top_k, self.ratio, self.use_all = top_k, ratio, use_all_topk
         self.min_inliers, self.max_error_px = min_inliers, max_error_px
         self.names = [str(n) for n in self.data["names"]]

@@ -28,6 +28,8 @@ import numpy as np
 from runtime.errors import EvtoolError
 from runtime.geometry import intrinsics_matrix, rotmat_to_quat
 from runtime.io import Recording, write_events
+from runtime.io.scene import SCENE_MARKER
+from runtime.outputs import prepare_output_dir
 from runtime.progress import progress
 from toolkit.config import from_preset
 from toolkit.simulator.esim import EventSensor, SensorModel
@@ -262,12 +264,18 @@ def _aps_frame(radiance: np.ndarray, c: SimConfig, rng: np.random.Generator) -> 
     return np.clip(np.rint(v * 255), 0, 255).astype(np.uint8)
 
 
-def write_scene(result: SimResult, out_dir: str | Path, *, txt: bool = True, npz: bool = True
-                ) -> Path:
-    """Write the ECD-layout scene directory; returns it."""
+def write_scene(result: SimResult, out_dir: str | Path, *, txt: bool = True, npz: bool = True,
+                overwrite: bool = False) -> Path:
+    """Write the ECD-layout scene directory; returns it. A directory of an earlier simulated
+    scene (its ``scene.yaml``) is replaced; another non-empty directory (a user's own
+    recording, say) is refused unless ``overwrite``, which writes over its files of the same
+    names and keeps the rest."""
     out = Path(out_dir)
     c = result.config
-    out.mkdir(parents=True, exist_ok=True)
+    if overwrite and out.is_dir():
+        out.mkdir(parents=True, exist_ok=True)
+    else:
+        prepare_output_dir(out, SCENE_MARKER, what="simulated scene")
     if txt:
         write_events(out / "events.txt", result.events)
     if npz:
@@ -291,7 +299,7 @@ def write_scene(result: SimResult, out_dir: str | Path, *, txt: bool = True, npz
         "markers": result.markers.round(6).tolist(),
         "config": _plain(dataclasses.asdict(c)),
     }
-    (out / "scene.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    (out / SCENE_MARKER).write_text(yaml.safe_dump(meta, sort_keys=False))
     return out
 
 

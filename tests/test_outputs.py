@@ -1,0 +1,160 @@
+"""Issue 42: outputs are never destroyed without --overwrite, work is bounded before it
+starts, and bad input of every kind is one line on stderr with exit code 2, never a traceback."""
+
+from __future__ import annotations
+
+import http.server
+import os
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime.errors import EvtoolError
+from tests.conftest import REPO
+
+
+def _evtool(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "toolkit.cli", *args], cwd=REPO, capture_output=True,
+                          text=True, timeout=timeout, env={**os.environ, "RUST_BACKTRACE": "1"})
+
+
+def _one_line_error(r: subprocess.CompletedProcess[str], word: str) -> None:
+    assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
+    assert "Traceback" not in r.stderr and word in r.stderr, r.stderr
+    errors = [line for line in r.stderr.splitlines() if line.startswith("evtool: error:")]
+    assert len(errors) == 1 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def _events(path: Path, n: int = 4000, w: int = 32, h: int = 24) -> Path:
+    rng = np.random.default_rng(0)
+    rows = np.column_stack([np.sort(rng.uniform(0, 1, n)), rng.integers(0, w, n), rng.integers(0, h, n),
+                            rng.integers(0, 2, n)])
+    np.savetxt(path, rows, fmt=["%.6f", "%d", "%d", "%d"])
+    return path
+
+
+def test_simulate_never_writes_over_a_users_recording(tmp_path: Path) -> None:
+    mine = tmp_path / "my-recording"
+    mine.mkdir()
+    (mine / "events.txt").write_text("0.0 1 1 1\n")
+    args = ["simulate", str(mine), "--duration", "0.05", "--size", "32x24"]
+    _one_line_error(_evtool(*args), "--overwrite")
+    assert (mine / "events.txt").read_text() == "0.0 1 1 1\n"
+    ours = tmp_path / "sim"
+    assert _evtool("simulate", str(ours), "--duration", "0.05", "--size", "32x24").returncode == 0
+    (ours / "leftover.txt").write_text("from an earlier run of ours")
+    r = _evtool("simulate", str(ours), "--duration", "0.05", "--size", "32x24", "--seed", "1")
+    assert r.returncode == 0, r.stderr  # its own scene is replaced whole
+    assert not (ours / "leftover.txt").exists()
+    r = _evtool(*args, "--overwrite")
+    assert r.returncode == 0, r.stderr
+    assert (mine / "events.txt").read_text() != "0.0 1 1 1\n"
+
+
+def test_voxel_and_filter_never_overwrite_and_are_bounded(tmp_path: Path) -> None:
+    ev = _events(tmp_path / "e.txt")
+    out = tmp_path / "v.npy"
+    out.write_bytes(b"a user's file")
+    size = ["--width", "32", "--height", "24"]
+    _one_line_error(_evtool("voxel", str(ev), "--out", str(out), *size), "--overwrite")
+    assert out.read_bytes() == b"a user's file"
+    r = _evtool("voxel", str(ev), "--out", str(out), "--overwrite", *size)
+    assert r.returncode == 0, r.stderr
+    assert np.load(out).shape[1:] == (5, 24, 32)
+    _one_line_error(_evtool("voxel", str(ev), "--out", str(tmp_path), *size), "directory")
+    _one_line_error(_evtool("voxel", str(ev), "--out", str(tmp_path / "w.npy"), "--window-events",
+                            "100000000", *size), "no complete window")
+    big = tmp_path / "big.npy"  # 15 windows x 256 bins x 32 x 24 x 4 bytes = 11.8 MB
+    _one_line_error(_evtool("voxel", str(ev), "--out", str(big), "--bins", "256", "--window-events",
+                            "250", "--max-gb", "0.01", *size), "above the cap")
+    assert not big.exists()  # refused before anything was written
+    r = _evtool("voxel", str(ev), "--out", str(big), "--bins", "100000", *size)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "--bins" in r.stderr
+    filt = tmp_path / "f.npz"
+    filt.write_bytes(b"keep me")
+    _one_line_error(_evtool("filter", str(ev), "--out", str(filt), "--variant", "paper", *size),
+                    "--overwrite")
+    assert filt.read_bytes() == b"keep me"
+
+
+def test_a_killed_runs_temporary_directory_is_cleaned_next_time(tmp_path: Path) -> None:
+    from runtime.outputs import replace_on_success
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f".out.{dead.pid}.abc123"
+    stale.mkdir()
+    (stale / "half.png").write_bytes(b"x")
+    live = tmp_path / f".out.{os.getpid()}.keep"  # a run still going (this process) is left alone
+    live.mkdir()
+    with replace_on_success(tmp_path / "out", "images.txt") as tmp:
+        (tmp / "images.txt").write_text("")
+    assert not stale.exists() and live.exists() and (tmp_path / "out" / "images.txt").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([".out." + live.name[5:], "out"])
+
+
+def test_bad_command_lines_are_one_line_errors(tmp_path: Path) -> None:
+    srv = tmp_path / "srv"
+    srv.mkdir()
+    (srv / "manifest.yaml").write_bytes(b"\xff\xfe kind: server\n")
+    _one_line_error(_evtool("serve", str(srv), "--token", "t" * 20), "not UTF-8")
+    _one_line_error(_evtool("export", "x.safetensors", "--device-bundle", str(tmp_path / "d"),
+                            "--server-bundle", str(tmp_path / "s"), "--size", "0x0"), "--size")
+    for url, word in (("http://[::1", "not valid"), ("http://127.0.0.1:99999", "not valid")):
+        with pytest.raises(EvtoolError, match=word):
+            from runtime.device.client import KServeClient
+
+            KServeClient(url)
+    r = _evtool("serve", str(srv), "--port", "99999", "--token", "t" * 20)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "65535" in r.stderr  # typer's usage error
+
+
+def test_bad_serving_files_are_one_line_errors(tmp_path: Path) -> None:
+    torch = pytest.importorskip("torch")
+    from export.bundle import ExportSettings, export_bundles
+    from toolkit.models.e2vid import E2VIDConfig, E2VIDRecurrent
+
+    torch.manual_seed(0)
+    _, srv = export_bundles(E2VIDRecurrent(E2VIDConfig(base_num_channels=8)).eval(), tmp_path / "dev",
+                            tmp_path / "srv", ExportSettings(width=32, height=24))
+    tokens = tmp_path / "tokens"
+    tokens.write_bytes(b"\xff\xfe\x00\x81 not text")
+    _one_line_error(_evtool("serve", str(srv), "--token-file", str(tokens)), "token file")
+    cert = tmp_path / "cert.pem"
+    cert.write_text("not a certificate\n")
+    _one_line_error(_evtool("serve", str(srv), "--token", "t" * 20, "--ssl-certfile", str(cert),
+                            "--ssl-keyfile", str(cert)), "PEM")
+    (srv / "map").mkdir()
+    (srv / "map" / "localizer.npz").write_bytes(b"PK\x03\x04 garbage")
+    (srv / "map" / "map.yaml").write_text("width: 32\n")
+    _one_line_error(_evtool("serve", str(srv), "--token", "t" * 20), "not a readable map")
+
+
+def test_the_client_against_a_server_that_is_not_kserve(tmp_path: Path) -> None:
+    from runtime.device.client import KServeClient, ServerError
+
+    class Html(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:  # noqa: N802 - the stdlib's name
+            body = b"<html>a web server</html>"
+            self.send_response(200)
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *a: object) -> None:
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Html)
+    t = threading.Thread(target=server.serve_forever, daemon=True)
+    t.start()
+    try:
+        with KServeClient(f"http://127.0.0.1:{server.server_address[1]}", retries=0) as c, \
+                pytest.raises(ServerError, match="not a KServe v2 answer"):
+            c.model_metadata("middle")
+    finally:
+        server.shutdown()
+        server.server_close()
