@@ -5,6 +5,7 @@ from __future__ import annotations
 import statistics
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 
 def best_and_median(fn: Callable[[], object], repeat: int) -> tuple[float, float]:
@@ -22,3 +23,14 @@ def best_and_median(fn: Callable[[], object], repeat: int) -> tuple[float, float
 def best_of(fn: Callable[[], object], repeat: int) -> float:
     """Best wall time of ``repeat`` runs after one warm-up run."""
     return best_and_median(fn, repeat)[0]
+
+
+def cpu() -> str:
+    """The CPU model and the SIMD features that decide the int8 / bf16 levers."""
+    info = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    model = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")),
+                 "unknown CPU")
+    flags = set(next((ln.split(":", 1)[1].split() for ln in info.splitlines() if ln.startswith("flags")), []))
+    feats = [f for f in ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_int8")
+             if f in flags]
+    return f"{model} ({', '.join(feats) or 'no AVX2'})"

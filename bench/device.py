@@ -30,19 +30,9 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from _timing import cpu  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def cpu() -> str:
-    """The CPU model and the SIMD features that decide the int8 / bf16 levers."""
-    info = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
-    model = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")),
-                 "unknown CPU")
-    flags = set(next((ln.split(":", 1)[1].split() for ln in info.splitlines() if ln.startswith("flags")), []))
-    feats = [f for f in ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_int8")
-             if f in flags]
-    return f"{model} ({', '.join(feats) or 'no AVX2'})"
 
 
 def quantize_int8(src: Path, dst: Path, feeds: list[dict[str, np.ndarray]]) -> None:

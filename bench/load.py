@@ -1,15 +1,20 @@
 """`evtool serve` under hostile load on loopback (issue 16), bounded to a few minutes.
 
-    .venv/bin/python bench/load.py [--sequences 32] [--windows 100] [--idle 200] [--json-clients 2]
+    .venv/bin/python bench/load.py [--sequences 32] [--windows 100] [--idle 150] [--json-clients 2]
+                                   [--slow-bodies 64]
 
-A random-weight tiny model (64x48, fp16 wire) is exported and served with two tokens. At once:
-``--sequences`` stream sequences of ``--windows`` windows each (half per token, one client
-thread each), ``--idle`` idle sockets that never send a byte, one slowloris client that
-sends its request head a byte every 0.5 s, ``--json-clients`` clients sending 64-window
-block requests as JSON (the path that used to block the event loop), and a prober asking
-``/v2/health/ready`` every 20 ms. Printed: errors, outputs that differ from the serial
-in-process run (must be 0: bitwise equal), infer latency p50/p99, health latency p50/p99/max,
-the server's RSS before and at peak, and what the guards did to the idle and slow sockets.
+A random-weight tiny model (64x48, fp16 wire) is exported and served with three tokens. At
+once: ``--sequences`` stream sequences of ``--windows`` windows each (half from token A, half
+from token B, one client thread each), ``--idle`` idle sockets that never send a byte, one
+slowloris client that sends its request head a byte every 0.5 s, ``--json-clients`` clients
+(token A) sending 64-window block requests as JSON (the path that used to block the event
+loop), a misbehaving tenant (token C) keeping ``--slow-bodies`` infer requests open that
+announce 100,000 bytes and send one every 2 s (issue 42: such requests used to hold every
+admission slot), and a prober asking ``/v2/health/ready`` every 20 ms. Printed: errors,
+outputs that differ from the serial in-process run (must be 0: bitwise equal), infer latency
+p50/p99 overall and token B's alone, what the slow tenant was answered, health latency
+p50/p99/max, the server's RSS before and at peak, and what the guards did to the idle and
+slow sockets.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from _timing import cpu
 
 from export.bundle import ExportSettings, export_bundles
 from runtime.bundle import MIDDLE_MODEL, load_bundle
@@ -37,6 +43,7 @@ from runtime.device.client import KServeClient, ServerError
 from runtime.split_runtime import LocalMiddle
 
 TOKENS = ["load-token-a-0123456789abcdef", "load-token-b-0123456789abcdef"]
+SLOW_TOKEN = "load-token-c-slow-0123456789abcdef"  # the misbehaving tenant
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -69,8 +76,9 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sequences", type=int, default=32)
     ap.add_argument("--windows", type=int, default=100)
-    ap.add_argument("--idle", type=int, default=200)
+    ap.add_argument("--idle", type=int, default=150)  # + 64 slow bodies + clients: under the 256 connections
     ap.add_argument("--json-clients", type=int, default=2)
+    ap.add_argument("--slow-bodies", type=int, default=64)
     args = ap.parse_args()
     from toolkit.models.e2vid import PRESETS, E2VIDRecurrent
 
@@ -97,19 +105,21 @@ def main() -> None:
             proc = subprocess.Popen([sys.executable, "-m", "toolkit.cli", "serve", str(srv), "--port",
                                      str(port), "--max-sequences", str(args.sequences)], cwd=REPO,
                                     stdout=f, stderr=subprocess.STDOUT,
-                                    env={**os.environ, "EVTOOL_TOKENS": ",".join(TOKENS)})
+                                    env={**os.environ, "EVTOOL_TOKENS": ",".join([*TOKENS, SLOW_TOKEN])})
         try:
             url = f"http://127.0.0.1:{port}"
             KServeClient(url, TOKENS[0]).wait_ready(120)
             rss0 = rss_mb(proc.pid)
             print(f"evtool serve, tiny 64x48 fp16, {args.sequences} sequences x {args.windows} windows "
-                  f"from 2 tokens, {args.idle} idle sockets, 1 slowloris, {args.json_clients} JSON "
+                  f"from 2 tokens, {args.idle} idle sockets, 1 slowloris, {args.slow_bodies} slow "
+                  f"bodies from a third token, {args.json_clients} JSON "
                   f"64-window block clients (about {len(json.dumps(block_json.ravel().tolist())) / 1e6:.1f}"
                   f" MB each), health every 20 ms")
-            print(f"serial in-process reference: {serial_s:.1f} s")
+            print(f"{cpu()}; serial in-process reference: {serial_s:.1f} s")
             idle = [socket.create_connection(("127.0.0.1", port)) for _ in range(args.idle)]
             done = threading.Event()
             lat: list[float] = []
+            lat_b: list[float] = []  # token B's alone: it must not feel the slow tenant
             errors: list[str] = []
             mismatches = [0]
             peak = [rss0]
@@ -126,6 +136,8 @@ def main() -> None:
                         dt = time.perf_counter() - t1
                         with lock:
                             lat.append(dt)
+                            if i % 2:
+                                lat_b.append(dt)
                             if not np.array_equal(o["middle_out"], expect[i][t]):
                                 mismatches[0] += 1
                 except (ServerError, Exception) as e:  # counted, not raised: the bench reports
@@ -179,12 +191,52 @@ def main() -> None:
                 finally:
                     s.close()
 
+            slow_answers: dict[str, int] = {}
+
+            def slow_tenant() -> None:
+                """``--slow-bodies`` requests that announce 100,000 bytes and send one every 2 s;
+                each answered (408, 503) or closed one is opened again until the load ends."""
+                head = (b"POST /v2/models/middle/infer HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer "
+                        + SLOW_TOKEN.encode() + b"\r\nContent-Length: 100000\r\n\r\n{")
+
+                def opened() -> socket.socket:
+                    s = socket.create_connection(("127.0.0.1", port))
+                    s.sendall(head)
+                    s.setblocking(False)
+                    return s
+
+                socks = [opened() for _ in range(args.slow_bodies)]
+                while not done.is_set():
+                    time.sleep(2.0)
+                    for k, s in enumerate(socks):
+                        try:
+                            data = s.recv(4096)
+                        except BlockingIOError:
+                            data = None
+                        except OSError:
+                            data = b""
+                        if data is None:
+                            try:
+                                s.send(b" ")
+                                continue
+                            except OSError:
+                                data = b""
+                        code = data.split(b" ", 2)[1].decode() if data.startswith(b"HTTP/") else "closed"
+                        slow_answers[code] = slow_answers.get(code, 0) + 1
+                        s.close()
+                        socks[k] = opened()
+                for s in socks:
+                    s.close()
+
             probe.start()
             time.sleep(1.0)  # the prober's interpreter is up before the load starts
             side = [threading.Thread(target=slowloris, daemon=True)]
+            if args.slow_bodies:
+                side.append(threading.Thread(target=slow_tenant, daemon=True))
             side += [threading.Thread(target=json_client) for _ in range(args.json_clients)]
             for t in side:
                 t.start()
+            time.sleep(1.0)  # the slow tenant holds its requests open before the load starts
             t_start = time.perf_counter()
             workers = [threading.Thread(target=stream, args=(i,)) for i in range(args.sequences)]
             for t in workers:
@@ -200,7 +252,7 @@ def main() -> None:
             if not_ready:
                 errors.append(f"health not ready {not_ready} times")
             for t in side[1:]:
-                t.join()
+                t.join(60)
             idle_closed = 0
             for s in idle:
                 s.settimeout(0.05)
@@ -212,8 +264,11 @@ def main() -> None:
             n = args.sequences * args.windows
             print(f"stream: {len(lat)}/{n} windows in {wall:.1f} s ({len(lat) / wall:.0f} windows/s), "
                   f"errors {len(errors)}, outputs differing from the serial run {mismatches[0]}")
-            print(f"infer latency p50 {pct(lat, 50):.1f} ms, p99 {pct(lat, 99):.1f} ms; JSON blocks "
+            print(f"infer latency p50 {pct(lat, 50):.1f} ms, p99 {pct(lat, 99):.1f} ms; token B alone "
+                  f"p50 {pct(lat_b, 50):.1f} ms, p99 {pct(lat_b, 99):.1f} ms; JSON blocks "
                   f"{len(json_lat)} done, p50 {pct(json_lat, 50):.0f} ms")
+            print(f"slow tenant ({args.slow_bodies} slow bodies at once): answered "
+                  f"{dict(sorted(slow_answers.items())) or 'nothing yet'}")
             print(f"health ({len(health)} probes): p50 {pct(health, 50):.1f} ms, "
                   f"p99 {pct(health, 99):.1f} ms, "
                   f"max {max(health) * 1e3 if health else float('nan'):.1f} ms")

@@ -235,6 +235,10 @@ def test_bad_event_files_are_one_line_errors(tmp_path: Path, case: str) -> None:
         with zipfile.ZipFile(path, "w") as z:
             for k in "txyp":
                 z.writestr(k, b"abc")  # np.load hands such members back as bytes
+            for k in ("width", "height"):
+                buf = io.BytesIO()
+                np.save(buf, np.int64(10))
+                z.writestr(f"{k}.npy", buf.getvalue())
     elif case.startswith("npz header claims"):
         n = 10 ** 14 if "1e14" in case else 10 ** 9
         path = tmp_path / "e.npz"
@@ -248,7 +252,7 @@ def test_bad_event_files_are_one_line_errors(tmp_path: Path, case: str) -> None:
         path = _ecd(tmp_path, "1_0 1 2 1\n")
     elif case == "raw 10 MB header line":
         path = tmp_path / "e.raw"
-        path.write_bytes(b"% evt 3.0\n% " + b"a" * 10_000_000 + b"\n% end\n" + bytes(64))
+        path.write_bytes(b"% evt " + b"a" * 10_000_000 + b"\n% end\n" + bytes(64))
     elif case == "t 1e13 s":
         path = _ecd(tmp_path, "0.0 1 1 1\n1e13 1 1 0\n")
     elif case == "negative time":

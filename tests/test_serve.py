@@ -706,14 +706,18 @@ def test_start_and_end_on_a_live_id_ends_the_old_sequence(setup: dict) -> None: 
 
 def test_content_length_with_transfer_encoding_is_refused(setup: dict) -> None:  # type: ignore[type-arg]
     port = setup["port"]
-    body = b'{"inputs": []}'
+    shape = load_bundle(setup["srv"]).tensors("middle")["inputs"][0]["shape"]
+    body = json.dumps({"inputs": [{"name": "front_out", "datatype": "FP16", "shape": shape,
+                                   "data": [0.5] * int(np.prod(shape))}]}).encode()  # a valid request
     chunked = f"{len(body):x}\r\n".encode() + body + b"\r\n0\r\n\r\n"
     with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
         s.sendall(b"POST /v2/models/middle/infer HTTP/1.1\r\nHost: x\r\n"
                   b"Authorization: Bearer " + TOKEN.encode() + b"\r\n"
                   b"Content-Length: " + str(len(chunked)).encode() + b"\r\n"
                   b"Transfer-Encoding: chunked\r\n\r\n" + chunked)
-        answer = s.recv(65536)
+        answer = b""
+        while b"\r\n\r\n" not in answer:
+            answer += s.recv(65536)
     assert answer.startswith(b"HTTP/1.1 400"), answer[:200]
 
 

@@ -394,7 +394,7 @@ def serve(
         "--max-pending", min=1, help="Infer requests admitted at once; beyond: 503 (default 64).")] = None,
     max_pending_per_token: Annotated[int | None, typer.Option(
         "--max-pending-per-token", min=1, help="Infer requests one token may have in progress; "
-        "beyond: 503, other tokens still served (default 16).")] = None,
+        "bodies still arriving included; beyond: 503, other tokens still served (default 32).")] = None,
     max_connections: Annotated[int | None, typer.Option(
         "--max-connections", min=1, help="Open connections (default 256).")] = None,
     header_timeout: Annotated[float | None, typer.Option(

@@ -612,27 +612,33 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
             header_length = int(hl) if hl is not None else None
         except ValueError:
             raise ProtocolError(f"bad {HEADER}") from None
-        if busy["pending"] >= limits.max_pending:
-            once("pending", "more than %d infer requests at once; the rest get 503",
-                 limits.max_pending)
-            raise ProtocolError(f"server busy ({limits.max_pending} requests in progress); retry", 503)
+        # a token's share bounds its requests in progress, bodies still arriving included (a
+        # token trickling its bodies holds only its own share); the global cap bounds the
+        # requests whose body is in, waiting for or in inference
         mine = per_token.get(client, 0)
         if mine >= limits.max_pending_per_token:
             once(f"pending:{client}", "a token has %d infer requests in progress; its next ones "
                  "get 503 (other tokens are still served)", limits.max_pending_per_token)
             raise ProtocolError(f"this token has {limits.max_pending_per_token} requests in "
                                 "progress; retry", 503)
-        busy["pending"] += 1
         per_token[client] = mine + 1
         try:
             # JSON-only bodies (no binary part) spell each number out: a larger limit
             body = await read_body(request, max_body_bytes if header_length is not None
                                    else max_json_body_bytes)
-            data, media, headers = await asyncio.get_running_loop().run_in_executor(
-                pool, handle_infer, model, name, body, header_length, client, parser,
-                limits.json_offload_bytes)
+            if busy["pending"] >= limits.max_pending:
+                once("pending", "more than %d infer requests at once; the rest get 503",
+                     limits.max_pending)
+                raise ProtocolError(f"server busy ({limits.max_pending} requests in progress); "
+                                    "retry", 503)
+            busy["pending"] += 1
+            try:
+                data, media, headers = await asyncio.get_running_loop().run_in_executor(
+                    pool, handle_infer, model, name, body, header_length, client, parser,
+                    limits.json_offload_bytes)
+            finally:
+                busy["pending"] -= 1
         finally:
-            busy["pending"] -= 1
             per_token[client] -= 1
         return Response(content=data, media_type=media, headers=headers)
 

@@ -21,9 +21,9 @@ class ServingLimits:
     # windows of different sequences stacked into one onnxruntime call; 1: none. Off by default:
     # on the CPU provider it measured no faster (bench/serve.py, docs/serve.md)
     max_batch: int = 1
-    max_pending: int = 64  # infer requests admitted at once (running or waiting); beyond: 503
-    # and per token: one token (sending slow bodies, say) never takes every admission slot
-    max_pending_per_token: int = 16
+    max_pending: int = 64  # infer requests admitted at once (body in, waiting or running); beyond: 503
+    # per token, bodies still arriving included: a token sending slow bodies holds only its share
+    max_pending_per_token: int = 32
     max_connections: int = 256  # open sockets; beyond: closed at once
     header_timeout_s: float = 10.0  # a connection must send a complete request head this fast
     body_timeout_s: float = 30.0  # and its whole body (from the head to the last byte)
