@@ -229,9 +229,10 @@ def test_cli_filter(tmp_path: Path) -> None:
     assert voxels.dtype == np.float32
     np.testing.assert_allclose(voxels[2], sensor_filter(raw[2], FilterConfig(median=5, reflect=7)))
     assert not np.array_equal(voxels, raw)
-    # without --variant: the default filter (the published one on the face mask)
+    # without --variant: the default filter (the published one on the people mask); the
+    # existing output is replaced only when asked
     r = CliRunner().invoke(app, ["filter", str(p), "--out", str(out), "--window-events", "1000",
-                                 "--unroll", "4", "--reflect", "7"])
+                                 "--unroll", "4", "--reflect", "7", "--overwrite"])
     assert r.exit_code == 0, r.output
     with np.load(out) as z:
         voxels, raw = z["voxels"], z["raw"]
