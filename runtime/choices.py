@@ -55,3 +55,10 @@ class ProtectionMode(str, Enum):
     SENSOR = "sensor"
     NETWORK = "network"
     JOINT = "joint"
+
+
+class QueryKind(str, Enum):
+    """What a localization query sends the server (runtime/device/query_lines.py)."""
+
+    POINTS = "points"  # SIFT keypoints and descriptors (the paper's)
+    LINES = "lines"  # a random line through each keypoint, and the descriptors (Speciale et al.)

@@ -97,6 +97,23 @@ def test_room_mapped_from_frames_localizes_accurately(room: Path) -> None:
     assert res["t_err_median_m"] < 0.1 and res["r_err_median_deg"] < 3.0
 
 
+def test_line_queries_localize_nearly_as_points_do(room: Path) -> None:
+    """Issue 43: the same map and query frames, keypoints vs a random line through each."""
+    from runtime.server.mapping import MapInfo
+    from toolkit.eval.localize import AlignedMap, align_map, score_queries
+    from toolkit.eval.reference_map import frame_images
+
+    ref, qry = frame_images(room, 0.7)
+    mdir = room.parent / "eval" / "map"  # from the test above
+    amap = AlignedMap(mdir, MapInfo.read(mdir), *align_map(mdir, ref, room))
+    pts = score_queries(amap, room, qry, "points")
+    lines = score_queries(amap, room, qry, "lines")
+    assert lines["num_queries"] == pts["num_queries"] >= 20
+    assert lines["accuracy"] >= pts["accuracy"] - 0.1, (lines["accuracy"], pts["accuracy"])
+    assert lines["t_err_median_m"] < 0.1 and lines["r_err_median_deg"] < 3.0
+    assert lines["server_s_median"] < 0.5  # bench/query_privacy.py times it properly
+
+
 def test_fragmented_map_is_retried_and_keeps_the_largest_model(room: Path, tmp_path: Path
                                                                ) -> None:
     import yaml
@@ -177,6 +194,17 @@ def test_localizer_served_over_http(room: Path, tmp_path: Path) -> None:
             out, _ = client.infer("localizer", {"keypoints": np.zeros((2, 2), np.float32),
                                                 "descriptors": np.zeros((2, 128), np.uint8)})
             assert int(out["status"][0]) == 1  # not localizable: a status, not an error
+            # line queries: the same frames, no keypoint position on the wire (issue 43)
+            line_rows = list(localize_stream(frames, client, query="lines"))
+            assert sum(r["status"] == "ok" for r in line_rows) >= 4
+            for a, b in zip(rows, line_rows, strict=True):
+                if a["status"] == b["status"] == "ok":  # the same pose, within a few cm
+                    assert np.linalg.norm(np.subtract(a["tvec_cam_from_world"],
+                                                      b["tvec_cam_from_world"])) < 0.1
+            with pytest.raises(ServerError) as e:  # lines must have unit normals
+                client.infer("localizer", {"lines": np.ones((20, 3), np.float32),
+                                           "descriptors": np.zeros((20, 128), np.uint8)})
+            assert e.value.status == 400 and "a^2 + b^2" in e.value.message
     finally:
         proc.terminate()
         proc.wait(10)

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from runtime.choices import FilterMask, FilterVariant, ProtectionMode, Transport, WireCodec
+from runtime.choices import FilterMask, FilterVariant, ProtectionMode, QueryKind, Transport, WireCodec
 from runtime.errors import EvtoolError
 from toolkit.choices import ModelPreset, RetrainPreset, SimPreset
 
@@ -53,6 +53,10 @@ BaseOpt = Annotated[Path | None, typer.Option(
 OverwriteFileOpt = Annotated[bool, typer.Option("--overwrite", help="Replace an existing --out file.")]
 MaxGbOpt = Annotated[float, typer.Option(
     "--max-gb", min=0.0, help="Refuse, before writing, an output larger than this many GB.")]
+QueryOpt = Annotated[QueryKind, typer.Option(
+    "--query", help="What a localization query sends: points (SIFT keypoints and descriptors) or "
+                    "lines (a random line through each keypoint: the positions stay on the "
+                    "device; docs/privacy.md measures both).")]
 DenoiseOpt = Annotated[float | None, typer.Option(
     "--denoise-ms", min=0.001,
     help="Background-activity filter on the events first: keep an event only if a neighbour "
@@ -619,6 +623,7 @@ def eval_localize(
     mode: Annotated[ProtectionMode, typer.Option(help="Protection mode.")] = ProtectionMode.NONE,
     baseline: Annotated[str | None, typer.Option(help="intensity: localize the frames.")] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the results as JSON.")] = None,
+    query: QueryOpt = QueryKind.POINTS,
     denoise_ms: DenoiseOpt = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
 ) -> None:
@@ -629,8 +634,8 @@ def eval_localize(
     net, wm, spec = load_mode_model(None if baseline else _shipped_base(model), allow_unsafe=unsafe_load)
     if net is not None:
         spec = denoised_spec(spec, net.cfg.num_bins, _denoise_us(denoise_ms))
-    results = [evaluate(s, model=net, mode=mode.value, watermark=wm, spec=spec, baseline=baseline)
-               for s in scenes]
+    results = [evaluate(s, model=net, mode=mode.value, watermark=wm, spec=spec, baseline=baseline,
+                        query=query.value) for s in scenes]
     if json_out is not None:
         json_out.write_text(json.dumps(results if len(results) > 1 else results[0], indent=2))
     from rich.console import Console
@@ -662,6 +667,7 @@ def eval_table(
         "--work", help="Cache of images, maps and scores (reused by content).")] = Path("eval-table"),
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the report as JSON.")] = None,
     markdown: Annotated[Path | None, typer.Option("--markdown", help="Write the tables as Markdown.")] = None,
+    query: QueryOpt = QueryKind.POINTS,
     denoise_ms: DenoiseOpt = None,
     verbose: Annotated[bool, typer.Option(
         "--verbose", help="COLMAP's log lines on the terminal, not in WORK/logs/.")] = False,
@@ -684,7 +690,8 @@ def eval_table(
                               "retrain`'s output directory")
         assert pnet is not None
         private[scene] = Network(pnet, wm, pspec)
-    runner = TableRunner(work, Network(net, None, spec), private, denoise_us=_denoise_us(denoise_ms))
+    runner = TableRunner(work, Network(net, None, spec), private, denoise_us=_denoise_us(denoise_ms),
+                         query=query.value)
     report = run_table(scenes, runner, [t.strip() for t in tables.split(",") if t.strip()])
     text = to_markdown(report)
     if json_out is not None:
@@ -705,12 +712,14 @@ def client_localize(
         help="How to reach the middle (block or stream; the localizer is always remote).")
                          ] = Transport.BLOCK,
     sensor_filter: Annotated[bool, typer.Option("--sensor-filter")] = False,
+    query: QueryOpt = QueryKind.POINTS,
     unroll: UnrollOpt = None,
     window_events: WindowEventsOpt = None,
     width: WidthOpt = None,
     height: HeightOpt = None,
 ) -> None:
-    """Reconstruct each block on the device, send only SIFT keypoints + descriptors, get poses."""
+    """Reconstruct each block on the device, send only its SIFT features (keypoints, or lines
+    through them, and descriptors), get poses."""
     from runtime.bundle import load_bundle
     from runtime.device.localize_client import localize_stream, write_poses
     from runtime.device.reconstructor import Reconstructor
@@ -724,7 +733,8 @@ def client_localize(
     with client:
         rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None, unroll=unroll,
                             window_events=window_events)
-        poses = list(localize_stream(rec.iter_file(events, width, height), client))
+        poses = list(localize_stream(rec.iter_file(events, width, height), client,
+                                     query=query.value))
     if not poses:
         raise EvtoolError(rec.too_short(events, width, height))
     write_poses(poses, out)
@@ -747,6 +757,63 @@ def _print_rows(title: str, columns: list[str], rows: list[list[str]]) -> None:
     for r in rows:
         t.add_row(*r)
     Console(width=140).print(t)
+
+
+@audit_app.command("query")
+def audit_query_cmd(
+    scenes: Annotated[list[Path], typer.Argument(help="Held-out scenes (the device's queries).")],
+    train: Annotated[list[Path], typer.Option(
+        "--train", help="Public scenes the server trains its attack on (repeat).")],
+    model: BaseOpt = None,
+    steps: Annotated[int, typer.Option(min=1, help="Training steps per attack.")] = 600,
+    attack: Annotated[list[str] | None, typer.Option(
+        help="points, lines, lines+pose (repeat; default: all three).")] = None,
+    work: Annotated[Path, typer.Option("--work", help="Where the held-out maps go.")] = Path("audit-query"),
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the result as JSON.")] = None,
+    figure_out: Annotated[Path | None, typer.Option("--figure", help="Write example inversions (PNG).")
+                          ] = None,
+    unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
+) -> None:
+    """What the server recovers of the view from localization queries: a feature-inversion
+    network trained on public scenes, on point and line queries, against the constant image."""
+    import cv2
+
+    from runtime.server.mapping import DEFAULT_MAX_REFERENCE, colmap_logs
+    from toolkit.audit.query import ATTACKS, HeldOut, audit_query, figure
+    from toolkit.eval.localize import build_aligned_map
+    from toolkit.eval.reference_map import EventImages
+    from toolkit.models.checkpoint import load_checkpoint
+
+    attacks = attack or list(ATTACKS)
+    bad = [a for a in attacks if a not in ATTACKS]
+    if bad:
+        raise EvtoolError(f"unknown attack {bad[0]!r} (expected one of {', '.join(ATTACKS)})")
+    colmap_logs(work / "logs")
+    net = load_checkpoint(_shipped_base(model), allow_unsafe=unsafe_load)[0].eval()
+    images = EventImages(net, "none")
+    train_images = []
+    for s in train:
+        ref, qry = images.reference_and_queries(s, 0.7, 3, DEFAULT_MAX_REFERENCE)
+        train_images += [*ref.images, *qry.images]
+    held = []
+    for s in scenes:
+        ref, qry = images.reference_and_queries(s, 0.7, 3, DEFAULT_MAX_REFERENCE)
+        amap = build_aligned_map(s, ref, work / Path(s).name / "map", overwrite=True)
+        held.append(HeldOut(amap.root, ref, qry))
+    result = audit_query(train_images, held, steps=steps, attacks=attacks,
+                         log=lambda m: log.info("%s", m))
+    if figure_out is not None:
+        cv2.imwrite(str(figure_out), (figure(result) * 255).astype("uint8"))
+    result.pop("outputs")  # images: the figure's, not JSON
+    if json_out is not None:
+        json_out.write_text(json.dumps(result, indent=2))
+    c = result["reference"]["constant image"]
+    rows = [[name, f"{sc['mae']:.3f}", f"{sc['ssim']:.3f}", f"{sc['corr']:.2f}",
+             result["verdicts"].get(name, "")]
+            for name, sc in [*result["attacks"].items(), *result["reference"].items()]]
+    _print_rows(f"feature inversion on {result['queries']} held-out queries ({result['train_images']} "
+                f"public training images; constant image corr {c['corr']:.2f})",
+                ["attack", "MAE", "SSIM", "corr", "verdict"], rows)
 
 
 @audit_app.command("sensor")

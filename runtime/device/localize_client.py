@@ -1,6 +1,9 @@
-"""Device side of localization: SIFT on each reconstructed block, keypoints + descriptors to
-the server's ``localizer`` model, poses back (TUM file + JSON). The image never leaves the
-device."""
+"""Device side of localization: SIFT on each reconstructed block, keypoints + descriptors (or,
+with ``query="lines"``, a random line through each keypoint and the descriptors,
+:mod:`runtime.device.query_lines`) to the server's ``localizer`` model, poses back (TUM file +
+JSON). The image never leaves the device, but its features do: a point query can be inverted
+to an image of the view (``evtool audit query``, docs/privacy.md measures it); a line query
+hides the keypoints' positions."""
 
 from __future__ import annotations
 
@@ -12,17 +15,22 @@ from typing import Any
 import numpy as np
 
 from runtime.device.client import KServeClient
+from runtime.device.query_lines import QUERIES, line_query
 from runtime.device.reconstructor import BlockImage
+from runtime.errors import EvtoolError
 from runtime.features import extract_sift
 from runtime.geometry import invert_pose, qvec_wxyz_to_rotmat, rotmat_to_quat
 from runtime.localize_protocol import LOCALIZER_MODEL, LocalizeStatus
 
 
 def localize_stream(images: Iterable[BlockImage], client: KServeClient, model: str = LOCALIZER_MODEL,
-                    *, exclude_filtered: bool = False) -> Iterator[dict[str, Any]]:
+                    *, exclude_filtered: bool = False, query: str = "points"
+                    ) -> Iterator[dict[str, Any]]:
     """Per block: SIFT on the device, the pose from the server. ``exclude_filtered`` keeps the
     features out of the sensor filter's blend mask (docs/sensor_filter.md: it leaves too few
-    on textured scenes, so it is off by default)."""
+    on textured scenes, so it is off by default). ``query``: ``points`` or ``lines``."""
+    if query not in QUERIES:
+        raise EvtoolError(f"unknown query {query!r} (expected one of {', '.join(QUERIES)})")
     for b in images:
         kp, desc = extract_sift(b.image, exclude=b.filtered if exclude_filtered else None)
         row: dict[str, Any] = {"block": b.index, "t_us": b.t_end_us, "num_keypoints": len(kp)}
@@ -30,7 +38,11 @@ def localize_stream(images: Iterable[BlockImage], client: KServeClient, model: s
             row.update(status=LocalizeStatus.NO_FEATURES.message)
             yield row
             continue
-        out, _ = client.infer(model, {"keypoints": kp.astype(np.float32), "descriptors": desc})
+        if query == "lines":
+            lines, ldesc = line_query(kp, desc)  # fresh random lines from the OS, per query
+            out, _ = client.infer(model, {"lines": lines, "descriptors": ldesc})
+        else:
+            out, _ = client.infer(model, {"keypoints": kp.astype(np.float32), "descriptors": desc})
         status = LocalizeStatus(int(out["status"][0]))
         row.update(status=status.message, inliers=int(out["inliers"][0]))
         if status == LocalizeStatus.OK:

@@ -36,6 +36,10 @@ class LocalizeResult:
     matches: int
     references: list[int]
     timings_s: dict[str, float] = field(default_factory=dict)  # retrieval, matching, pnp
+    # a line query's inliers: their rows in the query and the pixels (OpenCV convention) their
+    # map points project to under the pose: what the server learns of where they were
+    pinned_index: np.ndarray | None = None
+    pinned_px: np.ndarray | None = None
 
     @property
     def ok(self) -> bool:
@@ -101,14 +105,12 @@ class Localizer:
         sims = self.data["global_descriptors"] @ g
         return [int(i) for i in np.argsort(-sims)[: self.top_k]]
 
-    def localize(self, keypoints: np.ndarray, descriptors: np.ndarray) -> LocalizeResult:
-        """``keypoints`` [N x 2] (OpenCV pixel convention), ``descriptors`` [N x 128]."""
-        import pycolmap
-
-        fail = np.array([1.0, 0, 0, 0]), np.zeros(3)
-        timings: dict[str, float] = {}
-        if len(keypoints) < 4:
-            return LocalizeResult(LocalizeStatus.NO_FEATURES, *fail, 0, 0, [], timings)
+    def _matches(self, descriptors: np.ndarray, timings: dict[str, float],
+                 use_all: bool | None = None) -> tuple[np.ndarray, np.ndarray, list[int]]:
+        """Retrieval, then mutual ratio matches against the retrieved images: (query feature
+        index, 3D point index) pairs and the reference images used (the best one first).
+        ``use_all``: the matches of every retrieved image (default: the localizer's setting)."""
+        use_all = self.use_all if use_all is None else use_all
         t0 = time.perf_counter()
         refs = self.retrieve(descriptors)
         t1 = time.perf_counter()
@@ -119,17 +121,28 @@ class Localizer:
             p3 = self.data["point3D_index"][s:e][m[:, 1]] if len(m) else np.zeros(0, np.int64)
             keep = p3 >= 0
             per_ref.append((r, m[keep, 0], p3[keep]))
-        chosen = per_ref if self.use_all else [max(per_ref, key=lambda x: len(x[1]))]
+        per_ref.sort(key=lambda x: -len(x[1]))
+        chosen = per_ref if use_all else per_ref[:1]
         q_idx = np.concatenate([c[1] for c in chosen])
         p_idx = np.concatenate([c[2] for c in chosen])
-        if self.use_all and len(q_idx):  # one 3D point per query keypoint
+        if use_all and len(q_idx):  # one 3D point per query keypoint
             _, first = np.unique(q_idx, return_index=True)
             q_idx, p_idx = q_idx[first], p_idx[first]
-        t2 = time.perf_counter()
-        timings.update(retrieval=t1 - t0, matching=t2 - t1)
-        used = [c[0] for c in chosen]
+        timings.update(retrieval=t1 - t0, matching=time.perf_counter() - t1)
+        return q_idx, p_idx, [c[0] for c in chosen]
+
+    def localize(self, keypoints: np.ndarray, descriptors: np.ndarray) -> LocalizeResult:
+        """``keypoints`` [N x 2] (OpenCV pixel convention), ``descriptors`` [N x 128]."""
+        import pycolmap
+
+        fail = np.array([1.0, 0, 0, 0]), np.zeros(3)
+        timings: dict[str, float] = {}
+        if len(keypoints) < 4:
+            return LocalizeResult(LocalizeStatus.NO_FEATURES, *fail, 0, 0, [], timings)
+        q_idx, p_idx, used = self._matches(descriptors, timings)
         if len(q_idx) < max(6, self.min_inliers // 2):
             return LocalizeResult(LocalizeStatus.TOO_FEW_MATCHES, *fail, 0, int(len(q_idx)), used, timings)
+        t2 = time.perf_counter()
         pts2d = keypoints[q_idx].astype(np.float64) + 0.5  # COLMAP pixel centres
         pts3d = self.data["points3D"][p_idx]
         est = pycolmap.AbsolutePoseEstimationOptions()
@@ -148,6 +161,43 @@ class Localizer:
         return LocalizeResult(LocalizeStatus.OK, np.array([w, x, y, z]), np.asarray(cfw.translation, float),
                               int(res["num_inliers"]), int(len(q_idx)), used, timings)
 
+    def localize_lines(self, lines: np.ndarray, descriptors: np.ndarray) -> LocalizeResult:
+        """A line query (:mod:`runtime.device.query_lines`): ``lines`` [N x 3] through the
+        keypoints (OpenCV pixel convention, unit normals), ``descriptors`` [N x 128]; the pose
+        from line - 3D point matches (:mod:`runtime.server.line_pose`)."""
+        from runtime.geometry import quat_to_rotmat, rotmat_to_quat
+        from runtime.server.line_pose import SAMPLE, estimate_line_pose
+
+        fail = np.array([1.0, 0, 0, 0]), np.zeros(3)
+        timings: dict[str, float] = {}
+        if len(lines) < SAMPLE:
+            return LocalizeResult(LocalizeStatus.NO_FEATURES, *fail, 0, 0, [], timings)
+        # a line is one equation per match, a point two: the matches of every retrieved image
+        # (the demo room's 9 queries: 0.67 -> 0.78 within 0.1 m / 5 deg)
+        q_idx, p_idx, used = self._matches(descriptors, timings, use_all=True)
+        if len(q_idx) < max(SAMPLE + 1, self.min_inliers // 2):
+            return LocalizeResult(LocalizeStatus.TOO_FEW_MATCHES, *fail, 0, int(len(q_idx)), used, timings)
+        t2 = time.perf_counter()
+        ln = lines[q_idx].astype(np.float64)
+        ln[:, 2] -= 0.5 * (ln[:, 0] + ln[:, 1])  # COLMAP pixel centres: x' = x + 0.5
+        prior = None
+        if "cam_from_world" in self.data and used:  # the best retrieved image's pose
+            ref = self.data["cam_from_world"][used[0]]
+            prior = (quat_to_rotmat(ref[:4]), ref[4:7])
+        res = estimate_line_pose(ln, self.data["points3D"][p_idx], self.camera.calibration_matrix(),
+                                 max_error_px=self.max_error_px, seed=0, prior=prior)
+        timings["pnp"] = time.perf_counter() - t2
+        if res is None or res.num_inliers < self.min_inliers:
+            n = 0 if res is None else res.num_inliers
+            return LocalizeResult(LocalizeStatus.PNP_FAILED, *fail, n, int(len(q_idx)), used, timings)
+        x, y, z, w = rotmat_to_quat(res.rotation)
+        cam = self.data["points3D"][p_idx[res.inliers]] @ res.rotation.T + res.translation
+        pix = cam @ self.camera.calibration_matrix().T
+        pinned = pix[:, :2] / pix[:, 2:] - 0.5
+        return LocalizeResult(LocalizeStatus.OK, np.array([w, x, y, z]), res.translation,
+                              res.num_inliers, int(len(q_idx)), used, timings,
+                              q_idx[res.inliers], pinned)
+
 
 class LocalizerModel:
     """The ``localizer`` model of ``evtool serve``: keypoints + descriptors in, pose out."""
@@ -164,6 +214,8 @@ class LocalizerModel:
         return {"name": self.name, "versions": ["1"], "platform": self.platform,
                 "inputs": [{"name": "keypoints", "datatype": "FP32", "shape": [-1, 2]},
                            {"name": "descriptors", "datatype": "UINT8", "shape": [-1, 128]}],
+                # a line query sends "lines" FP32 [-1, 3] instead of "keypoints"
+                "parameters": {"queries": ["points", "lines"]},
                 "outputs": [{"name": "qvec", "datatype": "FP64", "shape": [4]},
                             {"name": "tvec", "datatype": "FP64", "shape": [3]},
                             {"name": "inliers", "datatype": "INT32", "shape": [1]},
@@ -176,18 +228,25 @@ class LocalizerModel:
               ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         from runtime.kserve import ProtocolError
 
-        if set(inputs) != {"keypoints", "descriptors"}:
-            raise ProtocolError(f"model {self.name} takes 'keypoints' and 'descriptors', got "
-                                f"{sorted(inputs)}")
-        kp, desc = inputs["keypoints"], inputs["descriptors"]
-        if kp.ndim != 2 or kp.shape[1] != 2 or kp.dtype != np.float32:
-            raise ProtocolError(f"keypoints must be FP32 [N, 2], got {kp.dtype} {list(kp.shape)}")
+        if set(inputs) not in ({"keypoints", "descriptors"}, {"lines", "descriptors"}):
+            raise ProtocolError(f"model {self.name} takes 'keypoints' (or 'lines') and "
+                                f"'descriptors', got {sorted(inputs)[:8]}")
+        lines = "lines" in inputs
+        kp, desc = inputs["lines" if lines else "keypoints"], inputs["descriptors"]
+        cols = 3 if lines else 2
+        name = "lines" if lines else "keypoints"
+        if kp.ndim != 2 or kp.shape[1] != cols or kp.dtype != np.float32:
+            raise ProtocolError(f"{name} must be FP32 [N, {cols}], got {kp.dtype} {list(kp.shape)}")
+        if not np.isfinite(kp).all():
+            raise ProtocolError(f"{name} hold non-finite values")
+        if lines and kp.shape[0] and np.abs(np.hypot(kp[:, 0], kp[:, 1]) - 1).max() > 1e-3:
+            raise ProtocolError("lines must be (a, b, c) with a^2 + b^2 = 1")
         if desc.ndim != 2 or desc.shape != (kp.shape[0], 128) or desc.dtype != np.uint8:
             raise ProtocolError(f"descriptors must be UINT8 [N, 128] with N = {kp.shape[0]}, got "
                                 f"{desc.dtype} {list(desc.shape)}")
         if kp.shape[0] > self.max_keypoints:
             raise ProtocolError(f"at most {self.max_keypoints} keypoints per query")
-        r = self.localizer.localize(kp, desc)
+        r = (self.localizer.localize_lines if lines else self.localizer.localize)(kp, desc)
         return ({"qvec": r.qvec.astype(np.float64), "tvec": r.tvec.astype(np.float64),
                  "inliers": np.array([r.inliers], np.int32), "status": np.array([int(r.status)], np.int32)},
                 {"status": r.message})

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from runtime.device.blocks import BlockSpec
+from runtime.device.query_lines import QUERIES, line_query
 from runtime.errors import EvtoolError
 from runtime.features import extract_sift
 from runtime.geometry import align_sim3_with_rotations, invert_pose, pose_errors, qvec_wxyz_to_rotmat
@@ -69,7 +70,7 @@ def evaluate(scene: str | Path, *, model: E2VIDRecurrent | None = None, mode: st
              baseline: str | None = None,
              out: str | Path | None = None, fraction: float = 0.7, stride: int = 3,
              matcher: str = DEFAULT_MATCHER, max_reference: int = DEFAULT_MAX_REFERENCE,
-             guided: bool = True
+             guided: bool = True, query: str = "points"
              ) -> dict[str, Any]:
     scene = Path(scene)
     work = Path(out) if out is not None else scene / "eval-localize"
@@ -85,7 +86,7 @@ def evaluate(scene: str | Path, *, model: E2VIDRecurrent | None = None, mode: st
             scene, fraction, stride, max_reference)
     t_images = time.perf_counter() - t0
     result = evaluate_images(scene, ref, qry, work, matcher=matcher,
-                             max_reference=max_reference, guided=guided)
+                             max_reference=max_reference, guided=guided, query=query)
     result.update(mode=baseline or mode, seconds_images=round(t_images, 1),
                   seconds_total=round(time.perf_counter() - t0, 1))
     (work / "result.json").write_text(json.dumps(result, indent=2))
@@ -125,19 +126,30 @@ def build_aligned_map(scene: Path, ref: Images, out: Path, *, matcher: str = DEF
     return AlignedMap(out, info, *align_map(out, ref, scene))
 
 
-def score_queries(amap: AlignedMap, scene: Path, qry: Images) -> dict[str, Any]:
+def score_queries(amap: AlignedMap, scene: Path, qry: Images, query: str = "points"
+                  ) -> dict[str, Any]:
     """Localize ``qry`` (images of ``scene``, whose ground truth shares the map's world frame)
-    against the map; per-query errors and the paper's summary (failed queries count as misses)."""
+    against the map; per-query errors and the paper's summary (failed queries count as misses).
+    ``query``: ``points`` (keypoints and descriptors, the paper's) or ``lines`` (each keypoint
+    lifted to a random line through it, :mod:`runtime.device.query_lines`; the random lines
+    are seeded by the query's index here, so a table is reproducible)."""
+    if query not in QUERIES:
+        raise EvtoolError(f"unknown query {query!r} (expected one of {', '.join(QUERIES)})")
     sc = load_scene(scene)
     loc = Localizer(amap.root)
     rows = []
     excluded = qry.excluded or [None] * len(qry.names)
-    for name, t_us, img, ex in zip(qry.names, qry.times_us, qry.images, excluded, strict=True):
+    for i, (name, t_us, img, ex) in enumerate(zip(qry.names, qry.times_us, qry.images, excluded,
+                                                  strict=True)):
         kp, desc = extract_sift(img, exclude=ex)
-        res = loc.localize(kp, desc)
+        if query == "lines":
+            lines, ldesc = line_query(kp, desc, np.random.default_rng(i))
+            res = loc.localize_lines(lines, ldesc)
+        else:
+            res = loc.localize(kp, desc)
         r_gt, c_gt = sc.pose_at(t_us)
         row: dict[str, Any] = {"name": name, "t_us": t_us, "status": res.message,
-                               "inliers": res.inliers}
+                               "inliers": res.inliers, "server_s": sum(res.timings_s.values())}
         if res.ok:
             r_cw = qvec_wxyz_to_rotmat(res.qvec)
             r_wc_map, c_map = invert_pose(r_cw, res.tvec)
@@ -157,18 +169,20 @@ def score_queries(amap: AlignedMap, scene: Path, qry: Images) -> dict[str, Any]:
         "t_err_median_m": float(np.median(te)) if len(te) else float("inf"),
         "r_err_median_deg": float(np.median(re)) if len(re) else float("inf"),
         "accuracy": float(np.mean((te < 0.1) & (re < 5.0))) if len(te) else 0.0,
+        "query": query,
+        "server_s_median": float(np.median([x["server_s"] for x in rows])) if rows else 0.0,
         "queries": rows,
     }
 
 
 def evaluate_images(scene: Path, ref: Images, qry: Images, work: Path, *,
                     matcher: str = DEFAULT_MATCHER, max_reference: int = DEFAULT_MAX_REFERENCE,
-                    guided: bool = True, min_inliers: int = DEFAULT_MIN_INLIERS
-                    ) -> dict[str, Any]:
+                    guided: bool = True, min_inliers: int = DEFAULT_MIN_INLIERS,
+                    query: str = "points") -> dict[str, Any]:
     """Map ``ref``, localize ``qry``, and score both against the scene's ground truth."""
     amap = build_aligned_map(scene, ref, work / "map", matcher=matcher,
                              max_reference=max_reference, guided=guided, overwrite=True,
                              min_inliers=min_inliers)
-    scored = score_queries(amap, scene, qry)
+    scored = score_queries(amap, scene, qry, query)
     queries = scored.pop("queries")
     return {**scored, **amap.summary(), "queries": queries}

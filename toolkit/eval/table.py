@@ -296,7 +296,7 @@ class TableRunner:
                  fraction: float = 0.7, stride: int = 3, max_reference: int = DEFAULT_MAX_REFERENCE,
                  matcher: str = DEFAULT_MATCHER,
                  representations: dict[str, Representation] | None = None,
-                 denoise_us: int | None = None) -> None:
+                 denoise_us: int | None = None, query: str = "points") -> None:
         self.work = Path(work)
         for d in ("refs", "queries", "maps", "results"):
             (self.work / d).mkdir(parents=True, exist_ok=True)
@@ -307,6 +307,7 @@ class TableRunner:
         self.matcher = matcher
         # the background-activity filter for every event row (None: each network's own spec)
         self.denoise_us = denoise_us
+        self.query = query  # what each query sends (points or lines): part of a result's key
         self.representations = {**REPRESENTATIONS, **(representations or {})}
         self._scene_keys: dict[Path, str] = {}
         self._net_keys: dict[int, str] = {}
@@ -416,7 +417,9 @@ class TableRunner:
     def scene_result(self, scene: Path, method: str) -> dict[str, Any]:
         """Per-query rows and the map's summary of ``method`` on ``scene`` (cached)."""
         ref, qry, ref_key, qry_key = self.images(scene, method)
-        res_path = self.work / "results" / f"{_digest('result', self._map_key(ref_key), qry_key)}.json"
+        # a points result keeps its old key (earlier caches stay valid)
+        parts = (self._map_key(ref_key), qry_key) + (() if self.query == "points" else (self.query,))
+        res_path = self.work / "results" / f"{_digest('result', *parts)}.json"
         if res_path.is_file():  # the same content under another path is the same result
             return {**json.loads(res_path.read_text()), "scene": str(scene)}
         try:
@@ -429,7 +432,7 @@ class TableRunner:
                                for n, t in zip(qry.names, qry.times_us, strict=True)]}
         else:
             t0 = time.perf_counter()
-            scored = score_queries(amap, scene, qry)
+            scored = score_queries(amap, scene, qry, self.query)
             self.timings["scoring_s"] += time.perf_counter() - t0
             out = {**scored, **amap.summary(), "method": method, "scene": str(scene)}
         tmp = res_path.with_suffix(".tmp")
