@@ -67,7 +67,8 @@ def demo_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
     cv2.imwrite(str(out / "real" / "person.png"), (rng.random((60, 168)) * 255).astype(np.uint8))
     score = {"mae": 0.06, "ssim": 0.8, "corr": 0.9}
     report = {"simulate": {"room": str(room), "seconds": 1.0},
-              "localization": {"accuracy": 0.92, "num_queries": 13, "t_err_median_m": 0.02},
+              "localization": {"accuracy": 0.92, "num_queries": 13, "t_err_median_m": 0.02,
+                               "lines_query": {"accuracy": 0.85, "num_localized": 12}},
               "network_protection": {"epochs": 2, "last_epoch": {"recon": 1.0, "mae_private": 0.18,
                                                                  "swap_cut_layer": "dec0"}},
               "shipped_protection": {"held_out_blocks": 8, "same_room_as_trained": True, "legitimate": score,
@@ -94,6 +95,7 @@ def test_report_is_self_contained_with_every_figure_and_table(demo_out: Path) ->
     assert len(parser.images) == 6
     text = page.read_text()
     assert "Every section" not in text  # the raw fields stay in report.json
+    assert "a random line through each keypoint" in text and "0.85" in text  # both query kinds
     attacks = text[text.index("Network-level protection"):text.index("Network-level mechanics")]
     swap_row, reverse_row = attacks.split("<tr>")[3], attacks.split("<tr>")[4]
     assert "weight swap" in swap_row and "stopped" in swap_row

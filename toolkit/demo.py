@@ -81,11 +81,14 @@ def run_demo(*, out: Path, duration_s: float = 8.0, verbose: bool = False) -> di
     t0 = time.perf_counter()
     from toolkit.eval.localize import evaluate
 
-    loc = evaluate(room, model=base, mode="none", out=out / "localize")
+    loc = evaluate(room, model=base, mode="none", out=out / "localize", also=("lines",))
+    lines = loc["lines_query"]
     _step(report, "localization", t0, **{k: loc[k] for k in (
         "num_reference", "num_registered", "num_points3D", "num_queries", "num_localized",
         "t_err_median_m", "r_err_median_deg", "accuracy", "map_t_err_median_m",
-        "map_r_err_median_deg")})
+        "map_r_err_median_deg", "server_s_median")},
+        lines_query={k: lines[k] for k in ("num_localized", "accuracy", "t_err_median_m",
+                                            "r_err_median_deg", "server_s_median")})
 
     t0 = time.perf_counter()
     _step(report, "sensor_filter", t0, **_filter_people(people, base, out))

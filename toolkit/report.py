@@ -190,11 +190,19 @@ def summary_tables(report: dict[str, Any]) -> list[str]:
                            f"{si.get('bytes_down', 0):,}"]]))
     loc = report.get("localization") or {}
     if loc:
-        out.append(_grid("Localization (events, no protection)",
-                         ["accuracy (0.1 m / 5°)", "localized", "median t / R error", "map cameras"],
-                         [[loc.get("accuracy"), f"{loc.get('num_localized')} / {loc.get('num_queries')}",
-                           f"{_cell(loc.get('t_err_median_m'))} m / {_cell(loc.get('r_err_median_deg'))}°",
-                           f"{loc.get('num_registered')} / {loc.get('num_reference')}"]]))
+        rows = [["points (keypoints + descriptors)", loc.get("accuracy"),
+                 f"{loc.get('num_localized')} / {loc.get('num_queries')}",
+                 f"{_cell(loc.get('t_err_median_m'))} m / {_cell(loc.get('r_err_median_deg'))}°",
+                 f"{loc.get('num_registered')} / {loc.get('num_reference')}"]]
+        lq = loc.get("lines_query") or {}
+        if lq:
+            rows.append(["lines (a random line through each keypoint)", lq.get("accuracy"),
+                         f"{lq.get('num_localized')} / {loc.get('num_queries')}",
+                         f"{_cell(lq.get('t_err_median_m'))} m / {_cell(lq.get('r_err_median_deg'))}°",
+                         "the same map"])
+        out.append(_grid("Localization (events, no protection), per query kind",
+                         ["query sends", "accuracy (0.1 m / 5°)", "localized", "median t / R error",
+                          "map cameras"], rows))
     sf = report.get("sensor_filter") or {}
     if sf:
         out.append(_grid("Sensor-level protection on real face photographs moved through the "
@@ -237,8 +245,10 @@ INTRO = ("<p>Privacy-preserving visual localization with event cameras, end to e
          "trains its own decoder around the middle it holds</b> (reverse engineering); the sensor "
          "filter blurs real faces (real photographs in the simulator's room, a real recording of a "
          "person) to about half their sharpness, <b>though a face detector still finds 2 in 7 of "
-         "the photographed ones</b>; the SIFT features every "
-         "localization query sends the server have not been audited. docs/privacy.md has the "
+         "the photographed ones</b>; a localization query's SIFT keypoints and descriptors can be "
+         "inverted to an image of the view (correlation 0.58 on held-out rooms), a line query's "
+         "cannot (0.12, the constant image 0.10), <b>but the pose the server solves lets it draw "
+         "the static room from its own map either way</b> (0.52). docs/privacy.md has the "
          "measurements.</p>")
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -70,7 +71,7 @@ def evaluate(scene: str | Path, *, model: E2VIDRecurrent | None = None, mode: st
              baseline: str | None = None,
              out: str | Path | None = None, fraction: float = 0.7, stride: int = 3,
              matcher: str = DEFAULT_MATCHER, max_reference: int = DEFAULT_MAX_REFERENCE,
-             guided: bool = True, query: str = "points"
+             guided: bool = True, query: str = "points", also: Sequence[str] = ()
              ) -> dict[str, Any]:
     scene = Path(scene)
     work = Path(out) if out is not None else scene / "eval-localize"
@@ -86,7 +87,7 @@ def evaluate(scene: str | Path, *, model: E2VIDRecurrent | None = None, mode: st
             scene, fraction, stride, max_reference)
     t_images = time.perf_counter() - t0
     result = evaluate_images(scene, ref, qry, work, matcher=matcher,
-                             max_reference=max_reference, guided=guided, query=query)
+                             max_reference=max_reference, guided=guided, query=query, also=also)
     result.update(mode=baseline or mode, seconds_images=round(t_images, 1),
                   seconds_total=round(time.perf_counter() - t0, 1))
     (work / "result.json").write_text(json.dumps(result, indent=2))
@@ -178,11 +179,17 @@ def score_queries(amap: AlignedMap, scene: Path, qry: Images, query: str = "poin
 def evaluate_images(scene: Path, ref: Images, qry: Images, work: Path, *,
                     matcher: str = DEFAULT_MATCHER, max_reference: int = DEFAULT_MAX_REFERENCE,
                     guided: bool = True, min_inliers: int = DEFAULT_MIN_INLIERS,
-                    query: str = "points") -> dict[str, Any]:
-    """Map ``ref``, localize ``qry``, and score both against the scene's ground truth."""
+                    query: str = "points", also: Sequence[str] = ()) -> dict[str, Any]:
+    """Map ``ref``, localize ``qry``, and score both against the scene's ground truth.
+    ``also``: other query kinds scored on the same map (their summaries under ``<kind>_query``)."""
     amap = build_aligned_map(scene, ref, work / "map", matcher=matcher,
                              max_reference=max_reference, guided=guided, overwrite=True,
                              min_inliers=min_inliers)
     scored = score_queries(amap, scene, qry, query)
     queries = scored.pop("queries")
-    return {**scored, **amap.summary(), "queries": queries}
+    extra = {}
+    for kind in also:
+        other = score_queries(amap, scene, qry, kind)
+        other.pop("queries")
+        extra[f"{kind}_query"] = other
+    return {**scored, **amap.summary(), **extra, "queries": queries}
