@@ -74,6 +74,9 @@ def test_line_pose_refuses_what_it_cannot_solve() -> None:
     rng = np.random.default_rng(3)
     lines, world, *_ = _scene(rng, n=SAMPLE - 1)
     assert estimate_line_pose(lines, world, K) is None  # fewer matches than a sample
+    lines, world, *_ = _scene(rng, n=SAMPLE, outliers=0.0, noise_px=0.0)
+    exact = estimate_line_pose(lines, world, K)  # exactly one sample: solved, not a crash
+    assert exact is not None and exact.num_inliers == SAMPLE
     junk = lift_to_lines(rng.uniform(0, 200, (200, 2)), rng).astype(np.float64)
     res = estimate_line_pose(junk, rng.normal(0, 1, (200, 3)) + [0, 0, 5], K)
     assert res is None or res.num_inliers < 40  # nothing consistent to find

@@ -196,7 +196,7 @@ def estimate_line_pose(lines_px: np.ndarray, points: np.ndarray, k: np.ndarray, 
     done, needed = 0, max_iterations
     while done < min(needed, max_iterations):
         b = min(batch, max_iterations - done)
-        idx = np.argpartition(rng.random((b, n)), SAMPLE, axis=1)[:, :SAMPLE]
+        idx = np.argpartition(rng.random((b, n)), SAMPLE - 1, axis=1)[:, :SAMPLE]
         p = _dlt(lines_n[idx], xn[idx])
         counts = (score_n.of_projections(p) < max_error_px).sum(1)
         i = int(counts.argmax())
