@@ -88,6 +88,8 @@ def test_table_end_to_end_on_a_small_scene(tmp_path: Path) -> None:
         assert r.built["refs"] == 3 and r.built["maps"] <= 3
         text = to_markdown(report)
         assert "not run" in text and "intensity camera" in text
+        # a 6 s scene gives a handful of queries: printed, and marked as too few (issue 46)
+        assert cells["none"]["num_queries"] < 30 and "too few queries*" in text
         # a second run recomputes nothing and gives the same numbers
         r2 = runner()
         again = run_table([scene], r2, ["test", "c"], progress_enabled=False)

@@ -480,7 +480,10 @@ def run_table(scenes: Iterable[Path], runner: TableRunner, tables: Sequence[str]
             "built": dict(runner.built),
             "settings": {"fraction": runner.fraction, "stride": runner.stride,
                          "max_reference": runner.max_reference, "matcher": runner.matcher,
-                         "denoise_us": runner.denoise_us}}
+                         "denoise_us": runner.denoise_us, "query": runner.query}}
+
+
+MIN_QUERIES = 30  # a cell of fewer queries is printed, but marked: too few to mean anything
 
 
 def _cell_text(c: dict[str, Any]) -> str:
@@ -489,7 +492,8 @@ def _cell_text(c: dict[str, Any]) -> str:
     if not c.get("num_queries"):
         return "—"
     lo, hi = c["accuracy_95"]
-    return f"{c['accuracy']:.2f} [{lo:.2f}, {hi:.2f}] ({c['num_queries']} q, {c['num_scenes']} s)"
+    text = f"{c['accuracy']:.2f} [{lo:.2f}, {hi:.2f}] ({c['num_queries']} q, {c['num_scenes']} s)"
+    return f"*{text}: too few queries*" if c["num_queries"] < MIN_QUERIES else text
 
 
 def _condition_order(c: str) -> tuple[int, str]:
@@ -534,6 +538,12 @@ def to_markdown(report: dict[str, Any]) -> str:
     dn = report.get("settings", {}).get("denoise_us")
     if dn is not None:
         out += ["", f"event rows after the background-activity filter (dt {dn / 1000:g} ms)"]
+    if any(0 < c.get("num_queries", 0) < MIN_QUERIES for c in report["cells"]):
+        out += ["", f"*italics*: fewer than {MIN_QUERIES} queries, too few to tell cells apart "
+                "(simulate longer scenes or more seeds)"]
+    query = report.get("settings", {}).get("query", "points")
+    if query != "points":
+        out += ["", f"queries sent as {query} (`--query {query}`)"]
     out += ["", f"{len(report['per_scene'])} scene × method runs in {report['seconds']:.0f} s "
             f"(images {tm['images_s']:.0f} s, maps {tm['maps_s']:.0f} s, scoring "
             f"{tm['scoring_s']:.0f} s; built now: {report['built']})", ""]
