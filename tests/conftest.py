@@ -40,3 +40,24 @@ def run_concurrently(fn: Callable[[int], T], n: int, timeout_s: float = 300) -> 
     if errors:
         raise errors[0]
     return [results[i] for i in range(n)]
+
+
+def lose_answer(monkeypatch: pytest.MonkeyPatch, nth: int) -> list[int]:
+    """A lossy link: the ``nth`` HTTP answer the client gets is read off the wire (the server
+    has applied its request) and replaced by a connection reset, as a proxy dropping it would.
+    Returns the running count of answers (``monkeypatch.undo()`` restores the link)."""
+    import http.client
+
+    real = http.client.HTTPConnection.getresponse
+    calls = [0]
+
+    def lossy(conn: http.client.HTTPConnection) -> http.client.HTTPResponse:
+        resp = real(conn)
+        calls[0] += 1
+        if calls[0] == nth:
+            resp.read()
+            raise ConnectionResetError("answer lost in transit")
+        return resp
+
+    monkeypatch.setattr(http.client.HTTPConnection, "getresponse", lossy)
+    return calls

@@ -28,7 +28,7 @@ from runtime.device.voxel import events_to_voxel  # noqa: E402
 from runtime.device.windows import WindowSpec, iter_blocks, iter_windows  # noqa: E402
 from runtime.kserve import HEADER, Tensor, encode  # noqa: E402
 from runtime.split_runtime import LocalMiddle  # noqa: E402
-from tests.conftest import REPO, run_concurrently  # noqa: E402
+from tests.conftest import REPO, lose_answer, run_concurrently  # noqa: E402
 from tests.test_dependency_rule import BLOCK_TORCH  # noqa: E402
 from toolkit.models.e2vid import E2VIDConfig, E2VIDRecurrent  # noqa: E402
 
@@ -725,24 +725,11 @@ def test_a_lost_answer_is_answered_again_not_applied_twice(setup: dict,  # type:
                                                            monkeypatch: pytest.MonkeyPatch) -> None:
     """A proxy drops the third answer after the server applied its window: the client resends
     the window, and the server answers it again instead of advancing the state twice."""
-    import http.client
-
     client = KServeClient(setup["url"], TOKEN, backoff_s=0.01)
     middle = StreamMiddle(client)
     shape = load_bundle(setup["srv"]).tensors("middle")["inputs"][0]["shape"]
     wires = [_wire(shape, seed=20 + t) for t in range(5)]
-    real = http.client.HTTPConnection.getresponse
-    calls = [0]
-
-    def lossy(conn: http.client.HTTPConnection) -> http.client.HTTPResponse:
-        resp = real(conn)
-        calls[0] += 1
-        if calls[0] == 3:
-            resp.read()  # the server answered; the answer never reaches the client
-            raise ConnectionResetError("answer lost in transit")
-        return resp
-
-    monkeypatch.setattr(http.client.HTTPConnection, "getresponse", lossy)
+    calls = lose_answer(monkeypatch, 3)
     outs = middle.run_block(wires, True)
     monkeypatch.undo()
     assert calls[0] == 6 and middle.restarts == 0  # 5 windows, one sent twice

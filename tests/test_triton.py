@@ -22,7 +22,7 @@ from runtime.device.blocks import BlockSpec  # noqa: E402
 from runtime.device.client import KServeClient, ServerError, StreamMiddle  # noqa: E402
 from runtime.device.reconstructor import Reconstructor  # noqa: E402
 from runtime.split_runtime import LocalMiddle  # noqa: E402
-from tests.conftest import REPO, run_concurrently  # noqa: E402
+from tests.conftest import REPO, lose_answer, run_concurrently  # noqa: E402
 from tests.test_serve import _free_port  # noqa: E402
 from toolkit.models.e2vid import E2VIDConfig, E2VIDRecurrent  # noqa: E402
 from toolkit.triton import triton_command, triton_home  # noqa: E402
@@ -135,25 +135,12 @@ def test_interleaved_sequences_and_a_lost_one(triton: dict) -> None:  # type: ig
 def test_a_lost_answer_is_answered_again_not_applied_twice(triton: dict,  # type: ignore[type-arg]
                                                            monkeypatch: pytest.MonkeyPatch) -> None:
     """The python-backend middle takes sequence_index as evtool serve does (issue 42)."""
-    import http.client
-
     srv = load_bundle(triton["srv"])
     shape = srv.tensors("middle")["inputs"][0]["shape"]
     rng = np.random.default_rng(5)
     wires = [np.abs(rng.normal(0, 1, shape)).astype(np.float16) for _ in range(4)]
     middle = StreamMiddle(KServeClient(triton["url"], backoff_s=0.01))
-    real = http.client.HTTPConnection.getresponse
-    calls = [0]
-
-    def lossy(conn: http.client.HTTPConnection) -> http.client.HTTPResponse:
-        resp = real(conn)
-        calls[0] += 1
-        if calls[0] == 2:
-            resp.read()
-            raise ConnectionResetError("answer lost in transit")
-        return resp
-
-    monkeypatch.setattr(http.client.HTTPConnection, "getresponse", lossy)
+    calls = lose_answer(monkeypatch, 2)
     got = middle.run_block(wires, True)
     monkeypatch.undo()
     assert calls[0] == 5 and middle.restarts == 0
