@@ -111,6 +111,23 @@ def check_output_file(path: str | Path, *, overwrite: bool = False, what: str = 
     return path
 
 
+@contextmanager
+def written_on_success(path: Path) -> Iterator[Path]:
+    """Yield where to write ``path``'s new content: a temporary file next to it that replaces
+    it only when the block succeeds (a failure midway, a full disk, leaves the old file as it
+    was); a path that exists and is not a regular file (``/dev/null``) is written directly."""
+    if path.exists() and not path.is_file():
+        yield path
+        return
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
+    try:
+        yield tmp
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
+
+
 def check_planned_bytes(planned: int, limit: int, what: str, option: str) -> None:
     """Refuse, before writing anything, an output larger than ``limit`` bytes (``option``
     raises the cap)."""

@@ -158,3 +158,28 @@ def test_the_client_against_a_server_that_is_not_kserve(tmp_path: Path) -> None:
     finally:
         server.shutdown()
         server.server_close()
+
+
+def test_a_failed_overwrite_leaves_the_old_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from runtime.device import pipeline
+
+    ev = _events(tmp_path / "e.txt")
+    out = tmp_path / "v.npy"
+    out.write_bytes(b"the previous voxels")
+    calls = [0]
+    real = pipeline.events_to_voxel
+
+    def full_disk(*a: object, **k: object) -> np.ndarray:
+        calls[0] += 1
+        if calls[0] == 3:
+            raise OSError(28, "No space left on device")
+        return real(*a, **k)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(pipeline, "events_to_voxel", full_disk)
+    with pytest.raises(EvtoolError, match="No space left"):
+        pipeline.write_voxels(ev, out, width=32, height=24, overwrite=True)
+    assert out.read_bytes() == b"the previous voxels"  # replaced only on success
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no partial file left
+    monkeypatch.undo()
+    n, _ = pipeline.write_voxels(ev, out, width=32, height=24, overwrite=True)
+    assert n > 0 and np.load(out).shape[0] == n

@@ -14,7 +14,7 @@ from runtime.device.voxel import DEFAULT_BINS, events_to_voxel
 from runtime.device.windows import DEFAULT_UNROLL, WindowSpec, iter_blocks, iter_windows
 from runtime.errors import EvtoolError
 from runtime.io import EventSource, open_events
-from runtime.outputs import check_output_file, check_planned_bytes
+from runtime.outputs import check_output_file, check_planned_bytes, written_on_success
 from runtime.progress import progress
 
 _NPY_HEADER = 128  # bytes reserved for the .npy header, written once the count is known
@@ -81,7 +81,8 @@ def write_voxels(
                         f"{planned:,} windows of {list(shape)} float32", "--max-gb")
     n = 0
     try:
-        with open(out, "wb") as f, progress("voxel grids", total=planned, unit="windows") as bar:
+        with written_on_success(out) as dest, open(dest, "wb") as f, \
+                progress("voxel grids", total=planned, unit="windows") as bar:
             f.write(b"\0" * _NPY_HEADER)
             for w in iter_windows(src.chunks(), spec):
                 f.write(events_to_voxel(w, num_bins, src.width, src.height,
@@ -140,8 +141,8 @@ def write_filtered_blocks(
             t0.append(times[0])
             t1.append(times[1])
             bar.advance(1)
-    try:
-        with open(out, "wb") as f:  # np.savez would add .npz to a path without it
+    try:  # a file object: np.savez would add .npz to a path without it
+        with written_on_success(out) as dest, open(dest, "wb") as f:
             np.savez(f, voxels=np.stack(filtered), raw=np.stack(raw),
                      t_start_us=np.asarray(t0, np.int64), t_end_us=np.asarray(t1, np.int64),
                      variant=config.variant, median=config.median_window, reflect=config.reflect)
