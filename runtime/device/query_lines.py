@@ -28,9 +28,17 @@ def lift_to_lines(keypoints: np.ndarray, rng: np.random.Generator | None = None)
     return np.column_stack([a, b, c]).astype(np.float32)
 
 
+def shuffled_lines(keypoints: np.ndarray, rng: np.random.Generator | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Lines through the keypoints in a random order: (lines, order), line ``i`` through
+    ``keypoints[order[i]]`` (the order stays on the device)."""
+    rng = rng if rng is not None else np.random.default_rng()
+    order = rng.permutation(len(keypoints))
+    return lift_to_lines(keypoints[order], rng), order
+
+
 def line_query(keypoints: np.ndarray, descriptors: np.ndarray,
                rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
     """What a line query sends: lines and descriptors, shuffled together."""
-    rng = rng if rng is not None else np.random.default_rng()
-    order = rng.permutation(len(keypoints))
-    return lift_to_lines(keypoints[order], rng), descriptors[order]
+    lines, order = shuffled_lines(keypoints, rng)
+    return lines, descriptors[order]

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from runtime.device.query_lines import lift_to_lines
+from runtime.device.query_lines import shuffled_lines
 from runtime.errors import EvtoolError
 from runtime.features import extract_sift
 from toolkit import image_metrics as im
@@ -95,9 +95,8 @@ class Query:
 def make_query(keypoints: np.ndarray, descriptors: np.ndarray, rng: np.random.Generator) -> Query:
     """A line query as the device makes it (:func:`runtime.device.query_lines.line_query`),
     keeping which keypoint each line came from."""
-    order = rng.permutation(len(keypoints))
-    return Query(keypoints, descriptors, lift_to_lines(keypoints[order], rng), descriptors[order],
-                 order)
+    lines, order = shuffled_lines(keypoints, rng)
+    return Query(keypoints, descriptors, lines, descriptors[order], order)
 
 
 def reveal_share(q: Query, rng: np.random.Generator, low: float = 0.1, high: float = 0.5) -> Query:
