@@ -97,12 +97,6 @@ class Scorer:
             return np.where(z > 1e-12, np.abs(num) / z, np.inf)
 
 
-def residuals(r: np.ndarray, t: np.ndarray, lines_px: np.ndarray, points: np.ndarray,
-              k: np.ndarray) -> np.ndarray:
-    """Pixel distance of each projected point to its line, [B, N]; inf behind the camera."""
-    return Scorer(lines_px, points, k)(r, t)
-
-
 def _rodrigues(w: np.ndarray) -> np.ndarray:
     th = float(np.linalg.norm(w))
     if th < 1e-12:
@@ -150,11 +144,11 @@ def refine(r: np.ndarray, t: np.ndarray, lines_px: np.ndarray, points: np.ndarra
 
 
 def from_prior(r: np.ndarray, t: np.ndarray, lines_px: np.ndarray, points: np.ndarray,
-               k: np.ndarray, max_error_px: float,
+               k: np.ndarray, max_error_px: float, score: Scorer | None = None,
                schedule: tuple[float, ...] = (64.0, 32.0, 16.0, 8.0)) -> tuple[np.ndarray, np.ndarray]:
     """Refine a prior pose (the retrieved reference image's) by trimmed least squares: fit to
     the matches within each threshold of ``schedule``, then within ``max_error_px``."""
-    score = Scorer(lines_px, points, k)
+    score = score or Scorer(lines_px, points, k)
     for thr in (*schedule, max_error_px, max_error_px):
         inl = score(r[None], t[None])[0] < thr
         if inl.sum() < SAMPLE:
@@ -180,16 +174,16 @@ def estimate_line_pose(lines_px: np.ndarray, points: np.ndarray, k: np.ndarray, 
         return None
     lines_px = lines_px.astype(np.float64)
     points = points.astype(np.float64)
+    score = Scorer(lines_px, points, k)
     if prior is not None:
         r0, t0 = from_prior(np.asarray(prior[0], float), np.asarray(prior[1], float), lines_px,
-                            points, k, max_error_px)
-        inl0 = residuals(r0[None], t0[None], lines_px, points, k)[0] < max_error_px
+                            points, k, max_error_px, score)
+        inl0 = score(r0[None], t0[None])[0] < max_error_px
         if inl0.sum() >= max(SAMPLE, prior_share * n):
             return LinePose(r0, t0, inl0, 0)
     lines_n = lines_px @ k  # l_pix^T K x_cam = (K^T l_pix)^T x_cam
     lines_n /= np.linalg.norm(lines_n, axis=1, keepdims=True)
     xn, mu, sigma = _normalise(points)
-    score = Scorer(lines_px, points, k)
     score_n = Scorer(lines_px, xn, k)  # hypotheses are scored as the DLT gives them
     rng = np.random.default_rng(seed)
     best: tuple[int, np.ndarray] | None = None
