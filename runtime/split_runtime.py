@@ -152,17 +152,21 @@ class DeviceRuntime:
         top, _, left, _ = self.pad
         return image[0, 0, top:top + self.height, left:left + self.width]
 
-    def reconstruct_block(self, voxels: list[np.ndarray] | np.ndarray, middle: Middle
-                          ) -> np.ndarray:
-        """One block of window voxels [T x [B, H, W]] (watermark included) -> image [H, W]
-        float32 in [0, 1]."""
+    def fronts(self, voxels: list[np.ndarray] | np.ndarray
+               ) -> tuple[list[np.ndarray], list[dict[str, np.ndarray]]]:
+        """The front over one block's window voxels, state from zero: the wire tensor and the
+        skip tensors of every window."""
         front_states = self.front.zero_states()
         wires, skips = [], []
         for v in voxels:
             fo, front_states = self.front.run({"voxel": self.prepare(v)}, front_states)
             wires.append(fo["front_out"])
             skips.append({k: fo[k] for k in self.skip_names})
-        outs = middle.run_block(wires, self.rear_every_window)
+        return wires, skips
+
+    def rears(self, outs: list[np.ndarray], skips: list[dict[str, np.ndarray]]) -> np.ndarray:
+        """The rear over the middle's outputs (every window's when the rear is recurrent, else
+        the last one's) -> image [H, W] float32 in [0, 1]."""
         if self.rear_every_window:
             rear_states = self.rear.zero_states()
             for mid, sk in zip(outs, skips, strict=True):
@@ -171,3 +175,9 @@ class DeviceRuntime:
             ro, _ = self.rear.run({"middle_out": outs[-1], **skips[-1]}, self.rear.zero_states())
         return self.crop(ro["image"]).astype(np.float32)
 
+    def reconstruct_block(self, voxels: list[np.ndarray] | np.ndarray, middle: Middle
+                          ) -> np.ndarray:
+        """One block of window voxels [T x [B, H, W]] (watermark included) -> image [H, W]
+        float32 in [0, 1]."""
+        wires, skips = self.fronts(voxels)
+        return self.rears(middle.run_block(wires, self.rear_every_window), skips)

@@ -107,6 +107,16 @@ class AlignedMap:
     camera_t_err: np.ndarray
     camera_r_err: np.ndarray
 
+    def errors(self, qvec: np.ndarray, tvec: np.ndarray, r_gt: np.ndarray, c_gt: np.ndarray
+               ) -> tuple[float, float, np.ndarray]:
+        """A pose solved in the map's frame (cam_from_world, qvec wxyz) against the ground truth
+        (world_from_cam rotation, centre): (centre error m, rotation error degrees, the
+        estimated centre in the ground truth's frame)."""
+        r_wc_map, c_map = invert_pose(qvec_wxyz_to_rotmat(np.asarray(qvec)), np.asarray(tvec))
+        c_w = self.scale * self.rotation @ c_map + self.translation
+        t_err, r_err = pose_errors(self.rotation @ r_wc_map, c_w, r_gt, c_gt)
+        return t_err, r_err, c_w
+
     def summary(self) -> dict[str, Any]:
         t, r = self.camera_t_err, self.camera_r_err
         centers = aligned_centers(self.root, self.scale, self.rotation, self.translation)
@@ -152,11 +162,7 @@ def score_queries(amap: AlignedMap, scene: Path, qry: Images, query: str = "poin
         row: dict[str, Any] = {"name": name, "t_us": t_us, "status": res.message,
                                "inliers": res.inliers, "server_s": sum(res.timings_s.values())}
         if res.ok:
-            r_cw = qvec_wxyz_to_rotmat(res.qvec)
-            r_wc_map, c_map = invert_pose(r_cw, res.tvec)
-            c_w = amap.scale * amap.rotation @ c_map + amap.translation
-            r_wc = amap.rotation @ r_wc_map
-            t_err, r_err = pose_errors(r_wc, c_w, r_gt, c_gt)
+            t_err, r_err, c_w = amap.errors(res.qvec, res.tvec, r_gt, c_gt)
             row.update(t_err_m=t_err, r_err_deg=r_err, center_est=np.round(c_w, 4).tolist())
         else:
             row.update(t_err_m=float("inf"), r_err_deg=float("inf"), center_est=None)
