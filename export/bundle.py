@@ -23,13 +23,15 @@ import numpy as np
 import onnx
 
 from export.onnx_export import ExportedPart, TensorSpec, conv_macs, export_parts, save_onnx
+from export.quantize import MIDDLE_PRECISIONS, calibration_blocks, middle_feeds, quantize_middle
 from runtime.bundle import MANIFEST, MIDDLE_MODEL, WATERMARK_FILE, write_manifest
 from runtime.choices import WireCodec
-from runtime.device.blocks import BlockSpec
+from runtime.device.blocks import BlockSpec, BlockStep
 from runtime.device.face_detect import DETECTOR_DIR, graphs_dir
 from runtime.device.face_detect import NETS as DETECTOR_NETS
 from runtime.device.face_mask import FACE_MASK_FILE
 from runtime.device.face_mask import model_path as face_mask_path
+from runtime.device.localize_client import QUERY_UNROLL
 from runtime.device.watermark import check_watermark, save_watermark
 from runtime.errors import EvtoolError
 from runtime.outputs import make_private, prepare_output_dir, read_yaml_mapping
@@ -56,6 +58,8 @@ class ExportSettings:
     sequence_idle_s: float = DEFAULT_IDLE_TIMEOUT_S
     triton_sequences: int = DEFAULT_MAX_SEQUENCES  # live sequences of the python-backend middle
     fold_decoders: bool = True  # the rear's upsample-conv decoders as one conv (models/fold.py)
+    middle_precision: str = "fp32"  # int8: the middle in QDQ int8 (export/quantize.py)
+    query_unroll: int = QUERY_UNROLL  # windows per localization query block
 
 
 def _wire_io(middle: ExportedPart, dims: Callable[[TensorSpec], list[int]]) -> list[str]:
@@ -188,8 +192,13 @@ def _prepare_bundle_dirs(device_dir: Path, server_dir: Path, scene_id: str, over
 def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: str | Path,
                    settings: ExportSettings, *, watermark: np.ndarray | None = None,
                    calibration: np.ndarray | None = None, source: str = "",
-                   overwrite: bool = False) -> tuple[Path, Path]:
+                   overwrite: bool = False, middle_calibration: list[np.ndarray] | None = None
+                   ) -> tuple[Path, Path]:
     """Export ``model`` split at ``settings.split`` into the two bundle directories.
+
+    ``middle_calibration``: blocks of voxels ``[T, B, H, W]`` (the bundle's block step, watermark
+    included: :func:`export.quantize.calibration_blocks`) on which an int8 middle's activation
+    ranges are calibrated; required when ``settings.middle_precision`` is ``int8``.
 
     ``source`` (the checkpoint or run it came from) is recorded in the device manifest only:
     the server learns nothing of the user's paths. An existing bundle directory is replaced;
@@ -207,6 +216,20 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
     parts = export_parts(model, split, settings.width, settings.height, codec=settings.codec,
                          calibration=calibration, fold=settings.fold_decoders)
     pad = Padding.for_size(settings.width, settings.height, model.cfg.pad_multiple)
+    middle_macs = conv_macs(parts["middle"].model)
+    if settings.middle_precision not in MIDDLE_PRECISIONS:
+        raise EvtoolError(f"unknown middle precision {settings.middle_precision!r} (expected one of "
+                          f"{', '.join(MIDDLE_PRECISIONS)})")
+    if settings.middle_precision == "int8":
+        if not middle_calibration:
+            raise EvtoolError("an int8 middle needs calibration blocks (evtool export --calibration "
+                              "EVENTS: a recording of the room)")
+        padded = [np.pad(np.asarray(b, np.float32), ((0, 0), (0, 0), (pad.top, pad.bottom),
+                                                     (pad.left, pad.right)))
+                  for b in middle_calibration]
+        mid = parts["middle"]
+        q = quantize_middle(mid.model, middle_feeds(parts["front"].model, mid.model, padded))
+        parts["middle"] = dataclasses.replace(mid, model=q)
     export_id = uuid.uuid4().hex
     blocks = settings.blocks.resolved(settings.width, settings.height)
     face_mask = None  # the learned face mask travels in the device bundle, by a relative name
@@ -258,6 +281,7 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
                    "outputs": [s.to_dict() for s in parts[p].outputs]} for p in parts}
     write_manifest(device_dir, {"kind": "device", **common, "source": source, "files": device_files,
                                 "watermark": watermark is not None,
+                                "query": {"unroll": settings.query_unroll},
                                 "tensors": {p: tensors[p] for p in ("front", "rear")},
                                 "wire": {"up": tensors["front"]["outputs"][0],
                                          "down": tensors["middle"]["outputs"][0]},
@@ -294,7 +318,8 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
                   f"{TRITON_PYTHON_REPO}/{TRITON_BLOCK_MODEL}/1/model.py", KSERVE_MANIFEST],
         "tensors": {"middle": tensors["middle"]},
         "model_name": TRITON_MODEL,
-        "macs": {"middle": conv_macs(parts["middle"].model)}})
+        "macs": {"middle": middle_macs},
+        "middle_precision": settings.middle_precision})
     return device_dir, server_dir
 
 
@@ -319,12 +344,15 @@ def export_source(source: str | Path, device_dir: str | Path, server_dir: str | 
                   size: tuple[int, int] | None = None, unroll: int | None = None,
                   scene_id: str | None = None, overwrite: bool = False,
                   allow_unsafe: bool = False, triton_sequences: int | None = None,
-                  denoise_us: int | None = None) -> tuple[Path, Path, bool]:
+                  denoise_us: int | None = None, middle_precision: str | None = None,
+                  calibration_events: str | Path | None = None) -> tuple[Path, Path, bool]:
     """``evtool export``: a checkpoint or a retrain run -> device and server bundles.
 
     A run exports at its own sensor size, split, block settings and with its watermark; a
     checkpoint at the sensor size it records (else DAVIS240C's 240x180) and the paper's
     split. Options given here override; a size that contradicts the run's watermark is refused.
+    ``middle_precision`` ``int8`` quantizes the server's middle, calibrated on blocks of
+    ``calibration_events`` (a recording of the room, cut as the device cuts it).
     Returns the two directories and whether a watermark went into the device bundle."""
     from toolkit.models.checkpoint import load_checkpoint, load_run, load_run_config, load_run_watermark
 
@@ -353,7 +381,17 @@ def export_source(source: str | Path, device_dir: str | Path, server_dir: str | 
     settings = ExportSettings(width=w, height=h, split=(int(k_j[0]), int(k_j[1])),
                               codec=codec or WireCodec.FP16.value, blocks=blocks,
                               scene_id=scene_id or "scene",
-                              triton_sequences=triton_sequences or DEFAULT_MAX_SEQUENCES)
+                              triton_sequences=triton_sequences or DEFAULT_MAX_SEQUENCES,
+                              middle_precision=middle_precision or "fp32")
+    blocks_for_int8 = None
+    if settings.middle_precision == "int8":
+        if calibration_events is None:
+            raise EvtoolError("--middle-precision int8 needs --calibration EVENTS (a recording of "
+                              "the room: the int8 ranges are calibrated on what the middle sees)")
+        blocks_for_int8 = calibration_blocks(calibration_events, BlockStep(blocks, w, h, watermark))
+    elif calibration_events is not None:
+        raise EvtoolError("--calibration is for --middle-precision int8")
     dev, srv = export_bundles(model, device_dir, server_dir, settings, watermark=watermark,
-                              source=str(source), overwrite=overwrite)
+                              source=str(source), overwrite=overwrite,
+                              middle_calibration=blocks_for_int8)
     return dev, srv, watermark is not None

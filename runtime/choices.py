@@ -31,6 +31,13 @@ class FilterMask(str, Enum):
     PEOPLE = "people"
 
 
+class MiddlePrecision(str, Enum):
+    """The server's middle graph: fp32, or int8 QDQ calibrated on the room (export/quantize.py)."""
+
+    FP32 = "fp32"
+    INT8 = "int8"
+
+
 class WireCodec(str, Enum):
     """How the wire tensors travel (DESIGN §5): fp16 by default, int8 with per-channel scales."""
 

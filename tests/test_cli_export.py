@@ -58,3 +58,31 @@ def test_export_carries_the_background_activity_filter_to_the_device(tmp_path: P
     assert BlockSpec.from_manifest(load_bundle(tmp_path / "dev").manifest).denoise_us == 5000
     bad = CliRunner().invoke(app, [*args, "--denoise-ms", "0", "--overwrite"])
     assert bad.exit_code == 2 and "--denoise-ms" in bad.output
+
+
+def test_export_int8_middle_is_calibrated_on_the_given_recording(tmp_path: Path) -> None:
+    import numpy as np
+
+    from runtime.io import EVENT_DTYPE, Recording, write_events
+    from toolkit.models.checkpoint import save_checkpoint
+    from toolkit.models.e2vid import PRESETS, E2VIDRecurrent
+
+    ck = save_checkpoint(E2VIDRecurrent(PRESETS["tiny"]), tmp_path / "m.safetensors")
+    rng = np.random.default_rng(0)
+    ev = np.zeros(40_000, EVENT_DTYPE)  # 3 blocks of 10 windows of 0.35 * 64 * 48 events
+    ev["t"] = np.arange(len(ev)) * 10
+    ev["x"], ev["y"] = rng.integers(0, 64, len(ev)), rng.integers(0, 48, len(ev))
+    ev["p"] = rng.integers(0, 2, len(ev))
+    rec = write_events(tmp_path / "room.npz", Recording(ev, 64, 48))
+    args = ["export", str(ck), "--device-bundle", str(tmp_path / "dev"), "--server-bundle",
+            str(tmp_path / "srv"), "--size", "64x48", "--middle-precision", "int8"]
+    bad = CliRunner().invoke(app, args)
+    assert bad.exit_code != 0 and "--calibration" in str(bad.exception)
+    short = write_events(tmp_path / "short.npz", Recording(ev[:5000], 64, 48))
+    bad = CliRunner().invoke(app, [*args, "--calibration", str(short)])
+    assert bad.exit_code != 0 and "fewer than one block" in str(bad.exception)
+    r = CliRunner().invoke(app, [*args, "--calibration", str(rec)])
+    assert r.exit_code == 0, r.output
+    assert load_bundle(tmp_path / "srv", kind="server").manifest["middle_precision"] == "int8"
+    bad = CliRunner().invoke(app, [*args[:-2], "--calibration", str(rec), "--overwrite"])
+    assert bad.exit_code != 0 and "int8" in str(bad.exception)

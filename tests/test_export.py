@@ -341,3 +341,45 @@ def test_folded_rear_has_fewer_macs_and_the_same_image(tmp_path: Path) -> None:
         macs[fold] = conv_macs(onnx.load(str(dev / "rear.onnx")))
     np.testing.assert_allclose(imgs[True], imgs[False], atol=1e-5)
     assert macs[True] < 0.9 * macs[False]  # 0.83 here, 0.69 at 240x180: the border strips weigh less
+
+
+def test_int8_middle_is_quantized_calibrated_and_close_to_fp32(tmp_path: Path) -> None:
+    """The int8 middle (export/quantize.py) keeps the graph's interface, runs integer
+    convolutions, and gives nearly the fp32 image on voxels it was not calibrated on: much
+    closer than a constant image at the fp32 image's mean, the reference any error is judged by."""
+    import onnx
+
+    m = _model()
+    held_out = _voxels(seed=1)
+    calib = [_voxels(seed=s) for s in (2, 3, 4, 5)]
+    settings = ExportSettings(width=W, height=H, codec="fp16", middle_precision="int8")
+    with pytest.raises(EvtoolError, match="calibration"):
+        export_bundles(m, tmp_path / "d0", tmp_path / "s0", settings)
+    dev, srv = export_bundles(m, tmp_path / "device", tmp_path / "server", settings,
+                              middle_calibration=calib)
+    s = load_bundle(srv, kind="server")
+    assert s.manifest["middle_precision"] == "int8"
+    ops = {n.op_type for n in onnx.load(str(srv / "middle.onnx")).graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops
+    ref = m.reconstruct_block(torch.from_numpy(held_out)).numpy()
+    img = _onnx_image(dev, srv, held_out)  # PartSession.of: the graph matches the manifest
+    err = np.abs(img - ref).mean()
+    constant = np.abs(ref - ref.mean()).mean()
+    assert err < 0.25 * constant, (err, constant)
+    fp32_dev, fp32_srv = _export(tmp_path / "fp32", m, codec="fp16")
+    assert load_bundle(fp32_srv, kind="server").manifest["middle_precision"] == "fp32"
+    assert np.abs(_onnx_image(fp32_dev, fp32_srv, held_out) - ref).mean() < err  # int8 costs something
+
+
+def test_the_device_bundle_records_the_query_block(tmp_path: Path) -> None:
+    """A localization query runs 2 windows from fresh state (bench/query.py), not the
+    reconstruction block's 10, unless the sensor filter runs; a bundle exported before the
+    field existed keeps its block."""
+    from runtime.device.localize_client import QUERY_UNROLL, query_unroll
+
+    dev, _ = _export(tmp_path, _model())
+    man = load_bundle(dev).manifest
+    assert man["unroll"] == 10 and man["query"] == {"unroll": QUERY_UNROLL} and QUERY_UNROLL == 2
+    assert query_unroll(man) == 2
+    assert query_unroll(man, filtered=True) == 10  # the filter's median needs the whole block
+    assert query_unroll({k: v for k, v in man.items() if k != "query"}) == 10

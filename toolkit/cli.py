@@ -18,7 +18,15 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from runtime.choices import FilterMask, FilterVariant, ProtectionMode, QueryKind, Transport, WireCodec
+from runtime.choices import (
+    FilterMask,
+    FilterVariant,
+    MiddlePrecision,
+    ProtectionMode,
+    QueryKind,
+    Transport,
+    WireCodec,
+)
 from runtime.errors import EvtoolError
 from toolkit.choices import ModelPreset, RetrainPreset, SimPreset
 
@@ -287,6 +295,12 @@ def export_cmd(
     overwrite: Annotated[bool, typer.Option(
         "--overwrite", help="Replace non-empty directories that are not bundles.")] = False,
     denoise_ms: DenoiseOpt = None,
+    middle_precision: Annotated[MiddlePrecision, typer.Option(
+        "--middle-precision", help="The server's middle: fp32, or int8 (QDQ, calibrated on "
+        "--calibration; 3x faster on a VNNI CPU, bench/query.py).")] = MiddlePrecision.FP32,
+    calibration: Annotated[Path | None, typer.Option(
+        "--calibration", help="Event file or scene of the room, for the int8 middle's ranges.")
+                           ] = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load", help="Allow full unpickling.")] = False,
 ) -> None:
     """Write the device bundle (front/rear ONNX + watermark) and the server bundle (middle ONNX +
@@ -297,7 +311,8 @@ def export_cmd(
         source, device_bundle, server_bundle, codec=codec.value if codec else None,
         split=_parse_split(split) if split else None, size=_parse_size(size) if size else None,
         unroll=unroll, scene_id=scene_id, overwrite=overwrite, allow_unsafe=unsafe_load,
-        triton_sequences=triton_sequences, denoise_us=_denoise_us(denoise_ms))
+        triton_sequences=triton_sequences, denoise_us=_denoise_us(denoise_ms),
+        middle_precision=middle_precision.value, calibration_events=calibration)
     typer.echo(f"device bundle: {dev}  (watermark: {'yes' if wm else 'no'})")
     typer.echo(f"server bundle: {srv}")
 
@@ -719,9 +734,10 @@ def client_localize(
     height: HeightOpt = None,
 ) -> None:
     """Reconstruct each block on the device, send only its SIFT features (keypoints, or lines
-    through them, and descriptors), get poses."""
+    through them, and descriptors), get poses. A query block has the bundle's query windows
+    (2) unless the sensor filter runs, which needs the bundle's whole block (10)."""
     from runtime.bundle import load_bundle
-    from runtime.device.localize_client import localize_stream, write_poses
+    from runtime.device.localize_client import localize_stream, query_unroll, write_poses
     from runtime.device.reconstructor import Reconstructor
 
     if transport is Transport.LOCAL:
@@ -731,7 +747,9 @@ def client_localize(
     middle, client = _middle(transport, dev, server, token, None, 1)
     assert client is not None
     with client:
-        rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None, unroll=unroll,
+        filtered = sensor_filter or bool(dev.manifest.get("sensor_filter"))
+        rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None,
+                            unroll=unroll or query_unroll(dev.manifest, filtered),
                             window_events=window_events)
         poses = list(localize_stream(rec.iter_file(events, width, height), client,
                                      query=query.value))

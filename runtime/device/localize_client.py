@@ -22,6 +22,23 @@ from runtime.features import extract_sift
 from runtime.geometry import invert_pose, qvec_wxyz_to_rotmat, rotmat_to_quat
 from runtime.localize_protocol import LOCALIZER_MODEL, LocalizeStatus
 
+QUERY_UNROLL = 2
+"""Windows per localization query without the sensor filter (a block from fresh state, the
+paper's protocol). Two windows localize within 0.02 of ten (bench/query.py, held-out scenes:
+room 0.97 vs 0.95 of 65 queries, fast 0.98 vs 1.00 of 165) at a fifth of the compute on both
+sides. A filtered query keeps the bundle's block: the sensor filter's temporal median needs
+the block's length (faces at 0.73 of their unfiltered sharpness with 10 windows, 0.85 with 5,
+0.88 with 2; docs/localization.md, "A query end to end"). A map's reference blocks keep their
+ten windows either way."""
+
+
+def query_unroll(manifest: dict[str, Any], filtered: bool = False) -> int:
+    """Windows per query block of a device bundle: its ``query.unroll`` (exported since
+    2026-12-22) unless the query is ``filtered`` (the sensor filter on: then, and for older
+    bundles, its block's ``unroll``)."""
+    saved = (manifest.get("query") or {}).get("unroll")
+    return int(manifest["unroll"] if filtered or not saved else saved)
+
 
 def localize_stream(images: Iterable[BlockImage], client: KServeClient, model: str = LOCALIZER_MODEL,
                     *, exclude_filtered: bool = False, query: str = "points"
