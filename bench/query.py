@@ -1,0 +1,482 @@
+"""One localization query, end to end: how long it takes, what it costs the device, how well it
+localizes, for each way of cutting the query's block.
+
+    .venv/bin/python bench/query.py [--work DIR] [--duration 12] [--seed 9450]
+                                    [--configs 10x1,5x1,3x1,2x1,5x2,3x3,2x5] [--continuous]
+                                    [--latency 10x1,3x1,3x3] [--queries 40]
+
+A query is what the device does when the user asks for a pose: it takes the last events it
+holds (a ring buffer: the query's block is the last ``U·n`` events before the instant), cuts
+them into ``U`` windows of ``n`` events, and reconstructs the block from fresh recurrent state
+(the paper's protocol), then sends the image's SIFT features to the server's localizer. A
+configuration ``UxK`` is ``U`` windows of ``K`` times E2VID's window (``0.35·W·H`` events,
+15,120 at 240x180); ``10x1`` is today's block.
+
+1. **Scenes**: held-out `room` and `fast` scenes (``--seed``, ``--duration`` s, simulated into
+   ``--work`` unless there already). Each is mapped once from its first 70% with today's
+   references (blocks of 10 windows through the base network, ``toolkit.eval.localize``); the
+   map is the server's and does not change with the query's configuration.
+2. **Accuracy** (in this process, torch, 2 threads): each configuration's image at every query
+   instant (every 5 windows of the last 30%, the block wholly after the map's part), localized
+   against the map; accuracy at 0.1 m / 5° and the median errors. ``--continuous`` adds the
+   other protocol: the network's state carried over every earlier window of the stream (the
+   image the network holds at the instant), which needs the device (and the server's middle)
+   to run every window all the time.
+3. **Latency** (``--latency`` configurations, on the real path): the bundles exported with the
+   configuration's windows, the map in the server bundle, ``evtool serve`` in a subprocess on
+   core 1 (1 onnxruntime thread), and the device in a subprocess on core 0 that imports no
+   torch: voxel grids (and the sensor filter with ``--sensor-filter``), fronts, the middle over
+   HTTP in block mode, rear, SIFT, the localizer over HTTP. Per query: the wall time of every
+   phase, the device's CPU time, and the pose, scored like (2). Then again with the server on
+   both cores (2 threads): the phases run one after another, so the device's core is idle while
+   the server computes. Prints p50 / p95 over the queries and the device's share of one core at
+   1, 2 and 5 queries a second (CPU time per query × rate, the time it waits on the server
+   left out) and the rate one query after another keeps up with (1000 / p50 ms).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+BASE = REPO / "models" / "base-small.safetensors"
+TOKEN = "bench-query-" + "0" * 16
+STRIDE_WINDOWS = 5  # a query instant every 5 of E2VID's windows
+
+
+@dataclass(frozen=True)
+class Config:
+    """``unroll`` windows of ``scale`` times E2VID's window size; the server's middle in
+    ``precision`` (``UxK-int8``: int8, calibrated on the map's part of the recording)."""
+
+    unroll: int
+    scale: float
+    precision: str = "fp32"
+
+    @classmethod
+    def parse(cls, text: str) -> Config:
+        shape, _, precision = text.lower().partition("-")
+        u, k = shape.split("x")
+        return cls(int(u), float(k), precision or "fp32")
+
+    @property
+    def name(self) -> str:
+        return f"{self.unroll}x{self.scale:g}" + ("" if self.precision == "fp32" else f"-{self.precision}")
+
+    def window_events(self, n0: int) -> int:
+        return int(round(self.scale * n0))
+
+    def block_events(self, n0: int) -> int:
+        return self.unroll * self.window_events(n0)
+
+
+def query_ends(num_events: int, first_query_event: int, n0: int, longest: int, limit: int | None
+               ) -> list[int]:
+    """Query instants as event indices (exclusive ends): on E2VID's window boundaries, every
+    :data:`STRIDE_WINDOWS` windows, each with its longest block wholly after ``first_query_event``."""
+    start = -(-(first_query_event + longest) // n0) * n0
+    ends = list(range(start, num_events + 1, STRIDE_WINDOWS * n0))
+    return ends if limit is None else ends[:limit]
+
+
+def block_windows(events: np.ndarray, end: int, cfg: Config, n0: int) -> list[np.ndarray]:
+    """The query's block: the last ``U·n`` events before ``end``, as ``U`` windows (views)."""
+    n = cfg.window_events(n0)
+    start = end - cfg.unroll * n
+    return [events[start + i * n:start + (i + 1) * n] for i in range(cfg.unroll)]
+
+
+def score(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    te = np.array([r["t_err_m"] for r in rows])
+    re = np.array([r["r_err_deg"] for r in rows])
+    return {"queries": len(rows), "accuracy": float(np.mean((te < 0.1) & (re < 5.0))),
+            "t_med_m": float(np.median(te)), "r_med_deg": float(np.median(re))}
+
+
+# --- the device, in its own process (no torch) -------------------------------------------------
+
+def device_main(argv: list[str]) -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--bundle", type=Path, required=True)
+    ap.add_argument("--events", type=Path, required=True)
+    ap.add_argument("--ends", required=True)
+    ap.add_argument("--unroll", type=int, required=True)
+    ap.add_argument("--window-events", type=int, required=True)
+    ap.add_argument("--port", type=int, required=True)
+    ap.add_argument("--core", type=int, default=0)
+    ap.add_argument("--sensor-filter", action="store_true")
+    ap.add_argument("--out", type=Path, required=True)
+    a = ap.parse_args(argv)
+    os.sched_setaffinity(0, {a.core})
+    from runtime.bundle import load_bundle
+    from runtime.device.blocks import BlockSpec, BlockStep
+    from runtime.device.client import BlockMiddle, KServeClient, check_server
+    from runtime.features import extract_sift
+    from runtime.io import read_events
+    from runtime.split_runtime import DeviceRuntime
+
+    assert "torch" not in sys.modules
+    dev = load_bundle(a.bundle, kind="device")
+    rt = DeviceRuntime(dev, 1)
+    w, h = dev.sensor_size
+    spec = BlockSpec.from_manifest(dev.manifest, True if a.sensor_filter else None, dev.root)
+    step = BlockStep(spec, w, h, dev.watermark())
+    assert spec.unroll == a.unroll and spec.window.num_events == a.window_events
+    events = read_events(a.events).events
+    ends = [int(x) for x in a.ends.split(",")]
+    cfg = Config(a.unroll, 1.0)
+    rows = []
+    with KServeClient(f"http://127.0.0.1:{a.port}", TOKEN) as client:
+        client.wait_ready(120)
+        check_server(client, dev)
+        middle = BlockMiddle(client)
+        for i, end in enumerate([ends[0], *ends]):  # the first query twice: warm-up, not counted
+            c0, t0 = time.process_time(), time.perf_counter()
+            vox = step(block_windows(events, end, cfg, a.window_events))
+            t1 = time.perf_counter()
+            wires, skips = rt.fronts(vox)
+            t2 = time.perf_counter()
+            c2 = time.process_time()
+            outs = middle.run_block(wires, rt.rear_every_window)
+            t3 = time.perf_counter()
+            c3 = time.process_time()
+            image = rt.rears(outs, skips)
+            t4 = time.perf_counter()
+            kp, desc = extract_sift(image)
+            t5 = time.perf_counter()
+            c5 = time.process_time()
+            out, _ = client.infer("localizer", {"keypoints": kp, "descriptors": desc})
+            t6, c6 = time.perf_counter(), time.process_time()
+            if i == 0:
+                continue
+            rows.append({"end": end, "t_us": int(events["t"][end - 1]),
+                         "status": int(out["status"][0]), "qvec": out["qvec"].tolist(),
+                         "tvec": out["tvec"].tolist(), "keypoints": len(kp),
+                         "ms": {"voxel": 1e3 * (t1 - t0), "fronts": 1e3 * (t2 - t1),
+                                "middle": 1e3 * (t3 - t2), "rear": 1e3 * (t4 - t3),
+                                "sift": 1e3 * (t5 - t4), "localizer": 1e3 * (t6 - t5),
+                                "total": 1e3 * (t6 - t0)},
+                         "device_cpu_ms": 1e3 * (c6 - c0),
+                         "device_cpu_waiting_ms": 1e3 * ((c3 - c2) + (c6 - c5))})
+    a.out.write_text(json.dumps(rows))
+
+
+def levers_main(argv: list[str]) -> None:
+    """onnxruntime levers on one core (core 0), per run and per session load: graph
+    optimisation levels, intra-op threads, a saved optimised model, the middle's precision."""
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--device", type=Path, required=True)
+    ap.add_argument("--server", type=Path, required=True)
+    ap.add_argument("--server-int8", type=Path, required=True)
+    ap.add_argument("--out", type=Path, required=True)
+    a = ap.parse_args(argv)
+    os.sched_setaffinity(0, {0})
+    import tempfile
+
+    import onnxruntime as ort
+
+    types = {"tensor(float)": np.float32, "tensor(float16)": np.float16}
+    rng = np.random.default_rng(0)
+    level = ort.GraphOptimizationLevel
+
+    def session(path: Path, threads: int = 1, opt: Any = level.ORT_ENABLE_ALL,
+                save: Path | None = None) -> ort.InferenceSession:
+        o = ort.SessionOptions()
+        o.intra_op_num_threads, o.inter_op_num_threads = threads, 1
+        o.graph_optimization_level = opt
+        o.log_severity_level = 3
+        if save is not None:
+            o.optimized_model_filepath = str(save)
+        return ort.InferenceSession(str(path), o, providers=["CPUExecutionProvider"])
+
+    def ms(sess: ort.InferenceSession, n: int = 15) -> float:
+        feeds = {}
+        for i in sess.get_inputs():
+            x = rng.normal(0, 1, tuple(d if isinstance(d, int) else 1 for d in i.shape))
+            if i.name == "voxel":
+                x[rng.random(x.shape) > 0.2] = 0
+            feeds[i.name] = x.astype(types[i.type])
+        sess.run(None, feeds)
+        times = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            sess.run(None, feeds)
+            times.append(time.perf_counter() - t0)
+        return round(1e3 * float(np.median(times)), 2)
+
+    def load_ms(path: Path, **kw: Any) -> float:
+        times = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            session(path, **kw)
+            times.append(time.perf_counter() - t0)
+        return round(1e3 * float(np.median(times)), 1)
+
+    front, rear = a.device / "front.onnx", a.device / "rear.onnx"
+    mid, mid8 = a.server / "middle.onnx", a.server_int8 / "middle.onnx"
+    out: dict[str, Any] = {}
+    for name, opt in (("basic", level.ORT_ENABLE_BASIC), ("extended", level.ORT_ENABLE_EXTENDED),
+                      ("all (default)", level.ORT_ENABLE_ALL)):
+        out[f"graph optimisation {name}"] = {"front": ms(session(front, opt=opt)),
+                                             "rear": ms(session(rear, opt=opt)),
+                                             "middle": ms(session(mid, opt=opt), 8)}
+    out["2 intra-op threads on the one core"] = {"front": ms(session(front, threads=2)),
+                                                 "rear": ms(session(rear, threads=2))}
+    out["middle fp32 / int8, 1 thread"] = {"fp32": ms(session(mid), 8), "int8": ms(session(mid8), 8)}
+    with tempfile.TemporaryDirectory() as d:
+        saved = {p.stem: Path(d) / f"{p.stem}.ort" for p in (front, rear)}
+        for p in (front, rear):
+            session(p, save=saved[p.stem])
+        out["session load ms (front + rear)"] = {
+            "from .onnx": round(load_ms(front) + load_ms(rear), 1),
+            "saved optimised .ort": round(load_ms(saved["front"], opt=level.ORT_DISABLE_ALL)
+                                          + load_ms(saved["rear"], opt=level.ORT_DISABLE_ALL), 1),
+            "saved .ort per run": {"front": ms(session(saved["front"], opt=level.ORT_DISABLE_ALL)),
+                                   "rear": ms(session(saved["rear"], opt=level.ORT_DISABLE_ALL))}}
+    a.out.write_text(json.dumps(out))
+
+
+# --- the bench -----------------------------------------------------------------------------------
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def percentile(values: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values), q))
+
+
+class Scene:
+    """A held-out scene, its map (built once, cached in the work directory) and its events."""
+
+    def __init__(self, work: Path, preset: str, seed: int, duration: float, base: Any) -> None:
+        from runtime.io import read_events
+        from runtime.io.scene import load_scene
+        from runtime.server.mapping import MapInfo
+        from toolkit.eval.localize import AlignedMap, align_map, build_aligned_map
+        from toolkit.eval.reference_map import EventImages, Images
+        from toolkit.simulator import preset_config, simulate_scene
+
+        self.preset = preset
+        self.root = work / preset
+        if not (self.root / "scene.yaml").is_file():
+            simulate_scene(self.root, preset_config(preset, duration_s=duration, seed=seed), txt=False)
+        self.scene = load_scene(self.root)
+        self.events = read_events(self.root).events
+        t = self.events["t"]
+        self.first_query_event = int(np.searchsorted(t, t[0] + 0.7 * (t[-1] - t[0]), side="right"))
+        self.map_dir = work / f"{preset}-map"
+        refs = work / f"{preset}-map.json"
+        if refs.is_file() and (self.map_dir / "localizer.npz").is_file():
+            saved = json.loads(refs.read_text())
+            ref = Images(saved["names"], saved["times_us"], [])
+            self.amap = AlignedMap(self.map_dir, MapInfo.read(self.map_dir),
+                                   *align_map(self.map_dir, ref, self.root))
+        else:
+            ref = EventImages(base, "none").references(self.root, 0.7, 3)
+            self.amap = build_aligned_map(self.root, ref, self.map_dir, overwrite=True)
+            refs.write_text(json.dumps({"names": ref.names, "times_us": ref.times_us}))
+
+    def row(self, t_us: int, ok: bool, qvec: Any, tvec: Any) -> dict[str, Any]:
+        r_gt, c_gt = self.scene.pose_at(t_us)
+        if not ok:
+            return {"t_err_m": float("inf"), "r_err_deg": float("inf")}
+        t_err, r_err, _ = self.amap.errors(np.asarray(qvec), np.asarray(tvec), r_gt, c_gt)
+        return {"t_err_m": t_err, "r_err_deg": r_err}
+
+
+def accuracy(sc: Scene, base: Any, configs: list[Config], ends: list[int], n0: int,
+             continuous: bool) -> dict[str, dict[str, Any]]:
+    import torch
+
+    from runtime.device.blocks import BlockSpec, BlockStep
+    from runtime.device.windows import WindowSpec
+    from runtime.features import extract_sift
+    from runtime.server.localizer import Localizer
+
+    loc = Localizer(sc.map_dir)
+    out: dict[str, dict[str, Any]] = {}
+    h, w = sc.scene.height, sc.scene.width
+
+    def localize(images: list[np.ndarray]) -> dict[str, Any]:
+        rows = []
+        for end, img in zip(ends, images, strict=True):
+            kp, desc = extract_sift(img)
+            res = loc.localize(kp, desc)
+            rows.append(sc.row(int(sc.events["t"][end - 1]), res.ok, res.qvec, res.tvec))
+        return score(rows)
+
+    for cfg in configs:
+        step = BlockStep(BlockSpec(window=WindowSpec(num_events=cfg.window_events(n0)),
+                                   unroll=cfg.unroll), w, h)
+        t0 = time.perf_counter()
+        images = [base.reconstruct_block(torch.from_numpy(step(block_windows(sc.events, e, cfg, n0)))
+                                         ).numpy() for e in ends]
+        out[cfg.name] = {**localize(images), "seconds": round(time.perf_counter() - t0, 1)}
+        print(f"  {sc.preset} {cfg.name}: {json.dumps(out[cfg.name])}", flush=True)
+    if continuous:  # the state of every earlier window: run the whole stream
+        from toolkit.models.e2vid import Padding
+
+        step = BlockStep(BlockSpec(), w, h)
+        pad = Padding.for_size(w, h, base.cfg.pad_multiple)
+        want = {e // n0 - 1: e for e in ends}  # window index -> query end
+        states = None
+        images_at: dict[int, np.ndarray] = {}
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            for k in range(max(want) + 1):
+                vox = torch.from_numpy(step([sc.events[k * n0:(k + 1) * n0]]))
+                img, st = base(pad.pad(vox), states)
+                states = list(st)
+                if k in want:
+                    images_at[want[k]] = pad.crop(img)[0, 0].numpy()
+        out["continuous"] = {**localize([images_at[e] for e in ends]),
+                             "windows_run": max(want) + 1, "seconds": round(time.perf_counter() - t0, 1)}
+        print(f"  {sc.preset} continuous: {json.dumps(out['continuous'])}", flush=True)
+    return out
+
+
+def latency(sc: Scene, base: Any, cfg: Config, ends: list[int], n0: int, work: Path,
+            server_cores: str, server_threads: int, sensor_filter: bool) -> dict[str, Any]:
+    from export.bundle import ExportSettings, export_bundles
+    from export.quantize import CALIBRATION_BLOCKS
+    from runtime.device.blocks import BlockSpec, BlockStep
+    from runtime.device.windows import WindowSpec
+
+    n = cfg.window_events(n0)
+    dev, srv = work / f"bundle-{cfg.name}-device", work / f"bundle-{cfg.name}-server"
+    if not (dev / "manifest.json").is_file() or not (srv / "map").is_dir() \
+            or json.loads((srv / "map" / "scene.json").read_text() if (srv / "map" / "scene.json").is_file()
+                          else "{}").get("scene") != sc.preset:
+        spec = BlockSpec(window=WindowSpec(num_events=n), unroll=cfg.unroll)
+        calibration = None
+        if cfg.precision == "int8":  # the user's recording of the room: here the map's part
+            step = BlockStep(spec, sc.scene.width, sc.scene.height)
+            wins = list(step.windows([sc.events[:sc.first_query_event]]))
+            starts = list(range(0, len(wins) - cfg.unroll + 1, cfg.unroll))
+            calibration = [step(wins[starts[int(i)]:starts[int(i)] + cfg.unroll])
+                           for i in np.linspace(0, len(starts) - 1, CALIBRATION_BLOCKS)]
+        export_bundles(base, dev, srv, ExportSettings(
+            width=sc.scene.width, height=sc.scene.height, blocks=spec,
+            middle_precision=cfg.precision), overwrite=True, middle_calibration=calibration)
+        shutil.copytree(sc.map_dir, srv / "map", dirs_exist_ok=True)
+        (srv / "map" / "scene.json").write_text(json.dumps({"scene": sc.preset}))
+    port = free_port()
+    env = {**os.environ, "EVTOOL_TOKENS": TOKEN, "OMP_NUM_THREADS": str(server_threads)}
+    proc = subprocess.Popen(["taskset", "-c", server_cores, sys.executable, "-m", "toolkit.cli", "serve",
+                             str(srv), "--port", str(port), "--threads", str(server_threads)],
+                            cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    out = work / f"latency-{sc.preset}-{cfg.name}-{server_threads}{'-filter' if sensor_filter else ''}.json"
+    try:
+        cmd = [sys.executable, __file__, "_device", "--bundle", str(dev), "--events", str(sc.root),
+               "--ends", ",".join(map(str, ends)), "--unroll", str(cfg.unroll), "--window-events",
+               str(n), "--port", str(port), "--out", str(out)]
+        if sensor_filter:
+            cmd.append("--sensor-filter")
+        denv = {**os.environ, "OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
+        subprocess.run(cmd, check=True, env=denv, cwd=REPO)
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=20)
+    rows = json.loads(out.read_text())
+    scored = score([sc.row(r["t_us"], r["status"] == 0, r["qvec"], r["tvec"]) for r in rows])
+    phases = {k: round(percentile([r["ms"][k] for r in rows], 50), 1) for k in rows[0]["ms"]}
+    cpu = [r["device_cpu_ms"] - r["device_cpu_waiting_ms"] for r in rows]
+    total = [r["ms"]["total"] for r in rows]
+    cpu50 = percentile(cpu, 50)
+    # the device's share of its core at a query rate; one query after another keeps up with
+    # 1000 / p50 queries a second (more need queries in flight together: the device is idle
+    # while the server computes)
+    duty = {f"{rate}/s": f"{cpu50 * rate / 10:.0f}%" for rate in (1, 2, 5)}
+    return {**scored, "p50_ms": round(percentile(total, 50), 1), "p95_ms": round(percentile(total, 95), 1),
+            "phases_p50_ms": phases, "device_cpu_ms_p50": round(cpu50, 1),
+            "device_cpu_waiting_ms_p50": round(percentile([r["device_cpu_waiting_ms"] for r in rows], 50), 1),
+            "device_share_of_one_core": duty,
+            "queries_per_s_one_at_a_time": round(1e3 / percentile(total, 50), 1)}
+
+
+def main() -> None:
+    if len(sys.argv) > 1 and sys.argv[1] == "_device":
+        device_main(sys.argv[2:])
+        return
+    if len(sys.argv) > 1 and sys.argv[1] == "_levers":
+        levers_main(sys.argv[2:])
+        return
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--work", type=Path, default=Path("/tmp/bench-query"))
+    ap.add_argument("--duration", type=float, default=12.0)
+    ap.add_argument("--seed", type=int, default=9450)
+    ap.add_argument("--presets", default="room,fast")
+    ap.add_argument("--configs", default="10x1,5x1,3x1,2x1,5x2,3x3,2x5")
+    ap.add_argument("--continuous", action="store_true")
+    ap.add_argument("--latency", default="10x1,3x1,3x3")
+    ap.add_argument("--sensor-filter", action="store_true", help="The filter on the latency queries.")
+    ap.add_argument("--queries", type=int, default=None, help="At most this many per scene.")
+    ap.add_argument("--levers", action="store_true",
+                    help="Also time onnxruntime's levers on one core (needs an fp32 and an int8 "
+                    "--latency configuration).")
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    import torch
+    from _timing import cpu
+
+    from runtime.device.windows import WindowSpec
+    from toolkit.models.checkpoint import load_checkpoint
+
+    torch.set_num_threads(2)
+    args.work.mkdir(parents=True, exist_ok=True)
+    base, _ = load_checkpoint(BASE)
+    configs = [Config.parse(c) for c in args.configs.split(",") if c]
+    lat = [Config.parse(c) for c in args.latency.split(",") if c]
+    report: dict[str, Any] = {"cpu": cpu(), "configs": {}, "latency": {}}
+    print(f"CPU: {report['cpu']}", flush=True)
+    for preset in args.presets.split(","):
+        sc = Scene(args.work, preset, args.seed, args.duration, base)
+        n0 = WindowSpec().resolved(sc.scene.width, sc.scene.height).num_events
+        assert n0 is not None
+        longest = max(c.block_events(n0) for c in [*configs, *lat])
+        ends = query_ends(len(sc.events), sc.first_query_event, n0, longest, args.queries)
+        print(f"{preset}: {len(ends)} queries; map {sc.amap.info.num_registered}/"
+              f"{sc.amap.info.num_images} registered", flush=True)
+        report["configs"][preset] = accuracy(sc, base, configs, ends, n0, args.continuous)
+        report["latency"][preset] = {}
+        for cfg in lat:
+            for cores, threads in (("1", 1), ("0,1", 2)):
+                key = f"{cfg.name} server {threads} core{'s' if threads > 1 else ''}"
+                res = latency(sc, base, cfg, ends, n0, args.work, cores, threads, args.sensor_filter)
+                report["latency"][preset][key] = res
+                print(f"  {preset} {key}: {json.dumps(res)}", flush=True)
+    if args.levers:
+        fp32 = [c for c in lat if c.precision == "fp32"]
+        int8 = [c for c in lat if c.precision == "int8"]
+        if fp32 and int8:
+            out = args.work / "levers.json"
+            subprocess.run([sys.executable, __file__, "_levers", "--device",
+                            str(args.work / f"bundle-{fp32[0].name}-device"), "--server",
+                            str(args.work / f"bundle-{fp32[0].name}-server"), "--server-int8",
+                            str(args.work / f"bundle-{int8[0].name}-server"), "--out", str(out)],
+                           check=True, cwd=REPO)
+            report["levers_one_core"] = json.loads(out.read_text())
+            print(f"levers: {json.dumps(report['levers_one_core'])}", flush=True)
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=2))
+    print(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()
