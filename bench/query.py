@@ -2,8 +2,9 @@
 localizes, for each way of cutting the query's block.
 
     .venv/bin/python bench/query.py [--work DIR] [--duration 12] [--seed 9450]
-                                    [--configs 10x1,5x1,3x1,2x1,5x2,3x3,2x5] [--continuous]
-                                    [--latency 10x1,3x1,3x3] [--queries 40]
+                                    [--configs 10x1,5x1,3x1,2x1,1x1,5x2,3x3,2x5] [--continuous]
+                                    [--latency 10x1,2x1,10x1-int8,2x1-int8] [--queries 60]
+                                    [--levers] [--sensor-filter]
 
 A query is what the device does when the user asks for a pose: it takes the last events it
 holds (a ring buffer: the query's block is the last ``U·n`` events before the instant), cuts
@@ -422,9 +423,9 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=12.0)
     ap.add_argument("--seed", type=int, default=9450)
     ap.add_argument("--presets", default="room,fast")
-    ap.add_argument("--configs", default="10x1,5x1,3x1,2x1,5x2,3x3,2x5")
+    ap.add_argument("--configs", default="10x1,5x1,3x1,2x1,1x1,5x2,3x3,2x5")
     ap.add_argument("--continuous", action="store_true")
-    ap.add_argument("--latency", default="10x1,3x1,3x3")
+    ap.add_argument("--latency", default="10x1,2x1,10x1-int8,2x1-int8")
     ap.add_argument("--sensor-filter", action="store_true", help="The filter on the latency queries.")
     ap.add_argument("--queries", type=int, default=None, help="At most this many per scene.")
     ap.add_argument("--levers", action="store_true",

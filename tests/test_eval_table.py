@@ -43,12 +43,36 @@ def test_cell_summary_pools_queries_and_counts_failures() -> None:
     ok = {"status": "ok", "t_err_m": 0.02, "r_err_deg": 1.0}
     far = {"status": "ok", "t_err_m": 0.5, "r_err_deg": 1.0}
     failed = {"status": "pnp failed", "t_err_m": float("inf"), "r_err_deg": float("inf")}
-    c = Cell("none", "room", ["a", "b"], [[ok, ok, far], [failed]])
+    c = Cell("none", "room", ["a", "b"], [[[ok, ok, far]], [[failed]]])
     s = c.summary()
     assert s["accuracy"] == 0.5 and s["localized"] == 0.75
     assert s["num_queries"] == 4 and s["num_scenes"] == 2
     assert s["per_scene_accuracy"] == [2 / 3, 0.0]
     assert s["t_err_median_m"] == pytest.approx(0.26)
+    assert s["num_draws"] == 1 and s["draw_accuracy"] == [0.5]
+
+
+def test_map_draws_pool_into_the_cell_and_widen_its_interval() -> None:
+    """The same queries against two maps of one scene: the cell pools both draws (its queries
+    are counted once), reports each draw, and its interval covers the draws' disagreement,
+    which a single draw's interval does not (issue 46)."""
+    ok = {"status": "ok", "t_err_m": 0.02, "r_err_deg": 1.0}
+    far = {"status": "ok", "t_err_m": 0.5, "r_err_deg": 1.0}
+    good, bad = [ok] * 40, [ok] * 20 + [far] * 20  # one map localizes all 40, the other half
+    s = Cell("none", "room", ["a"], [[good, bad]]).summary()
+    assert s["num_queries"] == 40 and s["num_draws"] == 2
+    assert s["accuracy"] == 0.75 and s["draw_accuracy"] == [1.0, 0.5]
+    lo, hi = s["accuracy_95"]
+    assert lo <= 0.55 and hi == 1.0  # both draws twice are as likely as one of each
+    one = Cell("none", "room", ["a"], [[good]]).summary()
+    assert one["accuracy_95"] == [1.0, 1.0]
+    assert "2 maps 0.50–1.00" in _cell_text_of(s)
+
+
+def _cell_text_of(summary: dict[str, Any]) -> str:
+    from toolkit.eval.table import _cell_text
+
+    return _cell_text(summary)
 
 
 def test_table_end_to_end_on_a_small_scene(tmp_path: Path) -> None:
@@ -69,7 +93,7 @@ def test_table_end_to_end_on_a_small_scene(tmp_path: Path) -> None:
 
     def runner() -> TableRunner:
         return TableRunner(tmp_path / "work", Network(net), max_reference=20, fraction=0.6,
-                           representations={"noise": noise})
+                           representations={"noise": noise}, map_draws=2)
 
     from toolkit.eval import table as eval_table
 
@@ -83,9 +107,10 @@ def test_table_end_to_end_on_a_small_scene(tmp_path: Path) -> None:
         assert cells["none"]["accuracy"] >= 0.5, cells["none"]
         assert cells["noise"]["accuracy"] < cells["none"]["accuracy"]
         assert not cells["network"]["available"] and cells["network"]["num_queries"] == 0
-        # none and sensor share the references: one map for both (and one for the frames,
-        # one attempt for the noise)
-        assert r.built["refs"] == 3 and r.built["maps"] <= 3
+        # none and sensor share the references: one map per draw for both (and one per draw
+        # for the frames; the noise's attempts build none)
+        assert r.built["refs"] == 3 and r.built["maps"] <= 4
+        assert cells["none"]["num_draws"] == 2 and len(cells["none"]["draw_accuracy"]) == 2
         text = to_markdown(report)
         assert "not run" in text and "intensity camera" in text
         # a 6 s scene gives a handful of queries: printed, and marked as too few (issue 46)

@@ -684,6 +684,9 @@ def eval_table(
     markdown: Annotated[Path | None, typer.Option("--markdown", help="Write the tables as Markdown.")] = None,
     query: QueryOpt = QueryKind.POINTS,
     denoise_ms: DenoiseOpt = None,
+    map_draws: Annotated[int | None, typer.Option(
+        "--map-draws", min=1, help="COLMAP maps per scene and row (seeded), pooled into each cell "
+        "and its interval (default 3).")] = None,
     verbose: Annotated[bool, typer.Option(
         "--verbose", help="COLMAP's log lines on the terminal, not in WORK/logs/.")] = False,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
@@ -706,7 +709,7 @@ def eval_table(
         assert pnet is not None
         private[scene] = Network(pnet, wm, pspec)
     runner = TableRunner(work, Network(net, None, spec), private, denoise_us=_denoise_us(denoise_ms),
-                         query=query.value)
+                         query=query.value, **({} if map_draws is None else {"map_draws": map_draws}))
     report = run_table(scenes, runner, [t.strip() for t in tables.split(",") if t.strip()])
     text = to_markdown(report)
     if json_out is not None:

@@ -77,7 +77,7 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
               matcher: str = DEFAULT_MATCHER, overlap: int = 10, max_features: int = 2000,
               min_model_size: int = 5, threads: int = -1, guided: bool = True,
               min_inliers: int = DEFAULT_MIN_INLIERS, mapping_retries: int = 2,
-              overwrite: bool = False) -> MapInfo:
+              overwrite: bool = False, seed: int | None = None) -> MapInfo:
     """Map ``images`` ([(name, [H, W] uint8 or float in [0, 1])]) with intrinsics ``k`` (OpenCV).
 
     ``guided``: COLMAP's guided matching (after a pair's two-view geometry is verified, its
@@ -96,6 +96,14 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
     again (new seed, same matches, at most :data:`COLMAP_MIN_INLIERS` inliers) up to this many
     times; the model with the most images wins, the earlier on a tie. ``map.yaml`` records
     the attempts and the winner's threshold.
+
+    ``seed``: one draw of the map: the pairs' RANSAC and incremental mapping (single-threaded)
+    seeded with it, so several seeds sample the map's own spread (``evtool eval table
+    --map-draws``). COLMAP is still not bitwise deterministic: measured on a 20-image map, the
+    same seed rebuilt gave the same cameras in some runs and cameras up to 5 cm apart in others
+    (some source of randomness in pycolmap 4.2 is not seeded by these options), so a draw is a
+    sample, and the table's cache, not the seed, makes a table reproducible. None: mapping on
+    ``threads`` threads, seeds 0.. per attempt, as before draws existed.
 
     ``out`` is replaced when it is an earlier map; another non-empty directory is refused
     unless ``overwrite``."""
@@ -136,15 +144,19 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
         db.close()
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = threads
+    verification = pycolmap.TwoViewGeometryOptions()
+    if seed is not None:  # RANSAC seeded per pair: the same verified matches on any threads
+        verification.ransac.random_seed = seed + 1  # COLMAP: 0 is not a fixed seed everywhere
     matching.guided_matching = guided
     if matcher == "exhaustive":
-        pycolmap.match_exhaustive(db_path, matching_options=matching, device=pycolmap.Device.cpu)
+        pycolmap.match_exhaustive(db_path, matching_options=matching,
+                                  verification_options=verification, device=pycolmap.Device.cpu)
     elif matcher == "sequential":
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = overlap
         pairing.quadratic_overlap = True
         pycolmap.match_sequential(db_path, matching_options=matching, pairing_options=pairing,
-                                  device=pycolmap.Device.cpu)
+                                  verification_options=verification, device=pycolmap.Device.cpu)
     else:
         raise EvtoolError(f"matcher must be sequential or exhaustive, got {matcher!r}")
     opts = pycolmap.IncrementalPipelineOptions()
@@ -152,7 +164,7 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
     opts.ba_refine_principal_point = False
     opts.ba_refine_extra_params = False
     opts.min_model_size = min_model_size
-    opts.num_threads = threads
+    opts.num_threads = threads if seed is None else 1
     sparse = out / "sparse"
     best, n_models, attempts, best_inliers = None, 0, 0, min_inliers
     retry_inliers = min(min_inliers, COLMAP_MIN_INLIERS)
@@ -160,7 +172,8 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
         # a map that leaves images out (COLMAP started a second model, or the threshold was
         # too strict for these features) is mapped again with another seed (it happened in one
         # of seven runs on the same 80 frames here at 30 inliers)
-        opts.random_seed = attempt
+        opts.random_seed = attempt if seed is None else (mapping_retries + 1) * seed + attempt + 1
+        opts.mapper.random_seed = opts.random_seed
         opts.mapper.abs_pose_min_num_inliers = inliers
         attempts += 1
         (sparse / str(attempt)).mkdir(parents=True)
@@ -187,7 +200,7 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
         "num_images": len(images), "num_registered": info.num_registered,
         "num_points3D": info.num_points3D, "models_found": n_models,
         "mapping_attempts": attempts, "matcher": matcher, "guided_matching": guided,
-        "min_inliers": best_inliers,
+        "min_inliers": best_inliers, "seed": seed,
         "registered": registered}, sort_keys=False))
     return info
 

@@ -188,8 +188,10 @@ def frame_images(scene: Path, fraction: float, stride: int = 1) -> tuple[Images,
 
 def make_map(scene: Path, ref: Images, out: str | Path, matcher: str = DEFAULT_MATCHER,
              max_reference: int = DEFAULT_MAX_REFERENCE, guided: bool = True,
-             overwrite: bool = False, min_inliers: int = DEFAULT_MIN_INLIERS) -> MapInfo:
-    """Map ``ref`` (subsampled to ``max_reference``) with the scene's intrinsics."""
+             overwrite: bool = False, min_inliers: int = DEFAULT_MIN_INLIERS,
+             seed: int | None = None) -> MapInfo:
+    """Map ``ref`` (subsampled to ``max_reference``) with the scene's intrinsics; ``seed``: one
+    draw of the map (:func:`runtime.server.mapping.build_map`)."""
     if len(ref.names) > max_reference:  # exhaustive matching is quadratic: subsample evenly
         keep = evenly_spaced(len(ref.names), max_reference)
         ref.names[:] = [ref.names[i] for i in keep]
@@ -197,7 +199,7 @@ def make_map(scene: Path, ref: Images, out: str | Path, matcher: str = DEFAULT_M
         ref.images[:] = [ref.images[i] for i in keep]
     sc = load_scene(scene)
     return build_map(list(zip(ref.names, ref.images, strict=True)), sc.k, out, matcher=matcher,
-                     guided=guided, min_inliers=min_inliers, overwrite=overwrite)
+                     guided=guided, min_inliers=min_inliers, overwrite=overwrite, seed=seed)
 
 
 def denoised_spec(spec: BlockSpec | None, num_bins: int, denoise_us: int | None

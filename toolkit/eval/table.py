@@ -20,7 +20,11 @@ normal, ``dark`` low light, ``hdr`` low light from one lamp, ``fast`` fast motio
 misses), median translation / rotation error, localized share, the number of queries and of
 scenes, and a 95% interval for the accuracy from a two-level bootstrap (scenes resampled with
 replacement, then queries within each: :func:`bootstrap_interval`), so a cell with few scenes or
-few queries shows how little it says.
+few queries shows how little it says. Every (scene, row) is mapped ``map_draws`` times (3; seeded,
+single-threaded incremental mapping: :func:`runtime.server.mapping.build_map`), the queries are
+scored against each draw, and the bootstrap resamples the draws too (scenes, then draws, then
+queries), so the interval includes the map's own spread; each cell also reports the accuracy of
+each draw (``draw_accuracy``: draw ``j`` of every scene pooled), printed as "3 maps 0.91–0.95".
 
 Everything is cached by content under ``--work`` (:class:`TableRunner`): the reference images of
 a (scene, network, block settings) are made once and shared by the rows whose references are
@@ -91,6 +95,8 @@ METHODS = {m.key: m for m in (
     Method("timestamp", "timestamp image", "representation"),
     Method("integration", "direct integration", "representation"),
 )}
+DEFAULT_MAP_DRAWS = 3  # COLMAP maps per scene and row: their spread moved a cell by 0.02-0.04
+
 TABLES = {
     "b": ("(b) events vs an intensity camera", ("intensity", "none")),
     "c": ("(c) protection modes", ("none", "sensor", "network", "joint")),
@@ -102,53 +108,74 @@ TABLES = {
 # ---- statistics -----------------------------------------------------------------------------
 
 
-def bootstrap_interval(groups: Sequence[np.ndarray], level: float = 0.95, n_boot: int = 4000,
-                       seed: int = 0) -> tuple[float, float]:
-    """Percentile interval of the pooled mean of ``groups`` (one array of per-query successes
-    per scene) under a two-level bootstrap: scenes drawn with replacement, then queries within
-    each drawn scene. With one scene it is the query bootstrap; empty groups are skipped."""
-    groups = [np.asarray(g, np.float64) for g in groups if len(g)]
-    if not groups:
+def bootstrap_interval(groups: Sequence[np.ndarray | list[np.ndarray]], level: float = 0.95,
+                       n_boot: int = 4000, seed: int = 0) -> tuple[float, float]:
+    """Percentile interval of the pooled mean of ``groups`` (per scene: one array of per-query
+    successes, or one per map draw) under a hierarchical bootstrap: scenes drawn with
+    replacement, then the draws of each drawn scene, then queries within each draw. With one
+    draw per scene it is the two-level (scenes, queries) bootstrap; with one scene the query
+    (and draw) bootstrap; empty groups are skipped."""
+    scenes = []
+    for g in groups:
+        draws = [np.asarray(d, np.float64) for d in (g if isinstance(g, list) else [g]) if len(d)]
+        if draws:
+            scenes.append(draws)
+    if not scenes:
         return float("nan"), float("nan")
     rng = np.random.default_rng(seed)
-    k = len(groups)
+    k = len(scenes)
     means = np.empty(n_boot)
     for b in range(n_boot):
         picks = rng.integers(0, k, k)
         total = count = 0.0
-        for g in (groups[i] for i in picks):
-            total += g[rng.integers(0, len(g), len(g))].sum()
-            count += len(g)
+        for draws in (scenes[i] for i in picks):
+            chosen = draws if len(draws) == 1 else [draws[j] for j in rng.integers(0, len(draws),
+                                                                                   len(draws))]
+            for g in chosen:
+                total += g[rng.integers(0, len(g), len(g))].sum()
+                count += len(g)
         means[b] = total / count
     lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
     return float(lo), float(hi)
 
 
+def _success(q: dict[str, Any]) -> bool:
+    return bool((q["t_err_m"] < 0.1) and (q["r_err_deg"] < 5.0))
+
+
 @dataclass
 class Cell:
-    """One (method, condition) cell: its scenes' per-query rows pooled."""
+    """One (method, condition) cell: its scenes' per-query rows pooled, per scene one list of
+    rows per map draw (the same queries against each draw of the scene's map)."""
 
     method: str
     condition: str
     scenes: list[str] = field(default_factory=list)
-    per_scene: list[list[dict[str, Any]]] = field(default_factory=list)
+    per_scene: list[list[list[dict[str, Any]]]] = field(default_factory=list)
 
     def summary(self) -> dict[str, Any]:
-        rows = [q for qs in self.per_scene for q in qs]
+        rows = [q for draws in self.per_scene for qs in draws for q in qs]
         if not rows:
             return {"method": self.method, "condition": self.condition, "num_queries": 0,
                     "num_scenes": len(self.scenes)}
         te = np.array([q["t_err_m"] for q in rows], np.float64)
         re = np.array([q["r_err_deg"] for q in rows], np.float64)
-        ok = [np.array([(q["t_err_m"] < 0.1) and (q["r_err_deg"] < 5.0) for q in qs], np.float64)
-              for qs in self.per_scene]
+        ok = [[np.array([_success(q) for q in qs], np.float64) for qs in draws]
+              for draws in self.per_scene]
         lo, hi = bootstrap_interval(ok)
+        n_draws = min(len(d) for d in self.per_scene)
+        # draw j of every scene pooled: the cell as one set of maps would give it
+        by_draw = [float(np.mean(np.concatenate([d[j] for d in ok]))) for j in range(n_draws)]
         return {"method": self.method, "condition": self.condition,
-                "accuracy": float(np.mean(np.concatenate(ok))), "accuracy_95": [lo, hi],
+                "accuracy": float(np.mean(np.concatenate([g for d in ok for g in d]))),
+                "accuracy_95": [lo, hi],
                 "t_err_median_m": float(np.median(te)), "r_err_median_deg": float(np.median(re)),
                 "localized": float(np.mean([q["status"] == "ok" for q in rows])),
-                "num_queries": len(rows), "num_scenes": len(self.scenes), "scenes": self.scenes,
-                "per_scene_accuracy": [float(o.mean()) if len(o) else None for o in ok]}
+                "num_queries": sum(len(d[0]) for d in self.per_scene),
+                "num_scenes": len(self.scenes), "scenes": self.scenes,
+                "num_draws": n_draws, "draw_accuracy": by_draw,
+                "per_scene_accuracy": [float(np.mean(np.concatenate(d))) if sum(map(len, d)) else None
+                                       for d in ok]}
 
 
 # ---- content keys -------------------------------------------------------------------------
@@ -296,7 +323,10 @@ class TableRunner:
                  fraction: float = 0.7, stride: int = 3, max_reference: int = DEFAULT_MAX_REFERENCE,
                  matcher: str = DEFAULT_MATCHER,
                  representations: dict[str, Representation] | None = None,
-                 denoise_us: int | None = None, query: str = "points") -> None:
+                 denoise_us: int | None = None, query: str = "points",
+                 map_draws: int = DEFAULT_MAP_DRAWS) -> None:
+        if map_draws < 1:
+            raise EvtoolError(f"map draws must be >= 1, got {map_draws}")
         self.work = Path(work)
         for d in ("refs", "queries", "maps", "results"):
             (self.work / d).mkdir(parents=True, exist_ok=True)
@@ -308,6 +338,7 @@ class TableRunner:
         # the background-activity filter for every event row (None: each network's own spec)
         self.denoise_us = denoise_us
         self.query = query  # what each query sends (points or lines): part of a result's key
+        self.map_draws = map_draws  # maps per scene and row, seeds 0..map_draws-1
         self.representations = {**REPRESENTATIONS, **(representations or {})}
         self._scene_keys: dict[Path, str] = {}
         self._net_keys: dict[int, str] = {}
@@ -394,20 +425,23 @@ class TableRunner:
         self.timings["images_s"] += time.perf_counter() - t0
         return _load_images(paths[0]), _load_images(paths[1]), ref_key, qry_key
 
-    def _map_key(self, ref_key: str) -> str:
+    def _map_key(self, ref_key: str, draw: int) -> str:
         # every mapping setting that changes a map (a new registration threshold, new maps)
-        return _digest("map", ref_key, self.matcher, self.max_reference, DEFAULT_MIN_INLIERS)
+        return _digest("map", ref_key, self.matcher, self.max_reference, DEFAULT_MIN_INLIERS,
+                       "draw", draw)
 
-    def aligned_map(self, scene: Path, ref: Images, ref_key: str) -> AlignedMap:
-        """The map of these reference images, built once (a new directory replaces the old
-        only when complete), and its Sim3 to the scene's ground truth."""
-        key = self._map_key(ref_key)
+    def aligned_map(self, scene: Path, ref: Images, ref_key: str, draw: int = 0) -> AlignedMap:
+        """Draw ``draw`` of the map of these reference images (seeded, single-threaded
+        mapping), built once (a new directory replaces the old only when complete), and its
+        Sim3 to the scene's ground truth."""
+        key = self._map_key(ref_key, draw)
         out = self.work / "maps" / key
         t0 = time.perf_counter()
         if not (out / "localizer.npz").is_file():
             tmp = out.with_name(key + ".building")
             shutil.rmtree(tmp, ignore_errors=True)
-            make_map(scene, ref, tmp, self.matcher, self.max_reference, guided=True, overwrite=True)
+            make_map(scene, ref, tmp, self.matcher, self.max_reference, guided=True, overwrite=True,
+                     seed=draw)
             shutil.rmtree(out, ignore_errors=True)
             os.replace(tmp, out)
             self.built["maps"] += 1
@@ -415,17 +449,24 @@ class TableRunner:
         return AlignedMap(out, MapInfo.read(out), *align_map(out, ref, scene))
 
     def scene_result(self, scene: Path, method: str) -> dict[str, Any]:
-        """Per-query rows and the map's summary of ``method`` on ``scene`` (cached)."""
+        """``method`` on ``scene``: per map draw, the per-query rows and the map's summary
+        (each cached)."""
         ref, qry, ref_key, qry_key = self.images(scene, method)
+        return {"scene": str(scene), "method": method,
+                "draws": [self._draw_result(scene, method, ref, qry, ref_key, qry_key, d)
+                          for d in range(self.map_draws)]}
+
+    def _draw_result(self, scene: Path, method: str, ref: Images, qry: Images, ref_key: str,
+                     qry_key: str, draw: int) -> dict[str, Any]:
         # a points result keeps its old key (earlier caches stay valid)
-        parts = (self._map_key(ref_key), qry_key) + (() if self.query == "points" else (self.query,))
+        parts = (self._map_key(ref_key, draw), qry_key) + (() if self.query == "points" else (self.query,))
         res_path = self.work / "results" / f"{_digest('result', *parts)}.json"
         if res_path.is_file():  # the same content under another path is the same result
             return {**json.loads(res_path.read_text()), "scene": str(scene)}
         try:
-            amap = self.aligned_map(scene, ref, ref_key)
+            amap = self.aligned_map(scene, ref, ref_key, draw)
         except EvtoolError as e:  # no map (e.g. images without structure): every query fails
-            out = {"scene": str(scene), "method": method, "map_error": str(e),
+            out = {"scene": str(scene), "method": method, "draw": draw, "map_error": str(e),
                    "num_queries": len(qry.names), "num_localized": 0, "accuracy": 0.0,
                    "queries": [{"name": n, "t_us": t, "status": "no map", "inliers": 0,
                                 "t_err_m": float("inf"), "r_err_deg": float("inf")}
@@ -434,7 +475,7 @@ class TableRunner:
             t0 = time.perf_counter()
             scored = score_queries(amap, scene, qry, self.query)
             self.timings["scoring_s"] += time.perf_counter() - t0
-            out = {**scored, **amap.summary(), "method": method, "scene": str(scene)}
+            out = {**scored, **amap.summary(), "method": method, "scene": str(scene), "draw": draw}
         tmp = res_path.with_suffix(".tmp")
         tmp.write_text(json.dumps(out))
         os.replace(tmp, res_path)
@@ -468,9 +509,10 @@ def run_table(scenes: Iterable[Path], runner: TableRunner, tables: Sequence[str]
             res = runner.scene_result(scene, method)
             cell = cells[(method, condition[scene])]
             cell.scenes.append(scene.name)
-            cell.per_scene.append(res["queries"])
-            per_scene.append({k: v for k, v in res.items() if k not in ("queries",
-                                                                        "reference_centers")})
+            cell.per_scene.append([d["queries"] for d in res["draws"]])
+            per_scene.append({**res, "draws": [
+                {k: v for k, v in d.items() if k not in ("queries", "reference_centers", "scene",
+                                                          "method")} for d in res["draws"]]})
             bar.advance()
     return {"tables": {t: {"title": TABLES[t][0], "methods": list(TABLES[t][1])} for t in tables},
             "conditions": conditions,
@@ -480,10 +522,12 @@ def run_table(scenes: Iterable[Path], runner: TableRunner, tables: Sequence[str]
             "built": dict(runner.built),
             "settings": {"fraction": runner.fraction, "stride": runner.stride,
                          "max_reference": runner.max_reference, "matcher": runner.matcher,
-                         "denoise_us": runner.denoise_us, "query": runner.query}}
+                         "denoise_us": runner.denoise_us, "query": runner.query,
+                         "map_draws": runner.map_draws}}
 
 
 MIN_QUERIES = 30  # a cell of fewer queries is printed, but marked: too few to mean anything
+
 
 
 def _cell_text(c: dict[str, Any]) -> str:
@@ -492,7 +536,10 @@ def _cell_text(c: dict[str, Any]) -> str:
     if not c.get("num_queries"):
         return "—"
     lo, hi = c["accuracy_95"]
-    text = f"{c['accuracy']:.2f} [{lo:.2f}, {hi:.2f}] ({c['num_queries']} q, {c['num_scenes']} s)"
+    draws = c.get("draw_accuracy") or []
+    spread = (f", {len(draws)} maps {min(draws):.2f}–{max(draws):.2f}" if len(draws) > 1 else "")
+    text = (f"{c['accuracy']:.2f} [{lo:.2f}, {hi:.2f}] ({c['num_queries']} q, {c['num_scenes']} s"
+            f"{spread})")
     return f"*{text}: too few queries*" if c["num_queries"] < MIN_QUERIES else text
 
 
