@@ -708,8 +708,10 @@ def eval_table(
                               "retrain`'s output directory")
         assert pnet is not None
         private[scene] = Network(pnet, wm, pspec)
+    from toolkit.eval.table import DEFAULT_MAP_DRAWS
+
     runner = TableRunner(work, Network(net, None, spec), private, denoise_us=_denoise_us(denoise_ms),
-                         query=query.value, **({} if map_draws is None else {"map_draws": map_draws}))
+                         query=query.value, map_draws=map_draws or DEFAULT_MAP_DRAWS)
     report = run_table(scenes, runner, [t.strip() for t in tables.split(",") if t.strip()])
     text = to_markdown(report)
     if json_out is not None:
