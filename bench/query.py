@@ -177,17 +177,27 @@ def device_main(argv: list[str]) -> None:
 
 def levers_main(argv: list[str]) -> None:
     """onnxruntime levers on one core (core 0), per run and per session load: graph
-    optimisation levels, intra-op threads, a saved optimised model, the middle's precision."""
+    optimisation levels, intra-op threads, a saved optimised model, the middle's precision (its
+    speed, and its image against the fp32 middle's on held-out blocks, next to the constant
+    image's error)."""
     ap = argparse.ArgumentParser()
     ap.add_argument("--device", type=Path, required=True)
     ap.add_argument("--server", type=Path, required=True)
     ap.add_argument("--server-int8", type=Path, required=True)
+    ap.add_argument("--events", type=Path, required=True)
+    ap.add_argument("--first-event", type=int, required=True)
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args(argv)
     os.sched_setaffinity(0, {0})
     import tempfile
 
     import onnxruntime as ort
+
+    from export.quantize import spaced_blocks
+    from runtime.bundle import load_bundle
+    from runtime.device.blocks import BlockSpec, BlockStep
+    from runtime.io import read_events
+    from runtime.split_runtime import DeviceRuntime, LocalMiddle
 
     types = {"tensor(float)": np.float32, "tensor(float16)": np.float16}
     rng = np.random.default_rng(0)
@@ -247,6 +257,20 @@ def levers_main(argv: list[str]) -> None:
                                           + load_ms(saved["rear"], opt=level.ORT_DISABLE_ALL), 1),
             "saved .ort per run": {"front": ms(session(saved["front"], opt=level.ORT_DISABLE_ALL)),
                                    "rear": ms(session(saved["rear"], opt=level.ORT_DISABLE_ALL))}}
+    # what the int8 middle does to the image: held-out blocks (the query part) through both
+    dev = load_bundle(a.device, kind="device")
+    rt = DeviceRuntime(dev)
+    step = BlockStep(BlockSpec.from_manifest(dev.manifest), *dev.sensor_size)
+    blocks = spaced_blocks(list(step.windows([read_events(a.events).events[a.first_event:]])), step)
+    m32 = LocalMiddle(load_bundle(a.server, kind="server"))
+    m8 = LocalMiddle(load_bundle(a.server_int8, kind="server"))
+    err, const = [], []
+    for b in blocks:
+        ref = rt.reconstruct_block(b, m32)
+        err.append(float(np.abs(rt.reconstruct_block(b, m8) - ref).mean()))
+        const.append(float(np.abs(ref - ref.mean()).mean()))
+    out["int8 middle image vs fp32"] = {"blocks": len(blocks), "mae": round(float(np.mean(err)), 4),
+                                        "constant image mae": round(float(np.mean(const)), 4)}
     a.out.write_text(json.dumps(out))
 
 
@@ -355,7 +379,7 @@ def accuracy(sc: Scene, base: Any, configs: list[Config], ends: list[int], n0: i
 def latency(sc: Scene, base: Any, cfg: Config, ends: list[int], n0: int, work: Path,
             server_cores: str, server_threads: int, sensor_filter: bool) -> dict[str, Any]:
     from export.bundle import ExportSettings, export_bundles
-    from export.quantize import CALIBRATION_BLOCKS
+    from export.quantize import spaced_blocks
     from runtime.device.blocks import BlockSpec, BlockStep
     from runtime.device.windows import WindowSpec
 
@@ -368,10 +392,7 @@ def latency(sc: Scene, base: Any, cfg: Config, ends: list[int], n0: int, work: P
         calibration = None
         if cfg.precision == "int8":  # the user's recording of the room: here the map's part
             step = BlockStep(spec, sc.scene.width, sc.scene.height)
-            wins = list(step.windows([sc.events[:sc.first_query_event]]))
-            starts = list(range(0, len(wins) - cfg.unroll + 1, cfg.unroll))
-            calibration = [step(wins[starts[int(i)]:starts[int(i)] + cfg.unroll])
-                           for i in np.linspace(0, len(starts) - 1, CALIBRATION_BLOCKS)]
+            calibration = spaced_blocks(list(step.windows([sc.events[:sc.first_query_event]])), step)
         export_bundles(base, dev, srv, ExportSettings(
             width=sc.scene.width, height=sc.scene.height, blocks=spec,
             middle_precision=cfg.precision), overwrite=True, middle_calibration=calibration)
@@ -470,7 +491,8 @@ def main() -> None:
             subprocess.run([sys.executable, __file__, "_levers", "--device",
                             str(args.work / f"bundle-{fp32[0].name}-device"), "--server",
                             str(args.work / f"bundle-{fp32[0].name}-server"), "--server-int8",
-                            str(args.work / f"bundle-{int8[0].name}-server"), "--out", str(out)],
+                            str(args.work / f"bundle-{int8[0].name}-server"), "--events",
+                            str(sc.root), "--first-event", str(sc.first_query_event), "--out", str(out)],
                            check=True, cwd=REPO)
             report["levers_one_core"] = json.loads(out.read_text())
             print(f"levers: {json.dumps(report['levers_one_core'])}", flush=True)

@@ -107,11 +107,16 @@ def calibration_blocks(path: str | Path, step: BlockStep, count: int = CALIBRATI
     if src.sensor_size != (step.width, step.height):
         raise EvtoolError(f"{path}: sensor {src.width}x{src.height}, the bundle is "
                           f"{step.width}x{step.height}")
-    windows = list(step.windows(src.chunks()))
+    return spaced_blocks(list(step.windows(src.chunks())), step, count, str(path))
+
+
+def spaced_blocks(windows: list[np.ndarray], step: BlockStep, count: int = CALIBRATION_BLOCKS,
+                  where: str = "the recording") -> list[np.ndarray]:
+    """Up to ``count`` non-overlapping blocks of ``windows``, evenly spaced, as ``step``'s voxels."""
     u = step.spec.unroll
     starts = list(range(0, len(windows) - u + 1, u))
     if not starts:
-        raise EvtoolError(f"{path}: {len(windows)} windows, fewer than one block ({u}) to calibrate "
+        raise EvtoolError(f"{where}: {len(windows)} windows, fewer than one block ({u}) to calibrate "
                           "the int8 middle on")
     pick = sorted({starts[int(i)] for i in np.linspace(0, len(starts) - 1, min(count, len(starts)))})
     return [step(windows[i:i + u]) for i in pick]
