@@ -100,23 +100,33 @@ def calibration_blocks(path: str | Path, step: BlockStep, count: int = CALIBRATI
                        ) -> list[np.ndarray]:
     """Up to ``count`` blocks of voxels ``[T, B, H, W]``, evenly spaced over the recording at
     ``path``, cut by ``step`` (the bundle's block step: windows, filter, watermark), i.e. what the
-    served middle will see."""
+    served middle will see. Two passes over the file (count, then cut the chosen blocks): a long
+    recording is never held in memory."""
+    from runtime.device.pipeline import count_windows
+    from runtime.device.windows import iter_blocks
     from runtime.io import open_events
 
     src = open_events(path, width=step.width, height=step.height)
     if src.sensor_size != (step.width, step.height):
         raise EvtoolError(f"{path}: sensor {src.width}x{src.height}, the bundle is "
                           f"{step.width}x{step.height}")
-    return spaced_blocks(list(step.windows(src.chunks())), step, count, str(path))
+    _, windows = count_windows(src, step.windows)
+    pick = _spaced(windows // step.spec.unroll, count, windows, step.spec.unroll, str(path))
+    return [step(b) for i, b in enumerate(iter_blocks(step.windows(src.chunks()), step.spec.unroll))
+            if i in pick]
 
 
 def spaced_blocks(windows: list[np.ndarray], step: BlockStep, count: int = CALIBRATION_BLOCKS,
                   where: str = "the recording") -> list[np.ndarray]:
     """Up to ``count`` non-overlapping blocks of ``windows``, evenly spaced, as ``step``'s voxels."""
     u = step.spec.unroll
-    starts = list(range(0, len(windows) - u + 1, u))
-    if not starts:
-        raise EvtoolError(f"{where}: {len(windows)} windows, fewer than one block ({u}) to calibrate "
-                          "the int8 middle on")
-    pick = sorted({starts[int(i)] for i in np.linspace(0, len(starts) - 1, min(count, len(starts)))})
-    return [step(windows[i:i + u]) for i in pick]
+    pick = _spaced(len(windows) // u, count, len(windows), u, where)
+    return [step(windows[i * u:(i + 1) * u]) for i in sorted(pick)]
+
+
+def _spaced(blocks: int, count: int, windows: int, unroll: int, where: str) -> set[int]:
+    """Indices of up to ``count`` of ``blocks`` consecutive blocks, evenly spaced."""
+    if blocks < 1:
+        raise EvtoolError(f"{where}: {windows} windows, fewer than one block ({unroll}) to "
+                          "calibrate the int8 middle on")
+    return {int(i) for i in np.linspace(0, blocks - 1, min(count, blocks))}
