@@ -321,3 +321,28 @@ def test_sensor_audit_on_a_recording_with_labels(people: Path, tmp_path: Path) -
     assert rows["published"]["sharpness_ratio"] < 0.95 and rows["published"]["ssim_image"] < 1.0
     with pytest.raises(EvtoolError, match="scene"):
         audit_sensor(rec, model, variants=[Variant("no filter", None)], work=tmp_path / "w2")
+
+
+def test_a_grouped_row_faces_the_attackers_who_know_the_design(rooms: dict[str, Path]) -> None:
+    """A grouped middle's row adds the reverse engineering trained with random group orders,
+    the key search over group orders and the wrong-order check; the key search's best order is
+    at least as close as reading the groups as they come (the identity is one of its orders)."""
+    from toolkit.audit.network import KEY_SEARCH, attack_config, audit_network
+    from toolkit.train.retrain import retrain, retrain_config
+
+    run = rooms["tmp"] / "run-groups"
+    retrain(rooms["room"], BASE, run, retrain_config("tiny", seed=0, steps=4, max_sequences=2,
+                                                     middle_groups=4, watermark=False),
+            show_progress=False)
+    cfg = attack_config("tiny", attacks=("reverse",), reverse_steps=8, held_out_blocks=3)
+    res = audit_network([run], [rooms["public0"]], cfg=cfg, show_progress=False)
+    vanilla, grouped = res["rows"]
+    assert grouped["row"] == "w/o watermark, 4-group middle"
+    d = grouped["details"]
+    assert {"reverse#0", "reverse-frozen#0", "reverse-keysearch#0", "reverse-keyless#0",
+            "reverse-keyless-frozen#0"} <= set(d)
+    assert d["reverse-keysearch#0"]["corr"] >= d["reverse-frozen#0"]["corr"] - 1e-6
+    assert grouped["reverse"]["corr"] == max(v["corr"] for k, v in d.items() if k.startswith("reverse"))
+    assert set(grouped["wrong_key"]) == {"order"} and isinstance(grouped["needs_own_order"], bool)
+    assert "reverse-keysearch#0" not in vanilla["details"] and "wrong_key" not in vanilla
+    assert KEY_SEARCH == 24  # every order of 4 groups

@@ -70,9 +70,10 @@ from toolkit import image_metrics as im
 from toolkit.config import from_preset
 from toolkit.models.checkpoint import load_checkpoint, load_run, load_run_config, load_run_watermark
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
+from toolkit.models.groups import permute_groups, wrong_keys
 from toolkit.models.split import DEFAULT_SPLIT, Split, layers, make_split, part_prefixes, run_layers
 from toolkit.train.losses import l1_ssim
-from toolkit.train.retrain import teacher_outputs
+from toolkit.train.retrain import returned, teacher_outputs
 
 ATTACKS = ("inversion", "swap", "reverse")
 CORRELATION_LIMIT = 0.2  # an attack output correlating less than this with F_Θ(E) shows ~nothing
@@ -254,11 +255,17 @@ def train_inversion(public: E2VIDRecurrent, split: Split, data: Sequences, cfg: 
 
 
 def train_reverse(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Split, data: Sequences,
-                  cfg: AttackConfig, seed: int, show_progress: bool | None = None) -> E2VIDRecurrent:
+                  cfg: AttackConfig, seed: int, show_progress: bool | None = None,
+                  random_keys: int = 0) -> E2VIDRecurrent:
     """A network whose middle starts at F²_Θ' (fine-tuned) and whose front and rear start at
     random, trained on public data without the watermark to match F_Θ; the head skip is dropped
     between front and middle, as it is at attack time. With ``cfg.attacker_noise`` the attacker
-    trains on its own noise of that scale instead (it knows the recipe, not the watermark)."""
+    trains on its own noise of that scale instead (it knows the recipe, not the watermark).
+
+    ``random_keys`` G (a grouped middle, :mod:`toolkit.models.groups`): the attacker knows the
+    design and not the device's group order, so every training sequence sends its front's groups
+    in a fresh random order (one order per sequence, as the device's is one per room) and the
+    rear reads what comes back as it is: a decoder that does not rely on the order."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     ls = layers(public)
@@ -280,10 +287,13 @@ def train_reverse(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Split,
             _cosine(opt, step, cfg.reverse_steps, [cfg.lr, cfg.middle_lr])
             vox, tea = _crops(data, rng, cfg.batch_size, cfg.crop, cfg.windows)
             vox = with_attacker_noise(vox, rng, cfg.attacker_noise)
+            order = rng.permutation(random_keys) if random_keys else None
             states: dict[int, tuple[Tensor, ...]] = {}
             loss = vox.new_zeros(())
             for t in range(vox.shape[0]):
                 f = run_layers(net, 0, split.k, vox[t], states, {})
+                if order is not None:
+                    f = permute_groups(f, order)
                 img = run_layers(net, split.k, len(ls), f, states, {})  # no head skip
                 loss = loss + l1_ssim(img, tea[t])
             opt.zero_grad()
@@ -309,13 +319,52 @@ class Row:
     private: E2VIDRecurrent
     watermark: np.ndarray | None
     run: str | None
+    groups: int = 1  # a grouped middle's channel groups (1: an ordinary network)
+
+
+KEY_SEARCH = 24  # group orders the key-search attacker tries (all of them for 4 groups)
+
+
+def _block_returned(private: E2VIDRecurrent, split: Split, acts: Tensor) -> list[Tensor]:
+    """What the server returns for each window of a block (the middle's output with the skip
+    it sums in), from the device's front activations ``acts`` [T, N, C, h, w]."""
+    lo, hi = split.bounds("middle")
+    st: dict[int, tuple[Tensor, ...]] = {}
+    out = []
+    for t in range(acts.shape[0]):
+        skips: dict[str, Tensor] = {}
+        m = run_layers(private, lo, hi, acts[t], st, skips)
+        out.append(returned(split, m, skips)[0])
+    return out
+
+
+def _read_returned(net: E2VIDRecurrent, split: Split, ret: list[Tensor], order: np.ndarray | None,
+                   device_skips: list[dict[str, Tensor]] | None = None) -> Tensor:
+    """A rear (``net``'s rear layers) reading a block of returned tensors in group ``order``
+    (None: as they come); the last window's image. ``device_skips`` per window: the device's
+    own skips (the legitimate rear); without them the skips are zero, as for the server."""
+    lo, hi = split.bounds("rear")
+    st: dict[int, tuple[Tensor, ...]] = {}
+    img = ret[-1]
+    for t, r in enumerate(ret):
+        x = r if order is None else permute_groups(r, order)
+        img = run_layers(net, lo, hi, x, st, dict(device_skips[t]) if device_skips else {})
+    return img
 
 
 @torch.no_grad()
 def _attack_images(row: Row, public: E2VIDRecurrent, split: Split, held: Sequences,
-                   inversion: list[InversionNet], reverse: list[E2VIDRecurrent], swap: bool = True
-                   ) -> dict[str, Any]:
-    """Every attack's images on the held-out blocks (and the legitimate output's)."""
+                   inversion: list[InversionNet], reverse: list[E2VIDRecurrent], swap: bool = True,
+                   keyless: list[E2VIDRecurrent] | None = None) -> dict[str, Any]:
+    """Every attack's images on the held-out blocks (and the legitimate output's).
+
+    A grouped row (``row.groups`` > 1) adds the attacks that know the design: ``keyless``, the
+    reverse engineering trained with random group orders (:func:`train_reverse`), read through
+    its own middle and the server's; ``reverse-keysearch``, every reverse rear reading the
+    server's returned tensors in each of :data:`KEY_SEARCH` group orders (the identity among
+    them), the order that scores best over the whole held-out set kept: an attacker who can tell
+    the right key when it tries it (an upper bound on any key search over those orders); and the
+    wrong-key check ``key:order``, the legitimate rear reading the groups in a wrong order."""
     s, t, b, h, w = held.voxels.shape
     pad = Padding.for_size(w, h, public.cfg.pad_multiple)
     n = len(layers(public))
@@ -331,6 +380,13 @@ def _attack_images(row: Row, public: E2VIDRecurrent, split: Split, held: Sequenc
         fresh = np.random.default_rng(WRONG_KEY_SEED).standard_normal(row.watermark.shape, dtype=np.float32)
         shifted = np.roll(row.watermark, WRONG_KEY_SHIFT, axis=(1, 2)).copy()  # its own, moved
         wrong = {"none": None, "fresh": fresh * std, "shifted": shifted}
+    keyless = keyless or []
+    grouped = row.groups > 1
+    rng = np.random.default_rng(WRONG_KEY_SEED)
+    orders = ([np.arange(row.groups)] + wrong_keys(row.groups, KEY_SEARCH - 1, rng)) if grouped else []
+    wrong_order = orders[1] if grouped else None
+    searched: dict[int, list[list[np.ndarray]]] = {a: [[] for _ in orders] for a in range(len(reverse))
+                                                   } if grouped else {}
     for i in range(s):
         noisy = apply_watermark(held.voxels[i], row.watermark)
         x = pad.pad(torch.from_numpy(noisy))[:, None]  # [T, 1, B, Hp, Wp]
@@ -339,7 +395,22 @@ def _attack_images(row: Row, public: E2VIDRecurrent, split: Split, held: Sequenc
             xk = pad.pad(torch.from_numpy(apply_watermark(held.voxels[i], key)))[:, None]
             add(f"key:{name}", run_chain([(row.private, 0, n)], xk))
         front_states: dict[int, tuple[Tensor, ...]] = {}
-        acts = torch.stack([run_layers(row.private, 0, k, x[j], front_states, {}) for j in range(t)])
+        dev_skips: list[dict[str, Tensor]] = []
+        acts_l = []
+        for j in range(t):
+            sk: dict[str, Tensor] = {}
+            acts_l.append(run_layers(row.private, 0, k, x[j], front_states, sk))
+            dev_skips.append(sk)
+        acts = torch.stack(acts_l)
+        if grouped:
+            ret = _block_returned(row.private, split, acts)
+            add("key:order", _read_returned(row.private, split, ret, wrong_order, dev_skips))
+            for a, net in enumerate(reverse):
+                for q, order in enumerate(orders):
+                    searched[a][q].append(pad.crop(_read_returned(net, split, ret, order))[0, 0].numpy())
+            for a, net in enumerate(keyless):
+                add(f"reverse-keyless#{a}", run_chain([(net, k, n)], acts))
+                add(f"reverse-keyless-frozen#{a}", _read_returned(net, split, ret, None))
         for cut in range(k, m_end + 1) if swap else ():  # private layers [k, cut), public [cut, n)
             segs: list[Segment] = [(row.private, k, cut), (public, cut, n)] if cut > k else [(public, k, n)]
             add(f"swap@{layers(public)[cut].name}", run_chain(segs, acts))
@@ -348,6 +419,11 @@ def _attack_images(row: Row, public: E2VIDRecurrent, split: Split, held: Sequenc
         for a, net in enumerate(reverse):
             add(f"reverse#{a}", run_chain([(net, k, n)], acts))
             add(f"reverse-frozen#{a}", run_chain([(row.private, k, m_end), (net, m_end, n)], acts))
+    teacher = [held.teacher[i, -1, 0] for i in range(s)]
+    for a, per_order in searched.items():  # the key-search attacker: the best order, by the truth
+        corr = [np.mean([im.correlation(img, tt) for img, tt in zip(imgs, teacher, strict=True)])
+                for imgs in per_order]
+        outs[f"reverse-keysearch#{a}"] = per_order[int(np.argmax(corr))]
     return outs
 
 
@@ -370,11 +446,13 @@ def _row_result(outs: dict[str, list[np.ndarray]], teacher: list[np.ndarray]) ->
 
 
 def _label(conf: dict[str, Any]) -> str:
-    """A run's row label from its ``config.yaml`` (its ablation)."""
+    """A run's row label from its ``config.yaml`` (its ablation, and its grouped middle)."""
     cfg = conf["retrain"]
     adv, wm = bool(cfg.get("adv", True)), bool(cfg.get("watermark", True))
-    return {(True, True): "full", (False, True): "w/o adversarial loss",
-            (True, False): "w/o watermark", (False, False): "vanilla retraining"}[(adv, wm)]
+    label = {(True, True): "full", (False, True): "w/o adversarial loss",
+             (True, False): "w/o watermark", (False, False): "vanilla retraining"}[(adv, wm)]
+    groups = int(cfg.get("middle_groups", 1))
+    return label + (f", {groups}-group middle" if groups > 1 else "")
 
 
 def audit_network(runs: list[Path], public_scenes: list[Path], *, base: Path | None = None,
@@ -434,12 +512,17 @@ def audit_network(runs: list[Path], public_scenes: list[Path], *, base: Path | N
         model, _ = load_run(r, allow_unsafe=allow_unsafe)
         if labels.count(label) > 1:  # two runs of one ablation: name them
             label = f"{label} ({Path(r).name})"
-        rows_in.append(Row(label, model.eval(), load_run_watermark(r), str(r)))
+        groups = int(load_run_config(r)["retrain"].get("middle_groups", 1))
+        rows_in.append(Row(label, model.eval(), load_run_watermark(r), str(r), groups))
     table = []
     for row in rows_in:
         reverse = [train_reverse(public, row.private, split, pub_data, cfg, 1000 + seed, show_progress)
                    for seed in range(cfg.seeds)] if "reverse" in cfg.attacks else []
-        outs = _attack_images(row, public, split, held, inversion, reverse, "swap" in cfg.attacks)
+        keyless = [train_reverse(public, row.private, split, pub_data, cfg, 2000 + seed, show_progress,
+                                 random_keys=row.groups)
+                   for seed in range(cfg.seeds)] if "reverse" in cfg.attacks and row.groups > 1 else []
+        outs = _attack_images(row, public, split, held, inversion, reverse, "swap" in cfg.attacks,
+                              keyless)
         res = _row_result(outs, teacher)
         table.append({"row": row.label, "run": row.run, **res})
         if save_attackers is not None and reverse:
@@ -509,9 +592,11 @@ def _verdicts(table: list[dict[str, Any]], const: dict[str, float]) -> None:
             reasons.append(f"only {', '.join(run)} run: not a full audit")
         row["effective"] = not reasons
         row["why_not"] = reasons
-        keys = row.get("wrong_key")
-        if keys:  # each judged as an attack is: Θ' needs its own key when every wrong one fails
+        keys = row.get("wrong_key") or {}
+        if "fresh" in keys:  # each judged as an attack is: Θ' needs its own key when every wrong one fails
             row["needs_own_watermark"] = not any(recovers_view(keys[k], const) for k in ("fresh", "shifted"))
+        if "order" in keys:  # a grouped middle: does the rear need the device's group order?
+            row["needs_own_order"] = not recovers_view(keys["order"], const)
 
 
 def _save_examples(folder: Path, label: str, outs: dict[str, list[np.ndarray]],

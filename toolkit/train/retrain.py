@@ -87,6 +87,7 @@ from runtime.progress import progress
 from toolkit.config import from_preset
 from toolkit.models.checkpoint import RUN_CONFIG, RUN_MODEL, load_checkpoint, load_run_config, save_checkpoint
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
+from toolkit.models.groups import permute_groups, project, random_wrong_key, tie, tied_convs
 from toolkit.models.split import DEFAULT_SPLIT, Split, layers, make_split, part_prefixes, run_layers
 from toolkit.train.losses import correlation, l1_ssim, sobel_sharpness
 
@@ -118,6 +119,14 @@ class RetrainConfig:
     # add) is penalised by its output's squared correlation with F_Θ(E), from the first step.
     # 0: off. Without it a trained Θ' gives the same output whatever noise it gets.
     key_weight: float = 0.0
+    # a middle equivariant to permutations of this many channel groups (toolkit/models/groups.py;
+    # 1: off, the paper's network). Its weights cannot hold which group carries what: the device's
+    # front and rear do (docs/privacy.md "A middle with no order of its own").
+    middle_groups: int = 1
+    # with middle_groups > 1: every step the private rear also reads the middle's output in a
+    # random wrong group order, penalised by its squared correlation with F_Θ(E) (a rear that
+    # reads the groups in another order must learn nothing)
+    group_key_weight: float = 1.0
     distance: str = "l1ssim"
     adv: bool = True
     watermark: bool = True
@@ -170,6 +179,8 @@ def retrain_config(preset: str, **overrides: Any) -> RetrainConfig:
         raise EvtoolError(f"--adv-cuts must be one of {', '.join(ADV_CUTS)}, got {cfg.adv_cuts!r}")
     if cfg.rev_loss not in ("sharpness", "corr"):
         raise EvtoolError(f"--rev-loss must be sharpness or corr, got {cfg.rev_loss!r}")
+    if cfg.middle_groups < 1 or cfg.group_key_weight < 0:
+        raise EvtoolError("--middle-groups must be >= 1 and --group-key-weight >= 0")
     if cfg.schedule not in ("constant", "cosine"):
         raise EvtoolError(f"the learning-rate schedule must be constant or cosine, got {cfg.schedule!r}")
     if not 0 <= cfg.adv_start < 1:
@@ -230,7 +241,8 @@ class SplitPaths:
 
     def reset(self) -> None:
         self.st: dict[str, dict[int, tuple[Tensor, ...]]] = {
-            k: {} for k in ("private", "public_middle", "public_rear_a", "public_rear_b", "public_cut")}
+            k: {} for k in ("private", "public_middle", "public_rear_a", "public_rear_b", "public_cut",
+                            "wrong_key")}
 
     def interior_cuts(self) -> range:
         """Layer indices strictly inside the middle: a cut there runs the private middle up to
@@ -238,14 +250,15 @@ class SplitPaths:
         lo, hi = self.split.bounds("middle")
         return range(lo + 1, hi)
 
-    def step(self, x: Tensor, swaps: bool = True, cut: int | None = None
-             ) -> tuple[dict[str, Tensor], Tensor]:
+    def step(self, x: Tensor, swaps: bool = True, cut: int | None = None,
+             wrong_key: np.ndarray | None = None) -> tuple[dict[str, Tensor], Tensor]:
         """``x`` [N, B, h, w] (watermarked) -> (images, middle). Images: ``private``, and with
         ``swaps`` ``swap_rear`` (F³_Θ ∘ F²_Θ' ∘ F¹_Θ') and ``swap_front`` (F³_Θ ∘ F²_Θ ∘ F¹_Θ');
         with ``cut`` (one of :meth:`interior_cuts`) also ``swap_cut``: private layers up to the
         cut, public ones from it, without the skips the device's front produces (the server
-        never gets them: the audit's swap). ``middle`` is the private middle's output (what the
-        server returns)."""
+        never gets them: the audit's swap). With ``wrong_key`` (a group order, grouped middles)
+        also ``wrong_key``: the private rear reading what the server returns in that order.
+        ``middle`` is the private middle's output (what the server returns)."""
         sp, pv, pb = self.split, self.private, self.public
         skips: dict[str, Tensor] = {}
         f = run_layers(pv, *sp.bounds("front"), x, self.st["private"], skips)
@@ -262,6 +275,10 @@ class SplitPaths:
         else:
             m = run_layers(pv, lo, hi, f, self.st["private"], skips)
         out["private"] = run_layers(pv, *sp.bounds("rear"), m, self.st["private"], dict(skips))
+        if wrong_key is not None:
+            sent, dev = returned(sp, m, skips)
+            out["wrong_key"] = run_layers(pv, *sp.bounds("rear"), permute_groups(sent, wrong_key),
+                                          self.st["wrong_key"], dev)
         if swaps:
             out["swap_rear"] = run_layers(pb, *sp.bounds("rear"), m, self.st["public_rear_a"],
                                           dict(skips))
@@ -269,6 +286,17 @@ class SplitPaths:
             mp = run_layers(pb, lo, hi, f, self.st["public_middle"], sk)
             out["swap_front"] = run_layers(pb, *sp.bounds("rear"), mp, self.st["public_rear_b"], sk)
         return out, m
+
+
+def returned(split: Split, middle: Tensor, skips: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
+    """What the server returns (the middle's output with the skip it sums in) and the skips
+    left for the rear (the device's own), from a :func:`run_layers` chain's ``middle`` output
+    and ``skips``."""
+    rest = dict(skips)
+    add = split.middle_adds_skip
+    if add is None:
+        return middle, rest
+    return middle + rest.pop(add), rest
 
 
 class LearnedRear:
@@ -315,13 +343,16 @@ class _Trainer:
         self.key_paths = SplitPaths(public, private, split) if cfg.key_weight > 0 else None
 
     def losses(self, vox: Tensor, teacher: Tensor, wm: Tensor, adv: bool = True,
-               wrong_wm: Tensor | None = None, cut: int | None = None) -> dict[str, Tensor]:
+               wrong_wm: Tensor | None = None, cut: int | None = None,
+               group_key: np.ndarray | None = None) -> dict[str, Tensor]:
         """vox [T, N, B, h, w] clean voxels, teacher [T, N, 1, h, w], wm [N, B, h, w];
         ``adv`` False skips the adversarial terms (the reconstruction-only phase). With the
         learned rear, ``rear_fit`` is R_ψ's own loss (for :meth:`LearnedRear.fit`). With the
         wrong-key term, ``wrong_wm`` (like ``wm``) is this step's fresh draw. ``cut`` (with
         ``adv_cuts`` "every": this step's interior cut) adds ``adv_cut``, the sharpness of the
-        swap there, to L_adv."""
+        swap there, to L_adv. ``group_key`` (grouped middles, in the adversarial phase: this
+        step's wrong group order) adds ``group_key``, the squared correlation with F_Θ(E) of the
+        private rear reading the server's output in that order."""
         need_adv = adv and self.cfg.adv and self.cfg.adv_weight > 0
         if not need_adv:
             cut = None
@@ -335,9 +366,13 @@ class _Trainer:
         if self.rear is not None:
             self.rear.reset()
         zero = vox.new_zeros(())
-        recon, adv_f, adv_r, adv_c, sharp, rev, fit, key = (zero,) * 8
+        if not adv:
+            group_key = None
+        recon, adv_f, adv_r, adv_c, sharp, rev, fit, key, gkey = (zero,) * 9
         for t in range(vox.shape[0]):
-            out, middle = self.paths.step(vox[t] + wm, swaps=need_adv, cut=cut)
+            out, middle = self.paths.step(vox[t] + wm, swaps=need_adv, cut=cut, wrong_key=group_key)
+            if group_key is not None:
+                gkey = gkey + (correlation(out["wrong_key"], teacher[t]) ** 2).mean()
             if key_paths is not None and wrong_wm is not None:
                 wrong, _ = key_paths.step(vox[t] + wrong_wm, swaps=False)
                 key = key + (correlation(wrong["private"], teacher[t]) ** 2).mean()
@@ -366,6 +401,9 @@ class _Trainer:
             res["rev"] = rev / n
             res["rear_fit"] = fit / n
             res["total"] = res["total"] + self.cfg.rev_weight * res["rev"]
+        if self.cfg.middle_groups > 1:
+            res["group_key"] = gkey / n
+            res["total"] = res["total"] + self.cfg.group_key_weight * res["group_key"]
         if key_paths is not None:
             res["key"] = key / n
             res["total"] = res["total"] + self.cfg.key_weight * res["key"]
@@ -542,6 +580,12 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
     private = E2VIDRecurrent(public.cfg).to(cfg.device)
     if cfg.init == "public":
         private.load_state_dict(public.state_dict())
+    groups = cfg.middle_groups
+    tied = tied_convs(private, split, groups) if groups > 1 else []
+    if tied and cfg.init == "public":
+        raise EvtoolError("a grouped middle starts from random init (the public middle has no groups)")
+    if tied:
+        tie(tied, groups)
     opt = torch.optim.Adam(private.parameters(), lr=cfg.lr)
     epoch, step_in_epoch = 0, 0
     if resume:
@@ -597,13 +641,16 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
                     if cfg.adv_cuts == "every":
                         cuts = trainer.paths.interior_cuts()
                         cut = cuts[int(rng.integers(len(cuts)))]
+                    group_key = random_wrong_key(groups, rng) if tied else None  # drawn last too
                     terms = trainer.losses(vox, tea, wmb, adv=step >= cfg.adv_start * total_steps,
-                                           wrong_wm=wrong, cut=cut)
+                                           wrong_wm=wrong, cut=cut, group_key=group_key)
                     opt.zero_grad()
                     terms["total"].backward()
+                    project(tied, groups, grads=True)
                     if cfg.grad_clip:
                         torch.nn.utils.clip_grad_norm_(private.parameters(), cfg.grad_clip)
                     opt.step()
+                    project(tied, groups)  # Adam's per-element steps leave the subspace slightly
                     if trainer.rear is not None:
                         trainer.rear.fit(terms["rear_fit"])
                     for k, v in terms.items():
