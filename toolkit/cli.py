@@ -239,9 +239,13 @@ def plan(
     size: Annotated[str | None, typer.Option(help="Sensor size WxH (240x180).")] = None,
     unroll: Annotated[int | None, typer.Option(min=1, help="Windows per block (10).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON rows.")] = False,
+    audits: Annotated[list[Path] | None, typer.Option(
+        "--audit", help="audit network / audit frontier JSONs: print their measured leakage per split.")
+                      ] = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load", help="Allow full unpickling.")] = False,
 ) -> None:
-    """Device/server MACs, wire bytes and state placement for every candidate split."""
+    """Device/server MACs, wire bytes and state placement for every candidate split (with
+    --audit: what the audits measured the server recovers at each)."""
     from export.plan import plan as plan_rows
     from runtime.device.windows import DEFAULT_UNROLL
     from runtime.io import DAVIS240C_SIZE
@@ -251,8 +255,9 @@ def plan(
     w, h = _parse_size(size) if size else DAVIS240C_SIZE
     unroll = unroll or DEFAULT_UNROLL
     rows = plan_rows(model, w, h, unroll)
+    leak = _audit_rows(audits or [], model, unroll, (w, h))  # a bad JSON is refused before printing
     if as_json:
-        typer.echo(json.dumps(rows))
+        typer.echo(json.dumps(rows if not audits else {"splits": rows, "leakage": leak}))
         return
     from rich.console import Console
     from rich.table import Table
@@ -274,6 +279,24 @@ def plan(
                   "/".join(f"{r[f'down_bytes_{c}'] / 1e6:.2f}" for c in ("fp32", "fp16", "int8")),
                   ", ".join(r["device_states"]) or "-", str(r["server_sees"]))  # type: ignore[arg-type]
     Console().print(t)
+    if audits:
+        from toolkit.audit.network import CORRELATION_LIMIT, recovers_view
+
+        lt = Table(title="measured leakage (MAE / SSIM / correlation with F_Θ(E) of the strongest attack)",
+                   caption=f"measured on the audited network and room; % of full is this plan's; an attack "
+                           f"recovers the view when it is closer than the constant image or correlates "
+                           f">= {CORRELATION_LIMIT}; docs/privacy.md")
+        for col in ("k,j", "% of full", "protection", "legitimate (x constant)", "strongest attack",
+                    "scores", "constant image", "recovers"):
+            lt.add_column(col, overflow="fold")
+        for r in sorted(leak, key=lambda r: (r["split"], r["protection"])):
+            c, a = r["constant"], r["scores"]
+            lt.add_row(f"{r['split'][0]},{r['split'][1]}", f"{100 * r['device_share']:.1f}%", r["protection"],
+                       f"{r['legitimate']['mae'] / c['mae']:.2f}x", r["attack"],
+                       f"{a['mae']:.3f} / {a['ssim']:.2f} / {a['corr']:.2f}",
+                       f"{c['mae']:.3f} / {c['corr']:.2f}",
+                       "yes" if recovers_view(a, c) else "no")
+        Console().print(lt)
 
 
 @app.command("export")
@@ -572,6 +595,15 @@ def retrain(
         "--key-weight", min=0.0,
         help="Wrong-key term: penalise the output's correlation with F_Θ(E) under a fresh "
              "watermark draw (0: off; docs/privacy.md).")] = None,
+    middle_groups: Annotated[int | None, typer.Option(
+        "--middle-groups", min=1,
+        help="A middle equivariant to permutations of this many channel groups: its weights "
+             "cannot hold the group order, the device's front and rear do (1: off; "
+             "docs/privacy.md).")] = None,
+    group_key_weight: Annotated[float | None, typer.Option(
+        "--group-key-weight", min=0.0,
+        help="With --middle-groups: penalise the private rear's correlation with F_Θ(E) when it "
+             "reads the groups in a wrong order (default 1).")] = None,
     distance: Annotated[str | None, typer.Option(help="l1ssim | lpips")] = None,
     no_adv: Annotated[bool, typer.Option("--no-adv", help="Ablation: no adversarial loss.")] = False,
     no_watermark: Annotated[bool, typer.Option("--no-watermark", help="Ablation: no watermark.")] = False,
@@ -594,8 +626,8 @@ def retrain(
                          max_sequences=max_sequences, reference_fraction=reference_fraction,
                          init=init, adv_weight=adv_weight, adv_start=adv_start, adv_cuts=adv_cuts,
                          rev_weight=rev_weight,
-                         rev_loss=rev_loss, key_weight=key_weight,
-                         distance=distance, adv=False if no_adv else None,
+                         rev_loss=rev_loss, key_weight=key_weight, middle_groups=middle_groups,
+                         group_key_weight=group_key_weight, distance=distance, adv=False if no_adv else None,
                          watermark=False if no_watermark else None,
                          watermark_std=watermark_std, seed=seed, device=device,
                          denoise_us=_denoise_us(denoise_ms))
@@ -914,6 +946,92 @@ def face_mask_train_cmd(
     typer.echo(f"wrote {out} ({rep['parameters']} parameters, {rep['minutes']} min)")
 
 
+@audit_app.command("frontier")
+def audit_frontier_cmd(
+    scene: Annotated[Path, typer.Argument(help="The room (its held-out blocks are scored).")],
+    public: Annotated[list[Path], typer.Option("--public", help="Public scenes the server trains on.")],
+    model: BaseOpt = None,
+    splits: Annotated[str | None, typer.Option(
+        help="Splits k,j separated by ';' (default 1,2;2,2;3,3;5,4).")] = None,
+    sigmas: Annotated[str | None, typer.Option(
+        help="Noise on the sent features, in units of their std, comma-separated (default 0,1,4).")] = None,
+    rear_steps: Annotated[int | None, typer.Option("--rear-steps", min=1,
+                                                   help="The server's rear fine-tuning (200).")] = None,
+    blocks: Annotated[int | None, typer.Option(min=1, help="Held-out blocks scored (12).")] = None,
+    audits: Annotated[list[Path] | None, typer.Option(
+        "--audit", help="evtool audit network JSONs whose rows join the figure.")] = None,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the cells as JSON.")] = None,
+    figure: Annotated[Path | None, typer.Option(help="Save the frontier figure (PNG) here.")] = None,
+    unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
+) -> None:
+    """Leakage against the device's share of the compute, for each split and noise scale on
+    the sent features (the public base: no retraining; docs/privacy.md)."""
+    from toolkit.audit.frontier import FrontierConfig, frontier, plot
+    from toolkit.audit.network import recovers_view
+    from toolkit.models.checkpoint import load_checkpoint
+
+    base, _ = load_checkpoint(_shipped_base(model), allow_unsafe=unsafe_load)
+    base.eval()
+    for p in base.parameters():
+        p.requires_grad_(False)
+    over: dict[str, Any] = {}
+    if splits:
+        over["splits"] = tuple(_parse_split(x.strip()) for x in splits.split(";") if x.strip())
+    if sigmas:
+        try:
+            over["sigmas"] = tuple(float(x) for x in sigmas.split(",") if x.strip())
+        except ValueError:
+            raise EvtoolError(f"--sigmas must be numbers separated by commas, got {sigmas[:40]!r}") from None
+    if rear_steps:
+        over["rear_steps"] = rear_steps
+    if blocks:
+        over["held_out_blocks"] = blocks
+    res = frontier(scene, public, base, FrontierConfig(**over))
+    extra = _audit_rows(audits or [], base, int(res["config"]["windows"]))
+    if json_out is not None:
+        json_out.write_text(json.dumps(res, indent=2))
+    if figure is not None:
+        plot(res, figure, extra)
+    c = res["reference"]["constant"]
+    rows = [[f"{x['split'][0]},{x['split'][1]}", x["protection"], f"{100 * x['device_share']:.1f}%",
+             f"{x['legitimate']['mae']:.3f} ({x['legitimate']['mae'] / c['mae']:.2f}x) / "
+             f"{x['legitimate']['corr']:.2f}",
+             f"{x['strongest']['mae']:.3f} / {x['strongest']['ssim']:.2f} / {x['strongest']['corr']:.2f}",
+             x["strongest"]["attack"], "yes" if x["attack_recovers_view"] else "no"] for x in res["cells"]]
+    rows += [[f"{r['split'][0]},{r['split'][1]}", r["protection"], f"{100 * r['device_share']:.1f}%",
+              f"{r['legitimate']['mae']:.3f} ({r['legitimate']['mae'] / c['mae']:.2f}x) / "
+              f"{r['legitimate']['corr']:.2f}",
+              f"{r['scores']['mae']:.3f} / {r['scores']['ssim']:.2f} / {r['scores']['corr']:.2f}",
+              r["attack"], "yes" if recovers_view(r["scores"], r["constant"]) else "no"] for r in extra]
+    _print_rows(f"the frontier on {scene} ({res['held_out_blocks']} held-out blocks; constant image "
+                f"{c['mae']:.3f} / {c['ssim']:.2f} / {c['corr']:.2f})",
+                ["k,j", "protection", "device", "legitimate MAE / corr", "strongest attack MAE / SSIM / corr",
+                 "attack", "recovers the view"], rows)
+
+
+def _audit_rows(paths: list[Path], model: Any, unroll: int, size: tuple[int, int] | None = None
+                ) -> list[dict[str, Any]]:
+    """The rows of ``audit network`` / ``audit frontier`` JSONs, with the device's share of the
+    compute at their split for ``model`` at ``size`` (DAVIS240C's by default; for ``plan
+    --audit`` and the frontier figure)."""
+    from runtime.io import DAVIS240C_SIZE
+    from toolkit.audit.frontier import device_share, leakage_rows
+
+    rows = []
+    for p in paths:
+        if not p.is_file():
+            raise EvtoolError(f"audit JSON not found: {p}")
+        try:
+            rows += leakage_rows(json.loads(p.read_text()))
+        except (ValueError, KeyError, TypeError) as e:
+            raise EvtoolError(f"{p}: not an audit JSON ({e})") from None
+    if rows:
+        share = device_share(model, *(size or DAVIS240C_SIZE), unroll)
+        for r in rows:
+            r["device_share"] = share.get(tuple(r["split"]), float("nan"))
+    return rows
+
+
 @audit_app.command("network")
 def audit_network_cmd(
     runs: Annotated[list[Path], typer.Argument(help="Retrain runs of one room (the rows).")],
@@ -951,8 +1069,14 @@ def audit_network_cmd(
     for r in res["rows"]:
         for why in r["why_not"]:
             typer.echo(f"{r['row']}: {why}")
-        keys = r.get("wrong_key")
-        if keys:
+        keys = r.get("wrong_key") or {}
+        if "order" in keys:
+            o = keys["order"]
+            typer.echo(f"{r['row']}: the private rear reading the groups in a wrong order scores MAE "
+                       f"{o['mae']:.3f} / corr {o['corr']:.2f}: "
+                       + ("it needs the device's order" if r["needs_own_order"] else
+                          "it reads the view without the device's order"))
+        if "fresh" in keys:
             f, z, m = keys["fresh"], keys["none"], keys["shifted"]
             verdict = ("it needs its own watermark" if r["needs_own_watermark"] else
                        "it works without its own watermark: the secret adds nothing an attacker "
