@@ -58,6 +58,7 @@ class FrontierConfig:
     windows: int = 10
     lr: float = 1e-3
     held_out_blocks: int = 12
+    public_blocks: int = 32  # evenly spaced blocks of each public scene the server trains on
     reference_fraction: float = 0.7
     seed: int = 0
 
@@ -187,7 +188,8 @@ def frontier(scene: Path, public_scenes: list[Path], public: E2VIDRecurrent,
     t0 = time.perf_counter()
     held = scene_sequences(Path(scene), public, cfg.windows, start_fraction=cfg.reference_fraction,
                            max_sequences=cfg.held_out_blocks)
-    pub = [scene_sequences(Path(p), public, cfg.windows) for p in public_scenes]
+    pub = [scene_sequences(Path(p), public, cfg.windows, max_sequences=cfg.public_blocks)
+           for p in public_scenes]
     data = Sequences(np.concatenate([p.voxels for p in pub]), np.concatenate([p.teacher for p in pub]))
     teacher = [held.teacher[i, -1, 0] for i in range(len(held.teacher))]
     const = _scores([im.best_constant_image(np.stack(teacher))] * len(teacher), teacher)
