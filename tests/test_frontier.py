@@ -37,7 +37,15 @@ def result(scenes: dict[str, Path]) -> dict:
         p.requires_grad_(False)
     cfg = FrontierConfig(splits=((1, 2), (2, 2)), sigmas=(0.0, 4.0), rear_steps=3, crop=32, windows=4,
                          held_out_blocks=2)
-    return frontier(scenes["room"], [scenes["public"]], base, cfg, show_progress=False)
+    partial: list[dict] = []
+    res = frontier(scenes["room"], [scenes["public"]], base, cfg, show_progress=False,
+                   on_cell=lambda r: partial.append(json.loads(json.dumps(r))))
+    # every finished cell is handed out at once (the CLI writes it to --json: an interrupted
+    # run keeps its cells), the last one being the whole result
+    assert [len(r["cells"]) for r in partial] == [1, 2, 3, 4]
+    assert [r["complete"] for r in partial] == [False, False, False, True]
+    assert partial[-1]["cells"] == json.loads(json.dumps(res["cells"])) and res["complete"]
+    return res
 
 
 def test_the_unprotected_split_gives_the_device_f_theta_and_the_server_the_view(result: dict) -> None:

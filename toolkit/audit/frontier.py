@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import copy
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -171,9 +172,11 @@ def _cell_images(public: E2VIDRecurrent, split: Split, held: Sequences, noise_st
 
 
 def frontier(scene: Path, public_scenes: list[Path], public: E2VIDRecurrent,
-             cfg: FrontierConfig | None = None, show_progress: bool | None = None) -> dict[str, Any]:
+             cfg: FrontierConfig | None = None, show_progress: bool | None = None,
+             on_cell: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """One cell per (split, σ): the legitimate output, the server's two readers, the device's
-    share of the compute, and the verdict (the audit's rules)."""
+    share of the compute, and the verdict (the audit's rules). ``on_cell`` gets the result so
+    far after every cell (the CLI writes it to ``--json``, so an interrupted run keeps its cells)."""
     cfg = cfg or FrontierConfig()
     missing = [str(p) for p in [scene, *public_scenes] if not Path(p).exists()]
     if missing:
@@ -195,7 +198,16 @@ def frontier(scene: Path, public_scenes: list[Path], public: E2VIDRecurrent,
     const = _scores([im.best_constant_image(np.stack(teacher))] * len(teacher), teacher)
     h, w = held.voxels.shape[-2:]
     share = device_share(public, w, h, cfg.windows)
-    cells = []
+    cells: list[dict[str, Any]] = []
+
+    def result() -> dict[str, Any]:
+        return {"scene": str(scene), "public_scenes": [str(p) for p in public_scenes],
+                "held_out_blocks": len(teacher), "reference": {"constant": const},
+                "config": {**cfg.__dict__, "splits": [list(s) for s in cfg.splits],
+                           "sigmas": list(cfg.sigmas)},
+                "cells": cells, "seconds": round(time.perf_counter() - t0, 1),
+                "complete": len(cells) == len(splits) * len(cfg.sigmas)}
+
     for sp in splits:
         std = sent_std(public, sp, data)
         for sigma in cfg.sigmas:
@@ -214,10 +226,9 @@ def frontier(scene: Path, public_scenes: list[Path], public: E2VIDRecurrent,
                 "strongest": {**strongest, "attack": best},
                 "legit_useful": legit["mae"] <= LEGIT_LIMIT * const["mae"],
                 "attack_recovers_view": recovers})
-    return {"scene": str(scene), "public_scenes": [str(p) for p in public_scenes],
-            "held_out_blocks": len(teacher), "reference": {"constant": const},
-            "config": {**cfg.__dict__, "splits": [list(s) for s in cfg.splits], "sigmas": list(cfg.sigmas)},
-            "cells": cells, "seconds": round(time.perf_counter() - t0, 1)}
+            if on_cell is not None:
+                on_cell(result())
+    return result()
 
 
 # ---- reading measured leakage next to the cost (evtool plan --audit) -------------------------
