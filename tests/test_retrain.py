@@ -454,3 +454,37 @@ def test_client_reconstructs_a_short_clip_with_fewer_windows_per_block(data: dic
     with torch.no_grad():
         want = model.reconstruct_block(torch.from_numpy(blk.voxels)).numpy()
     np.testing.assert_allclose(got, want, atol=1.5 / 255)
+
+
+def test_sigterm_saves_a_state_that_resumes_to_the_same_weights(data: dict[str, Path],
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """``kill``, ``timeout`` and schedulers send SIGTERM (and a background job ignores Ctrl-C):
+    the retrain saves its state as on Ctrl-C, and the resumed run is the uninterrupted one."""
+    import os
+    import signal
+
+    import toolkit.train.retrain as rt
+    from toolkit.train.losses import l1_ssim
+
+    cfg = retrain_config("tiny", seed=2, test_watermark_seed=2, epochs=2, adv=False)
+    a, b = data["tmp"] / "term-a", data["tmp"] / "term-b"
+    retrain(data["scene"], data["base"], a, cfg, show_progress=False)
+    calls = {"n": 0}
+
+    def killed_at_the_7th_loss(x: Any, y: Any) -> Any:
+        calls["n"] += 1
+        if calls["n"] == 7:  # inside a step's forward pass, before its optimizer step
+            os.kill(os.getpid(), signal.SIGTERM)
+        return l1_ssim(x, y)
+
+    monkeypatch.setattr(rt, "l1_ssim", killed_at_the_7th_loss)
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt):
+        retrain(data["scene"], data["base"], b, cfg, show_progress=False)
+    assert signal.getsignal(signal.SIGTERM) is before  # the handler is the caller's again
+    assert (b / "train_state.pt").is_file()
+    monkeypatch.undo()
+    retrain(data["scene"], data["base"], b, cfg, resume=True, show_progress=False)
+    for (k, x), y in zip(load_run(a)[0].state_dict().items(), load_run(b)[0].state_dict().values(),
+                         strict=True):
+        assert torch.equal(x, y), k

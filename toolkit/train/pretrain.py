@@ -35,6 +35,7 @@ from toolkit.models.checkpoint import RUN_MODEL, load_checkpoint, save_checkpoin
 from toolkit.models.e2vid import PRESETS, E2VIDRecurrent
 from toolkit.simulator.training import training_sequence
 from toolkit.train.losses import l1_ssim
+from toolkit.train.stopping import terminate_as_interrupt
 
 
 @dataclass(frozen=True)
@@ -180,7 +181,7 @@ def pretrain(out: str | Path, cfg: PretrainConfig, *, resume: bool = False,
     running = None
     try:
         with progress("pretrain", total=cfg.steps, unit="steps", enabled=show_progress,
-                      completed=step) as bar:
+                      completed=step) as bar, terminate_as_interrupt():
             while step < cfg.steps:
                 model.train()
                 for g in opt.param_groups:

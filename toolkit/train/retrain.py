@@ -90,6 +90,7 @@ from toolkit.models.e2vid import E2VIDRecurrent, Padding
 from toolkit.models.groups import permute_groups, project, random_wrong_key, tie, tied_convs
 from toolkit.models.split import DEFAULT_SPLIT, Split, layers, make_split, part_prefixes, run_layers
 from toolkit.train.losses import correlation, l1_ssim, sobel_sharpness
+from toolkit.train.stopping import terminate_as_interrupt
 
 RUN_STATE = "train_state.pt"
 logger = logging.getLogger("evtool")
@@ -617,8 +618,8 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
 
     t0 = time.perf_counter()
     with open(out / "log.jsonl", "a") as log, progress(
-            "retrain", total=total_steps, unit="steps", enabled=show_progress) as bar:
-        bar.advance(epoch * steps_per_epoch + step_in_epoch)
+            "retrain", total=total_steps, unit="steps", enabled=show_progress,
+            completed=epoch * steps_per_epoch + step_in_epoch) as bar, terminate_as_interrupt():
         try:
             while epoch < epochs:
                 order = np.random.default_rng([run_seed, epoch]).permutation(len(seqs))
