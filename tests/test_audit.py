@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import cv2
@@ -188,6 +189,18 @@ def test_network_audit_attacks_work_on_the_unprotected_base(rooms: dict[str, Pat
     with pytest.raises(EvtoolError, match="public scene not found"):
         audit_network([run], [rooms["tmp"] / "nope"], cfg=attack_config("tiny", attacks=("swap",)),
                       show_progress=False)
+    # the CLI: the attack budget is an option, and the JSON records the one used
+    from typer.testing import CliRunner
+
+    from toolkit.cli import app
+
+    out = CliRunner().invoke(app, ["audit", "network", str(run), "--public", str(rooms["public0"]),
+                                   "--preset", "tiny", "--attacks", "swap", "--attack-steps", "7",
+                                   "--json", str(rooms["tmp"] / "cli.json")])
+    assert out.exit_code == 0, out.output
+    cli = json.loads((rooms["tmp"] / "cli.json").read_text())
+    assert cli["attack"]["inversion_steps"] == cli["attack"]["reverse_steps"] == 7
+    assert cli["rows"][1]["legitimate"] == pytest.approx(barely["legitimate"]) and "full" in out.output
     # a run trained on background-activity filtered events is audited on them; runs that saw
     # different events cannot share one audit
     filtered = rooms["tmp"] / "run-denoise"

@@ -986,10 +986,14 @@ def audit_frontier_cmd(
         over["rear_steps"] = rear_steps
     if blocks:
         over["held_out_blocks"] = blocks
-    res = frontier(scene, public, base, FrontierConfig(**over))
-    extra = _audit_rows(audits or [], base, int(res["config"]["windows"]))
-    if json_out is not None:
-        json_out.write_text(json.dumps(res, indent=2))
+    fcfg = FrontierConfig(**over)
+    extra = _audit_rows(audits or [], base, fcfg.windows)  # a bad JSON is refused before the run
+
+    def write(partial: dict[str, Any]) -> None:
+        if json_out is not None:
+            json_out.write_text(json.dumps(partial, indent=2))
+
+    res = frontier(scene, public, base, fcfg, on_cell=write)
     if figure is not None:
         plot(res, figure, extra)
     c = res["reference"]["constant"]
@@ -1046,6 +1050,9 @@ def audit_network_cmd(
         min=0.0, help="Reverse engineering trains on the attacker's own N(0, σ²) noise of this std "
                       "(an attacker who knows the recipe, not the watermark; default 0: the "
                       "paper's attacker).")] = None,
+    attack_steps: Annotated[int | None, typer.Option(
+        "--attack-steps", min=1, help="Training steps of inversion and reverse engineering (quick: "
+                                      "600; fewer is a weaker attacker, and the JSON says so).")] = None,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the results as JSON.")] = None,
     figures: Annotated[Path | None, typer.Option(help="Save example images per attack here.")] = None,
     save_attackers: Annotated[Path | None, typer.Option(
@@ -1057,7 +1064,8 @@ def audit_network_cmd(
     from toolkit.audit.network import attack_config, audit_network, format_table
 
     chosen = None if attacks is None else tuple(a.strip() for a in attacks.split(",") if a.strip())
-    cfg = attack_config(preset, **_given(seeds=seeds, attacks=chosen, attacker_noise=attacker_noise))
+    cfg = attack_config(preset, **_given(seeds=seeds, attacks=chosen, attacker_noise=attacker_noise,
+                                         inversion_steps=attack_steps, reverse_steps=attack_steps))
     res = audit_network(runs, public, base=base, cfg=cfg, figures=figures, allow_unsafe=unsafe_load,
                         save_attackers=save_attackers)
     if json_out is not None:
