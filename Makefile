@@ -5,7 +5,7 @@ PY      = $(VENV)/bin/python
 STAMP   = $(VENV)/.installed-$(shell sha1sum pyproject.toml | cut -c1-12)
 DEMO   ?= demo-out
 
-.PHONY: demo test lint bench clean triton
+.PHONY: demo test test-slow lint bench clean triton
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,7 +21,11 @@ test: $(STAMP)
 	-$(MAKE) -s triton  # best effort: without it the Triton tests skip
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/mypy
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --dist loadfile  # one worker per core, a test file per worker
+
+# the minutes-long end-to-end checks the default run leaves out (pyproject's 'slow' marker)
+test-slow: $(STAMP)
+	$(PY) -m pytest -q -n auto --dist loadfile -m slow
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

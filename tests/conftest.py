@@ -1,5 +1,13 @@
 from __future__ import annotations
 
+import os
+
+# `make test` runs one pytest-xdist worker per core: one thread each (two workers with two
+# OpenMP threads apiece on two cores ran the suite slower than one alone)
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    for _var in ("OMP_NUM_THREADS", "NUMBA_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
+
 from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar

@@ -94,6 +94,7 @@ def people(tmp_path_factory: pytest.TempPathFactory) -> Path:
                           txt=False)
 
 
+@pytest.mark.slow  # bench/sensor_privacy.py measures these rows on held-out people scenes
 def test_sensor_audit_end_to_end(people: Path, tmp_path: Path) -> None:
     from toolkit.audit.sensor import (
         DEFAULT_ROW,
@@ -182,25 +183,24 @@ def test_network_audit_attacks_work_on_the_unprotected_base(rooms: dict[str, Pat
     # a swap-only audit reads no public data, but a missing public scene is still an error
     from runtime.errors import EvtoolError
 
-    twice = audit_network([run, run], [rooms["public0"]], cfg=attack_config("tiny", attacks=("swap",)),
-                          show_progress=False)
-    assert [r["row"] for r in twice["rows"][1:]] == ["full (run)", "full (run)"]  # told apart
-    assert twice["rows"][1]["legitimate"] == pytest.approx(barely["legitimate"])  # the same network
     with pytest.raises(EvtoolError, match="public scene not found"):
         audit_network([run], [rooms["tmp"] / "nope"], cfg=attack_config("tiny", attacks=("swap",)),
                       show_progress=False)
-    # the CLI: the attack budget is an option, and the JSON records the one used
+    # the CLI: the attack budget is an option, and the JSON records the one used; the same run
+    # twice gives two rows told apart, each the same network as above
     from typer.testing import CliRunner
 
     from toolkit.cli import app
 
-    out = CliRunner().invoke(app, ["audit", "network", str(run), "--public", str(rooms["public0"]),
+    out = CliRunner().invoke(app, ["audit", "network", str(run), str(run), "--public", str(rooms["public0"]),
                                    "--preset", "tiny", "--attacks", "swap", "--attack-steps", "7",
                                    "--json", str(rooms["tmp"] / "cli.json")])
     assert out.exit_code == 0, out.output
-    cli = json.loads((rooms["tmp"] / "cli.json").read_text())
-    assert cli["attack"]["inversion_steps"] == cli["attack"]["reverse_steps"] == 7
-    assert cli["rows"][1]["legitimate"] == pytest.approx(barely["legitimate"]) and "full" in out.output
+    twice = json.loads((rooms["tmp"] / "cli.json").read_text())
+    assert twice["attack"]["inversion_steps"] == twice["attack"]["reverse_steps"] == 7
+    assert [r["row"] for r in twice["rows"][1:]] == ["full (run)", "full (run)"]  # told apart
+    assert twice["rows"][1]["legitimate"] == pytest.approx(barely["legitimate"])  # the same network
+    assert twice["rows"][2]["legitimate"] == pytest.approx(barely["legitimate"]) and "full" in out.output
     # a run trained on background-activity filtered events is audited on them; runs that saw
     # different events cannot share one audit
     filtered = rooms["tmp"] / "run-denoise"
@@ -284,6 +284,33 @@ def test_attacker_noise_is_a_fixed_pattern_per_sample() -> None:
     assert attack_config("quick").attacker_noise == 0.0
 
 
+def test_swap_at_every_cut_is_each_cuts_own_chain() -> None:
+    """The shared-prefix swap (the private layers run once for all cuts) against the chain of
+    each cut run on its own, on two networks with different weights."""
+    from toolkit.audit.network import run_chain, swap_every_cut
+    from toolkit.models.checkpoint import load_checkpoint
+    from toolkit.models.e2vid import E2VIDRecurrent
+    from toolkit.models.split import DEFAULT_SPLIT, layers, make_split
+
+    public = load_checkpoint(BASE)[0].eval()
+    torch.manual_seed(0)
+    private = E2VIDRecurrent(public.cfg).eval()
+    split = make_split(public, *DEFAULT_SPLIT)
+    k, m_end = split.bounds("middle")
+    n = len(layers(public))
+    front: dict[int, tuple[torch.Tensor, ...]] = {}
+    from toolkit.models.split import run_layers
+
+    vox = torch.randn(3, 1, public.cfg.num_bins, 32, 48)
+    with torch.no_grad():
+        acts = torch.stack([run_layers(private, 0, k, vox[j], front, {}) for j in range(3)])
+        shared = swap_every_cut(private, public, k, m_end, acts)
+        assert sorted(shared) == list(range(k, m_end + 1))
+        for cut in range(k, m_end + 1):
+            segs = [(private, k, cut), (public, cut, n)] if cut > k else [(public, k, n)]
+            assert torch.allclose(shared[cut], run_chain(segs, acts), atol=1e-6), cut
+
+
 def test_face_labels_parse_and_refuse(tmp_path: Path) -> None:
     from toolkit.audit.sensor import FaceLabel, labels_mask, load_face_labels
 
@@ -303,6 +330,7 @@ def test_face_labels_parse_and_refuse(tmp_path: Path) -> None:
         load_face_labels(f)
 
 
+@pytest.mark.slow  # bench/real_faces.py audits the real DVXplorer recording on its face labels
 def test_sensor_audit_on_a_recording_with_labels(people: Path, tmp_path: Path) -> None:
     """A bare recording (no scene around it) scored on hand-written face boxes: the rows a
     scene's masks give, without localization."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -11,19 +12,42 @@ torch = pytest.importorskip("torch")
 from tests.conftest import REPO  # noqa: E402
 
 BASE = REPO / "models" / "base-small.safetensors"
+LOWLIGHT = REPO / "models" / "base-small-lowlight.safetensors"
+
+
+@pytest.fixture(scope="module")
+def short_scenes(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """1.6 s held-out scenes at 240x180 (seeds pre-training never used), shared by the tests."""
+    from toolkit.simulator import preset_config, simulate_scene
+
+    tmp = tmp_path_factory.mktemp("short")
+    return {p: simulate_scene(tmp / p, preset_config(p, duration_s=1.6, seed=seed), txt=False)
+            for p, seed in (("room", 4321), ("dark", 4322))}
+
+
+_RECON: dict[tuple[str, str], dict[str, Any]] = {}  # (scene, model file) -> eval_recon's result
+
+
+def recon(scene: Path, model_file: Path) -> dict[str, Any]:
+    """eval_recon of the first 3 blocks, computed once per scene and model in this module."""
+    from toolkit.eval.recon import eval_recon
+    from toolkit.models.checkpoint import load_checkpoint
+
+    key = (str(scene), str(model_file))
+    if key not in _RECON:
+        _RECON[key] = eval_recon(scene, load_checkpoint(model_file)[0], max_blocks=3)
+    return _RECON[key]
 
 
 @pytest.mark.skipif(not BASE.exists(), reason="no shipped base yet")
-def test_shipped_base_beats_classical_baselines(tmp_path: Path) -> None:
+def test_shipped_base_beats_classical_baselines(short_scenes: dict[str, Path]) -> None:
     from toolkit.eval.recon import eval_recon
     from toolkit.models.checkpoint import load_checkpoint
-    from toolkit.simulator import preset_config, simulate_scene
 
     model, meta = load_checkpoint(BASE)
     assert meta["extra"]["trained_steps"] > 500
-    scene = simulate_scene(tmp_path / "room", preset_config("room", duration_s=1.6, seed=4321),
-                           txt=False)
-    res = eval_recon(scene, model, max_blocks=3)
+    scene = short_scenes["room"]
+    res = recon(scene, BASE)
     net = res["network"]["ssim"]
     assert net > res["direct_integration"]["ssim"] + 0.05
     assert net > res["leaky_integration"]["ssim"] + 0.05
@@ -36,6 +60,8 @@ def test_shipped_base_beats_classical_baselines(tmp_path: Path) -> None:
 
 
 @pytest.mark.skipif(not BASE.exists(), reason="no shipped base yet")
+@pytest.mark.slow  # 4-8 min: bench/event_maps.py measures this room (seed 9001); the default run
+# maps and localizes events in tests/test_eval_table.py (a smaller room)
 def test_event_pipeline_with_the_base_maps_and_localizes(tmp_path: Path) -> None:
     """Reconstructions of a held-out room map in COLMAP and localize most queries."""
     from toolkit.eval.localize import evaluate
@@ -57,25 +83,17 @@ def test_event_pipeline_with_the_base_maps_and_localizes(tmp_path: Path) -> None
     assert res["accuracy"] >= 0.5, summary
 
 
-LOWLIGHT = REPO / "models" / "base-small-lowlight.safetensors"
-
-
 @pytest.mark.skipif(not LOWLIGHT.exists(), reason="no shipped low-light base")
-def test_low_light_base_reconstructs_the_dark_preset_better(tmp_path: Path) -> None:
+@pytest.mark.slow  # bench/base_quality.py --model models/base-small-lowlight.safetensors scores it per preset
+def test_low_light_base_reconstructs_the_dark_preset_better(short_scenes: dict[str, Path]) -> None:
     """models/README.md: fine-tuned from the shipped base on half low-light-DVS sequences, it
     beats the shipped base in `dark` (the low-light DVS) and stays as good in `room`."""
-    from toolkit.eval.recon import eval_recon
     from toolkit.models.checkpoint import load_checkpoint
-    from toolkit.simulator import preset_config, simulate_scene
 
-    base, _ = load_checkpoint(BASE)
-    low, meta = load_checkpoint(LOWLIGHT)
+    _, meta = load_checkpoint(LOWLIGHT)
     assert meta["extra"]["pretrain"]["init"] == "models/base-small.safetensors"
     assert meta["extra"]["pretrain"]["low_light_share"] == 0.5
-    ssim = {}
-    for preset, seed in (("dark", 4322), ("room", 4321)):
-        scene = simulate_scene(tmp_path / preset, preset_config(preset, duration_s=1.6, seed=seed),
-                               txt=False)
-        ssim[preset] = [eval_recon(scene, m, max_blocks=3)["network"]["ssim"] for m in (base, low)]
+    ssim = {p: [recon(short_scenes[p], m)["network"]["ssim"] for m in (BASE, LOWLIGHT)]
+            for p in ("dark", "room")}
     assert ssim["dark"][1] > ssim["dark"][0] + 0.03, ssim
     assert ssim["room"][1] > ssim["room"][0] - 0.02, ssim

@@ -75,6 +75,48 @@ def _cell_text_of(summary: dict[str, Any]) -> str:
     return _cell_text(summary)
 
 
+def test_table_caches_its_cells_and_marks_the_small_ones(tmp_path: Path) -> None:
+    """The table's runner on rows that need no network (frames, direct integration, a constant
+    image): cells with map draws, the small-cell mark, and a second run from the cache."""
+    pytest.importorskip("torch")
+    from tests.conftest import REPO
+    from toolkit.eval import table as eval_table
+    from toolkit.eval.table import Network, TableRunner, run_table
+    from toolkit.models.checkpoint import load_checkpoint
+    from toolkit.simulator import preset_config, simulate_scene
+
+    scene = simulate_scene(tmp_path / "room", preset_config("room", duration_s=4.0, width=160,
+                                                            height=120, seed=5), txt=False)
+    net = load_checkpoint(REPO / "models" / "base-small.safetensors")[0].eval()
+
+    def noise(events: np.ndarray, width: int, height: int) -> np.ndarray:
+        return np.full((height, width), 0.5, np.float32)  # no features: its map fails fast
+
+    def runner() -> TableRunner:
+        return TableRunner(tmp_path / "work", Network(net), max_reference=12, fraction=0.6,
+                           representations={"noise": noise}, map_draws=2)
+
+    eval_table.TABLES["test"] = ("test", ("intensity", "integration", "noise"))
+    try:
+        r = runner()
+        report = run_table([scene], r, ["test"], progress_enabled=False)
+        cells = {c["method"]: c for c in report["cells"]}
+        assert cells["intensity"]["num_queries"] >= 30 and cells["intensity"]["accuracy"] >= 0.5, cells
+        assert cells["intensity"]["num_draws"] == 2 and len(cells["intensity"]["draw_accuracy"]) == 2
+        assert 0 < cells["integration"]["num_queries"] < 30, cells  # the event windows of a 4 s scene
+        assert cells["noise"]["accuracy"] < cells["intensity"]["accuracy"]
+        assert r.built["refs"] == 3 and r.built["maps"] <= 4  # one map per draw and row that maps
+        text = to_markdown(report)
+        assert "intensity camera" in text and "too few queries*" in text  # issue 46
+        r2 = runner()
+        again = run_table([scene], r2, ["test"], progress_enabled=False)
+        assert r2.built == {"refs": 0, "queries": 0, "maps": 0, "results": 0}
+        assert json.dumps(again["cells"]) == json.dumps(report["cells"])
+    finally:
+        del eval_table.TABLES["test"]
+
+
+@pytest.mark.slow  # bench/denoise_defaults.py runs the table's event rows on held-out scenes
 def test_table_end_to_end_on_a_small_scene(tmp_path: Path) -> None:
     pytest.importorskip("torch")
     from tests.conftest import REPO

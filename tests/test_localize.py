@@ -86,7 +86,7 @@ def room(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_room_mapped_from_frames_localizes_accurately(room: Path) -> None:
     from toolkit.eval.localize import evaluate
 
-    res = evaluate(room, baseline="intensity", out=room.parent / "eval", max_reference=80)
+    res = evaluate(room, baseline="intensity", out=room.parent / "eval", max_reference=40)
     assert res["num_registered"] >= 0.9 * res["num_reference"]
     assert res["num_queries"] >= 20
     # not a broken map: at COLMAP's default registration threshold (30 inliers) one map of this

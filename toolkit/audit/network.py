@@ -170,6 +170,28 @@ def run_chain(segments: list[Segment], inputs: Tensor) -> Tensor:
     return out
 
 
+def swap_every_cut(private: E2VIDRecurrent, public: E2VIDRecurrent, lo: int, hi: int,
+                   inputs: Tensor) -> dict[int, Tensor]:
+    """The weight swap at every cut of ``[lo, hi]``: for each ``cut``, what
+    ``run_chain([(private, lo, cut), (public, cut, end)], inputs)`` returns (``cut == lo``: the
+    public network alone from ``lo``). The private layers' outputs are the same in every chain,
+    so they are computed once, window by window, and each cut runs only its public tail (with
+    its own states and a copy of the skips the private layers produced): the private part costs
+    one pass instead of one per cut."""
+    end = len(layers(public))
+    private_states: dict[int, tuple[Tensor, ...]] = {}
+    tail_states: dict[int, dict[int, tuple[Tensor, ...]]] = {cut: {} for cut in range(lo, hi + 1)}
+    out: dict[int, Tensor] = {}
+    for t in range(inputs.shape[0]):
+        x = inputs[t]
+        skips: dict[str, Tensor] = {}
+        for cut in range(lo, hi + 1):
+            if cut > lo:  # one more private layer: [lo, cut)
+                x = run_layers(private, cut - 1, cut, x, private_states, skips)
+            out[cut] = run_layers(public, cut, end, x, tail_states[cut], dict(skips))
+    return out
+
+
 class InversionNet(nn.Module):
     """G_Φ: front activations [N, C, H/2, W/2] -> voxels [N, B, H, W] (a small UNet)."""
 
@@ -411,9 +433,9 @@ def _attack_images(row: Row, public: E2VIDRecurrent, split: Split, held: Sequenc
             for a, net in enumerate(keyless):
                 add(f"reverse-keyless#{a}", run_chain([(net, k, n)], acts))
                 add(f"reverse-keyless-frozen#{a}", _read_returned(net, split, ret, None))
-        for cut in range(k, m_end + 1) if swap else ():  # private layers [k, cut), public [cut, n)
-            segs: list[Segment] = [(row.private, k, cut), (public, cut, n)] if cut > k else [(public, k, n)]
-            add(f"swap@{layers(public)[cut].name}", run_chain(segs, acts))
+        if swap:  # private layers [k, cut), public [cut, n)
+            for cut, img in swap_every_cut(row.private, public, k, m_end, acts).items():
+                add(f"swap@{layers(public)[cut].name}", img)
         for a, g in enumerate(inversion):
             add(f"inversion#{a}", run_chain([(public, 0, n)], torch.stack([g(acts[j]) for j in range(t)])))
         for a, net in enumerate(reverse):
