@@ -13,7 +13,6 @@ per pixel (Hz): for iid noise at r Hz/pixel a noise event passes with probabilit
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 import yaml
@@ -34,15 +33,13 @@ def removed_share(path: Path, dt_us: int) -> dict[str, float | int | str]:
     src = open_events(path)
     ev = src.read().events
     f = BackgroundActivityFilter(src.width, src.height, dt_us)
-    t0 = time.perf_counter()
     keep = f.keep(ev)
     seconds = max(float(ev["t"][-1] - ev["t"][0]) * 1e-6, 1e-9) if len(ev) else 1e-9
     removed = int(len(ev) - keep.sum())
     return {"recording": path.name, "preset": preset_of(path), "sensor": f"{src.width}x{src.height}",
             "events": len(ev), "seconds": round(seconds, 2),
             "events_per_s": len(ev) / seconds, "removed_share": removed / max(len(ev), 1),
-            "removed_hz_per_pixel": removed / seconds / (src.width * src.height),
-            "filter_ms": 1e3 * (time.perf_counter() - t0)}
+            "removed_hz_per_pixel": removed / seconds / (src.width * src.height)}
 
 
 def main() -> None:

@@ -290,7 +290,7 @@ def test_swap_at_every_cut_is_each_cuts_own_chain() -> None:
     from toolkit.audit.network import run_chain, swap_every_cut
     from toolkit.models.checkpoint import load_checkpoint
     from toolkit.models.e2vid import E2VIDRecurrent
-    from toolkit.models.split import DEFAULT_SPLIT, layers, make_split
+    from toolkit.models.split import DEFAULT_SPLIT, layers, make_split, run_layers
 
     public = load_checkpoint(BASE)[0].eval()
     torch.manual_seed(0)
@@ -299,8 +299,6 @@ def test_swap_at_every_cut_is_each_cuts_own_chain() -> None:
     k, m_end = split.bounds("middle")
     n = len(layers(public))
     front: dict[int, tuple[torch.Tensor, ...]] = {}
-    from toolkit.models.split import run_layers
-
     vox = torch.randn(3, 1, public.cfg.num_bins, 32, 48)
     with torch.no_grad():
         acts = torch.stack([run_layers(private, 0, k, vox[j], front, {}) for j in range(3)])
