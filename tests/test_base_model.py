@@ -60,8 +60,8 @@ def test_shipped_base_beats_classical_baselines(short_scenes: dict[str, Path]) -
 
 
 @pytest.mark.skipif(not BASE.exists(), reason="no shipped base yet")
-@pytest.mark.slow  # 4-8 min: bench/event_maps.py measures this room (seed 9001); the default run
-# maps and localizes events in tests/test_eval_table.py (a smaller room)
+@pytest.mark.slow  # 4-8 min: bench/event_maps.py measures this room (seed 9001); in CI `make demo`
+# maps and localizes the base's reconstructions (the default run maps only integrated events)
 def test_event_pipeline_with_the_base_maps_and_localizes(tmp_path: Path) -> None:
     """Reconstructions of a held-out room map in COLMAP and localize most queries."""
     from toolkit.eval.localize import evaluate
