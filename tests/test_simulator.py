@@ -357,3 +357,33 @@ def test_real_face_photographs_in_the_people_preset(tmp_path: Path) -> None:
     drawn, dmask = draw_faces(np.full((180, 240), 0.3, np.float32), [head], 0.0, np.eye(3), np.zeros(3), k)
     assert np.array_equal(dmask, mask)
     assert np.corrcoef(drawn[y0:y1, x0:x1][inside], want[inside])[0, 1] < 0.5
+
+
+def test_the_render_kernel_is_every_quad_against_every_ray() -> None:
+    """The numba render kernel against its brute-force definition (all quads, all rays, in
+    numpy) along a trajectory: the same nearest quad, depth and texture coordinates."""
+    from toolkit.reference import ray_quad_hits_dense
+    from toolkit.simulator.scene import Room, _nearest_hits, pixel_rays
+    from toolkit.simulator.trajectory import Trajectory, TrajectorySpec
+
+    cfg = preset_config("room", width=96, height=72, seed=4)
+    room = Room(cfg.room_size, seed=4)
+    traj = Trajectory(cfg.room_size, TrajectorySpec(speed=cfg.speed), 4)
+    rays = pixel_rays(cfg.intrinsics, cfg.width, cfg.height).astype(np.float64)
+    hits = 0
+    for i in range(12):
+        r_wc, c = traj.world_from_cam(i * 0.7)
+        r_cw, t_cw = r_wc.T, -r_wc.T @ c
+        # every quad, not only the visible ones: behind-the-camera quads must not win either
+        o, u, v = room._origins @ r_cw.T + t_cw, room._u @ r_cw.T, room._v @ r_cw.T
+        best, depth, s, t = _nearest_hits(rays, o, u, v)
+        rb, rd, rs, rt = ray_quad_hits_dense(rays, o, u, v)
+        hit = np.isfinite(rd)
+        np.testing.assert_array_equal(np.isfinite(depth), hit)
+        np.testing.assert_array_equal(best[hit], rb[hit])
+        np.testing.assert_allclose(depth[hit], rd[hit], rtol=1e-6)
+        np.testing.assert_allclose(s[hit], rs[hit], atol=1e-9)
+        np.testing.assert_allclose(t[hit], rt[hit], atol=1e-9)
+        hits += int(hit.sum())
+        assert len(np.unique(best[hit])) >= 2  # a view of several quads, not one wall
+    assert hits > 0.95 * 12 * rays.shape[1]  # a closed room: (almost) every ray hits

@@ -295,3 +295,22 @@ def evt3_encode(t: np.ndarray, x: np.ndarray, y: np.ndarray, p: np.ndarray) -> b
             last_high, last_wrap = high, wrap
         words += [0x6000 | low, 0x0000 | (yi & 0x7FF), 0x2000 | ((pi & 1) << 11) | (xi & 0x7FF)]
     return np.asarray(words, "<u2").tobytes()
+
+
+def ray_quad_hits_dense(rays: np.ndarray, o: np.ndarray, u: np.ndarray, v: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every quad against every ray at once (the simulator's render before its numba kernel,
+    :func:`toolkit.simulator.scene._nearest_hits`): the nearest hit's quad, depth, ``s``, ``t``
+    per ray ([3, N] rays, z = 1; quads ``o + s·u + t·v`` in the camera frame)."""
+    rays = np.asarray(rays, np.float64)
+    n = np.cross(u, v)
+    den, ru, rv = n @ rays, u @ rays, v @ rays  # [Q, N]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = np.einsum("qi,qi->q", n, o)[:, None] / den
+        s = (lam * ru - np.einsum("qi,qi->q", u, o)[:, None]) / np.einsum("qi,qi->q", u, u)[:, None]
+        t = (lam * rv - np.einsum("qi,qi->q", v, o)[:, None]) / np.einsum("qi,qi->q", v, v)[:, None]
+        valid = (lam > 1e-3) & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
+    lam = np.where(valid, lam, np.inf)
+    best = np.argmin(lam, axis=0)
+    cols = np.arange(lam.shape[1])
+    return best, lam[best, cols], s[best, cols], t[best, cols]

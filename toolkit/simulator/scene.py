@@ -3,8 +3,10 @@
 World frame: x right, y forward, z up, metres; the room spans ``[0, X] x [0, Y] x [0, Z]``.
 Each :class:`Quad` is ``origin + s·u + t·v`` for ``s, t`` in [0, 1] (``u`` ⟂ ``v``) with its
 own procedural texture. Rendering casts one ray per pixel centre (OpenCV convention),
-intersects every quad at once (one matrix product for all quads), keeps the nearest hit and
-samples the textures, packed in one atlas, with a single bilinear ``cv2.remap``.
+intersects it with every quad that may be in view (a numba kernel, one pass over the pixels
+that keeps the nearest hit: :func:`_nearest_hits`; its brute-force definition, all quads against
+all rays in numpy, is :func:`toolkit.reference.ray_quad_hits_dense`) and samples the textures,
+packed in one atlas, with a single bilinear ``cv2.remap``.
 
 Lighting: uniform by default (the texture is the radiance; the simulator scales it by its
 ``illumination``). :meth:`Room.light` bakes a :class:`Lamp` instead: direct light with cast
@@ -17,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 
 TEXELS_PER_M = 160.0  # ~1.5 texels per pixel at 2 m for fx = 200 px
@@ -298,22 +301,7 @@ class Room:
         o = self._origins[keep] @ r_cw.T + t_cw  # quad origins in the camera frame [Q, 3]
         u = self._u[keep] @ r_cw.T
         v = self._v[keep] @ r_cw.T
-        n = np.cross(u, v)
-        # all dot products in one product: rows n, u, v of every quad against every ray
-        m = np.concatenate([n, u, v]).astype(np.float32) @ rays  # [3Q, N]
-        nq = len(keep)
-        den, ru, rv = m[:nq], m[nq:2 * nq], m[2 * nq:]
-        no = np.einsum("qi,qi->q", n, o).astype(np.float32)[:, None]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            lam = no / den  # depth along the ray (ray z = 1)
-            s = (lam * ru - np.einsum("qi,qi->q", u, o)[:, None]) / np.einsum("qi,qi->q", u, u)[:, None]
-            t = (lam * rv - np.einsum("qi,qi->q", v, o)[:, None]) / np.einsum("qi,qi->q", v, v)[:, None]
-            valid = (lam > 1e-3) & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
-        lam = np.where(valid, lam, np.inf)
-        best = np.argmin(lam, axis=0)
-        cols = np.arange(lam.shape[1])
-        depth = lam[best, cols]
-        sb, tb = s[best, cols], t[best, cols]
+        best, depth, sb, tb = _nearest_hits(np.ascontiguousarray(rays, np.float64), o, u, v)
         off = self._offsets[keep][best]
         mapx = (off[:, 0] + sb * off[:, 2]).astype(np.float32).reshape(height, width)
         mapy = (off[:, 1] + tb * off[:, 3]).astype(np.float32).reshape(height, width)
@@ -321,6 +309,50 @@ class Room:
         hit = np.isfinite(depth).reshape(height, width)
         img = np.where(hit, img, 0.5).astype(np.float32)
         return img, depth.reshape(height, width)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _nearest_hits(rays: np.ndarray, o: np.ndarray, u: np.ndarray, v: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """For every ray ``r`` (z = 1, columns of ``rays`` [3, N]) the nearest quad ``q`` with
+    ``lam·r = o_q + s·u_q + t·v_q``, ``lam > 1e-3``, ``s, t`` in [0, 1] (camera frame): its
+    index (0 when none), depth ``lam`` (inf when none), ``s`` and ``t``. Ties keep the lower
+    index, as ``argmin`` does."""
+    nq, npix = o.shape[0], rays.shape[1]
+    n = np.empty((nq, 3))
+    no, uo, uu = np.empty(nq), np.empty(nq), np.empty(nq)
+    vo, vv = np.empty(nq), np.empty(nq)
+    for q in range(nq):
+        n[q, 0] = u[q, 1] * v[q, 2] - u[q, 2] * v[q, 1]
+        n[q, 1] = u[q, 2] * v[q, 0] - u[q, 0] * v[q, 2]
+        n[q, 2] = u[q, 0] * v[q, 1] - u[q, 1] * v[q, 0]
+        no[q] = n[q, 0] * o[q, 0] + n[q, 1] * o[q, 1] + n[q, 2] * o[q, 2]
+        uo[q] = u[q, 0] * o[q, 0] + u[q, 1] * o[q, 1] + u[q, 2] * o[q, 2]
+        vo[q] = v[q, 0] * o[q, 0] + v[q, 1] * o[q, 1] + v[q, 2] * o[q, 2]
+        uu[q] = u[q, 0] * u[q, 0] + u[q, 1] * u[q, 1] + u[q, 2] * u[q, 2]
+        vv[q] = v[q, 0] * v[q, 0] + v[q, 1] * v[q, 1] + v[q, 2] * v[q, 2]
+    best = np.zeros(npix, np.int64)
+    depth = np.full(npix, np.inf, np.float32)
+    sb = np.zeros(npix)
+    tb = np.zeros(npix)
+    for j in range(npix):
+        rx, ry, rz = rays[0, j], rays[1, j], rays[2, j]
+        near = np.inf
+        for q in range(nq):
+            den = n[q, 0] * rx + n[q, 1] * ry + n[q, 2] * rz
+            lam = no[q] / den
+            if not (lam > 1e-3 and lam < near):
+                continue
+            s = (lam * (u[q, 0] * rx + u[q, 1] * ry + u[q, 2] * rz) - uo[q]) / uu[q]
+            if not (0.0 <= s <= 1.0):
+                continue
+            t = (lam * (v[q, 0] * rx + v[q, 1] * ry + v[q, 2] * rz) - vo[q]) / vv[q]
+            if not (0.0 <= t <= 1.0):
+                continue
+            near = lam
+            best[j], sb[j], tb[j] = q, s, t
+        depth[j] = near
+    return best, depth, sb, tb
 
 
 def pixel_rays(k: np.ndarray, width: int, height: int) -> np.ndarray:
