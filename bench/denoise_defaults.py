@@ -1,11 +1,12 @@
 """Issue 46: the background-activity filter per preset, with the map's own spread in every cell.
 
-    .venv/bin/python bench/denoise_defaults.py SCENE... [--denoise-ms 0,5] [--map-draws 3]
+    .venv/bin/python bench/denoise_defaults.py SCENE... [--denoise-ms 0,5,auto] [--map-draws 3]
                                                [--work DIR] [--json OUT]
 
 The event row (``none``: the shipped base, the paper's protocol: 10-window query blocks) of
 ``evtool eval table`` on each scene, once per ``--denoise-ms`` setting (0: off, today's
-default), each (scene, setting) mapped ``--map-draws`` times (seeded) and the draws pooled into
+default; ``auto``: decided per scene, its choice printed per scene), each (scene, setting)
+mapped ``--map-draws`` times (seeded) and the draws pooled into
 the cell and its 95% interval (scenes, then draws, then queries). Prints per condition and
 setting: accuracy [interval] (queries, scenes), the draws' accuracies, and the change against
 the filter off. Cached under ``--work`` like the table (a rerun adds only what is new). The
@@ -48,15 +49,17 @@ def main() -> None:
     print(f"CPU: {cpu()}", flush=True)
     out: dict[str, object] = {"cpu": cpu(), "settings": {}}
     cells: dict[str, dict[str, dict[str, object]]] = {}
-    for ms in [float(x) for x in args.denoise_ms.split(",")]:
+    for value in args.denoise_ms.split(","):
         t0 = time.perf_counter()
-        runner = TableRunner(args.work, Network(net), denoise_us=int(round(ms * 1000)) or None,
-                             map_draws=args.map_draws)
+        # 0: None, the base's own (no filter), so the cache keys are those of the default
+        setting = "auto" if value.strip() == "auto" else int(round(float(value) * 1000)) or None
+        label = "auto" if setting == "auto" else f"{float(value):g} ms"
+        runner = TableRunner(args.work, Network(net), denoise=setting, map_draws=args.map_draws)
         report = run_table(args.scenes, runner, ["events"], progress_enabled=False)
-        out["settings"][f"{ms:g} ms"] = report  # type: ignore[index]
-        print(f"--- denoise {ms:g} ms ({time.perf_counter() - t0:.0f} s)\n{to_markdown(report)}", flush=True)
+        out["settings"][label] = report  # type: ignore[index]
+        print(f"--- denoise {label} ({time.perf_counter() - t0:.0f} s)\n{to_markdown(report)}", flush=True)
         for c in report["cells"]:
-            cells.setdefault(c["condition"], {})[f"{ms:g} ms"] = c
+            cells.setdefault(c["condition"], {})[label] = c
     print("| condition | setting | accuracy [95%] (queries, scenes) | draws | vs off |")
     print("| --- | --- | --- | --- | --- |")
     for cond, by in cells.items():

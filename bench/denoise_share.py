@@ -18,7 +18,7 @@ from pathlib import Path
 import yaml
 from _timing import cpu
 
-from runtime.device.denoise import BackgroundActivityFilter
+from runtime.device.denoise import measure_background
 from runtime.io import open_events
 
 
@@ -31,15 +31,11 @@ def preset_of(path: Path) -> str:
 
 def removed_share(path: Path, dt_us: int) -> dict[str, float | int | str]:
     src = open_events(path)
-    ev = src.read().events
-    f = BackgroundActivityFilter(src.width, src.height, dt_us)
-    keep = f.keep(ev)
-    seconds = max(float(ev["t"][-1] - ev["t"][0]) * 1e-6, 1e-9) if len(ev) else 1e-9
-    removed = int(len(ev) - keep.sum())
+    bg = measure_background(src.chunks(), src.width, src.height, dt_us, seconds=None)
     return {"recording": path.name, "preset": preset_of(path), "sensor": f"{src.width}x{src.height}",
-            "events": len(ev), "seconds": round(seconds, 2),
-            "events_per_s": len(ev) / seconds, "removed_share": removed / max(len(ev), 1),
-            "removed_hz_per_pixel": removed / seconds / (src.width * src.height)}
+            "events": bg.events, "seconds": round(bg.seconds, 2),
+            "events_per_s": bg.events / bg.seconds, "removed_share": bg.share,
+            "removed_hz_per_pixel": bg.hz_per_pixel}
 
 
 def main() -> None:

@@ -27,6 +27,7 @@ from export.quantize import MIDDLE_PRECISIONS, calibration_blocks, middle_feeds,
 from runtime.bundle import MANIFEST, MIDDLE_MODEL, WATERMARK_FILE, write_manifest
 from runtime.choices import WireCodec
 from runtime.device.blocks import BlockSpec, BlockStep
+from runtime.device.denoise import AUTO, resolve_denoise
 from runtime.device.face_detect import DETECTOR_DIR, graphs_dir
 from runtime.device.face_detect import NETS as DETECTOR_NETS
 from runtime.device.face_mask import FACE_MASK_FILE
@@ -344,7 +345,7 @@ def export_source(source: str | Path, device_dir: str | Path, server_dir: str | 
                   size: tuple[int, int] | None = None, unroll: int | None = None,
                   scene_id: str | None = None, overwrite: bool = False,
                   allow_unsafe: bool = False, triton_sequences: int | None = None,
-                  denoise_us: int | None = None, middle_precision: str | None = None,
+                  denoise: int | str | None = None, middle_precision: str | None = None,
                   calibration_events: str | Path | None = None) -> tuple[Path, Path, bool]:
     """``evtool export``: a checkpoint or a retrain run -> device and server bundles.
 
@@ -352,7 +353,8 @@ def export_source(source: str | Path, device_dir: str | Path, server_dir: str | 
     checkpoint at the sensor size it records (else DAVIS240C's 240x180) and the paper's
     split. Options given here override; a size that contradicts the run's watermark is refused.
     ``middle_precision`` ``int8`` quantizes the server's middle, calibrated on blocks of
-    ``calibration_events`` (a recording of the room, cut as the device cuts it).
+    ``calibration_events`` (a recording of the room, cut as the device cuts it). ``denoise``:
+    the device's background-activity filter dt in µs, 0 for none (None: the run's own).
     Returns the two directories and whether a watermark went into the device bundle."""
     from toolkit.models.checkpoint import load_checkpoint, load_run, load_run_config, load_run_watermark
 
@@ -370,8 +372,12 @@ def export_source(source: str | Path, device_dir: str | Path, server_dir: str | 
         blocks = BlockSpec(num_bins=model.cfg.num_bins)
     if unroll is not None:
         blocks = dataclasses.replace(blocks, unroll=unroll)
-    if denoise_us is not None:  # the device's background-activity filter (else the run's own)
-        blocks = blocks.with_denoise(denoise_us)
+    if denoise == AUTO:
+        raise EvtoolError("--denoise-ms auto is decided on the room's events: `evtool retrain "
+                          "--denoise-ms auto` records its choice in the run, which export keeps; "
+                          "for a checkpoint give a dt in ms or off")
+    if denoise is not None:  # the device's background-activity filter (else the run's own; 0: off)
+        blocks = blocks.with_denoise(resolve_denoise(denoise))
     run_split = (run_cfg.get("retrain") or {}).get("split") or extra.get("split")
     k_j = split or (tuple(run_split) if run_split else DEFAULT_SPLIT)
     watermark = load_run_watermark(source) if is_run else None

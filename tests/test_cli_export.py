@@ -56,8 +56,14 @@ def test_export_carries_the_background_activity_filter_to_the_device(tmp_path: P
     r = CliRunner().invoke(app, [*args, "--denoise-ms", "5"])
     assert r.exit_code == 0, r.output
     assert BlockSpec.from_manifest(load_bundle(tmp_path / "dev").manifest).denoise_us == 5000
-    bad = CliRunner().invoke(app, [*args, "--denoise-ms", "0", "--overwrite"])
-    assert bad.exit_code == 2 and "--denoise-ms" in bad.output
+    off = CliRunner().invoke(app, [*args, "--denoise-ms", "off", "--overwrite"])
+    assert off.exit_code == 0, off.output
+    assert BlockSpec.from_manifest(load_bundle(tmp_path / "dev").manifest).denoise_us is None
+    for value in ("0.0", "-1", "soon", "nan"):
+        bad = CliRunner().invoke(app, [*args, "--denoise-ms", value, "--overwrite"])
+        assert bad.exit_code == 2 and "--denoise-ms" in bad.output, value
+    auto = CliRunner().invoke(app, [*args, "--denoise-ms", "auto", "--overwrite"])
+    assert auto.exit_code != 0 and "decided on the room's events" in str(auto.exception)
 
 
 def test_export_int8_middle_is_calibrated_on_the_given_recording(tmp_path: Path) -> None:

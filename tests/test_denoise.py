@@ -3,11 +3,21 @@ its place in the one block step."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from runtime.device.blocks import BlockSpec, BlockStep
-from runtime.device.denoise import BackgroundActivityFilter, denoise_chunks
+from runtime.device.denoise import (
+    AUTO,
+    AUTO_DT_US,
+    AUTO_MIN_REMOVED_HZ,
+    BackgroundActivityFilter,
+    denoise_chunks,
+    measure_background,
+    resolve_denoise,
+)
 from runtime.device.windows import WindowSpec, iter_windows
 from runtime.errors import EvtoolError
 from runtime.io import EVENT_DTYPE, random_recording
@@ -108,3 +118,55 @@ def test_bad_settings_are_refused() -> None:
         BackgroundActivityFilter(4, 8, 100).keep(ev)
     with pytest.raises(EvtoolError, match="dtype"):
         BackgroundActivityFilter(8, 8, 100).keep(np.zeros(3, np.int64))
+
+
+# ---- auto: the filter where the recording is noisy (issue 46) ---------------------------------
+
+
+def _noise_at(rate_hz: float, w: int = 40, h: int = 30, span_s: float = 4.0, seed: int = 0
+              ) -> np.ndarray:
+    return _events(int(rate_hz * w * h * span_s), w, h, int(span_s * 1e6), seed=seed)
+
+
+def test_measure_counts_what_the_brute_force_filter_removes_in_the_first_seconds() -> None:
+    ev = _noise_at(6.0, seed=4)
+    first = ev[ev["t"] < ev["t"][0] + 1_500_000]
+    brute = background_activity_brute(first["t"], first["x"], first["y"], AUTO_DT_US)
+    chunks = np.split(ev, [700, 3000, 9000, 20_000])  # a cut falls inside the 1.5 s too
+    bg = measure_background(iter(chunks), 40, 30, seconds=1.5)
+    assert bg.events == len(first) < len(ev)
+    assert bg.removed == len(first) - int(brute.sum())
+    assert bg.seconds == pytest.approx((first["t"][-1] - first["t"][0]) * 1e-6)
+    whole = measure_background([ev], 40, 30, seconds=None)
+    assert whole.events == len(ev)
+
+
+@pytest.mark.parametrize(("rate", "on"), [(1.0, False), (2.0, False), (8.0, True), (20.0, True)])
+def test_auto_turns_the_filter_on_by_the_removed_rate(rate: float, on: bool) -> None:
+    """iid noise at r Hz/pixel loses r·exp(-8 r dt) Hz/pixel (independent formula, the border
+    pixels lose a little more), and ``auto`` filters at 3.5 Hz/pixel removed or more."""
+    bg = measure_background([_noise_at(rate, seed=int(rate))], 40, 30)
+    expect = rate * np.exp(-8 * rate * AUTO_DT_US * 1e-6)
+    assert expect * 0.95 < bg.hz_per_pixel < expect * 1.25, (bg.hz_per_pixel, expect)
+    assert (bg.auto_dt_us() == AUTO_DT_US) is on
+    assert (bg.to_dict()["chosen_us"] is not None) is on
+    assert bool(expect >= AUTO_MIN_REMOVED_HZ) is on  # the cases straddle the threshold
+
+
+def test_resolve_denoise_settings(tmp_path: Path) -> None:
+    from runtime.io import Recording, write_events
+
+    noisy = write_events(tmp_path / "noisy.npz", Recording(_noise_at(10.0), 40, 30))
+    clean = write_events(tmp_path / "clean.npz", Recording(_noise_at(1.0), 40, 30))
+    assert resolve_denoise(None) is None and resolve_denoise(0) is None
+    assert resolve_denoise(3000) == 3000
+    assert resolve_denoise(AUTO, noisy) == AUTO_DT_US
+    assert resolve_denoise(AUTO, clean) is None
+    with pytest.raises(EvtoolError, match="decided on a recording"):
+        resolve_denoise(AUTO)
+    with pytest.raises(EvtoolError, match="expected a dt, off or auto"):
+        resolve_denoise("often")
+    with pytest.raises(EvtoolError, match="must be positive"):
+        resolve_denoise(-5)
+    with pytest.raises(EvtoolError, match="no events"):
+        measure_background([ev[:0] for ev in [_noise_at(1.0)]], 40, 30)

@@ -112,6 +112,16 @@ def test_table_caches_its_cells_and_marks_the_small_ones(tmp_path: Path) -> None
         again = run_table([scene], r2, ["test"], progress_enabled=False)
         assert r2.built == {"refs": 0, "queries": 0, "maps": 0, "results": 0}
         assert json.dumps(again["cells"]) == json.dumps(report["cells"])
+        # auto leaves a normal room unfiltered (it removes ~2 Hz/pixel): the default's cells,
+        # from the same cache, and the report says what it measured
+        r3 = TableRunner(tmp_path / "work", Network(net), max_reference=12, fraction=0.6,
+                         representations={"noise": noise}, map_draws=2, denoise="auto")
+        auto = run_table([scene], r3, ["test"], progress_enabled=False)
+        assert r3.built == {"refs": 0, "queries": 0, "maps": 0, "results": 0}
+        assert json.dumps(auto["cells"]) == json.dumps(report["cells"])
+        choice = next(p["denoise"] for p in auto["per_scene"] if p["method"] == "integration")
+        assert choice["chosen_us"] is None and 0 < choice["removed_hz_per_pixel"] < 3.5, choice
+        assert "`auto` chose it" in to_markdown(auto) and "on in no scene" in to_markdown(auto)
     finally:
         del eval_table.TABLES["test"]
 
@@ -162,6 +172,16 @@ def test_table_end_to_end_on_a_small_scene(tmp_path: Path) -> None:
         again = run_table([scene], r2, ["test", "c"], progress_enabled=False)
         assert r2.built == {"refs": 0, "queries": 0, "maps": 0, "results": 0}
         assert json.dumps(again["cells"]) == json.dumps(report["cells"])
+        # auto leaves a normal room unfiltered (it removes ~2 Hz/pixel): the default's cells,
+        # from the same cache, and the report says what it measured
+        r3 = TableRunner(tmp_path / "work", Network(net), max_reference=12, fraction=0.6,
+                         representations={"noise": noise}, map_draws=2, denoise="auto")
+        auto = run_table([scene], r3, ["test"], progress_enabled=False)
+        assert r3.built == {"refs": 0, "queries": 0, "maps": 0, "results": 0}
+        assert json.dumps(auto["cells"]) == json.dumps(report["cells"])
+        choice = next(p["denoise"] for p in auto["per_scene"] if p["method"] == "integration")
+        assert choice["chosen_us"] is None and 0 < choice["removed_hz_per_pixel"] < 3.5, choice
+        assert "`auto` chose it" in to_markdown(auto) and "on in no scene" in to_markdown(auto)
     finally:
         del eval_table.TABLES["test"]
 
@@ -256,26 +276,41 @@ def test_the_denoise_setting_reaches_every_event_row(tmp_path: Path) -> None:
     """``--denoise-ms`` puts the background-activity filter into every event row's block
     settings (the baselines' too, so they see the same events) and so into the manifest their
     cache keys hash; without it each network keeps its own (a run trained with the filter
-    keeps it)."""
+    keeps it); off (0) takes it out of a run's too; auto decides per scene on its events."""
     pytest.importorskip("torch")
     from runtime.device.blocks import BlockSpec
+    from runtime.io import Recording, random_recording, write_events
     from toolkit.eval.table import Network, TableRunner
     from toolkit.models.e2vid import PRESETS, E2VIDRecurrent
 
     net = E2VIDRecurrent(PRESETS["tiny"])
-    scene = tmp_path / "room"
+    # two rooms: iid noise at 10 Hz/pixel (the filter removes 6.7 Hz/pixel: auto filters) and
+    # at 1 Hz/pixel (removes 0.96: auto does not)
+    scenes = {}
+    for name, rate in (("noisy", 10.0), ("quiet", 1.0)):
+        (tmp_path / name).mkdir()
+        ev = random_recording(int(rate * 40 * 30 * 4), 40, 30, seed=1, t_span_us=4_000_000)
+        write_events(tmp_path / name / "events.npz", Recording(ev.events, 40, 30))
+        scenes[name] = tmp_path / name
     wm = np.zeros((5, 4, 4), np.float32)
     rows = ("none", "sensor", "network", "joint", "binary", "timestamp")
-    for denoise, run_denoise, expect_public, expect_run in ((5000, None, 5000, 5000),
-                                                           (None, 3000, None, 3000),
-                                                           (None, None, None, None)):
+    cases = ((5000, None, 5000, 5000, "noisy"), (None, 3000, None, 3000, "noisy"),
+             (None, None, None, None, "noisy"), (0, 3000, None, None, "noisy"),
+             ("auto", 3000, 5000, 5000, "noisy"), ("auto", 3000, None, None, "quiet"))
+    for denoise, run_denoise, expect_public, expect_run, name in cases:
+        scene = scenes[name]
         r = TableRunner(tmp_path / "work", Network(net),
                         {scene: Network(net, wm, BlockSpec(denoise_us=run_denoise))},
-                        denoise_us=denoise)
+                        denoise=denoise)
         for m in rows:
             ei, _ = r._event_images(m, scene)
             private = m in ("network", "joint")
             want = expect_run if private else expect_public
-            assert ei.spec.denoise_us == want, (m, denoise)
-            assert ("denoise" in ei.spec.to_manifest()) == (want is not None), (m, denoise)
+            got = ei.spec.denoise_us if ei.spec is not None else None
+            assert got == want, (m, denoise, name)
+            assert ei.spec is None or ("denoise" in ei.spec.to_manifest()) == (want is not None)
+        choice = r.denoise_choice(scene)
+        assert (choice is not None) == (denoise == "auto")
+        if choice is not None:
+            assert choice["chosen_us"] == expect_public and choice["removed_hz_per_pixel"] > 0
     assert "denoise" not in BlockSpec().to_manifest()  # the old rows' cache keys are unchanged

@@ -198,6 +198,11 @@ def test_cli_info_json_and_one_line_error(tmp_path: Path, rec: Recording) -> Non
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     assert (d["count"], d["width"], d["height"]) == (len(rec), 64, 48)
+    from runtime.device.denoise import measure_background  # what --denoise-ms auto decides by
+
+    bg = measure_background([rec.events], 64, 48)
+    assert d["background_activity"]["removed_hz_per_pixel"] == pytest.approx(bg.hz_per_pixel, abs=1e-3)
+    assert d["background_activity"]["chosen_us"] == bg.auto_dt_us()
     bad = tmp_path / "bad.txt"
     bad.write_text("0.2 1 1 1\n0.1 1 1 1\n")
     r = subprocess.run([sys.executable, "-m", "toolkit.cli", "info", str(bad)],

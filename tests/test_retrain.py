@@ -14,7 +14,13 @@ from runtime.bundle import load_bundle  # noqa: E402
 from runtime.device.blocks import BlockSpec  # noqa: E402
 from runtime.errors import EvtoolError  # noqa: E402
 from runtime.split_runtime import DeviceRuntime, LocalMiddle  # noqa: E402
-from toolkit.models.checkpoint import load_checkpoint, load_run, load_run_watermark, save_checkpoint  # noqa: E402
+from toolkit.models.checkpoint import (  # noqa: E402
+    load_checkpoint,
+    load_run,
+    load_run_config,
+    load_run_watermark,
+    save_checkpoint,
+)
 from toolkit.models.e2vid import PRESETS, E2VIDRecurrent  # noqa: E402
 from toolkit.models.split import make_split  # noqa: E402
 from toolkit.train.retrain import reference_voxels, retrain, retrain_config  # noqa: E402
@@ -399,6 +405,26 @@ def test_a_run_records_its_background_activity_filter(data: dict[str, Path]) -> 
     raw, _ = reference_voxels(data["scene"], spec.with_denoise(None), 0.7)
     filtered, _ = reference_voxels(data["scene"], spec, 0.7)
     assert len(filtered) < len(raw)  # fewer events: fewer windows of E2VID's size
+
+
+def test_auto_decides_the_filter_on_the_room_and_the_run_records_it(data: dict[str, Path]) -> None:
+    """``--denoise-ms auto``: measured once on the room's events; the run's config holds the
+    choice (so a resume and the export keep it) and the measure."""
+    from runtime.device.denoise import AUTO_DT_US, background_of
+    from toolkit.eval.reference_map import load_mode_model
+
+    out = data["tmp"] / "denoise-auto"
+    retrain(data["scene"], data["base"], out,
+            retrain_config("tiny", seed=0, test_watermark_seed=0, steps=1, denoise_us="auto"),
+            show_progress=False)
+    conf = load_run_config(out)
+    bg = background_of(data["scene"])
+    want = AUTO_DT_US if bg.hz_per_pixel >= 3.5 else None
+    assert conf["denoise_auto"]["chosen_us"] == want
+    assert conf["denoise_auto"]["removed_hz_per_pixel"] == pytest.approx(bg.hz_per_pixel, abs=1e-3)
+    assert conf["retrain"]["denoise_us"] == want
+    _, _, spec = load_mode_model(out)
+    assert spec is not None and spec.denoise_us == want
 
 
 def test_a_crop_larger_than_the_sensor_is_clamped_and_said(data: dict[str, Path],

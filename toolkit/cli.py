@@ -65,10 +65,13 @@ QueryOpt = Annotated[QueryKind, typer.Option(
     "--query", help="What a localization query sends: points (SIFT keypoints and descriptors) or "
                     "lines (a random line through each keypoint: the positions stay on the "
                     "device; docs/privacy.md measures both).")]
-DenoiseOpt = Annotated[float | None, typer.Option(
-    "--denoise-ms", min=0.001,
+DenoiseOpt = Annotated[str | None, typer.Option(
+    "--denoise-ms", metavar="MS|auto|off",
     help="Background-activity filter on the events first: keep an event only if a neighbour "
-         "fired within this many ms before it (off by default; docs/localization.md measures 5).")]
+         "fired within this many ms before it; auto: 5 ms where the room's events are noisy (it "
+         "removes >= 3.5 Hz/pixel in their first 3 s), else off; off: none, even where a run "
+         "was trained with one (default: the model's own, off for a checkpoint; "
+         "docs/localization.md).")]
 
 
 @app.callback()
@@ -89,8 +92,24 @@ def _shipped_base(model: Path | None) -> Path:
     return SHIPPED_BASE if model is None else model
 
 
-def _denoise_us(ms: float | None) -> int | None:
-    return None if ms is None else max(1, int(round(ms * 1000)))
+def _denoise(ms: str | None) -> int | str | None:
+    """``--denoise-ms``: None (the model's own), 0 (off), ``"auto"`` or the dt in µs."""
+    from runtime.device.denoise import AUTO
+
+    if ms is None:
+        return None
+    text = ms.strip().lower()
+    if text in (AUTO, "off", "0"):
+        return 0 if text != AUTO else AUTO
+    try:
+        value = float(text)
+    except ValueError:
+        raise typer.BadParameter(f"expected a dt in ms, auto or off, got {ms!r}",
+                                 param_hint="--denoise-ms") from None
+    if not value > 0 or value != value or value == float("inf"):
+        raise typer.BadParameter(f"the dt must be a positive number of ms, got {ms!r}",
+                                 param_hint="--denoise-ms")
+    return max(1, int(round(value * 1000)))
 
 
 def _size(width: int | None, height: int | None) -> dict[str, Any]:
@@ -107,10 +126,15 @@ def info(
     height: HeightOpt = None,
     format: FormatOpt = None,
 ) -> None:
-    """Format, event count, duration, rate, sensor size and polarity balance of an event file."""
+    """Format, event count, duration, rate, sensor size and polarity balance of an event file,
+    and the background activity that ``--denoise-ms auto`` decides by."""
+    from runtime.device.denoise import measure_background
     from runtime.io import open_events, summarize
 
-    stats = summarize(open_events(file, format=format, **_size(width, height)))
+    src = open_events(file, format=format, **_size(width, height))
+    stats = summarize(src)
+    bg = measure_background(src.chunks(), src.width, src.height)
+    stats["background_activity"] = bg.to_dict()
     if as_json:
         typer.echo(json.dumps(stats))
         return
@@ -127,6 +151,7 @@ def info(
         ("rate", "n/a (all events at one instant)" if stats["rate_ev_per_s"] is None
          else f"{stats['rate_ev_per_s'] / 1e6:.3f} Mev/s"),
         ("polarity", f"{stats['positive_ratio']:.1%} positive"),
+        ("background activity", bg.describe()),
     ]
     for k, v in rows:
         table.add_row(k, v)
@@ -334,7 +359,7 @@ def export_cmd(
         source, device_bundle, server_bundle, codec=codec.value if codec else None,
         split=_parse_split(split) if split else None, size=_parse_size(size) if size else None,
         unroll=unroll, scene_id=scene_id, overwrite=overwrite, allow_unsafe=unsafe_load,
-        triton_sequences=triton_sequences, denoise_us=_denoise_us(denoise_ms),
+        triton_sequences=triton_sequences, denoise=_denoise(denoise_ms),
         middle_precision=middle_precision.value, calibration_events=calibration)
     typer.echo(f"device bundle: {dev}  (watermark: {'yes' if wm else 'no'})")
     typer.echo(f"server bundle: {srv}")
@@ -630,7 +655,7 @@ def retrain(
                          group_key_weight=group_key_weight, distance=distance, adv=False if no_adv else None,
                          watermark=False if no_watermark else None,
                          watermark_std=watermark_std, seed=seed, device=device,
-                         denoise_us=_denoise_us(denoise_ms))
+                         denoise_us=_denoise(denoise_ms))
     path = run(scene, _shipped_base(base), out, cfg, resume=resume, allow_unsafe=unsafe_load)
     typer.echo(f"wrote {path} (watermark: {out / 'watermark.npy'}, keep it on the device)")
 
@@ -657,7 +682,7 @@ def map_cmd(
 
     info = map_scene(scene, out, model=None if from_frames else _shipped_base(model), mode=mode.value,
                      from_frames=from_frames,
-                     overwrite=overwrite, allow_unsafe=unsafe_load, denoise_us=_denoise_us(denoise_ms),
+                     overwrite=overwrite, allow_unsafe=unsafe_load, denoise=_denoise(denoise_ms),
                      **_given(fraction=fraction))
     typer.echo(f"map {out}: {info.num_registered} of {info.num_images} reference images registered, "
                f"{info.num_points3D} points")
@@ -679,9 +704,9 @@ def eval_localize(
     from toolkit.eval.reference_map import denoised_spec, load_mode_model
 
     net, wm, spec = load_mode_model(None if baseline else _shipped_base(model), allow_unsafe=unsafe_load)
-    if net is not None:
-        spec = denoised_spec(spec, net.cfg.num_bins, _denoise_us(denoise_ms))
-    results = [evaluate(s, model=net, mode=mode.value, watermark=wm, spec=spec, baseline=baseline,
+    denoise = _denoise(denoise_ms)
+    results = [evaluate(s, model=net, mode=mode.value, watermark=wm, baseline=baseline,
+                        spec=denoised_spec(spec, net.cfg.num_bins, denoise, s) if net else spec,
                         query=query.value) for s in scenes]
     if json_out is not None:
         json_out.write_text(json.dumps(results if len(results) > 1 else results[0], indent=2))
@@ -742,7 +767,7 @@ def eval_table(
         private[scene] = Network(pnet, wm, pspec)
     from toolkit.eval.table import DEFAULT_MAP_DRAWS
 
-    runner = TableRunner(work, Network(net, None, spec), private, denoise_us=_denoise_us(denoise_ms),
+    runner = TableRunner(work, Network(net, None, spec), private, denoise=_denoise(denoise_ms),
                          query=query.value, map_draws=map_draws or DEFAULT_MAP_DRAWS)
     report = run_table(scenes, runner, [t.strip() for t in tables.split(",") if t.strip()])
     text = to_markdown(report)

@@ -27,6 +27,7 @@ import torch
 
 from runtime.choices import ProtectionMode
 from runtime.device.blocks import BlockSpec, BlockStep
+from runtime.device.denoise import resolve_denoise
 from runtime.device.sensor_filter import default_filter
 from runtime.errors import EvtoolError
 from runtime.io import open_events
@@ -202,14 +203,18 @@ def make_map(scene: Path, ref: Images, out: str | Path, matcher: str = DEFAULT_M
                      guided=guided, min_inliers=min_inliers, overwrite=overwrite, seed=seed)
 
 
-def denoised_spec(spec: BlockSpec | None, num_bins: int, denoise_us: int | None
-                  ) -> BlockSpec | None:
+def denoised_spec(spec: BlockSpec | None, num_bins: int, denoise: int | str | None,
+                  recording: str | Path | None = None) -> BlockSpec | None:
     """``spec`` (None: the defaults for ``num_bins``) with the background-activity filter set
-    to ``denoise_us``; ``spec`` itself when that is None (a run keeps the filter it was trained
-    with)."""
-    if denoise_us is None:
+    by ``denoise``: None keeps ``spec`` as it is (a run keeps the filter it was trained with),
+    0 turns it off, ``"auto"`` decides on ``recording``
+    (:func:`runtime.device.denoise.resolve_denoise`), a positive value is the dt in µs."""
+    if denoise is None:
         return spec
-    return (spec or BlockSpec(num_bins=num_bins)).with_denoise(denoise_us)
+    dt = resolve_denoise(denoise, recording)
+    if dt is None and spec is None:
+        return None
+    return (spec or BlockSpec(num_bins=num_bins)).with_denoise(dt)
 
 
 def load_mode_model(source: Path | None, *, allow_unsafe: bool = False
@@ -238,7 +243,7 @@ def load_mode_model(source: Path | None, *, allow_unsafe: bool = False
 def map_scene(scene: str | Path, out: str | Path, *, model: Path | None = None, mode: str = "none",
               from_frames: bool = False, fraction: float = 0.7, stride: int = 3,
               overwrite: bool = False, allow_unsafe: bool = False,
-              denoise_us: int | None = None) -> MapInfo:
+              denoise: int | str | None = None) -> MapInfo:
     """``evtool map``: the server's map of ``scene`` from its reference part, made of the
     intensity frames or of the chosen mode's reconstructions; returns what COLMAP registered."""
     scene = Path(scene)
@@ -248,6 +253,6 @@ def map_scene(scene: str | Path, out: str | Path, *, model: Path | None = None, 
         net, wm, spec = load_mode_model(model, allow_unsafe=allow_unsafe)
         if net is None:
             raise EvtoolError("give --model (or --from-frames)")
-        spec = denoised_spec(spec, net.cfg.num_bins, denoise_us)
+        spec = denoised_spec(spec, net.cfg.num_bins, denoise, scene)
         ref, _ = EventImages(net, mode, wm, spec).reference_and_queries(scene, fraction, stride)
     return make_map(scene, ref, out, overwrite=overwrite)

@@ -32,9 +32,11 @@ the same (``none`` and ``sensor`` filter only the queries, as the paper's code d
 and ``joint`` likewise), each map is built once per set of reference images, and a rerun (or a
 table with one more row) recomputes only what is new.
 
-``denoise_us`` (``--denoise-ms``) sends every event row's events (the baselines' too) through the
-background-activity filter first (:mod:`runtime.device.denoise`); without it each network keeps its
-own block settings (a run trained with the filter keeps it).
+``denoise`` (``--denoise-ms``) sends every event row's events (the baselines' too) through the
+background-activity filter first (:mod:`runtime.device.denoise`): a dt in µs, 0 for off, or
+``"auto"``, decided per scene on its events (:func:`runtime.device.denoise.resolve_denoise`; each
+scene's measure and choice go into the report's ``per_scene``); without it (None) each network
+keeps its own block settings (a run trained with the filter keeps it).
 """
 
 from __future__ import annotations
@@ -55,6 +57,7 @@ import numpy as np
 import yaml
 
 from runtime.device.blocks import BlockSpec
+from runtime.device.denoise import AUTO, AUTO_MIN_REMOVED_HZ, background_of, resolve_denoise
 from runtime.device.face_detect import NETS as DETECTOR_NETS
 from runtime.device.face_detect import graphs_dir
 from runtime.device.face_mask import model_path as face_mask_path
@@ -323,7 +326,7 @@ class TableRunner:
                  fraction: float = 0.7, stride: int = 3, max_reference: int = DEFAULT_MAX_REFERENCE,
                  matcher: str = DEFAULT_MATCHER,
                  representations: dict[str, Representation] | None = None,
-                 denoise_us: int | None = None, query: str = "points",
+                 denoise: int | str | None = None, query: str = "points",
                  map_draws: int = DEFAULT_MAP_DRAWS) -> None:
         if map_draws < 1:
             raise EvtoolError(f"map draws must be >= 1, got {map_draws}")
@@ -335,8 +338,10 @@ class TableRunner:
         self.private = {Path(k).resolve(): v for k, v in (private or {}).items()}
         self.fraction, self.stride, self.max_reference = fraction, stride, max_reference
         self.matcher = matcher
-        # the background-activity filter for every event row (None: each network's own spec)
-        self.denoise_us = denoise_us
+        # the background-activity filter for every event row (None: each network's own spec;
+        # "auto": per scene)
+        resolve_denoise(denoise if denoise != AUTO else None)  # a bad setting fails here
+        self.denoise = denoise
         self.query = query  # what each query sends (points or lines): part of a result's key
         self.map_draws = map_draws  # maps per scene and row, seeds 0..map_draws-1
         self.representations = {**REPRESENTATIONS, **(representations or {})}
@@ -365,18 +370,23 @@ class TableRunner:
             self._net_keys[id(net)] = model_digest(net.model, net.watermark)
         return self._net_keys[id(net)]
 
-    def _spec(self, spec: BlockSpec | None, num_bins: int) -> BlockSpec | None:
-        return denoised_spec(spec, num_bins, self.denoise_us)
+    def _spec(self, spec: BlockSpec | None, num_bins: int, scene: Path) -> BlockSpec | None:
+        return denoised_spec(spec, num_bins, self.denoise, scene)
+
+    def denoise_choice(self, scene: Path) -> dict[str, Any] | None:
+        """What ``auto`` measured on ``scene`` and chose (None for any other setting)."""
+        return background_of(scene).to_dict() if self.denoise == AUTO else None
 
     def _event_images(self, method: str, scene: Path) -> tuple[EventImages, str]:
         m = METHODS.get(method, Method(method, method, "representation"))
         if m.source == "representation":
-            return EventImages(None, "none", spec=self._spec(None, 5),
+            return EventImages(None, "none", spec=self._spec(None, 5, scene),
                                representation=self.representations[method]), method
         net = self.private.get(Path(scene).resolve()) if m.source == "private" else self.public
         if net is None:
             raise EvtoolError(f"row {method!r} on {scene} needs that room's retrain run (--run)")
-        ei = EventImages(net.model, m.mode, net.watermark, self._spec(net.spec, net.model.cfg.num_bins))
+        ei = EventImages(net.model, m.mode, net.watermark,
+                         self._spec(net.spec, net.model.cfg.num_bins, scene))
         return ei, self._net_key(net)
 
     def images(self, scene: Path, method: str) -> tuple[Images, Images, str, str]:
@@ -452,7 +462,8 @@ class TableRunner:
         """``method`` on ``scene``: per map draw, the per-query rows and the map's summary
         (each cached)."""
         ref, qry, ref_key, qry_key = self.images(scene, method)
-        return {"scene": str(scene), "method": method,
+        choice = self.denoise_choice(scene) if method != "intensity" else None
+        return {"scene": str(scene), "method": method, **({"denoise": choice} if choice else {}),
                 "draws": [self._draw_result(scene, method, ref, qry, ref_key, qry_key, d)
                           for d in range(self.map_draws)]}
 
@@ -522,7 +533,7 @@ def run_table(scenes: Iterable[Path], runner: TableRunner, tables: Sequence[str]
             "built": dict(runner.built),
             "settings": {"fraction": runner.fraction, "stride": runner.stride,
                          "max_reference": runner.max_reference, "matcher": runner.matcher,
-                         "denoise_us": runner.denoise_us, "query": runner.query,
+                         "denoise": runner.denoise, "query": runner.query,
                          "map_draws": runner.map_draws}}
 
 
@@ -582,9 +593,19 @@ def to_markdown(report: dict[str, Any]) -> str:
                        f"{x['localized']:.2f}" if x.get("num_queries") else "—")
         out.append(f"| {METHODS[m].label if m in METHODS else m} | " + " | ".join(row) + " |")
     tm = report["timings"]
-    dn = report.get("settings", {}).get("denoise_us")
-    if dn is not None:
+    settings = report.get("settings", {})
+    dn = settings.get("denoise", settings.get("denoise_us"))  # denoise_us: reports before auto
+    if dn == AUTO:
+        chosen = {Path(r["scene"]).name: r["denoise"] for r in report["per_scene"] if r.get("denoise")}
+        on = sorted(k for k, v in chosen.items() if v["chosen_us"] is not None)
+        rates = ", ".join(f"{k} {v['removed_hz_per_pixel']:.1f}" for k, v in sorted(chosen.items()))
+        out += ["", f"event rows with the background-activity filter where `auto` chose it (removed "
+                f"Hz/pixel >= {AUTO_MIN_REMOVED_HZ}: on in {', '.join(on) or 'no scene'}; "
+                f"measured: {rates})"]
+    elif dn:
         out += ["", f"event rows after the background-activity filter (dt {dn / 1000:g} ms)"]
+    elif dn == 0:
+        out += ["", "event rows without the background-activity filter (`--denoise-ms off`)"]
     if any(0 < c.get("num_queries", 0) < MIN_QUERIES for c in report["cells"]):
         out += ["", f"*italics*: fewer than {MIN_QUERIES} queries, too few to tell cells apart "
                 "(simulate longer scenes or more seeds)"]

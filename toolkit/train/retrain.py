@@ -78,6 +78,7 @@ from torch import Tensor
 
 from runtime.bundle import WATERMARK_FILE
 from runtime.device.blocks import BlockSpec, BlockStep
+from runtime.device.denoise import AUTO, background_of, resolve_denoise
 from runtime.device.watermark import make_test_watermark, make_watermark, save_watermark
 from runtime.device.windows import DEFAULT_UNROLL
 from runtime.errors import EvtoolError
@@ -136,9 +137,11 @@ class RetrainConfig:
     reference_fraction: float = 0.7
     unroll: int = DEFAULT_UNROLL
     stride: int | None = None  # windows between training sequences (None: unroll, no overlap)
-    # the background-activity filter's dt on the room's events (runtime/device/denoise.py; None: off);
-    # recorded in the run's block settings, so the exported device runs it too
-    denoise_us: int | None = None
+    # the background-activity filter's dt on the room's events (runtime/device/denoise.py; None
+    # or 0: off; "auto": decided on the room's events when the run starts, the config then holds
+    # the choice and config.yaml's ``denoise_auto`` the measure); recorded in the run's block
+    # settings, so the exported device runs it too
+    denoise_us: int | str | None = None
     crop: int | None = None  # random square crops (None: whole frames)
     max_sequences: int | None = None  # cap on training sequences per epoch
     init: str = "random"  # random (the paper) | public (start from Θ)
@@ -190,6 +193,8 @@ def retrain_config(preset: str, **overrides: Any) -> RetrainConfig:
         raise EvtoolError("the reference fraction must be in (0, 1]")
     if cfg.stride is not None and cfg.stride < 1:
         raise EvtoolError("the sequence stride must be >= 1 window")
+    if cfg.denoise_us != AUTO:
+        cfg = dataclasses.replace(cfg, denoise_us=resolve_denoise(cfg.denoise_us))
     return cfg
 
 
@@ -535,11 +540,17 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
         cfg = RetrainConfig(**saved)
     elif (out / RUN_CONFIG).exists():
         raise EvtoolError(f"{out} already holds a run; pass --resume or choose another --out")
+    denoise_auto = None
+    if cfg.denoise_us == AUTO:  # decided once, on the room's events; a resumed run keeps it
+        denoise_auto = background_of(scene).to_dict()
+        cfg = dataclasses.replace(cfg, denoise_us=denoise_auto["chosen_us"])
+    dn = resolve_denoise(cfg.denoise_us)  # 0: off (None), as config.yaml records it
+    cfg = dataclasses.replace(cfg, denoise_us=dn)
     public, base_meta = load_checkpoint(base, allow_unsafe=allow_unsafe)
     for p in public.parameters():
         p.requires_grad_(False)
     public.eval()
-    spec = BlockSpec(num_bins=public.cfg.num_bins, unroll=cfg.unroll, denoise_us=cfg.denoise_us)
+    spec = BlockSpec(num_bins=public.cfg.num_bins, unroll=cfg.unroll, denoise_us=dn)
     seqs, (w, h) = reference_voxels(scene, spec, cfg.reference_fraction, cfg.stride)
     trained_size = (base_meta.get("extra") or {}).get("sensor")
     if trained_size and tuple(trained_size) != (w, h):
@@ -572,6 +583,7 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
             "scene": str(scene), "base": str(base), "sensor": [w, h],
             "blocks": spec.resolved(w, h).to_manifest(),
             "retrain": {**dataclasses.asdict(cfg), "split": list(cfg.split)},
+            **({"denoise_auto": denoise_auto} if denoise_auto else {}),
             "model": public.cfg.to_dict()}, sort_keys=False))
     if cfg.max_sequences is not None:
         seqs = seqs[:cfg.max_sequences]
