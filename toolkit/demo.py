@@ -251,6 +251,23 @@ def _scores(d: dict[str, Any]) -> dict[str, float]:
     return {k: round(float(d[k]), 3) for k in ("mae", "ssim", "corr")}
 
 
+GRID_TOLERANCE = 1e-4  # of the events moved between cells: a few events, not another room
+
+
+def events_grid(scene: Path) -> np.ndarray:
+    """The scene's event counts on an 8 (time) x 4 x 4 grid: the demo room's fingerprint that
+    survives last-bit rounding changes in the simulator (its md5 does not: the render's numba
+    kernel moved 4 of its 8.2 M events, as another CPU's BLAS would)."""
+    from runtime.io import read_events
+
+    rec = read_events(scene)
+    ev = rec.events
+    span = max(int(ev["t"][-1] - ev["t"][0]), 1)
+    ti = np.minimum((ev["t"] - ev["t"][0]) * 8 // span, 7)
+    xi, yi = ev["x"].astype(np.int64) * 4 // rec.width, ev["y"].astype(np.int64) * 4 // rec.height
+    return np.bincount((ti * 4 + yi) * 4 + xi, minlength=128).astype(np.float64)
+
+
 def _shipped_protection(room: Path, out: Path, duration_s: float) -> dict[str, Any]:
     """The shipped private run of the demo room and its audit's reverse-engineering attacker on
     the room's held-out blocks (:func:`toolkit.audit.network.replay`): scores and the views."""
@@ -264,8 +281,11 @@ def _shipped_protection(room: Path, out: Path, duration_s: float) -> dict[str, A
         return {"skipped": f"{SHIPPED_RUN.relative_to(REPO)} is missing"}
     if duration_s != DEMO_SECONDS:
         return {"skipped": f"the shipped run is for the {DEMO_SECONDS:g} s demo room, not {duration_s:g} s"}
-    want = yaml.safe_load((SHIPPED_RUN / "provenance.yaml").read_text())["scene_events_md5"]
-    same = hashlib.md5((room / "events.npz").read_bytes()).hexdigest() == want
+    prov = yaml.safe_load((SHIPPED_RUN / "provenance.yaml").read_text())
+    same = hashlib.md5((room / "events.npz").read_bytes()).hexdigest() == prov["scene_events_md5"]
+    if not same and prov.get("scene_events_grid"):  # the same room up to last-bit rounding
+        want = np.asarray(prov["scene_events_grid"], np.float64)
+        same = bool(np.abs(events_grid(room) - want).sum() <= GRID_TOLERANCE * want.sum())
     res = replay(SHIPPED_RUN, SHIPPED_RUN / "attacker-reverse.safetensors", scene=room)
     folder = out / "network-protection"
     folder.mkdir(parents=True, exist_ok=True)
