@@ -1,9 +1,9 @@
 """Issue 46: the background-activity filter per preset, with the map's own spread in every cell.
 
     .venv/bin/python bench/denoise_defaults.py SCENE... [--denoise-ms 0,5,auto] [--map-draws 3]
-                                               [--work DIR] [--json OUT]
+                                               [--model CKPT] [--work DIR] [--json OUT]
 
-The event row (``none``: the shipped base, the paper's protocol: 10-window query blocks) of
+The event row (``none``: the shipped base or ``--model``, the paper's protocol: 10-window query blocks) of
 ``evtool eval table`` on each scene, once per ``--denoise-ms`` setting (0: off, today's
 default; ``auto``: decided per scene, its choice printed per scene), each (scene, setting)
 mapped ``--map-draws`` times (seeded) and the draws pooled into
@@ -33,6 +33,7 @@ def main() -> None:
     ap.add_argument("--map-draws", type=int, default=3)
     ap.add_argument("--work", type=Path, default=Path("/tmp/bench-denoise-defaults"))
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--model", type=Path, default=None, help="a checkpoint (default: the shipped base)")
     args = ap.parse_args()
     import torch
     from _timing import cpu
@@ -44,15 +45,16 @@ def main() -> None:
 
     torch.set_num_threads(1)
     colmap_logs(args.work / "logs")
-    net = load_checkpoint(SHIPPED_BASE)[0].eval()
-    eval_table.TABLES["events"] = ("the event row (the shipped base)", ("none",))
-    print(f"CPU: {cpu()}", flush=True)
+    model = args.model or SHIPPED_BASE
+    net = load_checkpoint(model)[0].eval()
+    eval_table.TABLES["events"] = (f"the event row ({model.name})", ("none",))
+    print(f"CPU: {cpu()}; model {model}", flush=True)
     out: dict[str, object] = {"cpu": cpu(), "settings": {}}
     cells: dict[str, dict[str, dict[str, object]]] = {}
     for value in args.denoise_ms.split(","):
         t0 = time.perf_counter()
-        # 0: None, the base's own (no filter), so the cache keys are those of the default
-        setting = "auto" if value.strip() == "auto" else int(round(float(value) * 1000)) or None
+        # 0: off (a checkpoint's block settings unchanged: the cache keys of the filter off)
+        setting = "auto" if value.strip() == "auto" else int(round(float(value) * 1000))
         label = "auto" if setting == "auto" else f"{float(value):g} ms"
         runner = TableRunner(args.work, Network(net), denoise=setting, map_draws=args.map_draws)
         report = run_table(args.scenes, runner, ["events"], progress_enabled=False)
