@@ -112,16 +112,17 @@ def test_table_caches_its_cells_and_marks_the_small_ones(tmp_path: Path) -> None
         again = run_table([scene], r2, ["test"], progress_enabled=False)
         assert r2.built == {"refs": 0, "queries": 0, "maps": 0, "results": 0}
         assert json.dumps(again["cells"]) == json.dumps(report["cells"])
-        # auto leaves a normal room unfiltered (it removes ~2 Hz/pixel): the default's cells,
-        # from the same cache, and the report says what it measured
-        r3 = TableRunner(tmp_path / "work", Network(net), max_reference=12, fraction=0.6,
-                         representations={"noise": noise}, map_draws=2, denoise="auto")
-        auto = run_table([scene], r3, ["test"], progress_enabled=False)
-        assert r3.built == {"refs": 0, "queries": 0, "maps": 0, "results": 0}
-        assert json.dumps(auto["cells"]) == json.dumps(report["cells"])
-        choice = next(p["denoise"] for p in auto["per_scene"] if p["method"] == "integration")
+        # the default, auto, leaves a normal room unfiltered (it removes ~2 Hz/pixel): the
+        # report says what it measured, and the filter off gives the same cells from the cache
+        choice = next(p["denoise"] for p in report["per_scene"] if p["method"] == "integration")
         assert choice["chosen_us"] is None and 0 < choice["removed_hz_per_pixel"] < 3.5, choice
-        assert "`auto` chose it" in to_markdown(auto) and "on in no scene" in to_markdown(auto)
+        assert "`auto` chose it (the default" in text and "on in no scene" in text
+        r3 = TableRunner(tmp_path / "work", Network(net), max_reference=12, fraction=0.6,
+                         representations={"noise": noise}, map_draws=2, denoise=0)
+        off = run_table([scene], r3, ["test"], progress_enabled=False)
+        assert r3.built == {"refs": 0, "queries": 0, "maps": 0, "results": 0}
+        assert json.dumps(off["cells"]) == json.dumps(report["cells"])
+        assert "`auto`" not in to_markdown(off) and "`--denoise-ms off`" in to_markdown(off)
     finally:
         del eval_table.TABLES["test"]
 
@@ -172,16 +173,6 @@ def test_table_end_to_end_on_a_small_scene(tmp_path: Path) -> None:
         again = run_table([scene], r2, ["test", "c"], progress_enabled=False)
         assert r2.built == {"refs": 0, "queries": 0, "maps": 0, "results": 0}
         assert json.dumps(again["cells"]) == json.dumps(report["cells"])
-        # auto leaves a normal room unfiltered (it removes ~2 Hz/pixel): the default's cells,
-        # from the same cache, and the report says what it measured
-        r3 = TableRunner(tmp_path / "work", Network(net), max_reference=12, fraction=0.6,
-                         representations={"noise": noise}, map_draws=2, denoise="auto")
-        auto = run_table([scene], r3, ["test"], progress_enabled=False)
-        assert r3.built == {"refs": 0, "queries": 0, "maps": 0, "results": 0}
-        assert json.dumps(auto["cells"]) == json.dumps(report["cells"])
-        choice = next(p["denoise"] for p in auto["per_scene"] if p["method"] == "integration")
-        assert choice["chosen_us"] is None and 0 < choice["removed_hz_per_pixel"] < 3.5, choice
-        assert "`auto` chose it" in to_markdown(auto) and "on in no scene" in to_markdown(auto)
     finally:
         del eval_table.TABLES["test"]
 
@@ -276,7 +267,8 @@ def test_the_denoise_setting_reaches_every_event_row(tmp_path: Path) -> None:
     """``--denoise-ms`` puts the background-activity filter into every event row's block
     settings (the baselines' too, so they see the same events) and so into the manifest their
     cache keys hash; without it each network keeps its own (a run trained with the filter
-    keeps it); off (0) takes it out of a run's too; auto decides per scene on its events."""
+    keeps it); off (0) takes it out of a run's too; auto, the public checkpoint's default, decides
+    per scene on its events."""
     pytest.importorskip("torch")
     from runtime.device.blocks import BlockSpec
     from runtime.io import Recording, random_recording, write_events
@@ -294,8 +286,11 @@ def test_the_denoise_setting_reaches_every_event_row(tmp_path: Path) -> None:
         scenes[name] = tmp_path / name
     wm = np.zeros((5, 4, 4), np.float32)
     rows = ("none", "sensor", "network", "joint", "binary", "timestamp")
-    cases = ((5000, None, 5000, 5000, "noisy"), (None, 3000, None, 3000, "noisy"),
-             (None, None, None, None, "noisy"), (0, 3000, None, None, "noisy"),
+    # (setting, the run's own, the public rows' dt, the run's rows' dt, room): None is the
+    # default, auto for the public checkpoint and the baselines, a run's own for its rows
+    cases = ((5000, None, 5000, 5000, "noisy"), (None, 3000, 5000, 3000, "noisy"),
+             (None, None, 5000, None, "noisy"), (None, 3000, None, 3000, "quiet"),
+             (0, 3000, None, None, "noisy"),
              ("auto", 3000, 5000, 5000, "noisy"), ("auto", 3000, None, None, "quiet"))
     for denoise, run_denoise, expect_public, expect_run, name in cases:
         scene = scenes[name]
@@ -309,8 +304,10 @@ def test_the_denoise_setting_reaches_every_event_row(tmp_path: Path) -> None:
             got = ei.spec.denoise_us if ei.spec is not None else None
             assert got == want, (m, denoise, name)
             assert ei.spec is None or ("denoise" in ei.spec.to_manifest()) == (want is not None)
-        choice = r.denoise_choice(scene)
-        assert (choice is not None) == (denoise == "auto")
+        choice = r.denoise_choice(scene, "none")
+        assert (choice is not None) == (denoise in ("auto", None))
         if choice is not None:
             assert choice["chosen_us"] == expect_public and choice["removed_hz_per_pixel"] > 0
+        assert r.denoise_choice(scene, "intensity") is None
+        assert (r.denoise_choice(scene, "network") is not None) == (denoise == "auto")
     assert "denoise" not in BlockSpec().to_manifest()  # the old rows' cache keys are unchanged

@@ -70,8 +70,9 @@ DenoiseOpt = Annotated[str | None, typer.Option(
     help="Background-activity filter on the events first: keep an event only if a neighbour "
          "fired within this many ms before it; auto: 5 ms where the room's events are noisy (it "
          "removes >= 3.5 Hz/pixel in their first 3 s), else off; off: none, even where a run "
-         "was trained with one (default: the model's own, off for a checkpoint; "
-         "docs/localization.md).")]
+         "was trained with one. Default: a run's own; auto for a checkpoint where a scene "
+         "decides it (map, eval), off in retrain and a checkpoint's export "
+         "(docs/localization.md).")]
 
 
 @app.callback()

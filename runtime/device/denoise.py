@@ -49,6 +49,10 @@ from runtime.errors import EvtoolError
 from runtime.io import EVENT_DTYPE
 
 AUTO = "auto"  # the setting that decides per recording (:func:`resolve_denoise`)
+# what a network without block settings of its own (a checkpoint: the public base) gets when no
+# setting is given (issue 46: auto met the held-out goals, docs/localization.md); a retrain run
+# keeps the filter it was trained with
+DEFAULT_DENOISE = AUTO
 AUTO_DT_US = 5_000  # the dt ``auto`` measures with and turns on
 AUTO_MIN_REMOVED_HZ = 3.5  # removed events per pixel and second at which ``auto`` filters
 AUTO_SECONDS = 3.0  # of the recording's start that ``auto`` measures

@@ -27,7 +27,7 @@ import torch
 
 from runtime.choices import ProtectionMode
 from runtime.device.blocks import BlockSpec, BlockStep
-from runtime.device.denoise import resolve_denoise
+from runtime.device.denoise import DEFAULT_DENOISE, resolve_denoise
 from runtime.device.sensor_filter import default_filter
 from runtime.errors import EvtoolError
 from runtime.io import open_events
@@ -203,12 +203,24 @@ def make_map(scene: Path, ref: Images, out: str | Path, matcher: str = DEFAULT_M
                      guided=guided, min_inliers=min_inliers, overwrite=overwrite, seed=seed)
 
 
+def effective_denoise(denoise: int | str | None, spec: BlockSpec | None) -> int | str | None:
+    """The setting a network with block settings ``spec`` gets from ``denoise``: None leaves a
+    run's own (None) and gives a checkpoint's (``spec`` None) the default, auto."""
+    if denoise is None and spec is None:
+        return DEFAULT_DENOISE
+    return denoise
+
+
 def denoised_spec(spec: BlockSpec | None, num_bins: int, denoise: int | str | None,
                   recording: str | Path | None = None) -> BlockSpec | None:
-    """``spec`` (None: the defaults for ``num_bins``) with the background-activity filter set
-    by ``denoise``: None keeps ``spec`` as it is (a run keeps the filter it was trained with),
-    0 turns it off, ``"auto"`` decides on ``recording``
-    (:func:`runtime.device.denoise.resolve_denoise`), a positive value is the dt in µs."""
+    """``spec`` (None: a checkpoint's, the defaults for ``num_bins``) with the
+    background-activity filter set by ``denoise``: 0 turns it off, ``"auto"`` decides on
+    ``recording`` (:func:`runtime.device.denoise.resolve_denoise`), a positive value is the dt
+    in µs; None keeps a run's ``spec`` as it is (a run keeps the filter it was trained with) and
+    gives a checkpoint :data:`~runtime.device.denoise.DEFAULT_DENOISE` (auto) on ``recording``."""
+    if denoise is None and recording is None:  # nothing to decide the default on: as it is
+        return spec
+    denoise = effective_denoise(denoise, spec)
     if denoise is None:
         return spec
     dt = resolve_denoise(denoise, recording)

@@ -35,8 +35,10 @@ table with one more row) recomputes only what is new.
 ``denoise`` (``--denoise-ms``) sends every event row's events (the baselines' too) through the
 background-activity filter first (:mod:`runtime.device.denoise`): a dt in µs, 0 for off, or
 ``"auto"``, decided per scene on its events (:func:`runtime.device.denoise.resolve_denoise`; each
-scene's measure and choice go into the report's ``per_scene``); without it (None) each network
-keeps its own block settings (a run trained with the filter keeps it).
+scene's measure and choice go into the report's ``per_scene``); without it (None) a run keeps
+its own block settings (a run trained with the filter keeps it) and the public checkpoint and
+the baselines get the default, auto
+(:func:`toolkit.eval.reference_map.effective_denoise`).
 """
 
 from __future__ import annotations
@@ -69,6 +71,7 @@ from toolkit.eval.reference_map import (
     EventImages,
     Images,
     denoised_spec,
+    effective_denoise,
     evenly_spaced,
     frame_images,
     make_map,
@@ -373,9 +376,16 @@ class TableRunner:
     def _spec(self, spec: BlockSpec | None, num_bins: int, scene: Path) -> BlockSpec | None:
         return denoised_spec(spec, num_bins, self.denoise, scene)
 
-    def denoise_choice(self, scene: Path) -> dict[str, Any] | None:
-        """What ``auto`` measured on ``scene`` and chose (None for any other setting)."""
-        return background_of(scene).to_dict() if self.denoise == AUTO else None
+    def denoise_choice(self, scene: Path, method: str) -> dict[str, Any] | None:
+        """What ``auto`` measured on ``scene`` and chose for ``method``'s events (None where the
+        row's setting is not auto: the intensity camera, a run keeping its own, a dt, off)."""
+        m = METHODS.get(method, Method(method, method, "representation"))
+        if m.source == "frames":
+            return None
+        net = self.private.get(Path(scene).resolve()) if m.source == "private" else self.public
+        own = net.spec if net is not None and m.source != "representation" else None
+        auto = effective_denoise(self.denoise, own) == AUTO
+        return background_of(scene).to_dict() if auto else None
 
     def _event_images(self, method: str, scene: Path) -> tuple[EventImages, str]:
         m = METHODS.get(method, Method(method, method, "representation"))
@@ -462,7 +472,7 @@ class TableRunner:
         """``method`` on ``scene``: per map draw, the per-query rows and the map's summary
         (each cached)."""
         ref, qry, ref_key, qry_key = self.images(scene, method)
-        choice = self.denoise_choice(scene) if method != "intensity" else None
+        choice = self.denoise_choice(scene, method)
         return {"scene": str(scene), "method": method, **({"denoise": choice} if choice else {}),
                 "draws": [self._draw_result(scene, method, ref, qry, ref_key, qry_key, d)
                           for d in range(self.map_draws)]}
@@ -595,12 +605,14 @@ def to_markdown(report: dict[str, Any]) -> str:
     tm = report["timings"]
     settings = report.get("settings", {})
     dn = settings.get("denoise", settings.get("denoise_us"))  # denoise_us: reports before auto
-    if dn == AUTO:
-        chosen = {Path(r["scene"]).name: r["denoise"] for r in report["per_scene"] if r.get("denoise")}
+    chosen = {Path(r["scene"]).name: r["denoise"] for r in report["per_scene"] if r.get("denoise")}
+    if chosen:  # auto, given or the default for the public network and the baselines
         on = sorted(k for k, v in chosen.items() if v["chosen_us"] is not None)
         rates = ", ".join(f"{k} {v['removed_hz_per_pixel']:.1f}" for k, v in sorted(chosen.items()))
-        out += ["", f"event rows with the background-activity filter where `auto` chose it (removed "
-                f"Hz/pixel >= {AUTO_MIN_REMOVED_HZ}: on in {', '.join(on) or 'no scene'}; "
+        how = ("" if dn == AUTO
+               else " (the default for the public network and the baselines; a run keeps its own)")
+        out += ["", f"event rows with the background-activity filter where `auto` chose it{how} "
+                f"(removed Hz/pixel >= {AUTO_MIN_REMOVED_HZ}: on in {', '.join(on) or 'no scene'}; "
                 f"measured: {rates})"]
     elif dn:
         out += ["", f"event rows after the background-activity filter (dt {dn / 1000:g} ms)"]

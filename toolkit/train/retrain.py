@@ -194,7 +194,7 @@ def retrain_config(preset: str, **overrides: Any) -> RetrainConfig:
     if cfg.stride is not None and cfg.stride < 1:
         raise EvtoolError("the sequence stride must be >= 1 window")
     if cfg.denoise_us != AUTO:
-        cfg = dataclasses.replace(cfg, denoise_us=resolve_denoise(cfg.denoise_us))
+        resolve_denoise(cfg.denoise_us)  # a bad dt fails here; retrain() resolves it (0: off)
     return cfg
 
 
@@ -544,8 +544,14 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
     if cfg.denoise_us == AUTO:  # decided once, on the room's events; a resumed run keeps it
         denoise_auto = background_of(scene).to_dict()
         cfg = dataclasses.replace(cfg, denoise_us=denoise_auto["chosen_us"])
-    dn = resolve_denoise(cfg.denoise_us)  # 0: off (None), as config.yaml records it
+    given = cfg.denoise_us
+    dn = resolve_denoise(given)  # 0: off (None), as config.yaml records it
     cfg = dataclasses.replace(cfg, denoise_us=dn)
+    if given is None and denoise_auto is None and not resume:  # not given (0: an explicit off)
+        bg = background_of(scene)
+        if bg.auto_dt_us() is not None:  # the filter's effect on a private run is not measured
+            logger.warning("%s: %s; this run trains without it (pass --denoise-ms auto to filter "
+                           "the room's events, as the base's rows do by default)", scene, bg.describe())
     public, base_meta = load_checkpoint(base, allow_unsafe=allow_unsafe)
     for p in public.parameters():
         p.requires_grad_(False)
