@@ -301,7 +301,7 @@ class Room:
         o = self._origins[keep] @ r_cw.T + t_cw  # quad origins in the camera frame [Q, 3]
         u = self._u[keep] @ r_cw.T
         v = self._v[keep] @ r_cw.T
-        best, depth, sb, tb = _nearest_hits(np.ascontiguousarray(rays, np.float64), o, u, v)
+        best, depth, sb, tb = _nearest_hits(rays, o, u, v)  # float32 rays: promoted exactly
         off = self._offsets[keep][best]
         mapx = (off[:, 0] + sb * off[:, 2]).astype(np.float32).reshape(height, width)
         mapy = (off[:, 1] + tb * off[:, 3]).astype(np.float32).reshape(height, width)
