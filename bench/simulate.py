@@ -20,7 +20,7 @@ from _timing import cpu
 from toolkit.reference import ray_quad_hits_dense
 from toolkit.simulator import preset_config, simulate, write_scene
 from toolkit.simulator.esim import EventSensor
-from toolkit.simulator.scene import Room, _nearest_hits, pixel_rays
+from toolkit.simulator.scene import Room, _nearest_hits, pixel_rays, ray_bounds
 from toolkit.simulator.trajectory import Trajectory, TrajectorySpec
 
 
@@ -48,7 +48,7 @@ def main() -> None:
         img, _ = room.render(r_cw, t_cw, k, cfg.width, cfg.height, rays)
         tr += time.perf_counter() - t1
         imgs.append(img)
-        keep = room._visible(r_cw, t_cw, k, cfg.width, cfg.height)
+        keep = room._visible(r_cw, t_cw, ray_bounds(rays, k))
         o, u, v = room._origins[keep] @ r_cw.T + t_cw, room._u[keep] @ r_cw.T, room._v[keep] @ r_cw.T
         t1 = time.perf_counter()
         _nearest_hits(rays64, o, u, v)

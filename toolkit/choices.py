@@ -13,6 +13,7 @@ class SimPreset(str, Enum):
     HDR = "hdr"
     PEOPLE = "people"
     PEOPLE_REAL = "people-real"
+    BOARD = "board"
 
 
 class ModelPreset(str, Enum):

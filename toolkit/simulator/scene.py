@@ -126,11 +126,43 @@ def _put_marker(q: Quad, s: float, t: float, radius_m: float = 0.05) -> Marker:
     return Marker(q.point(s, t), q.name)
 
 
+BOARD_TEXELS_PER_SQUARE = 40
+
+
+def checkerboard_quad(center: np.ndarray, right: np.ndarray, down: np.ndarray,
+                      corners: tuple[int, int], square_m: float) -> Quad:
+    """A printed checkerboard of ``corners`` = (columns, rows) inner corners, squares of
+    ``square_m``, on a white margin of one square, centred at ``center`` with its columns along
+    ``right`` and rows along ``down`` (unit vectors). Its inner corners in the world are
+    :func:`board_corners`. Black 0.05, white 0.95 (printed paper)."""
+    cols, rows = corners
+    nx, ny = cols + 3, rows + 3  # squares across, margin included
+    px = BOARD_TEXELS_PER_SQUARE
+    tex = np.full((ny * px, nx * px), 0.95, np.float32)
+    for j in range(rows + 1):
+        for i in range(cols + 1):
+            if (i + j) % 2 == 0:
+                tex[(j + 1) * px:(j + 2) * px, (i + 1) * px:(i + 2) * px] = 0.05
+    u, v = right * nx * square_m, down * ny * square_m
+    return Quad(center - u / 2 - v / 2, u, v, tex, "board")
+
+
+def board_corners(quad: Quad, corners: tuple[int, int]) -> np.ndarray:
+    """The inner corners of :func:`checkerboard_quad`'s board in the world, [rows·cols, 3], row
+    by row (OpenCV's order for a board seen upright)."""
+    cols, rows = corners
+    nx, ny = cols + 3, rows + 3
+    s = (np.arange(cols) + 2) / nx
+    t = (np.arange(rows) + 2) / ny
+    ss, tt = np.meshgrid(s, t)
+    return quad.origin + ss.reshape(-1, 1) * quad.u + tt.reshape(-1, 1) * quad.v
+
+
 class Room:
     """Walls, floor, ceiling, boxes and posters with procedural textures."""
 
     def __init__(self, size: tuple[float, float, float] = (6.0, 5.0, 3.0), seed: int = 0,
-                 num_boxes: int = 3, num_posters: int = 4) -> None:
+                 num_boxes: int = 3, num_posters: int = 4, extra: tuple[Quad, ...] = ()) -> None:
         rng = np.random.default_rng(seed)
         X, Y, Z = size
         self.size = size
@@ -170,7 +202,7 @@ class Room:
         # fiducial markers on the walls (known 3D points for tests)
         self.markers = [_put_marker(w, s, t) for w, (s, t) in
                         zip(walls, [(0.8, 0.2), (0.85, 0.25), (0.75, 0.3), (0.9, 0.2)], strict=True)]
-        self.quads = q
+        self.quads = q + list(extra)  # ``extra``: a checkerboard, say (after the seeded draws)
         self.lux: list[np.ndarray] = []  # per-quad illuminance maps once a lamp lights the room
         self._build_atlas()
 
@@ -273,9 +305,10 @@ class Room:
         self._u = np.stack([qd.u for qd in self.quads])
         self._v = np.stack([qd.v for qd in self.quads])
 
-    def _visible(self, r_cw: np.ndarray, t_cw: np.ndarray, k: np.ndarray, width: int,
-                 height: int) -> np.ndarray:
-        """Indices of quads that may cover a pixel (conservative frustum test on corners)."""
+    def _visible(self, r_cw: np.ndarray, t_cw: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+        """Indices of quads that may cover a pixel: a conservative frustum test on their corners
+        against ``bounds`` (x min, x max, y min, y max of the rays at z = 1, a pixel's margin
+        beyond the outermost centres: :func:`ray_bounds`)."""
         corners = np.stack([self._origins, self._origins + self._u, self._origins + self._v,
                             self._origins + self._u + self._v], 1)  # [Q, 4, 3]
         xc = corners @ r_cw.T + t_cw
@@ -284,20 +317,21 @@ class Room:
         keep = in_front.any(1)
         all_front = in_front.all(1)
         with np.errstate(divide="ignore", invalid="ignore"):
-            px = k[0, 0] * xc[..., 0] / z + k[0, 2]
-            py = k[1, 1] * xc[..., 1] / z + k[1, 2]
-        outside = ((px < -1).all(1) | (px > width).all(1) | (py < -1).all(1)
-                   | (py > height).all(1))
+            x, y = xc[..., 0] / z, xc[..., 1] / z
+        outside = ((x < bounds[0]).all(1) | (x > bounds[1]).all(1) | (y < bounds[2]).all(1)
+                   | (y > bounds[3]).all(1))
         keep &= ~(all_front & outside)
         return np.flatnonzero(keep)
 
     def render(self, r_cw: np.ndarray, t_cw: np.ndarray, k: np.ndarray, width: int, height: int,
                rays: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Radiance image [H, W] float32 (albedo in [0, 1] unless :meth:`light` lit the room)
-        and depth [H, W] for ``cam_from_world``."""
+        and depth [H, W] for ``cam_from_world``. ``rays`` [3, H·W] (z = 1, row-major): the
+        pixels' rays, default the pinhole ``k``'s (:func:`pixel_rays`); a lens's distorted rays
+        (:func:`runtime.calibration.distorted_rays`) render its distorted image."""
         if rays is None:
             rays = pixel_rays(k, width, height)
-        keep = self._visible(r_cw, t_cw, k, width, height)
+        keep = self._visible(r_cw, t_cw, ray_bounds(rays, k))
         o = self._origins[keep] @ r_cw.T + t_cw  # quad origins in the camera frame [Q, 3]
         u = self._u[keep] @ r_cw.T
         v = self._v[keep] @ r_cw.T
@@ -360,3 +394,11 @@ def pixel_rays(k: np.ndarray, width: int, height: int) -> np.ndarray:
     u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
     pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
     return (np.linalg.inv(k) @ pix).astype(np.float32)
+
+
+def ray_bounds(rays: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """The rays' extent at z = 1 (x min, x max, y min, y max), widened by one pixel of ``k``
+    each side: the view the frustum test of :meth:`Room.render` keeps quads in."""
+    mx, my = 1.0 / k[0, 0], 1.0 / k[1, 1]
+    return np.array([rays[0].min() - mx, rays[0].max() + mx, rays[1].min() - my,
+                     rays[1].max() + my])

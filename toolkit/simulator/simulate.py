@@ -8,7 +8,7 @@ preset's gain and noise. ``write_scene`` writes::
     events.txt       t x y p (seconds, polarity 0/1: ECD)    events.npz  the same, for speed
     images.txt       t images/frame_XXXXXXXX.png             images/     8-bit frames
     groundtruth.txt  t px py pz qx qy qz qw (world_from_cam, at the render rate)
-    calib.txt        fx fy cx cy k1 k2 p1 p2 k3 (OpenCV pixel centres, no distortion)
+    calib.txt        fx fy cx cy k1 k2 p1 p2 k3 (OpenCV pixel centres; the lens's distortion)
     scene.yaml       every setting, the seed, the sensor size and the fiducial markers
     masks.txt, masks/  (people preset) face masks of each frame
 
@@ -25,6 +25,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from runtime.calibration import Calibration, distorted_rays
 from runtime.errors import EvtoolError
 from runtime.geometry import intrinsics_matrix, rotmat_to_quat
 from runtime.io import Recording, write_events
@@ -34,8 +35,8 @@ from runtime.progress import progress
 from toolkit.config import from_preset
 from toolkit.simulator.esim import EventSensor, SensorModel
 from toolkit.simulator.people import FACE_SETS, draw_faces, load_face_set, make_people
-from toolkit.simulator.scene import Room, pixel_rays
-from toolkit.simulator.trajectory import Trajectory, TrajectorySpec
+from toolkit.simulator.scene import Quad, Room, checkerboard_quad, pixel_rays
+from toolkit.simulator.trajectory import BoardSweep, BoardSweepSpec, Trajectory, TrajectorySpec
 
 FORMAT_VERSION = 1
 
@@ -72,6 +73,15 @@ class SimConfig:
     face_set: str = "drawn"
     room_size: tuple[float, float, float] = (6.0, 5.0, 3.0)
     sensor: SensorModel = field(default_factory=SensorModel)
+    # a lens: OpenCV's k1 k2 p1 p2 k3 (the renders go through its distorted rays) and the
+    # principal point's offset from the sensor's centre, px
+    distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    principal_offset: tuple[float, float] = (0.0, 0.0)
+    # > (0, 0): a checkerboard of this many inner corners (columns, rows) on the north wall and
+    # a camera waved before it (trajectory.BoardSweep) instead of the room's sweep
+    board: tuple[int, int] = (0, 0)
+    board_square_m: float = 0.045
+    supersample: int = 1  # render at this many times the resolution and average (anti-aliasing)
 
     @property
     def focal(self) -> float:
@@ -79,7 +89,15 @@ class SimConfig:
 
     @property
     def intrinsics(self) -> np.ndarray:
-        return intrinsics_matrix(self.focal, self.focal, (self.width - 1) / 2, (self.height - 1) / 2)
+        return intrinsics_matrix(self.focal, self.focal, (self.width - 1) / 2 + self.principal_offset[0],
+                                 (self.height - 1) / 2 + self.principal_offset[1])
+
+    @property
+    def calibration(self) -> Calibration:
+        """The simulated camera's true intrinsics and distortion."""
+        k = self.intrinsics
+        return Calibration(self.width, self.height, k[0, 0], k[1, 1], k[0, 2], k[1, 2],
+                           tuple(float(v) for v in self.distortion))  # type: ignore[arg-type]
 
 
 # The event sensor of the low-light presets (docs/simulator.md "The event camera's own
@@ -107,6 +125,11 @@ PRESETS: dict[str, SimConfig] = {
     # DVS with a 120 dB DVS's log floor (0.1 lux of the 300: docs/simulator.md)
     "hdr": SimConfig(preset="hdr", lamp_flux_lm=800.0, aps_model="photon",
                      sensor=dataclasses.replace(LOW_LIGHT_DVS, log_eps=3e-4)),
+    # a calibration recording: a 9x6 checkerboard (4.5 cm squares) waved before a camera whose
+    # lens has barrel distortion and an off-centre principal point (what `evtool calibrate`
+    # must recover: calib.txt holds the truth); rendered at 2x and averaged, as a lens does
+    "board": SimConfig(preset="board", duration_s=20.0, board=(9, 6), supersample=2,
+                       distortion=(-0.2, 0.05, 0.0008, -0.0005, 0.0), principal_offset=(3.0, -2.0)),
 }
 
 
@@ -123,6 +146,12 @@ def preset_config(name: str, **overrides: Any) -> SimConfig:
     if c.face_set not in FACE_SETS and not Path(c.face_set).is_dir():
         raise EvtoolError(f"face set {c.face_set!r}: expected {', '.join(FACE_SETS)} or a folder of "
                           "face images")
+    if len(c.board) != 2 or min(c.board) < 0 or (max(c.board) > 0 and min(c.board) < 2):
+        raise EvtoolError(f"board: columns x rows of inner corners, each >= 2, got {c.board}")
+    if c.supersample < 1 or c.board_square_m <= 0:
+        raise EvtoolError("supersample must be >= 1 and the board's squares positive")
+    if c.supersample > 1 and c.faces:
+        raise EvtoolError("faces are drawn at the sensor's resolution: supersample 1 with faces")
     if not 0 < c.illumination <= 1:
         raise EvtoolError(f"illumination must be in (0, 1] of full light, got {c.illumination:g}")
     return c
@@ -148,15 +177,23 @@ def simulate(config: SimConfig, *, show_progress: bool | None = None) -> SimResu
     """Run the simulator in memory."""
     c = config
     rng = np.random.default_rng(c.seed)
-    room = Room(c.room_size, seed=c.seed)
+    board = _board(c)
+    room = Room(c.room_size, seed=c.seed, extra=() if board is None else (board[0],))
     metered = c.lamp_flux_lm > 0  # the APS meters each frame (uneven light)
     if metered:
         room.light(room.place_lamp(np.random.default_rng(c.seed + 3), c.lamp_flux_lm,
                                    c.lamp_half_angle_deg), c.full_light_lux)
         albedo = room.mean_albedo()
-    traj = Trajectory(c.room_size, TrajectorySpec(speed=c.speed), c.seed)
+    traj: Trajectory | BoardSweep = (Trajectory(c.room_size, TrajectorySpec(speed=c.speed), c.seed)
+                                     if board is None else board[1])
     k = c.intrinsics
-    rays = pixel_rays(k, c.width, c.height)
+    ss = c.supersample
+    # the renderer's camera: the sensor's, or ``ss`` times finer (pixel centres kept aligned)
+    k_r = k if ss == 1 else intrinsics_matrix(ss * k[0, 0], ss * k[1, 1], ss * k[0, 2] + (ss - 1) / 2,
+                                              ss * k[1, 2] + (ss - 1) / 2)
+    w_r, h_r = ss * c.width, ss * c.height
+    rays = (pixel_rays(k_r, w_r, h_r) if not any(c.distortion) else distorted_rays(Calibration(
+        w_r, h_r, k_r[0, 0], k_r[1, 1], k_r[0, 2], k_r[1, 2], c.distortion)).astype(np.float32))
     sensor = EventSensor(c.width, c.height, c.sensor, np.random.default_rng(c.seed + 1))
     faces = make_people(c.faces, traj.world_from_cam, c.duration_s, c.room_size,
                         np.random.default_rng(c.seed + 2))
@@ -188,7 +225,9 @@ def simulate(config: SimConfig, *, show_progress: bool | None = None) -> SimResu
             positions[i], rots[i] = center, r_wc
             r_cw = r_wc.T
             t_cw = -r_cw @ center
-            img, depth = room.render(r_cw, t_cw, k, c.width, c.height, rays)
+            img, depth = room.render(r_cw, t_cw, k_r, w_r, h_r, rays)
+            if ss > 1:
+                img = cv2.resize(img, (c.width, c.height), interpolation=cv2.INTER_AREA)
             mask = None
             if faces:
                 img, mask = draw_faces(img, faces, t, r_cw, t_cw, k, depth, photos)
@@ -223,6 +262,18 @@ def simulate(config: SimConfig, *, show_progress: bool | None = None) -> SimResu
         pose_times_us=np.rint(render_t * 1e6).astype(np.int64),
         positions=positions, quats=rotmat_to_quat(rots),
         markers=np.stack([m.position for m in room.markers]))
+
+
+def _board(c: SimConfig) -> tuple[Quad, BoardSweep] | None:
+    """The checkerboard on the north wall (2 cm before it, its centre 1.5 m up) and the camera
+    waved before it, when ``c.board`` asks for one."""
+    if not max(c.board):
+        return None
+    x, y, _ = c.room_size
+    center = np.array([x / 2, y - 0.02, 1.5])
+    right, down, normal = np.array([1.0, 0, 0]), np.array([0, 0, -1.0]), np.array([0, -1.0, 0])
+    quad = checkerboard_quad(center, right, down, c.board, c.board_square_m)
+    return quad, BoardSweep(center, right, down, normal, BoardSweepSpec(), c.seed)
 
 
 def aps_exposure(c: SimConfig, light: float | None = None) -> tuple[float, float]:
@@ -286,7 +337,8 @@ def write_scene(result: SimResult, out_dir: str | Path, *, txt: bool = True, npz
     gt = np.column_stack([result.pose_times_us / 1e6, result.positions, result.quats])
     np.savetxt(out / "groundtruth.txt", gt, fmt="%.6f " + " ".join(["%.9f"] * 7))
     k = c.intrinsics
-    (out / "calib.txt").write_text(f"{k[0, 0]:.6f} {k[1, 1]:.6f} {k[0, 2]:.6f} {k[1, 2]:.6f} 0 0 0 0 0\n")
+    dist = " ".join(f"{v:.6f}" for v in c.distortion)
+    (out / "calib.txt").write_text(f"{k[0, 0]:.6f} {k[1, 1]:.6f} {k[0, 2]:.6f} {k[1, 2]:.6f} {dist}\n")
     import yaml
 
     meta = {

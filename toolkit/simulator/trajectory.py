@@ -59,3 +59,56 @@ class Trajectory:
     def cam_from_world(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         r_wc, c = self.world_from_cam(t_s)
         return invert_pose(r_wc, c)
+
+
+@dataclass(frozen=True)
+class BoardSweepSpec:
+    """A camera waved before a checkerboard, as one records a calibration: the viewing
+    direction swings within ``yaw_deg`` / ``pitch_deg`` of the board's normal, the distance
+    between ``near`` and ``far``, the gaze wanders over the board (so it lands in every part of
+    the image, where the distortion is) and the camera rolls; each a sum of two sines of
+    incommensurate frequencies (~0.1-0.2 Hz: a hand-held sweep, ~30°/s at most)."""
+
+    yaw_deg: float = 40.0
+    pitch_deg: float = 30.0
+    roll_deg: float = 30.0
+    near: float = 0.5
+    far: float = 0.95
+    gaze_m: tuple[float, float] = (0.22, 0.15)  # how far the gaze wanders across / up the board
+
+
+class BoardSweep:
+    """``world_from_cam`` of a :class:`BoardSweepSpec` around a board centred at ``center``
+    with unit vectors ``right``, ``down`` in its plane and ``normal`` towards the camera."""
+
+    def __init__(self, center: np.ndarray, right: np.ndarray, down: np.ndarray,
+                 normal: np.ndarray, spec: BoardSweepSpec, seed: int) -> None:
+        rng = np.random.default_rng(seed + 7919)
+        self.center, self.right, self.down, self.normal = center, right, down, normal
+        self.spec = spec
+        self.phase = rng.uniform(0, 2 * np.pi, 12)
+        self.freq = 2 * np.pi * np.array([0.11, 0.053, 0.13, 0.071, 0.089, 0.041, 0.17, 0.067,
+                                          0.19, 0.097, 0.083, 0.059])
+
+    def _wave(self, t_s: float, i: int) -> float:
+        """A smooth value in [-1, 1]: two sines, the second slower and weaker."""
+        f, ph = self.freq, self.phase
+        return float(0.7 * np.sin(f[i] * t_s + ph[i]) + 0.3 * np.sin(f[i + 1] * t_s + ph[i + 1]))
+
+    def world_from_cam(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        sp = self.spec
+        yaw = np.radians(sp.yaw_deg) * self._wave(t_s, 0)
+        pitch = np.radians(sp.pitch_deg) * self._wave(t_s, 2)
+        dist = sp.near + (sp.far - sp.near) * (0.5 + 0.5 * self._wave(t_s, 4))
+        up = -self.down
+        view = (np.cos(pitch) * (np.cos(yaw) * self.normal + np.sin(yaw) * self.right)
+                + np.sin(pitch) * up)
+        gaze = self.center + (sp.gaze_m[0] * self._wave(t_s, 6) * self.right
+                              + sp.gaze_m[1] * self._wave(t_s, 8) * self.down)
+        c = self.center + dist * view
+        roll = np.radians(sp.roll_deg) * self._wave(t_s, 10)
+        return look_at(c, gaze, up=np.array([0.0, 0.0, 1.0]), roll=roll), c
+
+    def cam_from_world(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        r_wc, c = self.world_from_cam(t_s)
+        return invert_pose(r_wc, c)
