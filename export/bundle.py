@@ -61,6 +61,9 @@ class ExportSettings:
     fold_decoders: bool = True  # the rear's upsample-conv decoders as one conv (models/fold.py)
     middle_precision: str = "fp32"  # int8: the middle in QDQ int8 (export/quantize.py)
     query_unroll: int = QUERY_UNROLL  # windows per localization query block
+    # the camera's intrinsics and distortion (runtime.calibration.Calibration.to_dict()): the
+    # device undistorts its images to the pinhole camera the map was built with
+    camera: dict[str, Any] | None = None
 
 
 def _wire_io(middle: ExportedPart, dims: Callable[[TensorSpec], list[int]]) -> list[str]:
@@ -283,6 +286,7 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
     write_manifest(device_dir, {"kind": "device", **common, "source": source, "files": device_files,
                                 "watermark": watermark is not None,
                                 "query": {"unroll": settings.query_unroll},
+                                **({"camera": settings.camera} if settings.camera else {}),
                                 "tensors": {p: tensors[p] for p in ("front", "rear")},
                                 "wire": {"up": tensors["front"]["outputs"][0],
                                          "down": tensors["middle"]["outputs"][0]},
@@ -346,14 +350,16 @@ def export_source(source: str | Path, device_dir: str | Path, server_dir: str | 
                   scene_id: str | None = None, overwrite: bool = False,
                   allow_unsafe: bool = False, triton_sequences: int | None = None,
                   denoise: int | str | None = None, middle_precision: str | None = None,
-                  calibration_events: str | Path | None = None) -> tuple[Path, Path, bool]:
+                  calibration_events: str | Path | None = None,
+                  camera: str | Path | None = None) -> tuple[Path, Path, bool]:
     """``evtool export``: a checkpoint or a retrain run -> device and server bundles.
 
     A run exports at its own sensor size, split, block settings and with its watermark; a
     checkpoint at the sensor size it records (else DAVIS240C's 240x180) and the paper's
     split. Options given here override; a size that contradicts the run's watermark is refused.
     ``middle_precision`` ``int8`` quantizes the server's middle, calibrated on blocks of
-    ``calibration_events`` (a recording of the room, cut as the device cuts it). ``denoise``:
+    ``calibration_events`` (a recording of the room, cut as the device cuts it). ``camera``:
+    a calibration file (``evtool calibrate``) the device undistorts its images with. ``denoise``:
     the device's background-activity filter dt in µs, 0 for none (None: the run's own).
     Returns the two directories and whether a watermark went into the device bundle."""
     from toolkit.models.checkpoint import load_checkpoint, load_run, load_run_config, load_run_watermark
@@ -384,11 +390,18 @@ def export_source(source: str | Path, device_dir: str | Path, server_dir: str | 
     if watermark is not None and watermark.shape[1:] != (h, w):
         raise EvtoolError(f"{source} was trained at {watermark.shape[2]}x{watermark.shape[1]}; its "
                           f"watermark cannot serve a {w}x{h} sensor (leave --size out)")
+    cam = None
+    if camera is not None:
+        from runtime.calibration import load_calibration
+
+        calib = load_calibration(camera, w, h)
+        calib.check_size(w, h, "the bundle (--size)")
+        cam = {k: v for k, v in calib.to_dict().items() if k != "info"}
     settings = ExportSettings(width=w, height=h, split=(int(k_j[0]), int(k_j[1])),
                               codec=codec or WireCodec.FP16.value, blocks=blocks,
                               scene_id=scene_id or "scene",
                               triton_sequences=triton_sequences or DEFAULT_MAX_SEQUENCES,
-                              middle_precision=middle_precision or "fp32")
+                              middle_precision=middle_precision or "fp32", camera=cam)
     blocks_for_int8 = None
     if settings.middle_precision == "int8":
         if calibration_events is None:

@@ -66,21 +66,33 @@ def prepare_output_dir(path: str | Path, marker: str, *, overwrite: bool = False
     return path
 
 
+def refuse_inputs_inside(out: str | Path, inputs: list[str | Path], what: str = "output") -> None:
+    """Refuse an output directory that is, or holds, one of the command's ``inputs`` (replacing
+    it would delete them)."""
+    o = Path(out).resolve()
+    for i in inputs:
+        p = Path(i).resolve()
+        if p == o or o in p.parents:
+            raise EvtoolError(f"{out}: holds the input {i}; choose another {what} path")
+
+
 @contextmanager
-def replace_on_success(path: str | Path, marker: str, *, what: str = "output") -> Iterator[Path]:
+def replace_on_success(path: str | Path, marker: str, *, what: str = "output",
+                       overwrite: bool = False) -> Iterator[Path]:
     """Yield an empty temporary directory next to ``path``; when the block succeeds it takes
     ``path``'s place (an old output of ours is replaced whole), when it fails it is removed
     and ``path`` is left exactly as it was. Refuses, before any work, a ``path`` that is a
-    file or a non-empty directory without ``marker``."""
+    file or a non-empty directory without ``marker`` (unless ``overwrite``: the user said so)."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise EvtoolError(f"{path}: exists and is not a directory; choose another {what} path")
-    if path.is_dir() and any(path.iterdir()) and not (path / marker).exists():
+    if path.is_dir() and any(path.iterdir()) and not (path / marker).exists() and not overwrite:
         raise EvtoolError(f"{path}: not empty and not an evtool {what} (no {marker}); choose "
-                          "another path")
+                          "another path or pass --overwrite")
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(path)  # a killed earlier run's, named by its process id
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.", dir=path.parent))
+    os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp's 0700 would outlive the swap: a plain mkdir's mode
     try:
         yield tmp
     except BaseException:
@@ -93,6 +105,12 @@ def replace_on_success(path: str | Path, marker: str, *, what: str = "output") -
     os.replace(tmp, path)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def check_output_file(path: str | Path, *, overwrite: bool = False, what: str = "output") -> Path:

@@ -183,3 +183,15 @@ def test_a_failed_overwrite_leaves_the_old_file(tmp_path: Path, monkeypatch: pyt
     monkeypatch.undo()
     n, _ = pipeline.write_voxels(ev, out, width=32, height=24, overwrite=True)
     assert n > 0 and np.load(out).shape[0] == n
+
+
+def test_a_replaced_output_gets_a_plain_directory_mode(tmp_path: Path) -> None:
+    from runtime.outputs import replace_on_success
+
+    old = os.umask(0o022)
+    try:
+        with replace_on_success(tmp_path / "out", "images.txt") as tmp:
+            (tmp / "images.txt").write_text("")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "out").stat().st_mode & 0o777 == 0o755

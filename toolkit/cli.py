@@ -350,6 +350,9 @@ def export_cmd(
     calibration: Annotated[Path | None, typer.Option(
         "--calibration", help="Event file or scene of the room, for the int8 middle's ranges.")
                            ] = None,
+    calib: Annotated[Path | None, typer.Option(
+        "--calib", help="The camera's calibration (`evtool calibrate`): the device undistorts its "
+                        "images to the pinhole camera a --calib map was built with.")] = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load", help="Allow full unpickling.")] = False,
 ) -> None:
     """Write the device bundle (front/rear ONNX + watermark) and the server bundle (middle ONNX +
@@ -361,7 +364,7 @@ def export_cmd(
         split=_parse_split(split) if split else None, size=_parse_size(size) if size else None,
         unroll=unroll, scene_id=scene_id, overwrite=overwrite, allow_unsafe=unsafe_load,
         triton_sequences=triton_sequences, denoise=_denoise(denoise_ms),
-        middle_precision=middle_precision.value, calibration_events=calibration)
+        middle_precision=middle_precision.value, calibration_events=calibration, camera=calib)
     typer.echo(f"device bundle: {dev}  (watermark: {'yes' if wm else 'no'})")
     typer.echo(f"server bundle: {srv}")
 
@@ -667,26 +670,106 @@ app.add_typer(eval_app, name="eval")
 
 @app.command("map")
 def map_cmd(
-    scene: Annotated[Path, typer.Argument(help="Scene directory.")],
+    scene: Annotated[Path, typer.Argument(
+        help="A scene directory (events + images.txt, groundtruth.txt, calib.txt), or a recording "
+             "with events only (any format `evtool info` reads, or a folder holding one): then "
+             "give --calib.")],
     out: Annotated[Path, typer.Option("--out", help="Map directory (e.g. SERVER_BUNDLE/map).")],
+    calib: Annotated[Path | None, typer.Option(
+        "--calib", help="Intrinsics and distortion (`evtool calibrate`'s calib.yaml, or a "
+                        "calib.txt): maps a recording from its events alone, with no frames or "
+                        "poses; the references are chosen along the recording by image motion.")
+                     ] = None,
     model: BaseOpt = None,
     mode: Annotated[ProtectionMode, typer.Option(help="Protection mode.")] = ProtectionMode.NONE,
     from_frames: Annotated[bool, typer.Option("--from-frames", help="Map the intensity frames.")] = False,
-    fraction: Annotated[float | None, typer.Option(help="Reference part of the sequence (0.7).")] = None,
+    fraction: Annotated[float | None, typer.Option(
+        help="Reference part of the sequence (a scene: 0.7, the rest are its queries; a recording "
+             "with --calib: 1, all of it).")] = None,
+    refine_intrinsics: Annotated[bool, typer.Option(
+        "--refine-intrinsics", help="Let bundle adjustment refine the focal lengths and principal "
+                                    "point (--calib maps; default: held at the calibration's).")
+                                 ] = False,
+    scale_distance: Annotated[tuple[float, float, float] | None, typer.Option(
+        "--scale-distance", metavar="T_A T_B METRES",
+        help="Metric scale: the camera moved METRES between the instants T_A and T_B (seconds "
+             "from the recording's start). Without it a --calib map's scale is arbitrary.")
+                              ] = None,
     overwrite: Annotated[bool, typer.Option(
         "--overwrite", help="Replace a non-empty directory that is not a map.")] = False,
     denoise_ms: DenoiseOpt = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
 ) -> None:
-    """Build the server's COLMAP map from a scene's reference part."""
+    """Build the server's COLMAP map: from a scene's reference part, or (--calib) from a
+    recording's events alone."""
+    from runtime.io.scene import is_scene_dir
+
+    quiet = logging.getLogger().level > logging.DEBUG  # COLMAP's log into OUT/logs/ unless -v
+    if calib is None and not is_scene_dir(scene):
+        raise EvtoolError(f"{scene}: a recording with no frames or poses; give --calib calib.yaml "
+                          "(`evtool calibrate`, docs/your-camera.md), or a scene directory "
+                          "(images.txt, groundtruth.txt, calib.txt)")
+    if calib is not None:
+        from runtime.calibration import load_calibration
+        from runtime.io import open_events
+        from toolkit.eval.reference_map import map_recording
+
+        if from_frames or mode is not ProtectionMode.NONE:
+            raise EvtoolError("a --calib map is made of the public network's reconstructions: "
+                              "no --from-frames or --mode")
+        src = open_events(scene)
+        res = map_recording(scene, out, load_calibration(calib, src.width, src.height),
+                            model=_shipped_base(model), refine_intrinsics=refine_intrinsics,
+                            scale_distance=scale_distance, overwrite=overwrite,
+                            allow_unsafe=unsafe_load, denoise=_denoise(denoise_ms),
+                            logs_in_map=quiet, **_given(fraction=fraction))
+        typer.echo(f"map {out}: {res.describe()}")
+        return
+    if refine_intrinsics or scale_distance is not None:
+        raise EvtoolError("--refine-intrinsics and --scale-distance go with --calib (a scene's map "
+                          "uses its calib.txt and is aligned to its ground truth)")
     from toolkit.eval.reference_map import map_scene
 
     info = map_scene(scene, out, model=None if from_frames else _shipped_base(model), mode=mode.value,
                      from_frames=from_frames,
                      overwrite=overwrite, allow_unsafe=unsafe_load, denoise=_denoise(denoise_ms),
-                     **_given(fraction=fraction))
+                     logs_in_map=quiet, **_given(fraction=fraction))
     typer.echo(f"map {out}: {info.num_registered} of {info.num_images} reference images registered, "
                f"{info.num_points3D} points")
+
+
+@app.command()
+def calibrate(
+    recording: Annotated[Path, typer.Argument(
+        help="Events of a checkerboard (or ChArUco board) moved before the camera: any format "
+             "`evtool info` reads.")],
+    board: Annotated[str, typer.Option(
+        "--board", metavar="COLSxROWS",
+        help="Checkerboard: inner corners (a 10x7-square board is 9x6); ChArUco: squares.")],
+    square: Annotated[float, typer.Option("--square", help="A square's side in metres.")],
+    out: Annotated[Path, typer.Option("--out", help="Calibration file to write.")] = Path("calib.yaml"),
+    charuco: Annotated[bool, typer.Option(
+        "--charuco", help="The board is a ChArUco board (OpenCV's DICT_4X4_50 markers).")] = False,
+    max_views: Annotated[int, typer.Option("--max-views", min=3, help="Views calibrated on.")] = 40,
+    min_views: Annotated[int, typer.Option(
+        "--min-views", min=3, help="Fewest board views to calibrate on.")] = 8,
+    width: WidthOpt = None,
+    height: HeightOpt = None,
+    overwrite: OverwriteFileOpt = False,
+) -> None:
+    """A frameless event camera's intrinsics and distortion: the board found in reconstructions
+    made by the shipped base, sharp and varied views picked, OpenCV's calibration (prints the
+    reprojection RMS and the views used; writes calib.yaml for --calib)."""
+    from toolkit.calibrate import CalibrateConfig
+    from toolkit.calibrate import calibrate as run
+
+    cfg = CalibrateConfig(board=_parse_size(board, "--board"), square_m=square,
+                          kind="charuco" if charuco else "checkerboard", max_views=max_views,
+                          min_views=min_views)
+    _size(width, height)
+    res = run(recording, out, cfg, width=width, height=height, overwrite=overwrite)
+    typer.echo(f"calibrated from {res.describe()}")
+    typer.echo(f"wrote {out}")
 
 
 @eval_app.command("localize")
@@ -814,8 +897,15 @@ def client_localize(
         rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None,
                             unroll=unroll or query_unroll(dev.manifest, filtered),
                             window_events=window_events)
-        poses = list(localize_stream(rec.iter_file(events, width, height), client,
-                                     query=query.value))
+        from runtime.progress import progress
+
+        poses = []
+        with progress("client localize", unit="blocks") as bar:
+            for row in localize_stream(rec.iter_file(events, width, height), client,
+                                       query=query.value):
+                poses.append(row)
+                bar.advance(1)
+                bar.update(info=f"{sum(p['status'] == 'ok' for p in poses)} localized")
     if not poses:
         raise EvtoolError(rec.too_short(events, width, height))
     write_poses(poses, out)
@@ -1120,15 +1210,16 @@ def audit_network_cmd(
                        f"{m['corr']:.2f}, none {z['mae']:.3f} / {z['corr']:.2f}: {verdict}")
 
 
-def _parse_size(size: str) -> tuple[int, int]:
+def _parse_size(size: str, option: str = "--size") -> tuple[int, int]:
     from runtime.io import MAX_SENSOR_SIDE
 
     try:
         w, h = (int(v) for v in size.lower().split("x"))
     except ValueError:
-        raise EvtoolError(f"--size must look like 240x180, got {size[:40]!r}") from None
+        raise EvtoolError(f"{option} must look like {'240x180' if option == '--size' else '9x6'}, "
+                          f"got {size[:40]!r}") from None
     if not (0 < w <= MAX_SENSOR_SIDE and 0 < h <= MAX_SENSOR_SIDE):
-        raise EvtoolError(f"--size {w}x{h}: each side must be 1..{MAX_SENSOR_SIDE}")
+        raise EvtoolError(f"{option} {w}x{h}: each side must be 1..{MAX_SENSOR_SIDE}")
     return w, h
 
 

@@ -57,11 +57,13 @@ def localize_stream(images: Iterable[BlockImage], client: KServeClient, model: s
             continue
         if query == "lines":
             lines, ldesc = line_query(kp, desc)  # fresh random lines from the OS, per query
-            out, _ = client.infer(model, {"lines": lines, "descriptors": ldesc})
+            out, params = client.infer(model, {"lines": lines, "descriptors": ldesc})
         else:
-            out, _ = client.infer(model, {"keypoints": kp.astype(np.float32), "descriptors": desc})
+            out, params = client.infer(model, {"keypoints": kp.astype(np.float32), "descriptors": desc})
         status = LocalizeStatus(int(out["status"][0]))
         row.update(status=status.message, inliers=int(out["inliers"][0]))
+        if "frame" in params:  # the map's frame: "metric" or "arbitrary" (COLMAP's scale)
+            row["frame"] = params["frame"]
         if status == LocalizeStatus.OK:
             row.update(qvec_cam_from_world=out["qvec"].tolist(),
                        tvec_cam_from_world=out["tvec"].tolist())

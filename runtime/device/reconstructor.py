@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.bundle import Bundle
+from runtime.calibration import Calibration, Undistorter
 from runtime.device.blocks import BlockSpec, BlockStep
 from runtime.device.windows import WindowSpec
 from runtime.errors import EvtoolError
@@ -67,11 +68,19 @@ class Reconstructor:
         if window_events is not None:
             spec = dataclasses.replace(spec, window=WindowSpec(num_events=window_events))
         self.step = BlockStep(spec, w, h, bundle.watermark())
+        camera = bundle.manifest.get("camera")  # exported with --calib: images made pinhole
+        self.undistort = Undistorter(Calibration.from_dict(camera, "the bundle's camera")) \
+            if camera else None
 
     def iter_images(self, chunks: Iterable[np.ndarray]) -> Iterator[BlockImage]:
         for blk in self.step.blocks(chunks):
             img = self.runtime.reconstruct_block(blk.voxels, self.middle)
-            yield BlockImage(blk.index, blk.t_start_us, blk.t_end_us, img, blk.filtered)
+            filtered = blk.filtered
+            if self.undistort is not None:
+                img = self.undistort(img)
+                if filtered is not None:
+                    filtered = self.undistort(filtered.astype(np.uint8)) > 0
+            yield BlockImage(blk.index, blk.t_start_us, blk.t_end_us, img, filtered)
 
     def iter_file(self, path: str | Path, width: int | None = None, height: int | None = None
                   ) -> Iterator[BlockImage]:

@@ -97,9 +97,17 @@ def _scene_file(directory: Path) -> tuple[Path, tuple[int, int] | None]:
     mvsec = sorted(directory.glob("*_data.hdf5"))  # an MVSEC sequence (runtime.io.scene.load_mvsec)
     if mvsec:
         return mvsec[0], size
+    # a folder holding one recording under its own name (a camera's `recording_2026-12-24.raw`)
+    own = sorted(p for p in directory.iterdir() if p.is_file() and p.name.lower().endswith(
+        (".raw", ".aedat4", ".bag", ".mcap", ".h5", ".hdf5", ".npz", ".dat")))
+    if len(own) == 1:
+        return own[0], size
+    if len(own) > 1:
+        raise EventFileError(directory, f"directory holds {len(own)} event files "
+                             f"({', '.join(p.name for p in own[:4])}); name the one to read")
     raise EventFileError(directory, "directory holds no events file (events.npz, events.txt, "
-                         "events.zip, events.h5, events.aedat4 or events.dat) and is not a rosbag2 "
-                         "recording (metadata.yaml)")
+                         "events.zip, events.h5, events.aedat4, events.dat, or one .raw / .aedat4 / "
+                         ".bag / .h5 / .npz recording) and is not a rosbag2 recording (metadata.yaml)")
 
 
 def open_events(

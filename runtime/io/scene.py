@@ -82,6 +82,16 @@ class Scene:
         return quat_to_rotmat(self.quats[i]), self.positions[i]
 
 
+def is_scene_dir(root: str | Path) -> bool:
+    """Whether ``root`` is a scene directory :func:`load_scene` reads (the ECD layout with
+    frames, poses and intrinsics, or an MVSEC pair), not a recording of events alone."""
+    root = Path(root)
+    if not root.is_dir():
+        return False
+    return (all((root / n).is_file() for n in ("images.txt", "groundtruth.txt", "calib.txt"))
+            or mvsec_pair(root) is not None)
+
+
 def load_scene(root: str | Path) -> Scene:
     """Read a scene directory: the ECD layout (ours or a real ECD sequence), or an MVSEC pair
     (``*_data.hdf5`` + ``*_gt.hdf5`` with a ``calib.txt``, :func:`load_mvsec`)."""

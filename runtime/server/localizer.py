@@ -83,6 +83,8 @@ class Localizer:
                 self.data = {k: z[k] for k in z.files}
             meta = yaml.safe_load((self.root / "map.yaml").read_text(encoding="utf-8"))
             fx, fy, cx, cy = (float(v) for v in meta["intrinsics_opencv"])
+            # the frame poses come back in: "arbitrary" (COLMAP's scale) or "metric"
+            self.frame = str((meta.get("frame") or {}).get("kind", "arbitrary"))
             self.camera = pycolmap.Camera(model="PINHOLE", width=int(meta["width"]),
                                           height=int(meta["height"]),
                                           params=[fx, fy, cx + 0.5, cy + 0.5])
@@ -249,4 +251,4 @@ class LocalizerModel:
         r = (self.localizer.localize_lines if lines else self.localizer.localize)(kp, desc)
         return ({"qvec": r.qvec.astype(np.float64), "tvec": r.tvec.astype(np.float64),
                  "inliers": np.array([r.inliers], np.int32), "status": np.array([int(r.status)], np.int32)},
-                {"status": r.message})
+                {"status": r.message, "frame": self.localizer.frame})

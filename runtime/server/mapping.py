@@ -16,6 +16,7 @@ Conventions: OpenCV keypoints + 0.5 = COLMAP keypoints (pixel centres).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,8 @@ import yaml
 
 from runtime.errors import EvtoolError
 from runtime.features import extract_sift
-from runtime.outputs import prepare_output_dir
+from runtime.outputs import replace_on_success
+from runtime.progress import progress
 from runtime.server.retrieval import vlad, vlad_vocabulary
 
 DEFAULT_MATCHER = "exhaustive"  # with at most DEFAULT_MAX_REFERENCE images (quadratic cost)
@@ -38,7 +40,9 @@ DEFAULT_MAX_REFERENCE = 80
 # images) leave images out at 60: the retries use COLMAP's.
 DEFAULT_MIN_INLIERS = 60
 COLMAP_MIN_INLIERS = 30
-MAP_MARKER = "database.db"  # a directory holding it is a map build_map may replace
+MAP_MARKER = "localizer.npz"  # a directory holding it is a map build_map may replace
+FRAME_ARBITRARY = "arbitrary"  # the map's frame and scale are COLMAP's (first views, unit-free)
+FRAME_METRIC = "metric"  # scaled to metres (a known distance), orientation still arbitrary
 
 
 def colmap_logs(log_dir: Path | None) -> None:
@@ -77,7 +81,10 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
               matcher: str = DEFAULT_MATCHER, overlap: int = 10, max_features: int = 2000,
               min_model_size: int = 5, threads: int = -1, guided: bool = True,
               min_inliers: int = DEFAULT_MIN_INLIERS, mapping_retries: int = 2,
-              overwrite: bool = False, seed: int | None = None) -> MapInfo:
+              overwrite: bool = False, seed: int | None = None, refine_intrinsics: bool = False,
+              scale_pair: tuple[str, str, float] | None = None,
+              extra_meta: dict[str, Any] | None = None, logs_in_map: bool = False,
+              show_progress: bool | None = False) -> MapInfo:
     """Map ``images`` ([(name, [H, W] uint8 or float in [0, 1])]) with intrinsics ``k`` (OpenCV).
 
     ``guided``: COLMAP's guided matching (after a pair's two-view geometry is verified, its
@@ -105,13 +112,39 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
     sample, and the table's cache, not the seed, makes a table reproducible. None: mapping on
     ``threads`` threads, seeds 0.. per attempt, as before draws existed.
 
-    ``out`` is replaced when it is an earlier map; another non-empty directory is refused
-    unless ``overwrite``."""
-    import pycolmap
+    ``refine_intrinsics``: bundle adjustment refines the focal lengths and principal point
+    (map.yaml records the refined ones, which the localizer then uses); default: held fixed.
 
+    ``scale_pair`` (image a, image b, metres): scale the map so that the two images' camera
+    centres are that far apart (its frame is then ``metric``, else ``arbitrary``: COLMAP's
+    own scale). ``extra_meta``: more entries for map.yaml. ``logs_in_map``: COLMAP's log lines
+    go to ``out/logs/`` (only its errors to stderr) instead of where :func:`colmap_logs` last
+    sent them. ``show_progress``: a bar over the matching and mapping (None: on a terminal).
+
+    The map is built in a temporary directory beside ``out`` and takes its place only when it
+    succeeds: a failed map leaves ``out`` as it was. ``out`` is replaced when it is an earlier
+    map; another non-empty directory is refused unless ``overwrite``."""
     if len(images) < 3:
         raise EvtoolError(f"mapping needs at least 3 images, got {len(images)}")
-    out = prepare_output_dir(out, MAP_MARKER, overwrite=overwrite, what="map")
+    with replace_on_success(out, MAP_MARKER, what="map", overwrite=overwrite) as tmp:
+        if logs_in_map:
+            colmap_logs(tmp / "logs")
+        info = _build_map(images, k, tmp, matcher=matcher, overlap=overlap,
+                          max_features=max_features, min_model_size=min_model_size,
+                          threads=threads, guided=guided, min_inliers=min_inliers,
+                          mapping_retries=mapping_retries, seed=seed,
+                          refine_intrinsics=refine_intrinsics, scale_pair=scale_pair,
+                          extra_meta=extra_meta or {}, show_progress=show_progress)
+    return dataclasses.replace(info, root=Path(out))
+
+
+def _build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: Path, *, matcher: str,
+               overlap: int, max_features: int, min_model_size: int, threads: int, guided: bool,
+               min_inliers: int, mapping_retries: int, seed: int | None, refine_intrinsics: bool,
+               scale_pair: tuple[str, str, float] | None, extra_meta: dict[str, Any],
+               show_progress: bool | None) -> MapInfo:
+    import pycolmap
+
     img_dir = out / "images"
     img_dir.mkdir()
     feats: dict[str, tuple[np.ndarray, np.ndarray]] = {}
@@ -142,67 +175,118 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
                 pycolmap.FeatureExtractorType.SIFT, np.ascontiguousarray(desc)))
     finally:
         db.close()
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = threads
-    verification = pycolmap.TwoViewGeometryOptions()
-    if seed is not None:  # RANSAC seeded per pair: the same verified matches on any threads
-        verification.ransac.random_seed = seed + 1  # COLMAP: 0 is not a fixed seed everywhere
-    matching.guided_matching = guided
-    if matcher == "exhaustive":
-        pycolmap.match_exhaustive(db_path, matching_options=matching,
-                                  verification_options=verification, device=pycolmap.Device.cpu)
-    elif matcher == "sequential":
-        pairing = pycolmap.SequentialPairingOptions()
-        pairing.overlap = overlap
-        pairing.quadratic_overlap = True
-        pycolmap.match_sequential(db_path, matching_options=matching, pairing_options=pairing,
-                                  verification_options=verification, device=pycolmap.Device.cpu)
-    else:
-        raise EvtoolError(f"matcher must be sequential or exhaustive, got {matcher!r}")
-    opts = pycolmap.IncrementalPipelineOptions()
-    opts.ba_refine_focal_length = False
-    opts.ba_refine_principal_point = False
-    opts.ba_refine_extra_params = False
-    opts.min_model_size = min_model_size
-    opts.num_threads = threads if seed is None else 1
-    sparse = out / "sparse"
-    best, n_models, attempts, best_inliers = None, 0, 0, min_inliers
-    retry_inliers = min(min_inliers, COLMAP_MIN_INLIERS)
-    for attempt, inliers in enumerate([min_inliers] + [retry_inliers] * mapping_retries):
-        # a map that leaves images out (COLMAP started a second model, or the threshold was
-        # too strict for these features) is mapped again with another seed (it happened in one
-        # of seven runs on the same 80 frames here at 30 inliers)
-        opts.random_seed = attempt if seed is None else (mapping_retries + 1) * seed + attempt + 1
-        opts.mapper.random_seed = opts.random_seed
-        opts.mapper.abs_pose_min_num_inliers = inliers
-        attempts += 1
-        (sparse / str(attempt)).mkdir(parents=True)
-        models = pycolmap.incremental_mapping(db_path, img_dir, sparse / str(attempt), opts)
-        if not models:
-            continue
-        cand = max(models.values(), key=lambda r: r.num_reg_images())
-        if best is None or cand.num_reg_images() > best.num_reg_images():
-            best, n_models, best_inliers = cand, len(models), inliers
-        if best.num_reg_images() == len(images):
-            break
+    with progress(f"map: COLMAP on {len(images)} images (matching, then mapping)",
+                  total=2 + mapping_retries, unit="steps", enabled=show_progress) as bar:
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = threads
+        verification = pycolmap.TwoViewGeometryOptions()
+        if seed is not None:  # RANSAC seeded per pair: the same verified matches on any threads
+            verification.ransac.random_seed = seed + 1  # COLMAP: 0 is not a fixed seed everywhere
+        matching.guided_matching = guided
+        if matcher == "exhaustive":
+            pycolmap.match_exhaustive(db_path, matching_options=matching,
+                                      verification_options=verification, device=pycolmap.Device.cpu)
+        elif matcher == "sequential":
+            pairing = pycolmap.SequentialPairingOptions()
+            pairing.overlap = overlap
+            pairing.quadratic_overlap = True
+            pycolmap.match_sequential(db_path, matching_options=matching, pairing_options=pairing,
+                                      verification_options=verification, device=pycolmap.Device.cpu)
+        else:
+            raise EvtoolError(f"matcher must be sequential or exhaustive, got {matcher!r}")
+        bar.advance(1)
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.ba_refine_focal_length = refine_intrinsics
+        opts.ba_refine_principal_point = refine_intrinsics
+        opts.ba_refine_extra_params = False
+        opts.min_model_size = min_model_size
+        opts.num_threads = threads if seed is None else 1
+        sparse = out / "sparse"
+        best, n_models, attempts, best_inliers = None, 0, 0, min_inliers
+        retry_inliers = min(min_inliers, COLMAP_MIN_INLIERS)
+        for attempt, inliers in enumerate([min_inliers] + [retry_inliers] * mapping_retries):
+            # a map that leaves images out (COLMAP started a second model, or the threshold was
+            # too strict for these features) is mapped again with another seed (it happened in one
+            # of seven runs on the same 80 frames here at 30 inliers)
+            opts.random_seed = attempt if seed is None else (mapping_retries + 1) * seed + attempt + 1
+            opts.mapper.random_seed = opts.random_seed
+            opts.mapper.abs_pose_min_num_inliers = inliers
+            attempts += 1
+            (sparse / str(attempt)).mkdir(parents=True)
+            models = pycolmap.incremental_mapping(db_path, img_dir, sparse / str(attempt), opts)
+            bar.advance(1)
+            if not models:
+                continue
+            cand = max(models.values(), key=lambda r: r.num_reg_images())
+            if best is None or cand.num_reg_images() > best.num_reg_images():
+                best, n_models, best_inliers = cand, len(models), inliers
+            if best.num_reg_images() == len(images):
+                break
     if best is None:
         raise EvtoolError(f"COLMAP registered no model from {len(images)} images (too few "
                           "matches: more texture, more overlap or a better reconstruction needed)")
+    frame = {"kind": FRAME_ARBITRARY, "note": "COLMAP's frame and scale: the first views' "
+             "camera at the origin, distances in an arbitrary unit"}
+    if scale_pair is not None:
+        frame = _scale_to_metres(best, *scale_pair)
     final = out / "model"
     final.mkdir()
     best.write(final)
     _write_localizer_data(best, feats, out)
     registered = sorted(img.name for img in best.images.values() if img.has_pose)
     info = MapInfo(out, len(images), len(registered), best.num_points3D(), registered)
+    cam = next(iter(best.cameras.values()))
+    pfx, pfy, pcx, pcy = (float(v) for v in cam.params[:4])  # PINHOLE: fx fy cx cy (+0.5)
     (out / "map.yaml").write_text(yaml.safe_dump({
-        "width": int(w), "height": int(h), "intrinsics_opencv": [float(fx), float(fy),
-                                                                  float(k[0, 2]), float(k[1, 2])],
+        "width": int(w), "height": int(h),
+        "intrinsics_opencv": [pfx, pfy, pcx - 0.5, pcy - 0.5],
+        "intrinsics_refined": refine_intrinsics,
+        "frame": frame,
         "num_images": len(images), "num_registered": info.num_registered,
-        "num_points3D": info.num_points3D, "models_found": n_models,
+        "num_points3D": info.num_points3D, **map_quality(best), "models_found": n_models,
         "mapping_attempts": attempts, "matcher": matcher, "guided_matching": guided,
-        "min_inliers": best_inliers, "seed": seed,
+        "min_inliers": best_inliers, "seed": seed, **extra_meta,
         "registered": registered}, sort_keys=False))
     return info
+
+
+def _centres(rec: Any) -> dict[str, np.ndarray]:
+    return {img.name: np.asarray(img.projection_center(), np.float64)
+            for img in rec.images.values() if img.has_pose}
+
+
+def _scale_to_metres(rec: Any, a: str, b: str, metres: float) -> dict[str, Any]:
+    """Scale ``rec`` (in place) so that images ``a`` and ``b`` are ``metres`` apart."""
+    import pycolmap
+
+    centres = _centres(rec)
+    for name in (a, b):
+        if name not in centres:
+            raise EvtoolError(f"the scale reference {name} did not register in the map; choose "
+                              "other --scale-distance times")
+    d = float(np.linalg.norm(centres[a] - centres[b]))
+    if not d > 1e-9 or not metres > 0:
+        raise EvtoolError("the two --scale-distance views are at the same place; choose two "
+                          "instants the camera was apart")
+    s = metres / d
+    rec.transform(pycolmap.Sim3d(s, pycolmap.Rotation3d(), np.zeros(3)))
+    return {"kind": FRAME_METRIC, "note": f"metres: the cameras of {a} and {b} are "
+            f"{metres:g} m apart (--scale-distance); the orientation and origin are COLMAP's",
+            "scale_from": [a, b, float(metres)], "scale_factor": s}
+
+
+def map_quality(rec: Any) -> dict[str, Any]:
+    """What says a map is sound: mean reprojection error (px), mean track length (views per 3D
+    point), and its extent (the camera centres' bounding box and the 5-95th percentile box of
+    its points, in the map's unit)."""
+    centres = np.array(list(_centres(rec).values())).reshape(-1, 3)
+    pts = np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3)
+    ext_c = (centres.max(0) - centres.min(0)) if len(centres) else np.zeros(3)
+    ext_p = (np.percentile(pts, 95, 0) - np.percentile(pts, 5, 0)) if len(pts) else np.zeros(3)
+    return {"mean_reprojection_error_px": round(float(rec.compute_mean_reprojection_error()), 4),
+            "mean_track_length": round(float(rec.compute_mean_track_length()), 3),
+            "extent_cameras": [round(float(v), 4) for v in ext_c],
+            "extent_points_5_95": [round(float(v), 4) for v in ext_p]}
 
 
 def _write_localizer_data(rec: Any, feats: dict[str, tuple[np.ndarray, np.ndarray]], out: Path

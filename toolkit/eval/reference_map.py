@@ -21,17 +21,22 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
+import yaml
 
+from runtime.calibration import Calibration
 from runtime.choices import ProtectionMode
 from runtime.device.blocks import BlockSpec, BlockStep
 from runtime.device.denoise import DEFAULT_DENOISE, resolve_denoise
 from runtime.device.sensor_filter import default_filter
 from runtime.errors import EvtoolError
+from runtime.features import extract_sift
 from runtime.io import open_events
 from runtime.io.scene import load_scene
+from runtime.outputs import refuse_inputs_inside
 from runtime.server.mapping import (
     DEFAULT_MATCHER,
     DEFAULT_MAX_REFERENCE,
@@ -190,7 +195,8 @@ def frame_images(scene: Path, fraction: float, stride: int = 1) -> tuple[Images,
 def make_map(scene: Path, ref: Images, out: str | Path, matcher: str = DEFAULT_MATCHER,
              max_reference: int = DEFAULT_MAX_REFERENCE, guided: bool = True,
              overwrite: bool = False, min_inliers: int = DEFAULT_MIN_INLIERS,
-             seed: int | None = None) -> MapInfo:
+             seed: int | None = None, logs_in_map: bool = False,
+             show_progress: bool | None = False) -> MapInfo:
     """Map ``ref`` (subsampled to ``max_reference``) with the scene's intrinsics; ``seed``: one
     draw of the map (:func:`runtime.server.mapping.build_map`)."""
     if len(ref.names) > max_reference:  # exhaustive matching is quadratic: subsample evenly
@@ -200,7 +206,8 @@ def make_map(scene: Path, ref: Images, out: str | Path, matcher: str = DEFAULT_M
         ref.images[:] = [ref.images[i] for i in keep]
     sc = load_scene(scene)
     return build_map(list(zip(ref.names, ref.images, strict=True)), sc.k, out, matcher=matcher,
-                     guided=guided, min_inliers=min_inliers, overwrite=overwrite, seed=seed)
+                     guided=guided, min_inliers=min_inliers, overwrite=overwrite, seed=seed,
+                     logs_in_map=logs_in_map, show_progress=show_progress)
 
 
 def effective_denoise(denoise: int | str | None, spec: BlockSpec | None) -> int | str | None:
@@ -255,10 +262,12 @@ def load_mode_model(source: Path | None, *, allow_unsafe: bool = False
 def map_scene(scene: str | Path, out: str | Path, *, model: Path | None = None, mode: str = "none",
               from_frames: bool = False, fraction: float = 0.7, stride: int = 3,
               overwrite: bool = False, allow_unsafe: bool = False,
-              denoise: int | str | None = None) -> MapInfo:
+              denoise: int | str | None = None, logs_in_map: bool = False,
+              show_progress: bool | None = None) -> MapInfo:
     """``evtool map``: the server's map of ``scene`` from its reference part, made of the
     intensity frames or of the chosen mode's reconstructions; returns what COLMAP registered."""
     scene = Path(scene)
+    refuse_inputs_inside(out, [scene], "map")
     if from_frames:
         ref, _ = frame_images(scene, fraction)
     else:
@@ -267,4 +276,154 @@ def map_scene(scene: str | Path, out: str | Path, *, model: Path | None = None, 
             raise EvtoolError("give --model (or --from-frames)")
         spec = denoised_spec(spec, net.cfg.num_bins, denoise, scene)
         ref, _ = EventImages(net, mode, wm, spec).reference_and_queries(scene, fraction, stride)
-    return make_map(scene, ref, out, overwrite=overwrite)
+    return make_map(scene, ref, out, overwrite=overwrite, logs_in_map=logs_in_map,
+                    show_progress=show_progress)
+
+
+# ---- maps from events alone (a recording with no frames, no poses) -----------------------
+
+MIN_REFERENCE_FEATURES = 100  # a candidate with fewer SIFT features (a still camera's noise) is skipped
+REFERENCE_CANDIDATES = 4  # candidates reconstructed per reference kept, at most
+
+
+def image_motion(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray],
+                 width: int) -> float:
+    """How far the view moved between two images' SIFT features (keypoints, descriptors): the
+    median displacement (px) of their mutual ratio-test matches; a pair with too few matches
+    (a cut, a blank view) counts as a move of the whole image width."""
+    from runtime.server.localizer import mutual_ratio_matches
+
+    m = mutual_ratio_matches(a[1], b[1])
+    if len(m) < 20:
+        return float(width)
+    return float(np.median(np.linalg.norm(a[0][m[:, 0]] - b[0][m[:, 1]], axis=1)))
+
+
+def pick_by_motion(motion: np.ndarray, usable: np.ndarray, max_reference: int,
+                   min_step_px: float = 0.0) -> list[int]:
+    """Indices of candidates spaced evenly along the accumulated image motion (``motion[i]``:
+    the move from usable candidate i-1 to i, px), at most ``max_reference`` and at least
+    ``min_step_px`` apart: a still camera adds no reference, a fast one more; the first and
+    last usable candidates are kept."""
+    idx = np.flatnonzero(usable)
+    if len(idx) <= 2:
+        return [int(i) for i in idx]
+    travel = np.concatenate([[0.0], np.cumsum(motion[idx[1:]])])
+    total = float(travel[-1])
+    step = max(total / max(max_reference - 1, 1), min_step_px)
+    if total <= 0:
+        return [int(idx[0]), int(idx[-1])]
+    targets = np.arange(0.0, total + 1e-9, step)
+    chosen = sorted({int(idx[np.searchsorted(travel, t, side="left").clip(0, len(idx) - 1)])
+                     for t in targets} | {int(idx[-1])})
+    return chosen[:max_reference]
+
+
+@dataclass(frozen=True)
+class RecordingMap:
+    """What ``evtool map RECORDING`` made: the map's counts and quality (map.yaml) and the
+    reference instants chosen."""
+
+    info: MapInfo
+    meta: dict[str, Any]
+    candidates: int
+    reference_times_us: dict[str, int]
+
+    def describe(self) -> str:
+        m, i = self.meta, self.info
+        frame = m["frame"]["kind"]
+        ext = m["extent_cameras"]
+        return (f"{i.num_registered} of {i.num_images} reference images registered "
+                f"({i.num_registered / max(i.num_images, 1):.0%}; chosen by motion from "
+                f"{self.candidates} candidate blocks), {i.num_points3D} points, mean reprojection "
+                f"error {m['mean_reprojection_error_px']:.2f} px, mean track length "
+                f"{m['mean_track_length']:.1f}, cameras span {ext[0]:.2f} x {ext[1]:.2f} x "
+                f"{ext[2]:.2f} ({'m' if frame == 'metric' else 'map units: the scale is arbitrary'})")
+
+
+def map_recording(recording: str | Path, out: str | Path, calib: Calibration, *,
+                  model: Path | None = None, fraction: float = 1.0, stride: int = 3,
+                  max_reference: int = DEFAULT_MAX_REFERENCE, refine_intrinsics: bool = False,
+                  scale_distance: tuple[float, float, float] | None = None,
+                  overwrite: bool = False, allow_unsafe: bool = False,
+                  denoise: int | str | None = None, show_progress: bool | None = None,
+                  seed: int | None = None, logs_in_map: bool = False) -> RecordingMap:
+    """``evtool map RECORDING --calib C``: the server's map of a recording that has only events
+    (no frames, no poses). Reference blocks are candidates every ``stride`` windows in the
+    first ``fraction`` of the recording (at most ``REFERENCE_CANDIDATES`` per reference), each
+    reconstructed with the public network and undistorted to ``calib``'s pinhole camera; those
+    kept are spaced evenly along the image motion between candidates (:func:`pick_by_motion`),
+    then COLMAP maps them with the intrinsics fixed (``refine_intrinsics``: refined).
+    ``scale_distance`` (t_a s, t_b s, metres; times from the recording's start): the map in
+    metres, else its frame and scale are arbitrary (map.yaml says which)."""
+    from runtime.calibration import Undistorter
+
+    recording = Path(recording)
+    refuse_inputs_inside(out, [recording], "map")
+    if not 0 < fraction <= 1:
+        raise EvtoolError(f"the reference part must be in (0, 1] of the recording, got {fraction}")
+    net, wm, spec = load_mode_model(model, allow_unsafe=allow_unsafe)
+    if net is None:
+        raise EvtoolError("give --model")
+    src = open_events(recording)
+    calib.check_size(src.width, src.height, str(recording))
+    spec = denoised_spec(spec, net.cfg.num_bins, denoise, recording)
+    images = EventImages(net, "none", None, spec)
+    wins, t_cut, w, h = images._windows(recording, fraction)
+    u = images.spec.unroll
+    starts = [i for i in range(0, len(wins) - u + 1, stride) if wins[i + u - 1]["t"][-1] <= t_cut]
+    if len(starts) < 3:
+        raise EvtoolError(f"{recording}: {len(wins)} windows make {len(starts)} reference blocks "
+                          f"of {u} windows; a map needs at least 3: record longer")
+    starts = [starts[k] for k in evenly_spaced(len(starts), REFERENCE_CANDIDATES * max_reference)]
+    ref_step, _ = images.steps(w, h)
+    undistort = Undistorter(calib)
+    t0_us = int(wins[0]["t"][0])
+    cand: list[tuple[int, np.ndarray, tuple[np.ndarray, np.ndarray]]] = []
+    from runtime.progress import progress
+
+    with progress("map: reconstructing candidate references", total=len(starts), unit="blocks",
+                  enabled=show_progress) as bar:
+        for i in starts:
+            img = undistort(images._image(ref_step, wins[i:i + u], w, h)[0])
+            cand.append((int(wins[i + u - 1]["t"][-1]), img, extract_sift(img)))
+            bar.advance(1)
+    usable = np.array([len(f[0]) >= MIN_REFERENCE_FEATURES for _, _, f in cand])
+    motion = np.zeros(len(cand))
+    last = None
+    for j, (_, _, f) in enumerate(cand):
+        if not usable[j]:
+            continue
+        if last is not None:
+            motion[j] = image_motion(cand[last][2], f, w)
+        last = j
+    keep = pick_by_motion(motion, usable, max_reference)
+    if len(keep) < 3:
+        raise EvtoolError(f"{recording}: {int(usable.sum())} of {len(cand)} candidate blocks have "
+                          f"{MIN_REFERENCE_FEATURES}+ features; a map needs 3: record a textured, "
+                          "moving view")
+    names = [f"ref_{starts[j]:05d}.png" for j in keep]
+    times = {n: cand[j][0] for n, j in zip(names, keep, strict=True)}
+    scale_pair = None
+    if scale_distance is not None:
+        ta, tb, metres = scale_distance
+        scale_pair = (_nearest_reference(times, t0_us + int(ta * 1e6)),
+                      _nearest_reference(times, t0_us + int(tb * 1e6)), float(metres))
+    meta = {"source": {"recording": recording.name, "calibration": calib.to_dict(),
+                       "undistorted": calib.distorted, "reference_fraction": fraction,
+                       "candidates": len(cand), "t0_us": t0_us},
+            "reference_times_us": times}
+    info = build_map([(n, cand[j][1]) for n, j in zip(names, keep, strict=True)], calib.k, out,
+                     refine_intrinsics=refine_intrinsics, scale_pair=scale_pair,
+                     overwrite=overwrite, extra_meta=meta, seed=seed, logs_in_map=logs_in_map,
+                     show_progress=show_progress)
+    return RecordingMap(info, yaml.safe_load((Path(out) / "map.yaml").read_text()), len(cand), times)
+
+
+def _nearest_reference(times: dict[str, int], t_us: int, tolerance_us: int = 500_000) -> str:
+    """The reference image nearest in time to ``t_us`` (a --scale-distance instant)."""
+    name = min(times, key=lambda n: abs(times[n] - t_us))
+    if abs(times[name] - t_us) > tolerance_us:
+        raise EvtoolError(f"no reference view within {tolerance_us / 1e6:g} s of the --scale-distance "
+                          f"instant {t_us / 1e6:.2f} s; choose an instant the camera was moving")
+    return name
