@@ -82,7 +82,8 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
               min_model_size: int = 5, threads: int = -1, guided: bool = True,
               min_inliers: int = DEFAULT_MIN_INLIERS, mapping_retries: int = 2,
               overwrite: bool = False, seed: int | None = None, refine_intrinsics: bool = False,
-              scale_pair: tuple[str, str, float] | None = None,
+              scale_between: tuple[int, int, float] | None = None,
+              reference_times_us: dict[str, int] | None = None,
               extra_meta: dict[str, Any] | None = None, logs_in_map: bool = False,
               show_progress: bool | None = False) -> MapInfo:
     """Map ``images`` ([(name, [H, W] uint8 or float in [0, 1])]) with intrinsics ``k`` (OpenCV).
@@ -115,11 +116,13 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
     ``refine_intrinsics``: bundle adjustment refines the focal lengths and principal point
     (map.yaml records the refined ones, which the localizer then uses); default: held fixed.
 
-    ``scale_pair`` (image a, image b, metres): scale the map so that the two images' camera
-    centres are that far apart (its frame is then ``metric``, else ``arbitrary``: COLMAP's
-    own scale). ``extra_meta``: more entries for map.yaml. ``logs_in_map``: COLMAP's log lines
-    go to ``out/logs/`` (only its errors to stderr) instead of where :func:`colmap_logs` last
-    sent them. ``show_progress``: a bar over the matching and mapping (None: on a terminal).
+    ``scale_between`` (t_a µs, t_b µs, metres): scale the map so that the camera at the two
+    instants (interpolated between the images on either side, ``reference_times_us`` giving
+    each image's instant) is that far apart; its frame is then ``metric``, else
+    ``arbitrary`` (COLMAP's own scale). ``extra_meta``: more entries for map.yaml.
+    ``logs_in_map``: COLMAP's log lines go to ``out/logs/`` (only its errors to stderr) instead
+    of where :func:`colmap_logs` last sent them. ``show_progress``: a bar over the matching
+    and mapping (None: on a terminal).
 
     The map is built in a temporary directory beside ``out`` and takes its place only when it
     succeeds: a failed map leaves ``out`` as it was. ``out`` is replaced when it is an earlier
@@ -133,7 +136,8 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
                           max_features=max_features, min_model_size=min_model_size,
                           threads=threads, guided=guided, min_inliers=min_inliers,
                           mapping_retries=mapping_retries, seed=seed,
-                          refine_intrinsics=refine_intrinsics, scale_pair=scale_pair,
+                          refine_intrinsics=refine_intrinsics, scale_between=scale_between,
+                          reference_times_us=reference_times_us or {},
                           extra_meta=extra_meta or {}, show_progress=show_progress)
     return dataclasses.replace(info, root=Path(out))
 
@@ -141,7 +145,8 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
 def _build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: Path, *, matcher: str,
                overlap: int, max_features: int, min_model_size: int, threads: int, guided: bool,
                min_inliers: int, mapping_retries: int, seed: int | None, refine_intrinsics: bool,
-               scale_pair: tuple[str, str, float] | None, extra_meta: dict[str, Any],
+               scale_between: tuple[int, int, float] | None,
+               reference_times_us: dict[str, int], extra_meta: dict[str, Any],
                show_progress: bool | None) -> MapInfo:
     import pycolmap
 
@@ -227,8 +232,8 @@ def _build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: Path, *
                           "matches: more texture, more overlap or a better reconstruction needed)")
     frame = {"kind": FRAME_ARBITRARY, "note": "COLMAP's frame and scale: the first views' "
              "camera at the origin, distances in an arbitrary unit"}
-    if scale_pair is not None:
-        frame = _scale_to_metres(best, *scale_pair)
+    if scale_between is not None:
+        frame = _scale_to_metres(best, *scale_between, reference_times_us)
     final = out / "model"
     final.mkdir()
     best.write(final)
@@ -255,24 +260,34 @@ def _centres(rec: Any) -> dict[str, np.ndarray]:
             for img in rec.images.values() if img.has_pose}
 
 
-def _scale_to_metres(rec: Any, a: str, b: str, metres: float) -> dict[str, Any]:
-    """Scale ``rec`` (in place) so that images ``a`` and ``b`` are ``metres`` apart."""
+def _scale_to_metres(rec: Any, t_a_us: int, t_b_us: int, metres: float,
+                     times_us: dict[str, int]) -> dict[str, Any]:
+    """Scale ``rec`` (in place) so that the camera at ``t_a_us`` and at ``t_b_us`` is ``metres``
+    apart; each position interpolated linearly in time between the registered images on either
+    side (``times_us``: each image's instant)."""
     import pycolmap
 
     centres = _centres(rec)
-    for name in (a, b):
-        if name not in centres:
-            raise EvtoolError(f"the scale reference {name} did not register in the map; choose "
-                              "other --scale-distance times")
-    d = float(np.linalg.norm(centres[a] - centres[b]))
+    known = sorted((times_us[n], n) for n in centres if n in times_us)
+    ts = np.array([t for t, _ in known], np.float64)
+    xyz = np.array([centres[n] for _, n in known]).reshape(-1, 3)
+    if len(ts) < 2:
+        raise EvtoolError("too few registered views to place the --scale-distance instants")
+    at = []
+    for t in (t_a_us, t_b_us):
+        if not ts[0] <= t <= ts[-1]:
+            raise EvtoolError(f"the --scale-distance instant {t / 1e6:.2f} s lies outside the "
+                              "registered views' span; choose instants inside the map's part")
+        at.append(np.array([np.interp(t, ts, xyz[:, i]) for i in range(3)]))
+    d = float(np.linalg.norm(at[0] - at[1]))
     if not d > 1e-9 or not metres > 0:
-        raise EvtoolError("the two --scale-distance views are at the same place; choose two "
-                          "instants the camera was apart")
+        raise EvtoolError("the camera did not move between the two --scale-distance instants; "
+                          "choose two instants it was apart")
     s = metres / d
     rec.transform(pycolmap.Sim3d(s, pycolmap.Rotation3d(), np.zeros(3)))
-    return {"kind": FRAME_METRIC, "note": f"metres: the cameras of {a} and {b} are "
-            f"{metres:g} m apart (--scale-distance); the orientation and origin are COLMAP's",
-            "scale_from": [a, b, float(metres)], "scale_factor": s}
+    return {"kind": FRAME_METRIC, "note": f"metres: the camera moved {metres:g} m between "
+            f"{t_a_us} and {t_b_us} us (--scale-distance); the orientation and origin are COLMAP's",
+            "scale_from_us": [int(t_a_us), int(t_b_us), float(metres)], "scale_factor": s}
 
 
 def map_quality(rec: Any) -> dict[str, Any]:

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 import yaml
 
-from runtime.calibration import Calibration
+from runtime.calibration import Calibration, Undistorter
 from runtime.choices import ProtectionMode
 from runtime.device.blocks import BlockSpec, BlockStep
 from runtime.device.denoise import DEFAULT_DENOISE, resolve_denoise
@@ -37,6 +37,7 @@ from runtime.features import extract_sift
 from runtime.io import open_events
 from runtime.io.scene import load_scene
 from runtime.outputs import refuse_inputs_inside
+from runtime.progress import progress
 from runtime.server.mapping import (
     DEFAULT_MATCHER,
     DEFAULT_MAX_REFERENCE,
@@ -356,8 +357,6 @@ def map_recording(recording: str | Path, out: str | Path, calib: Calibration, *,
     then COLMAP maps them with the intrinsics fixed (``refine_intrinsics``: refined).
     ``scale_distance`` (t_a s, t_b s, metres; times from the recording's start): the map in
     metres, else its frame and scale are arbitrary (map.yaml says which)."""
-    from runtime.calibration import Undistorter
-
     recording = Path(recording)
     refuse_inputs_inside(out, [recording], "map")
     if not 0 < fraction <= 1:
@@ -380,8 +379,6 @@ def map_recording(recording: str | Path, out: str | Path, calib: Calibration, *,
     undistort = Undistorter(calib)
     t0_us = int(wins[0]["t"][0])
     cand: list[tuple[int, np.ndarray, tuple[np.ndarray, np.ndarray]]] = []
-    from runtime.progress import progress
-
     with progress("map: reconstructing candidate references", total=len(starts), unit="blocks",
                   enabled=show_progress) as bar:
         for i in starts:
@@ -404,26 +401,17 @@ def map_recording(recording: str | Path, out: str | Path, calib: Calibration, *,
                           "moving view")
     names = [f"ref_{starts[j]:05d}.png" for j in keep]
     times = {n: cand[j][0] for n, j in zip(names, keep, strict=True)}
-    scale_pair = None
+    scale_between = None
     if scale_distance is not None:
         ta, tb, metres = scale_distance
-        scale_pair = (_nearest_reference(times, t0_us + int(ta * 1e6)),
-                      _nearest_reference(times, t0_us + int(tb * 1e6)), float(metres))
+        scale_between = (t0_us + int(round(ta * 1e6)), t0_us + int(round(tb * 1e6)), float(metres))
     meta = {"source": {"recording": recording.name, "calibration": calib.to_dict(),
                        "undistorted": calib.distorted, "reference_fraction": fraction,
                        "candidates": len(cand), "t0_us": t0_us},
             "reference_times_us": times}
     info = build_map([(n, cand[j][1]) for n, j in zip(names, keep, strict=True)], calib.k, out,
-                     refine_intrinsics=refine_intrinsics, scale_pair=scale_pair,
+                     refine_intrinsics=refine_intrinsics, scale_between=scale_between,
+                     reference_times_us=times,
                      overwrite=overwrite, extra_meta=meta, seed=seed, logs_in_map=logs_in_map,
                      show_progress=show_progress)
     return RecordingMap(info, yaml.safe_load((Path(out) / "map.yaml").read_text()), len(cand), times)
-
-
-def _nearest_reference(times: dict[str, int], t_us: int, tolerance_us: int = 500_000) -> str:
-    """The reference image nearest in time to ``t_us`` (a --scale-distance instant)."""
-    name = min(times, key=lambda n: abs(times[n] - t_us))
-    if abs(times[name] - t_us) > tolerance_us:
-        raise EvtoolError(f"no reference view within {tolerance_us / 1e6:g} s of the --scale-distance "
-                          f"instant {t_us / 1e6:.2f} s; choose an instant the camera was moving")
-    return name

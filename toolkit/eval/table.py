@@ -48,7 +48,6 @@ import functools
 import hashlib
 import json
 import os
-import shutil
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -457,13 +456,9 @@ class TableRunner:
         key = self._map_key(ref_key, draw)
         out = self.work / "maps" / key
         t0 = time.perf_counter()
-        if not (out / "localizer.npz").is_file():
-            tmp = out.with_name(key + ".building")
-            shutil.rmtree(tmp, ignore_errors=True)
-            make_map(scene, ref, tmp, self.matcher, self.max_reference, guided=True, overwrite=True,
+        if not (out / "localizer.npz").is_file():  # build_map swaps a complete map in
+            make_map(scene, ref, out, self.matcher, self.max_reference, guided=True, overwrite=True,
                      seed=draw)
-            shutil.rmtree(out, ignore_errors=True)
-            os.replace(tmp, out)
             self.built["maps"] += 1
         self.timings["maps_s"] += time.perf_counter() - t0
         return AlignedMap(out, MapInfo.read(out), *align_map(out, ref, scene))
