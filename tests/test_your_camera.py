@@ -97,6 +97,9 @@ def test_the_guide_runs_on_recordings_of_events_alone(tmp_path: Path) -> None:
                                text=True, timeout=900)
             assert p.returncode == 0, f"{line}\n{p.stdout}\n{p.stderr[-3000:]}"
             outputs.append(p.stdout)
+            if os.environ.get("EVTOOL_GUIDE_LOG"):  # what each step prints, for the page
+                with open(os.environ["EVTOOL_GUIDE_LOG"], "a") as f:
+                    f.write(f"$ {line}\n{p.stdout}\n")
     finally:
         if server is not None:
             server.terminate()
