@@ -69,6 +69,8 @@ class Reconstructor:
             spec = dataclasses.replace(spec, window=WindowSpec(num_events=window_events))
         self.step = BlockStep(spec, w, h, bundle.watermark())
         camera = bundle.manifest.get("camera")  # exported with --calib: images made pinhole
+        if camera is not None and not isinstance(camera, dict):
+            raise EvtoolError(f"{bundle.root}: the manifest's camera is not a calibration; re-export")
         self.undistort = Undistorter(Calibration.from_dict(camera, "the bundle's camera")) \
             if camera else None
 
