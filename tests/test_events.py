@@ -514,3 +514,23 @@ def test_ros2_metadata_without_a_storage_identifier(tmp_path: Path) -> None:
     (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: [not, a, mapping]\n")
     with pytest.raises(EventFileError, match="metadata"):
         open_events(bag)
+
+
+def test_evt3_raw_without_geometry_names_its_unknown_plugin(tmp_path: Path) -> None:
+    """A RAW EVT 3.0 file whose header gives no size and names a plugin evtool does not know is
+    refused, as EVT 2.0 is (the decoder would say 1280x720); --width/--height read it."""
+    pytest.importorskip("evt3")
+    from toolkit.reference import evt3_encode
+
+    t = np.arange(0, 5000, 10, dtype=np.int64)
+    x, y = (t // 10 % 300).astype(np.uint16), (t // 10 % 200).astype(np.uint16)
+    p = (t // 10 % 2).astype(np.int8)
+    body = evt3_encode(t, x, y, p)
+    for plugin, named in ((b"% plugin_name hal_plugin_imx999_evk9\n", "hal_plugin_imx999_evk9"),
+                          (b"", "names no plugin")):
+        path = tmp_path / f"cam{len(plugin)}.raw"
+        path.write_bytes(b"% evt 3.0\n" + plugin + b"% end\n" + body)
+        with pytest.raises(EventFileError, match=named):
+            open_events(path)
+        r = open_events(path, width=320, height=240).read()
+        assert (r.width, r.height, len(r)) == (320, 240, len(t))

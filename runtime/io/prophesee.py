@@ -74,9 +74,9 @@ def open_raw(path: Path, size: tuple[int, int] | None, time_unit: str | None) ->
         raise EventFileError(path, f"Prophesee RAW EVT {version[:40]} is not supported (EVT 2.0 and 3.0 are)")
     evt3 = need_module("evt3", path, "Prophesee RAW")
     stored = _raw_geometry(header)
-    if stored is None:  # the decoder knows the sensor from the plugin name (Gen4.1: 1280x720)
-        stored = tuple(evt3.decode_file_batches(str(path)).sensor_size)
-    w, h = size or stored
+    if stored is None and size is None:  # as EVT 2.0: never a made-up size (the decoder's 1280x720)
+        raise EventFileError(path, f"EVT 3.0 RAW file with {_unknown_size(header)}")
+    w, h = size or stored  # type: ignore[misc]
     check_sensor_size(path, w, h)
 
     def chunker(chunk_size: int) -> Iterator[np.ndarray]:
