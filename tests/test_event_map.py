@@ -29,8 +29,6 @@ def test_references_are_spaced_along_the_image_motion() -> None:
 
 
 def test_image_motion_is_the_median_shift_of_matched_features() -> None:
-    import cv2
-
     from runtime.features import extract_sift
     from toolkit.eval.reference_map import image_motion
     from toolkit.simulator.scene import procedural_texture
@@ -42,7 +40,6 @@ def test_image_motion_is_the_median_shift_of_matched_features() -> None:
     assert image_motion(fa, fb, 240) == pytest.approx(7.0, abs=0.5)
     blank = extract_sift(np.full((180, 240), 0.5, np.float32))
     assert image_motion(fa, blank, 240) == 240.0  # no matches: a cut
-    assert cv2 is not None
 
 
 def test_a_failed_map_leaves_the_old_one_and_user_folders_are_refused(tmp_path: Path) -> None:

@@ -30,6 +30,7 @@ import numpy as np
 
 from runtime.calibration import Calibration
 from runtime.errors import EvtoolError
+from runtime.features import to_uint8
 from runtime.outputs import check_output_file, written_on_success
 from runtime.progress import progress
 
@@ -143,12 +144,6 @@ class BoardFinder:
         return (corners.reshape(-1, 2).astype(np.float64) + 0.5) / up - 0.5, self._points
 
 
-def to_u8(image: np.ndarray) -> np.ndarray:
-    """A reconstruction [H, W] in [0, 1] as 8 bits, its contrast stretched (1-99th percentile)."""
-    lo, hi = np.percentile(image, [1, 99])
-    return np.clip((image - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
-
-
 def board_sharpness(image: np.ndarray, points: np.ndarray) -> float:
     """Mean gradient magnitude inside the board's hull, relative to the board's contrast: a
     blurred reconstruction of the board scores low."""
@@ -240,7 +235,7 @@ def find_views(recording: str | Path, model: Any, cfg: CalibrateConfig, *,
                 continue
             blocks += 1
             img = model.reconstruct_block(torch.from_numpy(step(window))).numpy()
-            u8 = to_u8(img)
+            u8 = to_uint8(img)  # the 1-99 percentile stretch SIFT gets too
             found = find(u8)
             if found is not None:
                 views.append(View(int(win["t"][-1]), found[0], found[1], board_sharpness(u8, found[0])))

@@ -85,7 +85,8 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
               scale_between: tuple[int, int, float] | None = None,
               reference_times_us: dict[str, int] | None = None,
               extra_meta: dict[str, Any] | None = None, logs_in_map: bool = False,
-              show_progress: bool | None = False) -> MapInfo:
+              show_progress: bool | None = False,
+              features: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> MapInfo:
     """Map ``images`` ([(name, [H, W] uint8 or float in [0, 1])]) with intrinsics ``k`` (OpenCV).
 
     ``guided``: COLMAP's guided matching (after a pair's two-view geometry is verified, its
@@ -122,7 +123,8 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
     ``arbitrary`` (COLMAP's own scale). ``extra_meta``: more entries for map.yaml.
     ``logs_in_map``: COLMAP's log lines go to ``out/logs/`` (only its errors to stderr) instead
     of where :func:`colmap_logs` last sent them. ``show_progress``: a bar over the matching
-    and mapping (None: on a terminal).
+    and mapping (None: on a terminal). ``features``: each image's SIFT (keypoints, descriptors)
+    where the caller has it already (else extracted here, ``max_features`` each).
 
     The map is built in a temporary directory beside ``out`` and takes its place only when it
     succeeds: a failed map leaves ``out`` as it was. ``out`` is replaced when it is an earlier
@@ -138,7 +140,8 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
                           mapping_retries=mapping_retries, seed=seed,
                           refine_intrinsics=refine_intrinsics, scale_between=scale_between,
                           reference_times_us=reference_times_us or {},
-                          extra_meta=extra_meta or {}, show_progress=show_progress)
+                          extra_meta=extra_meta or {}, show_progress=show_progress,
+                          features=features or {})
     return dataclasses.replace(info, root=Path(out))
 
 
@@ -147,7 +150,8 @@ def _build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: Path, *
                min_inliers: int, mapping_retries: int, seed: int | None, refine_intrinsics: bool,
                scale_between: tuple[int, int, float] | None,
                reference_times_us: dict[str, int], extra_meta: dict[str, Any],
-               show_progress: bool | None) -> MapInfo:
+               show_progress: bool | None,
+               features: dict[str, tuple[np.ndarray, np.ndarray]]) -> MapInfo:
     import pycolmap
 
     img_dir = out / "images"
@@ -156,7 +160,7 @@ def _build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: Path, *
     for name, img in images:
         u8 = img if img.dtype == np.uint8 else np.clip(np.rint(img * 255), 0, 255).astype(np.uint8)
         cv2.imwrite(str(img_dir / name), u8)
-        feats[name] = extract_sift(img, max_features)
+        feats[name] = features[name] if name in features else extract_sift(img, max_features)
     h, w = images[0][1].shape
     db_path = out / "database.db"
     fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2] + 0.5, k[1, 2] + 0.5  # COLMAP pixel centres

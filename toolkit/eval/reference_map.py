@@ -413,5 +413,6 @@ def map_recording(recording: str | Path, out: str | Path, calib: Calibration, *,
                      refine_intrinsics=refine_intrinsics, scale_between=scale_between,
                      reference_times_us=times,
                      overwrite=overwrite, extra_meta=meta, seed=seed, logs_in_map=logs_in_map,
-                     show_progress=show_progress)
+                     show_progress=show_progress,
+                     features={n: cand[j][2] for n, j in zip(names, keep, strict=True)})
     return RecordingMap(info, yaml.safe_load((Path(out) / "map.yaml").read_text()), len(cand), times)
