@@ -35,7 +35,13 @@ from runtime.device.face_mask import model_path as face_mask_path
 from runtime.device.localize_client import QUERY_UNROLL
 from runtime.device.watermark import check_watermark, save_watermark
 from runtime.errors import EvtoolError
-from runtime.outputs import make_private, prepare_output_dir, read_yaml_mapping
+from runtime.outputs import (
+    check_replaceable,
+    make_private,
+    output_kind,
+    read_yaml_mapping,
+    replace_on_success,
+)
 from runtime.server.server_limits import DEFAULT_IDLE_TIMEOUT_S, DEFAULT_MAX_SEQUENCES
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
 from toolkit.models.split import DEFAULT_SPLIT, make_split
@@ -156,48 +162,43 @@ def kserve_inference_service(scene_id: str, export_id: str) -> str:
 log = logging.getLogger("evtool.export")
 
 
-def _bundle_kind(d: Path) -> str | None:
-    """The kind a directory's bundle manifest says (None: no manifest); a manifest that cannot
-    be read counts as a bundle of unknown kind."""
-    if not (d / MANIFEST).is_file():
-        return None
-    try:
-        return str(read_yaml_mapping(d / MANIFEST, "", "manifest").get("kind", "unknown"))
-    except EvtoolError:
-        return "unknown"
+DEVICE_KIND, SERVER_KIND = "device bundle", "server bundle"  # kinds of their output markers
 
 
-def _prepare_bundle_dirs(device_dir: Path, server_dir: Path, scene_id: str, overwrite: bool
-                         ) -> Path | None:
-    """Empty the two bundle directories, refusing (unless ``overwrite``) a directory that is
-    not a bundle of the same kind. A server bundle's ``map/`` (``evtool map`` wrote it) is kept
-    across a re-export of the same scene: returned, moved aside, for the caller to put back."""
-    for d, kind in ((device_dir, "device"), (server_dir, "server")):
-        found = _bundle_kind(d)
-        if found is not None and found != kind and not overwrite:
-            raise EvtoolError(f"{d}: holds a {found} bundle, not a {kind} bundle; choose another "
-                              "directory or pass --overwrite")
-    kept = None
+def _kept_map(server_dir: Path, scene_id: str, size: tuple[int, int], overwrite: bool
+              ) -> Path | None:
+    """The map (``evtool map`` wrote it) of the server bundle being replaced, to keep across a
+    re-export of the same scene at the same sensor size; a map of another scene or size is
+    refused (it would not fit this bundle) unless ``overwrite``, which deletes it."""
     old_map = server_dir / "map"
-    if _bundle_kind(server_dir) == "server" and old_map.is_dir():
-        old_scene = read_yaml_mapping(server_dir / MANIFEST, "", "manifest").get("scene_id")
-        if old_scene != scene_id and not overwrite:
-            raise EvtoolError(f"{server_dir}: its map/ is of scene {old_scene!r}, this export is of "
-                              f"{scene_id!r}; choose another directory or pass --overwrite (which "
-                              "deletes the map)")
-        if old_scene == scene_id:
-            kept = server_dir.parent / f".{server_dir.name}.{os.getpid()}.map"
-            os.replace(old_map, kept)
-    for d in (device_dir, server_dir):
-        prepare_output_dir(d, MANIFEST, overwrite=overwrite, what="bundle")
-    return kept
+    if output_kind(server_dir) != SERVER_KIND or not old_map.is_dir():
+        return None
+    old_scene = read_yaml_mapping(server_dir / MANIFEST, "", "manifest").get("scene_id")
+    problem = None
+    if old_scene != scene_id:
+        problem = f"its map/ is of scene {old_scene!r}, this export is of {scene_id!r}"
+    else:
+        try:
+            meta = read_yaml_mapping(old_map / "map.yaml", "", "map description")
+            old_size = (int(meta["width"]), int(meta["height"]))
+        except (EvtoolError, KeyError, TypeError, ValueError):
+            old_size = None
+        if old_size != size:
+            problem = (f"its map/ was built for {old_size[0]}x{old_size[1]} images, this export is "
+                       f"for {size[0]}x{size[1]}" if old_size else "its map/ has no readable map.yaml")
+    if problem is None:
+        return old_map
+    if not overwrite:
+        raise EvtoolError(f"{server_dir}: {problem}; choose another directory or pass --overwrite "
+                          "(which deletes the map)")
+    return None
 
 
 def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: str | Path,
                    settings: ExportSettings, *, watermark: np.ndarray | None = None,
                    calibration: np.ndarray | None = None, source: str = "",
-                   overwrite: bool = False, middle_calibration: list[np.ndarray] | None = None
-                   ) -> tuple[Path, Path]:
+                   overwrite: bool = False, middle_calibration: list[np.ndarray] | None = None,
+                   inputs: list[Path] | tuple[Path, ...] = ()) -> tuple[Path, Path]:
     """Export ``model`` split at ``settings.split`` into the two bundle directories.
 
     ``middle_calibration``: blocks of voxels ``[T, B, H, W]`` (the bundle's block step, watermark
@@ -205,11 +206,17 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
     ranges are calibrated; required when ``settings.middle_precision`` is ``int8``.
 
     ``source`` (the checkpoint or run it came from) is recorded in the device manifest only:
-    the server learns nothing of the user's paths. An existing bundle directory is replaced;
-    another non-empty directory is refused unless ``overwrite``."""
+    the server learns nothing of the user's paths. Both bundles are written beside their
+    directories and swapped in when complete: a bundle of evtool's of the same kind is
+    replaced (the server's ``map/`` kept when it fits), another non-empty directory is refused
+    unless ``overwrite``, and one that is or holds one of ``inputs`` (the files the export
+    reads) always."""
     device_dir, server_dir = Path(device_dir), Path(server_dir)
     if device_dir.resolve() == server_dir.resolve():
         raise EvtoolError("device and server bundles must be different directories")
+    for d, kind in ((device_dir, DEVICE_KIND), (server_dir, SERVER_KIND)):
+        check_replaceable(d, kind, what=kind, overwrite=overwrite, inputs=inputs)
+    _kept_map(server_dir, settings.scene_id, (settings.width, settings.height), overwrite)
     bins = settings.blocks.num_bins
     if model.cfg.num_bins != bins:
         raise EvtoolError(f"the model takes {model.cfg.num_bins} bins, settings say {bins}")
@@ -262,69 +269,75 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
         "codec": settings.codec,
         "model": {"arch": "E2VIDRecurrent", **model.cfg.to_dict()},
     }
-    kept_map = _prepare_bundle_dirs(device_dir, server_dir, settings.scene_id, overwrite)
-    if kept_map is not None:  # back at once: a failure below must not lose it
-        os.replace(kept_map, server_dir / "map")
-        log.info("kept the server bundle's map/ (scene %s)", settings.scene_id)
-    # device
-    device_files = ["front.onnx", "rear.onnx"]
-    save_onnx(parts["front"].model, device_dir / "front.onnx")
-    save_onnx(parts["rear"].model, device_dir / "rear.onnx")
-    if watermark is not None:
-        save_watermark(device_dir / WATERMARK_FILE, watermark)
-        device_files.append(WATERMARK_FILE)
-    if face_mask is not None:
-        shutil.copyfile(face_mask, device_dir / FACE_MASK_FILE)
-        device_files.append(FACE_MASK_FILE)
-    if detector is not None:
-        (device_dir / DETECTOR_DIR).mkdir(exist_ok=True)
-        for n in DETECTOR_NETS:
-            shutil.copyfile(detector / f"{n}.onnx", device_dir / DETECTOR_DIR / f"{n}.onnx")
-            device_files.append(f"{DETECTOR_DIR}/{n}.onnx")
-    tensors = {p: {"inputs": [s.to_dict() for s in parts[p].inputs],
-                   "outputs": [s.to_dict() for s in parts[p].outputs]} for p in parts}
-    write_manifest(device_dir, {"kind": "device", **common, "source": source, "files": device_files,
-                                "watermark": watermark is not None,
-                                "query": {"unroll": settings.query_unroll},
-                                **({"camera": settings.camera} if settings.camera else {}),
-                                "tensors": {p: tensors[p] for p in ("front", "rear")},
-                                "wire": {"up": tensors["front"]["outputs"][0],
-                                         "down": tensors["middle"]["outputs"][0]},
-                                "model_name": TRITON_MODEL})
-    for f in [*device_files, MANIFEST]:
-        make_private(device_dir / f)
-    # server
-    save_onnx(parts["middle"].model, server_dir / "middle.onnx")
-    triton = server_dir / "triton" / TRITON_MODEL  # NVIDIA's containers: onnxruntime backend
-    (triton / "1").mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(server_dir / "middle.onnx", triton / "1" / "model.onnx")
-    (triton / "config.pbtxt").write_text(triton_config(parts["middle"], settings.sequence_idle_s, export_id))
-    tpy = server_dir / TRITON_PYTHON_REPO / TRITON_MODEL  # any tritonserver with the python backend
-    (tpy / "1").mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(server_dir / "middle.onnx", tpy / "1" / "middle.onnx")
-    shutil.copyfile(Path(__file__).with_name("triton_python_model.py"), tpy / "1" / "model.py")
-    (tpy / "config.pbtxt").write_text(triton_python_config(parts["middle"], settings.sequence_idle_s,
-                                                           settings.triton_sequences, export_id=export_id))
-    (server_dir / KSERVE_MANIFEST).write_text(kserve_inference_service(settings.scene_id, export_id))
-    tbl = server_dir / TRITON_PYTHON_REPO / TRITON_BLOCK_MODEL
-    (tbl / "1").mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(server_dir / "middle.onnx", tbl / "1" / "middle.onnx")
-    shutil.copyfile(Path(__file__).with_name("triton_python_model.py"), tbl / "1" / "model.py")
-    (tbl / "config.pbtxt").write_text(triton_block_config(parts["middle"], export_id))
-    write_manifest(server_dir, {
-        "kind": "server", **common,
-        "files": ["middle.onnx", f"triton/{TRITON_MODEL}/config.pbtxt",
-                  f"triton/{TRITON_MODEL}/1/model.onnx",
-                  f"{TRITON_PYTHON_REPO}/{TRITON_MODEL}/config.pbtxt",
-                  f"{TRITON_PYTHON_REPO}/{TRITON_MODEL}/1/middle.onnx",
-                  f"{TRITON_PYTHON_REPO}/{TRITON_MODEL}/1/model.py",
-                  f"{TRITON_PYTHON_REPO}/{TRITON_BLOCK_MODEL}/config.pbtxt",
-                  f"{TRITON_PYTHON_REPO}/{TRITON_BLOCK_MODEL}/1/middle.onnx",
-                  f"{TRITON_PYTHON_REPO}/{TRITON_BLOCK_MODEL}/1/model.py", KSERVE_MANIFEST],
-        "tensors": {"middle": tensors["middle"]},
-        "model_name": TRITON_MODEL,
-        "macs": {"middle": middle_macs},
-        "middle_precision": settings.middle_precision})
+    with replace_on_success(device_dir, DEVICE_KIND, command="evtool export", what=DEVICE_KIND,
+                            overwrite=overwrite, inputs=inputs) as dtmp, \
+            replace_on_success(server_dir, SERVER_KIND, command="evtool export", what=SERVER_KIND,
+                               overwrite=overwrite, inputs=inputs) as stmp:
+        # device
+        device_files = ["front.onnx", "rear.onnx"]
+        save_onnx(parts["front"].model, dtmp / "front.onnx")
+        save_onnx(parts["rear"].model, dtmp / "rear.onnx")
+        if watermark is not None:
+            save_watermark(dtmp / WATERMARK_FILE, watermark)
+            device_files.append(WATERMARK_FILE)
+        if face_mask is not None:
+            shutil.copyfile(face_mask, dtmp / FACE_MASK_FILE)
+            device_files.append(FACE_MASK_FILE)
+        if detector is not None:
+            (dtmp / DETECTOR_DIR).mkdir(exist_ok=True)
+            for n in DETECTOR_NETS:
+                shutil.copyfile(detector / f"{n}.onnx", dtmp / DETECTOR_DIR / f"{n}.onnx")
+                device_files.append(f"{DETECTOR_DIR}/{n}.onnx")
+        tensors = {p: {"inputs": [s.to_dict() for s in parts[p].inputs],
+                       "outputs": [s.to_dict() for s in parts[p].outputs]} for p in parts}
+        write_manifest(dtmp, {"kind": "device", **common, "source": source, "files": device_files,
+                              "watermark": watermark is not None,
+                              "query": {"unroll": settings.query_unroll},
+                              **({"camera": settings.camera} if settings.camera else {}),
+                              "tensors": {p: tensors[p] for p in ("front", "rear")},
+                              "wire": {"up": tensors["front"]["outputs"][0],
+                                       "down": tensors["middle"]["outputs"][0]},
+                              "model_name": TRITON_MODEL})
+        for f in [*device_files, MANIFEST]:
+            make_private(dtmp / f)
+        # server
+        save_onnx(parts["middle"].model, stmp / "middle.onnx")
+        triton = stmp / "triton" / TRITON_MODEL  # NVIDIA's containers: onnxruntime backend
+        (triton / "1").mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(stmp / "middle.onnx", triton / "1" / "model.onnx")
+        (triton / "config.pbtxt").write_text(triton_config(parts["middle"], settings.sequence_idle_s,
+                                                           export_id))
+        tpy = stmp / TRITON_PYTHON_REPO / TRITON_MODEL  # any tritonserver with the python backend
+        (tpy / "1").mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(stmp / "middle.onnx", tpy / "1" / "middle.onnx")
+        shutil.copyfile(Path(__file__).with_name("triton_python_model.py"), tpy / "1" / "model.py")
+        (tpy / "config.pbtxt").write_text(triton_python_config(
+            parts["middle"], settings.sequence_idle_s, settings.triton_sequences,
+            export_id=export_id))
+        (stmp / KSERVE_MANIFEST).write_text(kserve_inference_service(settings.scene_id, export_id))
+        tbl = stmp / TRITON_PYTHON_REPO / TRITON_BLOCK_MODEL
+        (tbl / "1").mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(stmp / "middle.onnx", tbl / "1" / "middle.onnx")
+        shutil.copyfile(Path(__file__).with_name("triton_python_model.py"), tbl / "1" / "model.py")
+        (tbl / "config.pbtxt").write_text(triton_block_config(parts["middle"], export_id))
+        write_manifest(stmp, {
+            "kind": "server", **common,
+            "files": ["middle.onnx", f"triton/{TRITON_MODEL}/config.pbtxt",
+                      f"triton/{TRITON_MODEL}/1/model.onnx",
+                      f"{TRITON_PYTHON_REPO}/{TRITON_MODEL}/config.pbtxt",
+                      f"{TRITON_PYTHON_REPO}/{TRITON_MODEL}/1/middle.onnx",
+                      f"{TRITON_PYTHON_REPO}/{TRITON_MODEL}/1/model.py",
+                      f"{TRITON_PYTHON_REPO}/{TRITON_BLOCK_MODEL}/config.pbtxt",
+                      f"{TRITON_PYTHON_REPO}/{TRITON_BLOCK_MODEL}/1/middle.onnx",
+                      f"{TRITON_PYTHON_REPO}/{TRITON_BLOCK_MODEL}/1/model.py", KSERVE_MANIFEST],
+            "tensors": {"middle": tensors["middle"]},
+            "model_name": TRITON_MODEL,
+            "macs": {"middle": middle_macs},
+            "middle_precision": settings.middle_precision})
+        kept = _kept_map(server_dir, settings.scene_id, (settings.width, settings.height), overwrite)
+        if kept is not None:  # last: nothing can fail between this and the swap
+            os.replace(kept, stmp / "map")
+            log.info("kept the server bundle's map/ (scene %s)", settings.scene_id)
     return device_dir, server_dir
 
 
@@ -412,5 +425,7 @@ def export_source(source: str | Path, device_dir: str | Path, server_dir: str | 
         raise EvtoolError("--calibration is for --middle-precision int8")
     dev, srv = export_bundles(model, device_dir, server_dir, settings, watermark=watermark,
                               source=str(source), overwrite=overwrite,
-                              middle_calibration=blocks_for_int8)
+                              middle_calibration=blocks_for_int8,
+                              inputs=[Path(p) for p in (source, calibration_events, camera)
+                                      if p is not None])
     return dev, srv, watermark is not None

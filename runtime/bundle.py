@@ -31,7 +31,7 @@ import numpy as np
 import yaml
 
 from runtime.errors import EvtoolError
-from runtime.outputs import read_yaml_mapping
+from runtime.outputs import OUTPUT_MARKER, read_yaml_mapping
 
 FORMAT_VERSION = 2  # 2: manifest_sha256, every file listed, the watermark flag
 MANIFEST = "manifest.yaml"
@@ -105,14 +105,17 @@ def manifest_digest(manifest: dict[str, Any]) -> str:
 
 
 def _present(root: Path, kind: str, listed: set[str] | None = None) -> set[str]:
-    """Every file under ``root`` but the manifest, a later directory (a server's ``map/``) and
+    """Every file under ``root`` but the manifest, the output marker ``export`` writes (which
+    bundle kind a directory holds: :mod:`runtime.outputs`), a later directory (a server's
+    ``map/``) and
     the ``__pycache__/`` that Triton's Python stub writes next to a listed ``model.py``."""
     later = LATER.get(kind, ())
     stubs = {Path(n).parent for n in (listed or ()) if Path(n).name == "model.py"}
     out = set()
     for p in root.rglob("*"):
         rel = p.relative_to(root)
-        if not (p.is_file() or p.is_symlink()) or rel.as_posix() == MANIFEST or rel.parts[0] in later:
+        if not (p.is_file() or p.is_symlink()) or rel.as_posix() in (MANIFEST, OUTPUT_MARKER) \
+                or rel.parts[0] in later:
             continue
         if (len(rel.parts) >= 2 and rel.parts[-2] == "__pycache__" and rel.suffix == ".pyc"
                 and rel.parent.parent in stubs):
@@ -169,7 +172,12 @@ def load_bundle(root: str | Path, *, kind: str | None = None) -> Bundle:
                 "tensors", "files", DIGEST):
         if key not in manifest:
             raise EvtoolError(f"{mpath}: manifest lacks {key!r}")
-    if manifest[DIGEST] != manifest_digest(manifest):
+    try:
+        digest = manifest_digest(manifest)
+    except (TypeError, ValueError):  # a key that is not text (``1: abc``), a value JSON cannot hold
+        raise EvtoolError(f"{mpath}: not a manifest evtool wrote (a key that is not text, or a "
+                          "value that is not plain data); re-export the bundle") from None
+    if manifest[DIGEST] != digest:
         raise EvtoolError(f"{mpath}: the manifest was modified after export (its fields do not "
                           "match manifest_sha256); re-export the bundle")
     files = manifest["files"]

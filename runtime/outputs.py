@@ -3,10 +3,15 @@ that are never destroyed unless they are evtool's own (or the user says ``--over
 the YAML mappings of manifests and run configurations.
 
 hloc's habit: a step writes into its own directory and never silently deletes someone else's
-files. An output directory is *ours* when it holds the marker file of the step that wrote it
-(a bundle's ``manifest.yaml``, a map's ``localizer.npz``, ...); such a directory is replaced.
-A non-empty directory without the marker is refused unless ``overwrite`` is set; so is an
-existing output file (:func:`check_output_file`), and an output planned larger than a cap
+files. An output directory is *ours* when it holds :data:`OUTPUT_MARKER`, a small YAML file the
+step wrote last (its ``kind``, the command that wrote it, evtool's version): a file of the
+output's own (a map's ``localizer.npz``, a scene's ``scene.yaml``, an image folder's
+``images.txt``) is no proof, since a user's folder can hold one too (every ECD recording has
+an ``images.txt``). An output of ours of the same kind is replaced: built beside it and swapped
+in on success (:func:`replace_on_success`). A non-empty directory without the marker, or with
+another kind's, is refused unless ``overwrite`` is set; a directory that is or holds one of the
+command's inputs is refused even then. So is an existing output file
+(:func:`check_output_file`), and an output planned larger than a cap
 (:func:`check_planned_bytes`) before any byte is written.
 """
 
@@ -15,7 +20,7 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -47,22 +52,56 @@ def make_private(path: str | Path) -> None:
     os.chmod(path, 0o600)
 
 
-def prepare_output_dir(path: str | Path, marker: str, *, overwrite: bool = False,
-                       what: str = "output") -> Path:
-    """Make ``path`` an empty directory to write into.
+OUTPUT_MARKER = ".evtool-output.yaml"
 
-    An existing empty directory is used as is; one holding ``marker`` (written by the same
-    evtool step earlier) is cleared; any other non-empty directory is refused unless
-    ``overwrite``. A file at ``path`` is always refused."""
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("evtool-privloc")
+    except PackageNotFoundError:  # run from a source tree
+        return "unknown"
+
+
+def mark_output(path: str | Path, kind: str, command: str) -> None:
+    """Write the marker that makes ``path`` an output of ours of ``kind`` (``command``: the
+    evtool command that wrote it, e.g. ``evtool map``)."""
+    (Path(path) / OUTPUT_MARKER).write_text(yaml.safe_dump(
+        {"kind": kind, "written_by": command, "evtool_version": _version()}, sort_keys=False))
+
+
+def output_kind(path: str | Path) -> str | None:
+    """The kind the marker of a directory says, None when it has no readable marker."""
+    p = Path(path) / OUTPUT_MARKER
+    if not p.is_file() or p.is_symlink():
+        return None
+    try:
+        data = yaml.safe_load(p.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError):
+        return None
+    if not isinstance(data, dict) or not str(data.get("written_by", "")).startswith("evtool "):
+        return None
+    kind = data.get("kind")
+    return kind if isinstance(kind, str) else None
+
+
+def check_replaceable(path: str | Path, kind: str, *, what: str = "output",
+                      overwrite: bool = False, inputs: Iterable[str | Path] = ()) -> Path:
+    """Refuse, before any work, an output directory that must not be replaced: a file, one
+    that is or holds one of ``inputs`` (even with ``overwrite``), a non-empty directory that is
+    not an output of ours of ``kind`` (unless ``overwrite``: the user said so)."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise EvtoolError(f"{path}: exists and is not a directory; choose another {what} path")
-    if path.is_dir() and any(path.iterdir()):
-        if not (path / marker).exists() and not overwrite:
-            raise EvtoolError(f"{path}: not empty and not an evtool {what} (no {marker}); "
-                              "choose another path or pass --overwrite")
-        shutil.rmtree(path)
-    path.mkdir(parents=True, exist_ok=True)
+    refuse_inputs_inside(path, list(inputs), what)
+    if path.is_dir() and any(path.iterdir()) and not overwrite:
+        found = output_kind(path)
+        if found != kind:
+            held = (f"holds an evtool {found}, not an evtool {what}" if found is not None else
+                    f"not empty and not an evtool {what} (no {OUTPUT_MARKER} of evtool's)")
+            raise EvtoolError(f"{path}: {held}; choose another path or pass --overwrite "
+                              "(which deletes what it holds)")
     return path
 
 
@@ -77,32 +116,34 @@ def refuse_inputs_inside(out: str | Path, inputs: list[str | Path], what: str = 
 
 
 @contextmanager
-def replace_on_success(path: str | Path, marker: str, *, what: str = "output",
-                       overwrite: bool = False) -> Iterator[Path]:
-    """Yield an empty temporary directory next to ``path``; when the block succeeds it takes
-    ``path``'s place (an old output of ours is replaced whole), when it fails it is removed
-    and ``path`` is left exactly as it was. Refuses, before any work, a ``path`` that is a
-    file or a non-empty directory without ``marker`` (unless ``overwrite``: the user said so)."""
-    path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise EvtoolError(f"{path}: exists and is not a directory; choose another {what} path")
-    if path.is_dir() and any(path.iterdir()) and not (path / marker).exists() and not overwrite:
-        raise EvtoolError(f"{path}: not empty and not an evtool {what} (no {marker}); choose "
-                          "another path or pass --overwrite")
+def replace_on_success(path: str | Path, kind: str, *, command: str, what: str = "output",
+                       overwrite: bool = False, inputs: Iterable[str | Path] = ()
+                       ) -> Iterator[Path]:
+    """Yield an empty temporary directory next to ``path``; when the block succeeds it is
+    marked as an output of ``kind`` written by ``command`` and takes ``path``'s place (an old
+    output of ours is replaced whole); when it fails it is removed and ``path`` is left exactly
+    as it was. Refuses first what :func:`check_replaceable` refuses."""
+    path = check_replaceable(path, kind, what=what, overwrite=overwrite, inputs=inputs)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(path)  # a killed earlier run's, named by its process id
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.", dir=path.parent))
     os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp's 0700 would outlive the swap: a plain mkdir's mode
     try:
         yield tmp
+        mark_output(tmp, kind, command)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    swap_in(tmp, path)
+
+
+def swap_in(new: Path, path: Path) -> None:
+    """Put directory ``new`` at ``path`` (a sibling of it), replacing what was there whole."""
     old = None
     if path.exists():
         old = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.old.", dir=path.parent))
         os.replace(path, old / "x")
-    os.replace(tmp, path)
+    os.replace(new, path)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
 

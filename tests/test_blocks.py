@@ -22,7 +22,7 @@ from runtime.device.watermark import apply_watermark, make_test_watermark  # noq
 from runtime.device.windows import WindowSpec, iter_blocks, iter_windows  # noqa: E402
 from runtime.errors import EvtoolError  # noqa: E402
 from runtime.io import read_events  # noqa: E402
-from runtime.outputs import prepare_output_dir, write_private  # noqa: E402
+from runtime.outputs import write_private  # noqa: E402
 from runtime.split_runtime import LocalMiddle  # noqa: E402
 from toolkit.eval.reference_map import EventImages  # noqa: E402
 from toolkit.models.e2vid import PRESETS, E2VIDRecurrent  # noqa: E402
@@ -107,26 +107,6 @@ def test_device_map_eval_and_retrain_see_identical_voxels(scene: Path, tmp_path:
     else:  # the map is built from unfiltered reference blocks (the paper's protocol)
         unfiltered = BlockStep(saved.with_filter(None), W, H, wm)
         np.testing.assert_array_equal(ref_step(wins[:4]), unfiltered(wins[:4]))
-
-
-def test_output_directories_are_never_destroyed_silently(tmp_path: Path) -> None:
-    theirs = tmp_path / "theirs"
-    theirs.mkdir()
-    (theirs / "notes.txt").write_text("keep me")
-    with pytest.raises(EvtoolError, match="--overwrite"):
-        prepare_output_dir(theirs, "manifest.yaml")
-    assert (theirs / "notes.txt").read_text() == "keep me"
-    ours = tmp_path / "ours"
-    ours.mkdir()
-    (ours / "manifest.yaml").write_text("x")
-    (ours / "old.onnx").write_text("x")
-    prepare_output_dir(ours, "manifest.yaml")
-    assert not any(ours.iterdir())
-    prepare_output_dir(theirs, "manifest.yaml", overwrite=True)
-    assert not any(theirs.iterdir())
-    (tmp_path / "file").write_text("x")
-    with pytest.raises(EvtoolError, match="not a directory"):
-        prepare_output_dir(tmp_path / "file", "manifest.yaml", overwrite=True)
 
 
 def test_private_files_are_0600_from_creation(tmp_path: Path) -> None:

@@ -48,14 +48,19 @@ def test_a_failed_map_leaves_the_old_one_and_user_folders_are_refused(tmp_path: 
     from runtime.server.mapping import build_map
 
     k = intrinsics_matrix(200, 200, 119.5, 89.5)
+    from runtime.outputs import OUTPUT_MARKER, mark_output
+
     old = tmp_path / "map"
     old.mkdir()
     for name, text in (("localizer.npz", "old"), ("map.yaml", "old: 1\n")):
         (old / name).write_text(text)
     blank = [(f"b{i}.png", np.full((180, 240), 0.5, np.float32)) for i in range(4)]
+    with pytest.raises(EvtoolError, match="not an evtool map"):  # a localizer.npz is no proof
+        build_map(blank, k, old)
+    mark_output(old, "map", "evtool map")
     with pytest.raises(EvtoolError, match="registered no model"):
         build_map(blank, k, old)
-    assert sorted(p.name for p in old.iterdir()) == ["localizer.npz", "map.yaml"]
+    assert sorted(p.name for p in old.iterdir()) == [OUTPUT_MARKER, "localizer.npz", "map.yaml"]
     assert (old / "localizer.npz").read_text() == "old"
     assert not list(tmp_path.glob(".map.*"))  # no temporary left behind
     ws = tmp_path / "colmap-workspace"  # a user's COLMAP workspace is not ours to replace

@@ -104,7 +104,10 @@ def test_privacy_invariant_server_bundle_holds_no_device_secrets(tmp_path: Path)
     pieces = [wm_bytes[i:i + 256] for i in range(0, len(wm_bytes), 4096)]  # any fragment
     server_files = [p for p in srv.rglob("*") if p.is_file()]
     assert {p.name for p in server_files} == {"manifest.yaml", "middle.onnx", "config.pbtxt", "model.onnx",
-                                              "model.py", "kserve-inferenceservice.yaml"}
+                                              "model.py", "kserve-inferenceservice.yaml",
+                                              ".evtool-output.yaml"}
+    marker = yaml.safe_load((srv / ".evtool-output.yaml").read_text())
+    assert set(marker) == {"kind", "written_by", "evtool_version"}  # no path, nothing of the device
     for p in server_files:
         blob = p.read_bytes()
         for s in secrets:
@@ -272,6 +275,60 @@ def test_a_redigested_manifest_still_cannot_point_outside_or_lie(tmp_path: Path,
         load_bundle(srv)
 
 
+@pytest.mark.parametrize("tamper", ["non-text key", "garbage front", "another graph as pnet",
+                                    "unknown filter setting", "detector outside"])
+def test_forged_device_bundles_are_one_line_errors(tmp_path: Path, tamper: str) -> None:
+    """Issue 57: forged and re-digested device bundles are refused with a line naming the
+    problem, never an onnxruntime or TypeError traceback, and never read a file outside."""
+    from runtime.bundle import DIGEST, manifest_digest, sha256_file
+    from runtime.device.blocks import BlockSpec
+    from runtime.device.face_detect import FaceDetector
+    from runtime.device.sensor_filter import default_filter
+
+    dev, _ = export_bundles(_model(), tmp_path / "device", tmp_path / "server",
+                            ExportSettings(width=W, height=H,
+                                           blocks=BlockSpec(sensor_filter=default_filter())))
+
+    def redigest(edit: Callable[[dict[str, Any]], None]) -> None:
+        def both(m: dict[str, Any]) -> None:
+            edit(m)
+            m[DIGEST] = manifest_digest(m)
+
+        _rewrite_manifest(dev, both)
+
+    def rehash(name: str) -> None:
+        redigest(lambda m: m["files"].__setitem__(name, sha256_file(dev / name)))
+
+    if tamper == "non-text key":
+        _rewrite_manifest(dev, lambda m: m["files"].__setitem__(1, "abc"))
+        with pytest.raises(EvtoolError, match="key that is not text"):
+            load_bundle(dev)
+        return
+    if tamper == "garbage front":
+        (dev / "front.onnx").write_bytes(b"\x08\x07 not a graph")
+        rehash("front.onnx")
+        with pytest.raises(EvtoolError, match="front.onnx: not a split-network graph"):
+            DeviceRuntime(load_bundle(dev))
+        return
+    if tamper == "another graph as pnet":
+        import shutil
+
+        shutil.copyfile(dev / "rear.onnx", dev / "face_detector" / "pnet.onnx")
+        rehash("face_detector/pnet.onnx")
+        spec = BlockSpec.from_manifest(load_bundle(dev).manifest, root=dev)
+        with pytest.raises(EvtoolError, match="pnet.onnx: a face detector graph with inputs image"):
+            FaceDetector(spec.sensor_filter.detect_model)  # type: ignore[union-attr]
+        return
+    if tamper == "unknown filter setting":
+        redigest(lambda m: m["sensor_filter"].__setitem__("bogus", 1))
+        want = "unknown settings bogus"
+    else:
+        redigest(lambda m: m["sensor_filter"].__setitem__("detect_model", str(tmp_path / "elsewhere")))
+        want = "not inside the bundle"
+    with pytest.raises(EvtoolError, match=want):
+        BlockSpec.from_manifest(load_bundle(dev).manifest, root=dev)
+
+
 def test_a_triton_pycache_next_to_model_py_is_allowed(tmp_path: Path) -> None:
     _, srv = _export(tmp_path, _model())
     cache = srv / "triton-python" / "middle" / "1" / "__pycache__"
@@ -284,17 +341,58 @@ def test_re_export_keeps_the_map_and_never_replaces_the_other_kind(tmp_path: Pat
     _, srv = _export(tmp_path, _model())
     (srv / "map").mkdir()
     (srv / "map" / "localizer.npz").write_bytes(b"the map")
+    (srv / "map" / "map.yaml").write_text(f"width: {W}\nheight: {H}\n")
     first = load_bundle(srv).manifest["export_id"]
     _export(tmp_path, _model(seed=1))  # the same room again, a new export
     assert (srv / "map" / "localizer.npz").read_bytes() == b"the map"
     assert load_bundle(srv).manifest["export_id"] != first
-    with pytest.raises(EvtoolError, match="holds a server bundle"):  # the device bundle over it
+    with pytest.raises(EvtoolError, match="holds an evtool server bundle"):  # the device's over it
         export_bundles(_model(), srv, tmp_path / "other-srv", ExportSettings(width=W, height=H))
     assert (srv / "map" / "localizer.npz").is_file() and load_bundle(srv).kind == "server"
     with pytest.raises(EvtoolError, match="map/ is of scene"):  # another room's export
         export_bundles(_model(), tmp_path / "dev3", srv, ExportSettings(width=W, height=H,
                                                                         scene_id="another-room"))
     assert (srv / "map" / "localizer.npz").is_file()
+    with pytest.raises(EvtoolError, match=f"map/ was built for {W}x{H} images"):  # another size
+        export_bundles(_model(), tmp_path / "dev3", srv, ExportSettings(width=W + 8, height=H))
+    assert (srv / "map" / "localizer.npz").is_file() and load_bundle(srv).sensor_size == (W, H)
+    export_bundles(_model(), tmp_path / "dev3", srv, ExportSettings(width=W + 8, height=H),
+                   overwrite=True)  # the user said so: the map of the old size goes
+    assert not (srv / "map").exists() and load_bundle(srv).sensor_size == (W + 8, H)
+
+
+def test_export_replaces_only_bundles_it_wrote_and_never_its_input(tmp_path: Path) -> None:
+    forged = tmp_path / "forged"  # a folder whose manifest just says so is not a bundle of ours
+    forged.mkdir()
+    (forged / "manifest.yaml").write_text("kind: server\n")
+    (forged / "notes.txt").write_text("theirs")
+    with pytest.raises(EvtoolError, match="not an evtool server bundle"):
+        export_bundles(_model(), tmp_path / "dev", forged, ExportSettings(width=W, height=H))
+    assert (forged / "notes.txt").read_text() == "theirs" and not (tmp_path / "dev").exists()
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "model.safetensors").write_bytes(b"weights")
+    for over in (False, True):  # even --overwrite never deletes what the export reads
+        with pytest.raises(EvtoolError, match="holds the input"):
+            export_bundles(_model(), run, tmp_path / "srv", ExportSettings(width=W, height=H),
+                           inputs=[run / "model.safetensors"], overwrite=over)
+    assert (run / "model.safetensors").read_bytes() == b"weights"
+
+
+def test_a_failed_export_leaves_the_old_bundles(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import export.bundle as eb
+
+    dev, srv = _export(tmp_path, _model())
+    before = load_bundle(srv).manifest["export_id"], load_bundle(dev).manifest["export_id"]
+
+    def full_disk(*a: object, **k: object) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(eb, "kserve_inference_service", full_disk)  # late in the server's files
+    with pytest.raises(OSError, match="No space"):
+        _export(tmp_path, _model(seed=1))
+    after = load_bundle(srv).manifest["export_id"], load_bundle(dev).manifest["export_id"]
+    assert after == before and not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 
 
 def test_a_server_bundle_may_gain_a_map(tmp_path: Path) -> None:

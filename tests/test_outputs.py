@@ -37,6 +37,73 @@ def _events(path: Path, n: int = 4000, w: int = 32, h: int = 24) -> Path:
     return path
 
 
+def test_only_an_output_marked_as_ours_of_the_same_kind_is_replaced(tmp_path: Path) -> None:
+    from runtime.outputs import OUTPUT_MARKER, mark_output, output_kind, replace_on_success
+
+    def write(path: Path, kind: str = "images", **kw: object) -> None:
+        with replace_on_success(path, kind, command="evtool test", **kw) as tmp:  # type: ignore[arg-type]
+            (tmp / "new.txt").write_text("new")
+
+    theirs = tmp_path / "ecd-recording"  # every ECD recording has an images.txt: no proof
+    theirs.mkdir()
+    for name in ("images.txt", "events.txt"):
+        (theirs / name).write_text("theirs")
+    forged = tmp_path / "forged"  # a marker evtool did not write
+    forged.mkdir()
+    (forged / OUTPUT_MARKER).write_text("kind: images\n")
+    other = tmp_path / "a-map"  # ours, but of another kind
+    other.mkdir()
+    mark_output(other, "map", "evtool map")
+    for d, why in ((theirs, "not an evtool"), (forged, "not an evtool"), (other, "holds an evtool map")):
+        with pytest.raises(EvtoolError, match=why):
+            write(d)
+        assert not (d / "new.txt").exists()
+    ours = tmp_path / "ours"
+    write(ours)
+    (ours / "stale.txt").write_text("from the earlier run")
+    write(ours)  # replaced whole
+    assert sorted(p.name for p in ours.iterdir()) == [OUTPUT_MARKER, "new.txt"]
+    assert output_kind(ours) == "images"
+    write(theirs, overwrite=True)  # the user said so
+    assert not (theirs / "events.txt").exists()
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    (rec / "events.txt").write_text("input")
+    mark_output(rec, "images", "evtool test")
+    for over in (False, True):  # never over an input, even with --overwrite
+        for out in (rec, tmp_path):
+            with pytest.raises(EvtoolError, match="holds the input"):
+                write(out, inputs=[rec / "events.txt"], overwrite=over)
+    assert (rec / "events.txt").read_text() == "input"
+
+
+def test_client_reconstruct_never_deletes_its_recording(tmp_path: Path) -> None:
+    torch = pytest.importorskip("torch")
+    from export.bundle import ExportSettings, export_bundles
+    from toolkit.models.e2vid import E2VIDConfig, E2VIDRecurrent
+    from toolkit.simulator import preset_config, simulate_scene
+
+    torch.manual_seed(0)
+    export_bundles(E2VIDRecurrent(E2VIDConfig(base_num_channels=8)).eval(), tmp_path / "dev",
+                   tmp_path / "srv", ExportSettings(width=32, height=24))
+    scene = simulate_scene(tmp_path / "scene", preset_config("room", duration_s=0.3, width=32,
+                                                             height=24, seed=1), txt=True)
+    before = sorted(p.name for p in scene.iterdir())
+    assert "images.txt" in before  # what the old check took as "an image directory"
+    base = ["client", "reconstruct", "--bundle", str(tmp_path / "dev"), "--events", str(scene),
+            "--transport", "local", "--server-bundle", str(tmp_path / "srv")]
+    _one_line_error(_evtool(*base, "--out", str(scene)), "holds the input")
+    _one_line_error(_evtool(*base, "--out", str(tmp_path)), "holds the input")
+    assert sorted(p.name for p in scene.iterdir()) == before
+    _one_line_error(_evtool(*base, "--out", str(tmp_path / "imgs"), "--window-events", "1",
+                            "--unroll", "1", "--max-images", "1000"), "--max-images")
+    assert not (tmp_path / "imgs").exists()
+    r = _evtool(*base, "--out", str(tmp_path / "imgs"))
+    assert r.returncode == 0 and "wrote" in r.stdout, r.stderr
+    r = _evtool(*base, "--out", str(tmp_path / "imgs"))  # its own folder: replaced
+    assert r.returncode == 0, r.stderr
+
+
 def test_simulate_never_writes_over_a_users_recording(tmp_path: Path) -> None:
     mine = tmp_path / "my-recording"
     mine.mkdir()
@@ -50,6 +117,9 @@ def test_simulate_never_writes_over_a_users_recording(tmp_path: Path) -> None:
     r = _evtool("simulate", str(ours), "--duration", "0.05", "--size", "32x24", "--seed", "1")
     assert r.returncode == 0, r.stderr  # its own scene is replaced whole
     assert not (ours / "leftover.txt").exists()
+    (mine / "scene.yaml").write_text("notes: my room, recorded at noon\n")  # a real scene's notes
+    _one_line_error(_evtool(*args), "--overwrite")  # are not a simulated scene's marker
+    assert (mine / "scene.yaml").read_text().startswith("notes: my room")
     r = _evtool(*args, "--overwrite")
     assert r.returncode == 0, r.stderr
     assert (mine / "events.txt").read_text() != "0.0 1 1 1\n"
@@ -91,7 +161,7 @@ def test_a_killed_runs_temporary_directory_is_cleaned_next_time(tmp_path: Path) 
     (stale / "half.png").write_bytes(b"x")
     live = tmp_path / f".out.{os.getpid()}.keep"  # a run still going (this process) is left alone
     live.mkdir()
-    with replace_on_success(tmp_path / "out", "images.txt") as tmp:
+    with replace_on_success(tmp_path / "out", "images", command="evtool test") as tmp:
         (tmp / "images.txt").write_text("")
     assert not stale.exists() and live.exists() and (tmp_path / "out" / "images.txt").is_file()
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([".out." + live.name[5:], "out"])
@@ -190,7 +260,7 @@ def test_a_replaced_output_gets_a_plain_directory_mode(tmp_path: Path) -> None:
 
     old = os.umask(0o022)
     try:
-        with replace_on_success(tmp_path / "out", "images.txt") as tmp:
+        with replace_on_success(tmp_path / "out", "images", command="evtool test") as tmp:
             (tmp / "images.txt").write_text("")
     finally:
         os.umask(old)

@@ -498,10 +498,15 @@ def triton_cmd(
     http_port: Annotated[int, typer.Option("--http-port", min=1, max=65535)] = 8000,
     grpc_port: Annotated[int, typer.Option("--grpc-port", min=1, max=65535)] = 8001,
     metrics_port: Annotated[int, typer.Option("--metrics-port", min=1, max=65535)] = 8002,
+    host: Annotated[str, typer.Option(
+        "--host", help="Address to bind (default this machine only: tritonserver has no "
+                       "authentication; 0.0.0.0 only behind an authenticating proxy).")
+                    ] = "127.0.0.1",
 ) -> None:
     """Serve the bundle's python-backend repository on the real tritonserver (`make triton`).
 
-    No authentication: put an authenticating proxy in front (docs/serve.md)."""
+    No authentication: it listens on 127.0.0.1 unless --host says otherwise; put an
+    authenticating proxy in front (docs/serve.md)."""
     import os
 
     from runtime.bundle import load_bundle
@@ -509,9 +514,11 @@ def triton_cmd(
 
     bundle = load_bundle(server_bundle, kind="server")
     argv, env = triton_command(bundle.root / "triton-python", http_port=http_port, grpc_port=grpc_port,
-                               metrics_port=metrics_port)
-    typer.echo(f"tritonserver on http://0.0.0.0:{http_port} (gRPC {grpc_port}); no authentication",
-               err=True)
+                               metrics_port=metrics_port, host=host)
+    exposed = "" if host in ("127.0.0.1", "localhost", "::1") else \
+        " -- reachable from other machines: put an authenticating proxy in front"
+    typer.echo(f"tritonserver on http://{host}:{http_port} (gRPC {grpc_port}); no authentication"
+               f"{exposed}", err=True)
     os.execvpe(argv[0], argv, env)
 
 
@@ -556,20 +563,32 @@ def client_reconstruct(
     window_events: WindowEventsOpt = None,
     width: WidthOpt = None,
     height: HeightOpt = None,
+    max_images: Annotated[int, typer.Option(
+        "--max-images", min=1, help="Refuse, before any work, a recording that would make more "
+        "images than this (one PNG per block).")] = 100_000,
 ) -> None:
     """Reconstruct images from events with split inference against a server."""
     from runtime.bundle import load_bundle
-    from runtime.device.reconstructor import Reconstructor, write_images
+    from runtime.device.reconstructor import IMAGES_KIND, Reconstructor, write_images
+    from runtime.outputs import check_replaceable
     from runtime.progress import progress
 
     dev = load_bundle(bundle, kind="device")
     _size(width, height)
+    inputs = [events, bundle] + ([server_bundle] if server_bundle is not None else [])
+    check_replaceable(out, IMAGES_KIND, what="image directory", inputs=inputs)
     middle, client = _middle(transport, dev, server, token, server_bundle, threads)
     rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None, threads=threads,
                         unroll=unroll, window_events=window_events)
+    _, windows = rec.count(events, width, height)
+    planned = windows // rec.step.spec.unroll
+    if planned > max_images:
+        raise EvtoolError(f"{events}: would make {planned:,} images (one per block of "
+                          f"{rec.step.spec.unroll} windows), above --max-images {max_images:,}; "
+                          "give larger --window-events or --unroll, or raise --max-images")
 
     def images() -> Iterator[BlockImage]:
-        with progress("reconstructing", unit="blocks") as bar:
+        with progress("reconstructing", total=planned, unit="blocks") as bar:
             for b in rec.iter_file(events, width, height):
                 bar.advance(1)
                 yield b
@@ -579,7 +598,7 @@ def client_reconstruct(
         first = next(blocks, None)
         if first is None:  # nothing to write: say why, and leave --out as it was
             raise EvtoolError(rec.too_short(events, width, height))
-        n = write_images(itertools.chain([first], blocks), out)
+        n = write_images(itertools.chain([first], blocks), out, inputs=inputs)
     finally:
         if client is not None:
             client.close()
@@ -717,6 +736,9 @@ def map_cmd(
         if from_frames or mode is not ProtectionMode.NONE:
             raise EvtoolError("a --calib map is made of the public network's reconstructions: "
                               "no --from-frames or --mode")
+        from runtime.outputs import refuse_inputs_inside
+
+        refuse_inputs_inside(out, [calib], "map")
         src = open_events(scene)
         res = map_recording(scene, out, load_calibration(calib, src.width, src.height),
                             model=_shipped_base(model), refine_intrinsics=refine_intrinsics,

@@ -88,21 +88,21 @@ class Reconstructor:
                   ) -> Iterator[BlockImage]:
         yield from self.iter_images(open_for_bundle(path, self.bundle, width, height).chunks())
 
+    def count(self, path: str | Path, width: int | None = None, height: int | None = None
+              ) -> tuple[int, int]:
+        """(events, complete windows) of a recording as this reconstructor cuts it (after the
+        background-activity filter, when the bundle runs one): one pass, nothing voxelised.
+        The blocks it makes are ``windows // self.step.spec.unroll``."""
+        from runtime.device.pipeline import count_windows
+
+        return count_windows(open_for_bundle(path, self.bundle, width, height), self.step.windows)
+
     def too_short(self, path: str | Path, width: int | None = None, height: int | None = None) -> str:
         """Why a recording gave no block, and the option that would: the events it holds, the
         complete windows they make (after the background-activity filter, when the bundle runs
         one), what one block needs, and the ``--unroll`` (or ``--window-events``) that fits."""
-        src = open_for_bundle(path, self.bundle, width, height)
         spec = self.step.spec
-        sizes: list[int] = []
-
-        def counted() -> Iterator[np.ndarray]:  # one pass: the events and the windows they make
-            for c in src.chunks():
-                sizes.append(len(c))
-                yield c
-
-        windows = sum(1 for _ in self.step.windows(counted()))
-        count = sum(sizes)
+        count, windows = self.count(path, width, height)
         if spec.window.num_events is None:  # fixed-duration windows
             assert spec.window.duration_us is not None
             ms = spec.window.duration_us / 1000
@@ -120,18 +120,23 @@ class Reconstructor:
 
 
 IMAGES_LIST = "images.txt"
+IMAGES_KIND = "images"  # the kind in an image directory's output marker (runtime.outputs)
 
 
-def write_images(images: Iterable[BlockImage], out: str | Path) -> int:
+def write_images(images: Iterable[BlockImage], out: str | Path, *,
+                 inputs: Iterable[str | Path] = ()) -> int:
     """PNG per block plus ``images.txt`` (``t_end_seconds images/frame_XXXXXXXX.png``).
 
     Written into a temporary directory that replaces ``out`` only once every image is written:
-    a failed run (server gone, bad events) leaves ``out`` as it was."""
+    a failed run (server gone, bad events) leaves ``out`` as it was. ``out`` must be empty or an
+    earlier image directory of evtool's (its marker, not an ``images.txt``: every ECD recording
+    has one), and neither is nor holds one of ``inputs``."""
     import cv2
 
     from runtime.outputs import replace_on_success
 
-    with replace_on_success(out, IMAGES_LIST, what="image directory") as tmp:
+    with replace_on_success(out, IMAGES_KIND, command="evtool client reconstruct",
+                            what="image directory", inputs=inputs) as tmp:
         (tmp / "images").mkdir()
         lines = []
         for b in images:

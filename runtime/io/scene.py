@@ -25,7 +25,7 @@ from runtime.errors import EvtoolError
 from runtime.geometry import intrinsics_matrix, quat_to_rotmat
 from runtime.outputs import read_yaml_mapping
 
-SCENE_MARKER = "scene.yaml"  # written by `evtool simulate`: its directories are its own to replace
+SCENE_MARKER = "scene.yaml"  # optional notes of a scene (`evtool simulate` writes its config there)
 
 
 @dataclass(frozen=True)

@@ -40,7 +40,7 @@ DEFAULT_MAX_REFERENCE = 80
 # images) leave images out at 60: the retries use COLMAP's.
 DEFAULT_MIN_INLIERS = 60
 COLMAP_MIN_INLIERS = 30
-MAP_MARKER = "localizer.npz"  # a directory holding it is a map build_map may replace
+MAP_KIND = "map"  # the kind in a map's output marker (runtime.outputs): build_map may replace it
 FRAME_ARBITRARY = "arbitrary"  # the map's frame and scale are COLMAP's (first views, unit-free)
 FRAME_METRIC = "metric"  # scaled to metres (a known distance), orientation still arbitrary
 
@@ -86,7 +86,8 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
               reference_times_us: dict[str, int] | None = None,
               extra_meta: dict[str, Any] | None = None, logs_in_map: bool = False,
               show_progress: bool | None = False,
-              features: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> MapInfo:
+              features: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+              inputs: list[Path] | tuple[Path, ...] = ()) -> MapInfo:
     """Map ``images`` ([(name, [H, W] uint8 or float in [0, 1])]) with intrinsics ``k`` (OpenCV).
 
     ``guided``: COLMAP's guided matching (after a pair's two-view geometry is verified, its
@@ -128,10 +129,13 @@ def build_map(images: list[tuple[str, np.ndarray]], k: np.ndarray, out: str | Pa
 
     The map is built in a temporary directory beside ``out`` and takes its place only when it
     succeeds: a failed map leaves ``out`` as it was. ``out`` is replaced when it is an earlier
-    map; another non-empty directory is refused unless ``overwrite``."""
+    map (its output marker says so); another non-empty directory is refused unless
+    ``overwrite``, and one that is or holds one of ``inputs`` (the files the images came from)
+    always."""
     if len(images) < 3:
         raise EvtoolError(f"mapping needs at least 3 images, got {len(images)}")
-    with replace_on_success(out, MAP_MARKER, what="map", overwrite=overwrite) as tmp:
+    with replace_on_success(out, MAP_KIND, command="evtool map", what="map", overwrite=overwrite,
+                            inputs=inputs) as tmp:
         if logs_in_map:
             colmap_logs(tmp / "logs")
         info = _build_map(images, k, tmp, matcher=matcher, overlap=overlap,

@@ -36,12 +36,13 @@ from runtime.errors import EvtoolError
 from runtime.features import extract_sift
 from runtime.io import open_events
 from runtime.io.scene import load_scene
-from runtime.outputs import refuse_inputs_inside
+from runtime.outputs import check_replaceable
 from runtime.progress import progress
 from runtime.server.mapping import (
     DEFAULT_MATCHER,
     DEFAULT_MAX_REFERENCE,
     DEFAULT_MIN_INLIERS,
+    MAP_KIND,
     MapInfo,
     build_map,
 )
@@ -208,7 +209,7 @@ def make_map(scene: Path, ref: Images, out: str | Path, matcher: str = DEFAULT_M
     sc = load_scene(scene)
     return build_map(list(zip(ref.names, ref.images, strict=True)), sc.k, out, matcher=matcher,
                      guided=guided, min_inliers=min_inliers, overwrite=overwrite, seed=seed,
-                     logs_in_map=logs_in_map, show_progress=show_progress)
+                     logs_in_map=logs_in_map, show_progress=show_progress, inputs=[scene])
 
 
 def effective_denoise(denoise: int | str | None, spec: BlockSpec | None) -> int | str | None:
@@ -268,7 +269,7 @@ def map_scene(scene: str | Path, out: str | Path, *, model: Path | None = None, 
     """``evtool map``: the server's map of ``scene`` from its reference part, made of the
     intensity frames or of the chosen mode's reconstructions; returns what COLMAP registered."""
     scene = Path(scene)
-    refuse_inputs_inside(out, [scene], "map")
+    check_replaceable(out, MAP_KIND, what="map", overwrite=overwrite, inputs=[scene])
     if from_frames:
         ref, _ = frame_images(scene, fraction)
     else:
@@ -358,7 +359,7 @@ def map_recording(recording: str | Path, out: str | Path, calib: Calibration, *,
     ``scale_distance`` (t_a s, t_b s, metres; times from the recording's start): the map in
     metres, else its frame and scale are arbitrary (map.yaml says which)."""
     recording = Path(recording)
-    refuse_inputs_inside(out, [recording], "map")
+    check_replaceable(out, MAP_KIND, what="map", overwrite=overwrite, inputs=[recording])
     if not 0 < fraction <= 1:
         raise EvtoolError(f"the reference part must be in (0, 1] of the recording, got {fraction}")
     net, wm, spec = load_mode_model(model, allow_unsafe=allow_unsafe)
@@ -413,6 +414,6 @@ def map_recording(recording: str | Path, out: str | Path, calib: Calibration, *,
                      refine_intrinsics=refine_intrinsics, scale_between=scale_between,
                      reference_times_us=times,
                      overwrite=overwrite, extra_meta=meta, seed=seed, logs_in_map=logs_in_map,
-                     show_progress=show_progress,
+                     show_progress=show_progress, inputs=[recording],
                      features={n: cand[j][2] for n, j in zip(names, keep, strict=True)})
     return RecordingMap(info, yaml.safe_load((Path(out) / "map.yaml").read_text()), len(cand), times)

@@ -30,13 +30,15 @@ from runtime.errors import EvtoolError
 from runtime.geometry import intrinsics_matrix, rotmat_to_quat
 from runtime.io import Recording, write_events
 from runtime.io.scene import SCENE_MARKER
-from runtime.outputs import prepare_output_dir
+from runtime.outputs import replace_on_success
 from runtime.progress import progress
 from toolkit.config import from_preset
 from toolkit.simulator.esim import EventSensor, SensorModel
 from toolkit.simulator.people import FACE_SETS, draw_faces, load_face_set, make_people
 from toolkit.simulator.scene import Quad, Room, checkerboard_quad, pixel_rays
 from toolkit.simulator.trajectory import BoardSweep, BoardSweepSpec, Trajectory, TrajectorySpec
+
+SCENE_KIND = "scene"  # the kind in a simulated scene's output marker (runtime.outputs)
 
 FORMAT_VERSION = 1
 
@@ -317,16 +319,20 @@ def _aps_frame(radiance: np.ndarray, c: SimConfig, rng: np.random.Generator) -> 
 
 def write_scene(result: SimResult, out_dir: str | Path, *, txt: bool = True, npz: bool = True,
                 overwrite: bool = False) -> Path:
-    """Write the ECD-layout scene directory; returns it. A directory of an earlier simulated
-    scene (its ``scene.yaml``) is replaced; another non-empty directory (a user's own
-    recording, say) is refused unless ``overwrite``, which writes over its files of the same
-    names and keeps the rest."""
-    out = Path(out_dir)
+    """Write the ECD-layout scene directory; returns it. Built beside ``out_dir`` and swapped in
+    whole when written: a directory of an earlier simulated scene (its output marker, not a
+    ``scene.yaml``, which real recordings may have too) is replaced; another non-empty
+    directory (a user's own recording, say) is refused unless ``overwrite``, which replaces it
+    whole."""
+    final = Path(out_dir)
+    with replace_on_success(final, SCENE_KIND, command="evtool simulate", what="simulated scene",
+                            overwrite=overwrite) as out:
+        _write_scene_files(result, out, txt=txt, npz=npz)
+    return final
+
+
+def _write_scene_files(result: SimResult, out: Path, *, txt: bool, npz: bool) -> None:
     c = result.config
-    if overwrite and out.is_dir():
-        out.mkdir(parents=True, exist_ok=True)
-    else:
-        prepare_output_dir(out, SCENE_MARKER, what="simulated scene")
     if txt:
         write_events(out / "events.txt", result.events)
     if npz:
@@ -352,7 +358,6 @@ def write_scene(result: SimResult, out_dir: str | Path, *, txt: bool = True, npz
         "config": _plain(dataclasses.asdict(c)),
     }
     (out / SCENE_MARKER).write_text(yaml.safe_dump(meta, sort_keys=False))
-    return out
 
 
 def _write_frames(out: Path, folder: str, prefix: str, times_us: np.ndarray, images: np.ndarray
