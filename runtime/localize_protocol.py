@@ -18,6 +18,7 @@ class LocalizeStatus(IntEnum):
     NO_FEATURES = 1
     TOO_FEW_MATCHES = 2
     PNP_FAILED = 3
+    IMPLAUSIBLE_POSE = 4  # a pose was found but no real view gives it (a degenerate query)
 
     @property
     def message(self) -> str:

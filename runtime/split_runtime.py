@@ -14,10 +14,10 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
-import onnxruntime as ort
 
 from runtime.bundle import Bundle
 from runtime.errors import EvtoolError
+from runtime.onnx_session import open_session
 
 _NP = {"tensor(float)": np.float32, "tensor(float16)": np.float16, "tensor(uint8)": np.uint8,
        "tensor(int8)": np.int8}
@@ -56,12 +56,8 @@ class PartSession:
                                       "the bundle")
 
     def __init__(self, path: Path, threads: int = 1) -> None:
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-        opts.log_severity_level = 3
         self.path = path
-        self.sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        self.sess = open_session(path, threads, what="split-network graph")
         # a symbolic axis (the middle's batch axis, export/onnx_export.py) is one request's: 1
         self.inputs = {i.name: (tuple(d if isinstance(d, int) else 1 for d in i.shape), _NP[i.type])
                        for i in self.sess.get_inputs()}

@@ -7,6 +7,7 @@ import pytest
 
 pytest.importorskip("pycolmap")
 
+from runtime.errors import EvtoolError  # noqa: E402
 from runtime.geometry import (  # noqa: E402
     align_sim3_with_rotations,
     invert_pose,
@@ -213,3 +214,74 @@ def test_localizer_served_over_http(room: Path, tmp_path: Path) -> None:
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+def test_degenerate_queries_are_refused_not_answered(room: Path) -> None:
+    """Issue 57: queries that fit a camera at infinity (every keypoint on one pixel, one line
+    repeated, every line parallel) and lines far outside the image get a status or a 400,
+    never "ok" with t ~ 1e15 nor a 500; a real frame still localizes."""
+    from runtime.features import extract_sift
+    from runtime.io.scene import load_scene
+    from runtime.kserve import ProtocolError
+    from runtime.localize_protocol import LocalizeStatus
+    from runtime.server.localizer import LocalizerModel
+
+    model = LocalizerModel(room.parent / "eval" / "map")  # from the first test
+    loc = model.localizer
+    sc = load_scene(room)
+    kp, desc = extract_sift(sc.frame(len(sc.frame_times_us) - 5).astype(np.float32) / 255)
+    real = loc.localize(kp, desc)
+    assert real.ok, real.message  # the check can fail
+    one_pixel = loc.localize(np.tile(kp[:1], (len(kp), 1)), desc)
+    assert not one_pixel.ok and np.allclose(one_pixel.tvec, 0), (one_pixel.message, one_pixel.tvec)
+    rng = np.random.default_rng(0)
+    ang = rng.uniform(0, np.pi, len(kp))
+    normals = np.stack([np.cos(ang), np.sin(ang)], 1)
+    lines = np.column_stack([normals, -(normals * kp).sum(1)]).astype(np.float32)
+    assert loc.localize_lines(lines, desc).ok  # the real frame's lines
+    same = np.tile(lines[:1], (len(kp), 1))
+    parallel = np.column_stack([np.tile(normals[:1], (len(kp), 1)), -(normals[:1] * kp).sum(1)]
+                               ).astype(np.float32)
+    for q in (same, parallel):
+        r = loc.localize_lines(q, desc)
+        assert not r.ok and r.status in (LocalizeStatus.IMPLAUSIBLE_POSE, LocalizeStatus.PNP_FAILED,
+                                         LocalizeStatus.TOO_FEW_MATCHES), (r.message, r.tvec)
+    for c in (1e20, 3e38, -3e38):
+        far = lines.copy()
+        far[:, 2] = c
+        with pytest.raises(ProtocolError, match="pass through"):
+            model.infer({"lines": far, "descriptors": desc}, {}, "t")
+    with pytest.raises(ProtocolError, match="far outside"):
+        model.infer({"keypoints": kp * 1e6, "descriptors": desc}, {}, "t")
+
+
+@pytest.mark.parametrize("tamper", ["index", "global", "nan", "names", "offsets", "yaml"])
+def test_a_corrupt_map_is_refused_at_load(room: Path, tmp_path: Path, tamper: str) -> None:
+    import shutil
+
+    import yaml
+
+    from runtime.server.localizer import Localizer
+
+    mdir = tmp_path / "map"
+    shutil.copytree(room.parent / "eval" / "map", mdir)  # from the first test
+    Localizer(mdir)  # the untouched copy loads
+    with np.load(mdir / "localizer.npz") as z:
+        data = {k: z[k] for k in z.files}
+    if tamper == "index":
+        data["point3D_index"][3] = len(data["points3D"]) + 7
+    elif tamper == "global":
+        data["global_descriptors"] = data["global_descriptors"][:, :100]
+    elif tamper == "nan":
+        data["points3D"][0, 1] = np.nan
+    elif tamper == "names":
+        data["names"] = data["names"][:-2]
+    elif tamper == "offsets":
+        data["offsets"][1] = data["offsets"][-1] + 5
+    else:
+        meta = yaml.safe_load((mdir / "map.yaml").read_text())
+        meta["width"] = -3
+        (mdir / "map.yaml").write_text(yaml.safe_dump(meta))
+    np.savez(mdir / "localizer.npz", **data)
+    with pytest.raises(EvtoolError, match="not a readable map"):
+        Localizer(mdir)

@@ -578,10 +578,15 @@ def test_tls_with_a_self_signed_certificate(setup: dict) -> None:  # type: ignor
         from runtime.errors import EvtoolError
 
         client.close()
-        untrusting = KServeClient(url, TOKEN, retries=0)
-        with pytest.raises(EvtoolError):  # without trusting the certificate: refused
-            untrusting.ready()
-        untrusting.close()
+        # what no retry fixes fails at once, with the fix (issue 57): 5 tries cost ~4 s before
+        for bad, fix in ((url, "EVTOOL_CA_FILE"), (f"http://127.0.0.1:{port}", "https://"),
+                         (setup["url"].replace("http://", "https://"), "http://")):
+            wrong = KServeClient(bad, TOKEN, retries=4, backoff_s=1.0)
+            t0 = time.perf_counter()
+            with pytest.raises(EvtoolError, match=fix):  # without trusting the certificate: refused
+                wrong.ready()
+            assert time.perf_counter() - t0 < 0.9, bad
+            wrong.close()
     finally:
         proc.terminate()
         proc.wait(30)

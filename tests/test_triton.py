@@ -177,3 +177,12 @@ def test_tritonclient_against_triton(triton: dict) -> None:  # type: ignore[type
 def test_triton_logs_no_model_errors(triton: dict) -> None:  # type: ignore[type-arg]
     log = Path(triton["tmp"] / "triton.log").read_text()
     assert "successfully loaded 'middle'" in log and "successfully loaded 'middle_block'" in log, log[-2000:]
+
+
+def test_tritonserver_listens_on_this_machine_only_unless_told(triton: dict) -> None:  # type: ignore[type-arg]
+    """Issue 57: tritonserver has no authentication, so `evtool triton` binds 127.0.0.1."""
+    argv, _ = triton_command(triton["srv"] / "triton-python", http_port=1, grpc_port=2, metrics_port=3)
+    assert {"--http-address=127.0.0.1", "--grpc-address=127.0.0.1"} <= set(argv)
+    argv, _ = triton_command(triton["srv"] / "triton-python", http_port=1, grpc_port=2,
+                             metrics_port=3, host="0.0.0.0")
+    assert "--http-address=0.0.0.0" in argv

@@ -34,7 +34,10 @@ def triton_home() -> Path | None:
 
 
 def triton_command(model_repository: Path, *, http_port: int, grpc_port: int, metrics_port: int,
-                   home: Path | None = None) -> tuple[list[str], dict[str, str]]:
+                   home: Path | None = None, host: str = "127.0.0.1"
+                   ) -> tuple[list[str], dict[str, str]]:
+    """tritonserver's argv and environment, its HTTP and gRPC ports bound to ``host`` (this
+    machine only by default: tritonserver has no authentication)."""
     home = home or triton_home()
     if home is None:
         raise EvtoolError("no tritonserver: run `make triton` (or set EVTOOL_TRITON_HOME)")
@@ -61,5 +64,6 @@ def triton_command(model_repository: Path, *, http_port: int, grpc_port: int, me
     argv = [str(server / "bin" / "tritonserver"), f"--model-repository={model_repository}",
             f"--backend-directory={server / 'backends'}", f"--http-port={http_port}",
             f"--grpc-port={grpc_port}", f"--metrics-port={metrics_port}", "--allow-metrics=false",
+            f"--http-address={host}", f"--grpc-address={host}", f"--metrics-address={host}",
             "--log-verbose=0"]
     return argv, env

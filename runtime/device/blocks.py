@@ -84,6 +84,16 @@ class BlockSpec:
         setting, False turns the filter off, True turns it on (the bundle's settings, else the
         default filter). ``root``: the bundle's directory, against which a relative face mask model
         (the filter's ``mask_model``) or face detector folder (``detect_model``) is found."""
+        try:
+            return cls._from_manifest(manifest, sensor_filter_on, root)
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            where = f"{root}: " if root is not None else ""
+            raise EvtoolError(f"{where}unreadable block settings in the manifest "
+                              f"({' '.join(str(e).split())[:160]}); re-export") from None
+
+    @classmethod
+    def _from_manifest(cls, manifest: dict[str, Any], sensor_filter_on: bool | None,
+                       root: Path | None) -> BlockSpec:
         w = manifest.get("window") or {}
         if w.get("ms"):
             window = WindowSpec(duration_us=int(round(float(w["ms"]) * 1000)))
@@ -95,12 +105,21 @@ class BlockSpec:
         if sensor_filter_on is False:
             filt = None
         elif saved:
+            if not isinstance(saved, dict):
+                raise TypeError("sensor_filter is not a mapping")
+            unknown = sorted(set(map(str, saved)) - {f.name for f in dataclasses.fields(FilterConfig)})
+            if unknown:
+                raise TypeError(f"sensor_filter has unknown settings {', '.join(unknown[:4])}")
             filt = FilterConfig(**saved)
-            if filt.mask == "faces" and filt.mask_model and root is not None \
-                    and not Path(filt.mask_model).is_absolute():
+            if root is not None:  # a bundle's models are its own files, named relative to it
+                for key in ("mask_model", "detect_model"):
+                    name = getattr(filt, key)
+                    if name and (Path(name).is_absolute() or ".." in Path(name).parts):
+                        raise EvtoolError(f"{root}: the manifest's sensor_filter.{key} {name!r} is "
+                                          "not inside the bundle; re-export")
+            if filt.mask == "faces" and filt.mask_model and root is not None:
                 filt = dataclasses.replace(filt, mask_model=str(root / filt.mask_model))
-            if filt.mask in ("detector", "people") and filt.detect_model and root is not None \
-                    and not Path(filt.detect_model).is_absolute():
+            if filt.mask in ("detector", "people") and filt.detect_model and root is not None:
                 filt = dataclasses.replace(filt, detect_model=str(root / filt.detect_model))
         else:
             filt = default_filter() if sensor_filter_on else None

@@ -16,6 +16,7 @@ import http.client
 import json
 import logging
 import os
+import socket
 import ssl
 import time
 import uuid
@@ -37,6 +38,20 @@ class ServerError(EvtoolError):
         super().__init__(f"server answered {status}: {message}")
         self.status = status
         self.message = message
+
+
+def speaks_tls(host: str, port: int, timeout_s: float) -> bool:
+    """Whether ``host:port`` answers a TLS handshake (certificate not checked: only to tell a
+    user who wrote http:// for a TLS server what to write instead)."""
+    ctx = ssl.create_default_context()
+    ctx.check_hostname = False
+    ctx.verify_mode = ssl.CERT_NONE
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s) as raw, \
+                ctx.wrap_socket(raw, server_hostname=host):
+            return True
+    except (OSError, ValueError):
+        return False
 
 
 class KServeClient:
@@ -115,6 +130,9 @@ class KServeClient:
                 return resp.status, {k.lower(): v for k, v in resp.getheaders()}, data
             except (TimeoutError, ConnectionError, http.client.HTTPException, OSError) as e:
                 self.close()
+                fatal = self._hopeless(e, attempt)
+                if fatal is not None:  # retrying cannot fix it: say what does, at once
+                    raise EvtoolError(f"{self.host}:{self.port}: {fatal}") from None
                 if attempt == self.retries:
                     raise EvtoolError(f"cannot reach {self.host}:{self.port} after "
                                       f"{self.retries + 1} tries ({e})") from None
@@ -122,6 +140,20 @@ class KServeClient:
                 time.sleep(delay)
                 delay *= 2
         raise AssertionError("unreachable")
+
+    def _hopeless(self, e: BaseException, attempt: int) -> str | None:
+        """What to tell the user about a connection failure no retry can fix (a certificate
+        not trusted, TLS against a plain server or plain HTTP against a TLS one), else None."""
+        if isinstance(e, ssl.SSLCertVerificationError):
+            return (f"its TLS certificate is not trusted ({e.verify_message or e}); trust it "
+                    "with EVTOOL_CA_FILE=cert.pem (the server's --ssl-certfile)")
+        if isinstance(e, ssl.SSLError) and not isinstance(e, (ssl.SSLEOFError,
+                                                               ssl.SSLZeroReturnError)):
+            return f"TLS failed ({e.reason or e}); if the server does not use TLS, give an http:// URL"
+        if attempt == 0 and self.scheme == "http" and not isinstance(e, TimeoutError) \
+                and speaks_tls(self.host, self.port, min(self.timeout_s, 5.0)):
+            return "it speaks TLS: give an https:// URL (and EVTOOL_CA_FILE for a self-signed certificate)"
+        return None
 
     def _json(self, method: str, path: str) -> dict[str, Any]:
         status, _, data = self.request(method, path)

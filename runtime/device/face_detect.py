@@ -44,16 +44,12 @@ def graphs_dir(detect_model: str | Path) -> Path:
 
 
 def _session(path: Path, threads: int):  # noqa: ANN202 (onnxruntime's type)
-    import onnxruntime as ort
+    from runtime.onnx_session import open_session
 
-    if not path.is_file():
-        raise EvtoolError(f"face detector graph {path} not found (models/face-detector/ holds the "
-                          "shipped ones; `python -m toolkit.models.mtcnn` exports them)")
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    opts.log_severity_level = 3
-    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    return open_session(path, threads, what="face detector graph", inputs=["image"],
+                        outputs=["offsets", "prob"],
+                        fix="models/face-detector/ holds the shipped ones (`python -m "
+                            "toolkit.models.mtcnn` exports them); re-export the bundle")
 
 
 def nms(boxes: np.ndarray, thr: float, mode: str = "union") -> np.ndarray:

@@ -52,7 +52,7 @@ class FaceMasker:
 
     def __init__(self, path: str | Path, threshold: float = 0.5, dilate: int = 7,
                  threads: int = 1) -> None:
-        import onnxruntime as ort
+        from runtime.onnx_session import open_session
 
         path = Path(path)
         if not path.is_file():
@@ -60,11 +60,8 @@ class FaceMasker:
                               "shipped one; `evtool face-mask train` makes another)")
         if not 0.0 < threshold < 1.0:
             raise EvtoolError(f"face mask threshold must be in (0, 1), got {threshold}")
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-        opts.log_severity_level = 3
-        self.sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        self.sess = open_session(path, threads, what="face mask model",
+                                 fix="models/face-mask.onnx is the shipped one")
         inp = self.sess.get_inputs()[0]
         if len(inp.shape) != 4 or inp.shape[1] != NUM_FEATURES:
             raise EvtoolError(f"{path}: expected a face mask model with input [1, {NUM_FEATURES}, H, W], "

@@ -157,6 +157,18 @@ def from_prior(r: np.ndarray, t: np.ndarray, lines_px: np.ndarray, points: np.nd
     return r, t
 
 
+def ransac_iterations(inlier_share: float, confidence: float, cap: int) -> int:
+    """The samples RANSAC needs to draw, at ``confidence``, one all-inlier sample of
+    :data:`SAMPLE` matches when ``inlier_share`` of them are inliers; at most ``cap`` (a share
+    so small that ``1 - w^11`` rounds to 1 needs more than any cap)."""
+    if inlier_share >= 1:
+        return 0
+    miss = 1 - inlier_share ** SAMPLE
+    if not 0 < miss < 1:
+        return cap
+    return int(min(cap, np.ceil(np.log(1 - confidence) / np.log(max(miss, 1e-12)))))
+
+
 def estimate_line_pose(lines_px: np.ndarray, points: np.ndarray, k: np.ndarray, *,
                        max_error_px: float = 4.0, max_iterations: int = 4096, batch: int = 256,
                        confidence: float = 0.999, seed: int = 0,
@@ -196,9 +208,7 @@ def estimate_line_pose(lines_px: np.ndarray, points: np.ndarray, k: np.ndarray, 
         i = int(counts.argmax())
         if best is None or counts[i] > best[0]:
             best = (int(counts[i]), p[i])
-            w = best[0] / n
-            needed = (int(np.ceil(np.log(1 - confidence) / np.log(max(1 - w ** SAMPLE, 1e-12))))
-                      if w < 1 else 0)
+            needed = ransac_iterations(best[0] / n, confidence, max_iterations)
         done += b
     if prior is not None and (best is None or inl0.sum() >= best[0]):
         r, t = r0, t0

@@ -69,6 +69,82 @@ def mutual_ratio_matches(q: np.ndarray, r: np.ndarray, ratio: float = 0.8) -> np
     return np.stack([rows[ok], best[ok]], 1)
 
 
+def map_problem(data: dict[str, np.ndarray], meta: Any) -> str | None:
+    """What makes a map's arrays unusable (None: nothing): shapes that disagree, indices out of
+    range, non-finite numbers. Checked once at load, so a corrupt map is refused at ``serve``
+    rather than answering every query with a 500."""
+    if not isinstance(meta, dict):
+        return "map.yaml is not a mapping"
+    try:
+        w, h = int(meta["width"]), int(meta["height"])
+        intr = np.asarray(meta["intrinsics_opencv"], float)
+    except (KeyError, TypeError, ValueError) as e:
+        return f"map.yaml: bad width, height or intrinsics_opencv ({type(e).__name__})"
+    if not (0 < w <= 1 << 14 and 0 < h <= 1 << 14) or intr.shape != (4,) \
+            or not np.isfinite(intr).all() or (intr[:2] <= 0).any():
+        return "map.yaml: bad width, height or intrinsics_opencv"
+    names, offsets, desc = data["names"], data["offsets"], data["descriptors"]
+    p3i, pts, vocab, glob = (data["point3D_index"], data["points3D"], data["vocabulary"],
+                             data["global_descriptors"])
+    r = len(names)
+    if names.ndim != 1 or r == 0:
+        return "no reference image names"
+    if offsets.ndim != 1 or len(offsets) != r + 1 or not np.issubdtype(offsets.dtype, np.integer) \
+            or offsets[0] != 0 or (np.diff(offsets) < 0).any() or offsets[-1] != len(desc):
+        return f"offsets do not cut the {len(desc)} descriptors into {r} images"
+    if desc.ndim != 2 or desc.shape[1] != 128:
+        return f"descriptors are {list(desc.shape)}, not [N, 128]"
+    if pts.ndim != 2 or pts.shape[1] != 3 or not np.isfinite(pts).all():
+        return "points3D are not finite [P, 3]"
+    if p3i.shape != (len(desc),) or not np.issubdtype(p3i.dtype, np.integer) \
+            or (len(p3i) and (p3i.min() < -1 or p3i.max() >= len(pts))):
+        return f"point3D_index is not one index in [-1, {len(pts)}) per descriptor"
+    if vocab.ndim != 2 or vocab.shape[1] != 128 or not len(vocab) or not np.isfinite(vocab).all():
+        return "vocabulary is not finite [K, 128]"
+    if glob.shape != (r, vocab.size) or not np.isfinite(glob).all():
+        return f"global_descriptors are {list(glob.shape)}, not [{r}, {vocab.size}]"
+    cfw = data.get("cam_from_world")
+    if cfw is not None and (cfw.shape != (r, 7) or not np.isfinite(cfw).all()):
+        return f"cam_from_world is {list(cfw.shape)}, not finite [{r}, 7]"
+    return None
+
+
+def map_extent(data: dict[str, np.ndarray]) -> tuple[np.ndarray, float]:
+    """Centre and radius of a map: the median of its 3D points, and the farthest of its
+    reference cameras and of its points (their 99th percentile) from it."""
+    pts = data["points3D"]
+    if not len(pts):
+        return np.zeros(3), 0.0
+    centre = np.median(pts, 0)
+    radius = float(np.percentile(np.linalg.norm(pts - centre, axis=1), 99))
+    cfw = data.get("cam_from_world")
+    if cfw is not None and len(cfw):
+        from runtime.geometry import quat_to_rotmat
+
+        rot = quat_to_rotmat(cfw[:, :4])  # stored (x, y, z, w), t
+        centres = -np.einsum("nji,nj->ni", rot, cfw[:, 4:7])
+        radius = max(radius, float(np.linalg.norm(centres - centre, axis=1).max()))
+    return centre, radius
+
+
+def inlier_spread(px: np.ndarray) -> float:
+    """The spread (standard deviation, pixels) of image points across their narrowest
+    direction: 0 for points on one pixel or one line."""
+    if len(px) < 3:
+        return 0.0
+    cov = np.cov(np.asarray(px, float).T)
+    return float(np.sqrt(max(np.linalg.eigvalsh(cov)[0], 0.0)))
+
+
+# A pose is refused as implausible when its camera is farther than this many map radii from the
+# map's centre, or when its inliers do not spread over the image (their spread across the
+# narrowest direction below this share of the image's shorter side): a query of identical
+# keypoints or lines "fits" a camera at infinity.
+MAX_DISTANCE_RADII = 3.0
+MIN_INLIER_SPREAD = 0.02
+MIN_LINE_TURN = 0.05  # a line query's inlier normals (a, b): their spread across directions
+
+
 class Localizer:
     def __init__(self, map_dir: str | Path, *, top_k: int = 3, ratio: float = 0.8,
                  use_all_topk: bool = False, min_inliers: int = 12, max_error_px: float = 8.0
@@ -92,15 +168,29 @@ class Localizer:
                         "point3D_index", "points3D"):
                 if key not in self.data:
                     raise KeyError(key)
+            problem = map_problem(self.data, meta)
         except (OSError, ValueError, TypeError, KeyError, EOFError, zipfile.BadZipFile,
                 yaml.YAMLError) as e:
             problem = " ".join(f"{type(e).__name__}: {e}".split())[:200]
+        if problem is not None:
             raise EvtoolError(f"{self.root}: not a readable map ({problem}); run evtool map "
-                              "again") from None
+                              "again")
+        self.width, self.height = int(meta["width"]), int(meta["height"])
+        self.centre, self.radius = map_extent(self.data)
         self.top_k, self.ratio, self.use_all = top_k, ratio, use_all_topk
         self.min_inliers, self.max_error_px = min_inliers, max_error_px
         self.names = [str(n) for n in self.data["names"]]
         self.offsets = self.data["offsets"]
+
+    def implausible(self, rotation: np.ndarray, translation: np.ndarray, inlier_px: np.ndarray
+                    ) -> bool:
+        """A pose no real view gives: a camera far outside the map (``MAX_DISTANCE_RADII``), or
+        inliers with no spread over the image (``MIN_INLIER_SPREAD``)."""
+        centre = -np.asarray(rotation, float).T @ np.asarray(translation, float)
+        if not np.isfinite(centre).all() or \
+                np.linalg.norm(centre - self.centre) > MAX_DISTANCE_RADII * max(self.radius, 1e-9):
+            return True
+        return inlier_spread(inlier_px) < MIN_INLIER_SPREAD * min(self.width, self.height)
 
     def retrieve(self, descriptors: np.ndarray) -> list[int]:
         g = vlad(descriptors, self.data["vocabulary"])
@@ -160,7 +250,12 @@ class Localizer:
             return LocalizeResult(LocalizeStatus.PNP_FAILED, *fail, n, int(len(q_idx)), used, timings)
         cfw = res["cam_from_world"]
         x, y, z, w = cfw.rotation.quat
-        return LocalizeResult(LocalizeStatus.OK, np.array([w, x, y, z]), np.asarray(cfw.translation, float),
+        tvec = np.asarray(cfw.translation, float)
+        inl = np.asarray(res["inlier_mask"], bool)
+        if self.implausible(cfw.rotation.matrix(), tvec, pts2d[inl]):
+            return LocalizeResult(LocalizeStatus.IMPLAUSIBLE_POSE, *fail, int(res["num_inliers"]),
+                                  int(len(q_idx)), used, timings)
+        return LocalizeResult(LocalizeStatus.OK, np.array([w, x, y, z]), tvec,
                               int(res["num_inliers"]), int(len(q_idx)), used, timings)
 
     def localize_lines(self, lines: np.ndarray, descriptors: np.ndarray) -> LocalizeResult:
@@ -196,6 +291,10 @@ class Localizer:
         cam = self.data["points3D"][p_idx[res.inliers]] @ res.rotation.T + res.translation
         pix = cam @ self.camera.calibration_matrix().T
         pinned = pix[:, :2] / pix[:, 2:] - 0.5
+        if self.implausible(res.rotation, res.translation, pinned) or \
+                inlier_spread(ln[res.inliers, :2]) < MIN_LINE_TURN:  # all the lines parallel
+            return LocalizeResult(LocalizeStatus.IMPLAUSIBLE_POSE, *fail, res.num_inliers,
+                                  int(len(q_idx)), used, timings)
         return LocalizeResult(LocalizeStatus.OK, np.array([w, x, y, z]), res.translation,
                               res.num_inliers, int(len(q_idx)), used, timings,
                               q_idx[res.inliers], pinned)
@@ -243,6 +342,13 @@ class LocalizerModel:
             raise ProtocolError(f"{name} hold non-finite values")
         if lines and kp.shape[0] and np.abs(np.hypot(kp[:, 0], kp[:, 1]) - 1).max() > 1e-3:
             raise ProtocolError("lines must be (a, b, c) with a^2 + b^2 = 1")
+        w, h = self.localizer.width, self.localizer.height
+        if lines and kp.shape[0] and np.abs(kp[:, 2]).max() > 2 * np.hypot(w, h):
+            raise ProtocolError(f"lines must pass through the map's {w}x{h} image (|c| at most "
+                                f"{2 * np.hypot(w, h):.0f})")
+        if not lines and kp.shape[0] and ((kp < -0.5 * np.array([w, h])).any()
+                                          or (kp > 1.5 * np.array([w, h])).any()):
+            raise ProtocolError(f"keypoints lie far outside the map's {w}x{h} image")
         if desc.ndim != 2 or desc.shape != (kp.shape[0], 128) or desc.dtype != np.uint8:
             raise ProtocolError(f"descriptors must be UINT8 [N, 128] with N = {kp.shape[0]}, got "
                                 f"{desc.dtype} {list(desc.shape)}")
