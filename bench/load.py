@@ -15,6 +15,18 @@ outputs that differ from the serial in-process run (must be 0: bitwise equal), i
 p50/p99 overall and token B's alone, what the slow tenant was answered, health latency
 p50/p99/max, the server's RSS before and at peak, and what the guards did to the idle and
 slow sockets.
+
+    .venv/bin/python bench/load.py --scenario cpu-flood [--flood-threads 32] [--flood-s 25]
+    .venv/bin/python bench/load.py --scenario unread [--unread-clients 30] [--unread-s 60]
+
+Issue 57's two: ``cpu-flood`` serves a room's map (a simulated room, its frames mapped) and the
+tiny network at 240x180; token A streams windows alone, then again while token B sends
+8192-feature localizer queries from ``--flood-threads`` threads for ``--flood-s`` seconds:
+A's p50/p99 both times and their ratio (goal: p99 within 2x), B's answers. ``unread``: one
+token opens ``--unread-clients`` sockets that each send a 9-window block request (3.1 MB) asking
+every window's output as JSON (27.6 MB) and never read, for ``--unread-s`` seconds, twice:
+the server's RSS at idle and at peak (goal: within +200 MB), what each socket was answered, and
+whether the server closed it.
 """
 
 from __future__ import annotations
@@ -72,14 +84,188 @@ def prober(url: str, pid: int, stop: Any, out: Any) -> None:
     out.put((lat, peak, bad))
 
 
+def start_server(srv: Path, tokens: list[str], *extra: str) -> tuple[subprocess.Popen[bytes], str, Path]:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    log = srv.parent / f"server-{port}.log"
+    with open(log, "wb") as f:
+        proc = subprocess.Popen([sys.executable, "-m", "toolkit.cli", "serve", str(srv), "--port",
+                                 str(port), *extra], cwd=REPO, stdout=f, stderr=subprocess.STDOUT,
+                                env={**os.environ, "EVTOOL_TOKENS": ",".join(tokens)})
+    url = f"http://127.0.0.1:{port}"
+    KServeClient(url, tokens[0]).wait_ready(120)
+    return proc, url, log
+
+
+def tiny_240(d: Path) -> Path:
+    from toolkit.models.e2vid import PRESETS, E2VIDRecurrent
+
+    torch.manual_seed(0)
+    _, srv = export_bundles(E2VIDRecurrent(PRESETS["tiny"]).eval(), d / "dev", d / "srv",
+                            ExportSettings(width=240, height=180, codec="fp16"))
+    return srv
+
+
+def cpu_flood(args: argparse.Namespace) -> None:
+    """Token A's stream windows alone, then under token B's flood of localizer queries."""
+    from toolkit.eval.reference_map import map_scene
+    from toolkit.simulator import preset_config, simulate_scene
+
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        scene = simulate_scene(Path(d) / "room", preset_config("room", duration_s=6.0, seed=0), txt=False)
+        srv = tiny_240(Path(d))
+        map_scene(scene, srv / "map", from_frames=True, show_progress=False)
+        print(f"{cpu()}; room simulated, exported and mapped in {time.perf_counter() - t0:.0f} s")
+        shape = load_bundle(srv).tensors("middle")["inputs"][0]["shape"]
+        rng = np.random.default_rng(0)
+        wires = [np.abs(rng.normal(0, 1, shape)).astype(np.float16) for _ in range(args.windows)]
+        kp = (rng.random((8192, 2)) * [240, 180]).astype(np.float32)
+        desc = rng.integers(0, 256, (8192, 128)).astype(np.uint8)
+        proc, url, log = start_server(srv, TOKENS)
+        try:
+            def stream(seq: int, until: threading.Event | None = None) -> list[float]:
+                c = KServeClient(url, TOKENS[0], timeout_s=120)
+                lat = []
+                t = 0
+                while t < args.windows if until is None else not until.is_set():
+                    t1 = time.perf_counter()
+                    c.infer(MIDDLE_MODEL, {"front_out": wires[t % len(wires)]},
+                            {"sequence_id": seq, "sequence_start": t == 0})
+                    lat.append(time.perf_counter() - t1)
+                    t += 1
+                c.close()
+                return lat
+
+            alone = stream(1)
+            stop = threading.Event()
+            answered: dict[str, int] = {}
+            q_lat: list[float] = []
+            lock = threading.Lock()
+
+            def flood() -> None:
+                c = KServeClient(url, TOKENS[1], timeout_s=120)
+                while not stop.is_set():
+                    t1 = time.perf_counter()
+                    try:
+                        c.infer("localizer", {"keypoints": kp, "descriptors": desc})
+                        key = "200"
+                    except ServerError as e:
+                        key = str(e.status)
+                    with lock:
+                        answered[key] = answered.get(key, 0) + 1
+                        q_lat.append(time.perf_counter() - t1)
+                c.close()
+
+            b = [threading.Thread(target=flood) for _ in range(args.flood_threads)]
+            for t in b:
+                t.start()
+            time.sleep(2.0)  # the flood is up before A measures
+            a_done = threading.Event()
+            a_lat: list[float] = []
+            ta = threading.Thread(target=lambda: a_lat.extend(stream(2, a_done)))
+            ta.start()
+            time.sleep(max(1.0, args.flood_s - 2.0))
+            a_done.set()
+            ta.join()
+            stop.set()
+            for t in b:
+                t.join()
+        finally:
+            proc.terminate()
+            proc.wait(30)
+        print(f"token A, stream windows alone ({len(alone)}): p50 {pct(alone, 50):.1f} ms, "
+              f"p99 {pct(alone, 99):.1f} ms")
+        print(f"token A under token B's flood ({len(a_lat)} windows; B: {args.flood_threads} threads "
+              f"of 8192-feature localizer queries for {args.flood_s:g} s): p50 {pct(a_lat, 50):.1f} ms, "
+              f"p99 {pct(a_lat, 99):.1f} ms: p99 {pct(a_lat, 99) / pct(alone, 99):.2f}x alone "
+              f"(goal <= 2x)")
+        print(f"token B: answered {dict(sorted(answered.items()))}, p50 {pct(q_lat, 50):.0f} ms")
+
+
+def unread(args: argparse.Namespace) -> None:
+    """Sockets of one token that send block requests with JSON answers and never read them."""
+    from runtime.kserve import HEADER, Tensor, encode
+
+    with tempfile.TemporaryDirectory() as d:
+        srv = tiny_240(Path(d))
+        shape = load_bundle(srv).tensors("middle")["inputs"][0]["shape"]
+        wires = np.abs(np.random.default_rng(0).normal(0, 1, [9, *shape[1:]])).astype(np.float16)
+        header = {"parameters": {"block_outputs": "all"},
+                  "outputs": [{"name": "middle_out", "parameters": {"binary_data": False}}]}
+        body, hlen = encode(header, [Tensor("front_out", wires)], "inputs")
+        request = (f"POST /v2/models/middle/infer HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer "
+                   f"{TOKENS[0]}\r\nContent-Type: application/octet-stream\r\n{HEADER}: {hlen}\r\n"
+                   f"Content-Length: {len(body)}\r\n\r\n").encode() + body
+        proc, url, log = start_server(srv, TOKENS)
+        try:
+            time.sleep(1.0)
+            idle = rss_mb(proc.pid)
+            print(f"{cpu()}; {args.unread_clients} sockets of one token, each a {len(body) / 1e6:.1f} MB "
+                  f"block request of {len(wires)} windows asking JSON outputs, never read; "
+                  f"{args.unread_s:g} s per round, 2 rounds")
+            peak = idle
+            answers: dict[str, int] = {}
+            for rnd in range(2):
+                socks = []
+                for _ in range(args.unread_clients):
+                    s = socket.create_connection(("127.0.0.1", port_of(url)))
+                    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+                    s.sendall(request)
+                    socks.append(s)
+                t_end = time.time() + args.unread_s
+                while time.time() < t_end:
+                    peak = max(peak, rss_mb(proc.pid))
+                    time.sleep(0.2)
+                for s in socks:
+                    s.settimeout(0.5)
+                    try:
+                        head = s.recv(64)
+                        code = head.split(b" ", 2)[1].decode() if head.startswith(b"HTTP/") else "closed"
+                    except ConnectionResetError:
+                        code = "reset by the server"
+                    except (TimeoutError, OSError):
+                        code = "no answer yet"
+                    answers[code] = answers.get(code, 0) + 1
+                    s.close()
+                print(f"round {rnd + 1}: RSS now {rss_mb(proc.pid):.0f} MB, peak so far {peak:.0f} MB")
+            alive = KServeClient(url, TOKENS[0])
+            alive.infer(MIDDLE_MODEL, {"front_out": wires[:1]})
+            alive.close()
+        finally:
+            proc.terminate()
+            proc.wait(30)
+        print(f"server RSS: {idle:.0f} MB idle, {peak:.0f} MB at peak: +{peak - idle:.0f} MB "
+              f"(goal <= +200 MB)")
+        print(f"the sockets were answered: {dict(sorted(answers.items()))} (the status line of the "
+              "answer each received; an unread answer's socket is reset after --write-timeout)")
+        warnings = [line for line in log.read_text().splitlines() if "WARNING" in line]
+        for line in warnings[:6]:
+            print("  ", line)
+
+
+def port_of(url: str) -> int:
+    return int(url.rsplit(":", 1)[1])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
+    ap.add_argument("--scenario", choices=["mixed", "cpu-flood", "unread"], default="mixed")
     ap.add_argument("--sequences", type=int, default=32)
     ap.add_argument("--windows", type=int, default=100)
     ap.add_argument("--idle", type=int, default=150)  # + 64 slow bodies + clients: under the 256 connections
     ap.add_argument("--json-clients", type=int, default=2)
     ap.add_argument("--slow-bodies", type=int, default=64)
+    ap.add_argument("--flood-threads", type=int, default=32)
+    ap.add_argument("--flood-s", type=float, default=25.0)
+    ap.add_argument("--unread-clients", type=int, default=30)
+    ap.add_argument("--unread-s", type=float, default=60.0)
     args = ap.parse_args()
+    if args.scenario == "cpu-flood":
+        return cpu_flood(args)
+    if args.scenario == "unread":
+        return unread(args)
     from toolkit.models.e2vid import PRESETS, E2VIDRecurrent
 
     torch.manual_seed(0)

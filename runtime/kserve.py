@@ -84,7 +84,7 @@ def _no_constants(name: str) -> Any:
     raise ValueError(f"{name} is not JSON")
 
 
-def parse_json(data: bytes, what: str = "request header") -> Any:
+def parse_json(data: bytes | bytearray, what: str = "request header") -> Any:
     """Strict JSON: no NaN/Infinity tokens, bounded nesting (a RecursionError is a 400)."""
     try:
         return json.loads(data, parse_constant=_no_constants)
@@ -137,17 +137,18 @@ def _json_data(name: str, data: Any, dt: np.dtype[Any], shape: list[int], count:
     return arr.astype(dt).reshape(shape)
 
 
-def decode(body: bytes, header_length: int | None, key: str) -> tuple[dict[str, Any], list[Tensor]]:
+def decode(body: bytes | bytearray, header_length: int | None, key: str
+           ) -> tuple[dict[str, Any], list[Tensor]]:
     """Parse a body into its JSON header and the tensors listed under ``key``.
 
     Everything a client controls is checked: strict JSON, entry types, shapes (no overflow),
     byte counts, values that fit the datatype. Any problem is a :class:`ProtocolError` (400)."""
     if header_length is None:
-        head_bytes, rest = body, b""
+        head_bytes, rest = body, memoryview(b"")
     else:
         if header_length < 0 or header_length > len(body):
             raise ProtocolError(f"{HEADER} is {header_length} but the body has {len(body)} bytes")
-        head_bytes, rest = body[:header_length], body[header_length:]
+        head_bytes, rest = body[:header_length], memoryview(body)[header_length:]  # no copy
     head = parse_json(head_bytes)
     if not isinstance(head, dict):
         raise ProtocolError("request header must be a JSON object")

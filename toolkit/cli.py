@@ -474,6 +474,16 @@ def serve(
     body_timeout: Annotated[float | None, typer.Option(
         "--body-timeout", min=0.1, help="Seconds a request has to send its whole body after its "
         "head; beyond: 408 (default 30).")] = None,
+    max_running_per_token: Annotated[int | None, typer.Option(
+        "--max-running-per-token", min=1, help="Infer requests of one token running at once; its "
+        "others wait their turn, taken in turn with other tokens' (default: half the inference "
+        "threads).")] = None,
+    max_unread_mb: Annotated[float | None, typer.Option(
+        "--max-unread-mb", min=0.001, help="Answers one token's clients may leave unread, MB; "
+        "beyond: 503 for that token (default 33).")] = None,
+    write_timeout: Annotated[float | None, typer.Option(
+        "--write-timeout", min=0.1, help="Seconds a client may stop reading its answer before its "
+        "connection is closed (default 30).")] = None,
     ssl_certfile: Annotated[Path | None, typer.Option(
         "--ssl-certfile", help="TLS certificate (PEM).")] = None,
     ssl_keyfile: Annotated[Path | None, typer.Option("--ssl-keyfile", help="TLS private key (PEM).")] = None,
@@ -486,7 +496,9 @@ def serve(
         max_sequences=max_sequences, idle_timeout_s=idle_timeout, workers=workers,
         max_batch=max_batch, max_pending=max_pending, max_connections=max_connections,
         max_pending_per_token=max_pending_per_token, header_timeout_s=header_timeout,
-        body_timeout_s=body_timeout,
+        body_timeout_s=body_timeout, max_running_per_token=max_running_per_token,
+        write_timeout_s=write_timeout,
+        max_unread_bytes_per_token=None if max_unread_mb is None else int(max_unread_mb * 1e6),
         max_state_bytes=None if max_state_mb is None else int(max_state_mb * 1e6)))
     run(server_bundle, host=host, port=port, tokens=_tokens(token, token_file), threads=threads,
         limits=limits, ssl_certfile=ssl_certfile, ssl_keyfile=ssl_keyfile)
@@ -910,8 +922,12 @@ def client_localize(
 
     if transport is Transport.LOCAL:
         raise EvtoolError("client localize needs the server's localizer: --transport block or stream")
+    from runtime.device.localize_client import POSES_KIND
+    from runtime.outputs import check_replaceable
+
     dev = load_bundle(bundle, kind="device")
     _size(width, height)
+    check_replaceable(out, POSES_KIND, what="poses folder", inputs=[events, bundle])
     middle, client = _middle(transport, dev, server, token, None, 1)
     assert client is not None
     with client:
@@ -930,8 +946,14 @@ def client_localize(
                 bar.update(info=f"{sum(p['status'] == 'ok' for p in poses)} localized")
     if not poses:
         raise EvtoolError(rec.too_short(events, width, height))
-    write_poses(poses, out)
+    write_poses(poses, out, inputs=[events, bundle])
     ok = sum(p["status"] == "ok" for p in poses)
+    if ok == 0:  # nothing to use: not a success (the statuses say why)
+        from collections import Counter
+
+        why = ", ".join(f"{n} {s}" for s, n in Counter(p["status"] for p in poses).most_common())
+        raise EvtoolError(f"localized none of {len(poses)} blocks ({why}); is the server's map of "
+                          f"this room? (every block's status: {out}/poses.json)")
     typer.echo(f"localized {ok} of {len(poses)} blocks; poses in {out}")
 
 

@@ -70,11 +70,23 @@ def localize_stream(images: Iterable[BlockImage], client: KServeClient, model: s
         yield row
 
 
-def write_poses(rows: list[dict[str, Any]], out: str | Path) -> None:
+POSES_KIND = "poses"  # the kind in a poses folder's output marker (runtime.outputs)
+
+
+def write_poses(rows: list[dict[str, Any]], out: str | Path, *,
+                inputs: list[Path] | tuple[Path, ...] = ()) -> None:
     """``poses.txt``: TUM ``t tx ty tz qx qy qz qw`` (world_from_cam, map frame) for the
-    localized blocks; ``poses.json``: every block with its status."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    localized blocks; ``poses.json``: every block with its status. ``out`` is replaced when it
+    is an earlier poses folder of evtool's, else it must be empty (and never one of ``inputs``
+    or a folder holding one)."""
+    from runtime.outputs import replace_on_success
+
+    with replace_on_success(out, POSES_KIND, command="evtool client localize", what="poses folder",
+                            inputs=inputs) as tmp:
+        _write_poses(rows, tmp)
+
+
+def _write_poses(rows: list[dict[str, Any]], out: Path) -> None:
     lines = []
     for r in rows:
         if r["status"] != "ok":

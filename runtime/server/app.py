@@ -49,13 +49,14 @@ import hmac
 import logging
 import os
 import socket
+import struct
 import sys
 import threading
 import time
 import uuid
 from collections import OrderedDict
 from collections.abc import Callable
-from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import Executor, ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -66,10 +67,12 @@ from runtime.bundle import Bundle, load_bundle
 from runtime.errors import EvtoolError
 from runtime.kserve import HEADER, ProtocolError, Tensor, datatype_of, decode, encode, encode_json
 from runtime.server.batcher import WindowBatcher
+from runtime.server.fair_pool import FairPool
 from runtime.server.server_limits import DEFAULT_LIMITS, ServingLimits
 from runtime.split_runtime import PartSession, middle_window, run_middle_block
 
 log = logging.getLogger("evtool.server")
+ANSWER_PIECE = 1 << 20  # an answer is written a piece at a time (its unread part stays counted)
 
 VERSION = "0.1.0"
 MODEL_VERSION = "1"
@@ -478,8 +481,11 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
     token_bytes = [t.encode() for t in tokens]
     max_json_body_bytes = min(16 * max_body_bytes, 256 << 20)
     once = once or LogOnce()
-    # a request thread waits while its windows are batched: enough for every runner's batch
-    pool = ThreadPoolExecutor(limits.workers * max(limits.max_batch, 1), thread_name_prefix="infer")
+    # a request thread waits while its windows are batched: enough for every runner's batch;
+    # taken in turn by token, no token holding more than its share (runtime.server.fair_pool)
+    pool = FairPool(limits.infer_threads, limits.running_per_token, name="infer")
+    unread: dict[str, int] = {}  # bytes of each token's answers its clients have not read yet
+    bodies: dict[str, int] = {}  # bytes of the bodies of each token's requests in progress
     parse_pool: list[ProcessPoolExecutor] = []  # started on the first large JSON body
     parse_lock = threading.Lock()
     busy = {"pending": 0}  # admitted infer requests, all tokens
@@ -496,7 +502,7 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
 
     async def lifespan(_: Any) -> Any:
         yield
-        pool.shutdown(wait=False, cancel_futures=True)
+        pool.shutdown(cancel_futures=True)
         for m in registry.models.values():
             if isinstance(m, MiddleModel) and m.batcher is not None:
                 m.batcher.close()
@@ -518,6 +524,8 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
 
     @app.exception_handler(ProtocolError)
     async def _protocol_error(_: Request, exc: ProtocolError) -> JSONResponse:
+        if exc.status == 503:  # over a limit: the answer waits (free here), so a client that
+            await asyncio.sleep(limits.refusal_delay_s)  # retries at once cannot spin the server
         return error(exc.status, str(exc))
 
     @app.exception_handler(ClientDisconnect)
@@ -570,28 +578,53 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
         ok = registry.get(name, version).ready()
         return JSONResponse({"name": name, "ready": ok}, status_code=200 if ok else 503)
 
-    async def read_body(request: Request, limit: int) -> bytes:
+    async def read_body(request: Request, limit: int, client: str, held: list[int]
+                        ) -> bytes | bytearray:
         """The whole body within ``body_timeout_s`` of its head (not per piece: a client that
-        trickles one byte at a time is cut off all the same), at most ``limit`` bytes."""
+        trickles one byte at a time is cut off all the same), at most ``limit`` bytes, counted
+        in ``client``'s body bytes (and in ``held[0]``, which the caller gives back when the
+        request ends): one request always, more only within ``max_body_bytes_per_token``. A body of announced
+        length is received straight into one buffer (no second copy of it)."""
         length = request.headers.get("content-length")
         if length is not None and "transfer-encoding" in request.headers:
             raise ProtocolError("a request gives both Content-Length and Transfer-Encoding")
+        n = None
         if length is not None:
             try:
                 n = int(length)
             except ValueError:
                 raise ProtocolError("bad Content-Length") from None
-            if n > limit:
+            if n > limit or n < 0:
                 raise ProtocolError(f"body of {n} bytes exceeds the limit of {limit}", 413)
-        chunks, size = [], 0
+
+        def hold(more: int) -> None:
+            mine = bodies.get(client, 0)
+            if mine and mine + more > limits.max_body_bytes_per_token:
+                once(f"bodies:{client}", "a token's requests in progress hold more than %d MB of "
+                     "bodies; its next ones get 503", limits.max_body_bytes_per_token >> 20)
+                raise ProtocolError(f"this token's requests in progress hold {mine / 1e6:.0f} MB "
+                                    "of bodies; retry", 503)
+            bodies[client] = mine + more
+            held[0] += more
+
+        buf = bytearray(n) if n is not None else None
+        chunks: list[bytes] = []
+        size = 0
+        if n is not None:
+            hold(n)
 
         async def receive() -> None:
             nonlocal size
             async for chunk in request.stream():
+                if size + len(chunk) > (limit if n is None else n):
+                    raise ProtocolError(f"body exceeds the limit of {limit} bytes"
+                                        if n is None else "body longer than its Content-Length", 413)
+                if buf is not None:
+                    buf[size:size + len(chunk)] = chunk
+                else:
+                    hold(len(chunk))
+                    chunks.append(chunk)
                 size += len(chunk)
-                if size > limit:
-                    raise ProtocolError(f"body exceeds the limit of {limit} bytes", 413)
-                chunks.append(chunk)
 
         try:
             await asyncio.wait_for(receive(), limits.body_timeout_s)
@@ -600,7 +633,32 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
                  limits.body_timeout_s)
             raise ProtocolError(f"request body not received within {limits.body_timeout_s:g} s",
                                 408) from None
-        return b"".join(chunks)
+        if buf is None:
+            return b"".join(chunks)
+        if size != n:
+            raise ProtocolError(f"body of {size} bytes, its Content-Length says {n}")
+        return buf
+
+    class Unread(Response):
+        """An answer counted in its token's unread bytes until the client has taken all but its
+        last piece: sent in pieces of :data:`ANSWER_PIECE` bytes, each once the socket's buffer
+        has drained (uvicorn waits before a write, not after), so an answer nobody reads stays
+        here, counted, until the write deadline closes its connection."""
+
+        def __init__(self, *a: Any, on_sent: Callable[[], None], **kw: Any) -> None:
+            super().__init__(*a, **kw)
+            self.on_sent = on_sent
+
+        async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+            try:
+                await send({"type": "http.response.start", "status": self.status_code,
+                            "headers": self.raw_headers})
+                body = memoryview(self.body)
+                for i in range(0, max(len(body), 1), ANSWER_PIECE):
+                    await send({"type": "http.response.body", "body": bytes(body[i:i + ANSWER_PIECE]),
+                                "more_body": i + ANSWER_PIECE < len(body)})
+            finally:
+                self.on_sent()
 
     @app.post("/v2/models/{name}/infer")
     @app.post("/v2/models/{name}/versions/{version}/infer")
@@ -621,11 +679,17 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
                  "get 503 (other tokens are still served)", limits.max_pending_per_token)
             raise ProtocolError(f"this token has {limits.max_pending_per_token} requests in "
                                 "progress; retry", 503)
+        if unread.get(client, 0) >= limits.max_unread_bytes_per_token:
+            once(f"unread:{client}", "a token's clients leave %d MB of answers unread; its next "
+                 "requests get 503", limits.max_unread_bytes_per_token >> 20)
+            raise ProtocolError(f"this token's clients have not read {unread[client] / 1e6:.0f} MB "
+                                "of answers; read them, then retry", 503)
         per_token[client] = mine + 1
+        held = [0]  # bytes of body this request holds in its token's count
         try:
             # JSON-only bodies (no binary part) spell each number out: a larger limit
             body = await read_body(request, max_body_bytes if header_length is not None
-                                   else max_json_body_bytes)
+                                   else max_json_body_bytes, client, held)
             if busy["pending"] >= limits.max_pending:
                 once("pending", "more than %d infer requests at once; the rest get 503",
                      limits.max_pending)
@@ -633,14 +697,21 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
                                     "retry", 503)
             busy["pending"] += 1
             try:
-                data, media, headers = await asyncio.get_running_loop().run_in_executor(
-                    pool, handle_infer, model, name, body, header_length, client, parser,
-                    limits.json_offload_bytes)
+                data, media, headers = await asyncio.wrap_future(pool.submit(
+                    client, handle_infer, model, name, body, header_length, client, parser,
+                    limits.json_offload_bytes))
             finally:
                 busy["pending"] -= 1
         finally:
             per_token[client] -= 1
-        return Response(content=data, media_type=media, headers=headers)
+            bodies[client] -= held[0]
+        if unread.get(client, 0) and unread[client] + len(data) > limits.max_unread_bytes_per_token:
+            raise ProtocolError(f"this token's clients have not read {unread[client] / 1e6:.0f} MB "
+                                "of answers; read them, then retry", 503)  # this one is dropped
+        unread[client] = unread.get(client, 0) + len(data)
+        return Unread(content=data, media_type=media, headers=headers,
+                      on_sent=lambda: unread.__setitem__(client, unread[client] - len(data)))
+
 
     return app
 
@@ -682,9 +753,35 @@ def guarded_protocol(limits: ServingLimits, once: LogOnce) -> type:
             super().on_response_complete()
             self._arm()
 
+        _stalled_timer: asyncio.TimerHandle | None = None
+
+        def pause_writing(self) -> None:  # the socket's buffer is full: the client is not reading
+            super().pause_writing()
+            if self._stalled_timer is None:
+                self._stalled_timer = self.loop.call_later(limits.write_timeout_s, self._stalled)
+
+        def resume_writing(self) -> None:
+            super().resume_writing()
+            if self._stalled_timer is not None:
+                self._stalled_timer.cancel()
+                self._stalled_timer = None
+
+        def _stalled(self) -> None:
+            self._stalled_timer = None
+            if not self.transport.is_closing() or self.transport.get_write_buffer_size():
+                once("write", "closing connections whose client reads no answer for %g s",
+                     limits.write_timeout_s)
+                sock = self.transport.get_extra_info("socket")
+                if sock is not None:  # a reset, not a close that keeps sending what is queued
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+                self.transport.abort()  # drops the unsent answer: its memory is free at once
+
         def connection_lost(self, exc: Exception | None) -> None:
             if self._deadline is not None:
                 self._deadline.cancel()
+            if self._stalled_timer is not None:
+                self._stalled_timer.cancel()
+                self._stalled_timer = None
             super().connection_lost(exc)
 
     return Guarded
@@ -700,7 +797,13 @@ def build_registry(server_bundle: str | Path, *, threads: int = 1,
     if (map_dir / "localizer.npz").is_file():  # written by `evtool map`
         from runtime.server.localizer import LocalizerModel
 
-        reg.add(LocalizerModel(map_dir))
+        loc = LocalizerModel(map_dir)
+        size = (loc.localizer.width, loc.localizer.height)
+        if size != bundle.sensor_size:  # a map copied in from another export, say
+            raise EvtoolError(f"{map_dir}: a map of {size[0]}x{size[1]} images, the bundle is for "
+                              f"{bundle.sensor_size[0]}x{bundle.sensor_size[1]}; map the room again "
+                              "at the bundle's size (evtool map --out SERVER_BUNDLE/map)")
+        reg.add(loc)
     return reg
 
 
@@ -731,6 +834,21 @@ def listen(host: str, port: int) -> socket.socket:
     return sock
 
 
+def return_large_buffers(threshold: int = 1 << 20) -> None:
+    """Buffers of ``threshold`` bytes or more (request bodies, answers) get pages of their own
+    that go back to the system when freed: glibc's default raises this threshold as large
+    buffers are freed, after which they come from its heap, which keeps its peak (issue 57: 30
+    clients that never read left the server ~200 MB larger for good)."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        ctypes.CDLL("libc.so.6").mallopt(-3, threshold)  # M_MMAP_THRESHOLD; fixed from now on
+    except (OSError, AttributeError):  # pragma: no cover - another libc (musl)
+        pass
+
+
 def serve(server_bundle: str | Path, *, host: str = "127.0.0.1", port: int = 8000,
           tokens: list[str], threads: int = 1, limits: ServingLimits = DEFAULT_LIMITS,
           ssl_certfile: Path | None = None, ssl_keyfile: Path | None = None) -> None:
@@ -754,6 +872,12 @@ def serve(server_bundle: str | Path, *, host: str = "127.0.0.1", port: int = 800
     # the event loop thread waits for the GIL behind the inference threads' Python parts: hand
     # it over every 1 ms instead of 5 ms so health and admission stay responsive (bench/load.py)
     sys.setswitchinterval(0.001)
+    return_large_buffers()
+    from threadpoolctl import threadpool_limits
+
+    # numpy's BLAS (the localizer's matching) on ``threads`` threads per request, as onnxruntime:
+    # concurrency comes from the requests, and one token's queries cannot take every core
+    threadpool_limits(limits=threads, user_api="blas")
     reg = build_registry(server_bundle, threads=threads, limits=limits, once=once)
     app = create_app(reg, tokens, max_body_bytes=max_body_for(reg), limits=limits, once=once)
     sock = listen(host, port)

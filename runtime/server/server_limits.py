@@ -24,10 +24,39 @@ class ServingLimits:
     max_pending: int = 64  # infer requests admitted at once (body in, waiting or running); beyond: 503
     # per token, bodies still arriving included: a token sending slow bodies holds only its share
     max_pending_per_token: int = 32
+    # infer requests of one token running at once (None: half the inference threads or cores), the
+    # threads taken in turn by token (runtime.server.fair_pool): one token's flood of heavy
+    # requests leaves threads free for the others
+    max_running_per_token: int | None = None
+    # bytes of answers one token's clients have not read yet (held in the server until they
+    # are): beyond, its next requests get 503 (one answer larger than this is still sent)
+    max_unread_bytes_per_token: int = 32 << 20
+    # bytes of the bodies of one token's requests in progress (queued ones included): beyond,
+    # its next requests get 503 (one body larger than this is still taken)
+    max_body_bytes_per_token: int = 32 << 20
+    # a 503 (a limit reached) is answered after this delay: a client that ignores Retry-After
+    # and asks again at once costs the server a few requests a second, not hundreds
+    refusal_delay_s: float = 0.25
+    write_timeout_s: float = 30.0  # an answer the client stops reading this long: connection closed
     max_connections: int = 256  # open sockets; beyond: closed at once
     header_timeout_s: float = 10.0  # a connection must send a complete request head this fast
     body_timeout_s: float = 30.0  # and its whole body (from the head to the last byte)
     json_offload_bytes: int = 256 << 10  # JSON bodies larger than this are parsed in a process
+
+
+    @property
+    def infer_threads(self) -> int:
+        """Threads that run infer requests: enough for every runner's batch."""
+        return self.workers * max(self.max_batch, 1)
+
+    @property
+    def running_per_token(self) -> int:
+        """A token's running requests: the given cap, else half the inference threads, at
+        most half the machine's cores (a token's flood leaves the other cores to the others)."""
+        import os
+
+        half = max(1, min(self.infer_threads, os.cpu_count() or 1) // 2)
+        return self.max_running_per_token or half
 
 
 DEFAULT_LIMITS = ServingLimits()

@@ -143,6 +143,8 @@ def pretrain(out: str | Path, cfg: PretrainConfig, *, resume: bool = False,
     if out.exists() and (out / "config.yaml").exists() and not resume:
         raise EvtoolError(f"{out} already holds a run; pass --resume to continue it or choose "
                           "another --out")
+    if not resume and out.is_dir() and any(out.iterdir()):  # a run writes its files there
+        raise EvtoolError(f"{out}: not empty and not a run; choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     model = _initial_model(cfg)

@@ -83,7 +83,7 @@ from runtime.device.watermark import make_test_watermark, make_watermark, save_w
 from runtime.device.windows import DEFAULT_UNROLL
 from runtime.errors import EvtoolError
 from runtime.io import open_events
-from runtime.outputs import write_private
+from runtime.outputs import refuse_inputs_inside, write_private
 from runtime.progress import progress
 from toolkit.config import from_preset
 from toolkit.models.checkpoint import RUN_CONFIG, RUN_MODEL, load_checkpoint, load_run_config, save_checkpoint
@@ -540,6 +540,9 @@ def retrain(scene: str | Path, base: str | Path, out: str | Path, cfg: RetrainCo
         cfg = RetrainConfig(**saved)
     elif (out / RUN_CONFIG).exists():
         raise EvtoolError(f"{out} already holds a run; pass --resume or choose another --out")
+    elif out.is_dir() and any(out.iterdir()):  # a run writes its files there: none of theirs
+        raise EvtoolError(f"{out}: not empty and not a run; choose another --out")
+    refuse_inputs_inside(out, [scene, base], "run")
     denoise_auto = None
     if cfg.denoise_us == AUTO:  # decided once, on the room's events; a resumed run keeps it
         denoise_auto = background_of(scene).to_dict()
