@@ -104,6 +104,33 @@ def test_client_reconstruct_never_deletes_its_recording(tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr
 
 
+def test_poses_and_runs_never_land_in_a_users_folder(tmp_path: Path) -> None:
+    from runtime.device.localize_client import write_poses
+
+    rows = [{"t_us": 1, "status": "ok", "qvec_cam_from_world": [1, 0, 0, 0],
+             "tvec_cam_from_world": [0, 0, 1]}]
+    mine = tmp_path / "notes"
+    mine.mkdir()
+    (mine / "poses.txt").write_text("my own poses\n")
+    with pytest.raises(EvtoolError, match="not an evtool poses folder"):
+        write_poses(rows, mine)
+    assert (mine / "poses.txt").read_text() == "my own poses\n"
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    (rec / "events.txt").write_text("0 1 1 1\n")
+    with pytest.raises(EvtoolError, match="holds the input"):
+        write_poses(rows, tmp_path, inputs=[rec / "events.txt"])
+    write_poses(rows, tmp_path / "poses")
+    write_poses(rows, tmp_path / "poses")  # its own: replaced
+    assert len((tmp_path / "poses" / "poses.txt").read_text().splitlines()) == 1
+    pytest.importorskip("torch")
+    from toolkit.train.pretrain import pretrain, pretrain_config
+
+    with pytest.raises(EvtoolError, match="not empty and not a run"):
+        pretrain(mine, pretrain_config("tiny", steps=1), show_progress=False)
+    assert sorted(p.name for p in mine.iterdir()) == ["poses.txt"]
+
+
 def test_simulate_never_writes_over_a_users_recording(tmp_path: Path) -> None:
     mine = tmp_path / "my-recording"
     mine.mkdir()
@@ -202,6 +229,18 @@ def test_bad_serving_files_are_one_line_errors(tmp_path: Path) -> None:
     (srv / "map" / "localizer.npz").write_bytes(b"PK\x03\x04 garbage")
     (srv / "map" / "map.yaml").write_text("width: 32\n")
     _one_line_error(_evtool("serve", str(srv), "--token", "t" * 20), "not a readable map")
+    rng = np.random.default_rng(0)  # a well-formed map, but of 64x48 images (issue 57)
+    np.savez(srv / "map" / "localizer.npz", names=np.array(["a.png"]), keypoints=rng.random((4, 2)),
+             descriptors=rng.integers(0, 255, (4, 128)).astype(np.uint8),
+             point3D_index=np.array([0, 1, -1, 0]), offsets=np.array([0, 4]),
+             points3D=rng.random((2, 3)), vocabulary=rng.random((1, 128)).astype(np.float32),
+             global_descriptors=rng.random((1, 128)).astype(np.float32),
+             cam_from_world=np.array([[0, 0, 0, 1.0, 0, 0, 0]]))
+    (srv / "map" / "map.yaml").write_text("width: 64\nheight: 48\nintrinsics_opencv: [50, 50, 32, 24]\n")
+    from runtime.server.localizer import Localizer
+
+    assert Localizer(srv / "map").width == 64  # the map itself is readable
+    _one_line_error(_evtool("serve", str(srv), "--token", "t" * 20), "a map of 64x48 images")
 
 
 def test_the_client_against_a_server_that_is_not_kserve(tmp_path: Path) -> None:
