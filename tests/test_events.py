@@ -445,9 +445,39 @@ def _event_typestore() -> Any:
     return store
 
 
-def _write_ros2_bag(folder: Path, rec: Recording, storage: str, msgtype: str) -> Path:
+def _rosidl(package: str, name: str, fields: str, includes: tuple[str, ...] = ()) -> str:
+    """A message's IDL as rosidl_adapter's msg.idl.em generates it (comments, #include lines,
+    nested modules, @verbatim annotations)."""
+    inc = "".join(f'#include "{i}"\n' for i in includes)
+    return (f"// generated from rosidl_adapter/resource/msg.idl.em\n// with input from {package}/msg/"
+            f"{name}.msg\n// generated code does not contain a copyright notice\n\n{inc}\n"
+            f"module {package} {{\n  module msg {{\n    @verbatim (language=\"comment\", text=\n"
+            f'      "{name}, as its package defines it." "\\n"\n      "(a second line)")\n'
+            f"    struct {name} {{\n{fields}    }};\n  }};\n}};\n")
+
+
+# the schema ROS2's recorder stores as `ros2idl`: every type the message needs, each after a
+# separator line naming it (rosbag2's LocalMessageDefinitionSource)
+EVENT_PACKET_IDL = "".join("=" * 80 + f"\nIDL: {t}\n{idl}" for t, idl in (
+    ("event_camera_msgs/msg/EventPacket", _rosidl(
+        "event_camera_msgs", "EventPacket",
+        "      std_msgs::msg::Header header;\n\n      uint32 height;\n\n      uint32 width;\n\n"
+        "      uint64 seq;\n\n      uint64 time_base;\n\n      string encoding;\n\n"
+        "      boolean is_bigendian;\n\n      sequence<uint8> events;\n",
+        ("std_msgs/msg/Header.idl",))),
+    ("std_msgs/msg/Header", _rosidl("std_msgs", "Header",
+                                    "      builtin_interfaces::msg::Time stamp;\n\n      string frame_id;\n",
+                                    ("builtin_interfaces/msg/Time.idl",))),
+    ("builtin_interfaces/msg/Time", _rosidl("builtin_interfaces", "Time",
+                                            "      int32 sec;\n\n      uint32 nanosec;\n")),
+))
+
+
+def _write_ros2_bag(folder: Path, rec: Recording, storage: str, msgtype: str,
+                    msgdef: str | None = None) -> Path:
     """A rosbag2 recording written by rosbags' own writer, as the ROS2 drivers record it: an
-    IMU topic beside the events topic, the events in packets of ~700."""
+    IMU topic beside the events topic, the events in packets of ~700. ``msgdef``: the events
+    topic's stored definition (default: the .msg text rosbags writes)."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
     from toolkit.reference import evt3_encode
@@ -458,7 +488,8 @@ def _write_ros2_bag(folder: Path, rec: Recording, storage: str, msgtype: str) ->
     plugin = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}[storage]
     with Writer(folder, version=9, storage_plugin=plugin) as w:
         w.add_connection("/imu", "std_msgs/msg/String", typestore=store)
-        conn = w.add_connection("/event_camera/events", msgtype, typestore=store)
+        conn = w.add_connection("/event_camera/events", msgtype, typestore=store, msgdef=msgdef,
+                                rihs01="RIHS01_" + "0" * 64 if msgdef else None)
         for k, i in enumerate(range(0, len(ev), 700)):
             part = ev[i:i + 700]
             hdr = header(stamp=stamp(sec=0, nanosec=0), frame_id="camera")
@@ -497,6 +528,28 @@ def test_ros2_bag_directory_and_its_storage_file(tmp_path: Path, storage: str, m
                            capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr
         assert json.loads(r.stdout)["count"] == len(rec)
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_ros2_bag_whose_definitions_are_idl_as_ros2_records_them(tmp_path: Path, storage: str) -> None:
+    """Issue 58: ROS2's recorder stores some types' definitions as `ros2idl`: rosidl's IDL with
+    #include lines, which rosbags' parser refuses ("Could not parse: '// generated from
+    rosidl_adapter..."); read through `evtool info` and back event for event."""
+    pytest.importorskip("rosbags.rosbag2")
+    pytest.importorskip("evt3")
+    from rosbags.rosbag2 import Reader
+
+    rec = random_recording(2000, width=320, height=240, seed=5)
+    bag = _write_ros2_bag(tmp_path / "rec", rec, storage, "event_camera_msgs/msg/EventPacket",
+                          msgdef=EVENT_PACKET_IDL)
+    with Reader(bag) as r:  # the bag holds what ROS2 records: an IDL schema
+        conn = next(c for c in r.connections if c.topic == "/event_camera/events")
+        assert conn.msgdef.format.name == "IDL" and "#include" in conn.msgdef.data
+    np.testing.assert_array_equal(read_events(bag).events, rec.events)
+    r2 = subprocess.run([sys.executable, "-m", "toolkit.cli", "info", str(bag), "--json"], cwd=REPO,
+                        capture_output=True, text=True, timeout=120)
+    assert r2.returncode == 0, r2.stderr
+    assert json.loads(r2.stdout)["count"] == len(rec)
 
 
 def test_ros2_metadata_without_a_storage_identifier(tmp_path: Path) -> None:

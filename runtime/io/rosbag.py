@@ -4,10 +4,14 @@ storage files on its own), the first topic of ``dvs_msgs/EventArray`` or
 ``event_camera_msgs/EventPacket`` (``evt3`` payloads, as the Metavision and libcaer ROS drivers
 and ``event_camera_py`` write them).
 
-Message types come from the bag's own definitions where it embeds them (ROS1, MCAP); where it
-does not (a ``.db3`` from older rosbag2), from the two packages' ``.msg`` definitions below. A
-rosbag2 ``metadata.yaml`` whose ``storage_identifier`` is empty (some recorders leave it so) is
-read through its storage files directly.
+Message types come from the bag's own definitions where it embeds them (ROS1, MCAP), as
+``ros2msg`` (``.msg`` text) or ``ros2idl`` (the IDL rosidl generates, which ROS2's recorder
+stores for some types: each definition after a ``====...`` / ``IDL: pkg/msg/Type`` line, with
+``#include`` lines that rosbags' IDL parser refuses, so they are dropped first: the included
+types are defined in the same record); where a bag carries none (a ``.db3`` from older
+rosbag2), or misses a type it uses, from ROS's standard types and the two packages' ``.msg``
+definitions below. A rosbag2 ``metadata.yaml`` whose ``storage_identifier`` is empty (some
+recorders leave it so) is read through its storage files directly.
 """
 
 from __future__ import annotations
@@ -93,13 +97,100 @@ def _bag_columns(msg: Any, decoder: Any, msgtype: str, path: Path) -> tuple[np.n
     return out.t.astype(np.int64), out.x, out.y, out.p
 
 
+IDL_SEPARATOR = "=" * 80 + "\n"
+
+
+def definition_types(msgtype: str, msgdef: Any) -> dict[str, Any]:
+    """The types one connection's embedded definition defines (rosbags' type dictionary):
+    ``.msg`` text, or IDL text (one definition, or several after ``IDL:`` separator lines),
+    its preprocessor lines (``#include``) dropped."""
+    import re
+
+    from rosbags.interfaces import MessageDefinitionFormat
+    from rosbags.typesys import get_types_from_idl, get_types_from_msg
+
+    if msgdef.format == MessageDefinitionFormat.MSG:
+        return dict(get_types_from_msg(msgdef.data, msgtype))
+    chunks = [msgdef.data]
+    if msgdef.data.startswith(IDL_SEPARATOR + "IDL: "):
+        chunks = [c.split("\n", 1)[1] if "\n" in c else "" for c in msgdef.data.split(IDL_SEPARATOR)[1:]]
+    types: dict[str, Any] = {}
+    for idl in chunks:
+        types.update(get_types_from_idl(re.sub(r"(?m)^[ \t]*#.*$", "", idl)))
+    return types
+
+
+class BagReader:
+    """ROS1 bags (several files: one recording) or a rosbag2 recording (a directory or its
+    storage files), their messages deserialised with the types the bag defines, completed by
+    ``fallback`` (a typestore) for what it does not define. Raises ``BagError``."""
+
+    def __init__(self, paths: list[Path], fallback: Any) -> None:
+        from rosbags.rosbag1 import Reader as Reader1
+        from rosbags.rosbag2 import Reader as Reader2
+
+        self.ros2 = paths[0].suffix != ".bag"
+        self.readers = [(Reader2 if self.ros2 else Reader1)(p) for p in paths]
+        self.fallback = fallback
+        self.typestore: Any = None
+
+    def __enter__(self) -> BagReader:
+        from rosbags.interfaces import MessageDefinitionFormat
+        from rosbags.typesys import Stores, get_typestore
+
+        for i, r in enumerate(self.readers):
+            try:
+                r.open()
+            except BaseException:
+                for done in self.readers[:i]:
+                    done.close()
+                raise
+        types: dict[str, Any] = {}
+        for c in self.connections:
+            if c.msgdef.format != MessageDefinitionFormat.NONE:
+                types.update(definition_types(c.msgtype, c.msgdef))
+        store = get_typestore(Stores.EMPTY)
+        store.register({**{k: v for k, v in self.fallback.fielddefs.items() if k not in types},
+                        **types})
+        self.typestore = store
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for r in self.readers:
+            r.close()
+
+    @property
+    def connections(self) -> list[Any]:
+        return [c for r in self.readers for c in r.connections]
+
+    def messages(self, connections: list[Any]) -> Iterator[tuple[Any, int, bytes]]:
+        for r in self.readers:  # one recording's files, in their order
+            mine = [c for c in connections if c in r.connections]
+            if mine:
+                yield from r.messages(connections=mine)
+
+    def deserialize(self, raw: bytes, msgtype: str) -> Any:
+        return (self.typestore.deserialize_cdr(raw, msgtype) if self.ros2
+                else self.typestore.deserialize_ros1(raw, msgtype))
+
+
+def _bag_errors() -> tuple[type[BaseException], ...]:
+    """What rosbags raises on a bag it cannot read (file formats, type definitions, CDR)."""
+    from rosbags.rosbag1 import ReaderError as Reader1Error
+    from rosbags.rosbag2 import ReaderError as Reader2Error
+    from rosbags.serde import SerdeError
+    from rosbags.typesys import TypesysError
+
+    return Reader1Error, Reader2Error, SerdeError, TypesysError, KeyError, ValueError
+
+
 def open_bag(path: Path, size: tuple[int, int] | None, time_unit: str | None) -> EventSource:
-    highlevel = need_module("rosbags.highlevel", path, "ROS bags")
+    need_module("rosbags.highlevel", path, "ROS bags")
     paths = _bag_paths(path)
     store = _typestore(ros2=paths[0].suffix != ".bag")
 
-    def reader() -> Any:
-        return highlevel.AnyReader(paths, default_typestore=store)
+    def reader() -> BagReader:
+        return BagReader(paths, store)
 
     def events_topic(r: Any) -> list[Any]:
         conns = [c for c in r.connections if c.msgtype in BAG_EVENT_TYPES]
@@ -109,18 +200,21 @@ def open_bag(path: Path, size: tuple[int, int] | None, time_unit: str | None) ->
                                  f"it has {', '.join(types) or 'no topics'}")
         return [c for c in conns if c.topic == conns[0].topic]
 
-    bad_bag = highlevel.AnyReaderError
+    bad_bag = _bag_errors()
     try:
         with reader() as r:
             conns = events_topic(r)
             topic, msgtype = conns[0].topic, conns[0].msgtype
-            first = next(r.messages(connections=conns), None)
+            first = next(r.messages(conns), None)
             if first is None:
                 raise EventFileError(path, f"topic {topic} holds no messages")
             msg = r.deserialize(first[2], msgtype)
             stored = (int(msg.width), int(msg.height))
+    except EventFileError:
+        raise
     except bad_bag as e:
-        raise EventFileError(path, f"not a readable ROS bag ({e})") from None
+        problem = " ".join(str(e).split())[:300]
+        raise EventFileError(path, f"not a readable ROS bag ({type(e).__name__}: {problem})") from None
     w, h = size or stored
     check_sensor_size(path, w, h)
 
@@ -132,7 +226,7 @@ def open_bag(path: Path, size: tuple[int, int] | None, time_unit: str | None) ->
         count = 0
         try:
             with reader() as r:
-                for conn, _, raw in r.messages(connections=events_topic(r)):
+                for conn, _, raw in r.messages(events_topic(r)):
                     cols = _bag_columns(r.deserialize(raw, conn.msgtype), decoder, msgtype, path)
                     if len(cols[0]):
                         pending.append(v(*cols))
@@ -140,6 +234,8 @@ def open_bag(path: Path, size: tuple[int, int] | None, time_unit: str | None) ->
                     if count >= chunk_size:
                         yield np.concatenate(pending)
                         pending, count = [], 0
+        except EventFileError:
+            raise
         except bad_bag as e:
             raise EventFileError(path, f"corrupt or truncated ROS bag ({e})", row=v.next_row) from None
         if pending:
