@@ -59,7 +59,7 @@ def test_a_flooding_tenant_leaves_threads_for_the_others() -> None:
     waited = _first_start_of_a_late_job(
         lambda tenant, fn: fair.submit(tenant, counted(fn) if tenant == "B" else fn))
     assert waited < 0.05, waited  # a thread was free for A at once
-    assert running["max"] == 2  # B never held more than its share
+    assert running["max"] <= 3  # B never held the last thread
     plain = ThreadPoolExecutor(4)  # the reference: first come, first served
     fifo_wait = _first_start_of_a_late_job(lambda tenant, fn: plain.submit(fn))
     assert fifo_wait > 0.3, fifo_wait  # A behind B's 16 jobs on 4 threads: 0.4 s
@@ -75,6 +75,32 @@ def test_a_flooding_tenant_leaves_threads_for_the_others() -> None:
     for j in jobs:
         j.result(5)
     assert order[:3] == ["A", "C", "B"], order
+    alone = FairPool(4, cores=2, active_s=0.05)  # shares of the cores, not a fixed cap
+    time.sleep(0.1)
+    peak = {"now": 0, "max": 0}
+
+    def busy() -> None:
+        with lock:
+            peak["now"] += 1
+            peak["max"] = max(peak["max"], peak["now"])
+        time.sleep(0.05)
+        with lock:
+            peak["now"] -= 1
+
+    for f in [alone.submit("B", busy) for _ in range(12)]:
+        f.result(10)
+    assert peak["max"] == 3  # a tenant alone uses every thread but one (kept for a newcomer)
+    flood = [alone.submit("B", busy) for _ in range(60)]
+    time.sleep(0.12)  # B is at full width; A arrives and stays active
+    seen = []
+    for k in range(30):
+        alone.submit("A", lambda: time.sleep(0.01)).result(5)
+        if k >= 10:  # B's jobs started before A came have ended by now
+            seen.append(peak["now"])
+    for f in flood:
+        f.result(20)
+    assert max(seen) == 1, seen  # with A active, B holds its share: one of the two cores
+    alone.shutdown()
     boom = one.submit("A", lambda: 1 / 0)
     with pytest.raises(ZeroDivisionError):
         boom.result(5)

@@ -899,9 +899,28 @@ def eval_table(
 @client_app.command("localize")
 def client_localize(
     bundle: Annotated[Path, typer.Option("--bundle", help="Device bundle directory.")],
-    events: Annotated[Path, typer.Option("--events", help="Event file or scene directory.")],
     server: Annotated[str, typer.Option(help="Server URL.")],
-    out: Annotated[Path, typer.Option("--out", help="Output directory (poses.txt TUM + poses.json).")],
+    events: Annotated[Path | None, typer.Option(
+        "--events", help="Event file or scene directory: every block of it.")] = None,
+    out: Annotated[Path | None, typer.Option(
+        "--out", help="Output directory (poses.txt TUM + poses.json); with --live, the JSON-lines "
+                      "file (default: standard output).")] = None,
+    live: Annotated[str | None, typer.Option(
+        "--live", help="A stream instead of --events: a file being written (followed), a pipe, "
+                       "or - (standard input); Prophesee RAW EVT 2/3 or ECD text. The newest "
+                       "block, --rate times a second.")] = None,
+    rate: Annotated[float, typer.Option("--rate", min=0.01, help="--live: poses per second.")] = 2.0,
+    stream_format: Annotated[str | None, typer.Option(
+        "--format", help="--live: raw or text (default: from the name).")] = None,
+    duration: Annotated[float | None, typer.Option(
+        "--duration", min=0.0, help="--live: stop after this many seconds (default: when the "
+        "stream ends, or Ctrl-C).")] = None,
+    idle_exit: Annotated[float | None, typer.Option(
+        "--idle-exit", min=0.0, help="--live on a file: stop when it has not grown for this many "
+        "seconds (default: follow it until Ctrl-C).")] = None,
+    replay: Annotated[bool, typer.Option(
+        "--replay", help="--live: the source is a finished recording (any format), played at "
+                         "its own speed, as a camera would deliver it.")] = False,
     token: Annotated[str | None, typer.Option(help="Bearer token (or EVTOOL_TOKEN).")] = None,
     transport: Annotated[Transport, typer.Option(
         help="How to reach the middle (block or stream; the localizer is always remote).")
@@ -927,6 +946,14 @@ def client_localize(
 
     dev = load_bundle(bundle, kind="device")
     _size(width, height)
+    if live is not None:
+        if events is not None:
+            raise EvtoolError("give --events (a finished file) or --live (a stream), not both")
+        return _localize_live(dev, live, server, token, transport, out, sensor_filter, query,
+                              unroll, window_events, width, height, rate=rate, fmt=stream_format,
+                              duration=duration, idle_exit=idle_exit, replay=replay)
+    if events is None or out is None:
+        raise EvtoolError("client localize needs --events and --out (or --live SOURCE)")
     check_replaceable(out, POSES_KIND, what="poses folder", inputs=[events, bundle])
     middle, client = _middle(transport, dev, server, token, None, 1)
     assert client is not None
@@ -955,6 +982,58 @@ def client_localize(
         raise EvtoolError(f"localized none of {len(poses)} blocks ({why}); is the server's map of "
                           f"this room? (every block's status: {out}/poses.json)")
     typer.echo(f"localized {ok} of {len(poses)} blocks; poses in {out}")
+
+
+def _localize_live(dev: Bundle, live: str, server: str, token: str | None, transport: Transport,
+                   out: Path | None, sensor_filter: bool, query: QueryKind, unroll: int | None,
+                   window_events: int | None, width: int | None, height: int | None, *,
+                   rate: float, fmt: str | None, duration: float | None, idle_exit: float | None,
+                   replay: bool) -> None:
+    """``client localize --live``: the newest block of a stream, ``rate`` times a second."""
+    import signal
+    import sys
+    import threading
+
+    from runtime.device.live import json_lines, live_localize
+    from runtime.device.localize_client import query_unroll
+    from runtime.device.reconstructor import Reconstructor, open_for_bundle
+    from runtime.io.live import live_chunks, replay_chunks
+    from runtime.outputs import check_output_file
+
+    if transport is Transport.LOCAL:
+        raise EvtoolError("client localize needs the server's localizer: --transport block or stream")
+    if out is not None and str(out) != "-":
+        check_output_file(out, what="poses (JSON lines)")
+    stop = threading.Event()
+    if replay:
+        src = open_for_bundle(live, dev, width, height)
+        size, chunks = src.sensor_size, replay_chunks(src, stop)
+    else:
+        dec, chunks = live_chunks(live, stop, fmt=fmt, width=width, height=height,
+                                  idle_exit_s=idle_exit, expect=dev.sensor_size)
+        size = dec.size or dev.sensor_size  # a RAW stream's own is checked as its header arrives
+    if size != dev.sensor_size:
+        raise EvtoolError(f"{live}: sensor {size[0]}x{size[1]}, the bundle was exported for "
+                          f"{dev.sensor_size[0]}x{dev.sensor_size[1]}")
+    middle, client = _middle(transport, dev, server, token, None, 1)
+    assert client is not None
+    filtered = sensor_filter or bool(dev.manifest.get("sensor_filter"))
+    rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None,
+                        unroll=unroll or query_unroll(dev.manifest, filtered),
+                        window_events=window_events)
+    sink = sys.stdout if out is None or str(out) == "-" else open(out, "w")  # noqa: SIM115
+    previous = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, lambda *_: stop.set())  # Ctrl-C: finish the tick, then stop
+    try:
+        with client:
+            summary = live_localize(rec, client, rec.step.windows(chunks), rate_hz=rate,
+                                    write=json_lines(sink), query=query.value,
+                                    duration_s=duration, stop=stop)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if sink is not sys.stdout:
+            sink.close()
+    typer.echo(f"live: {summary.describe()}", err=True)
 
 
 audit_app = typer.Typer(help="Privacy audits: the paper's attacks and face blurring.",

@@ -18,7 +18,7 @@ import numpy as np
 
 from runtime.bundle import Bundle
 from runtime.calibration import Calibration, Undistorter
-from runtime.device.blocks import BlockSpec, BlockStep
+from runtime.device.blocks import Block, BlockSpec, BlockStep, block_times
 from runtime.device.windows import WindowSpec
 from runtime.errors import EvtoolError
 from runtime.io import EventSource, open_events
@@ -76,13 +76,22 @@ class Reconstructor:
 
     def iter_images(self, chunks: Iterable[np.ndarray]) -> Iterator[BlockImage]:
         for blk in self.step.blocks(chunks):
-            img = self.runtime.reconstruct_block(blk.voxels, self.middle)
-            filtered = blk.filtered
-            if self.undistort is not None:
-                img = self.undistort(img)
-                if filtered is not None:
-                    filtered = self.undistort(filtered.astype(np.uint8)) > 0
-            yield BlockImage(blk.index, blk.t_start_us, blk.t_end_us, img, filtered)
+            yield self.image_of(blk)
+
+    def image_of(self, blk: Block) -> BlockImage:
+        """One block's image (split inference, then the undistortion the bundle asks for)."""
+        img = self.runtime.reconstruct_block(blk.voxels, self.middle)
+        filtered = blk.filtered
+        if self.undistort is not None:
+            img = self.undistort(img)
+            if filtered is not None:
+                filtered = self.undistort(filtered.astype(np.uint8)) > 0
+        return BlockImage(blk.index, blk.t_start_us, blk.t_end_us, img, filtered)
+
+    def block_of(self, index: int, windows: list[np.ndarray]) -> Block:
+        """Block ``index`` of a stream from its windows, as :meth:`BlockStep.blocks` makes it."""
+        t0, t1 = block_times(windows)
+        return Block(index, t0, t1, *self.step.with_mask(windows))
 
     def iter_file(self, path: str | Path, width: int | None = None, height: int | None = None
                   ) -> Iterator[BlockImage]:

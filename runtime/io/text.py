@@ -65,7 +65,6 @@ def _parse_text_lines(path: Path, data: bytes, first_line: int) -> tuple[np.ndar
 def _text_chunks(path: Path, validator: EventValidator, chunk_size: int,
                  columns: tuple[int, int, int, int]) -> Iterator[np.ndarray]:
     """Chunked text parsing: a fast C parse per block of lines, exact fallback on problems."""
-    ti, xi, yi, pi = columns
     block_bytes = max(1 << 16, chunk_size * 32)  # ~32 bytes per ECD line
     line_no = 1
     with _open_text_stream(path) as f:
@@ -82,24 +81,39 @@ def _text_chunks(path: Path, validator: EventValidator, chunk_size: int,
                 buf, tail = buf[: cut + 1], buf[cut + 1:]
             else:
                 tail = b""
-            nlines = buf.count(b"\n") + (0 if buf.endswith(b"\n") or not buf else 1)
-            if buf.strip():
-                try:  # numpy's C parser; the exact parser below names the bad line
-                    with warnings.catch_warnings():  # a block of comments only: "no data"
-                        warnings.simplefilter("ignore", UserWarning)
-                        vals = np.loadtxt(io.BytesIO(buf), dtype=np.float64, ndmin=2)
-                except ValueError:
-                    vals = None
-                if vals is not None and vals.shape[1] != 4:
-                    vals = None
-                if vals is None or vals.shape[0] != nlines:
-                    vals, rows = _parse_text_lines(path, buf, line_no)
-                else:
-                    rows = np.arange(line_no, line_no + nlines, dtype=np.int64)
-                yield validator(vals[:, ti], vals[:, xi], vals[:, yi], vals[:, pi], rows=rows)
+            events, nlines = parse_text_block(path, validator, buf, line_no, columns)
+            if events is not None:
+                yield events
             line_no += nlines
             if last:
                 return
+
+
+def parse_text_block(path: Path | str, validator: EventValidator, buf: bytes, line_no: int,
+                     columns: tuple[int, int, int, int] = (0, 1, 2, 3)
+                     ) -> tuple[np.ndarray | None, int]:
+    """Events of a block of whole text lines (``line_no``: the first one's number) and the
+    lines it held; None for a block of blank lines and comments. A fast C parse, the exact one
+    naming the bad line on a problem."""
+    ti, xi, yi, pi = columns
+    nlines = buf.count(b"\n") + (0 if buf.endswith(b"\n") or not buf else 1)
+    if not buf.strip():
+        return None, nlines
+    try:  # numpy's C parser; the exact parser below names the bad line
+        with warnings.catch_warnings():  # a block of comments only: "no data"
+            warnings.simplefilter("ignore", UserWarning)
+            vals = np.loadtxt(io.BytesIO(buf), dtype=np.float64, ndmin=2)
+    except ValueError:
+        vals = None
+    if vals is not None and vals.shape[1] != 4:
+        vals = None
+    if vals is None or vals.shape[0] != nlines:
+        vals, rows = _parse_text_lines(Path(path), buf, line_no)
+    else:
+        rows = np.arange(line_no, line_no + nlines, dtype=np.int64)
+    if not len(vals):
+        return None, nlines
+    return validator(vals[:, ti], vals[:, xi], vals[:, yi], vals[:, pi], rows=rows), nlines
 
 
 def open_ecd(path: Path, size: tuple[int, int] | None, time_unit: str | None) -> EventSource:

@@ -483,7 +483,7 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
     once = once or LogOnce()
     # a request thread waits while its windows are batched: enough for every runner's batch;
     # taken in turn by token, no token holding more than its share (runtime.server.fair_pool)
-    pool = FairPool(limits.infer_threads, limits.running_per_token, name="infer")
+    pool = FairPool(limits.infer_threads, limits.max_running_per_token, name="infer")
     unread: dict[str, int] = {}  # bytes of each token's answers its clients have not read yet
     bodies: dict[str, int] = {}  # bytes of the bodies of each token's requests in progress
     parse_pool: list[ProcessPoolExecutor] = []  # started on the first large JSON body

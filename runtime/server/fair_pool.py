@@ -4,13 +4,18 @@ A plain ``ThreadPoolExecutor`` runs jobs first come, first served: a token that 
 CPU-heavy localizer queries puts every other token's request behind all 32 (issue 57: another
 token's stream windows went from 0.08 s to 6.8-9.6 s). Here each tenant's jobs wait in a queue
 of their own; a free thread takes the oldest job of the tenant served longest ago (round robin
-over the tenants with work waiting), and no tenant runs more than ``per_tenant`` jobs at once, so
-whatever one tenant sends, the others find a thread free and their jobs start at once.
+over the tenants with work waiting), and while several tenants are active (work waiting or
+running, or a job submitted in the last ``active_s``) each runs at most its share of the
+machine's cores at once (``per_tenant``, or ``min(threads, cores) // active`` and at least
+one), so whatever one tenant sends, the others find a thread and a core free. A tenant alone
+may use every thread but one (kept so that a newcomer's first job starts at once).
 """
 
 from __future__ import annotations
 
+import os
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future
@@ -18,10 +23,15 @@ from typing import Any
 
 
 class FairPool:
-    def __init__(self, threads: int, per_tenant: int, name: str = "fair") -> None:
-        if threads < 1 or per_tenant < 1:
+    def __init__(self, threads: int, per_tenant: int | None = None, *, cores: int | None = None,
+                 active_s: float = 1.0, name: str = "fair") -> None:
+        if threads < 1 or (per_tenant is not None and per_tenant < 1):
             raise ValueError("a fair pool needs at least one thread and one job per tenant")
-        self.per_tenant = min(per_tenant, threads)
+        self.threads = threads
+        self.per_tenant = per_tenant
+        self.cores = max(1, min(threads, cores or os.cpu_count() or 1))
+        self.active_s = active_s
+        self._seen: dict[str, float] = {}  # each tenant's last submit (monotonic)
         self._cond = threading.Condition()
         self._queues: dict[str, deque[tuple[Future[Any], Callable[..., Any], tuple[Any, ...]]]] = {}
         self._running: dict[str, int] = {}
@@ -40,8 +50,20 @@ class FairPool:
             if self._closed:
                 raise RuntimeError("the pool is shut down")
             self._queues.setdefault(tenant, deque()).append((fut, fn, args))
+            self._seen[tenant] = time.monotonic()
             self._cond.notify()
         return fut
+
+    def cap(self) -> int:
+        """Jobs one tenant may run at once now: every thread but one while it is the only
+        active tenant (the one kept lets a newcomer start at once), else its share of the
+        cores (or ``per_tenant``)."""
+        now = time.monotonic()
+        active = {t for t, q in self._queues.items() if q} | set(self._running) | {
+            t for t, seen in self._seen.items() if now - seen < self.active_s}
+        if len(active) <= 1:
+            return max(1, self.threads - 1)
+        return self.per_tenant or max(1, self.cores // len(active))
 
     def waiting(self, tenant: str) -> int:
         with self._cond:
@@ -50,7 +72,8 @@ class FairPool:
     def _take(self) -> tuple[str, Future[Any], Callable[..., Any], tuple[Any, ...]] | None:
         """The oldest job of the tenant served longest ago (never: first) among those with work
         waiting and fewer than ``per_tenant`` jobs running."""
-        ready = [t for t, q in self._queues.items() if q and self._running.get(t, 0) < self.per_tenant]
+        cap = self.cap()
+        ready = [t for t, q in self._queues.items() if q and self._running.get(t, 0) < cap]
         if not ready:
             return None
         tenant = min(ready, key=lambda t: self._served.get(t, -1))
@@ -70,7 +93,7 @@ class FairPool:
                 while job is None:
                     if self._closed:
                         return
-                    self._cond.wait()
+                    self._cond.wait(self.active_s)  # a tenant going quiet raises the others' cap
                     job = self._take()
             tenant, fut, fn, args = job
             try:

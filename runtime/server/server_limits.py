@@ -24,9 +24,9 @@ class ServingLimits:
     max_pending: int = 64  # infer requests admitted at once (body in, waiting or running); beyond: 503
     # per token, bodies still arriving included: a token sending slow bodies holds only its share
     max_pending_per_token: int = 32
-    # infer requests of one token running at once (None: half the inference threads or cores), the
-    # threads taken in turn by token (runtime.server.fair_pool): one token's flood of heavy
-    # requests leaves threads free for the others
+    # infer requests of one token running at once while other tokens are active (None: its
+    # share of the cores; alone, a token may use every thread), the threads taken in turn by
+    # token (runtime.server.fair_pool): one token's flood leaves threads and cores to the others
     max_running_per_token: int | None = None
     # bytes of answers one token's clients have not read yet (held in the server until they
     # are): beyond, its next requests get 503 (one answer larger than this is still sent)
@@ -49,14 +49,7 @@ class ServingLimits:
         """Threads that run infer requests: enough for every runner's batch."""
         return self.workers * max(self.max_batch, 1)
 
-    @property
-    def running_per_token(self) -> int:
-        """A token's running requests: the given cap, else half the inference threads, at
-        most half the machine's cores (a token's flood leaves the other cores to the others)."""
-        import os
 
-        half = max(1, min(self.infer_threads, os.cpu_count() or 1) // 2)
-        return self.max_running_per_token or half
 
 
 DEFAULT_LIMITS = ServingLimits()
