@@ -45,7 +45,7 @@ def test_the_guide_shows_every_step_and_names_its_variables() -> None:
     names = {ln.split("=")[0] for ln in first if "=" in ln and not ln.startswith("export")}
     assert names == VARIABLES
     steps = [shlex.split(c)[1] for c in commands]
-    assert steps == ["info", "calibrate", "export", "map", "serve", "client"]
+    assert steps == ["info", "calibrate", "export", "map", "serve", "client", "client"]
 
 
 def _free_port() -> int:
@@ -99,7 +99,8 @@ def test_the_guide_runs_on_recordings_of_events_alone(tmp_path: Path) -> None:
             outputs.append(p.stdout)
             if os.environ.get("EVTOOL_GUIDE_LOG"):  # what each step prints, for the page
                 with open(os.environ["EVTOOL_GUIDE_LOG"], "a") as f:
-                    f.write(f"$ {line}\n{p.stdout}\n")
+                    said = "".join(x for x in p.stderr.splitlines(True) if x.startswith("live:"))
+                    f.write(f"$ {line}\n{p.stdout}{said}\n")
     finally:
         if server is not None:
             server.terminate()
@@ -121,7 +122,13 @@ def test_the_guide_runs_on_recordings_of_events_alone(tmp_path: Path) -> None:
     poses = json.loads((work / "poses" / "poses.json").read_text())
     ok = [p for p in poses if p["status"] == "ok"]
     assert len(ok) >= 0.5 * len(poses) and {p["frame"] for p in ok} == {"arbitrary"}
-    assert "localized" in outputs[-1] and "reprojection RMS" in outputs[1]
+    assert "localized" in outputs[-2] and "reprojection RMS" in outputs[1]
+    live = [json.loads(line) for line in (work / "live.jsonl").read_text().splitlines()]
+    served = [r for r in live if "block" in r]  # the live step: the query part at 2 Hz
+    assert len(served) >= 2 and sum(r["status"] == "ok" for r in served) >= 1, live
+    by_block = {p["block"]: p for p in poses}
+    for r in served:  # the same blocks as the file's, the same poses
+        assert r["status"] == by_block[r["block"]]["status"]
     _check_metric_scale(work, env, tmp_path / "sim-room")
 
 
