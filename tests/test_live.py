@@ -167,3 +167,25 @@ def test_live_sources_are_checked_before_anything_runs(served: dict, tmp_path: P
     other.write_bytes(b"% evt 3.0\n% geometry 640x480\n% end\n")
     r = _evtool(*base, "--live", str(other), "--idle-exit", "0.5", token=served["token"])
     assert r.returncode == 2 and "640x480" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_ctrl_c_stops_the_live_loop_cleanly_with_its_summary(served: dict) -> None:  # type: ignore[type-arg]
+    import signal
+
+    tmp = served["tmp"]
+    live = tmp / "forever.raw"
+    live.write_bytes((tmp / "query.raw").read_bytes())  # a camera that then stops writing
+    out = tmp / "forever.jsonl"
+    p = subprocess.Popen([sys.executable, "-m", "toolkit.cli", "client", "localize", "--bundle",
+                          str(served["dev"]), "--server", served["url"], "--live", str(live),
+                          "--out", str(out)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, env={**os.environ, "EVTOOL_TOKEN": str(served["token"])})
+    deadline = time.time() + 120
+    while not (out.is_file() and len(out.read_text().splitlines()) >= 3) and time.time() < deadline:
+        time.sleep(0.1)  # followed with no --idle-exit: it would run until told to stop
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 0 and "Traceback" not in err, err
+    assert "live:" in err and "ticks" in err
+    rows = [json.loads(line) for line in out.read_text().splitlines()]  # whole lines only
+    assert len(rows) >= 3
