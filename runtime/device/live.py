@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from runtime.device.client import KServeClient
+from runtime.device.client import KServeClient, ServerError
 from runtime.device.localize_client import localize_stream
 from runtime.device.reconstructor import Reconstructor
 from runtime.errors import EvtoolError
@@ -140,12 +140,16 @@ def live_localize(rec: Reconstructor, client: KServeClient, windows: Iterator[np
             else:
                 k, wins = got
                 last_block = k
-                image = rec.image_of(rec.block_of(k, wins))
-                res = next(localize_stream([image], client, query=query))
+                blk = rec.block_of(k, wins)
+                try:
+                    res = next(localize_stream([rec.image_of(blk)], client, query=query))
+                except ServerError as e:  # a refusal (503 busy, ...) costs this tick, not the loop
+                    res = {"block": k, "t_us": blk.t_end_us, "status": "server error",
+                           "error": f"{e.status}: {e.message}"[:300]}
                 latency = (clock() - due) * 1e3
                 row.update(res)
                 row.update(latency_ms=round(latency, 1),
-                           behind_ms=round((newest - image.t_end_us) / 1e3, 1) if newest else None)
+                           behind_ms=round((newest - blk.t_end_us) / 1e3, 1) if newest else None)
                 summary.served += 1
                 summary.localized += res["status"] == "ok"
                 summary.latencies_ms.append(latency)
