@@ -834,6 +834,22 @@ def listen(host: str, port: int) -> socket.socket:
     return sock
 
 
+def return_large_buffers(threshold: int = 1 << 20) -> None:
+    """Buffers of ``threshold`` bytes or more (request bodies, answers) get pages of their own
+    that go back to the system when freed: glibc's default raises this threshold as large
+    buffers are freed, after which they come from its heap, which keeps its peak. Measured
+    (bench/load.py --scenario unread, one session, the body and answer budgets in place): the
+    server's peak +298 MB over idle without it, +121 MB with it."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        ctypes.CDLL("libc.so.6").mallopt(-3, threshold)  # M_MMAP_THRESHOLD; fixed from now on
+    except (OSError, AttributeError):  # pragma: no cover - another libc (musl)
+        pass
+
+
 def serve(server_bundle: str | Path, *, host: str = "127.0.0.1", port: int = 8000,
           tokens: list[str], threads: int = 1, limits: ServingLimits = DEFAULT_LIMITS,
           ssl_certfile: Path | None = None, ssl_keyfile: Path | None = None) -> None:
@@ -857,6 +873,7 @@ def serve(server_bundle: str | Path, *, host: str = "127.0.0.1", port: int = 800
     # the event loop thread waits for the GIL behind the inference threads' Python parts: hand
     # it over every 1 ms instead of 5 ms so health and admission stay responsive (bench/load.py)
     sys.setswitchinterval(0.001)
+    return_large_buffers()
     from threadpoolctl import threadpool_limits
 
     # numpy's BLAS (the localizer's matching) on ``threads`` threads per request, as onnxruntime:
