@@ -73,6 +73,7 @@ from runtime.split_runtime import PartSession, middle_window, run_middle_block
 
 log = logging.getLogger("evtool.server")
 ANSWER_PIECE = 1 << 20  # an answer is written a piece at a time (its unread part stays counted)
+ANSWER_JSON_BYTES = 20  # a number's bytes in a JSON answer, for its size before it is encoded
 
 VERSION = "0.1.0"
 MODEL_VERSION = "1"
@@ -432,11 +433,13 @@ def parse_worker_init() -> None:
 
 
 def handle_infer(model: ServedModel, name: str, body: bytes, header_length: int | None,
-                 client: str, parse: Callable[[], Executor] | None, json_offload_bytes: int
+                 client: str, parse: Callable[[], Executor] | None, json_offload_bytes: int,
+                 reserve: Callable[[int], None] | None = None
                  ) -> tuple[bytes, str, dict[str, str]]:
     """Decode, validate, run and encode one infer request (in a worker thread); JSON of more
     than ``json_offload_bytes`` is parsed and written by ``parse()`` (a process pool), so the
-    server's GIL is never held for long by one request."""
+    server's GIL is never held for long by one request. ``reserve(n)`` is told the answer's
+    size (an estimate: 20 bytes a number in JSON) before it is encoded, and may refuse it."""
     json_len = len(body) if header_length is None else header_length
     if parse is not None and json_len > json_offload_bytes:
         head, tensors = parse().submit(decode, body, header_length, "inputs").result()
@@ -457,6 +460,8 @@ def handle_infer(model: ServedModel, name: str, body: bytes, header_length: int 
     if out_params:
         header["parameters"] = out_params
     out = [Tensor(n, outputs[n]) for n in (names or list(outputs))]
+    if reserve is not None:
+        reserve(sum(t.array.nbytes if binary else t.array.size * ANSWER_JSON_BYTES for t in out))
     if binary:
         data, hlen = encode(header, out, "outputs")
         return data, "application/octet-stream", {HEADER: str(hlen)}
@@ -486,6 +491,7 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
     pool = FairPool(limits.infer_threads, limits.max_running_per_token, name="infer")
     unread: dict[str, int] = {}  # bytes of each token's answers its clients have not read yet
     bodies: dict[str, int] = {}  # bytes of the bodies of each token's requests in progress
+    unread_lock = threading.Lock()  # `unread` changes in worker threads too (reserve)
     parse_pool: list[ProcessPoolExecutor] = []  # started on the first large JSON body
     parse_lock = threading.Lock()
     busy = {"pending": 0}  # admitted infer requests, all tokens
@@ -696,21 +702,38 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
                 raise ProtocolError(f"server busy ({limits.max_pending} requests in progress); "
                                     "retry", 503)
             busy["pending"] += 1
+            reserved = [0]  # this answer's bytes in its token's unread count, once it has a size
+
+            def reserve(n: int) -> None:  # in the worker thread, before the answer is encoded
+                with unread_lock:
+                    mine = unread.get(client, 0)
+                    if mine and mine + n > limits.max_unread_bytes_per_token:
+                        raise ProtocolError(f"this token's clients have not read {mine / 1e6:.0f} "
+                                            "MB of answers; read them, then retry", 503)
+                    unread[client] = mine + n
+                    reserved[0] = n
+
             try:
                 data, media, headers = await asyncio.wrap_future(pool.submit(
                     client, handle_infer, model, name, body, header_length, client, parser,
-                    limits.json_offload_bytes))
+                    limits.json_offload_bytes, reserve))
+            except BaseException:
+                with unread_lock:
+                    unread[client] = unread.get(client, 0) - reserved[0]
+                raise
             finally:
                 busy["pending"] -= 1
         finally:
             per_token[client] -= 1
             bodies[client] -= held[0]
-        if unread.get(client, 0) and unread[client] + len(data) > limits.max_unread_bytes_per_token:
-            raise ProtocolError(f"this token's clients have not read {unread[client] / 1e6:.0f} MB "
-                                "of answers; read them, then retry", 503)  # this one is dropped
-        unread[client] = unread.get(client, 0) + len(data)
-        return Unread(content=data, media_type=media, headers=headers,
-                      on_sent=lambda: unread.__setitem__(client, unread[client] - len(data)))
+        with unread_lock:  # the estimate becomes the answer's size
+            unread[client] = unread.get(client, 0) - reserved[0] + len(data)
+
+        def sent() -> None:
+            with unread_lock:
+                unread[client] -= len(data)
+
+        return Unread(content=data, media_type=media, headers=headers, on_sent=sent)
 
 
     return app
