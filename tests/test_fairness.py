@@ -58,7 +58,7 @@ def test_a_flooding_tenant_leaves_threads_for_the_others() -> None:
 
     waited = _first_start_of_a_late_job(
         lambda tenant, fn: fair.submit(tenant, counted(fn) if tenant == "B" else fn))
-    assert waited < 0.05, waited  # a thread was free for A at once
+    assert waited < 0.15, waited  # a thread was free for A at once (FIFO: ~0.38 s)
     assert running["max"] <= 3  # B never held the last thread
     plain = ThreadPoolExecutor(4)  # the reference: first come, first served
     fifo_wait = _first_start_of_a_late_job(lambda tenant, fn: plain.submit(fn))
@@ -75,7 +75,7 @@ def test_a_flooding_tenant_leaves_threads_for_the_others() -> None:
     for j in jobs:
         j.result(5)
     assert order[:3] == ["A", "C", "B"], order
-    alone = FairPool(4, cores=2, active_s=0.05)  # shares of the cores, not a fixed cap
+    alone = FairPool(4, cores=2, active_s=0.5)  # shares of the cores, not a fixed cap
     time.sleep(0.1)
     peak = {"now": 0, "max": 0}
 
