@@ -304,3 +304,16 @@ def test_a_replaced_output_gets_a_plain_directory_mode(tmp_path: Path) -> None:
     finally:
         os.umask(old)
     assert (tmp_path / "out").stat().st_mode & 0o777 == 0o755
+
+
+def test_help_lists_every_format_read_and_what_export_denoise_takes() -> None:
+    """Issue 61: `--format` named 5 of the 7 formats read; `export --denoise-ms` offered auto,
+    which export refuses."""
+    from runtime.io.formats import FORMATS
+
+    r = subprocess.run([sys.executable, "-m", "toolkit.cli", "info", "--help"], cwd=REPO,
+                       capture_output=True, text=True, timeout=120, env={**os.environ, "COLUMNS": "200"})
+    assert r.returncode == 0 and all(f in r.stdout for f in FORMATS), r.stdout
+    r = subprocess.run([sys.executable, "-m", "toolkit.cli", "export", "--help"], cwd=REPO,
+                       capture_output=True, text=True, timeout=120, env={**os.environ, "COLUMNS": "200"})
+    assert "MS|off" in r.stdout and "MS|auto|off" not in r.stdout, r.stdout

@@ -28,6 +28,7 @@ from runtime.choices import (
     WireCodec,
 )
 from runtime.errors import EvtoolError
+from runtime.io.formats import FORMATS
 from toolkit.choices import ModelPreset, RetrainPreset, SimPreset
 
 if TYPE_CHECKING:
@@ -51,7 +52,8 @@ log = logging.getLogger("evtool")
 
 WidthOpt = Annotated[int | None, typer.Option("--width", help="Sensor width (overrides the file).")]
 HeightOpt = Annotated[int | None, typer.Option("--height", help="Sensor height (overrides the file).")]
-FormatOpt = Annotated[str | None, typer.Option("--format", help="ecd|dat|h5|aedat4|npz (default: detect).")]
+FormatOpt = Annotated[str | None, typer.Option(
+    "--format", help=f"{'|'.join(FORMATS)} (default: from the name, else the first bytes).")]
 UnrollOpt = Annotated[int | None, typer.Option(
     "--unroll", min=1, help="Windows per block instead of the bundle's (a short clip; no re-export).")]
 WindowEventsOpt = Annotated[int | None, typer.Option(
@@ -73,6 +75,12 @@ DenoiseOpt = Annotated[str | None, typer.Option(
          "was trained with one. Default: a run's own; auto for a checkpoint where a scene "
          "decides it (map, eval), off in retrain and a checkpoint's export "
          "(docs/localization.md).")]
+ExportDenoiseOpt = Annotated[str | None, typer.Option(
+    "--denoise-ms", metavar="MS|off",
+    help="The device's background-activity filter: keep an event only if a neighbour fired "
+         "within this many ms before it; off: none. Default: a run's own, off for a checkpoint "
+         "(auto is decided on a room's events: `retrain --denoise-ms auto` records its choice "
+         "in the run, which export keeps).")]
 
 
 @app.callback()
@@ -343,7 +351,7 @@ def export_cmd(
         "(default 64).")] = None,
     overwrite: Annotated[bool, typer.Option(
         "--overwrite", help="Replace non-empty directories that are not bundles.")] = False,
-    denoise_ms: DenoiseOpt = None,
+    denoise_ms: ExportDenoiseOpt = None,
     middle_precision: Annotated[MiddlePrecision, typer.Option(
         "--middle-precision", help="The server's middle: fp32, or int8 (QDQ, calibrated on "
         "--calibration; 3x faster on a VNNI CPU, bench/query.py).")] = MiddlePrecision.FP32,
