@@ -445,9 +445,10 @@ def test_a_crop_larger_than_the_sensor_is_clamped_and_said(data: dict[str, Path]
 
 
 def test_client_reconstructs_a_short_clip_with_fewer_windows_per_block(data: dict[str, Path]) -> None:
-    """A recording shorter than one block (here 4 windows) gives no image: the client says how
-    many events it held, how many a block needs and which option helps; with --unroll 2 it
-    reconstructs without re-exporting, and equals the network run on the same 2-window block."""
+    """A recording shorter than one block (here 4 windows): with --unroll 2 it reconstructs
+    without re-exporting, and equals the network run on the same 2-window block; without it the
+    client chooses that itself and says so (issue 61); a given --unroll that does not fit is
+    refused saying how many events it held, how many a block needs and which option helps."""
     from typer.testing import CliRunner
 
     from runtime.device.blocks import BlockStep
@@ -464,12 +465,16 @@ def test_client_reconstructs_a_short_clip_with_fewer_windows_per_block(data: dic
     clip = write_events(tmp / "clip.npz", type(rec)(rec.events[:int(2.5 * per_window)], 64, 48))
     argv = ["client", "reconstruct", "--bundle", str(dev), "--events", str(clip), "--out", str(tmp / "img"),
             "--transport", "local", "--server-bundle", str(srv)]
-    r = CliRunner().invoke(app, argv)
+    r = CliRunner().invoke(app, argv + ["--unroll", "4"])
     assert r.exit_code != 0 and not (tmp / "img").exists()
     msg = str(r.exception)
     assert f"{int(2.5 * per_window):,} events" in msg and f"{4 * per_window:,}" in msg and "--unroll 2" in msg
+    r = CliRunner().invoke(app, argv)  # no --unroll: the clip's 2 windows make its one block
+    assert r.exit_code == 0 and "short clip of 2 windows" in r.output and "--unroll 2" in r.output, r.output
+    auto = (tmp / "img" / "images.txt").read_text()
     r = CliRunner().invoke(app, argv + ["--unroll", "2"])
     assert r.exit_code == 0, r.output
+    assert (tmp / "img" / "images.txt").read_text() == auto
     lines = (tmp / "img" / "images.txt").read_text().splitlines()
     assert len(lines) == 1
     import cv2

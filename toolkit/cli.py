@@ -32,11 +32,11 @@ from runtime.io.formats import FORMATS
 from toolkit.choices import ModelPreset, RetrainPreset, SimPreset
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator
+    from collections.abc import Callable, Iterator
 
     from runtime.bundle import Bundle
     from runtime.device.client import KServeClient
-    from runtime.device.reconstructor import BlockImage
+    from runtime.device.reconstructor import BlockImage, Reconstructor
     from runtime.split_runtime import Middle
     from toolkit.models.e2vid import E2VIDRecurrent
 
@@ -567,6 +567,22 @@ def _middle(transport: Transport, dev: Bundle, server: str | None, token: str | 
     return middle, client
 
 
+def _fit_short_clip(make: Callable[[int | None], Reconstructor], unroll: int | None, events: Path,
+                    width: int | None, height: int | None) -> tuple[Reconstructor, int]:
+    """A reconstructor for ``events`` (``make(unroll)``) and the blocks it will make. A clip
+    shorter than one block, with no ``--unroll`` given, is made one block of all its windows
+    when it has at least two (said on stderr: what was chosen); with fewer the caller's
+    message says what to pass."""
+    rec = make(unroll)
+    _, windows = rec.count(events, width, height)
+    if windows // rec.step.spec.unroll == 0 and unroll is None and windows >= 2:
+        typer.echo(f"{events}: a short clip of {windows} windows, fewer than a block of "
+                   f"{rec.step.spec.unroll}: reconstructed as one block of {windows} (--unroll "
+                   f"{windows})", err=True)
+        rec = make(windows)
+    return rec, windows // rec.step.spec.unroll
+
+
 @client_app.command("reconstruct")
 def client_reconstruct(
     bundle: Annotated[Path, typer.Option("--bundle", help="Device bundle directory.")],
@@ -598,10 +614,9 @@ def client_reconstruct(
     inputs = [events, bundle] + ([server_bundle] if server_bundle is not None else [])
     check_replaceable(out, IMAGES_KIND, what="image directory", inputs=inputs)
     middle, client = _middle(transport, dev, server, token, server_bundle, threads)
-    rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None, threads=threads,
-                        unroll=unroll, window_events=window_events)
-    _, windows = rec.count(events, width, height)
-    planned = windows // rec.step.spec.unroll
+    rec, planned = _fit_short_clip(
+        lambda u: Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None, threads=threads,
+                                unroll=u, window_events=window_events), unroll, events, width, height)
     if planned > max_images:
         raise EvtoolError(f"{events}: would make {planned:,} images (one per block of "
                           f"{rec.step.spec.unroll} windows), above --max-images {max_images:,}; "
@@ -967,9 +982,10 @@ def client_localize(
     assert client is not None
     with client:
         filtered = sensor_filter or bool(dev.manifest.get("sensor_filter"))
-        rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None,
-                            unroll=unroll or query_unroll(dev.manifest, filtered),
-                            window_events=window_events)
+        rec, _ = _fit_short_clip(
+            lambda u: Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None,
+                                    unroll=u or query_unroll(dev.manifest, filtered),
+                                    window_events=window_events), unroll, events, width, height)
         from runtime.progress import progress
 
         poses = []
