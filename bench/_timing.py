@@ -34,3 +34,14 @@ def cpu() -> str:
     feats = [f for f in ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_int8")
              if f in flags]
     return f"{model} ({', '.join(feats) or 'no AVX2'})"
+
+
+def rss_mb(pid: int) -> float:
+    """A process's resident memory in MB (NaN once it is gone, or off Linux)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return float("nan")

@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _timing import cpu
+from _timing import cpu, rss_mb
 
 REPO = Path(__file__).resolve().parents[1]
 TOKEN = "live-bench-token-0123456789"
@@ -42,16 +42,6 @@ with open(sys.argv[4], "ab", buffering=0) as f:
         time.sleep(max(0.0, start + times[k] / 1e6 - time.monotonic()))
         f.write(data[offsets[k]:offsets[k + 1]])
 """
-
-
-def rss_mb(pid: int) -> float:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return float("nan")
 
 
 def pinned(core: int) -> list[str]:

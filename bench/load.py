@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from _timing import cpu
+from _timing import cpu, rss_mb
 
 from export.bundle import ExportSettings, export_bundles
 from runtime.bundle import MIDDLE_MODEL, load_bundle
@@ -57,13 +57,6 @@ from runtime.split_runtime import LocalMiddle
 TOKENS = ["load-token-a-0123456789abcdef", "load-token-b-0123456789abcdef"]
 SLOW_TOKEN = "load-token-c-slow-0123456789abcdef"  # the misbehaving tenant
 REPO = Path(__file__).resolve().parents[1]
-
-
-def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 def pct(xs: list[float], q: float) -> float:

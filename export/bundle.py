@@ -216,7 +216,7 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
         raise EvtoolError("device and server bundles must be different directories")
     for d, kind in ((device_dir, DEVICE_KIND), (server_dir, SERVER_KIND)):
         check_replaceable(d, kind, what=kind, overwrite=overwrite, inputs=inputs)
-    _kept_map(server_dir, settings.scene_id, (settings.width, settings.height), overwrite)
+    kept = _kept_map(server_dir, settings.scene_id, (settings.width, settings.height), overwrite)
     bins = settings.blocks.num_bins
     if model.cfg.num_bins != bins:
         raise EvtoolError(f"the model takes {model.cfg.num_bins} bins, settings say {bins}")
@@ -334,7 +334,6 @@ def export_bundles(model: E2VIDRecurrent, device_dir: str | Path, server_dir: st
             "model_name": TRITON_MODEL,
             "macs": {"middle": middle_macs},
             "middle_precision": settings.middle_precision})
-        kept = _kept_map(server_dir, settings.scene_id, (settings.width, settings.height), overwrite)
         if kept is not None:  # last: nothing can fail between this and the swap
             os.replace(kept, stmp / "map")
             log.info("kept the server bundle's map/ (scene %s)", settings.scene_id)

@@ -134,16 +134,11 @@ def replace_on_success(path: str | Path, kind: str, *, command: str, what: str =
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    swap_in(tmp, path)
-
-
-def swap_in(new: Path, path: Path) -> None:
-    """Put directory ``new`` at ``path`` (a sibling of it), replacing what was there whole."""
-    old = None
+    old = None  # the new directory takes the old one's place whole
     if path.exists():
         old = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.old.", dir=path.parent))
         os.replace(path, old / "x")
-    os.replace(new, path)
+    os.replace(tmp, path)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
 

@@ -225,6 +225,47 @@ def _raw_payload(path: Path) -> bytes:
 
 
 @pytest.mark.skipif(not RAW_SAMPLE.exists(), reason="../shared/data/real is absent")
+def test_the_real_evt3_recording_streamed_in_pieces_decodes_as_the_whole_file(tmp_path: Path) -> None:
+    """Issue 58's live source on a recording no one here wrote: the Gen4.1 RAW (no geometry
+    line: its size from the plugin) read as `--live` reads a file still being written, in
+    pieces that cut its header and its words anywhere, equals the file read whole."""
+    pytest.importorskip("evt3")
+    import threading
+
+    from runtime.io.live import StreamDecoder, follow_bytes, live_chunks
+
+    whole = open_events(RAW_SAMPLE).read().events
+    data = RAW_SAMPLE.read_bytes()
+    rng = np.random.default_rng(58)
+    cuts = np.sort(rng.choice(np.arange(1, len(data)), 300, replace=False))
+    dec = StreamDecoder(str(RAW_SAMPLE), "raw", None, None)
+    got = [dec.feed(data[a:b]) for a, b in zip([0, *cuts], [*cuts, len(data)], strict=True)]
+    assert dec.size == (1280, 720)
+    np.testing.assert_array_equal(np.concatenate([g for g in got if g is not None]), whole)
+    stop = threading.Event()  # and through the file follower, ending when the file stops growing
+    assert b"".join(follow_bytes(str(RAW_SAMPLE), stop, idle_exit_s=0.05)) == data
+    dec2, chunks = live_chunks(str(RAW_SAMPLE), stop, idle_exit_s=0.05, expect=(1280, 720))
+    np.testing.assert_array_equal(np.concatenate(list(chunks)), whole)
+    with pytest.raises(EventFileError, match="bundle was exported for 240x180"):
+        list(live_chunks(str(RAW_SAMPLE), threading.Event(), idle_exit_s=0.05, expect=(240, 180))[1])
+
+
+def test_evt2_and_text_streams_in_pieces_decode_as_their_files(tmp_path: Path, rec: Recording) -> None:
+    from runtime.io.live import StreamDecoder
+
+    raw = tmp_path / "r.raw"
+    raw.write_bytes(f"% evt 2.0\n% geometry {rec.width}x{rec.height}\n% end\n".encode()
+                    + _evt2_bytes(rec.events))
+    text = write_events(tmp_path / "e.txt", rec)
+    for path, fmt in ((raw, "raw"), (text, "text")):
+        data = path.read_bytes()
+        size = rec.sensor_size if fmt == "text" else (None, None)
+        dec = StreamDecoder(str(path), fmt, *size)
+        got = [dec.feed(data[i:i + 997]) for i in range(0, len(data), 997)]  # lines and words cut
+        np.testing.assert_array_equal(np.concatenate([g for g in got if g is not None]), rec.events)
+
+
+@pytest.mark.skipif(not RAW_SAMPLE.exists(), reason="../shared/data/real is absent")
 def test_prophesee_evt3_raw_real_recording() -> None:
     pytest.importorskip("evt3")
     from toolkit.reference import evt3_reference

@@ -483,9 +483,9 @@ def serve(
         "--body-timeout", min=0.1, help="Seconds a request has to send its whole body after its "
         "head; beyond: 408 (default 30).")] = None,
     max_running_per_token: Annotated[int | None, typer.Option(
-        "--max-running-per-token", min=1, help="Infer requests of one token running at once; its "
-        "others wait their turn, taken in turn with other tokens' (default: half the inference "
-        "threads).")] = None,
+        "--max-running-per-token", min=1, help="Infer requests of one token running at once while "
+        "other tokens are active; its others wait their turn, taken in turn with other tokens' "
+        "(default: its share of the cores; a token alone: every inference thread but one).")] = None,
     max_unread_mb: Annotated[float | None, typer.Option(
         "--max-unread-mb", min=0.001, help="Answers one token's clients may leave unread, MB; "
         "beyond: 503 for that token (default 33).")] = None,

@@ -216,10 +216,10 @@ def live_chunks(source: str, stop: threading.Event, *, fmt: str | None = None,
     return dec, chunks()
 
 
-def replay_chunks(src: EventSource, stop: threading.Event, *, speed: float = 1.0,
-                  chunk_us: int = 5_000) -> Iterator[np.ndarray]:
+def replay_chunks(src: EventSource, stop: threading.Event, *, chunk_us: int = 5_000
+                  ) -> Iterator[np.ndarray]:
     """A finished recording's events delivered as a camera would: each ``chunk_us`` of them
-    once the wall clock has reached its time (``speed`` times faster)."""
+    once the wall clock has reached its time."""
 
     def chunks() -> Iterator[np.ndarray]:
         start_wall, start_t = time.monotonic(), None
@@ -234,7 +234,7 @@ def replay_chunks(src: EventSource, stop: threading.Event, *, speed: float = 1.0
             lo = 0
             for edge, hi in zip(edges[1:], cuts, strict=True):
                 if hi > lo:
-                    due = start_wall + (int(edge) - start_t) / 1e6 / speed
+                    due = start_wall + (int(edge) - start_t) / 1e6
                     if stop.wait(max(0.0, due - time.monotonic())):
                         return
                     yield c[lo:hi]

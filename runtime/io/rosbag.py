@@ -185,7 +185,7 @@ def _bag_errors() -> tuple[type[BaseException], ...]:
 
 
 def open_bag(path: Path, size: tuple[int, int] | None, time_unit: str | None) -> EventSource:
-    need_module("rosbags.highlevel", path, "ROS bags")
+    need_module("rosbags.rosbag2", path, "ROS bags")
     paths = _bag_paths(path)
     store = _typestore(ros2=paths[0].suffix != ".bag")
 

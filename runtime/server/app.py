@@ -465,7 +465,7 @@ def handle_infer(model: ServedModel, name: str, body: bytes, header_length: int 
     if binary:
         data, hlen = encode(header, out, "outputs")
         return data, "application/octet-stream", {HEADER: str(hlen)}
-    big = sum(t.array.size for t in out) * 20 > json_offload_bytes
+    big = sum(t.array.size for t in out) * ANSWER_JSON_BYTES > json_offload_bytes
     data = (parse().submit(encode_json, header, out, "outputs").result() if parse is not None and big
             else encode_json(header, out, "outputs"))
     return data, "application/json", {}

@@ -65,10 +65,6 @@ class FairPool:
             return max(1, self.threads - 1)
         return self.per_tenant or max(1, self.cores // len(active))
 
-    def waiting(self, tenant: str) -> int:
-        with self._cond:
-            return len(self._queues.get(tenant, ()))
-
     def _take(self) -> tuple[str, Future[Any], Callable[..., Any], tuple[Any, ...]] | None:
         """The oldest job of the tenant served longest ago (never: first) among those with work
         waiting and fewer than ``per_tenant`` jobs running."""
