@@ -19,7 +19,7 @@ from export.onnx_export import _to_onnx, conv_macs
 from runtime.device.windows import DEFAULT_UNROLL
 from runtime.errors import EvtoolError
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
-from toolkit.models.split import Layer, layers, make_split, run_layer
+from toolkit.models.split import DEFAULT_SPLIT, Layer, layers, make_split, run_layer
 
 BYTES = {"fp32": 4, "fp16": 2, "int8": 1}
 
@@ -63,9 +63,10 @@ def layer_costs(model: E2VIDRecurrent, width: int, height: int) -> list[LayerCos
 
 
 def plan(model: E2VIDRecurrent, width: int, height: int, unroll: int = DEFAULT_UNROLL,
-         max_k: int = 6, max_j: int = 4) -> list[dict[str, Any]]:
-    """One row per valid split with k <= max_k, j <= max_j."""
-    costs = layer_costs(model, width, height)
+         max_k: int = 6, max_j: int = 4, costs: list[LayerCost] | None = None) -> list[dict[str, Any]]:
+    """One row per valid split with k <= max_k, j <= max_j (``costs``: :func:`layer_costs` of the
+    model at this size, when already counted)."""
+    costs = costs if costs is not None else layer_costs(model, width, height)
     n = len(costs)
     rows = []
     for k in range(0, max_k + 1):
@@ -97,3 +98,57 @@ def plan(model: E2VIDRecurrent, width: int, height: int, unroll: int = DEFAULT_U
                                 f"{costs[k - 1].layer.name} activations"),
             })
     return rows
+
+
+@dataclass(frozen=True)
+class Configuration:
+    """One way to run evtool, as the README's configuration table lists them: where the network
+    runs (``split``: the device's front and rear layers; None: all of it on the device), what
+    the device sends."""
+
+    name: str
+    how: str  # the commands that give it
+    split: tuple[int, int] | None
+    sensor_filter: bool
+    query: str  # points | lines
+    server_receives: str
+    private: bool = False  # a private network (retrain): the server lacks its weights
+
+
+CONFIGURATIONS = (
+    Configuration("no protection", "export --split 0,0", (0, 0), False, "points",
+                  "voxels (it runs the network: the view), SIFT points"),
+    Configuration("sensor filter", "client --sensor-filter", DEFAULT_SPLIT, True, "points",
+                  "the public middle's activations of filtered voxels, SIFT points"),
+    Configuration("private split (the paper)", "retrain; export", DEFAULT_SPLIT, False, "points",
+                  "the private middle's activations, SIFT points", private=True),
+    Configuration("all on the device, lines", "client --transport local --query lines",
+                  None, False, "lines", "the line query only"),
+)
+
+
+def configurations(model: E2VIDRecurrent, width: int, height: int, query_windows: int,
+                   filtered_windows: int = DEFAULT_UNROLL) -> list[dict[str, Any]]:
+    """Per :data:`CONFIGURATIONS` entry, the device's network compute for one localization query
+    (``query_windows`` windows from fresh state; ``filtered_windows`` when the sensor filter is
+    on: its temporal median needs the block) and the bytes on the wire for the network (fp16),
+    counted from the same graphs as :func:`plan`."""
+    costs = layer_costs(model, width, height)
+    out = []
+    for c in CONFIGURATIONS:
+        windows = filtered_windows if c.sensor_filter else query_windows
+        k, j = c.split if c.split is not None else (0, 0)
+        row = next(r for r in plan(model, width, height, windows, max_k=k, max_j=j, costs=costs)
+                   if (r["k"], r["j"]) == (k, j))
+        full = windows * row["full_macs_window"]
+        if c.split is None:  # all on the device: nothing of the network on the wire
+            device, up, down = full, 0, 0
+        else:
+            device = row["device_macs_block"]
+            up, down = windows * row["up_bytes_fp16"], windows * row["down_bytes_fp16"]
+        out.append({"configuration": c.name, "how": c.how, "windows": windows, "query": c.query,
+                    "sensor_filter": c.sensor_filter, "device_macs_query": int(device),
+                    "device_share": float(device / full), "up_bytes_query": int(up),
+                    "down_bytes_query": int(down), "server_receives": c.server_receives,
+                    "split": None if c.split is None else list(c.split), "private": c.private})
+    return out

@@ -385,3 +385,20 @@ def test_a_grouped_row_faces_the_attackers_who_know_the_design(rooms: dict[str, 
     assert set(grouped["wrong_key"]) == {"order"} and isinstance(grouped["needs_own_order"], bool)
     assert "reverse-keysearch#0" not in vanilla["details"] and "wrong_key" not in vanilla
     assert KEY_SEARCH == 24  # every order of 4 groups
+
+
+@pytest.mark.parametrize("layout", ["file", "folder"])
+def test_sensor_audit_on_a_bare_recording_points_at_labels(tmp_path: Path, layout: str) -> None:
+    """A recording of events alone (a file, or a folder with only events) has no masks to score:
+    the audit says to give --labels, not which scene file is missing."""
+    from runtime.io import write_events
+    from tests.conftest import random_recording
+    from toolkit.audit.sensor import audit_sensor
+
+    root = tmp_path / "rec"
+    root.mkdir()
+    path = write_events(root / ("events.npz" if layout == "folder" else "rec.npz"),
+                        random_recording(n=2000, width=32, height=24))
+    with pytest.raises(EvtoolError, match="--labels") as e:
+        audit_sensor(root if layout == "folder" else path, None)  # type: ignore[arg-type]
+    assert "images.txt" not in str(e.value)

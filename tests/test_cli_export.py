@@ -16,7 +16,8 @@ from toolkit.cli import app  # noqa: E402
 def test_plan_json_counts_from_graphs() -> None:
     r = CliRunner().invoke(app, ["plan", "--preset", "tiny", "--size", "64x48", "--json"])
     assert r.exit_code == 0, r.output
-    rows = {(x["k"], x["j"]): x for x in json.loads(r.stdout)}
+    answer = json.loads(r.stdout)
+    rows = {(x["k"], x["j"]): x for x in answer["splits"]}
     paper = rows[(2, 2)]
     assert paper["device_states"] == [] and len(paper["server_states"]) == 6
     assert paper["device_skips"] == ["head"]
@@ -26,6 +27,28 @@ def test_plan_json_counts_from_graphs() -> None:
     assert rows[(1, 1)]["device_macs_window"] == 64 * 48 * 8 * 5 * 25
     assert paper["up_bytes_fp16"] == 2 * 16 * 24 * 32  # enc0.conv output, fp16
     assert (0, 0) in rows and (2, 0) not in rows  # invalid splits are not candidates
+    # the configurations: a query's network compute on the device, from the same graphs at the
+    # query's 2 windows (10 with the sensor filter)
+    confs = {c["configuration"]: c for c in answer["configurations"]}
+    two = CliRunner().invoke(app, ["plan", "--preset", "tiny", "--size", "64x48", "--unroll", "2", "--json"])
+    at2 = {(x["k"], x["j"]): x for x in json.loads(two.stdout)["splits"]}
+    assert confs["no protection"]["device_macs_query"] == 0
+    assert confs["private split (the paper)"]["device_macs_query"] == at2[(2, 2)]["device_macs_block"]
+    assert confs["private split (the paper)"]["up_bytes_query"] == 2 * paper["up_bytes_fp16"]
+    assert confs["all on the device, lines"]["device_macs_query"] == 2 * full
+    assert confs["all on the device, lines"]["up_bytes_query"] == 0
+    assert confs["sensor filter"]["windows"] == 10
+    assert confs["sensor filter"]["device_macs_query"] == paper["device_macs_block"]  # 10 windows
+
+
+def test_plan_fits_80_columns() -> None:
+    r = CliRunner().invoke(app, ["plan", "--preset", "tiny", "--size", "64x48"], env={"COLUMNS": "80"})
+    assert r.exit_code == 0, r.output
+    lines = r.output.splitlines()
+    assert max(len(line) for line in lines) <= 80 and "…" not in r.output
+    for name in ("no protection", "sensor filter", "private split", "all on the device"):
+        assert name in r.output
+    assert "server sees" in r.output and "enc0.conv" in r.output  # the split table's last column
 
 
 def test_export_command(tmp_path: Path) -> None:

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -236,8 +237,14 @@ def test_cli_filter(tmp_path: Path) -> None:
     assert r.exit_code == 0, r.output
     with np.load(out) as z:
         voxels, raw = z["voxels"], z["raw"]
+        recorded = (str(z["variant"]), str(z["mask"]), int(z["prefilter"]), json.loads(str(z["config"])))
     want = dataclasses.replace(default_filter(), reflect=7)
     np.testing.assert_array_equal(voxels[2], sensor_filter(raw[2], want))
+    # the .npz says which filter ran: the mask and pre-filter too, and the whole config
+    assert recorded[:3] == ("reference-code", "people", 9)
+    assert FilterConfig(**recorded[3]) == want
+    helped = CliRunner().invoke(app, ["filter", "--help"], terminal_width=200).output
+    assert "people" in helped and "default 9" in helped
 
 
 def test_reference_code_variant_follows_the_published_algorithm() -> None:

@@ -207,11 +207,14 @@ def filter_cmd(
     reflect: Annotated[int | None, typer.Option(
         help="Maximum-reflection window (pixels, odd; default: the variant's).")] = None,
     prefilter: Annotated[int | None, typer.Option(
-        help="reference-code: mean pre-filter size (odd; 5; 1 = off).")] = None,
+        help="reference-code: mean pre-filter size (odd; 1 = off; default 9 in the default "
+             "filter, 5 with --variant reference-code, the published code's).")] = None,
     mask: Annotated[FilterMask | None, typer.Option(
-        help="Where the filter acts: events (the variant's event-density mask), faces (the "
-             "learned face mask) or detector (the boxes of MTCNN, a face detector trained on real "
-             "faces, on the block's integrated events).")] = None,
+        help="Where the filter acts: people (the default filter's: a face detector's boxes and, "
+             "under a still camera, whatever moves), events (the variant's event-density mask; "
+             "the default with --variant), faces (the learned face mask) or detector (the boxes "
+             "of MTCNN, a face detector trained on real faces, on the block's integrated "
+             "events).")] = None,
     mask_model: Annotated[Path | None, typer.Option(
         "--mask-model", help="Face mask ONNX (default: models/face-mask.onnx).")] = None,
     bins: Annotated[int | None, typer.Option(min=1, max=256, help="Temporal bins B per window.")] = None,
@@ -224,7 +227,11 @@ def filter_cmd(
     overwrite: OverwriteFileOpt = False,
     max_gb: MaxGbOpt = 4.0,
 ) -> None:
-    """Sensor-level privacy filter: write filtered block voxels (and the raw ones)."""
+    """Sensor-level privacy filter: write filtered block voxels (and the raw ones).
+
+    With no option it applies evtool's default filter (the published filter with a 9x9
+    pre-filter on the people mask); --variant picks a paper variant on its own event mask. The
+    .npz records the filter it ran (variant, mask, sizes, the whole config as JSON)."""
     from runtime.device.pipeline import write_filtered_blocks
     from runtime.device.sensor_filter import FilterConfig, default_filter
     from runtime.device.windows import WindowSpec
@@ -278,9 +285,12 @@ def plan(
                       ] = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load", help="Allow full unpickling.")] = False,
 ) -> None:
-    """Device/server MACs, wire bytes and state placement for every candidate split (with
-    --audit: what the audits measured the server recovers at each)."""
+    """The configurations a user picks from (what the device computes per localization query,
+    what the server receives) and the cost of every candidate split: device/server MACs, wire
+    bytes, state placement (with --audit: what the audits measured the server recovers)."""
+    from export.plan import configurations
     from export.plan import plan as plan_rows
+    from runtime.device.localize_client import QUERY_UNROLL
     from runtime.device.windows import DEFAULT_UNROLL
     from runtime.io import DAVIS240C_SIZE
 
@@ -290,38 +300,61 @@ def plan(
     unroll = unroll or DEFAULT_UNROLL
     rows = plan_rows(model, w, h, unroll)
     leak = _audit_rows(audits or [], model, unroll, (w, h))  # a bad JSON is refused before printing
+    confs = configurations(model, w, h, QUERY_UNROLL, unroll)
     if as_json:
-        typer.echo(json.dumps(rows if not audits else {"splits": rows, "leakage": leak}))
+        typer.echo(json.dumps({"configurations": confs, "splits": rows, "leakage": leak}
+                              if audits else {"configurations": confs, "splits": rows}))
         return
     from rich.console import Console
     from rich.table import Table
 
+    console = Console()
+    ct = Table(title=f"configurations at {w}x{h}: one localization query ({QUERY_UNROLL} windows; "
+                     f"{unroll} with the sensor filter)",
+               caption="network compute on the device per query; MB of network tensors per query "
+                       "(fp16); latency and accuracy: README.md, bench/query.py")
+    ct.add_column("configuration", overflow="fold", max_width=20)
+    ct.add_column("device GMAC", no_wrap=True)
+    ct.add_column("% full", no_wrap=True)
+    ct.add_column("MB up/down", no_wrap=True)
+    ct.add_column("server receives", overflow="fold", min_width=12)
+    if audits:
+        ct.add_column("server recovers (audit)", overflow="fold", max_width=16)
+    for c in confs:
+        cells = [c["configuration"], f"{c['device_macs_query'] / 1e9:.1f}", f"{100 * c['device_share']:.0f}%",
+                 f"{c['up_bytes_query'] / 1e6:.1f}/{c['down_bytes_query'] / 1e6:.1f}", c["server_receives"]]
+        if audits:
+            cells.append(_recovered(leak, c))
+        ct.add_row(*cells)
+    console.print(ct)
     full = rows[0]["full_macs_window"]
     t = Table(title=f"splits at {w}x{h}, {unroll} windows per block (MACs from the ONNX graphs)",
-              caption="GMAC per window / per block; MB on the wire per window as fp32/fp16/int8; "
-                      "--json for every field")
-    for col in ("k,j", "device GMAC win/blk", "% of full", "server GMAC/win", "up MB", "down MB"):
+              caption="k,j: front, rear layers; GMAC per window / per block; MB on the wire per "
+                      "window, fp16; server sees that layer's activations (k = 0: the voxels, "
+                      "with the watermark); --json for every field")
+    for col in ("k,j", "device GMAC", "% full", "server GMAC", "MB up/down"):
         t.add_column(col, no_wrap=True)
-    t.add_column("device states", overflow="fold", max_width=24)
-    t.add_column("server sees", overflow="fold", max_width=14)
+    t.add_column("device LSTMs", overflow="fold", max_width=10)
+    t.add_column("server sees", overflow="fold", max_width=10)
     for r in rows:
-        t.add_row(f"{r['k']},{r['j']}", f"{r['device_macs_window'] / 1e9:.2f} / "
+        states = sorted({s.split(".")[0] for s in r["device_states"]})  # type: ignore[union-attr]
+        t.add_row(f"{r['k']},{r['j']}", f"{r['device_macs_window'] / 1e9:.2f}/"
                   f"{r['device_macs_block'] / 1e9:.1f}",
                   f"{100 * r['device_macs_block'] / (unroll * full):.1f}%",  # type: ignore[operator]
                   f"{r['server_macs_window'] / 1e9:.2f}",
-                  "/".join(f"{r[f'up_bytes_{c}'] / 1e6:.2f}" for c in ("fp32", "fp16", "int8")),
-                  "/".join(f"{r[f'down_bytes_{c}'] / 1e6:.2f}" for c in ("fp32", "fp16", "int8")),
-                  ", ".join(r["device_states"]) or "-", str(r["server_sees"]))  # type: ignore[arg-type]
-    Console().print(t)
+                  f"{r['up_bytes_fp16'] / 1e6:.2f}/{r['down_bytes_fp16'] / 1e6:.2f}",  # type: ignore[operator]
+                  ", ".join(states) or "-",
+                  str(r["server_sees"]).replace(" activations", "").replace(" (+ watermark)", ""))
+    console.print(t)
     if audits:
         from toolkit.audit.network import CORRELATION_LIMIT, recovers_view
 
-        lt = Table(title="measured leakage (MAE / SSIM / correlation with F_Θ(E) of the strongest attack)",
-                   caption=f"measured on the audited network and room; % of full is this plan's; an attack "
+        lt = Table(title="measured leakage (MAE / SSIM / correlation with F_Θ(E), strongest attack)",
+                   caption=f"measured on the audited network and room; % full is this plan's; an attack "
                            f"recovers the view when it is closer than the constant image or correlates "
                            f">= {CORRELATION_LIMIT}; docs/privacy.md")
-        for col in ("k,j", "% of full", "protection", "legitimate (x constant)", "strongest attack",
-                    "scores", "constant image", "recovers"):
+        for col in ("k,j", "% full", "protection", "legit. (x const.)", "strongest attack",
+                    "scores", "constant", "recovers"):
             lt.add_column(col, overflow="fold")
         for r in sorted(leak, key=lambda r: (r["split"], r["protection"])):
             c, a = r["constant"], r["scores"]
@@ -330,7 +363,27 @@ def plan(
                        f"{a['mae']:.3f} / {a['ssim']:.2f} / {a['corr']:.2f}",
                        f"{c['mae']:.3f} / {c['corr']:.2f}",
                        "yes" if recovers_view(a, c) else "no")
-        Console().print(lt)
+        console.print(lt)
+
+
+def _recovered(leak: list[dict[str, Any]], conf: dict[str, Any]) -> str:
+    """What a server recovers in a configuration: the view where it holds the whole network or
+    the public weights of its split, nothing of the network's where it all runs on the device,
+    else the strongest audited attack at the configuration's split (``leak``: the audits' rows)."""
+    from toolkit.audit.network import recovers_view
+
+    if conf["split"] is None:
+        return "no network tensor"
+    if conf["split"] == [0, 0]:
+        return "the view (it runs the network)"
+    if not conf["private"]:
+        return "the view (it has the public weights)"
+    here = [r for r in leak if list(r["split"]) == conf["split"]]
+    if not here:
+        return "not audited at this split"
+    worst = max(here, key=lambda r: r["scores"]["corr"])
+    verdict = "the view" if recovers_view(worst["scores"], worst["constant"]) else "nothing"
+    return f"{verdict} ({worst['attack']}, corr. {worst['scores']['corr']:.2f})"
 
 
 @app.command("export")
@@ -1416,6 +1469,32 @@ def demo(
     from toolkit.demo import run_demo
 
     run_demo(out=out, duration_s=duration, verbose=verbose)
+
+
+def _plain(doc: str) -> str:
+    """A docstring as ``--help`` shows it: reST roles and literals as plain text, each paragraph
+    one line (the terminal wraps it), paragraphs kept apart."""
+    import inspect
+    import re
+
+    text = re.sub(r":(?:class|func|mod|data|meth|attr):`~?([^`]+)`", r"\1", inspect.cleandoc(doc))
+    text = re.sub(r"``([^`]+)``", r"'\1'", text)
+    return "\n\n".join(" ".join(p.split()) for p in re.split(r"\n\s*\n", text))
+
+
+def _tidy_help(group: typer.Typer) -> None:
+    """Every command's help from its docstring through :func:`_plain`, in every group."""
+    for info in group.registered_commands:
+        doc = info.help or (info.callback.__doc__ if info.callback else None)
+        if doc:
+            info.help = _plain(doc)
+            info.short_help = info.short_help or info.help.split("\n\n")[0]
+    for sub in group.registered_groups:
+        if sub.typer_instance is not None:
+            _tidy_help(sub.typer_instance)
+
+
+_tidy_help(app)
 
 
 def main() -> None:

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -145,7 +147,9 @@ def write_filtered_blocks(
         with written_on_success(out) as dest, open(dest, "wb") as f:
             np.savez(f, voxels=np.stack(filtered), raw=np.stack(raw),
                      t_start_us=np.asarray(t0, np.int64), t_end_us=np.asarray(t1, np.int64),
-                     variant=config.variant, median=config.median_window, reflect=config.reflect)
+                     variant=config.variant, median=config.median_window, reflect=config.reflect,
+                     mask=config.mask, prefilter=config.prefilter,
+                     config=json.dumps(dataclasses.asdict(config), sort_keys=True))
     except OSError as e:
         raise EvtoolError(f"{out}: cannot write ({e.strerror or e})") from None
     return len(filtered)

@@ -57,7 +57,7 @@ from runtime.device.sensor_filter import FACE_PREFILTER, FilterConfig, default_f
 from runtime.device.windows import DEFAULT_UNROLL, WindowSpec
 from runtime.errors import EvtoolError
 from runtime.io import open_events
-from runtime.io.scene import load_scene
+from runtime.io.scene import is_scene_dir, load_scene
 from runtime.progress import progress
 from toolkit import image_metrics as im
 from toolkit.eval.localize import build_aligned_map, score_queries
@@ -312,7 +312,12 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
     windows (short real recordings need fewer than the default 10 per block)."""
     scene = Path(scene)
     faces = load_face_labels(labels) if labels is not None else None
-    sc = load_scene(scene) if faces is None or scene.is_dir() else None
+    if faces is None and not is_scene_dir(scene):
+        raise EvtoolError(
+            f"{scene}: a recording of events alone (no scene's frames, poses and face masks): give "
+            f"the faces to score with --labels FILE (one box per line, 'x0 y0 x1 y1' or "
+            f"'t0 t1 x0 y0 x1 y1', seconds after the first event)")
+    sc = load_scene(scene) if faces is None or is_scene_dir(scene) else None
     if sc is None:
         localize = False  # a recording: no poses
     has_faces = faces is not None or (sc is not None and sc.has_masks)
