@@ -55,7 +55,8 @@ def make_private(path: str | Path) -> None:
 OUTPUT_MARKER = ".evtool-output.yaml"
 
 
-def _version() -> str:
+def evtool_version() -> str:
+    """The installed evtool-privloc version ("unknown" when run from a bare source tree)."""
     from importlib.metadata import PackageNotFoundError, version
 
     try:
@@ -68,7 +69,7 @@ def mark_output(path: str | Path, kind: str, command: str) -> None:
     """Write the marker that makes ``path`` an output of ours of ``kind`` (``command``: the
     evtool command that wrote it, e.g. ``evtool map``)."""
     (Path(path) / OUTPUT_MARKER).write_text(yaml.safe_dump(
-        {"kind": kind, "written_by": command, "evtool_version": _version()}, sort_keys=False))
+        {"kind": kind, "written_by": command, "evtool_version": evtool_version()}, sort_keys=False))
 
 
 def output_kind(path: str | Path) -> str | None:

@@ -27,13 +27,20 @@ class _Page(HTMLParser):
         self.images: list[str] = []
         self.tables = 0
         self.external: list[str] = []
+        self.section: str | None = None  # the section we are in
+        self.section_table = False  # whether it has shown its table yet
+        self.placed: list[tuple[str | None, bool]] = []  # per image: its section, table above it
 
     def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
         a = dict(attrs)
+        if tag == "section":
+            self.section, self.section_table = a.get("data-section"), False
         if tag == "img":
             self.images.append(a.get("src") or "")
+            self.placed.append((self.section, self.section_table))
         if tag == "table":
             self.tables += 1
+            self.section_table = True
         for key in ("src", "href"):
             v = a.get(key)
             if v and not v.startswith("data:"):
@@ -58,7 +65,9 @@ def demo_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
     (out / "localize" / "result.json").write_text(json.dumps(
         {"queries": queries, "reference_centers": (gt[::2] + 0.3).tolist()}))
     (out / "network-protection").mkdir()
-    np.savez(out / "network-protection" / "views.npz", **{n: rng.random((48, 64)) for n in ("a", "b", "c")})
+    flat = 0.9 + 0.04 * rng.random((48, 64))  # a saturated attack output, like the demo's rear swap
+    np.savez(out / "network-protection" / "views.npz", a=rng.random((48, 64)), b=rng.random((48, 64)),
+             c=flat)
     np.savez(out / "network-protection" / "shipped-views.npz",
              **{n: rng.random((48, 64)) for n in ("public", "constant", "private", "swap", "reverse")})
     import cv2
@@ -66,11 +75,19 @@ def demo_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
     (out / "real").mkdir()
     cv2.imwrite(str(out / "real" / "person.png"), (rng.random((60, 168)) * 255).astype(np.uint8))
     score = {"mae": 0.06, "ssim": 0.8, "corr": 0.9}
-    report = {"simulate": {"room": str(room), "seconds": 1.0},
+    report = {"meta": {"date": "2026-12-24 12:00 UTC", "version": "9.9.9", "commit": "abc123def456"},
+              "simulate": {"room": str(room), "seconds": 1.0},
+              "reconstruction_quality": {"blocks": 6, "network": {"ssim": 0.43, "mae": 0.1},
+                                         "direct_integration": {"ssim": 0.33, "mae": 0.2}, "seconds": 2.0},
+              "split_inference": {"blocks": 3, "windows": 30, "max_abs_diff_vs_torch": 1.6e-4,
+                                  "bytes_up": 21_205_704, "bytes_down": 21_204_644, "seconds": 3.3},
               "localization": {"accuracy": 0.92, "num_queries": 13, "t_err_median_m": 0.02,
                                "lines_query": {"accuracy": 0.85, "num_localized": 12}},
-              "network_protection": {"epochs": 2, "last_epoch": {"recon": 1.0, "mae_private": 0.18,
-                                                                 "swap_cut_layer": "dec0"}},
+              "sensor_filter": {"filter": "default", "face_sharpness_ratio": 0.49, "ssim_faces": 0.44,
+                                "ssim_background": 0.94, "ms_per_block": 40.0},
+              "network_protection": {"epochs": 2, "server_bundle_holds_device_secrets": False,
+                                     "last_epoch": {"recon": 1.0, "mae_private": 0.18, "mae_constant": 0.1,
+                                                    "swap_cut_layer": "dec0"}},
               "shipped_protection": {"held_out_blocks": 8, "same_room_as_trained": True, "legitimate": score,
                                      "constant_image": {"mae": 0.14, "ssim": 0.3, "corr": 0.18},
                                      "weight_swap": {"mae": 0.16, "ssim": 0.3, "corr": 0.08,
@@ -89,11 +106,26 @@ def test_report_is_self_contained_with_every_figure_and_table(demo_out: Path) ->
     parser = _Page()
     parser.feed(page.read_text())
     assert parser.external == []  # nothing outside the file
-    # localization, the shipped run's attacks, the mechanics, the real recordings, time per step
-    assert parser.tables == 5
+    # reconstruction, split, localization, sensor, the shipped run's attacks, the mechanics, the
+    # real recordings, time per step
+    assert parser.tables == 8
     # event frame, the shipped run's views, the mechanics' views, the real recording, trajectory, CDF
     assert len(parser.images) == 6
+    # every figure sits in a section under that section's table
+    assert [p for p in parser.placed if not (p[0] and p[1])] == [], parser.placed
+    assert [p[0] for p in parser.placed] == ["reconstruction", "localization", "localization",
+                                             "shipped", "mechanics", "real"]
     text = page.read_text()
+    assert "2026-12-24 12:00 UTC" in text and "9.9.9" in text and "abc123def456" in text  # when, from what
+    assert "False" not in text and "True" not in text  # no Python literals
+    assert "MB up per window" in text and "0.71" in text  # 21.2 MB over 30 windows, not bytes
+    assert "13 queries: too few" in text  # and the interval
+    assert "cannot learn the image" in text  # why the 2-epoch private MAE is above the constant's
+    at = text.index("data-section='sensor'")
+    sensor = text[at:text.index("</section>", at)]
+    assert "verdict" in sensor and "blurs the faces" in sensor
+    real = text[text.index("data-section='real'"):]
+    assert "does not blur them enough" in real  # 0.88 of unfiltered
     assert "Every section" not in text  # the raw fields stay in report.json
     assert "a random line through each keypoint" in text and "0.85" in text  # both query kinds
     attacks = text[text.index("Network-level protection"):text.index("Network-level mechanics")]
@@ -110,6 +142,26 @@ def test_report_is_self_contained_with_every_figure_and_table(demo_out: Path) ->
 
         img = cv2.imdecode(np.frombuffer(base64.b64decode(data), np.uint8), cv2.IMREAD_COLOR)
         assert img is not None and img.shape[0] > 50 and img.std() > 1  # decodes, not blank
+
+
+def test_a_nearly_flat_panel_is_not_blank() -> None:
+    """A saturated attack output (the demo's rear swap: 0.90 +- 0.04) is shown stretched, with its
+    range in the title, not as a white square; a normal panel keeps the shared [0, 1] scale."""
+    import base64
+
+    import cv2
+
+    from toolkit.report import image_row_figure
+
+    rng = np.random.default_rng(1)
+    flat = 0.9 + 0.04 * rng.random((48, 64))
+    png = base64.b64decode(image_row_figure([("ramp", np.tile(np.linspace(0, 1, 64), (48, 1))),
+                                             ("flat", flat)]))
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE)
+    right = img[img.shape[0] // 3: 2 * img.shape[0] // 3, img.shape[1] // 2:]
+    inner = right[:, right.shape[1] // 4: 3 * right.shape[1] // 4]
+    assert inner.std() > 30, inner.std()  # the stretched noise is visible
+    assert inner.mean() < 200  # not white
 
 
 def _chromium() -> str | None:
@@ -133,7 +185,19 @@ def _render(page_file: Path, shot: Path) -> tuple[list[list[Any]], int]:
         page = browser.new_page(viewport={"width": 1200, "height": 900})
         page.goto(page_file.as_uri())
         page.wait_for_load_state("load")
-        images = page.evaluate("Array.from(document.images).map(i => [i.complete, i.naturalWidth])")
+        # per image: loaded, its width, under its section's table, the spread of its pixels
+        images = page.evaluate("""Array.from(document.images).map(i => {
+            const s = i.closest('section'), t = s && s.querySelector('table');
+            const under = !!t && !!(t.compareDocumentPosition(i) & Node.DOCUMENT_POSITION_FOLLOWING);
+            const c = document.createElement('canvas');
+            c.width = i.naturalWidth; c.height = i.naturalHeight;
+            const g = c.getContext('2d'); g.drawImage(i, 0, 0);
+            const d = g.getImageData(0, 0, c.width, c.height).data;
+            let sum = 0, sq = 0, n = 0;
+            for (let k = 0; k < d.length; k += 16) { sum += d[k]; sq += d[k] * d[k]; n++; }
+            const sd = Math.sqrt(Math.max(sq / n - (sum / n) ** 2, 0));
+            return [i.complete, i.naturalWidth, under, sd];
+        })""")
         tables = page.evaluate("document.querySelectorAll('table').length")
         ARTIFACTS.mkdir(exist_ok=True)
         page.screenshot(path=str(shot), full_page=True)
@@ -144,8 +208,9 @@ def _render(page_file: Path, shot: Path) -> tuple[list[list[Any]], int]:
 @pytest.mark.skipif(_chromium() is None, reason="no Chromium (apt-get install chromium)")
 def test_report_renders_in_a_headless_browser(demo_out: Path) -> None:
     images, tables = _render(write_demo_report(demo_out), ARTIFACTS / "report.png")
-    assert len(images) == 6 and all(done and width > 100 for done, width in images), images
-    assert tables == 5
+    assert len(images) == 6 and all(done and width > 100 for done, width, _, _ in images), images
+    assert all(under and spread > 1 for _, _, under, spread in images), images  # placed, not blank
+    assert tables == 8
 
 
 DEMO_OUT = os.environ.get("EVTOOL_DEMO_OUT")
@@ -164,5 +229,6 @@ def test_the_demo_out_renders_in_a_headless_browser() -> None:
     assert "legitimate" in report["shipped_protection"], report["shipped_protection"]  # a real protection
     images, tables = _render(out.resolve() / "report.html", ARTIFACTS / "demo-report.png")
     # event frame, the shipped run's views, the mechanics' views, faces, trajectory, CDF (+ real ones)
-    assert len(images) >= 6 and all(done and width > 100 for done, width in images), images
-    assert tables >= 6
+    assert len(images) >= 6 and all(done and width > 100 for done, width, _, _ in images), images
+    assert all(under and spread > 1 for _, _, under, spread in images), images  # placed, not blank
+    assert tables >= 8

@@ -45,6 +45,25 @@ def _step(report: dict[str, Any], name: str, t0: float, **values: Any) -> None:
     print(f"[demo] {name}: {json.dumps(report[name])}", flush=True)
 
 
+def _meta() -> dict[str, str]:
+    """When and from what the report was made: the UTC date, evtool's version, the git commit
+    (``unknown`` outside a git checkout)."""
+    import datetime
+
+    from runtime.outputs import evtool_version
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=REPO, capture_output=True,
+                                text=True, timeout=10, check=True).stdout.strip() or "unknown"
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        commit += " (with uncommitted changes)" if dirty else ""
+    except (OSError, subprocess.SubprocessError):
+        commit = "unknown"
+    now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    return {"date": now, "version": evtool_version(), "commit": commit}
+
+
 def run_demo(*, out: Path, duration_s: float = 8.0, verbose: bool = False) -> dict[str, Any]:
     import torch
 
@@ -59,7 +78,7 @@ def run_demo(*, out: Path, duration_s: float = 8.0, verbose: bool = False) -> di
     logs = None if verbose else out / "logs"
     colmap_logs(logs)
     torch.set_num_threads(2)
-    report: dict[str, Any] = {}
+    report: dict[str, Any] = {"meta": _meta()}
     t0 = time.perf_counter()
     room = simulate_scene(out / "scene-room", preset_config("room", duration_s=duration_s, seed=7))
     people = simulate_scene(out / "scene-people", preset_config("people-real", duration_s=2.0, seed=8),
@@ -145,7 +164,8 @@ def _serve_and_reconstruct(base: Any, scene: Path, out: Path, logs: Path | None)
             for _, blk in zip(range(3), BlockStep(BlockSpec(), 240, 180).blocks([events]), strict=False):
                 ref.append(base.reconstruct_block(torch.from_numpy(blk.voxels)).numpy())
             err = max(float(np.abs(a.image - b).max()) for a, b in zip(blocks, ref, strict=True))
-            return {"blocks": len(blocks), "max_abs_diff_vs_torch": err,
+            return {"blocks": len(blocks), "windows": len(blocks) * BlockSpec().unroll,
+                    "max_abs_diff_vs_torch": err,
                     "bytes_up": client.bytes_sent, "bytes_down": client.bytes_received,
                     "images": str(out / "split-images")}
     finally:

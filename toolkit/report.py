@@ -68,11 +68,24 @@ def event_frame_figure(events: np.ndarray, width: int, height: int) -> str:
     return _png(fig)
 
 
+FLAT_STD = 0.06  # a panel whose pixels spread less (std) is shown stretched
+
+
 def image_row_figure(images: list[tuple[str, np.ndarray]]) -> str:
+    """Images side by side on one grey scale [0, 1]; a nearly flat one (an attack that outputs a
+    saturated or uniform image) is stretched to its mean +- 3 std, and its title says so, so
+    that no panel is a blank square."""
     plt = _plt()
     fig, axes = plt.subplots(1, len(images), figsize=(3.2 * len(images), 2.8))
     for ax, (title, img) in zip(np.atleast_1d(axes), images, strict=True):
-        ax.imshow(np.clip(img, 0, 1), cmap="gray", vmin=0, vmax=1)
+        img = np.clip(np.asarray(img, np.float32), 0, 1)
+        mean, std = float(img.mean()), float(img.std())
+        if std < FLAT_STD:
+            reach = 3 * max(std, 1e-4)
+            ax.imshow(img, cmap="gray", vmin=mean - reach, vmax=mean + reach)
+            title = f"{title}\n(flat {mean:.2f} ± {std:.2f}: stretched)"
+        else:
+            ax.imshow(img, cmap="gray", vmin=0, vmax=1)
         ax.set_title(title, fontsize=9)
         ax.axis("off")
     return _png(fig)
@@ -138,14 +151,47 @@ table { border-collapse: collapse; margin-bottom: 1.5em; }
 th, td { border: 1px solid #ccc; padding: 4px 10px; text-align: left; font-size: 14px; }
 th { background: #f3f3f3; font-weight: 600; }
 figure { margin: 1em 0 2em; } figcaption { font-size: 13px; color: #555; }
+p.note, p.meta { font-size: 13px; color: #555; }
 img { max-width: 100%; }
 """
 
 
-def _grid(title: str, header: list[str], rows: list[list[Any]]) -> str:
+def _grid(title: str, header: list[str], rows: list[list[Any]], note: str = "") -> str:
     head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
     body = "".join("<tr>" + "".join(f"<td>{_cell(v)}</td>" for v in r) + "</tr>" for r in rows)
-    return f"<h2>{html.escape(title)}</h2><table><tr>{head}</tr>{body}</table>"
+    after = f"<p class='note'>{html.escape(note)}</p>" if note else ""
+    return f"<h2>{html.escape(title)}</h2><table><tr>{head}</tr>{body}</table>{after}"
+
+
+MIN_QUERIES = 30  # fewer and an accuracy's 95% interval is wider than +-0.15
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a share k / n (n > 0)."""
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return float(centre - half), float(centre + half)
+
+
+def _accuracy(accuracy: Any, queries: Any) -> str:
+    """An accuracy with its 95% interval, marked when there are too few queries to read it."""
+    if not isinstance(accuracy, (int, float)) or not isinstance(queries, int) or queries <= 0:
+        return _cell(accuracy)
+    lo, hi = wilson(round(accuracy * queries), queries)
+    few = f" — {queries} queries: too few (< {MIN_QUERIES})" if queries < MIN_QUERIES else ""
+    return f"{accuracy:.2f} [{lo:.2f}, {hi:.2f}]{few}"
+
+
+# the sensor filter's goal (docs/privacy.md): faces at most this share of their unfiltered sharpness
+BLUR_GOAL = 0.6
+
+
+def _blur_verdict(ratio: Any) -> str:
+    if not isinstance(ratio, (int, float)):
+        return "—"
+    return (f"blurs the faces (≤ {BLUR_GOAL})" if ratio <= BLUR_GOAL
+            else f"does not blur them enough (> {BLUR_GOAL})")
 
 
 def _verdict(scores: dict[str, Any]) -> str:
@@ -172,69 +218,91 @@ def network_table(sp: dict[str, Any]) -> str:
                  ["output", "MAE to F_Θ(E)", "SSIM", "correlation", "verdict"], rows)
 
 
-def summary_tables(report: dict[str, Any]) -> list[str]:
-    """The paper-style tables: reconstruction quality per method, localization, the
-    protections' numbers, the wire and the time of every step."""
+def summary_tables(report: dict[str, Any]) -> list[tuple[str, str]]:
+    """The paper-style tables, each as (section, HTML): reconstruction quality per method,
+    localization, the protections' numbers, the wire and the time of every step."""
     out = []
     rq = report.get("reconstruction_quality") or {}
     methods = [(k, v) for k, v in rq.items() if isinstance(v, dict) and {"ssim", "mae"} <= set(v)]
     if methods:
-        out.append(_grid(f"Reconstruction quality ({rq.get('blocks', '?')} blocks, vs the frames)",
-                         ["method", "SSIM ↑", "MAE ↓"],
-                         [[k.replace("_", " "), v["ssim"], v["mae"]] for k, v in methods]))
+        out.append(("reconstruction", _grid(
+            f"Reconstruction quality ({rq.get('blocks', '?')} blocks, vs the frames)",
+            ["method", "SSIM ↑", "MAE ↓"], [[k.replace("_", " "), v["ssim"], v["mae"]] for k, v in methods])))
     si = report.get("split_inference") or {}
     if si:
-        out.append(_grid("Split inference over HTTP (front and rear here, middle in `evtool serve`)",
-                         ["blocks", "max |diff| vs torch", "bytes up", "bytes down"],
-                         [[si.get("blocks"), si.get("max_abs_diff_vs_torch"), f"{si.get('bytes_up', 0):,}",
-                           f"{si.get('bytes_down', 0):,}"]]))
+        windows = si.get("windows") or 0
+
+        def per_window(key: str) -> str:
+            return f"{si.get(key, 0) / windows / 1e6:.2f}" if windows else "—"
+
+        out.append(("split", _grid("Split inference over HTTP (front and rear here, middle in "
+                                   "`evtool serve`)",
+                                   ["blocks", "windows", "max |diff| vs torch", "MB up per window",
+                                    "MB down per window"],
+                                   [[si.get("blocks"), windows or "—", si.get("max_abs_diff_vs_torch"),
+                                     per_window("bytes_up"), per_window("bytes_down")]])))
     loc = report.get("localization") or {}
     if loc:
-        rows = [["points (keypoints + descriptors)", loc.get("accuracy"),
+        n = loc.get("num_queries")
+        rows = [["points (keypoints + descriptors)", _accuracy(loc.get("accuracy"), n),
                  f"{loc.get('num_localized')} / {loc.get('num_queries')}",
                  f"{_cell(loc.get('t_err_median_m'))} m / {_cell(loc.get('r_err_median_deg'))}°",
                  f"{loc.get('num_registered')} / {loc.get('num_reference')}"]]
         lq = loc.get("lines_query") or {}
         if lq:
-            rows.append(["lines (a random line through each keypoint)", lq.get("accuracy"),
+            rows.append(["lines (a random line through each keypoint)", _accuracy(lq.get("accuracy"), n),
                          f"{lq.get('num_localized')} / {loc.get('num_queries')}",
                          f"{_cell(lq.get('t_err_median_m'))} m / {_cell(lq.get('r_err_median_deg'))}°",
                          "the same map"])
-        out.append(_grid("Localization (events, no protection), per query kind",
-                         ["query sends", "accuracy (0.1 m / 5°)", "localized", "median t / R error",
-                          "map cameras"], rows))
+        out.append(("localization", _grid(
+            "Localization (events, no protection), per query kind",
+            ["query sends", "accuracy (0.1 m / 5°) [95% interval]", "localized", "median t / R error",
+             "map cameras"], rows,
+            f"The demo's room is short: docs/localization.md has the accuracies on >= {MIN_QUERIES} "
+            "queries per cell." if isinstance(n, int) and n < MIN_QUERIES else "")))
     sf = report.get("sensor_filter") or {}
     if sf:
-        out.append(_grid("Sensor-level protection on real face photographs moved through the "
-                         "simulator's room (the default filter; the real recording of a person is below)",
-                         ["filter", "face sharpness filtered / unfiltered", "SSIM faces / background",
-                          "ms per block"],
-                         [[sf.get("filter"), sf.get("face_sharpness_ratio"),
-                           f"{_cell(sf.get('ssim_faces'))} / {_cell(sf.get('ssim_background'))}",
-                           sf.get("ms_per_block")]]))
+        out.append(("sensor", _grid(
+            "Sensor-level protection on real face photographs moved through the simulator's room "
+            "(the default filter; the real recording of a person is below)",
+            ["filter", "face sharpness filtered / unfiltered", "SSIM faces / background", "ms per block",
+             "verdict"],
+            [[sf.get("filter"), sf.get("face_sharpness_ratio"),
+              f"{_cell(sf.get('ssim_faces'))} / {_cell(sf.get('ssim_background'))}",
+              sf.get("ms_per_block"), _blur_verdict(sf.get("face_sharpness_ratio"))]],
+            "Blur is not anonymity: a face recogniser may still know the person (not measured here).")))
     sp = report.get("shipped_protection") or {}
     if "legitimate" in sp:
-        out.append(network_table(sp))
+        out.append(("shipped", network_table(sp)))
     npr = report.get("network_protection") or {}
     last = npr.get("last_epoch") or {}
     if last:
-        out.append(_grid(f"Network-level mechanics: a {npr.get('epochs')}-epoch retrain here (far too short "
-                         "for a good image: it runs the steps), its bundles and the secrets scan",
-                         ["MAE to F_Θ: private", "constant image", "rear weight swap", "front swap",
-                          "device secrets in the server bundle"],
-                         [[last.get("mae_private"), last.get("mae_constant"), last.get("mae_swap_rear"),
-                           last.get("mae_swap_front"), npr.get("server_bundle_holds_device_secrets")]]))
+        secrets = npr.get("server_bundle_holds_device_secrets")
+        priv, const = last.get("mae_private"), last.get("mae_constant")
+        worse = isinstance(priv, (int, float)) and isinstance(const, (int, float)) and priv > const
+        out.append(("mechanics", _grid(
+            f"Network-level mechanics: a {npr.get('epochs')}-epoch retrain here (far too short "
+            "for a good image: it runs the steps), its bundles and the secrets scan",
+            ["MAE to F_Θ: private", "constant image", "rear weight swap", "front swap",
+             "device secrets in the server bundle"],
+            [[priv, const, last.get("mae_swap_rear"), last.get("mae_swap_front"),
+              "none" if secrets is False else "FOUND" if secrets else "—"]],
+            (f"The private output is further from F_Θ(E) than the constant image: {npr.get('epochs')} "
+             "epochs from random initialisation cannot learn the image. This row checks the "
+             "mechanics (training steps, export, the secrets scan); the protection a user gets is "
+             "the shipped run's, above." if worse else ""))))
     real = (report.get("real_recordings") or {}).get("recordings") or []
     if real:
-        out.append(_grid("Real recordings (../shared/data/real): the public base, without | with the "
-                         "default sensor filter",
-                         ["recording", "what", "blocks", "face sharpness filtered / unfiltered"],
-                         [[r["file"], r["what"], r["blocks"], r.get("face_sharpness_ratio", "—")]
-                          for r in real]))
+        out.append(("real", _grid(
+            "Real recordings (../shared/data/real): the public base, without | with the default "
+            "sensor filter",
+            ["recording", "what", "blocks", "face sharpness filtered / unfiltered", "verdict"],
+            [[r["file"], r["what"], r["blocks"], r.get("face_sharpness_ratio", "—"),
+              _blur_verdict(r.get("face_sharpness_ratio"))] for r in real])))
     steps = [[k.replace("_", " "), v["seconds"]] for k, v in report.items()
              if isinstance(v, dict) and "seconds" in v]
     if steps:
-        out.append(_grid("Time per step (s)", ["step", "seconds"], steps))
+        out.append(("steps", _grid("Time per step (s)", ["step", "seconds"], steps)))
     return out
 
 
@@ -252,16 +320,32 @@ INTRO = ("<p>Privacy-preserving visual localization with event cameras, end to e
          "measurements.</p>")
 
 
-def render(report: dict[str, Any], figures: list[tuple[str, str]]) -> str:
-    """The page: what it shows, the summary tables, then the figures (the raw sections stay in
-    ``report.json``)."""
+def _figure(caption: str, data: str) -> str:
+    return (f"<figure><img alt='{html.escape(caption)}' src='data:image/png;base64,{data}'>"
+            f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+
+
+def _made(report: dict[str, Any]) -> str:
+    meta = report.get("meta") or {}
+    return ("<p class='meta'>Made " + html.escape(str(meta.get("date", "at an unknown date")))
+            + f" by evtool {html.escape(str(meta.get('version', 'unknown')))}, commit "
+            + html.escape(str(meta.get("commit", "unknown"))) + ".</p>")
+
+
+def render(report: dict[str, Any], figures: list[tuple[str, str, str]]) -> str:
+    """The page: what it shows, when and from which commit, then one section per table with its
+    figures under it (``figures``: (section, caption, PNG data)); a figure whose section has no
+    table closes the page under its own heading. The raw fields stay in ``report.json``."""
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>evtool demo report</title>"
-             f"<style>{STYLE}</style></head><body><h1>evtool demo report</h1>{INTRO}"]
-    parts += summary_tables(report)
-    parts.append("<h1>Figures</h1>")
-    for caption, data in figures:
-        parts.append(f"<figure><img alt='{html.escape(caption)}' src='data:image/png;base64,{data}'>"
-                     f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+             f"<style>{STYLE}</style></head><body><h1>evtool demo report</h1>{_made(report)}{INTRO}"]
+    tables = summary_tables(report)
+    placed = {key for key, _ in tables}
+    for key, table in tables:
+        parts.append(f"<section data-section='{key}'>{table}"
+                     + "".join(_figure(c, d) for k, c, d in figures if k == key) + "</section>")
+    rest = [_figure(c, d) for k, c, d in figures if k not in placed]
+    if rest:
+        parts.append("<section data-section='other'><h2>Other figures</h2>" + "".join(rest) + "</section>")
     parts.append("</body></html>")
     return "\n".join(parts)
 
@@ -272,16 +356,17 @@ def write_demo_report(out: Path) -> Path:
     from runtime.io import read_events
 
     report = json.loads((out / "report.json").read_text())
-    figures: list[tuple[str, str]] = []
+    figures: list[tuple[str, str, str]] = []
     room = Path(report["simulate"]["room"])
     rec = read_events(room)
     window = next(iter_windows([rec.events], WindowSpec().resolved(rec.width, rec.height)))
-    figures.append(("Event frame: one window of the room (red: positive, blue: negative).",
+    figures.append(("reconstruction", "Event frame: one window of the room (red: positive, blue: negative).",
                     event_frame_figure(window, rec.width, rec.height)))
     shipped = out / "network-protection" / "shipped-views.npz"
     if shipped.is_file():
         with np.load(shipped) as z:
-            figures.append(("A held-out block of the room: what the public network sees, an attacker who "
+            figures.append(("shipped", "A held-out block of the room: what the public network sees, "
+                            "an attacker who "
                             "learned nothing (the constant image), the user's private network (with its "
                             "watermark), and the server's two attacks on what it receives: the weight "
                             "swap (stopped) and reverse engineering (it recovers the view).",
@@ -289,27 +374,30 @@ def write_demo_report(out: Path) -> Path:
     views = out / "network-protection" / "views.npz"
     if views.is_file():
         with np.load(views) as z:
-            figures.append(("The demo's own 2-epoch retrain (the mechanics, not a protection): the public "
+            figures.append(("mechanics", "The demo's own 2-epoch retrain (the mechanics, not a "
+                            "protection): the public "
                             "network, the private one with its watermark, and the rear weight swap.",
                             image_row_figure([(str(n), z[n]) for n in z.files])))
     for r in (report.get("real_recordings") or {}).get("recordings") or []:
         if Path(r["image"]).is_file():
             ratio = (f" Face sharpness with the filter: {r['face_sharpness_ratio']:.2f} of unfiltered."
                      if "face_sharpness_ratio" in r else "")
-            figures.append((f"{r['file']}: {r['what']}. Left: the public base; right: with the default "
+            figures.append(("real", f"{r['file']}: {r['what']}. Left: the public base; right: "
+                            "with the default "
                             f"sensor filter.{ratio}", _png_file(Path(r["image"]))))
     faces = sorted((out / "audit-sensor" / "fig").glob("faces_*.png"))
     legend = out / "audit-sensor" / "fig" / "faces_legend.txt"
     if faces:
-        figures.append(("Face crops: " + (legend.read_text().strip() if legend.is_file() else ""),
+        figures.append(("sensor", "Face crops: " + (legend.read_text().strip() if legend.is_file() else ""),
                         _png_file(faces[0])))
     loc = json.loads((out / "localize" / "result.json").read_text())
     queries = loc.get("queries", [])
     if loc.get("reference_centers"):
-        figures.append(("Map cameras (aligned to the ground truth), query ground truth and "
+        figures.append(("localization", "Map cameras (aligned to the ground truth), query ground truth and "
                         "estimates.", trajectory_figure(np.array(loc["reference_centers"]), queries)))
     if queries:
-        figures.append((f"Per-query error CDFs; dashed: the accuracy thresholds ({T_LIMIT_M} m, "
+        figures.append(("localization", "Per-query error CDFs; dashed: the accuracy thresholds "
+                        f"({T_LIMIT_M} m, "
                         f"{R_LIMIT_DEG}°).", error_cdf_figure(queries)))
     path = out / "report.html"
     path.write_text(render(report, figures))
