@@ -4,14 +4,22 @@ localizes, for each way of cutting the query's block.
     .venv/bin/python bench/query.py [--work DIR] [--duration 12] [--seed 9450]
                                     [--configs 10x1,5x1,3x1,2x1,1x1,5x2,3x3,2x5] [--continuous]
                                     [--latency 10x1,2x1,10x1-int8,2x1-int8] [--queries 60]
-                                    [--levers] [--sensor-filter]
+                                    [--levers] [--sensor-filter] [--server-threads 1,2]
+
+The configuration table of README.md (the four ways to run evtool, on one room):
+
+    .venv/bin/python bench/query.py --presets room --configs 2x1 --queries 40 --server-threads 1 \
+        --latency 2x1-server,2x1,2x1-int8,10x1-filter,2x1-local,2x1-local-lines
 
 A query is what the device does when the user asks for a pose: it takes the last events it
 holds (a ring buffer: the query's block is the last ``U·n`` events before the instant), cuts
 them into ``U`` windows of ``n`` events, and reconstructs the block from fresh recurrent state
 (the paper's protocol), then sends the image's SIFT features to the server's localizer. A
 configuration ``UxK`` is ``U`` windows of ``K`` times E2VID's window (``0.35·W·H`` events,
-15,120 at 240x180); ``10x1`` is today's block.
+15,120 at 240x180); ``10x1`` is today's block. Flags after dashes: ``int8`` (the server's
+middle in int8), ``server`` (no protection: the whole network on the server, a ``k = j = 0``
+bundle), ``local`` (everything on the device: the middle on the device's core, the server only
+localizes), ``lines`` (line queries), ``filter`` (the default sensor filter on the device).
 
 1. **Scenes**: held-out `room` and `fast` scenes (``--seed``, ``--duration`` s, simulated into
    ``--work`` unless there already). Each is mapped once from its first 70% with today's
@@ -58,24 +66,48 @@ TOKEN = "bench-query-" + "0" * 16
 STRIDE_WINDOWS = 5  # a query instant every 5 of E2VID's windows
 
 
+FLAGS = ("int8", "server", "local", "lines", "filter")
+
+
 @dataclass(frozen=True)
 class Config:
-    """``unroll`` windows of ``scale`` times E2VID's window size; the server's middle in
-    ``precision`` (``UxK-int8``: int8, calibrated on the map's part of the recording)."""
+    """``unroll`` windows of ``scale`` times E2VID's window size, then flags after dashes:
+    ``int8`` (the server's middle in int8, calibrated on the map's part of the recording),
+    ``server`` (no protection: the whole network on the server, a ``k = j = 0`` bundle),
+    ``local`` (everything on the device, ``--transport local``: the middle on the device's core,
+    the server only localizes), ``lines`` (line queries), ``filter`` (the default sensor filter).
+    """
 
     unroll: int
     scale: float
     precision: str = "fp32"
+    where: str = "split"  # split (the paper), server (no protection), local (all on the device)
+    query: str = "points"
+    sensor_filter: bool = False
 
     @classmethod
     def parse(cls, text: str) -> Config:
-        shape, _, precision = text.lower().partition("-")
+        shape, *flags = text.lower().split("-")
+        bad = [f for f in flags if f not in FLAGS]
+        if bad or ("server" in flags and "local" in flags):
+            raise SystemExit(f"bad configuration {text!r}: flags are {', '.join(FLAGS)} "
+                             f"(server and local exclude each other)")
         u, k = shape.split("x")
-        return cls(int(u), float(k), precision or "fp32")
+        where = "server" if "server" in flags else "local" if "local" in flags else "split"
+        return cls(int(u), float(k), "int8" if "int8" in flags else "fp32", where,
+                   "lines" if "lines" in flags else "points", "filter" in flags)
 
     @property
     def name(self) -> str:
-        return f"{self.unroll}x{self.scale:g}" + ("" if self.precision == "fp32" else f"-{self.precision}")
+        flags = [f for f, on in (("int8", self.precision == "int8"), ("server", self.where == "server"),
+                                 ("local", self.where == "local"), ("lines", self.query == "lines"),
+                                 ("filter", self.sensor_filter)) if on]
+        return "-".join([f"{self.unroll}x{self.scale:g}", *flags])
+
+    @property
+    def bundle_name(self) -> str:  # what the exported bundles depend on
+        return "-".join([f"{self.unroll}x{self.scale:g}", *(["int8"] if self.precision == "int8" else []),
+                         *(["server"] if self.where == "server" else [])])
 
     def window_events(self, n0: int) -> int:
         return int(round(self.scale * n0))
@@ -119,15 +151,18 @@ def device_main(argv: list[str]) -> None:
     ap.add_argument("--port", type=int, required=True)
     ap.add_argument("--core", type=int, default=0)
     ap.add_argument("--sensor-filter", action="store_true")
+    ap.add_argument("--local", type=Path, default=None, help="Run this server bundle's middle here.")
+    ap.add_argument("--lines", action="store_true")
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args(argv)
     os.sched_setaffinity(0, {a.core})
     from runtime.bundle import load_bundle
     from runtime.device.blocks import BlockSpec, BlockStep
     from runtime.device.client import BlockMiddle, KServeClient, check_server
+    from runtime.device.query_lines import line_query
     from runtime.features import extract_sift
     from runtime.io import read_events
-    from runtime.split_runtime import DeviceRuntime
+    from runtime.split_runtime import DeviceRuntime, LocalMiddle
 
     assert "torch" not in sys.modules
     dev = load_bundle(a.bundle, kind="device")
@@ -142,8 +177,12 @@ def device_main(argv: list[str]) -> None:
     rows = []
     with KServeClient(f"http://127.0.0.1:{a.port}", TOKEN) as client:
         client.wait_ready(120)
-        check_server(client, dev)
-        middle = BlockMiddle(client)
+        middle: BlockMiddle | LocalMiddle
+        if a.local is None:
+            check_server(client, dev)
+            middle = BlockMiddle(client)
+        else:
+            middle = LocalMiddle(load_bundle(a.local, kind="server"), 1)
         for i, end in enumerate([ends[0], *ends]):  # the first query twice: warm-up, not counted
             c0, t0 = time.process_time(), time.perf_counter()
             vox = step(block_windows(events, end, cfg, a.window_events))
@@ -159,7 +198,11 @@ def device_main(argv: list[str]) -> None:
             kp, desc = extract_sift(image)
             t5 = time.perf_counter()
             c5 = time.process_time()
-            out, _ = client.infer("localizer", {"keypoints": kp, "descriptors": desc})
+            if a.lines:
+                lines, ldesc = line_query(kp, desc)
+                out, _ = client.infer("localizer", {"lines": lines, "descriptors": ldesc})
+            else:
+                out, _ = client.infer("localizer", {"keypoints": kp, "descriptors": desc})
             t6, c6 = time.perf_counter(), time.process_time()
             if i == 0:
                 continue
@@ -171,7 +214,9 @@ def device_main(argv: list[str]) -> None:
                                 "sift": 1e3 * (t5 - t4), "localizer": 1e3 * (t6 - t5),
                                 "total": 1e3 * (t6 - t0)},
                          "device_cpu_ms": 1e3 * (c6 - c0),
-                         "device_cpu_waiting_ms": 1e3 * ((c3 - c2) + (c6 - c5))})
+                         # CPU spent waiting on the server (the middle's only when it is there)
+                         "device_cpu_waiting_ms": 1e3 * ((c3 - c2 if a.local is None else 0.0)
+                                                         + (c6 - c5))})
     a.out.write_text(json.dumps(rows))
 
 
@@ -382,9 +427,10 @@ def latency(sc: Scene, base: Any, cfg: Config, ends: list[int], n0: int, work: P
     from export.quantize import spaced_blocks
     from runtime.device.blocks import BlockSpec, BlockStep
     from runtime.device.windows import WindowSpec
+    from toolkit.models.split import DEFAULT_SPLIT
 
     n = cfg.window_events(n0)
-    dev, srv = work / f"bundle-{cfg.name}-device", work / f"bundle-{cfg.name}-server"
+    dev, srv = work / f"bundle-{cfg.bundle_name}-device", work / f"bundle-{cfg.bundle_name}-server"
     if not (dev / "manifest.json").is_file() or not (srv / "map").is_dir() \
             or json.loads((srv / "map" / "scene.json").read_text() if (srv / "map" / "scene.json").is_file()
                           else "{}").get("scene") != sc.preset:
@@ -395,7 +441,8 @@ def latency(sc: Scene, base: Any, cfg: Config, ends: list[int], n0: int, work: P
             calibration = spaced_blocks(list(step.windows([sc.events[:sc.first_query_event]])), step)
         export_bundles(base, dev, srv, ExportSettings(
             width=sc.scene.width, height=sc.scene.height, blocks=spec,
-            middle_precision=cfg.precision), overwrite=True, middle_calibration=calibration)
+            middle_precision=cfg.precision, split=(0, 0) if cfg.where == "server" else DEFAULT_SPLIT),
+            overwrite=True, middle_calibration=calibration)
         shutil.copytree(sc.map_dir, srv / "map", dirs_exist_ok=True)
         (srv / "map" / "scene.json").write_text(json.dumps({"scene": sc.preset}))
     port = free_port()
@@ -404,12 +451,18 @@ def latency(sc: Scene, base: Any, cfg: Config, ends: list[int], n0: int, work: P
                              str(srv), "--port", str(port), "--threads", str(server_threads)],
                             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     out = work / f"latency-{sc.preset}-{cfg.name}-{server_threads}{'-filter' if sensor_filter else ''}.json"
+    if cfg.where == "local" and server_threads > 1:
+        return {"skipped": "the middle runs on the device: the server's cores do not matter"}
     try:
         cmd = [sys.executable, __file__, "_device", "--bundle", str(dev), "--events", str(sc.root),
                "--ends", ",".join(map(str, ends)), "--unroll", str(cfg.unroll), "--window-events",
                str(n), "--port", str(port), "--out", str(out)]
-        if sensor_filter:
+        if sensor_filter or cfg.sensor_filter:
             cmd.append("--sensor-filter")
+        if cfg.where == "local":
+            cmd += ["--local", str(srv)]
+        if cfg.query == "lines":
+            cmd.append("--lines")
         denv = {**os.environ, "OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
         subprocess.run(cmd, check=True, env=denv, cwd=REPO)
     finally:
@@ -449,6 +502,8 @@ def main() -> None:
     ap.add_argument("--latency", default="10x1,2x1,10x1-int8,2x1-int8")
     ap.add_argument("--sensor-filter", action="store_true", help="The filter on the latency queries.")
     ap.add_argument("--queries", type=int, default=None, help="At most this many per scene.")
+    ap.add_argument("--server-threads", type=lambda v: [int(x) for x in v.split(",")], default=[1, 2],
+                    help="1: the server on the other core; 2: on both (default 1,2).")
     ap.add_argument("--levers", action="store_true",
                     help="Also time onnxruntime's levers on one core (needs an fp32 and an int8 "
                     "--latency configuration).")
@@ -478,7 +533,7 @@ def main() -> None:
         report["configs"][preset] = accuracy(sc, base, configs, ends, n0, args.continuous)
         report["latency"][preset] = {}
         for cfg in lat:
-            for cores, threads in (("1", 1), ("0,1", 2)):
+            for cores, threads in [(("1", 1), ("0,1", 2))[t - 1] for t in args.server_threads]:
                 key = f"{cfg.name} server {threads} core{'s' if threads > 1 else ''}"
                 res = latency(sc, base, cfg, ends, n0, args.work, cores, threads, args.sensor_filter)
                 report["latency"][preset][key] = res
