@@ -1,4 +1,4 @@
-"""The rooms and their rules (README "Layout"): ``runtime`` never imports torch, onnx or
+"""The rooms and their rules (CONTRIBUTING.md "Layout"): ``runtime`` never imports torch, onnx or
 ``toolkit``; ``runtime.device`` stays light (no server code, no fastapi / uvicorn / pycolmap);
 ``runtime.server`` holds no device code; ``runtime.io`` and the shared modules belong to neither
 side. Checked twice: every import statement in the source (lazy ones inside functions too), and

@@ -255,7 +255,8 @@ def test_a_lamp_lit_room_exceeds_the_aps_range_not_the_dvs() -> None:
     dim_px = dim.mean(0).ravel() > 0.9
     assert per_pixel[dim_px].mean() > 0.5 * per_pixel.mean()  # the DVS sees the dim part (0.72)
     assert r.gain.std() > 0 and r.gain.min() >= 1  # metered per view (47.5 ms and more gain here)
-    assert np.all(r.exposure_ms == 47.5) and r.gain.max() < 4  # docs/simulator.md: 1.2-3x
+    # docs/notebook/simulator-page-2026-12-24.md: 1.2-3x
+    assert np.all(r.exposure_ms == 47.5) and r.gain.max() < 4
     d = simulate(preset_config("dark", duration_s=0.5, seed=9201, width=48, height=36))
     assert np.all(d.exposure_ms == 47.5) and np.all(d.gain == d.gain[0])
     # uniform light: the light level passed as the metered light is the default's exposure

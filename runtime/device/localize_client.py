@@ -28,8 +28,8 @@ paper's protocol). Two windows localize within 0.02 of ten (bench/query.py, held
 room 0.97 vs 0.95 of 65 queries, fast 0.98 vs 1.00 of 165) at a fifth of the compute on both
 sides. A filtered query keeps the bundle's block: the sensor filter's temporal median needs
 the block's length (faces at 0.73 of their unfiltered sharpness with 10 windows, 0.85 with 5,
-0.88 with 2; docs/localization.md, "A query end to end"). A map's reference blocks keep their
-ten windows either way."""
+0.88 with 2; docs/notebook/localization-page-2026-12-24.md, "A query end to end"). A map's
+reference blocks keep their ten windows either way."""
 
 
 def query_unroll(manifest: dict[str, Any], filtered: bool = False) -> int:
@@ -44,7 +44,7 @@ def localize_stream(images: Iterable[BlockImage], client: KServeClient, model: s
                     *, exclude_filtered: bool = False, query: str = "points"
                     ) -> Iterator[dict[str, Any]]:
     """Per block: SIFT on the device, the pose from the server. ``exclude_filtered`` keeps the
-    features out of the sensor filter's blend mask (docs/sensor_filter.md: it leaves too few
+    features out of the sensor filter's blend mask (docs/notebook/privacy-sensor.md: it leaves too few
     on textured scenes, so it is off by default). ``query``: ``points`` or ``lines``."""
     if query not in QUERIES:
         raise EvtoolError(f"unknown query {query!r} (expected one of {', '.join(QUERIES)})")

@@ -51,7 +51,7 @@ select the room about as often as faces (docs/privacy.md): the filter then blurs
 
 Non-finite input (NaN, inf) is refused with an EvtoolError; sensors up to 65534 x 32767.
 
-Speed (``bench/sensor_filter.py``, docs/sensor_filter.md): the paper's sparse acceleration
+Speed (``bench/sensor_filter.py``, docs/notebook/sensor-filter.md): the paper's sparse acceleration
 (filter only where U = 1) is the default for the blended variants, where it is exact. The
 median runs many masked pixels at once through a pruned sorting network (vector min/max; two
 neighbouring full windows share all but one sample each, so one network serves both). The

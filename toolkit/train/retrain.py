@@ -123,7 +123,7 @@ class RetrainConfig:
     key_weight: float = 0.0
     # a middle equivariant to permutations of this many channel groups (toolkit/models/groups.py;
     # 1: off, the paper's network). Its weights cannot hold which group carries what: the device's
-    # front and rear do (docs/privacy.md "A middle with no order of its own").
+    # front and rear do (docs/notebook/privacy-page-2026-12-24.md "A middle with no order of its own").
     middle_groups: int = 1
     # with middle_groups > 1: every step the private rear also reads the middle's output in a
     # random wrong group order, penalised by its squared correlation with F_Θ(E) (a rear that
