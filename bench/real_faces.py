@@ -1,6 +1,7 @@
 """Issue 41: the sensor filter's masks side by side on real faces (docs/privacy.md's table).
 
-    .venv/bin/python bench/real_faces.py --scenes SCENE... [--face-mask NEW.onnx] [--only LABELS] [--json OUT]
+    .venv/bin/python bench/real_faces.py --scenes SCENE... [--face-mask NEW.onnx] [--only LABELS]
+                                         [--gallery DIR] [--no-real] [--json OUT]
 
 Per test set: the real DVXplorer recording of ``../shared/data/real`` (a real person; its face
 box as a label file, blocks of 2 windows: ``evtool audit sensor REC --labels``) and each
@@ -8,7 +9,9 @@ box as a label file, blocks of 2 windows: ``evtool audit sensor REC --labels``) 
 or with ``--face-set DIR`` for held-out faces; a scene without people gives the no-people rows),
 the audit's measures for every candidate mask (the published density mask, the learned mask,
 the detector, the true-mask bound): face sharpness filtered / unfiltered, SSIM face and
-background, dlib's detections, the share of the room the filter touches. Prints the CPU.
+background, dlib's detections, the share of the room the filter touches, and who the faces still
+are (dlib's recogniser: the filtered face against the unfiltered one and, with ``--gallery``,
+against photographs of the people; next to the stranger floor). Prints the CPU.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from pathlib import Path
 import torch
 
 from runtime.device.sensor_filter import FACE_PREFILTER, FilterConfig, default_filter
-from toolkit.audit.sensor import Variant, audit_sensor, true_mask_bound
+from toolkit.audit.sensor import Variant, audit_sensor, format_identity, true_mask_bound
 from toolkit.eval.real import SAMPLES, real_data_dir
 from toolkit.models.checkpoint import SHIPPED_BASE, load_checkpoint
 
@@ -47,8 +50,12 @@ def candidates(face_mask: str | None) -> list[Variant]:
     rows.append(Variant("published, pre-filter 9, density mask dilated 9 (the still-camera movers)",
                         fc("reference-code", prefilter=FACE_PREFILTER, dilate=9)))
     rows.append(Variant("default (people mask: detector 0.4 + still-camera movers)", default_filter()))
+    for fill in ("mean", "drop"):
+        rows.append(Variant(f"people mask, {fill} fill", replace(default_filter(), fill=fill)))
     b = true_mask_bound()
     rows.append(replace(b, config=replace(b.config, prefilter=FACE_PREFILTER)))  # type: ignore[arg-type]
+    rows.append(replace(b, label="mean fill on the true face masks (bound)",
+                        config=replace(b.config, fill="mean")))  # type: ignore[arg-type]
     return rows
 
 
@@ -74,9 +81,14 @@ def spreads(paths: list[tuple[str, Path, int, int | None]]) -> None:
 
 def print_set(name: str, res: dict) -> None:
     print(f"\n## {name}: {res['face_blocks']} of {res['blocks']} blocks with a face")
+    strangers = (res.get("identity") or {}).get("strangers")
+    if strangers:
+        print(f"(strangers: {strangers['pairs']} pairs of different people, "
+              f"{100 * strangers['same_share']:.0f}% 'the same', "
+              f"median distance {strangers['distance_median']:.2f})")
     print("| mask | face sharpness filt/unfilt | SSIM face / bg | dlib faces (on a face) | room touched "
-          "| SSIM image |")
-    print("| --- | --- | --- | --- | --- | --- |")
+          "| SSIM image | same person as unfiltered (median d) |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
     for r in res["rows"]:
         sharp = f"{r['sharpness_ratio']:.2f}" if r.get("face_blocks") else "-"
         ssim = f"{r['ssim_face']:.2f} / {r['ssim_bg']:.2f}" if r.get("face_blocks") else "-"
@@ -84,7 +96,8 @@ def print_set(name: str, res: dict) -> None:
                if "faces_detected" in r else "-")
         room = f"{r['mask_bg_cover']:.3f}" if "mask_bg_cover" in r else f"{r.get('mask_cover', 0):.3f}"
         whole = f"{r['ssim_image']:.3f}" if "ssim_image" in r else "-"
-        print(f"| {r['variant']} | {sharp} | {ssim} | {det} | {room} | {whole} |", flush=True)
+        print(f"| {r['variant']} | {sharp} | {ssim} | {det} | {room} | {whole} | "
+              f"{format_identity(r.get('identity'))} |", flush=True)
 
 
 def main() -> None:
@@ -96,6 +109,9 @@ def main() -> None:
     ap.add_argument("--max-blocks", type=int, default=None)
     ap.add_argument("--spread", action="store_true", help="only print each recording's event_spread")
     ap.add_argument("--only", default="", help="only the rows whose label holds one of these (a,b)")
+    ap.add_argument("--gallery", type=Path, default=None,
+                    help="photographs of the scenes' people: their re-identification (identity)")
+    ap.add_argument("--no-real", action="store_true", help="skip ../shared's real person")
     args = ap.parse_args()
     torch.set_num_threads(2)
     model, _ = load_checkpoint(args.model)
@@ -111,7 +127,7 @@ def main() -> None:
                 if v.config is None or not args.only or any(k in v.label for k in args.only.split(","))]
     sets: list[tuple[str, dict]] = []
     with tempfile.TemporaryDirectory() as tmp:
-        real = real_data_dir()
+        real = None if args.no_real else real_data_dir()
         if real is not None:
             s = SAMPLES[0]
             labels = Path(tmp) / "faces.txt"
@@ -132,7 +148,7 @@ def main() -> None:
             faces = (scene / "masks.txt").is_file()  # no faces: no true-mask bound
             res = audit_sensor(scene, model, variants=[v for v in variants if faces or not v.true_masks],
                                localize=False, work=Path(tmp) / scene.name,
-                               max_blocks=args.max_blocks, show_progress=False)
+                               max_blocks=args.max_blocks, show_progress=False, gallery=args.gallery)
             sets.append((scene.name, res))
             print(f"{scene.name}: {time.perf_counter() - t0:.0f} s")
             print_set(*sets[-1])

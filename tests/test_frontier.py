@@ -98,9 +98,10 @@ def test_leakage_rows_read_both_audits_and_plan_prints_them(result: dict, scenes
     assert out.exit_code == 0, out.output
     assert "measured leakage" in out.output and "noise 4x" in out.output and "full" in out.output
     # the configuration table says what the audits measured at the private split (2,2)
-    private = next(line for line in out.output.splitlines() if "private split" in line)
+    cells = [line for line in out.output.splitlines() if line.startswith("│")]  # table rows
+    private = next(line for line in cells if "private split" in line)
     assert "the view (reverse (reverse#0), corr. 0.97)" in private, private
-    public = next(line for line in out.output.splitlines() if "sensor filter" in line)
+    public = next(line for line in cells if "sensor filter" in line)
     assert "public weights" in public
     (tmp / "bad.json").write_text("{}")
     out = runner.invoke(app, ["plan", "--audit", str(tmp / "bad.json")])

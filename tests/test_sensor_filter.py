@@ -12,6 +12,7 @@ from runtime.device.sensor_filter import (
     FilterConfig,
     blend_mask,
     default_filter,
+    filter_block,
     max_reflection,
     selection_network,
     sensor_filter,
@@ -245,6 +246,14 @@ def test_cli_filter(tmp_path: Path) -> None:
     assert FilterConfig(**recorded[3]) == want
     helped = CliRunner().invoke(app, ["filter", "--help"], terminal_width=200).output
     assert "people" in helped and "default 9" in helped
+    r = CliRunner().invoke(app, ["filter", str(p), "--out", str(out), "--window-events", "1000",
+                                 "--unroll", "4", "--fill", "drop", "--overwrite"])
+    assert r.exit_code == 0, r.output
+    with np.load(out) as z:
+        assert json.loads(str(z["config"]))["fill"] == "drop"
+        mask = filter_block(z["raw"][2], dataclasses.replace(default_filter(), fill="drop")).mask
+        assert (z["voxels"][2][:, mask] == 0).all()
+        np.testing.assert_array_equal(z["voxels"][2][:, ~mask], z["raw"][2][:, ~mask])
 
 
 def test_reference_code_variant_follows_the_published_algorithm() -> None:
@@ -280,3 +289,31 @@ def test_reference_code_on_a_small_mask_computes_only_around_it(where: str) -> N
     cropped = reference_code_filter(v, cfg, mask, v.copy())
     np.testing.assert_array_equal(cropped, whole)
     assert not np.array_equal(whole, v)
+
+
+@pytest.mark.parametrize("fill", ["mean", "drop"])
+def test_a_fill_replaces_each_region_by_what_holds_no_face(fill: str) -> None:
+    """fill mean: every pixel of a connected region gets the region's own mean per bin
+    (two regions, two means; a brute-force loop as the reference); drop: zero; the room
+    outside the mask is untouched either way."""
+    rng = np.random.default_rng(3)
+    v = rng.normal(0, 1, (6, 20, 30)).astype(np.float32)
+    mask = np.zeros((20, 30), bool)
+    mask[2:6, 3:9] = True
+    mask[12:18, 20:27] = True
+    cfg = FilterConfig.for_variant("reference-code", fill=fill)
+    out = filter_block(v, cfg, mask=mask).voxels
+    np.testing.assert_array_equal(out[:, ~mask], v[:, ~mask])
+    for ys, xs in ((slice(2, 6), slice(3, 9)), (slice(12, 18), slice(20, 27))):
+        region = out[:, ys, xs]
+        want = np.zeros(6) if fill == "drop" else [float(v[b, ys, xs].mean()) for b in range(6)]
+        for b in range(6):
+            np.testing.assert_allclose(region[b], want[b], atol=1e-5)
+    assert not np.shares_memory(out, v)
+
+
+def test_a_fill_is_refused_where_it_would_erase_the_room() -> None:
+    with pytest.raises(EvtoolError, match="erase the room"):
+        FilterConfig.for_variant("no-blend", fill="mean")
+    with pytest.raises(EvtoolError, match="unknown filter fill"):
+        FilterConfig.for_variant("reference-code", fill="blur")

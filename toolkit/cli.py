@@ -217,6 +217,10 @@ def filter_cmd(
              "events).")] = None,
     mask_model: Annotated[Path | None, typer.Option(
         "--mask-model", help="Face mask ONNX (default: models/face-mask.onnx).")] = None,
+    fill: Annotated[str | None, typer.Option(
+        help="What goes inside the mask: filter (the variant's median and reflection, the "
+             "default), mean (each region's own mean per bin: no structure, no identity) or "
+             "drop (no events there).")] = None,
     bins: Annotated[int | None, typer.Option(min=1, max=256, help="Temporal bins B per window.")] = None,
     unroll: Annotated[int | None, typer.Option(min=1, max=4096, help="Windows per block.")] = None,
     window_events: Annotated[int | None, typer.Option(
@@ -236,7 +240,7 @@ def filter_cmd(
     from runtime.device.sensor_filter import FilterConfig, default_filter
     from runtime.device.windows import WindowSpec
 
-    given = _given(median=median, reflect=reflect, prefilter=prefilter,
+    given = _given(median=median, reflect=reflect, prefilter=prefilter, fill=fill,
                    mask=None if mask is None else mask.value,
                    mask_model=None if mask_model is None else str(mask_model))
     cfg = (dataclasses.replace(default_filter(), **given) if variant is None
@@ -319,7 +323,7 @@ def plan(
     ct.add_column("MB up/down", no_wrap=True)
     ct.add_column("server receives", overflow="fold", min_width=12)
     if audits:
-        ct.add_column("server recovers (audit)", overflow="fold", max_width=16)
+        ct.add_column("server recovers (audit)", overflow="fold", min_width=12)
     for c in confs:
         cells = [c["configuration"], f"{c['device_macs_query'] / 1e9:.1f}", f"{100 * c['device_share']:.0f}%",
                  f"{c['up_bytes_query'] / 1e6:.1f}/{c['down_bytes_query'] / 1e6:.1f}", c["server_receives"]]
@@ -1212,9 +1216,13 @@ def audit_sensor_cmd(
                                                     "recordings).")] = 10,
     window_events: Annotated[int | None, typer.Option(
         "--window-events", min=1, help="Events per window (default: E2VID's 0.35·W·H).")] = None,
+    gallery: Annotated[Path | None, typer.Option(
+        help="A folder of photographs of the people in view: how often a recogniser "
+             "re-identifies them in the filtered and unfiltered reconstructions.")] = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
 ) -> None:
-    """Does the sensor filter blur faces and keep localization? (paper Table sensor_eval)."""
+    """Does the sensor filter blur faces, hide who they are, and keep localization? (paper
+    Table sensor_eval, plus identity: dlib's face recogniser, the audit extra)."""
     from runtime.device.sensor_filter import FilterConfig
     from toolkit.audit.sensor import Variant, audit_sensor, default_variants, format_table, paper_variants
 
@@ -1228,13 +1236,21 @@ def audit_sensor_cmd(
     else:
         rows = default_variants(fm)
     res = audit_sensor(scene, net, variants=rows, map_scene=map_scene, localize=not no_localize,
-                       figures=figures, labels=labels, unroll=unroll, window_events=window_events)
+                       figures=figures, labels=labels, unroll=unroll, window_events=window_events,
+                       gallery=gallery)
     if json_out is not None:
         json_out.write_text(json.dumps(res, indent=2, default=float))
     _print_rows(f"{scene}: {res['face_blocks']} of {res['blocks']} blocks with a face",
                 ["variant", "accuracy (localized)", "t / R error", "face sharpness filt/unfilt",
-                 "SSIM face / bg", "PSNR face / bg", "faces detected (on a face), sharpness"],
+                 "SSIM face / bg", "PSNR face / bg", "faces detected (on a face), sharpness",
+                 "same person as unfiltered (median distance)"],
                 format_table(res))
+    strangers = (res.get("identity") or {}).get("strangers")
+    if strangers:
+        typer.echo(f"identity: dlib's recogniser calls two faces one person below distance "
+                   f"{res['identity']['same_person_below']}; {strangers['pairs']} pairs of different "
+                   f"people: {100 * strangers['same_share']:.0f}% 'the same' (median "
+                   f"{strangers['distance_median']:.2f}), the floor a filter cannot go under")
 
 
 face_mask_app = typer.Typer(help="The sensor filter's learned face mask.", no_args_is_help=True)

@@ -78,6 +78,7 @@ from runtime.errors import EvtoolError
 
 VARIANTS = tuple(v.value for v in FilterVariant)
 MASKS = tuple(m.value for m in FilterMask)
+FILLS = ("filter", "mean", "drop")
 
 
 # the paper's Table A.3 sizes; the published code's EvHumans settings (DESIGN §3)
@@ -116,6 +117,10 @@ class FilterConfig:
     # density mask dilated by mover_dilate (still_camera_movers)
     still_share: float = 0.5
     mover_dilate: int = 9
+    # what goes inside the mask: the variant's filter, or (FILLS) what carries no identity: each
+    # connected region's own mean per bin ("mean": the events spread evenly over the region),
+    # or nothing ("drop": no events there)
+    fill: str = "filter"
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -132,6 +137,10 @@ class FilterConfig:
         if not 0.0 < self.detect_threshold < 1.0 or self.detect_min_face < 12 or self.detect_grow < 0:
             raise EvtoolError(f"detector settings: threshold {self.detect_threshold} must be in (0, 1), "
                               f"min_face {self.detect_min_face} >= 12 pixels, grow {self.detect_grow} >= 0")
+        if self.fill not in FILLS:
+            raise EvtoolError(f"unknown filter fill {self.fill!r} (expected one of {', '.join(FILLS)})")
+        if self.fill != "filter" and self.variant == "no-blend":
+            raise EvtoolError("the no-blend variant filters every pixel: a fill would erase the room")
         if not 0.0 <= self.still_share <= 1.0:
             raise EvtoolError(f"still_share must be in [0, 1], got {self.still_share}")
         for name in ("median", "reflect", "smooth", "prefilter", "dilate", "mask_dilate", "mover_dilate"):
@@ -755,9 +764,33 @@ def filter_block(volume: np.ndarray, config: FilterConfig | None = None,
         mask = np.ones((h, w), bool)
     else:
         mask = _threshold(es).reshape(h, w)
+    if cfg.fill != "filter":
+        return Filtered(fill_regions(out, mask, cfg.fill), mask)
     if cfg.variant == "reference-code":
         return Filtered(reference_code_filter(v, cfg, mask, out), mask)
     return Filtered(_blend_filter(v, cfg, mask, out), mask)
+
+
+def fill_regions(out: np.ndarray, mask: np.ndarray, fill: str) -> np.ndarray:
+    """``out`` [T, H, W] (a copy of the block) with each connected region of ``mask`` replaced
+    by what holds no face: its own mean over the region per bin (``mean``: the region's events
+    spread evenly, so its overall brightness change survives and its structure does not), or
+    zero (``drop``: as if no event fired there)."""
+    if not mask.any():
+        return out
+    if fill == "drop":
+        out[:, mask] = 0.0
+        return out
+    n, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    t = out.shape[0]
+    flat, lab = out.reshape(t, -1), np.asarray(labels, np.intp).reshape(-1)
+    inside = np.flatnonzero(lab)
+    ids = lab[inside]
+    counts = np.bincount(ids, minlength=n).astype(np.float64)
+    for b in range(t):  # per bin: the mean of each region, written back to its pixels
+        sums = np.bincount(ids, weights=flat[b, inside], minlength=n)
+        flat[b, inside] = (sums / np.maximum(counts, 1))[ids]
+    return out
 
 
 def _blend_filter(v: np.ndarray, cfg: FilterConfig, mask: np.ndarray, out: np.ndarray) -> np.ndarray:

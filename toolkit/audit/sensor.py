@@ -60,6 +60,16 @@ from runtime.io import open_events
 from runtime.io.scene import is_scene_dir, load_scene
 from runtime.progress import progress
 from toolkit import image_metrics as im
+from toolkit.audit.identity import (
+    SAME_PERSON,
+    Recogniser,
+    describe_faces,
+    face_boxes,
+    identity_scores,
+    load_photos,
+    stranger_baseline,
+    weights_folder,
+)
 from toolkit.eval.localize import build_aligned_map, score_queries
 from toolkit.eval.reference_map import EventImages, Images
 from toolkit.models.e2vid import E2VIDRecurrent
@@ -159,6 +169,18 @@ def summarize_faces(per_block: list[dict[str, float]]) -> dict[str, float]:
     out["bg_sharpness_ratio"] = out["sharp_bg_filtered"] / max(out["sharp_bg_unfiltered"], 1e-12)
     out["ssim_gap"] = out["ssim_bg"] - out["ssim_face"]
     return out
+
+
+def _recogniser(required: bool) -> Recogniser | None:
+    """The face recogniser; None when the ``audit`` extra is missing, unless ``required``."""
+    if not required and weights_folder() is None:
+        return None
+    try:
+        return Recogniser.load()
+    except EvtoolError:
+        if required:
+            raise
+        return None
 
 
 def face_detector() -> Any | None:
@@ -304,13 +326,18 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
                  figures: str | Path | None = None, localize: bool = True, fraction: float = 0.7,
                  max_blocks: int | None = None, show_progress: bool | None = None,
                  exclude_check: bool = False, labels: str | Path | None = None,
-                 unroll: int = DEFAULT_UNROLL, window_events: int | None = None) -> dict[str, Any]:
+                 unroll: int = DEFAULT_UNROLL, window_events: int | None = None,
+                 gallery: str | Path | None = None) -> dict[str, Any]:
     """Run the sensor-level audit; returns the rows (one per variant) and the settings.
     ``exclude_check``: also localize with the device's features kept out of the blend mask.
     ``labels``: a face label file (module docstring) for a recording without masks; ``scene``
     may then be any recording (no localization). ``unroll`` / ``window_events``: the blocks'
-    windows (short real recordings need fewer than the default 10 per block)."""
+    windows (short real recordings need fewer than the default 10 per block). ``gallery``: a
+    folder of photographs of the people in view: the identity scores add their re-identification
+    (:mod:`toolkit.audit.identity`; the identity scores need the ``audit`` extra)."""
     scene = Path(scene)
+    if gallery is not None:
+        load_photos(gallery)  # a bad folder is refused before any work
     faces = load_face_labels(labels) if labels is not None else None
     if faces is None and not is_scene_dir(scene):
         raise EvtoolError(
@@ -381,6 +408,15 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
     plain = recon[variants[0].label] if variants[0].config is None else images(Variant("", None))[0]
     detector = face_detector()
     face_idx = [i for i, m in enumerate(masks) if m.sum() >= MIN_FACE_PIXELS]
+    recogniser = _recogniser(gallery is not None)
+    ident: dict[str, Any] = {}
+    if recogniser is not None and face_idx:
+        boxes = [face_boxes(masks[i], MIN_FACE_PIXELS) for i in face_idx]
+        plain_desc = describe_faces(recogniser, [plain[i] for i in face_idx], boxes)
+        ident["strangers"] = stranger_baseline(recogniser)
+        shots = ([recogniser.describe_photo(p) for p in load_photos(gallery)]
+                 if gallery is not None else None)
+        ident["gallery"] = None if gallery is None else {"folder": str(gallery), "photos": len(shots or [])}
     q = [i for i, t in enumerate(starts) if wins[t]["t"][0] > t_cut]  # the query blocks
     names, times = [f"query_{starts[i]:05d}.png" for i in q], [ends[i] for i in q]
     for v in variants:
@@ -391,6 +427,9 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
             for p, i in zip(per, face_idx, strict=True):
                 p.update(detection_measures(detector, plain[i], recon[v.label][i], masks[i]))
         row.update(summarize_faces(per))
+        if recogniser is not None and "strangers" in ident:
+            row["identity"] = identity_scores(plain_desc, describe_faces(
+                recogniser, [recon[v.label][i] for i in face_idx], boxes), shots)
         # every block: how much of the image the filter changed and where it acted (a scene
         # without people: the cost of the filter's false alarms)
         row["ssim_image"] = float(np.mean([im.ssim(recon[v.label][i], plain[i]) for i in range(len(plain))]))
@@ -425,6 +464,8 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
               "window_events": window_events, "blocks": len(starts),
               "face_blocks": len(face_idx), "min_face_pixels": MIN_FACE_PIXELS,
               "face_detector": "dlib HOG (upsample 1)" if detector is not None else None,
+              "identity": ({"recogniser": "dlib face descriptor (ResNet, 128-d)",
+                            "same_person_below": SAME_PERSON, **ident} if ident else None),
               "map": amap.summary() if amap is not None else None, "rows": rows,
               "seconds": round(time.perf_counter() - t0, 1)}
     (work / "audit_sensor.json").write_text(json.dumps(result, indent=2, default=float))
@@ -451,5 +492,17 @@ def format_table(result: dict[str, Any]) -> list[list[str]]:
             faces.append("- (pip install '.[audit]')")
         else:
             faces.append("-")
+        faces.append(format_identity(r.get("identity")))
         out.append([r["variant"], loc, errs, *faces])
     return out
+
+
+def format_identity(ident: dict[str, Any] | None) -> str:
+    """'same person in S%' (filtered vs unfiltered) [and 're-identified R% (unfiltered U%)']."""
+    if not ident or not ident.get("faces"):
+        return "-"
+    text = f"{100 * ident['same_share']:.0f}% of {ident['faces']} (d {ident['distance_median']:.2f})"
+    if "reid_share" in ident:
+        text += (f"; re-id {100 * ident['reid_share']:.0f}% "
+                 f"(unfilt. {100 * ident['reid_share_unfiltered']:.0f}%)")
+    return text
