@@ -147,7 +147,7 @@ def main() -> None:
         # the same blocks of the finished file, in-process as `client localize --events` runs them
         from runtime.bundle import load_bundle
         from runtime.device.client import KServeClient as Client
-        from runtime.device.localize_client import localize_stream, query_unroll
+        from runtime.device.localize_client import localize_stream, query_windows
         from runtime.device.reconstructor import Reconstructor, open_for_bundle
 
         server = subprocess.Popen([sys.executable, "-m", "toolkit.cli", "serve", str(srv), "--port",
@@ -160,7 +160,7 @@ def main() -> None:
             from runtime.device.client import BlockMiddle
 
             rec = Reconstructor(bundle, BlockMiddle(client, bundle.model_name),
-                                unroll=query_unroll(bundle.manifest))
+                                unroll=query_windows(bundle.manifest)[0])
             want = {r["block"]: r for r in served}
             same = differ = 0
             for b in rec.step.blocks(open_for_bundle(whole, bundle).chunks()):

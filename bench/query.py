@@ -66,7 +66,7 @@ TOKEN = "bench-query-" + "0" * 16
 STRIDE_WINDOWS = 5  # a query instant every 5 of E2VID's windows
 
 
-FLAGS = ("int8", "server", "local", "lines", "filter")
+FLAGS = ("int8", "server", "local", "lines", "filter", "ctx10")
 
 
 @dataclass(frozen=True)
@@ -75,7 +75,8 @@ class Config:
     ``int8`` (the server's middle in int8, calibrated on the map's part of the recording),
     ``server`` (no protection: the whole network on the server, a ``k = j = 0`` bundle),
     ``local`` (everything on the device, ``--transport local``: the middle on the device's core,
-    the server only localizes), ``lines`` (line queries), ``filter`` (the default sensor filter).
+    the server only localizes), ``lines`` (line queries), ``filter`` (the default sensor filter),
+    ``ctx10`` (the filter over the last 10 windows, the network on the last ``unroll``).
     """
 
     unroll: int
@@ -84,6 +85,7 @@ class Config:
     where: str = "split"  # split (the paper), server (no protection), local (all on the device)
     query: str = "points"
     sensor_filter: bool = False
+    context: int | None = None  # the filter runs over this many windows, the network the last unroll
 
     @classmethod
     def parse(cls, text: str) -> Config:
@@ -95,13 +97,15 @@ class Config:
         u, k = shape.split("x")
         where = "server" if "server" in flags else "local" if "local" in flags else "split"
         return cls(int(u), float(k), "int8" if "int8" in flags else "fp32", where,
-                   "lines" if "lines" in flags else "points", "filter" in flags)
+                   "lines" if "lines" in flags else "points", "filter" in flags or "ctx10" in flags,
+                   10 if "ctx10" in flags else None)
 
     @property
     def name(self) -> str:
         flags = [f for f, on in (("int8", self.precision == "int8"), ("server", self.where == "server"),
                                  ("local", self.where == "local"), ("lines", self.query == "lines"),
-                                 ("filter", self.sensor_filter)) if on]
+                                 ("filter", self.sensor_filter and self.context is None),
+                                 ("ctx10", self.context is not None)) if on]
         return "-".join([f"{self.unroll}x{self.scale:g}", *flags])
 
     @property
@@ -112,8 +116,8 @@ class Config:
     def window_events(self, n0: int) -> int:
         return int(round(self.scale * n0))
 
-    def block_events(self, n0: int) -> int:
-        return self.unroll * self.window_events(n0)
+    def block_events(self, n0: int) -> int:  # the events a query holds (the filter's context too)
+        return max(self.unroll, self.context or 0) * self.window_events(n0)
 
 
 def query_ends(num_events: int, first_query_event: int, n0: int, longest: int, limit: int | None
@@ -153,6 +157,7 @@ def device_main(argv: list[str]) -> None:
     ap.add_argument("--sensor-filter", action="store_true")
     ap.add_argument("--local", type=Path, default=None, help="Run this server bundle's middle here.")
     ap.add_argument("--lines", action="store_true")
+    ap.add_argument("--context", type=int, default=None, help="windows the filter sees")
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args(argv)
     os.sched_setaffinity(0, {a.core})
@@ -185,7 +190,10 @@ def device_main(argv: list[str]) -> None:
             middle = LocalMiddle(load_bundle(a.local, kind="server"), 1)
         for i, end in enumerate([ends[0], *ends]):  # the first query twice: warm-up, not counted
             c0, t0 = time.process_time(), time.perf_counter()
-            vox = step(block_windows(events, end, cfg, a.window_events))
+            if a.context is None:
+                vox = step(block_windows(events, end, cfg, a.window_events))
+            else:  # the filter over the context, the network on the query's last windows
+                vox = step(block_windows(events, end, Config(a.context, 1.0), a.window_events))[-a.unroll:]
             t1 = time.perf_counter()
             wires, skips = rt.fronts(vox)
             t2 = time.perf_counter()
@@ -463,6 +471,8 @@ def latency(sc: Scene, base: Any, cfg: Config, ends: list[int], n0: int, work: P
             cmd += ["--local", str(srv)]
         if cfg.query == "lines":
             cmd.append("--lines")
+        if cfg.context is not None:
+            cmd += ["--context", str(cfg.context)]
         denv = {**os.environ, "OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
         subprocess.run(cmd, check=True, env=denv, cwd=REPO)
     finally:

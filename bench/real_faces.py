@@ -52,6 +52,10 @@ def candidates(face_mask: str | None) -> list[Variant]:
     rows.append(Variant("default (people mask: detector 0.4 + still-camera movers)", default_filter()))
     for fill in ("mean", "drop"):
         rows.append(Variant(f"people mask, {fill} fill", replace(default_filter(), fill=fill)))
+    for th, grow in ((0.3, 0.3), (0.3, 0.6)):  # a more eager detector: lower thresholds, 16 px faces
+        rows.append(Variant(f"people mask, mean fill, detector {th}, faces >= 16 px, boxes +{grow:.0%}",
+                            replace(default_filter(), fill="mean", detect_threshold=th, detect_min_face=16,
+                                    detect_grow=grow)))
     b = true_mask_bound()
     rows.append(replace(b, config=replace(b.config, prefilter=FACE_PREFILTER)))  # type: ignore[arg-type]
     rows.append(replace(b, label="mean fill on the true face masks (bound)",
@@ -85,7 +89,9 @@ def print_set(name: str, res: dict) -> None:
     if strangers:
         print(f"(strangers: {strangers['pairs']} pairs of different people, "
               f"{100 * strangers['same_share']:.0f}% 'the same', "
-              f"median distance {strangers['distance_median']:.2f})")
+              f"median distance {strangers['distance_median']:.2f}; the unfiltered face filled flat: "
+              f"{100 * res['identity']['faceless']['same_share']:.0f}% 'the same person', "
+              f"median {res['identity']['faceless']['distance_median']:.2f})")
     print("| mask | face sharpness filt/unfilt | SSIM face / bg | dlib faces (on a face) | room touched "
           "| SSIM image | same person as unfiltered (median d) |")
     print("| --- | --- | --- | --- | --- | --- | --- |")

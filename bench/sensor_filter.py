@@ -15,6 +15,7 @@ are printed: this machine's timings vary by +-30% from run to run.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 from collections.abc import Callable
@@ -137,7 +138,11 @@ def compare_published(v: np.ndarray, repeat: int) -> None:
           f"{detector_mask(v).mean():.1%} of pixels)")
     dflt = timings(lambda: sensor_filter(v, default_filter()), repeat)
     print(f"  default                   {dflt[0]:7.2f} / {dflt[1]:6.2f}   ({default_filter().mask} mask, "
-          f"pre-filter {default_filter().prefilter})")
+          f"pre-filter {default_filter().prefilter}, fill {default_filter().fill})")
+    for fill in ("filter", "mean"):  # the people mask with either fill, whatever the default is
+        cfg_fill = dataclasses.replace(default_filter(), fill=fill)
+        t = timings(lambda c=cfg_fill: sensor_filter(v, c), repeat)  # type: ignore[misc]
+        print(f"  people mask, fill {fill:7s} {t[0]:7.2f} / {t[1]:6.2f}")
 
 
 def make_block(events: np.ndarray, w: int, h: int, per_window: int) -> tuple[np.ndarray, int]:

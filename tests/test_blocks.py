@@ -163,3 +163,26 @@ def test_images_of_a_failed_run_never_replace_the_old_ones(tmp_path: Path) -> No
     (tmp_path / "theirs" / "keep.txt").write_text("x")
     with pytest.raises(EvtoolError, match="not an evtool"):
         write_images(blocks(None), tmp_path / "theirs")
+
+
+def test_a_filtered_query_filters_the_whole_block_and_reconstructs_its_last_windows(
+        scene: Path, tmp_path: Path) -> None:
+    """network_windows: the sensor filter sees the block's 4 windows, the network only the last
+    2 of them (torch on the same voxels is the reference); a block of those 2 windows alone is
+    filtered differently; more network windows than the block has is refused."""
+    spec = BlockSpec(unroll=4, sensor_filter=FilterConfig(median=5, reflect=7))
+    model, dev, srv, _ = _bundle(tmp_path, spec)
+    bundle, middle = load_bundle(dev), LocalMiddle(load_bundle(srv))
+    rec = Reconstructor(bundle, middle, network_windows=2)
+    ev = read_events(scene).events
+    blk = next(rec.step.blocks([ev]))
+    img = rec.image_of(blk).image
+    with torch.no_grad():
+        ref = model.reconstruct_block(torch.from_numpy(np.ascontiguousarray(blk.voxels[-2:]))).numpy()
+    np.testing.assert_allclose(img, ref, atol=1e-4)
+    alone = Reconstructor(bundle, middle, unroll=2)
+    wins = list(alone.step.windows([ev]))[2:4]  # the same two windows, filtered on their own
+    assert not np.allclose(alone.image_of(alone.block_of(0, wins)).image, img, atol=1e-3)
+    assert Reconstructor(bundle, middle, network_windows=4).network_windows is None  # the whole block
+    with pytest.raises(EvtoolError, match="must be 1..4"):
+        Reconstructor(bundle, middle, network_windows=5)

@@ -471,13 +471,15 @@ def test_int8_middle_is_quantized_calibrated_and_close_to_fp32(tmp_path: Path) -
 
 def test_the_device_bundle_records_the_query_block(tmp_path: Path) -> None:
     """A localization query runs 2 windows from fresh state (bench/query.py), not the
-    reconstruction block's 10, unless the sensor filter runs; a bundle exported before the
-    field existed keeps its block."""
-    from runtime.device.localize_client import QUERY_UNROLL, query_unroll
+    reconstruction block's 10; with the sensor filter the filter sees the block's 10 and the
+    network reconstructs the last 2; a bundle exported before the field existed keeps its block;
+    the user's --unroll is the block, whole."""
+    from runtime.device.localize_client import QUERY_UNROLL, query_windows
 
     dev, _ = _export(tmp_path, _model())
     man = load_bundle(dev).manifest
     assert man["unroll"] == 10 and man["query"] == {"unroll": QUERY_UNROLL} and QUERY_UNROLL == 2
-    assert query_unroll(man) == 2
-    assert query_unroll(man, filtered=True) == 10  # the filter's median needs the whole block
-    assert query_unroll({k: v for k, v in man.items() if k != "query"}) == 10
+    assert query_windows(man) == (2, None)
+    assert query_windows(man, filtered=True) == (10, 2)  # the filter's median needs the block
+    assert query_windows({k: v for k, v in man.items() if k != "query"}) == (10, None)
+    assert query_windows(man, filtered=True, unroll=4) == (4, None)

@@ -62,6 +62,8 @@ def test_identity_scores_tell_a_kept_face_from_a_removed_one(rec: idt.Recogniser
                     "reid_share_unfiltered": 1.0}
     assert gone["same_share"] == 0.0 and gone["reid_share"] == 0.0 and gone["reid_share_unfiltered"] == 1.0
     assert idt.identity_scores([[]], [[]]) == {"faces": 0}
+    floor = idt.faceless_floor(rec, [img], boxes, plain)
+    assert floor["faces"] == 1 and floor["same_share"] == 0.0  # a sharp face: its flat box is no one
 
 
 def test_a_bad_gallery_is_refused(tmp_path: Path) -> None:
@@ -89,6 +91,7 @@ def test_the_sensor_audit_reports_identity(tmp_path: Path) -> None:
                        localize=False, work=tmp_path / "w", unroll=2, max_blocks=6, gallery=idt.STRANGERS)
     ident = res["identity"]
     assert ident["strangers"]["pairs"] == 21 and ident["gallery"]["photos"] == 7
+    assert ident["faceless"]["faces"] > 0 and 0 <= ident["faceless"]["same_share"] <= 1
     plain, filt = (r["identity"] for r in res["rows"])
     assert plain["faces"] == filt["faces"] > 0
     assert plain["same_share"] == 1.0 and plain["distance_median"] == 0.0

@@ -1016,7 +1016,7 @@ def client_localize(
     through them, and descriptors), get poses. A query block has the bundle's query windows
     (2) unless the sensor filter runs, which needs the bundle's whole block (10)."""
     from runtime.bundle import load_bundle
-    from runtime.device.localize_client import localize_stream, query_unroll, write_poses
+    from runtime.device.localize_client import localize_stream, query_windows, write_poses
     from runtime.device.reconstructor import Reconstructor
 
     if transport is Transport.LOCAL:
@@ -1039,10 +1039,12 @@ def client_localize(
     assert client is not None
     with client:
         filtered = sensor_filter or bool(dev.manifest.get("sensor_filter"))
-        rec, _ = _fit_short_clip(
-            lambda u: Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None,
-                                    unroll=u or query_unroll(dev.manifest, filtered),
-                                    window_events=window_events), unroll, events, width, height)
+        def query_reconstructor(u: int | None) -> Reconstructor:
+            block, network = query_windows(dev.manifest, filtered, u)
+            return Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None, unroll=block,
+                                 network_windows=network, window_events=window_events)
+
+        rec, _ = _fit_short_clip(query_reconstructor, unroll, events, width, height)
         from runtime.progress import progress
 
         poses = []
@@ -1076,7 +1078,7 @@ def _localize_live(dev: Bundle, live: str, server: str, token: str | None, trans
     import threading
 
     from runtime.device.live import json_lines, live_localize
-    from runtime.device.localize_client import query_unroll
+    from runtime.device.localize_client import query_windows
     from runtime.device.reconstructor import Reconstructor, open_for_bundle
     from runtime.io.live import live_chunks, replay_chunks
     from runtime.outputs import check_output_file
@@ -1099,9 +1101,9 @@ def _localize_live(dev: Bundle, live: str, server: str, token: str | None, trans
     middle, client = _middle(transport, dev, server, token, None, 1)
     assert client is not None
     filtered = sensor_filter or bool(dev.manifest.get("sensor_filter"))
-    rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None,
-                        unroll=unroll or query_unroll(dev.manifest, filtered),
-                        window_events=window_events)
+    block, network = query_windows(dev.manifest, filtered, unroll)
+    rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None, unroll=block,
+                        network_windows=network, window_events=window_events)
     sink = sys.stdout if out is None or str(out) == "-" else open(out, "w")  # noqa: SIM115
     previous = signal.getsignal(signal.SIGINT)
     signal.signal(signal.SIGINT, lambda *_: stop.set())  # Ctrl-C: finish the tick, then stop
@@ -1250,7 +1252,9 @@ def audit_sensor_cmd(
         typer.echo(f"identity: dlib's recogniser calls two faces one person below distance "
                    f"{res['identity']['same_person_below']}; {strangers['pairs']} pairs of different "
                    f"people: {100 * strangers['same_share']:.0f}% 'the same' (median "
-                   f"{strangers['distance_median']:.2f}), the floor a filter cannot go under")
+                   f"{strangers['distance_median']:.2f}), the floor a filter cannot go under; the "
+                   f"unfiltered faces filled flat: {100 * res['identity']['faceless']['same_share']:.0f}% "
+                   f"still 'the same person' (below that, 'same person' cannot be read)")
 
 
 face_mask_app = typer.Typer(help="The sensor filter's learned face mask.", no_args_is_help=True)

@@ -23,21 +23,30 @@ from runtime.geometry import invert_pose, qvec_wxyz_to_rotmat, rotmat_to_quat
 from runtime.localize_protocol import LOCALIZER_MODEL, LocalizeStatus
 
 QUERY_UNROLL = 2
-"""Windows per localization query without the sensor filter (a block from fresh state, the
+"""Windows per localization query the network reconstructs (a block from fresh state, the
 paper's protocol). Two windows localize within 0.02 of ten (bench/query.py, held-out scenes:
 room 0.97 vs 0.95 of 65 queries, fast 0.98 vs 1.00 of 165) at a fifth of the compute on both
-sides. A filtered query keeps the bundle's block: the sensor filter's temporal median needs
-the block's length (faces at 0.73 of their unfiltered sharpness with 10 windows, 0.85 with 5,
-0.88 with 2; docs/notebook/localization-page-2026-12-24.md, "A query end to end"). A map's
-reference blocks keep their ten windows either way."""
+sides. With the sensor filter on, the filter still runs over the bundle's whole block (its
+temporal median needs the length: faces at 0.80 of their unfiltered sharpness when it sees only
+the query's 2 windows, 0.59 with 10) and the network reconstructs the block's last 2 windows
+(0.50; ``bench/filtered_query.py``). A map's reference blocks keep their ten windows."""
 
 
-def query_unroll(manifest: dict[str, Any], filtered: bool = False) -> int:
-    """Windows per query block of a device bundle: its ``query.unroll`` (exported since
-    2026-12-22) unless the query is ``filtered`` (the sensor filter on: then, and for older
-    bundles, its block's ``unroll``)."""
+def query_windows(manifest: dict[str, Any], filtered: bool = False, unroll: int | None = None
+                  ) -> tuple[int, int | None]:
+    """(windows per query block, windows of it the network reconstructs; None: all) for a
+    device bundle: the bundle's ``query.unroll`` without the filter; with it, the bundle's block
+    for the filter and its query windows for the network; ``unroll`` (the user's) overrides
+    both. Bundles exported before ``query.unroll`` existed query their whole block."""
+    if unroll is not None:
+        return unroll, None
+    block = int(manifest["unroll"])
     saved = (manifest.get("query") or {}).get("unroll")
-    return int(manifest["unroll"] if filtered or not saved else saved)
+    if not saved:
+        return block, None
+    if filtered:
+        return block, min(int(saved), block)
+    return int(saved), None
 
 
 def localize_stream(images: Iterable[BlockImage], client: KServeClient, model: str = LOCALIZER_MODEL,

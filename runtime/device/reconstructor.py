@@ -54,10 +54,13 @@ class Reconstructor:
     ``unroll`` and ``window_events`` override the bundle's windows per block and events per
     window (a short clip: the network is recurrent, so a block of 2 windows runs the same
     graphs; the server sees only more or fewer windows per block, block mode accepts any count
-    up to its limit). Neither needs a re-export."""
+    up to its limit). Neither needs a re-export. ``network_windows``: only the last this many
+    windows of each block go through the network (the block's others are context for the
+    sensor filter, whose temporal median needs the block's length)."""
 
     def __init__(self, bundle: Bundle, middle: Middle, *, sensor_filter_on: bool | None = None,
-                 threads: int = 1, unroll: int | None = None, window_events: int | None = None) -> None:
+                 threads: int = 1, unroll: int | None = None, window_events: int | None = None,
+                 network_windows: int | None = None) -> None:
         self.bundle = bundle
         self.runtime = DeviceRuntime(bundle, threads)
         self.middle = middle
@@ -68,6 +71,10 @@ class Reconstructor:
         if window_events is not None:
             spec = dataclasses.replace(spec, window=WindowSpec(num_events=window_events))
         self.step = BlockStep(spec, w, h, bundle.watermark())
+        if network_windows is not None and not 1 <= network_windows <= spec.unroll:
+            raise EvtoolError(f"the network's windows ({network_windows}) must be 1..{spec.unroll}, "
+                              f"the block's")
+        self.network_windows = None if network_windows == spec.unroll else network_windows
         camera = bundle.manifest.get("camera")  # exported with --calib: images made pinhole
         if camera is not None and not isinstance(camera, dict):
             raise EvtoolError(f"{bundle.root}: the manifest's camera is not a calibration; re-export")
@@ -80,7 +87,8 @@ class Reconstructor:
 
     def image_of(self, blk: Block) -> BlockImage:
         """One block's image (split inference, then the undistortion the bundle asks for)."""
-        img = self.runtime.reconstruct_block(blk.voxels, self.middle)
+        vox = blk.voxels if self.network_windows is None else blk.voxels[-self.network_windows:]
+        img = self.runtime.reconstruct_block(vox, self.middle)
         filtered = blk.filtered
         if self.undistort is not None:
             img = self.undistort(img)

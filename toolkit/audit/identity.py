@@ -16,7 +16,11 @@ Scores, per face and block (a face box: a connected part of the block's face mas
   :data:`SAME_PERSON` of the nearest gallery photograph, filtered and unfiltered;
 - the **stranger baseline** (:func:`stranger_baseline`): the share of pairs of photographs of
   *different* people that the recogniser calls the same (the shipped face crops of
-  ``toolkit/simulator/faces``: seven people), the floor no filter can go under.
+  ``toolkit/simulator/faces``: seven people), the floor no filter can go under;
+- the **faceless floor** (:func:`faceless_floor`): the same share for the unfiltered image with
+  each face box filled flat; on blurry reconstructions the surroundings alone can keep it under
+  the threshold, and then ``same_share`` overstates what a filter leaves (re-identification
+  against photographs is the measure that tells).
 """
 
 from __future__ import annotations
@@ -125,6 +129,25 @@ def describe_faces(rec: Recogniser, images: list[np.ndarray],
                    boxes: list[list[tuple[int, int, int, int]]]) -> list[list[np.ndarray]]:
     """The descriptor of every face box of every image (``boxes[i]`` in ``images[i]``)."""
     return [[rec.describe(img, b) for b in bs] for img, bs in zip(images, boxes, strict=True)]
+
+
+def faceless_floor(rec: Recogniser, images: list[np.ndarray], boxes: list[list[tuple[int, int, int, int]]],
+                   unfiltered: list[list[np.ndarray]]) -> dict[str, Any]:
+    """The recogniser's floor in context: each face box of each (unfiltered) image filled with
+    its own mean, so that no face is left, against the face itself. On low-resolution
+    reconstructions the box's surroundings (hair, outline, the room) can keep a faceless box
+    within :data:`SAME_PERSON` of the face: a filter's ``same_share`` cannot be read below
+    this share."""
+    dist = []
+    for img, bs, descs in zip(images, boxes, unfiltered, strict=True):
+        for (x0, y0, x1, y1), d in zip(bs, descs, strict=True):
+            blank = img.copy()
+            blank[y0:y1, x0:x1] = img[y0:y1, x0:x1].mean()
+            dist.append(distance(d, rec.describe(blank, (x0, y0, x1, y1))))
+    if not dist:
+        return {"faces": 0}
+    return {"faces": len(dist), "same_share": float(np.mean(np.asarray(dist) < SAME_PERSON)),
+            "distance_median": float(np.median(dist))}
 
 
 def identity_scores(unfiltered: list[list[np.ndarray]], filtered: list[list[np.ndarray]],

@@ -42,6 +42,7 @@ crops (unfiltered | each variant) as PNGs.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass
@@ -65,6 +66,7 @@ from toolkit.audit.identity import (
     Recogniser,
     describe_faces,
     face_boxes,
+    faceless_floor,
     identity_scores,
     load_photos,
     stranger_baseline,
@@ -95,6 +97,8 @@ def true_mask_bound(variant: str = "reference-code") -> Variant:
 
 # the default: the published filter, pre-filter 9, on the people mask (detector + still-camera movers)
 DEFAULT_ROW = f"default (people mask, pre-filter {FACE_PREFILTER})"
+# the default's mask with each region replaced by its own mean per bin (FilterConfig.fill)
+MEAN_FILL_ROW = "default (people mask), mean fill"
 # the default until 2026-12-21 (issue 41): the same filter on the learned face mask
 LEARNED_MASK_ROW = f"learned face mask, pre-filter {FACE_PREFILTER} (old default)"
 
@@ -110,6 +114,7 @@ def paper_variants(face_mask: str = "") -> list[Variant]:
         Variant("reference-code on the face mask", fc("reference-code", mask="faces",
                                                       mask_model=face_mask)),
         Variant(DEFAULT_ROW, default_filter()),
+        Variant(MEAN_FILL_ROW, dataclasses.replace(default_filter(), fill="mean")),
         Variant(LEARNED_MASK_ROW, fc("reference-code", mask="faces", prefilter=FACE_PREFILTER,
                                      mask_model=face_mask)),
         Variant(f"reference-code, pre-filter {FACE_PREFILTER}, on the detector's boxes",
@@ -414,6 +419,7 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
         boxes = [face_boxes(masks[i], MIN_FACE_PIXELS) for i in face_idx]
         plain_desc = describe_faces(recogniser, [plain[i] for i in face_idx], boxes)
         ident["strangers"] = stranger_baseline(recogniser)
+        ident["faceless"] = faceless_floor(recogniser, [plain[i] for i in face_idx], boxes, plain_desc)
         shots = ([recogniser.describe_photo(p) for p in load_photos(gallery)]
                  if gallery is not None else None)
         ident["gallery"] = None if gallery is None else {"folder": str(gallery), "photos": len(shots or [])}
