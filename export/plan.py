@@ -128,15 +128,15 @@ CONFIGURATIONS = (
 
 
 def configurations(model: E2VIDRecurrent, width: int, height: int, query_windows: int,
-                   filtered_windows: int = DEFAULT_UNROLL) -> list[dict[str, Any]]:
+                   filter_windows: int = DEFAULT_UNROLL) -> list[dict[str, Any]]:
     """Per :data:`CONFIGURATIONS` entry, the device's network compute for one localization query
-    (``query_windows`` windows from fresh state; ``filtered_windows`` when the sensor filter is
-    on: its temporal median needs the block) and the bytes on the wire for the network (fp16),
-    counted from the same graphs as :func:`plan`."""
+    (``query_windows`` windows from fresh state; with the sensor filter on, the filter sees
+    ``filter_windows`` and the network still reconstructs the last ``query_windows``) and the
+    bytes on the wire for the network (fp16), counted from the same graphs as :func:`plan`."""
     costs = layer_costs(model, width, height)
     out = []
     for c in CONFIGURATIONS:
-        windows = filtered_windows if c.sensor_filter else query_windows
+        windows = query_windows
         k, j = c.split if c.split is not None else (0, 0)
         row = next(r for r in plan(model, width, height, windows, max_k=k, max_j=j, costs=costs)
                    if (r["k"], r["j"]) == (k, j))
@@ -146,7 +146,8 @@ def configurations(model: E2VIDRecurrent, width: int, height: int, query_windows
         else:
             device = row["device_macs_block"]
             up, down = windows * row["up_bytes_fp16"], windows * row["down_bytes_fp16"]
-        out.append({"configuration": c.name, "how": c.how, "windows": windows, "query": c.query,
+        out.append({"configuration": c.name, "how": c.how, "windows": windows,
+                    "filter_windows": filter_windows if c.sensor_filter else None, "query": c.query,
                     "sensor_filter": c.sensor_filter, "device_macs_query": int(device),
                     "device_share": float(device / full), "up_bytes_query": int(up),
                     "down_bytes_query": int(down), "server_receives": c.server_receives,

@@ -28,7 +28,7 @@ def test_plan_json_counts_from_graphs() -> None:
     assert paper["up_bytes_fp16"] == 2 * 16 * 24 * 32  # enc0.conv output, fp16
     assert (0, 0) in rows and (2, 0) not in rows  # invalid splits are not candidates
     # the configurations: a query's network compute on the device, from the same graphs at the
-    # query's 2 windows (10 with the sensor filter)
+    # query's 2 windows
     confs = {c["configuration"]: c for c in answer["configurations"]}
     two = CliRunner().invoke(app, ["plan", "--preset", "tiny", "--size", "64x48", "--unroll", "2", "--json"])
     at2 = {(x["k"], x["j"]): x for x in json.loads(two.stdout)["splits"]}
@@ -37,8 +37,9 @@ def test_plan_json_counts_from_graphs() -> None:
     assert confs["private split (the paper)"]["up_bytes_query"] == 2 * paper["up_bytes_fp16"]
     assert confs["all on the device, lines"]["device_macs_query"] == 2 * full
     assert confs["all on the device, lines"]["up_bytes_query"] == 0
-    assert confs["sensor filter"]["windows"] == 10
-    assert confs["sensor filter"]["device_macs_query"] == paper["device_macs_block"]  # 10 windows
+    # the filter sees the block's 10 windows, the network reconstructs the last 2
+    assert confs["sensor filter"]["windows"] == 2 and confs["sensor filter"]["filter_windows"] == 10
+    assert confs["sensor filter"]["device_macs_query"] == at2[(2, 2)]["device_macs_block"]
 
 
 def test_plan_fits_80_columns() -> None:

@@ -242,7 +242,7 @@ def test_cli_filter(tmp_path: Path) -> None:
     want = dataclasses.replace(default_filter(), reflect=7)
     np.testing.assert_array_equal(voxels[2], sensor_filter(raw[2], want))
     # the .npz says which filter ran: the mask and pre-filter too, and the whole config
-    assert recorded[:3] == ("reference-code", "people", 9)
+    assert recorded[:3] == ("reference-code", "people", 9) and str(np.load(out)["fill"]) == "mean"
     assert FilterConfig(**recorded[3]) == want
     helped = CliRunner().invoke(app, ["filter", "--help"], terminal_width=200).output
     assert "people" in helped and "default 9" in helped

@@ -218,9 +218,9 @@ def filter_cmd(
     mask_model: Annotated[Path | None, typer.Option(
         "--mask-model", help="Face mask ONNX (default: models/face-mask.onnx).")] = None,
     fill: Annotated[str | None, typer.Option(
-        help="What goes inside the mask: filter (the variant's median and reflection, the "
-             "default), mean (each region's own mean per bin: no structure, no identity) or "
-             "drop (no events there).")] = None,
+        help="What goes inside the mask: mean (each region's own mean per bin: no structure "
+             "left to recognise; the default filter's), filter (the variant's median and "
+             "reflection; the default with --variant) or drop (no events there).")] = None,
     bins: Annotated[int | None, typer.Option(min=1, max=256, help="Temporal bins B per window.")] = None,
     unroll: Annotated[int | None, typer.Option(min=1, max=4096, help="Windows per block.")] = None,
     window_events: Annotated[int | None, typer.Option(
@@ -233,9 +233,10 @@ def filter_cmd(
 ) -> None:
     """Sensor-level privacy filter: write filtered block voxels (and the raw ones).
 
-    With no option it applies evtool's default filter (the published filter with a 9x9
-    pre-filter on the people mask); --variant picks a paper variant on its own event mask. The
-    .npz records the filter it ran (variant, mask, sizes, the whole config as JSON)."""
+    With no option it applies evtool's default filter (the people mask: a face detector's boxes
+    and, under a still camera, whatever moves; each region filled with its own mean); --variant
+    picks a paper variant on its own event mask. The .npz records the filter it ran (variant,
+    mask, fill, sizes, the whole config as JSON)."""
     from runtime.device.pipeline import write_filtered_blocks
     from runtime.device.sensor_filter import FilterConfig, default_filter
     from runtime.device.windows import WindowSpec
@@ -313,8 +314,8 @@ def plan(
     from rich.table import Table
 
     console = Console()
-    ct = Table(title=f"configurations at {w}x{h}: one localization query ({QUERY_UNROLL} windows; "
-                     f"{unroll} with the sensor filter)",
+    ct = Table(title=f"configurations at {w}x{h}: one localization query ({QUERY_UNROLL} windows "
+                     f"reconstructed; the sensor filter sees {unroll})",
                caption="network compute on the device per query; MB of network tensors per query "
                        "(fp16); latency and accuracy: README.md, bench/query.py")
     ct.add_column("configuration", overflow="fold", max_width=20)

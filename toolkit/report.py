@@ -270,7 +270,8 @@ def summary_tables(report: dict[str, Any]) -> list[tuple[str, str]]:
             [[sf.get("filter"), sf.get("face_sharpness_ratio"),
               f"{_cell(sf.get('ssim_faces'))} / {_cell(sf.get('ssim_background'))}",
               sf.get("ms_per_block"), _blur_verdict(sf.get("face_sharpness_ratio"))]],
-            "Blur is not anonymity: a face recogniser may still know the person (not measured here).")))
+            "Blur is not anonymity: `evtool audit sensor` asks a face recogniser who the filtered "
+            "faces still are (docs/privacy.md: a third of them, on real photographs).")))
     sp = report.get("shipped_protection") or {}
     if "legitimate" in sp:
         out.append(("shipped", network_table(sp)))
@@ -311,9 +312,10 @@ INTRO = ("<p>Privacy-preserving visual localization with event cameras, end to e
          "below is in <code>report.json</code>, with every field of every step. What the protections "
          "do, as measured: the private network stops a server that swaps weights, <b>not one that "
          "trains its own decoder around the middle it holds</b> (reverse engineering); the sensor "
-         "filter blurs real faces (real photographs in the simulator's room, a real recording of a "
-         "person) to about half their sharpness, <b>though a face detector still finds 2 in 7 of "
-         "the photographed ones</b>; a localization query's SIFT keypoints and descriptors can be "
+         "filter fills the faces its detector finds with a flat patch (real photographs in the "
+         "simulator's room: a third of their sharpness; a real recording of a person), <b>but a "
+         "face recogniser still knows a third of the filtered faces, those the detector "
+         "missed</b>; a localization query's SIFT keypoints and descriptors can be "
          "inverted to an image of the view (correlation 0.58 on held-out rooms), a line query's "
          "cannot (0.12, the constant image 0.10), <b>but the pose the server solves lets it draw "
          "the static room from its own map either way</b> (0.52). docs/privacy.md has the "

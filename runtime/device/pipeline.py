@@ -148,7 +148,7 @@ def write_filtered_blocks(
             np.savez(f, voxels=np.stack(filtered), raw=np.stack(raw),
                      t_start_us=np.asarray(t0, np.int64), t_end_us=np.asarray(t1, np.int64),
                      variant=config.variant, median=config.median_window, reflect=config.reflect,
-                     mask=config.mask, prefilter=config.prefilter,
+                     mask=config.mask, prefilter=config.prefilter, fill=config.fill,
                      config=json.dumps(dataclasses.asdict(config), sort_keys=True))
     except OSError as e:
         raise EvtoolError(f"{out}: cannot write ({e.strerror or e})") from None

@@ -166,15 +166,17 @@ FACE_PREFILTER = 9
 
 def default_filter() -> FilterConfig:
     """The filter evtool applies where none is configured (``--mode sensor|joint``, a device's
-    ``--sensor-filter`` on a bundle exported without one, the demo): the published filter with a
-    9x9 mean pre-filter (:data:`FACE_PREFILTER`; the published 5x5 left faces too sharp) on the
-    ``people`` mask: the boxes of a face detector trained on real faces (MTCNN, every stage at
-    0.4, on the block's integrated events; boxes grown 30%) and, under a still camera
+    ``--sensor-filter`` on a bundle exported without one, the demo): on the ``people`` mask,
+    each region replaced by its own mean per bin (``fill="mean"``: no structure is left to
+    recognise). The mask: the boxes of a face detector trained on real faces (MTCNN, every stage
+    at 0.4, on the block's integrated events; boxes grown 30%) and, under a still camera
     (:func:`event_spread` < 0.5), whatever moves (the published density mask, dilated 9 px).
-    Chosen on real faces (issue 41, docs/privacy.md, ``bench/real_faces.py``): the real
-    recording of a person and real face photographs moved through simulated rooms; until
-    2026-12-21 it was the learned face mask, which marks the wall on the real recording."""
-    return FilterConfig(variant="reference-code", mask="people", prefilter=FACE_PREFILTER)
+    Chosen on real faces by a face recogniser (docs/privacy.md, ``bench/real_faces.py``): on
+    the true face masks the mean fill leaves 4-8% of faces the unfiltered person against 12-15%
+    for the published filter, and on the people mask it blurs faces to 0.35 of their sharpness
+    against 0.60, at the same room and localization cost. With ``fill="filter"`` it is the
+    published filter with a 9x9 pre-filter (:data:`FACE_PREFILTER`) on the same mask."""
+    return FilterConfig(variant="reference-code", mask="people", prefilter=FACE_PREFILTER, fill="mean")
 
 
 # ---- temporal median: selection networks, pixel-parallel -----------------------------------

@@ -96,9 +96,9 @@ def true_mask_bound(variant: str = "reference-code") -> Variant:
 
 
 # the default: the published filter, pre-filter 9, on the people mask (detector + still-camera movers)
-DEFAULT_ROW = f"default (people mask, pre-filter {FACE_PREFILTER})"
-# the default's mask with each region replaced by its own mean per bin (FilterConfig.fill)
-MEAN_FILL_ROW = "default (people mask), mean fill"
+DEFAULT_ROW = "default (people mask, mean fill)"
+# the default until 2026-12-24: the published filter (pre-filter 9) on the same mask
+PUBLISHED_ON_PEOPLE_ROW = f"people mask, published filter, pre-filter {FACE_PREFILTER} (old default)"
 # the default until 2026-12-21 (issue 41): the same filter on the learned face mask
 LEARNED_MASK_ROW = f"learned face mask, pre-filter {FACE_PREFILTER} (old default)"
 
@@ -114,7 +114,7 @@ def paper_variants(face_mask: str = "") -> list[Variant]:
         Variant("reference-code on the face mask", fc("reference-code", mask="faces",
                                                       mask_model=face_mask)),
         Variant(DEFAULT_ROW, default_filter()),
-        Variant(MEAN_FILL_ROW, dataclasses.replace(default_filter(), fill="mean")),
+        Variant(PUBLISHED_ON_PEOPLE_ROW, dataclasses.replace(default_filter(), fill="filter")),
         Variant(LEARNED_MASK_ROW, fc("reference-code", mask="faces", prefilter=FACE_PREFILTER,
                                      mask_model=face_mask)),
         Variant(f"reference-code, pre-filter {FACE_PREFILTER}, on the detector's boxes",
@@ -134,10 +134,11 @@ def paper_variants(face_mask: str = "") -> list[Variant]:
 
 def default_variants(face_mask: str = "") -> list[Variant]:
     """The reference row, the paper's formula and the published code's filter, each on its own
-    mask and on the learned face mask, evtool's default filter and its default until 2026-12-21."""
+    mask and on the learned face mask, evtool's default filter and its two former defaults."""
     return [v for v in paper_variants(face_mask)
             if (v.label.startswith(("no filter", "paper", "reference", "default"))
-                and "detector's boxes" not in v.label) or v.label == LEARNED_MASK_ROW]
+                and "detector's boxes" not in v.label) or v.label in (LEARNED_MASK_ROW,
+                                                                        PUBLISHED_ON_PEOPLE_ROW)]
 
 
 def face_measures(unfiltered: np.ndarray, filtered: np.ndarray, mask: np.ndarray) -> dict[str, float]:
