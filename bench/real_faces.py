@@ -52,10 +52,11 @@ def candidates(face_mask: str | None) -> list[Variant]:
     rows.append(Variant("default (people mask: detector 0.4 + still-camera movers)", default_filter()))
     for fill in ("mean", "drop"):
         rows.append(Variant(f"people mask, {fill} fill", replace(default_filter(), fill=fill)))
-    for th, grow in ((0.3, 0.3), (0.3, 0.6)):  # a more eager detector: lower thresholds, 16 px faces
-        rows.append(Variant(f"people mask, mean fill, detector {th}, faces >= 16 px, boxes +{grow:.0%}",
-                            replace(default_filter(), fill="mean", detect_threshold=th, detect_min_face=16,
-                                    detect_grow=grow)))
+    # a more eager detector: lower thresholds, smaller faces, larger boxes
+    for th, least, grow in ((0.4, 16, 0.3), (0.35, 20, 0.3), (0.3, 16, 0.3), (0.3, 16, 0.6)):
+        rows.append(Variant(f"people mask, mean fill, detector {th}, faces >= {least} px, boxes +{grow:.0%}",
+                            replace(default_filter(), fill="mean", detect_threshold=th,
+                                    detect_min_face=least, detect_grow=grow)))
     b = true_mask_bound()
     rows.append(replace(b, config=replace(b.config, prefilter=FACE_PREFILTER)))  # type: ignore[arg-type]
     rows.append(replace(b, label="mean fill on the true face masks (bound)",
