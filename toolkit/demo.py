@@ -196,7 +196,8 @@ def _filter_people(scene: Path, base: Any, out: Path) -> dict[str, Any]:
         step.from_volume(vol)
         times.append(time.perf_counter() - t0)
     warm = times[1:] or times  # the first call also loads the compiled kernels
-    return {"filter": f"{filt.variant}, mask {filt.mask}, fill {filt.fill}", "face_blocks": row["face_blocks"],
+    return {"filter": f"{filt.variant}, mask {filt.mask}, fill {filt.fill}",
+            "face_blocks": row["face_blocks"],
             "face_sharpness_ratio": round(row["sharpness_ratio"], 3),
             "ssim_faces": round(row["ssim_face"], 3), "ssim_background": round(row["ssim_bg"], 3),
             "ms_per_block": round(1e3 * float(np.median(warm)), 2),

@@ -271,7 +271,7 @@ def summary_tables(report: dict[str, Any]) -> list[tuple[str, str]]:
               f"{_cell(sf.get('ssim_faces'))} / {_cell(sf.get('ssim_background'))}",
               sf.get("ms_per_block"), _blur_verdict(sf.get("face_sharpness_ratio"))]],
             "Blur is not anonymity: `evtool audit sensor` asks a face recogniser who the filtered "
-            "faces still are (docs/privacy.md: a third of them, on real photographs).")))
+            "faces still are (docs/privacy.md: a quarter of them, on real photographs).")))
     sp = report.get("shipped_protection") or {}
     if "legitimate" in sp:
         out.append(("shipped", network_table(sp)))
@@ -313,8 +313,8 @@ INTRO = ("<p>Privacy-preserving visual localization with event cameras, end to e
          "do, as measured: the private network stops a server that swaps weights, <b>not one that "
          "trains its own decoder around the middle it holds</b> (reverse engineering); the sensor "
          "filter fills the faces its detector finds with a flat patch (real photographs in the "
-         "simulator's room: a third of their sharpness; a real recording of a person), <b>but a "
-         "face recogniser still knows a third of the filtered faces, those the detector "
+         "simulator's room: a quarter of their sharpness; a real recording of a person), <b>but a "
+         "face recogniser still knows a quarter of the filtered faces, those the detector "
          "missed</b>; a localization query's SIFT keypoints and descriptors can be "
          "inverted to an image of the view (correlation 0.58 on held-out rooms), a line query's "
          "cannot (0.12, the constant image 0.10), <b>but the pose the server solves lets it draw "

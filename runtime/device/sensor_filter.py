@@ -49,6 +49,11 @@ by those boxes and, under a still camera (:func:`event_spread`), the density mas
 ``mover_dilate`` (:func:`still_camera_movers`). Under a moving camera event-density masks
 select the room about as often as faces (docs/privacy.md): the filter then blurs both.
 
+**What goes inside the mask** (``fill``): ``filter`` (the variant's median, reflection and
+blend), ``mean`` (each connected region's own mean per bin: :func:`fill_regions`, what
+:func:`default_filter` uses: a face recogniser no longer knows a face the mask covers) or
+``drop`` (zeros: no events there).
+
 Non-finite input (NaN, inf) is refused with an EvtoolError; sensors up to 65534 x 32767.
 
 Speed (``bench/sensor_filter.py``, docs/notebook/sensor-filter.md): the paper's sparse acceleration
@@ -164,19 +169,28 @@ class FilterConfig:
 FACE_PREFILTER = 9
 
 
+# the default filter's smallest face for the detector (FilterConfig's own is 20): on real face
+# photographs under a panning camera 16 px leaves 21% / 27% of the filtered faces the unfiltered
+# person against 33% / 31% at 20 px, and touches less of a room without people (4.7% vs 7.0%);
+# it costs ~9 ms more per block (bench/real_faces.py, docs/notebook/privacy-sensor.md)
+DEFAULT_MIN_FACE = 16
+
+
 def default_filter() -> FilterConfig:
     """The filter evtool applies where none is configured (``--mode sensor|joint``, a device's
     ``--sensor-filter`` on a bundle exported without one, the demo): on the ``people`` mask,
     each region replaced by its own mean per bin (``fill="mean"``: no structure is left to
     recognise). The mask: the boxes of a face detector trained on real faces (MTCNN, every stage
-    at 0.4, on the block's integrated events; boxes grown 30%) and, under a still camera
+    at 0.4, faces from 16 px, on the block's integrated events; boxes grown 30%) and, under a still camera
     (:func:`event_spread` < 0.5), whatever moves (the published density mask, dilated 9 px).
     Chosen on real faces by a face recogniser (docs/privacy.md, ``bench/real_faces.py``): on
     the true face masks the mean fill leaves 4-8% of faces the unfiltered person against 12-15%
-    for the published filter, and on the people mask it blurs faces to 0.35 of their sharpness
-    against 0.60, at the same room and localization cost. With ``fill="filter"`` it is the
-    published filter with a 9x9 pre-filter (:data:`FACE_PREFILTER`) on the same mask."""
-    return FilterConfig(variant="reference-code", mask="people", prefilter=FACE_PREFILTER, fill="mean")
+    for the published filter; on the people mask (faces from 16 px) 21-27% against 42% / 31%,
+    the faces at 0.19-0.30 of their sharpness against 0.60, a room without people at SSIM
+    0.968. With ``fill="filter"`` it is the published filter with a 9x9 pre-filter
+    (:data:`FACE_PREFILTER`) on the same mask."""
+    return FilterConfig(variant="reference-code", mask="people", prefilter=FACE_PREFILTER, fill="mean",
+                        detect_min_face=DEFAULT_MIN_FACE)
 
 
 # ---- temporal median: selection networks, pixel-parallel -----------------------------------
