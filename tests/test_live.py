@@ -66,7 +66,7 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, objec
     port = _free_port()
     proc = _start(srv, port)
     try:
-        yield {"tmp": tmp, "dev": dev, "url": f"http://127.0.0.1:{port}", "token": TOKEN}
+        yield {"tmp": tmp, "dev": dev, "srv": srv, "url": f"http://127.0.0.1:{port}", "token": TOKEN}
     finally:
         proc.terminate()
         proc.wait(10)
@@ -191,3 +191,24 @@ def test_ctrl_c_stops_the_live_loop_cleanly_with_its_summary(served: dict) -> No
     assert "live:" in err and "ticks" in err
     rows = [json.loads(line) for line in out.read_text().splitlines()]  # whole lines only
     assert len(rows) >= 3
+
+
+def test_everything_on_the_device_sends_the_server_only_the_queries(served: dict) -> None:  # type: ignore[type-arg]
+    """--transport local: the middle runs on the device from the server bundle, the server only
+    localizes; the poses are those of the split run (the same images up to the fp16 wire)."""
+    tmp = served["tmp"]
+    common = ["client", "localize", "--bundle", str(served["dev"]), "--server", served["url"],
+              "--events", str(tmp / "query.raw"), "--query", "points"]
+    split = _evtool(*common, "--out", str(tmp / "poses-split"), token=served["token"])
+    local = _evtool(*common, "--transport", "local", "--server-bundle", str(served["srv"]),
+                    "--out", str(tmp / "poses-local"), token=served["token"])
+    assert split.returncode in (0, 2) and local.returncode in (0, 2), (split.stderr, local.stderr)
+    a = json.loads((tmp / "poses-split" / "poses.json").read_text())
+    b = json.loads((tmp / "poses-local" / "poses.json").read_text())
+    assert [x["t_us"] for x in a] == [x["t_us"] for x in b] and len(a) >= 3
+    both = [(x, y) for x, y in zip(a, b, strict=True) if x["status"] == y["status"] == "ok"]
+    assert len(both) >= 0.6 * sum(x["status"] == "ok" for x in a) and both
+    for x, y in both:
+        np.testing.assert_allclose(x["tvec_cam_from_world"], y["tvec_cam_from_world"], atol=0.05)
+    missing = _evtool(*common, "--transport", "local", "--out", str(tmp / "p3"), token=served["token"])
+    assert missing.returncode == 2 and "--server-bundle" in missing.stderr

@@ -625,6 +625,26 @@ def _middle(transport: Transport, dev: Bundle, server: str | None, token: str | 
     return middle, client
 
 
+def _localize_middle(transport: Transport, dev: Bundle, server: str, token: str | None,
+                     server_bundle: Path | None) -> tuple[Middle, KServeClient]:
+    """``client localize``'s middle and the client of the server's localizer: the middle on
+    the server (block, stream) or, with ``--transport local``, on the device from
+    ``server_bundle`` (the server then receives only the queries); either way the server's
+    export is checked before any block is sent."""
+    if transport is not Transport.LOCAL:
+        middle, client = _middle(transport, dev, server, token, None, 1)
+        assert client is not None
+        return middle, client
+    import os
+
+    from runtime.device.client import KServeClient, check_server
+
+    middle, _ = _middle(transport, dev, None, None, server_bundle, 1)
+    client = KServeClient(server, token or os.environ.get("EVTOOL_TOKEN"))
+    check_server(client, dev)
+    return middle, client
+
+
 def _fit_short_clip(make: Callable[[int | None], Reconstructor], unroll: int | None, events: Path,
                     width: int | None, height: int | None) -> tuple[Reconstructor, int]:
     """A reconstructor for ``events`` (``make(unroll)``) and the blocks it will make. A clip
@@ -1004,8 +1024,12 @@ def client_localize(
                          "its own speed, as a camera would deliver it.")] = False,
     token: Annotated[str | None, typer.Option(help="Bearer token (or EVTOOL_TOKEN).")] = None,
     transport: Annotated[Transport, typer.Option(
-        help="How to reach the middle (block or stream; the localizer is always remote).")
-                         ] = Transport.BLOCK,
+        help="How to reach the middle: block or stream (on the server), or local (everything "
+             "on the device, with --server-bundle: the server receives only the localization "
+             "queries); the localizer is always the server's.")] = Transport.BLOCK,
+    server_bundle: Annotated[Path | None, typer.Option(
+        "--server-bundle", help="--transport local: the server bundle whose middle runs here.")
+                             ] = None,
     sensor_filter: Annotated[bool, typer.Option("--sensor-filter")] = False,
     query: QueryOpt = QueryKind.POINTS,
     unroll: UnrollOpt = None,
@@ -1014,15 +1038,11 @@ def client_localize(
     height: HeightOpt = None,
 ) -> None:
     """Reconstruct each block on the device, send only its SIFT features (keypoints, or lines
-    through them, and descriptors), get poses. A query block has the bundle's query windows
-    (2) unless the sensor filter runs, which needs the bundle's whole block (10)."""
+    through them, and descriptors), get poses. A query reconstructs the bundle's query windows
+    (2); with the sensor filter the filter sees the bundle's whole block (10) first."""
     from runtime.bundle import load_bundle
-    from runtime.device.localize_client import localize_stream, query_windows, write_poses
+    from runtime.device.localize_client import POSES_KIND, localize_stream, query_windows, write_poses
     from runtime.device.reconstructor import Reconstructor
-
-    if transport is Transport.LOCAL:
-        raise EvtoolError("client localize needs the server's localizer: --transport block or stream")
-    from runtime.device.localize_client import POSES_KIND
     from runtime.outputs import check_replaceable
 
     dev = load_bundle(bundle, kind="device")
@@ -1032,12 +1052,12 @@ def client_localize(
             raise EvtoolError("give --events (a finished file) or --live (a stream), not both")
         return _localize_live(dev, live, server, token, transport, out, sensor_filter, query,
                               unroll, window_events, width, height, rate=rate, fmt=stream_format,
-                              duration=duration, idle_exit=idle_exit, replay=replay)
+                              duration=duration, idle_exit=idle_exit, replay=replay,
+                              server_bundle=server_bundle)
     if events is None or out is None:
         raise EvtoolError("client localize needs --events and --out (or --live SOURCE)")
     check_replaceable(out, POSES_KIND, what="poses folder", inputs=[events, bundle])
-    middle, client = _middle(transport, dev, server, token, None, 1)
-    assert client is not None
+    middle, client = _localize_middle(transport, dev, server, token, server_bundle)
     with client:
         filtered = sensor_filter or bool(dev.manifest.get("sensor_filter"))
         def query_reconstructor(u: int | None) -> Reconstructor:
@@ -1072,6 +1092,7 @@ def _localize_live(dev: Bundle, live: str, server: str, token: str | None, trans
                    out: Path | None, sensor_filter: bool, query: QueryKind, unroll: int | None,
                    window_events: int | None, width: int | None, height: int | None, *,
                    rate: float, fmt: str | None, duration: float | None, idle_exit: float | None,
+                   server_bundle: Path | None = None,
                    replay: bool) -> None:
     """``client localize --live``: the newest block of a stream, ``rate`` times a second."""
     import signal
@@ -1084,8 +1105,6 @@ def _localize_live(dev: Bundle, live: str, server: str, token: str | None, trans
     from runtime.io.live import live_chunks, replay_chunks
     from runtime.outputs import check_output_file
 
-    if transport is Transport.LOCAL:
-        raise EvtoolError("client localize needs the server's localizer: --transport block or stream")
     if out is not None and str(out) != "-":
         check_output_file(out, what="poses (JSON lines)")
     stop = threading.Event()
@@ -1099,8 +1118,7 @@ def _localize_live(dev: Bundle, live: str, server: str, token: str | None, trans
     if size != dev.sensor_size:
         raise EvtoolError(f"{live}: sensor {size[0]}x{size[1]}, the bundle was exported for "
                           f"{dev.sensor_size[0]}x{dev.sensor_size[1]}")
-    middle, client = _middle(transport, dev, server, token, None, 1)
-    assert client is not None
+    middle, client = _localize_middle(transport, dev, server, token, server_bundle)
     filtered = sensor_filter or bool(dev.manifest.get("sensor_filter"))
     block, network = query_windows(dev.manifest, filtered, unroll)
     rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None, unroll=block,
