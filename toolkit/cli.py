@@ -1056,7 +1056,8 @@ def client_localize(
                               server_bundle=server_bundle)
     if events is None or out is None:
         raise EvtoolError("client localize needs --events and --out (or --live SOURCE)")
-    check_replaceable(out, POSES_KIND, what="poses folder", inputs=[events, bundle])
+    inputs = [events, bundle, *([server_bundle] if server_bundle is not None else [])]
+    check_replaceable(out, POSES_KIND, what="poses folder", inputs=inputs)
     middle, client = _localize_middle(transport, dev, server, token, server_bundle)
     with client:
         filtered = sensor_filter or bool(dev.manifest.get("sensor_filter"))
@@ -1077,7 +1078,7 @@ def client_localize(
                 bar.update(info=f"{sum(p['status'] == 'ok' for p in poses)} localized")
     if not poses:
         raise EvtoolError(rec.too_short(events, width, height))
-    write_poses(poses, out, inputs=[events, bundle])
+    write_poses(poses, out, inputs=inputs)
     ok = sum(p["status"] == "ok" for p in poses)
     if ok == 0:  # nothing to use: not a success (the statuses say why)
         from collections import Counter
