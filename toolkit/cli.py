@@ -631,17 +631,12 @@ def _localize_middle(transport: Transport, dev: Bundle, server: str, token: str 
     the server (block, stream) or, with ``--transport local``, on the device from
     ``server_bundle`` (the server then receives only the queries); either way the server's
     export is checked before any block is sent."""
-    if transport is not Transport.LOCAL:
-        middle, client = _middle(transport, dev, server, token, None, 1)
-        assert client is not None
-        return middle, client
-    import os
-
-    from runtime.device.client import KServeClient, check_server
-
-    middle, _ = _middle(transport, dev, None, None, server_bundle, 1)
-    client = KServeClient(server, token or os.environ.get("EVTOOL_TOKEN"))
-    check_server(client, dev)
+    local = transport is Transport.LOCAL
+    # the server's client (its export checked): the middle's too, unless the middle runs here
+    middle, client = _middle(Transport.BLOCK if local else transport, dev, server, token, None, 1)
+    assert client is not None
+    if local:
+        middle, _ = _middle(transport, dev, None, None, server_bundle, 1)
     return middle, client
 
 
