@@ -57,6 +57,11 @@ def candidates(face_mask: str | None) -> list[Variant]:
         rows.append(Variant(f"people mask, mean fill, detector {th}, faces >= {least} px, boxes +{grow:.0%}",
                             replace(default_filter(), fill="mean", detect_threshold=th,
                                     detect_min_face=least, detect_grow=grow)))
+    # the detector's memory: confident boxes (>= gate) also mask the next blocks of the stream
+    for blocks, gate in ((1, 0.6), (2, 0.7), (1, 0.8), (1, 0.9)):
+        rows.append(Variant(f"people mask, mean fill, memory {blocks} blocks (boxes >= {gate})",
+                            replace(default_filter(), fill="mean", detect_memory=blocks,
+                                    detect_memory_threshold=gate)))
     b = true_mask_bound()
     rows.append(replace(b, config=replace(b.config, prefilter=FACE_PREFILTER)))  # type: ignore[arg-type]
     rows.append(replace(b, label="mean fill on the true face masks (bound)",

@@ -148,3 +148,63 @@ def test_people_mask_adds_the_movers_only_under_a_still_camera() -> None:
     res = filter_block(still, cfg, 5)
     assert res.mask[40, 55] and np.array_equal(res.voxels[:, ~res.mask], still[:, ~res.mask])
     assert not filter_block(moving, cfg, 5).mask.any()  # no face in noise, camera moving
+
+
+def test_detection_memory_keeps_confident_boxes_for_the_next_blocks_of_a_stream() -> None:
+    from runtime.device.face_detect import DetectionMemory
+
+    shape = (40, 60)
+    strong = np.array([[10, 5, 19, 14, 0.9]], np.float32)
+    weak = np.array([[40, 20, 49, 29, 0.5]], np.float32)
+    none = np.zeros((0, 5), np.float32)
+    mem = DetectionMemory(blocks=2, threshold=0.7)
+    first = mem.mask(np.concatenate([strong, weak]), (0, 100), shape, grow=0.0)
+    assert first.sum() == 200  # both boxes mask their own block
+    # the next two blocks: only the confident box is remembered
+    for span in ((101, 200), (201, 300)):
+        m = mem.mask(none, span, shape, grow=0.0)
+        assert np.array_equal(m, boxes_mask(strong, shape, grow=0.0))
+    # three blocks on, it has gone (two remembered blocks, both empty)
+    assert not mem.mask(none, (301, 400), shape, grow=0.0).any()
+    # a block far later in time (a gap in the stream) recalls nothing
+    mem.mask(strong, (401, 500), shape, grow=0.0)
+    assert not mem.mask(none, (10_000, 10_100), shape, grow=0.0).any()
+    # nor does a block before the remembered one (another stream from t = 0), nor after reset
+    mem.mask(strong, (20_000, 20_100), shape, grow=0.0)
+    assert not mem.mask(none, (0, 100), shape, grow=0.0).any()
+    mem.mask(strong, (200, 300), shape, grow=0.0)
+    mem.reset()
+    assert not mem.mask(none, (301, 400), shape, grow=0.0).any()
+    # no memory: each block alone
+    alone = DetectionMemory(blocks=0, threshold=0.7)
+    alone.mask(strong, (0, 100), shape)
+    assert not alone.mask(none, (101, 200), shape).any()
+    with pytest.raises(EvtoolError, match="memory"):
+        DetectionMemory(blocks=-1, threshold=0.7)
+    with pytest.raises(EvtoolError, match="memory"):
+        FilterConfig(mask="detector", variant="reference-code", detect_memory_threshold=1.5)
+
+
+def test_a_stream_masks_a_face_the_detector_misses_in_the_next_block() -> None:
+    """BlockStep over a stream: a face found in block 0 and gone from block 1's integrated image
+    (no events there) is still masked in block 1 with the memory, not without; a bare volume (no
+    span) stands alone."""
+    from dataclasses import replace
+
+    from runtime.device.blocks import BlockSpec, BlockStep
+    from runtime.device.sensor_filter import default_filter
+
+    img, (x0, y0, x1, y1) = _photo_on_canvas("t1-1.png", (100, 40))
+    face = np.stack([img - 0.45] * 5).astype(np.float32) * 0.2
+    blank = np.zeros_like(face)
+    blank[:, 150:170, 10:30] = 0.3  # events elsewhere, nothing on the face
+    centre = ((y0 + y1) // 2, (x0 + x1) // 2)
+    for blocks, masked in ((0, False), (2, True)):
+        cfg = replace(default_filter(), detect_memory=blocks)
+        step = BlockStep(BlockSpec(num_bins=5, unroll=1, sensor_filter=cfg), 240, 180)
+        _, m0 = step.from_volume_and_mask(face, (0, 50_000))
+        assert m0 is not None and m0[centre]
+        _, m1 = step.from_volume_and_mask(blank, (50_001, 100_000))
+        assert m1 is not None and bool(m1[centre]) is masked
+        _, alone = step.from_volume_and_mask(blank)
+        assert alone is not None and not alone[centre]

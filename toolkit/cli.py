@@ -221,6 +221,11 @@ def filter_cmd(
         help="What goes inside the mask: mean (each region's own mean per bin: no structure "
              "left to recognise; the default filter's), filter (the variant's median and "
              "reflection; the default with --variant) or drop (no events there).")] = None,
+    detect_memory: Annotated[int | None, typer.Option(
+        "--detect-memory", min=0, max=16,
+        help="people / detector masks: the face boxes the detector is sure of (probability >= "
+             "0.6) also mask the next N blocks, where it may miss the face (default 0; 1 leaves "
+             "fewer faces recognisable and touches more of the room: docs/privacy.md).")] = None,
     bins: Annotated[int | None, typer.Option(min=1, max=256, help="Temporal bins B per window.")] = None,
     unroll: Annotated[int | None, typer.Option(min=1, max=4096, help="Windows per block.")] = None,
     window_events: Annotated[int | None, typer.Option(
@@ -242,6 +247,7 @@ def filter_cmd(
     from runtime.device.windows import WindowSpec
 
     given = _given(median=median, reflect=reflect, prefilter=prefilter, fill=fill,
+                   detect_memory=detect_memory,
                    mask=None if mask is None else mask.value,
                    mask_model=None if mask_model is None else str(mask_model))
     cfg = (dataclasses.replace(default_filter(), **given) if variant is None

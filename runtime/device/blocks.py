@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from runtime.device.denoise import denoise_chunks
+from runtime.device.face_detect import DetectionMemory
 from runtime.device.sensor_filter import FilterConfig, default_filter, filter_block
 from runtime.device.voxel import DEFAULT_BINS, events_to_voxel, events_to_voxel_into
 from runtime.device.watermark import apply_watermark, check_watermark
@@ -153,7 +154,12 @@ class BlockStep:
     """Windows of one block -> voxels, for a ``width`` x ``height`` sensor.
 
     ``watermark`` ([B, H, W], the device's secret) is added last; None leaves it out (the
-    public network, the teacher of the retraining, the sensor-only modes)."""
+    public network, the teacher of the retraining, the sensor-only modes).
+
+    A step is one stream's: with a filter whose detector remembers (``detect_memory``), the
+    blocks made from windows (:meth:`blocks`, :meth:`with_mask`, calling the step) are masked
+    also by the boxes of the blocks just before them; :meth:`blocks` starts each stream afresh,
+    and a block from a bare volume (:meth:`from_volume_and_mask` without ``span``) stands alone."""
 
     def __init__(self, spec: BlockSpec, width: int, height: int,
                  watermark: np.ndarray | None = None) -> None:
@@ -162,6 +168,9 @@ class BlockStep:
         if watermark is not None:
             check_watermark(watermark, (spec.num_bins, height, width))
         self.watermark = watermark
+        f = self.spec.sensor_filter
+        self.memory = (DetectionMemory(f.detect_memory, f.detect_memory_threshold)
+                       if f is not None and f.detect_memory and f.mask in ("detector", "people") else None)
 
     @property
     def window(self) -> WindowSpec:
@@ -179,13 +188,16 @@ class BlockStep:
             events_to_voxel_into(w, vol[i * b:(i + 1) * b])
         return vol
 
-    def from_volume_and_mask(self, volume: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    def from_volume_and_mask(self, volume: np.ndarray, span: tuple[int, int] | None = None
+                             ) -> tuple[np.ndarray, np.ndarray | None]:
         """Sensor filter (if set) and watermark (if any) on a block volume -> ``[T, B, H, W]``,
-        and the filter's blend mask (None without the filter)."""
+        and the filter's blend mask (None without the filter). ``span``: the block's first and
+        last event time (µs) in this step's stream, for the detector's memory."""
         b = self.spec.num_bins
         mask = None
         if self.spec.sensor_filter is not None and len(volume):
-            res = filter_block(volume, self.spec.sensor_filter, self.spec.num_bins)
+            res = filter_block(volume, self.spec.sensor_filter, self.spec.num_bins,
+                               memory=self.memory, span=span)
             volume, mask = res.voxels, res.mask
         vox = volume.reshape(len(volume) // b, b, self.height, self.width)
         return (vox if self.watermark is None else apply_watermark(vox, self.watermark)), mask
@@ -196,11 +208,11 @@ class BlockStep:
 
     def __call__(self, windows: Sequence[np.ndarray]) -> np.ndarray:
         """``windows`` (event arrays) -> block voxels ``[T, B, H, W]`` float32."""
-        return self.from_volume(self.volume(windows))
+        return self.with_mask(windows)[0]
 
     def with_mask(self, windows: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray | None]:
         """Block voxels and the sensor filter's blend mask (None without the filter)."""
-        return self.from_volume_and_mask(self.volume(windows))
+        return self.from_volume_and_mask(self.volume(windows), block_times(windows))
 
     def windows(self, chunks: Iterable[np.ndarray]) -> Iterator[np.ndarray]:
         """The complete windows of an event stream (after the background-activity filter, when
@@ -212,6 +224,8 @@ class BlockStep:
     def blocks(self, chunks: Iterable[np.ndarray]) -> Iterator[Block]:
         """Consecutive, non-overlapping blocks of ``unroll`` windows of an event stream (a
         trailing incomplete block is dropped, as the device does)."""
+        if self.memory is not None:
+            self.memory.reset()
         for i, block in enumerate(iter_blocks(self.windows(chunks), self.spec.unroll)):
             t0, t1 = block_times(block)
             yield Block(i, t0, t1, *self.with_mask(block))

@@ -208,9 +208,52 @@ def boxes_mask(boxes: np.ndarray, shape: tuple[int, int], grow: float = 0.3) -> 
     return out
 
 
+def detector_boxes(volume: np.ndarray, min_face: int = MIN_FACE, threshold: float = 0.4,
+                   folder: str = "") -> np.ndarray:
+    """The ``[K, 5]`` boxes MTCNN finds (every stage at ``threshold``) in
+    :func:`integrated_image` of a ``[T, H, W]`` block volume."""
+    return face_detector(folder, min_face, threshold)(integrated_image(volume))
+
+
 def detector_mask(volume: np.ndarray, min_face: int = MIN_FACE, threshold: float = 0.4,
                   grow: float = 0.3, folder: str = "") -> np.ndarray:
-    """Where the sensor filter acts with ``mask="detector"``: the boxes MTCNN finds (every
-    stage at ``threshold``) in :func:`integrated_image` of the block, grown (:func:`boxes_mask`)."""
-    det = face_detector(folder, min_face, threshold)
-    return boxes_mask(det(integrated_image(volume)), volume.shape[1:], grow)
+    """Where the sensor filter acts with ``mask="detector"``: the boxes of :func:`detector_boxes`,
+    grown (:func:`boxes_mask`)."""
+    return boxes_mask(detector_boxes(volume, min_face, threshold, folder), volume.shape[1:], grow)
+
+
+class DetectionMemory:
+    """The detector's confident boxes of a stream's recent blocks, which also mask the next ones.
+
+    Under a moving camera the detector finds a face in some blocks and misses it in the next
+    (its angle to the motion, its size, the block's texture change): on real photographs under
+    a panning camera the boxes of one block cover 58% of the faces, with the sure ones (≥ 0.6) of
+    the block before 69-71% (docs/notebook/privacy-sensor.md). A face moves little from one block to the
+    next, so a box found with probability ≥ ``threshold`` keeps masking for the next ``blocks``
+    blocks; the gate keeps the detector's rare, mostly weak false alarms from lasting.
+
+    ``mask(boxes, span, shape, grow)``: the union of this block's boxes and the remembered ones
+    of blocks that ended within ``blocks`` block durations before this block's start
+    (``span``: its first and last event time, µs) and not after its end; then remembers this
+    block's confident boxes. A stream's consumer holds one memory per stream
+    (:class:`runtime.device.blocks.BlockStep`)."""
+
+    def __init__(self, blocks: int, threshold: float) -> None:
+        if blocks < 0 or not 0.0 < threshold < 1.0:
+            raise EvtoolError(f"detection memory: {blocks} blocks must be >= 0 and the threshold "
+                              f"{threshold} in (0, 1)")
+        self.blocks, self.threshold = blocks, threshold
+        self._kept: list[tuple[int, np.ndarray]] = []  # (block end µs, boxes), oldest first
+
+    def reset(self) -> None:
+        self._kept.clear()
+
+    def mask(self, boxes: np.ndarray, span: tuple[int, int], shape: tuple[int, int],
+             grow: float = 0.3) -> np.ndarray:
+        t0, t1 = span
+        horizon = t0 - self.blocks * max(t1 - t0, 1)
+        recalled = [b for end, b in self._kept if horizon <= end <= t1]
+        out = boxes_mask(np.concatenate([boxes[:, :5], *recalled]) if recalled else boxes, shape, grow)
+        if self.blocks:
+            self._kept = [*self._kept, (t1, boxes[boxes[:, 4] >= self.threshold, :5])][-self.blocks:]
+        return out

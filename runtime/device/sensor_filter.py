@@ -76,7 +76,7 @@ import numba
 import numpy as np
 
 from runtime.choices import FilterMask, FilterVariant
-from runtime.device.face_detect import detector_mask
+from runtime.device.face_detect import DetectionMemory, boxes_mask, detector_boxes
 from runtime.device.face_mask import face_masker
 from runtime.device.voxel import DEFAULT_BINS
 from runtime.errors import EvtoolError
@@ -89,6 +89,13 @@ FILLS = ("filter", "mean", "drop")
 # the paper's Table A.3 sizes; the published code's EvHumans settings (DESIGN §3)
 _DEFAULT_MEDIAN = {"reference-code": 5}
 DEFAULT_MEDIAN, DEFAULT_REFLECT = 13, 23
+
+# the detector's memory (FilterConfig.detect_memory, off by default): boxes found with at least
+# this probability also mask the next blocks. On real photographs under a panning camera one
+# block of memory leaves 17% / 19% of the filtered faces the unfiltered person against 21% / 27%,
+# and touches 8.3% of a room without people against 4.7% (SSIM 0.948 against 0.968); higher gates
+# keep the room and lose the gain (docs/notebook/privacy-sensor.md)
+MEMORY_THRESHOLD = 0.6
 
 
 @dataclass(frozen=True)
@@ -117,6 +124,10 @@ class FilterConfig:
     detect_threshold: float = 0.4  # every stage's face probability
     detect_grow: float = 0.3  # each box grown by this share of its width on every side
     detect_model: str = ""  # folder of the detector's three graphs ("": models/face-detector)
+    # boxes found with probability >= detect_memory_threshold also mask the next detect_memory
+    # blocks of the same stream (runtime/device/face_detect.py: DetectionMemory)
+    detect_memory: int = 0
+    detect_memory_threshold: float = MEMORY_THRESHOLD
     # mask "people": the detector's boxes and, where the events cover less than still_share of
     # the sensor (event_spread; a still camera: what makes events is what moves), the published
     # density mask dilated by mover_dilate (still_camera_movers)
@@ -142,6 +153,9 @@ class FilterConfig:
         if not 0.0 < self.detect_threshold < 1.0 or self.detect_min_face < 12 or self.detect_grow < 0:
             raise EvtoolError(f"detector settings: threshold {self.detect_threshold} must be in (0, 1), "
                               f"min_face {self.detect_min_face} >= 12 pixels, grow {self.detect_grow} >= 0")
+        if self.detect_memory < 0 or not 0.0 < self.detect_memory_threshold < 1.0:
+            raise EvtoolError(f"detector memory: {self.detect_memory} blocks must be >= 0, its threshold "
+                              f"{self.detect_memory_threshold} in (0, 1)")
         if self.fill not in FILLS:
             raise EvtoolError(f"unknown filter fill {self.fill!r} (expected one of {', '.join(FILLS)})")
         if self.fill != "filter" and self.variant == "no-blend":
@@ -746,10 +760,15 @@ def sensor_filter(volume: np.ndarray, config: FilterConfig | None = None,
 
 
 def filter_block(volume: np.ndarray, config: FilterConfig | None = None,
-                 num_bins: int = DEFAULT_BINS, mask: np.ndarray | None = None) -> Filtered:
+                 num_bins: int = DEFAULT_BINS, mask: np.ndarray | None = None,
+                 memory: DetectionMemory | None = None, span: tuple[int, int] | None = None
+                 ) -> Filtered:
     """:func:`sensor_filter` that also returns the blend mask (the device uses it to keep
     local features out of the filtered regions). ``mask`` [H, W] bool, when given, is where the
-    filter acts instead of the configured mask (the audit's bound: the true face masks)."""
+    filter acts instead of the configured mask (the audit's bound: the true face masks).
+    ``memory`` and ``span`` (the block's first and last event time, µs): the detector's boxes of
+    the stream's recent blocks also mask this one (``detect_memory``; without them the block is
+    filtered on its own)."""
     cfg = config or FilterConfig()
     if volume.ndim != 3:
         raise EvtoolError(f"sensor filter expects a [T, H, W] block volume, got shape {volume.shape}")
@@ -770,8 +789,10 @@ def filter_block(volume: np.ndarray, config: FilterConfig | None = None,
     elif cfg.mask == "faces":
         mask = face_masker(cfg.mask_model, cfg.mask_threshold, cfg.mask_dilate)(v, num_bins)
     elif cfg.mask in ("detector", "people"):
-        mask = detector_mask(v, cfg.detect_min_face, cfg.detect_threshold, cfg.detect_grow,
-                             cfg.detect_model)
+        boxes = detector_boxes(v, cfg.detect_min_face, cfg.detect_threshold, cfg.detect_model)
+        mask = (memory.mask(boxes, span, (h, w), cfg.detect_grow)
+                if memory is not None and span is not None
+                else boxes_mask(boxes, (h, w), cfg.detect_grow))
         if cfg.mask == "people":
             mask |= still_camera_movers(es.reshape(h, w), cfg)
     elif cfg.variant == "reference-code":

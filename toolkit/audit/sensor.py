@@ -17,7 +17,7 @@ every block is reconstructed by the public network from unfiltered and from filt
   next to the unfiltered queries.
 
 Face detection: the paper counts faces with MTCNN (FaceNet). OpenCV 5 (the version installed
-here) no longer ships the Haar cascades the issue suggested (``CascadeClassifier`` is gone), so
+here) no longer ships the Haar cascades (``CascadeClassifier`` is gone), so
 the audit uses dlib's HOG frontal-face detector (the ``audit`` extra; its model is built into
 dlib, nothing is fetched): per variant, the faces it finds in the reconstructions of the blocks
 with a face (and how many of them lie on a ground-truth face), and the sharpness ratio on crops
@@ -97,9 +97,9 @@ def true_mask_bound(variant: str = "reference-code") -> Variant:
 
 # the default: the published filter, pre-filter 9, on the people mask (detector + still-camera movers)
 DEFAULT_ROW = "default (people mask, mean fill)"
-# the default until 2026-12-24: the published filter (pre-filter 9) on the same mask
+# the former default: the published filter (pre-filter 9) on the same mask
 PUBLISHED_ON_PEOPLE_ROW = f"people mask, published filter, pre-filter {FACE_PREFILTER} (old default)"
-# the default until 2026-12-21 (issue 41): the same filter on the learned face mask
+# the default before it: the same filter on the learned face mask
 LEARNED_MASK_ROW = f"learned face mask, pre-filter {FACE_PREFILTER} (old default)"
 
 
@@ -378,6 +378,7 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
     else:
         masks = [np.zeros((h, w), bool) for _ in ends]  # no faces to score: localization only
     vols = [base_step.volume(wins[i:i + u]) for i in starts]
+    spans = [(int(wins[i]["t"][0]), e) for i, e in zip(starts, ends, strict=True)]
     during = ([sc.mask_during(int(wins[i]["t"][0]), e) for i, e in zip(starts, ends, strict=True)]
               if faces is None and sc is not None and sc.has_masks
               else masks)  # every pixel a face covered during each block
@@ -386,7 +387,7 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
         step = BlockStep(spec.with_filter(v.config), w, h)
         out: list[np.ndarray] = []
         blends: list[np.ndarray | None] = []
-        for vol, face in zip(vols, during, strict=True):
+        for vol, face, span in zip(vols, during, spans, strict=True):
             m: np.ndarray | None
             if v.true_masks and v.config is not None:
                 if not has_faces:
@@ -396,7 +397,7 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
                 res = filter_block(vol, v.config, spec.num_bins, mask=truth)
                 vox, m = res.voxels.reshape(-1, spec.num_bins, h, w), res.mask
             else:
-                vox, m = step.from_volume_and_mask(vol)
+                vox, m = step.from_volume_and_mask(vol, span)  # in order: one stream
             out.append(model.reconstruct_block(torch.from_numpy(vox)).numpy())
             blends.append(m)
         return out, blends

@@ -1,0 +1,106 @@
+"""Which filtered faces a recogniser still knows, and why: per face box, how much of it the
+sensor filter's mask covered, whether it touches the image border, and the recogniser's
+distance between the filtered and the unfiltered face.
+
+    .venv/bin/python bench/face_misses.py SCENE... [--detect-memory N] [--max-blocks 16] [--all]
+
+Every ``SCENE`` is simulated with face masks (``evtool simulate --preset people-real``, e.g.
+with held-out face photographs ``--face-set``); blocks of 10 windows in stream order, the base
+network (torch), the default filter (``--detect-memory``: with the detector's memory). The face
+boxes are the audit's (:func:`toolkit.audit.identity.face_boxes` of the mask at the block's end).
+Prints, per scene, the faces still "the same person" (distance < 0.6) with their cover and
+place, and a summary: of the recognisable faces, how many the mask missed entirely and how many
+of those enter or leave at the border. Needs the ``audit`` extra (dlib's recogniser).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _timing import cpu  # noqa: E402
+
+from runtime.device.blocks import BlockSpec, BlockStep  # noqa: E402
+from runtime.device.sensor_filter import default_filter  # noqa: E402
+from runtime.io import open_events  # noqa: E402
+from runtime.io.scene import load_scene  # noqa: E402
+from toolkit.audit.identity import SAME_PERSON, Recogniser, describe_faces, face_boxes  # noqa: E402
+from toolkit.audit.sensor import MIN_FACE_PIXELS  # noqa: E402
+from toolkit.models.checkpoint import SHIPPED_BASE, load_checkpoint  # noqa: E402
+
+UNROLL = 10
+
+
+def faces_of(scene: Path, model, rec: Recogniser, memory: int, max_blocks: int) -> list[dict]:  # noqa: ANN001
+    import torch
+
+    sc = load_scene(scene)
+    src = open_events(scene)
+    ev = src.read().events
+    plain = BlockStep(BlockSpec(unroll=UNROLL), src.width, src.height)
+    cfg = dataclasses.replace(default_filter(), detect_memory=memory)
+    filt = BlockStep(BlockSpec(unroll=UNROLL, sensor_filter=cfg), src.width, src.height)
+    wins = list(plain.windows([ev]))
+    out = []
+    for s in list(range(0, len(wins) - UNROLL + 1, UNROLL))[:max_blocks]:
+        vol = plain.volume(wins[s:s + UNROLL])
+        span = (int(wins[s]["t"][0]), int(wins[s + UNROLL - 1]["t"][-1]))
+        vox, mask = filt.from_volume_and_mask(vol, span)  # every block, in order: the memory
+        boxes = face_boxes(sc.mask_at(span[1]), MIN_FACE_PIXELS)
+        if not boxes:
+            continue
+        with torch.no_grad():
+            a = model.reconstruct_block(torch.from_numpy(plain.from_volume(vol))).numpy()
+            b = model.reconstruct_block(torch.from_numpy(vox)).numpy()
+        du, df = describe_faces(rec, [a, b], [boxes, boxes])
+        for box, x, y in zip(boxes, du, df, strict=True):
+            x0, y0, x1, y1 = box
+            out.append({"block": s // UNROLL, "box": box, "cover": float(mask[y0:y1, x0:x1].mean()),
+                        "border": x0 == 0 or y0 == 0 or x1 >= src.width or y1 >= src.height,
+                        "d": None if x is None or y is None else float(np.linalg.norm(x - y))})
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("scenes", nargs="+", type=Path)
+    ap.add_argument("--detect-memory", type=int, default=0)
+    ap.add_argument("--max-blocks", type=int, default=16)
+    ap.add_argument("--all", action="store_true", help="print every face box, not only the recognisable")
+    a = ap.parse_args()
+    print(cpu())
+    model = load_checkpoint(SHIPPED_BASE)[0].eval()
+    rec = Recogniser.load()
+    total = {"faces": 0, "same": 0, "missed": 0, "border": 0, "covered_same": 0}
+    for scene in a.scenes:
+        rows = faces_of(scene, model, rec, a.detect_memory, a.max_blocks)
+        print(f"\n## {scene.name}: {len(rows)} face boxes, default filter, memory {a.detect_memory}")
+        for r in rows:
+            same = r["d"] is not None and r["d"] < SAME_PERSON
+            if same or a.all:
+                d = "-" if r["d"] is None else f"{r['d']:.2f}"
+                print(f"block {r['block']:3d} box {r['box']} cover {r['cover']:.2f} "
+                      f"{'border' if r['border'] else 'inside'} d {d}{'  SAME PERSON' if same else ''}")
+            total["faces"] += 1
+            total["same"] += same
+            total["missed"] += same and r["cover"] < 0.5
+            total["border"] += same and r["cover"] < 0.5 and r["border"]
+            total["covered_same"] += same and r["cover"] >= 0.5
+        covered = [r["d"] for r in rows if r["cover"] >= 0.5 and r["d"] is not None]
+        if covered:
+            print(f"faces the mask covers (>= half): {len(covered)}, distance min {min(covered):.2f}, "
+                  f"median {np.median(covered):.2f}")
+    t = total
+    print(f"\nall scenes: {t['same']} of {t['faces']} faces still the same person; {t['missed']} of them "
+          f"the mask missed (< half covered), {t['border']} of those at the image border; "
+          f"{t['covered_same']} covered and still the same person")
+
+
+if __name__ == "__main__":
+    main()
