@@ -51,9 +51,9 @@ def main() -> None:
         if not (scene / "scene.yaml").exists():
             simulate_scene(scene, preset_config("room", duration_s=8.0, seed=seed), txt=False)
         if args.intensity:
-            ref, qry = frame_images(scene, 0.7)
+            ref, qry = frame_images(scene)
         else:
-            ref, qry = EventImages(model, "none").reference_and_queries(scene, 0.7, 3)
+            ref, qry = EventImages(model, "none").reference_and_queries(scene)
         for run in range(args.runs):
             for guided, inliers in settings:
                 r = evaluate_images(scene, ref, qry,

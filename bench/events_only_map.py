@@ -30,6 +30,7 @@ from runtime.calibration import load_calibration
 from runtime.io.scene import load_scene
 from runtime.server.mapping import colmap_logs
 from toolkit.eval.localize import AlignedMap, align_map, evaluate_images, score_queries
+from toolkit.eval.protocol import PROTOCOL
 from toolkit.eval.reference_map import EventImages, Images, denoised_spec, map_recording
 from toolkit.models.checkpoint import SHIPPED_BASE, load_checkpoint
 from toolkit.simulator import preset_config, simulate_scene
@@ -65,13 +66,13 @@ def main() -> None:
                 simulate_scene(scene, preset_config(preset, duration_s=args.duration, seed=seed),
                                txt=False)
             spec = denoised_spec(None, model.cfg.num_bins, None, scene)
-            ref, qry = EventImages(model, "none", None, spec).reference_and_queries(scene, 0.7, 3)
+            ref, qry = EventImages(model, "none", None, spec).reference_and_queries(scene)
             layout = evaluate_images(scene, ref, qry, work / f"layout-{preset}-{seed}")
             bare = strip(scene, work / f"bare-{preset}-{seed}")
             sc = load_scene(scene)
             calib = load_calibration(bare / "calib.txt", sc.width, sc.height)
             rmap = map_recording(bare, work / f"events-only-{preset}-{seed}", calib,
-                                 model=SHIPPED_BASE, fraction=0.7, overwrite=True,
+                                 model=SHIPPED_BASE, fraction=PROTOCOL.reference_fraction, overwrite=True,
                                  show_progress=False)
             names = list(rmap.reference_times_us)
             refs = Images(names, [rmap.reference_times_us[n] for n in names], [])
@@ -85,9 +86,9 @@ def main() -> None:
                                    "quality": {k: rmap.meta[k] for k in (
                                        "mean_reprojection_error_px", "mean_track_length",
                                        "extent_cameras")}},
-                   "layout_hits": [bool(q["t_err_m"] < 0.1 and q["r_err_deg"] < 5)
+                   "layout_hits": [bool(PROTOCOL.localized(q["t_err_m"], q["r_err_deg"]))
                                    for q in layout["queries"]],
-                   "events_only_hits": [bool(q["t_err_m"] < 0.1 and q["r_err_deg"] < 5)
+                   "events_only_hits": [bool(PROTOCOL.localized(q["t_err_m"], q["r_err_deg"]))
                                         for q in ev["queries"]]}
             row["events_only"].pop("reference_centers", None)
             rows.append(row)

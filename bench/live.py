@@ -56,6 +56,7 @@ def main() -> None:
     args = ap.parse_args()
     from export.bundle import export_source
     from runtime.io import read_events
+    from toolkit.eval.protocol import PROTOCOL
     from toolkit.eval.reference_map import map_scene
     from toolkit.models.checkpoint import SHIPPED_BASE
     from toolkit.reference import evt3_encode
@@ -69,7 +70,7 @@ def main() -> None:
         dev, srv, _ = export_source(SHIPPED_BASE, tmp / "dev", tmp / "srv", size=(240, 180))
         map_scene(scene, srv / "map", from_frames=True, show_progress=False)
         ev = read_events(scene).events
-        start = int(ev["t"][0]) + int(0.7 * (int(ev["t"][-1]) - int(ev["t"][0])))
+        start = int(ev["t"][0]) + int(PROTOCOL.reference_fraction * (int(ev["t"][-1]) - int(ev["t"][0])))
         q = ev[ev["t"] >= start]
         span = int(q["t"][-1]) - int(q["t"][0]) + 1
         loops = int(np.ceil(args.seconds * 1e6 / span))

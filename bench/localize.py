@@ -30,7 +30,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         scene = simulate_scene(Path(d) / "room", preset_config("room", duration_s=args.duration),
                                txt=False)
-        ref, qry = frame_images(scene, 0.7)
+        ref, qry = frame_images(scene)
         t0 = time.perf_counter()
         info = make_map(scene, ref, Path(d) / "map")
         t_map = time.perf_counter() - t0

@@ -137,9 +137,11 @@ def block_windows(events: np.ndarray, end: int, cfg: Config, n0: int) -> list[np
 
 
 def score(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    from toolkit.eval.protocol import PROTOCOL
+
     te = np.array([r["t_err_m"] for r in rows])
     re = np.array([r["r_err_deg"] for r in rows])
-    return {"queries": len(rows), "accuracy": float(np.mean((te < 0.1) & (re < 5.0))),
+    return {"queries": len(rows), "accuracy": PROTOCOL.accuracy(te, re),
             "t_med_m": float(np.median(te)), "r_med_deg": float(np.median(re))}
 
 
@@ -347,6 +349,7 @@ class Scene:
         from runtime.io.scene import load_scene
         from runtime.server.mapping import MapInfo
         from toolkit.eval.localize import AlignedMap, align_map, build_aligned_map
+        from toolkit.eval.protocol import PROTOCOL
         from toolkit.eval.reference_map import EventImages, Images
         from toolkit.simulator import preset_config, simulate_scene
 
@@ -357,7 +360,8 @@ class Scene:
         self.scene = load_scene(self.root)
         self.events = read_events(self.root).events
         t = self.events["t"]
-        self.first_query_event = int(np.searchsorted(t, t[0] + 0.7 * (t[-1] - t[0]), side="right"))
+        cut = t[0] + PROTOCOL.reference_fraction * (t[-1] - t[0])
+        self.first_query_event = int(np.searchsorted(t, cut, side="right"))
         self.map_dir = work / f"{preset}-map"
         refs = work / f"{preset}-map.json"
         if refs.is_file() and (self.map_dir / "localizer.npz").is_file():
@@ -366,7 +370,7 @@ class Scene:
             self.amap = AlignedMap(self.map_dir, MapInfo.read(self.map_dir),
                                    *align_map(self.map_dir, ref, self.root))
         else:
-            ref = EventImages(base, "none").references(self.root, 0.7, 3)
+            ref = EventImages(base, "none").references(self.root)
             self.amap = build_aligned_map(self.root, ref, self.map_dir, overwrite=True)
             refs.write_text(json.dumps({"names": ref.names, "times_us": ref.times_us}))
 

@@ -27,9 +27,10 @@ import numpy as np
 import torch
 from _timing import cpu
 
-from runtime.server.mapping import DEFAULT_MAX_REFERENCE, MapInfo, colmap_logs
+from runtime.server.mapping import MapInfo, colmap_logs
 from toolkit.audit import query as qa
 from toolkit.eval.localize import AlignedMap, align_map, build_aligned_map, score_queries
+from toolkit.eval.protocol import PROTOCOL
 from toolkit.eval.reference_map import EventImages, Images
 from toolkit.models.checkpoint import SHIPPED_BASE, load_checkpoint
 from toolkit.simulator import preset_config, simulate_scene
@@ -47,7 +48,7 @@ def scene_images(work: Path, preset: str, seed: int, duration: float, model: Any
     if cache.is_file():
         ref, qry = pickle.loads(cache.read_bytes())
     else:
-        ref, qry = EventImages(model, "none").reference_and_queries(scene, 0.7, 3, DEFAULT_MAX_REFERENCE)
+        ref, qry = EventImages(model, "none").reference_and_queries(scene)
         cache.write_bytes(pickle.dumps((ref, qry)))
     return scene, ref, qry
 
@@ -91,7 +92,7 @@ def main() -> None:
             te = np.array([r["t_err_m"] for r in rows])
             re = np.array([r["r_err_deg"] for r in rows])
             ms = np.array([r["server_s"] for r in rows]) * 1e3
-            acc = float(np.mean((te < 0.1) & (re < 5.0)))
+            acc = PROTOCOL.accuracy(te, re)
             report["localization"][f"{preset}/{query}"] = {
                 "queries": len(rows), "accuracy": acc, "t_err_median_m": float(np.median(te)),
                 "server_ms_p50": float(np.median(ms)), "server_ms_p90": float(np.percentile(ms, 90)),

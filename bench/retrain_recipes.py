@@ -34,6 +34,7 @@ from runtime.device.blocks import BlockSpec, BlockStep
 from runtime.device.watermark import make_test_watermark
 from runtime.io import open_events
 from toolkit import image_metrics as im
+from toolkit.eval.protocol import PROTOCOL
 from toolkit.models.checkpoint import load_checkpoint
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
 from toolkit.models.split import make_split
@@ -54,7 +55,7 @@ def sequences(scene: Path, public: E2VIDRecurrent) -> tuple[np.ndarray, np.ndarr
     step = BlockStep(BlockSpec(num_bins=public.cfg.num_bins), src.width, src.height)
     ev = src.read().events
     wins = list(step.windows([ev]))
-    t_cut = ev["t"][0] + 0.7 * (ev["t"][-1] - ev["t"][0])
+    t_cut = ev["t"][0] + PROTOCOL.reference_fraction * (ev["t"][-1] - ev["t"][0])
     n_ref = sum(1 for w in wins if w["t"][-1] <= t_cut)
     ref = np.stack([step(wins[i:i + 10]) for i in range(0, n_ref - 9, 10)])
     held_idx = np.linspace(n_ref, len(wins) - 10, 16).round().astype(int)

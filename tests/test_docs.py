@@ -106,3 +106,15 @@ def test_help_shows_no_restructuredtext() -> None:
         if _is_group(cmd):
             stack += [([*path, n], c) for n, c in cmd.commands.items()]
     assert seen > 25
+
+
+HISTORY = re.compile(r"\bissues? #?\d+|(?<![\w-])20\d\d-\d\d-\d\d\b|\b(?:until|since) 20\d\d\b", re.I)
+
+
+def test_library_code_says_what_it_does_not_its_history() -> None:
+    """Docstrings and comments of the library (runtime/, toolkit/, export/) name no issue and no
+    date: the history is in docs/notebook/ and git."""
+    hits = [f"{p.relative_to(REPO)}:{i}: {line.strip()[:80]}"
+            for room in ("runtime", "toolkit", "export") for p in sorted((REPO / room).rglob("*.py"))
+            for i, line in enumerate(p.read_text().splitlines(), 1) if HISTORY.search(line)]
+    assert not hits, "\n".join(hits)

@@ -1176,7 +1176,7 @@ def audit_query_cmd(
     network trained on public scenes, on point and line queries, against the constant image."""
     import cv2
 
-    from runtime.server.mapping import DEFAULT_MAX_REFERENCE, colmap_logs
+    from runtime.server.mapping import colmap_logs
     from toolkit.audit.query import ATTACKS, HeldOut, audit_query, figure
     from toolkit.eval.localize import build_aligned_map
     from toolkit.eval.reference_map import EventImages
@@ -1191,11 +1191,11 @@ def audit_query_cmd(
     images = EventImages(net, "none")
     train_images = []
     for s in train:
-        ref, qry = images.reference_and_queries(s, 0.7, 3, DEFAULT_MAX_REFERENCE)
+        ref, qry = images.reference_and_queries(s)
         train_images += [*ref.images, *qry.images]
     held = []
     for s in scenes:
-        ref, qry = images.reference_and_queries(s, 0.7, 3, DEFAULT_MAX_REFERENCE)
+        ref, qry = images.reference_and_queries(s)
         amap = build_aligned_map(s, ref, work / Path(s).name / "map", overwrite=True)
         held.append(HeldOut(amap.root, ref, qry))
     result = audit_query(train_images, held, steps=steps, attacks=attacks,

@@ -26,8 +26,7 @@ from typing import Any
 import numpy as np
 
 from runtime.errors import EvtoolError
-
-T_LIMIT_M, R_LIMIT_DEG = 0.1, 5.0  # the paper's accuracy thresholds
+from toolkit.eval.protocol import PROTOCOL
 
 
 def _png(fig: Any) -> str:
@@ -121,7 +120,8 @@ def trajectory_figure(reference: np.ndarray, queries: list[dict[str, Any]]) -> s
 def error_cdf_figure(queries: list[dict[str, Any]]) -> str:
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(8, 3))
-    panels = ((axes[0], "t_err_m", T_LIMIT_M, "m"), (axes[1], "r_err_deg", R_LIMIT_DEG, "°"))
+    panels = ((axes[0], "t_err_m", PROTOCOL.t_limit_m, "m"),
+              (axes[1], "r_err_deg", PROTOCOL.r_limit_deg, "°"))
     for ax, key, limit, unit in panels:
         errs = np.sort(np.array([q[key] for q in queries], np.float64))
         finite = errs[np.isfinite(errs)]
@@ -399,8 +399,8 @@ def write_demo_report(out: Path) -> Path:
                         "estimates.", trajectory_figure(np.array(loc["reference_centers"]), queries)))
     if queries:
         figures.append(("localization", "Per-query error CDFs; dashed: the accuracy thresholds "
-                        f"({T_LIMIT_M} m, "
-                        f"{R_LIMIT_DEG}°).", error_cdf_figure(queries)))
+                        f"({PROTOCOL.t_limit_m} m, "
+                        f"{PROTOCOL.r_limit_deg}°).", error_cdf_figure(queries)))
     path = out / "report.html"
     path.write_text(render(report, figures))
     return path

@@ -15,7 +15,7 @@ time, so checking it is checking every earlier event), and every event, kept or 
 it. For iid noise at ``r`` Hz/pixel a noise event passes with probability about
 ``1 - exp(-8 r dt)`` (5 Hz/pixel, dt = 5 ms: 0.18).
 
-``auto`` (``--denoise-ms auto``, issue 46) turns the filter on for a recording whose sensor is
+``auto`` (``--denoise-ms auto``) turns the filter on for a recording whose sensor is
 noisy: :func:`measure_background` runs the filter at 5 ms over the recording's first 3 s and
 counts what it removes per pixel and second; at :data:`AUTO_MIN_REMOVED_HZ` (3.5 Hz/pixel) or
 more the filter is on (dt 5 ms), else off. The threshold separates the simulator's presets
@@ -50,7 +50,7 @@ from runtime.io import EVENT_DTYPE
 
 AUTO = "auto"  # the setting that decides per recording (:func:`resolve_denoise`)
 # what a network without block settings of its own (a checkpoint: the public base) gets when no
-# setting is given (issue 46: auto met the held-out goals, docs/localization.md); a retrain run
+# setting is given (auto meets the held-out localization goals, docs/localization.md); a retrain run
 # keeps the filter it was trained with
 DEFAULT_DENOISE = AUTO
 AUTO_DT_US = 5_000  # the dt ``auto`` measures with and turns on

@@ -2,7 +2,7 @@
 
 ``make`` runs it after installing, so numba's cache (``cache=True`` on every kernel) is written
 at install time and a device's first block after its first start costs what a warm start does
-(``bench/cold_start.py``, 2026-12-15, AVX2 CPU: 8.1 s without the cache, 0.50 s with it)."""
+(``bench/cold_start.py`` on an AVX2 CPU: 8.1 s without the cache, 0.50 s with it)."""
 
 from __future__ import annotations
 

@@ -34,8 +34,8 @@ def _prophesee_header(path: Path) -> tuple[dict[str, str], int]:
             out[key] = value.strip()
 
 
-# OpenEB's HAL plugins and the sensors they drive (raw_constants.h of its hal_psee_plugins, read
-# 2026-12-21): what a RAW file without a geometry line was recorded on, as OpenEB reads it
+# OpenEB's HAL plugins and the sensors they drive (raw_constants.h of its hal_psee_plugins):
+# what a RAW file without a geometry line was recorded on, as OpenEB reads it
 PLUGIN_SENSORS = {
     "hal_plugin_gen3_fx3": (640, 480), "hal_plugin_gen31_fx3": (640, 480),
     "hal_plugin_gen31_evk2": (640, 480), "hal_plugin_gen31_evk3": (640, 480),

@@ -10,7 +10,7 @@ sessions are thread-safe and release the GIL). Endpoints (DESIGN §5):
 - ``POST /v2/models/{name}/infer`` (also ``/versions/{v}/infer``)
 
 Models plug into a :class:`ModelRegistry`; the middle of the split (:class:`MiddleModel`)
-is one, the localizer of the mapping issue is another.
+is one, the localizer (:mod:`runtime.server.localizer`) another.
 
 Middle, stream mode: one window per request with ``sequence_id`` / ``sequence_start`` /
 ``sequence_end``; the server keeps the middle's recurrent state per (client token, sequence)

@@ -1,7 +1,7 @@
 """A thread pool fair between tenants (the server's bearer tokens).
 
 A plain ``ThreadPoolExecutor`` runs jobs first come, first served: a token that queues 32
-CPU-heavy localizer queries puts every other token's request behind all 32 (issue 57: another
+CPU-heavy localizer queries puts every other token's request behind all 32 (measured: another
 token's stream windows went from 0.08 s to 6.8-9.6 s). Here each tenant's jobs wait in a queue
 of their own; a free thread takes the oldest job of the tenant served longest ago (round robin
 over the tenants with work waiting), and while several tenants are active (work waiting or

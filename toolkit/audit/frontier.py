@@ -1,5 +1,5 @@
 """``evtool audit frontier``: what the server recovers at each split, with and without noise on
-the features the device sends, next to the device's share of the compute (issue 44).
+the features the device sends, next to the device's share of the compute.
 
 Every cell runs the **public** base split at (k, j) (no retraining, so every split `evtool
 plan` offers can be measured in minutes), with fresh Gaussian noise of ``σ`` times the sent
@@ -41,6 +41,7 @@ from runtime.errors import EvtoolError
 from runtime.progress import progress
 from toolkit import image_metrics as im
 from toolkit.audit.network import LEGIT_LIMIT, Sequences, _crops, _scores, recovers_view, scene_sequences
+from toolkit.eval.protocol import PROTOCOL
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
 from toolkit.models.split import Split, layers, make_split, part_prefixes, run_layers
 from toolkit.train.losses import l1_ssim
@@ -60,7 +61,7 @@ class FrontierConfig:
     lr: float = 1e-3
     held_out_blocks: int = 12
     public_blocks: int = 32  # evenly spaced blocks of each public scene the server trains on
-    reference_fraction: float = 0.7
+    reference_fraction: float = PROTOCOL.reference_fraction
     seed: int = 0
 
 

@@ -68,6 +68,7 @@ from runtime.io import open_events
 from runtime.progress import progress
 from toolkit import image_metrics as im
 from toolkit.config import from_preset
+from toolkit.eval.protocol import PROTOCOL
 from toolkit.models.checkpoint import load_checkpoint, load_run, load_run_config, load_run_watermark
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
 from toolkit.models.groups import permute_groups, wrong_keys
@@ -514,7 +515,8 @@ def audit_network(runs: list[Path], public_scenes: list[Path], *, base: Path | N
         p.requires_grad_(False)
     split_kj = tuple(confs[0]["retrain"].get("split") or DEFAULT_SPLIT)
     split = make_split(public, int(split_kj[0]), int(split_kj[1]))
-    frac = cfg.reference_fraction or float(confs[0]["retrain"].get("reference_fraction", 0.7))
+    frac = cfg.reference_fraction or float(confs[0]["retrain"].get("reference_fraction",
+                                                                   PROTOCOL.reference_fraction))
     unroll = int(confs[0]["retrain"].get("unroll", 10))
     held = scene_sequences(scene, public, unroll, start_fraction=frac,
                            max_sequences=cfg.held_out_blocks, denoise_us=denoise_us)
@@ -667,7 +669,8 @@ def replay(run: Path, attacker: Path, *, scene: Path | None = None, blocks: int 
     split = make_split(public, *(int(v) for v in conf["retrain"].get("split") or DEFAULT_SPLIT))
     denoise = BlockSpec.from_manifest(conf["blocks"]).denoise_us if conf.get("blocks") else None
     held = scene_sequences(Path(scene or conf["scene"]), public, int(conf["retrain"].get("unroll", 10)),
-                           start_fraction=float(conf["retrain"].get("reference_fraction", 0.7)),
+                           start_fraction=float(conf["retrain"].get("reference_fraction",
+                                                                    PROTOCOL.reference_fraction)),
                            max_sequences=blocks, denoise_us=denoise)
     teacher = [held.teacher[i, -1, 0] for i in range(len(held.teacher))]
     const = im.best_constant_image(np.stack(teacher))

@@ -1,5 +1,5 @@
 """``evtool audit query``: what an honest-but-curious server recovers of the device's view from
-the localization queries it receives (issue 43).
+the localization queries it receives.
 
 A point query hands the server SIFT keypoints (positions) and 128-d descriptors of the
 device's reconstruction; such features are invertible (Weinzaepfel et al. 2011, Dosovitskiy &

@@ -73,6 +73,7 @@ from toolkit.audit.identity import (
     weights_folder,
 )
 from toolkit.eval.localize import build_aligned_map, score_queries
+from toolkit.eval.protocol import PROTOCOL
 from toolkit.eval.reference_map import EventImages, Images
 from toolkit.models.e2vid import E2VIDRecurrent
 
@@ -329,7 +330,8 @@ def _save_crops(path: Path, unfiltered: np.ndarray, filtered: list[np.ndarray], 
 
 def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Variant] | None = None,
                  map_scene: str | Path | None = None, work: str | Path | None = None,
-                 figures: str | Path | None = None, localize: bool = True, fraction: float = 0.7,
+                 figures: str | Path | None = None, localize: bool = True,
+                 fraction: float = PROTOCOL.reference_fraction,
                  max_blocks: int | None = None, show_progress: bool | None = None,
                  exclude_check: bool = False, labels: str | Path | None = None,
                  unroll: int = DEFAULT_UNROLL, window_events: int | None = None,
@@ -405,7 +407,7 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
     amap = None
     if localize:
         mscene = Path(map_scene) if map_scene is not None else scene
-        ref, _ = EventImages(model, "none").reference_and_queries(mscene, fraction, 3)
+        ref, _ = EventImages(model, "none").reference_and_queries(mscene, fraction, PROTOCOL.stride)
         amap = build_aligned_map(mscene, ref, work / "map", overwrite=True)
     rows, recon, blend = [], {}, {}
     with progress("sensor audit", total=len(variants), unit="variants", enabled=show_progress) as bar:

@@ -28,6 +28,7 @@ from runtime.geometry import align_sim3_with_rotations, invert_pose, pose_errors
 from runtime.io.scene import load_scene
 from runtime.server.localizer import Localizer
 from runtime.server.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE, DEFAULT_MIN_INLIERS, MapInfo
+from toolkit.eval.protocol import PROTOCOL
 from toolkit.eval.reference_map import EventImages, Images, frame_images, make_map
 from toolkit.models.e2vid import E2VIDRecurrent
 
@@ -69,7 +70,8 @@ def aligned_centers(map_dir: Path, s: float, r: np.ndarray, t: np.ndarray) -> np
 def evaluate(scene: str | Path, *, model: E2VIDRecurrent | None = None, mode: str = "none",
              watermark: np.ndarray | None = None, spec: BlockSpec | None = None,
              baseline: str | None = None,
-             out: str | Path | None = None, fraction: float = 0.7, stride: int = 3,
+             out: str | Path | None = None, fraction: float = PROTOCOL.reference_fraction,
+             stride: int = PROTOCOL.stride,
              matcher: str = DEFAULT_MATCHER, max_reference: int = DEFAULT_MAX_REFERENCE,
              guided: bool = True, query: str = "points", also: Sequence[str] = ()
              ) -> dict[str, Any]:
@@ -175,7 +177,7 @@ def score_queries(amap: AlignedMap, scene: Path, qry: Images, query: str = "poin
         "num_queries": len(rows), "num_localized": int(sum(x["status"] == "ok" for x in rows)),
         "t_err_median_m": float(np.median(te)) if len(te) else float("inf"),
         "r_err_median_deg": float(np.median(re)) if len(re) else float("inf"),
-        "accuracy": float(np.mean((te < 0.1) & (re < 5.0))) if len(te) else 0.0,
+        "accuracy": PROTOCOL.accuracy(te, re),
         "query": query,
         "server_s_median": float(np.median([x["server_s"] for x in rows])) if rows else 0.0,
         "queries": rows,

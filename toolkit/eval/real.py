@@ -28,7 +28,7 @@ class RealSample:
     what: str
     unroll: int = 2
     window_events: int | None = None  # None: E2VID's 0.35·W·H
-    # (x0, y0, x1, y1) of the face in the sample's images, read off them by eye (issue 41)
+    # (x0, y0, x1, y1) of the face in the sample's images, read off them by eye
     face_box: tuple[int, int, int, int] | None = None
 
 

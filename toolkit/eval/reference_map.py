@@ -47,6 +47,7 @@ from runtime.server.mapping import (
     build_map,
 )
 from toolkit.eval.baselines import Representation
+from toolkit.eval.protocol import PROTOCOL
 from toolkit.models.e2vid import E2VIDRecurrent
 
 MODES = tuple(m.value for m in ProtectionMode)
@@ -103,8 +104,8 @@ class EventImages:
                else BlockStep(self.spec.with_filter(None), width, height, self.watermark))
         return ref, query
 
-    def reference_and_queries(self, scene: Path, fraction: float, stride: int,
-                              max_reference: int | None = DEFAULT_MAX_REFERENCE
+    def reference_and_queries(self, scene: Path, fraction: float = PROTOCOL.reference_fraction,
+                              stride: int = PROTOCOL.stride, max_reference: int | None = DEFAULT_MAX_REFERENCE
                               ) -> tuple[Images, Images]:
         """Reference blocks (a new one every ``stride`` windows) ending in the first
         ``fraction`` of the sequence, at most ``max_reference`` of them evenly spaced (the ones
@@ -134,7 +135,8 @@ class EventImages:
         vox, mask = step.with_mask(wins)
         return self.model.reconstruct_block(torch.from_numpy(vox)).numpy(), mask
 
-    def references(self, scene: Path, fraction: float, stride: int,
+    def references(self, scene: Path, fraction: float = PROTOCOL.reference_fraction,
+                   stride: int = PROTOCOL.stride,
                    max_reference: int | None = DEFAULT_MAX_REFERENCE) -> Images:
         """The reference part's images (see :meth:`reference_and_queries`)."""
         wins, t_cut, w, h = self._windows(scene, fraction)
@@ -175,7 +177,8 @@ def evenly_spaced(n: int, k: int) -> list[int]:
     return [int(i) for i in np.linspace(0, n - 1, k).round().astype(int)]
 
 
-def frame_images(scene: Path, fraction: float, stride: int = 1) -> tuple[Images, Images]:
+def frame_images(scene: Path, fraction: float = PROTOCOL.reference_fraction, stride: int = 1
+                 ) -> tuple[Images, Images]:
     """The intensity-camera baseline: frames of the first ``fraction`` as reference (every
     ``stride``-th), all later frames as queries."""
     sc = load_scene(scene)
@@ -262,7 +265,8 @@ def load_mode_model(source: Path | None, *, allow_unsafe: bool = False
 
 
 def map_scene(scene: str | Path, out: str | Path, *, model: Path | None = None, mode: str = "none",
-              from_frames: bool = False, fraction: float = 0.7, stride: int = 3,
+              from_frames: bool = False, fraction: float = PROTOCOL.reference_fraction,
+              stride: int = PROTOCOL.stride,
               overwrite: bool = False, allow_unsafe: bool = False,
               denoise: int | str | None = None, logs_in_map: bool = False,
               show_progress: bool | None = None) -> MapInfo:

@@ -66,6 +66,7 @@ from runtime.errors import EvtoolError
 from runtime.server.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE, DEFAULT_MIN_INLIERS, MapInfo
 from toolkit.eval.baselines import REPRESENTATIONS, Representation
 from toolkit.eval.localize import AlignedMap, align_map, score_queries
+from toolkit.eval.protocol import PROTOCOL
 from toolkit.eval.reference_map import (
     EventImages,
     Images,
@@ -145,7 +146,7 @@ def bootstrap_interval(groups: Sequence[np.ndarray | list[np.ndarray]], level: f
 
 
 def _success(q: dict[str, Any]) -> bool:
-    return bool((q["t_err_m"] < 0.1) and (q["r_err_deg"] < 5.0))
+    return bool(PROTOCOL.localized(q["t_err_m"], q["r_err_deg"]))
 
 
 @dataclass
@@ -325,7 +326,8 @@ class TableRunner:
     """Images, maps and scores per (scene, method), each cached under ``work`` by content."""
 
     def __init__(self, work: Path, public: Network, private: dict[Path, Network] | None = None, *,
-                 fraction: float = 0.7, stride: int = 3, max_reference: int = DEFAULT_MAX_REFERENCE,
+                 fraction: float = PROTOCOL.reference_fraction, stride: int = PROTOCOL.stride,
+                 max_reference: int = DEFAULT_MAX_REFERENCE,
                  matcher: str = DEFAULT_MATCHER,
                  representations: dict[str, Representation] | None = None,
                  denoise: int | str | None = None, query: str = "points",

@@ -1,5 +1,5 @@
 """A middle the server cannot read without the device: equivariant to permutations of channel
-groups (issue 44; docs/privacy.md "A middle with no order of its own").
+groups (docs/privacy.md "A middle with no order of its own").
 
 Why: reverse engineering wins against the paper's recipe because the server holds the middle
 F²_Θ', and a front and a rear trained around it on public data learn *its* language: the

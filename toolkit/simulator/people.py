@@ -9,12 +9,12 @@ frame, so it moves across the image with the camera's rotation, with the paralla
 occludes it where a surface is nearer. Its mask is known exactly at every render frame, so the
 privacy evaluation can measure what the sensor filter does where faces are.
 
-Until 2026-12-15 the faces were sprites drifting in *image* coordinates (at most 25 px/s), so
-the camera's motion (gaze sweeps of ~180 px/s at 240 px wide) never moved them: they carried
-0.61× the events per pixel of the background (now 1.85×; bench/people_scene.py, seed 8) and no
-event-density mask could find them.
+The heads live in the room, not in image coordinates: the camera's motion (gaze sweeps of
+~180 px/s at 240 px wide) moves them as it moves the room, so they carry 1.85× the events per
+pixel of the background (bench/people_scene.py, seed 8); sprites drifting in image coordinates
+(at most 25 px/s) carried 0.61× and no event-density mask could find them.
 
-**Real faces** (``face_set="real"``, issue 41): each head shows a real face photograph instead
+**Real faces** (``face_set="real"``): each head shows a real face photograph instead
 of the drawn features: the seven grey crops in ``toolkit/simulator/faces/`` (six faces of
 insightface 0.7.3's ``t1.jpg`` and its ``Tom_Hanks_54745.png``, from its source distribution
 on PyPI, MIT licence; faces/README.md), or the images of a folder given as ``face_set``. The

@@ -119,7 +119,7 @@ PRESETS: dict[str, SimConfig] = {
     # 5 ms exposure of the room becomes min(50 ms, 0.95 frame period) = 47.5 ms, gain 1.05)
     "dark": SimConfig(preset="dark", illumination=0.1, aps_model="photon", sensor=LOW_LIGHT_DVS),
     "people": SimConfig(preset="people", faces=2),
-    # the people preset with real face photographs (issue 41: the sensor filter's real faces)
+    # the people preset with real face photographs (what the sensor filter is audited on)
     "people-real": SimConfig(preset="people-real", faces=2, face_set="real"),
     # low light that is dark and uneven (the paper's hdr_* scenes): a reading lamp (800 lm, a
     # 60 W bulb, in a 40° shade) is the room's only light; ~80% of its surfaces get only the

@@ -86,6 +86,7 @@ from runtime.io import open_events
 from runtime.outputs import refuse_inputs_inside, write_private
 from runtime.progress import progress
 from toolkit.config import from_preset
+from toolkit.eval.protocol import PROTOCOL
 from toolkit.models.checkpoint import RUN_CONFIG, RUN_MODEL, load_checkpoint, load_run_config, save_checkpoint
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
 from toolkit.models.groups import permute_groups, project, random_wrong_key, tie, tied_convs
@@ -123,7 +124,7 @@ class RetrainConfig:
     key_weight: float = 0.0
     # a middle equivariant to permutations of this many channel groups (toolkit/models/groups.py;
     # 1: off, the paper's network). Its weights cannot hold which group carries what: the device's
-    # front and rear do (docs/notebook/privacy-page-2026-12-24.md "A middle with no order of its own").
+    # front and rear do (the privacy notebook's "A middle with no order of its own", docs/notebook/).
     middle_groups: int = 1
     # with middle_groups > 1: every step the private rear also reads the middle's output in a
     # random wrong group order, penalised by its squared correlation with F_Θ(E) (a rear that
@@ -134,7 +135,7 @@ class RetrainConfig:
     watermark: bool = True
     watermark_std: float = 1.0  # the paper's N(0, 1); docs/privacy.md measures smaller ones
     split: tuple[int, int] = DEFAULT_SPLIT
-    reference_fraction: float = 0.7
+    reference_fraction: float = PROTOCOL.reference_fraction
     unroll: int = DEFAULT_UNROLL
     stride: int | None = None  # windows between training sequences (None: unroll, no overlap)
     # the background-activity filter's dt on the room's events (runtime/device/denoise.py; None
@@ -158,11 +159,11 @@ ADV_CUTS = ("ends", "every")
 
 RETRAIN_PRESETS: dict[str, RetrainConfig] = {
     # the default: 32 minutes measured alone on this 2-core CPU, 30 s room at 240x180 (docs/privacy.md):
-    # 64 px random crops, Adam 1e-3 with warm-up and cosine decay, 2000 steps (1000 until 2026-12-18:
-    # legitimate output 0.62x the constant image there, 0.42x here), the adversarial loss from step
+    # 64 px random crops, Adam 1e-3 with warm-up and cosine decay, 2000 steps (1000 leave the
+    # legitimate output at 0.62x the constant image, 2000 at 0.42x), the adversarial loss from step
     # 1200 on (from the start it stalls the reconstruction: docs/privacy.md), at every swap cut
-    # (since 2026-12-20: the paper's two ends left a dark room's interior cuts open; 39 minutes
-    # alone for the normal room with it)
+    # (the paper's two ends leave a dark room's interior cuts open; 39 minutes alone for the
+    # normal room with every cut)
     "quick": RetrainConfig(steps=2000, lr=1e-3, batch_size=2, crop=64, warmup_steps=20,
                            schedule="cosine", grad_clip=1.0, adv_start=0.6, adv_cuts="every"),
     "paper": RetrainConfig(),  # Adam 1e-4, batch 2, 10 epochs (paper, Appendix C)
