@@ -27,7 +27,7 @@ from pathlib import Path
 import torch
 
 from runtime.device.sensor_filter import FACE_PREFILTER, FilterConfig, default_filter
-from toolkit.audit.sensor import Variant, audit_sensor, format_identity, true_mask_bound
+from toolkit.audit.sensor import MEAN_FILL_ROW, Variant, audit_sensor, format_identity, true_mask_bound
 from toolkit.eval.real import SAMPLES, real_data_dir
 from toolkit.models.checkpoint import SHIPPED_BASE, load_checkpoint
 
@@ -49,7 +49,10 @@ def candidates(face_mask: str | None) -> list[Variant]:
                                detect_threshold=th)))
     rows.append(Variant("published, pre-filter 9, density mask dilated 9 (the still-camera movers)",
                         fc("reference-code", prefilter=FACE_PREFILTER, dilate=9)))
-    rows.append(Variant("default (people mask: detector 0.4 + still-camera movers)", default_filter()))
+    rows.append(Variant("default (people mask: detector, border mirror, memory 1 / 6 + still-camera movers)",
+                        default_filter()))
+    rows.append(Variant(MEAN_FILL_ROW, replace(default_filter(), detect_mirror=0, detect_memory=0,
+                                               detect_track=0)))
     for fill in ("mean", "drop"):
         rows.append(Variant(f"people mask, {fill} fill", replace(default_filter(), fill=fill)))
     # a more eager detector: lower thresholds, smaller faces, larger boxes
@@ -57,11 +60,18 @@ def candidates(face_mask: str | None) -> list[Variant]:
         rows.append(Variant(f"people mask, mean fill, detector {th}, faces >= {least} px, boxes +{grow:.0%}",
                             replace(default_filter(), fill="mean", detect_threshold=th,
                                     detect_min_face=least, detect_grow=grow)))
-    # the detector's memory: confident boxes (>= gate) also mask the next blocks of the stream
-    for blocks, gate in ((1, 0.6), (2, 0.7), (1, 0.8), (1, 0.9)):
-        rows.append(Variant(f"people mask, mean fill, memory {blocks} blocks (boxes >= {gate})",
-                            replace(default_filter(), fill="mean", detect_memory=blocks,
-                                    detect_memory_threshold=gate)))
+    # faces cut by the border: the image mirrored at its left and right borders; the detector's
+    # memory: sure boxes (>= gate) also mask the next blocks of the stream
+    for mirror, blocks, gate, tracked in ((0, 1, 0.6, 0), (0, 2, 0.7, 0), (0, 1, 0.9, 0), (32, 0, 0.6, 0),
+                                          (32, 1, 0.6, 0), (32, 2, 0.6, 0), (32, 1, 0.8, 0),
+                                          (32, 1, 0.6, 3), (32, 1, 0.6, 6), (32, 1, 0.6, 12)):
+        parts = [f"mirrored border {mirror} px"] if mirror else []
+        parts.append(f"memory {blocks} blocks (boxes >= {gate})" if blocks else f"sure >= {gate}")
+        if tracked:
+            parts.append(f"seen twice {tracked} blocks")
+        rows.append(Variant(f"people mask, mean fill, {', '.join(parts)}",
+                            replace(default_filter(), fill="mean", detect_mirror=mirror,
+                                    detect_memory=blocks, detect_sure=gate, detect_track=tracked)))
     b = true_mask_bound()
     rows.append(replace(b, config=replace(b.config, prefilter=FACE_PREFILTER)))  # type: ignore[arg-type]
     rows.append(replace(b, label="mean fill on the true face masks (bound)",

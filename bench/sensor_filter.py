@@ -139,6 +139,10 @@ def compare_published(v: np.ndarray, repeat: int) -> None:
     dflt = timings(lambda: sensor_filter(v, default_filter()), repeat)
     print(f"  default                   {dflt[0]:7.2f} / {dflt[1]:6.2f}   ({default_filter().mask} mask, "
           f"pre-filter {default_filter().prefilter}, fill {default_filter().fill})")
+    flat = dataclasses.replace(default_filter(), detect_mirror=0)
+    t = timings(lambda: sensor_filter(v, flat), repeat)
+    print(f"  default, no border mirror {t[0]:7.2f} / {t[1]:6.2f}   (the mirror's cost: "
+          f"{dflt[0] - t[0]:+.2f}; the memory's is a few boxes' overlaps)")
     for fill in ("filter", "mean"):  # the people mask with either fill, whatever the default is
         cfg_fill = dataclasses.replace(default_filter(), fill=fill)
         t = timings(lambda c=cfg_fill: sensor_filter(v, c), repeat)  # type: ignore[misc]

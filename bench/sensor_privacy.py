@@ -93,6 +93,8 @@ def main() -> None:
     ap.add_argument("--face-mask", default="", help="face mask model (default: the shipped one)")
     ap.add_argument("--sweep", action="store_true", help="face-mask settings, median and pre-filter sizes")
     ap.add_argument("--people", default="9104:8", help="people scenes as SEED:SECONDS,...")
+    ap.add_argument("--scenes", default="", help="other held-out scenes instead of the presets' "
+                    "own, as PRESET:SEED:SECONDS,... (e.g. room:9601:24 for >= 30 queries)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     work = args.work or Path(tempfile.mkdtemp(prefix="sensor-privacy-"))
@@ -102,7 +104,13 @@ def main() -> None:
     except ValueError:
         ap.error(f"--people takes SEED:SECONDS,... (e.g. 9104:8,9201:12), got {args.people!r}")
     scenes = {"room": [(9101, 8.0)], "fast": [(9102, 8.0)], "dark": [(9103, 8.0)], "people": people}
-    wanted = args.presets.split(",")
+    if args.scenes:
+        try:
+            given = [(p, int(s), float(d)) for p, s, d in (x.split(":") for x in args.scenes.split(","))]
+        except ValueError:
+            ap.error(f"--scenes takes PRESET:SEED:SECONDS,... (e.g. room:9601:24), got {args.scenes!r}")
+        scenes = {p: [(s, d) for q, s, d in given if q == p] for p in dict.fromkeys(q for q, _, _ in given)}
+    wanted = list(scenes) if args.scenes else args.presets.split(",")
     if unknown := set(wanted) - set(scenes):
         ap.error(f"unknown presets {sorted(unknown)} (expected some of {', '.join(scenes)})")
     rows = sweep_variants(args.face_mask) if args.sweep else variants(args.all, args.face_mask)

@@ -179,7 +179,11 @@ def test_network_audit_attacks_work_on_the_unprotected_base(rooms: dict[str, Pat
     assert list((rooms["tmp"] / "fig").glob("attacks_*.png"))
     # the row's own network with a wrong key is scored (not an attack: not in the verdict)
     assert set(barely["wrong_key"]) == {"none", "fresh", "shifted"} and "wrong_key" not in vanilla
-    assert isinstance(barely["needs_own_watermark"], bool)
+    # "needs its own watermark": no wrong watermark (fresh, shifted) recovers the view
+    from toolkit.audit.network import recovers_view
+
+    own = not any(recovers_view(barely["wrong_key"][k], const) for k in ("fresh", "shifted"))
+    assert barely["needs_own_watermark"] is own
     # a swap-only audit reads no public data, but a missing public scene is still an error
     from runtime.errors import EvtoolError
 
@@ -382,7 +386,11 @@ def test_a_grouped_row_faces_the_attackers_who_know_the_design(rooms: dict[str, 
             "reverse-keyless-frozen#0"} <= set(d)
     assert d["reverse-keysearch#0"]["corr"] >= d["reverse-frozen#0"]["corr"] - 1e-6
     assert grouped["reverse"]["corr"] == max(v["corr"] for k, v in d.items() if k.startswith("reverse"))
-    assert set(grouped["wrong_key"]) == {"order"} and isinstance(grouped["needs_own_order"], bool)
+    assert set(grouped["wrong_key"]) == {"order"}
+    from toolkit.audit.network import recovers_view
+
+    assert grouped["needs_own_order"] is (not recovers_view(grouped["wrong_key"]["order"],
+                                                            res["reference"]["constant"]))
     assert "reverse-keysearch#0" not in vanilla["details"] and "wrong_key" not in vanilla
     assert KEY_SEARCH == 24  # every order of 4 groups
 

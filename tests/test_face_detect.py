@@ -175,14 +175,31 @@ def test_detection_memory_keeps_confident_boxes_for_the_next_blocks_of_a_stream(
     mem.mask(strong, (200, 300), shape, grow=0.0)
     mem.reset()
     assert not mem.mask(none, (301, 400), shape, grow=0.0).any()
+    # a box found again (overlapping a remembered one) is tracked: it lasts `tracked` blocks after
+    # it was last seen; one seen once still lasts `blocks`
+    track = DetectionMemory(blocks=1, threshold=0.7, tracked=3)
+    moved = strong + np.array([[2, 1, 2, 1, 0]], np.float32)  # the same face, a little further
+    track.mask(strong, (0, 100), shape, grow=0.0)
+    track.mask(moved, (101, 200), shape, grow=0.0)
+    for span in ((201, 300), (301, 400), (401, 500)):
+        assert np.array_equal(track.mask(none, span, shape, grow=0.0), boxes_mask(moved, shape, grow=0.0))
+    assert not track.mask(none, (501, 600), shape, grow=0.0).any()
+    once = DetectionMemory(blocks=1, threshold=0.7, tracked=3)
+    once.mask(strong, (0, 100), shape, grow=0.0)
+    once.mask(np.array([[40, 20, 49, 29, 0.9]], np.float32), (101, 200), shape, grow=0.0)  # elsewhere
+    assert np.array_equal(once.mask(none, (201, 300), shape, grow=0.0)[20:30, 40:50],
+                          np.ones((10, 10), bool))  # the second box, seen once: one block
+    assert not once.mask(none, (301, 400), shape, grow=0.0).any()
     # no memory: each block alone
     alone = DetectionMemory(blocks=0, threshold=0.7)
     alone.mask(strong, (0, 100), shape)
     assert not alone.mask(none, (101, 200), shape).any()
     with pytest.raises(EvtoolError, match="memory"):
         DetectionMemory(blocks=-1, threshold=0.7)
-    with pytest.raises(EvtoolError, match="memory"):
-        FilterConfig(mask="detector", variant="reference-code", detect_memory_threshold=1.5)
+    with pytest.raises(EvtoolError, match="detect_sure"):
+        FilterConfig(mask="detector", variant="reference-code", detect_sure=1.5)
+    with pytest.raises(EvtoolError, match="mirror"):
+        FilterConfig(mask="detector", variant="reference-code", detect_mirror=-1)
 
 
 def test_a_stream_masks_a_face_the_detector_misses_in_the_next_block() -> None:
@@ -208,3 +225,27 @@ def test_a_stream_masks_a_face_the_detector_misses_in_the_next_block() -> None:
         assert m1 is not None and bool(m1[centre]) is masked
         _, alone = step.from_volume_and_mask(blank)
         assert alone is not None and not alone[centre]
+
+
+def test_the_mirrored_border_finds_faces_cut_by_it() -> None:
+    """A face photograph 40% outside the left (or right) border: the detector misses nearly
+    all; on the image mirrored at its borders it finds most, with sure boxes that cross the
+    border."""
+    from runtime.device.face_detect import detector_boxes
+
+    plain = mirrored = 0
+    for name in sorted(p.name for p in FACES.glob("*.png")):
+        face = cv2.imread(str(FACES / name), cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255
+        face = cv2.resize(face, (60, round(60 * face.shape[0] / face.shape[1])), interpolation=cv2.INTER_AREA)
+        canvas = np.full((180, 240), 0.45, np.float32)
+        canvas[40:40 + face.shape[0], :36] = face[:, 24:]
+        for img, side in ((canvas, "left"), (canvas[:, ::-1], "right")):
+            vol = np.stack([img - 0.45] * 10).astype(np.float32) * 0.2
+            plain += len(detector_boxes(vol, 16, 0.4)) > 0
+            b = detector_boxes(vol, 16, 0.4, mirror=32, sure=0.6)
+            if len(b):
+                mirrored += 1
+                crosses = b[:, 0] < 0 if side == "left" else b[:, 2] > 239
+                assert crosses.all() and (b[:, 4] >= 0.6).all()
+    assert plain <= 2 and mirrored >= 10, (plain, mirrored)  # of 14
+    assert not len(detector_boxes(np.zeros((10, 180, 240), np.float32), 16, 0.4, mirror=32))

@@ -91,7 +91,11 @@ def test_leakage_rows_read_both_audits_and_plan_prints_them(result: dict, scenes
     (tmp / "network.json").write_text(json.dumps(network))
     pytest.importorskip("matplotlib")
     figure = plot(result, tmp / "fig" / "frontier.png", [{**net_row, "device_share": 0.05}])
-    assert figure.stat().st_size > 1000
+    import cv2
+
+    img = cv2.imread(str(figure))
+    assert img is not None and img.shape[0] > 200 and img.shape[1] > 300
+    assert img.std() > 10  # drawn, not blank
     runner = CliRunner()
     out = runner.invoke(app, ["plan", "--audit", str(tmp / "frontier.json"),
                               "--audit", str(tmp / "network.json")], env={"COLUMNS": "240"})

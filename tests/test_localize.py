@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -84,10 +85,21 @@ def room(tmp_path_factory: pytest.TempPathFactory) -> Path:
                           preset_config("room", duration_s=8.0, seed=0), txt=False)
 
 
-def test_room_mapped_from_frames_localizes_accurately(room: Path) -> None:
+@pytest.fixture(scope="module")
+def room_eval(room: Path) -> dict[str, Any]:
+    """The room's map from its frames and its queries scored (the map: ``room_map``)."""
     from toolkit.eval.localize import evaluate
 
-    res = evaluate(room, baseline="intensity", out=room.parent / "eval", max_reference=40)
+    return evaluate(room, baseline="intensity", out=room.parent / "eval", max_reference=40)
+
+
+@pytest.fixture(scope="module")
+def room_map(room: Path, room_eval: dict[str, Any]) -> Path:
+    return room.parent / "eval" / "map"
+
+
+def test_room_mapped_from_frames_localizes_accurately(room_eval: dict[str, Any]) -> None:
+    res = room_eval
     assert res["num_registered"] >= 0.9 * res["num_reference"]
     assert res["num_queries"] >= 20
     # not a broken map: at COLMAP's default registration threshold (30 inliers) one map of this
@@ -98,14 +110,14 @@ def test_room_mapped_from_frames_localizes_accurately(room: Path) -> None:
     assert res["t_err_median_m"] < 0.1 and res["r_err_median_deg"] < 3.0
 
 
-def test_line_queries_localize_nearly_as_points_do(room: Path) -> None:
-    """Issue 43: the same map and query frames, keypoints vs a random line through each."""
+def test_line_queries_localize_nearly_as_points_do(room: Path, room_map: Path) -> None:
+    """The same map and query frames, keypoints vs a random line through each."""
     from runtime.server.mapping import MapInfo
     from toolkit.eval.localize import AlignedMap, align_map, score_queries
     from toolkit.eval.reference_map import frame_images
 
     ref, qry = frame_images(room, 0.7)
-    mdir = room.parent / "eval" / "map"  # from the test above
+    mdir = room_map
     amap = AlignedMap(mdir, MapInfo.read(mdir), *align_map(mdir, ref, room))
     pts = score_queries(amap, room, qry, "points")
     lines = score_queries(amap, room, qry, "lines")
@@ -155,7 +167,7 @@ def test_too_strict_a_registration_threshold_falls_back_to_colmaps(room: Path, t
     assert info.num_registered == len(frames)
 
 
-def test_localizer_served_over_http(room: Path, tmp_path: Path) -> None:
+def test_localizer_served_over_http(room: Path, room_map: Path, tmp_path: Path) -> None:
     pytest.importorskip("torch")
     import shutil
 
@@ -170,7 +182,7 @@ def test_localizer_served_over_http(room: Path, tmp_path: Path) -> None:
 
     _, srv = export_bundles(E2VIDRecurrent(PRESETS["tiny"]), tmp_path / "dev", tmp_path / "srv",
                             ExportSettings(width=240, height=180))
-    shutil.copytree(room.parent / "eval" / "map", srv / "map")  # from the test above
+    shutil.copytree(room_map, srv / "map")
     port = _free_port()
     proc = _start(srv, port)
     try:
@@ -216,8 +228,8 @@ def test_localizer_served_over_http(room: Path, tmp_path: Path) -> None:
         proc.wait(10)
 
 
-def test_degenerate_queries_are_refused_not_answered(room: Path) -> None:
-    """Issue 57: queries that fit a camera at infinity (every keypoint on one pixel, one line
+def test_degenerate_queries_are_refused_not_answered(room: Path, room_map: Path) -> None:
+    """Queries that fit a camera at infinity (every keypoint on one pixel, one line
     repeated, every line parallel) and lines far outside the image get a status or a 400,
     never "ok" with t ~ 1e15 nor a 500; a real frame still localizes."""
     from runtime.features import extract_sift
@@ -226,7 +238,7 @@ def test_degenerate_queries_are_refused_not_answered(room: Path) -> None:
     from runtime.localize_protocol import LocalizeStatus
     from runtime.server.localizer import LocalizerModel
 
-    model = LocalizerModel(room.parent / "eval" / "map")  # from the first test
+    model = LocalizerModel(room_map)
     loc = model.localizer
     sc = load_scene(room)
     kp, desc = extract_sift(sc.frame(len(sc.frame_times_us) - 5).astype(np.float32) / 255)
@@ -256,7 +268,7 @@ def test_degenerate_queries_are_refused_not_answered(room: Path) -> None:
 
 
 @pytest.mark.parametrize("tamper", ["index", "global", "nan", "names", "offsets", "yaml"])
-def test_a_corrupt_map_is_refused_at_load(room: Path, tmp_path: Path, tamper: str) -> None:
+def test_a_corrupt_map_is_refused_at_load(room_map: Path, tmp_path: Path, tamper: str) -> None:
     import shutil
 
     import yaml
@@ -264,7 +276,7 @@ def test_a_corrupt_map_is_refused_at_load(room: Path, tmp_path: Path, tamper: st
     from runtime.server.localizer import Localizer
 
     mdir = tmp_path / "map"
-    shutil.copytree(room.parent / "eval" / "map", mdir)  # from the first test
+    shutil.copytree(room_map, mdir)
     Localizer(mdir)  # the untouched copy loads
     with np.load(mdir / "localizer.npz") as z:
         data = {k: z[k] for k in z.files}

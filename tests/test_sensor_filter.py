@@ -256,11 +256,12 @@ def test_cli_filter(tmp_path: Path) -> None:
         np.testing.assert_array_equal(z["voxels"][2][:, ~mask], z["raw"][2][:, ~mask])
     # the detector's memory travels in the recorded config (its effect: test_face_detect.py)
     r = CliRunner().invoke(app, ["filter", str(p), "--out", str(out), "--window-events", "1000",
-                                 "--unroll", "4", "--detect-memory", "1", "--overwrite"])
+                                 "--unroll", "4", "--detect-memory", "2", "--detect-mirror", "0",
+                                 "--overwrite"])
     assert r.exit_code == 0, r.output
     with np.load(out) as z:
-        assert FilterConfig(**json.loads(str(z["config"]))) == dataclasses.replace(default_filter(),
-                                                                                  detect_memory=1)
+        assert FilterConfig(**json.loads(str(z["config"]))) == dataclasses.replace(
+            default_filter(), detect_memory=2, detect_mirror=0)
 
 
 def test_reference_code_variant_follows_the_published_algorithm() -> None:

@@ -23,7 +23,7 @@ from runtime.bundle import load_bundle  # noqa: E402
 from runtime.device.blocks import BlockSpec, BlockStep  # noqa: E402
 from runtime.device.client import BlockMiddle, KServeClient, ServerError, StreamMiddle  # noqa: E402
 from runtime.device.reconstructor import Reconstructor  # noqa: E402
-from runtime.device.sensor_filter import FilterConfig, default_filter, sensor_filter  # noqa: E402
+from runtime.device.sensor_filter import FilterConfig, default_filter  # noqa: E402
 from runtime.device.voxel import events_to_voxel  # noqa: E402
 from runtime.device.windows import WindowSpec, iter_blocks, iter_windows  # noqa: E402
 from runtime.kserve import HEADER, Tensor, encode  # noqa: E402
@@ -86,14 +86,19 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, object
 
 
 def _torch_images(setup: dict, filt: FilterConfig | None) -> list[np.ndarray]:  # type: ignore[type-arg]
+    from runtime.device.face_detect import DetectionMemory
+    from runtime.device.sensor_filter import filter_block
     from runtime.io import read_events
 
     rec = read_events(setup["scene"])
     out = []
+    memory = (None if filt is None
+              else DetectionMemory(filt.detect_memory, filt.detect_sure, filt.detect_track))
     for block in iter_blocks(iter_windows([rec.events], WindowSpec().resolved(W, H)), 4):
         vox = [events_to_voxel(x, 5, W, H) for x in block]
-        if filt is not None:
-            vol = sensor_filter(np.concatenate(vox), filt, 5)  # independent of BlockStep
+        if filt is not None:  # independent of BlockStep: the filter, its memory over the stream
+            span = (int(block[0]["t"][0]), int(block[-1]["t"][-1]))
+            vol = filter_block(np.concatenate(vox), filt, 5, memory=memory, span=span).voxels
             vox = [vol[i * 5:(i + 1) * 5] for i in range(len(vox))]
         v = torch.from_numpy(np.stack(vox) + setup["wm"])
         out.append(setup["model"].reconstruct_block(v).numpy())

@@ -224,8 +224,13 @@ def filter_cmd(
     detect_memory: Annotated[int | None, typer.Option(
         "--detect-memory", min=0, max=16,
         help="people / detector masks: the face boxes the detector is sure of (probability >= "
-             "0.6) also mask the next N blocks, where it may miss the face (default 0; 1 leaves "
-             "fewer faces recognisable and touches more of the room: docs/privacy.md).")] = None,
+             "0.6) also mask the next N blocks, where it may miss the face (the default filter: 1; "
+             "0: each block alone).")] = None,
+    detect_mirror: Annotated[int | None, typer.Option(
+        "--detect-mirror", min=0, max=128,
+        help="people / detector masks: the detector's image mirrored by this many pixels at its "
+             "left and right borders, so faces cut by them are found (the default filter: 32; "
+             "0: off).")] = None,
     bins: Annotated[int | None, typer.Option(min=1, max=256, help="Temporal bins B per window.")] = None,
     unroll: Annotated[int | None, typer.Option(min=1, max=4096, help="Windows per block.")] = None,
     window_events: Annotated[int | None, typer.Option(
@@ -247,7 +252,7 @@ def filter_cmd(
     from runtime.device.windows import WindowSpec
 
     given = _given(median=median, reflect=reflect, prefilter=prefilter, fill=fill,
-                   detect_memory=detect_memory,
+                   detect_memory=detect_memory, detect_mirror=detect_mirror,
                    mask=None if mask is None else mask.value,
                    mask_model=None if mask_model is None else str(mask_model))
     cfg = (dataclasses.replace(default_filter(), **given) if variant is None

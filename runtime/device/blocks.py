@@ -169,8 +169,9 @@ class BlockStep:
             check_watermark(watermark, (spec.num_bins, height, width))
         self.watermark = watermark
         f = self.spec.sensor_filter
-        self.memory = (DetectionMemory(f.detect_memory, f.detect_memory_threshold)
-                       if f is not None and f.detect_memory and f.mask in ("detector", "people") else None)
+        self.memory = (DetectionMemory(f.detect_memory, f.detect_sure, f.detect_track)
+                       if f is not None and max(f.detect_memory, f.detect_track)
+                       and f.mask in ("detector", "people") else None)
 
     @property
     def window(self) -> WindowSpec:

@@ -209,10 +209,27 @@ def boxes_mask(boxes: np.ndarray, shape: tuple[int, int], grow: float = 0.3) -> 
 
 
 def detector_boxes(volume: np.ndarray, min_face: int = MIN_FACE, threshold: float = 0.4,
-                   folder: str = "") -> np.ndarray:
+                   folder: str = "", mirror: int = 0, sure: float = 0.6) -> np.ndarray:
     """The ``[K, 5]`` boxes MTCNN finds (every stage at ``threshold``) in
-    :func:`integrated_image` of a ``[T, H, W]`` block volume."""
-    return face_detector(folder, min_face, threshold)(integrated_image(volume))
+    :func:`integrated_image` of a ``[T, H, W]`` block volume.
+
+    ``mirror`` > 0: the image is first mirrored by that many pixels at its left and right
+    borders (``BORDER_REFLECT``). A face entering or leaving the view is cut by the border, and
+    the detector, trained on whole faces, misses most of them (on real photographs under a
+    panning camera 4 of 31 against 85 of 117 inside); a face is nearly symmetric, so half a face
+    and its mirror image look like a whole one (12 of 31). A box that crosses the border must
+    have probability ``sure`` (mirrored texture can look like a face too); it is clipped to the
+    image when it becomes a mask."""
+    det = face_detector(folder, min_face, threshold)
+    img = integrated_image(volume)
+    if mirror <= 0:
+        return det(img)
+    w = img.shape[1]
+    m = min(mirror, w - 1)
+    boxes = det(cv2.copyMakeBorder(img, 0, 0, m, m, cv2.BORDER_REFLECT))
+    boxes[:, [0, 2]] -= m
+    cross = (boxes[:, 0] < 0) | (boxes[:, 2] > w - 1)
+    return boxes[~cross | (boxes[:, 4] >= sure)]
 
 
 def detector_mask(volume: np.ndarray, min_face: int = MIN_FACE, threshold: float = 0.4,
@@ -222,38 +239,71 @@ def detector_mask(volume: np.ndarray, min_face: int = MIN_FACE, threshold: float
     return boxes_mask(detector_boxes(volume, min_face, threshold, folder), volume.shape[1:], grow)
 
 
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``[len(a), len(b)]`` intersection over union of two sets of ``x1, y1, x2, y2`` boxes."""
+    x0 = np.maximum(a[:, None, 0], b[None, :, 0])
+    y0 = np.maximum(a[:, None, 1], b[None, :, 1])
+    x1 = np.minimum(a[:, None, 2], b[None, :, 2])
+    y1 = np.minimum(a[:, None, 3], b[None, :, 3])
+    inter = np.clip(x1 - x0, 0, None) * np.clip(y1 - y0, 0, None)
+    area = lambda z: (z[:, 2] - z[:, 0]) * (z[:, 3] - z[:, 1])  # noqa: E731
+    return inter / np.maximum(area(a)[:, None] + area(b)[None, :] - inter, 1e-9)
+
+
+SAME_FACE_IOU = 0.2  # a sure box this close to a remembered one is the same face seen again
+
+
 class DetectionMemory:
-    """The detector's confident boxes of a stream's recent blocks, which also mask the next ones.
+    """The detector's sure boxes of a stream's recent blocks, which also mask the next ones.
 
     Under a moving camera the detector finds a face in some blocks and misses it in the next
-    (its angle to the motion, its size, the block's texture change): on real photographs under
-    a panning camera the boxes of one block cover 58% of the faces, with the sure ones (≥ 0.6) of
-    the block before 69-71% (docs/notebook/privacy-sensor.md). A face moves little from one block to the
-    next, so a box found with probability ≥ ``threshold`` keeps masking for the next ``blocks``
-    blocks; the gate keeps the detector's rare, mostly weak false alarms from lasting.
+    (its angle to the motion, its size, a face that hardly moves in the image and so makes few
+    events): on real photographs under a panning camera the boxes of one block cover 58% of the
+    faces, with the sure ones (≥ 0.6) of the block before 69-71% (docs/notebook/privacy-sensor.md).
+    A face moves little from one block to the next, so a sure box keeps masking for the next
+    ``blocks`` blocks, and a box seen in two blocks (a sure box overlapping a remembered one by
+    IoU ≥ :data:`SAME_FACE_IOU`: a face the detector keeps finding) for ``tracked`` blocks after
+    it was last seen. The detector's false alarms are mostly weak and rarely found twice in one
+    place, so they do not last: in rooms without people a tracked box never formed.
 
     ``mask(boxes, span, shape, grow)``: the union of this block's boxes and the remembered ones
-    of blocks that ended within ``blocks`` block durations before this block's start
-    (``span``: its first and last event time, µs) and not after its end; then remembers this
-    block's confident boxes. A stream's consumer holds one memory per stream
+    (each from a block that ended within its number of block durations before this block's start,
+    ``span`` being its first and last event time in µs, and not after its end); then remembers
+    this block's sure boxes. A stream's consumer holds one memory per stream
     (:class:`runtime.device.blocks.BlockStep`)."""
 
-    def __init__(self, blocks: int, threshold: float) -> None:
-        if blocks < 0 or not 0.0 < threshold < 1.0:
-            raise EvtoolError(f"detection memory: {blocks} blocks must be >= 0 and the threshold "
-                              f"{threshold} in (0, 1)")
-        self.blocks, self.threshold = blocks, threshold
-        self._kept: list[tuple[int, np.ndarray]] = []  # (block end µs, boxes), oldest first
+    def __init__(self, blocks: int, threshold: float, tracked: int = 0) -> None:
+        if blocks < 0 or tracked < 0 or not 0.0 < threshold < 1.0:
+            raise EvtoolError(f"detection memory: {blocks} and {tracked} blocks must be >= 0 and the "
+                              f"threshold {threshold} in (0, 1)")
+        self.blocks, self.threshold, self.tracked = blocks, threshold, max(tracked, blocks)
+        self.reset()
 
     def reset(self) -> None:
-        self._kept.clear()
+        """Forget every box (a new stream)."""
+        # the remembered boxes [K, 5], the end (µs) of the block each was last seen in, how many
+        # blocks since, and whether it was seen twice
+        self._boxes = np.zeros((0, 5), np.float32)
+        self._end = np.zeros(0, np.int64)
+        self._age = np.zeros(0, np.int64)
+        self._twice = np.zeros(0, bool)
 
     def mask(self, boxes: np.ndarray, span: tuple[int, int], shape: tuple[int, int],
              grow: float = 0.3) -> np.ndarray:
         t0, t1 = span
-        horizon = t0 - self.blocks * max(t1 - t0, 1)
-        recalled = [b for end, b in self._kept if horizon <= end <= t1]
-        out = boxes_mask(np.concatenate([boxes[:, :5], *recalled]) if recalled else boxes, shape, grow)
-        if self.blocks:
-            self._kept = [*self._kept, (t1, boxes[boxes[:, 4] >= self.threshold, :5])][-self.blocks:]
+        dur = max(t1 - t0, 1)
+        keep = np.where(self._twice, self.tracked, self.blocks)
+        live = (self._age < keep) & (self._end >= t0 - keep * dur) & (self._end <= t1)
+        old = self._boxes[live]
+        out = boxes_mask(np.concatenate([boxes[:, :5], old]) if len(old) else boxes, shape, grow)
+        if self.tracked:
+            sure = boxes[boxes[:, 4] >= self.threshold, :5].astype(np.float32)
+            near = (box_iou(sure, old) >= SAME_FACE_IOU) if len(sure) and len(old) else \
+                np.zeros((len(sure), len(old)), bool)
+            seen_again = near.any(0)  # remembered boxes found again: the new box replaces them
+            stay = ~seen_again
+            self._boxes = np.concatenate([old[stay], sure])
+            self._end = np.concatenate([self._end[live][stay], np.full(len(sure), t1)])
+            self._age = np.concatenate([self._age[live][stay] + 1, np.zeros(len(sure), np.int64)])
+            self._twice = np.concatenate([self._twice[live][stay], near.any(1)])
         return out

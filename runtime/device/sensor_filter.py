@@ -90,12 +90,12 @@ FILLS = ("filter", "mean", "drop")
 _DEFAULT_MEDIAN = {"reference-code": 5}
 DEFAULT_MEDIAN, DEFAULT_REFLECT = 13, 23
 
-# the detector's memory (FilterConfig.detect_memory, off by default): boxes found with at least
-# this probability also mask the next blocks. On real photographs under a panning camera one
-# block of memory leaves 17% / 19% of the filtered faces the unfiltered person against 21% / 27%,
-# and touches 8.3% of a room without people against 4.7% (SSIM 0.948 against 0.968); higher gates
-# keep the room and lose the gain (docs/notebook/privacy-sensor.md)
-MEMORY_THRESHOLD = 0.6
+# a detector box is "sure" at this probability: only a sure box may cross the left or right
+# border of the image (a face entering or leaving the view, found on the mirrored image:
+# detect_mirror) or be remembered for the next blocks (detect_memory). Weaker boxes are mostly
+# the detector's false alarms (on real photographs under a panning camera its boxes on faces have
+# median probability 0.85-0.90, those on the room 0.54; docs/notebook/privacy-sensor.md)
+SURE = 0.6
 
 
 @dataclass(frozen=True)
@@ -124,10 +124,15 @@ class FilterConfig:
     detect_threshold: float = 0.4  # every stage's face probability
     detect_grow: float = 0.3  # each box grown by this share of its width on every side
     detect_model: str = ""  # folder of the detector's three graphs ("": models/face-detector)
-    # boxes found with probability >= detect_memory_threshold also mask the next detect_memory
-    # blocks of the same stream (runtime/device/face_detect.py: DetectionMemory)
+    # the image mirrored by this many pixels at its left and right borders, so half a face at
+    # the border shows as a whole one (0: off); boxes crossing the border must be sure
+    detect_mirror: int = 0
+    # sure boxes also mask the next detect_memory blocks of the same stream, and a box the detector
+    # found in two blocks the next detect_track blocks after it was last seen
+    # (runtime/device/face_detect.py: DetectionMemory)
     detect_memory: int = 0
-    detect_memory_threshold: float = MEMORY_THRESHOLD
+    detect_track: int = 0
+    detect_sure: float = SURE  # a box's probability from which it is sure (SURE)
     # mask "people": the detector's boxes and, where the events cover less than still_share of
     # the sensor (event_spread; a still camera: what makes events is what moves), the published
     # density mask dilated by mover_dilate (still_camera_movers)
@@ -153,9 +158,11 @@ class FilterConfig:
         if not 0.0 < self.detect_threshold < 1.0 or self.detect_min_face < 12 or self.detect_grow < 0:
             raise EvtoolError(f"detector settings: threshold {self.detect_threshold} must be in (0, 1), "
                               f"min_face {self.detect_min_face} >= 12 pixels, grow {self.detect_grow} >= 0")
-        if self.detect_memory < 0 or not 0.0 < self.detect_memory_threshold < 1.0:
-            raise EvtoolError(f"detector memory: {self.detect_memory} blocks must be >= 0, its threshold "
-                              f"{self.detect_memory_threshold} in (0, 1)")
+        if min(self.detect_memory, self.detect_track, self.detect_mirror) < 0 or \
+                not 0.0 < self.detect_sure < 1.0:
+            raise EvtoolError(f"detector memory {self.detect_memory} / {self.detect_track} (blocks) and "
+                              f"mirror {self.detect_mirror} (pixels) must be >= 0, detect_sure "
+                              f"{self.detect_sure} in (0, 1)")
         if self.fill not in FILLS:
             raise EvtoolError(f"unknown filter fill {self.fill!r} (expected one of {', '.join(FILLS)})")
         if self.fill != "filter" and self.variant == "no-blend":
@@ -189,22 +196,34 @@ FACE_PREFILTER = 9
 # it costs ~9 ms more per block (bench/real_faces.py, docs/notebook/privacy-sensor.md)
 DEFAULT_MIN_FACE = 16
 
+# the default detector's border mirror (pixels) and memory (blocks for a box seen once, for one
+# seen twice): on real photographs under a panning camera every face a recogniser still knew
+# after the filter was one the mask had missed entirely (bench/face_misses.py): cut by the image
+# border, missed for a block or two, or hardly moving in the image. With all three, 27% of 91
+# filtered faces in four held-out scenes stay the unfiltered person against 41% without (12% /
+# 12% / 26% / 64% against 21% / 27% / 58% / 64%), rooms without people at SSIM 0.966 / 0.984
+# against 0.968 / 0.979 (bench/real_faces.py, docs/notebook/privacy-sensor.md)
+DEFAULT_MIRROR, DEFAULT_MEMORY, DEFAULT_TRACK = 32, 1, 6
+
 
 def default_filter() -> FilterConfig:
     """The filter evtool applies where none is configured (``--mode sensor|joint``, a device's
     ``--sensor-filter`` on a bundle exported without one, the demo): on the ``people`` mask,
     each region replaced by its own mean per bin (``fill="mean"``: no structure is left to
     recognise). The mask: the boxes of a face detector trained on real faces (MTCNN, every stage
-    at 0.4, faces from 16 px, on the block's integrated events; boxes grown 30%) and, under a still camera
-    (:func:`event_spread` < 0.5), whatever moves (the published density mask, dilated 9 px).
-    Chosen on real faces by a face recogniser (docs/privacy.md, ``bench/real_faces.py``): on
-    the true face masks the mean fill leaves 4-8% of faces the unfiltered person against 12-15%
-    for the published filter; on the people mask (faces from 16 px) 21-27% against 42% / 31%,
-    the faces at 0.19-0.30 of their sharpness against 0.60, a room without people at SSIM
-    0.968. With ``fill="filter"`` it is the published filter with a 9x9 pre-filter
-    (:data:`FACE_PREFILTER`) on the same mask."""
+    at 0.4, faces from 16 px, on the block's integrated events mirrored 32 px at its left and
+    right borders so that faces cut by them are found; boxes grown 30%; the sure boxes of a
+    stream's block also mask its next block, and those found in two blocks the next 6 after they
+    were last seen) and, under a still camera (:func:`event_spread` < 0.5), whatever moves (the
+    published density mask, dilated 9 px). Chosen on real faces by a face recogniser
+    (docs/privacy.md, ``bench/real_faces.py``): on the true face masks the mean fill leaves 4-16%
+    of faces the unfiltered person against 12-15% for the published filter; on the people mask
+    27% of 91 in four scenes (41% without the border mirror and the memory), a room without
+    people at SSIM 0.966-0.984. With ``fill="filter"`` it is the published filter with a 9x9
+    pre-filter (:data:`FACE_PREFILTER`) on the same mask."""
     return FilterConfig(variant="reference-code", mask="people", prefilter=FACE_PREFILTER, fill="mean",
-                        detect_min_face=DEFAULT_MIN_FACE)
+                        detect_min_face=DEFAULT_MIN_FACE, detect_mirror=DEFAULT_MIRROR,
+                        detect_memory=DEFAULT_MEMORY, detect_track=DEFAULT_TRACK)
 
 
 # ---- temporal median: selection networks, pixel-parallel -----------------------------------
@@ -789,7 +808,8 @@ def filter_block(volume: np.ndarray, config: FilterConfig | None = None,
     elif cfg.mask == "faces":
         mask = face_masker(cfg.mask_model, cfg.mask_threshold, cfg.mask_dilate)(v, num_bins)
     elif cfg.mask in ("detector", "people"):
-        boxes = detector_boxes(v, cfg.detect_min_face, cfg.detect_threshold, cfg.detect_model)
+        boxes = detector_boxes(v, cfg.detect_min_face, cfg.detect_threshold, cfg.detect_model,
+                               cfg.detect_mirror, cfg.detect_sure)
         mask = (memory.mask(boxes, span, (h, w), cfg.detect_grow)
                 if memory is not None and span is not None
                 else boxes_mask(boxes, (h, w), cfg.detect_grow))

@@ -98,7 +98,9 @@ def true_mask_bound(variant: str = "reference-code") -> Variant:
 
 # the default: the published filter, pre-filter 9, on the people mask (detector + still-camera movers)
 DEFAULT_ROW = "default (people mask, mean fill)"
-# the former default: the published filter (pre-filter 9) on the same mask
+# the former defaults: the mean fill on the people mask without the border mirror and the
+# detector's memory; the published filter (pre-filter 9) on that mask
+MEAN_FILL_ROW = "people mask, mean fill, no border mirror or memory (old default)"
 PUBLISHED_ON_PEOPLE_ROW = f"people mask, published filter, pre-filter {FACE_PREFILTER} (old default)"
 # the default before it: the same filter on the learned face mask
 LEARNED_MASK_ROW = f"learned face mask, pre-filter {FACE_PREFILTER} (old default)"
@@ -115,7 +117,11 @@ def paper_variants(face_mask: str = "") -> list[Variant]:
         Variant("reference-code on the face mask", fc("reference-code", mask="faces",
                                                       mask_model=face_mask)),
         Variant(DEFAULT_ROW, default_filter()),
-        Variant(PUBLISHED_ON_PEOPLE_ROW, dataclasses.replace(default_filter(), fill="filter")),
+        Variant(MEAN_FILL_ROW, dataclasses.replace(default_filter(), detect_mirror=0, detect_memory=0,
+                                                   detect_track=0)),
+        Variant(PUBLISHED_ON_PEOPLE_ROW, dataclasses.replace(default_filter(), fill="filter",
+                                                             detect_mirror=0, detect_memory=0,
+                                                             detect_track=0)),
         Variant(LEARNED_MASK_ROW, fc("reference-code", mask="faces", prefilter=FACE_PREFILTER,
                                      mask_model=face_mask)),
         Variant(f"reference-code, pre-filter {FACE_PREFILTER}, on the detector's boxes",
@@ -138,7 +144,7 @@ def default_variants(face_mask: str = "") -> list[Variant]:
     mask and on the learned face mask, evtool's default filter and its two former defaults."""
     return [v for v in paper_variants(face_mask)
             if (v.label.startswith(("no filter", "paper", "reference", "default"))
-                and "detector's boxes" not in v.label) or v.label in (LEARNED_MASK_ROW,
+                and "detector's boxes" not in v.label) or v.label in (LEARNED_MASK_ROW, MEAN_FILL_ROW,
                                                                         PUBLISHED_ON_PEOPLE_ROW)]
 
 
