@@ -139,3 +139,24 @@ print('HELP-OK')
     r = _run(code)
     assert r.returncode == 0, r.stderr
     assert "HELP-OK" in r.stdout
+
+
+def test_the_command_line_is_one_small_module_per_group() -> None:
+    """``toolkit/cli/`` holds a module per command group, none over 300 lines, and every command
+    of the app is defined in one of them (none left in a catch-all)."""
+    from toolkit.cli import app
+
+    folder = REPO / "toolkit" / "cli"
+    sizes = {p.name: len(p.read_text().splitlines()) for p in folder.glob("*.py")}
+    assert not {n: s for n, s in sizes.items() if s > 300}, sizes
+    assert not (REPO / "toolkit" / "cli.py").exists()
+
+    def callbacks(group):  # noqa: ANN001, ANN202
+        for c in group.registered_commands:
+            yield c.callback
+        for g in group.registered_groups:
+            yield from callbacks(g.typer_instance)
+
+    mods = {cb.__module__ for cb in callbacks(app)}
+    assert mods <= {f"toolkit.cli.{p.stem}" for p in folder.glob("*.py")} - {"toolkit.cli.common"}, mods
+    assert len(mods) >= 8

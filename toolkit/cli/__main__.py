@@ -1,0 +1,5 @@
+"""``python -m toolkit.cli``: the evtool command line."""
+
+from toolkit.cli import main
+
+main()

@@ -1,0 +1,183 @@
+"""Training: pretrain the public base, retrain a private network, the learned face mask; eval-recon."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from toolkit.choices import ModelPreset, RetrainPreset
+from toolkit.cli.common import (
+    BaseOpt,
+    DenoiseOpt,
+    _denoise,
+    _load_model,
+    _parse_split,
+    _shipped_base,
+    app,
+)
+
+
+@app.command()
+def pretrain(
+    out: Annotated[Path, typer.Option("--out", help="Run directory (model.safetensors, logs).")],
+    preset: Annotated[ModelPreset, typer.Option(help="Network size and recipe.")] = ModelPreset.SMALL,
+    steps: Annotated[int | None, typer.Option(min=1, help="Training steps.")] = None,
+    minutes: Annotated[float | None, typer.Option(help="Stop after this many minutes.")] = None,
+    seed: Annotated[int | None, typer.Option(help="Random seed.")] = None,
+    device: Annotated[str, typer.Option(help="cpu | cuda")] = "cpu",
+    resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out.")] = False,
+    init: Annotated[Path | None, typer.Option(
+        "--init", help="Start from this base's weights (same preset) instead of random ones.")] = None,
+    low_light_share: Annotated[float | None, typer.Option(
+        "--low-light-share", min=0.0, max=1.0,
+        help="Share of training sequences seen by the low-light DVS (default 0).")] = None,
+    lr: Annotated[float | None, typer.Option(
+        "--lr", min=0.0, help="Peak learning rate; the cosine decays to a tenth of it.")] = None,
+) -> None:
+    """Train the public base network on simulated sequences (E2VID's recipe)."""
+    from toolkit.train.pretrain import pretrain as run
+    from toolkit.train.pretrain import pretrain_config
+
+    cfg = pretrain_config(preset.value, steps=steps, minutes=minutes, seed=seed, device=device,
+                          init=str(init) if init is not None else None,
+                          low_light_share=low_light_share, lr=lr,
+                          lr_min=lr / 10 if lr is not None else None)
+    path = run(out, cfg, resume=resume)
+    typer.echo(f"wrote {path}")
+
+
+@app.command("eval-recon")
+def eval_recon_cmd(
+    scene: Annotated[Path, typer.Argument(help="Scene directory (ECD layout with frames).")],
+    model: BaseOpt = None,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the results as JSON.")] = None,
+    max_blocks: Annotated[int | None, typer.Option("--max-blocks", min=1)] = None,
+    unsafe_load: Annotated[bool, typer.Option("--unsafe-load", help="Allow full unpickling.")] = False,
+) -> None:
+    """Reconstruction quality (MAE, SSIM) of a model and two classical baselines."""
+    from toolkit.eval.recon import eval_recon
+
+    net = _load_model(_shipped_base(model), None, unsafe_load)[0]
+    res = eval_recon(scene, net, max_blocks=max_blocks)
+    if json_out is not None:
+        json_out.write_text(json.dumps(res, indent=2))
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"{scene}: {res['blocks']} blocks (affine-matched / raw)")
+    for c in ("method", "MAE", "SSIM", "MAE raw", "SSIM raw"):
+        t.add_column(c)
+    for name in ("network", "direct_integration", "leaky_integration"):
+        if name in res:
+            r = res[name]
+            t.add_row(name, f"{r['mae']:.4f}", f"{r['ssim']:.4f}", f"{r['mae_raw']:.4f}",
+                      f"{r['ssim_raw']:.4f}")
+    Console(width=120).print(t)
+
+
+@app.command()
+def retrain(
+    scene: Annotated[Path, typer.Option("--scene", help="Scene directory or event file of the room.")],
+    out: Annotated[Path, typer.Option("--out", help="Run directory.")],
+    base: Annotated[Path | None, typer.Option(
+        "--base", help="Public base checkpoint Θ (default: the shipped base, models/base-small.safetensors).")
+                    ] = None,
+    preset: Annotated[RetrainPreset, typer.Option(help="Recipe.")] = RetrainPreset.QUICK,
+    split: Annotated[str | None, typer.Option(help="k,j (default 2,2).")] = None,
+    steps: Annotated[int | None, typer.Option(min=1, help="Optimizer steps (sets the epochs).")] = None,
+    epochs: Annotated[int | None, typer.Option(min=1)] = None,
+    lr: Annotated[float | None, typer.Option()] = None,
+    batch_size: Annotated[int | None, typer.Option("--batch-size", min=1)] = None,
+    crop: Annotated[int | None, typer.Option(min=8, help="Random square crops (pixels).")] = None,
+    stride: Annotated[int | None, typer.Option(
+        min=1, help="Windows between training sequences (overlap; default: the preset's).")] = None,
+    max_sequences: Annotated[int | None, typer.Option(
+        "--max-sequences", min=1, help="Use at most this many training sequences.")] = None,
+    reference_fraction: Annotated[float | None, typer.Option(
+        "--reference-fraction", help="Part of the recording to train on (default 0.7).")] = None,
+    init: Annotated[str | None, typer.Option(help="random (paper) | public (start from Θ).")] = None,
+    adv_weight: Annotated[float | None, typer.Option("--adv-weight")] = None,
+    adv_start: Annotated[float | None, typer.Option(
+        "--adv-start", help="Fraction of the steps before the adversarial loss starts.")] = None,
+    adv_cuts: Annotated[str | None, typer.Option(
+        "--adv-cuts", help="Swaps the adversarial loss penalises: ends (the paper's two) | every "
+                           "(also one random cut inside the middle per step; quick's default; "
+                           "docs/privacy.md).")] = None,
+    rev_weight: Annotated[float | None, typer.Option(
+        "--rev-weight", min=0.0,
+        help="Learned-rear term against reverse engineering (0: off; docs/privacy.md).")] = None,
+    rev_loss: Annotated[str | None, typer.Option(
+        "--rev-loss", help="What the learned-rear term penalises: sharpness (as L_adv) | corr "
+                           "(squared correlation with F_Θ(E)).")] = None,
+    key_weight: Annotated[float | None, typer.Option(
+        "--key-weight", min=0.0,
+        help="Wrong-key term: penalise the output's correlation with F_Θ(E) under a fresh "
+             "watermark draw (0: off; docs/privacy.md).")] = None,
+    middle_groups: Annotated[int | None, typer.Option(
+        "--middle-groups", min=1,
+        help="A middle equivariant to permutations of this many channel groups: its weights "
+             "cannot hold the group order, the device's front and rear do (1: off; "
+             "docs/privacy.md).")] = None,
+    group_key_weight: Annotated[float | None, typer.Option(
+        "--group-key-weight", min=0.0,
+        help="With --middle-groups: penalise the private rear's correlation with F_Θ(E) when it "
+             "reads the groups in a wrong order (default 1).")] = None,
+    distance: Annotated[str | None, typer.Option(help="l1ssim | lpips")] = None,
+    no_adv: Annotated[bool, typer.Option("--no-adv", help="Ablation: no adversarial loss.")] = False,
+    no_watermark: Annotated[bool, typer.Option("--no-watermark", help="Ablation: no watermark.")] = False,
+    watermark_std: Annotated[float | None, typer.Option(
+        "--watermark-std", min=1e-3, help="Watermark N(0, std²) (paper: 1; docs/privacy.md).")] = None,
+    seed: Annotated[int | None, typer.Option(
+        help="Seed for order and crops (the watermark stays secret: os.urandom).")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out.")] = False,
+    denoise_ms: DenoiseOpt = None,
+    device: Annotated[str | None, typer.Option(help="cpu | cuda")] = None,
+    unsafe_load: Annotated[bool, typer.Option("--unsafe-load", help="Allow full unpickling.")] = False,
+) -> None:
+    """Per-room private re-training with the adversarial loss and the noise watermark."""
+    from toolkit.train.retrain import retrain as run
+    from toolkit.train.retrain import retrain_config
+
+    cfg = retrain_config(preset.value, split=_parse_split(split) if split else None, epochs=epochs,
+                         steps=steps,
+                         lr=lr, batch_size=batch_size, crop=crop, stride=stride,
+                         max_sequences=max_sequences, reference_fraction=reference_fraction,
+                         init=init, adv_weight=adv_weight, adv_start=adv_start, adv_cuts=adv_cuts,
+                         rev_weight=rev_weight,
+                         rev_loss=rev_loss, key_weight=key_weight, middle_groups=middle_groups,
+                         group_key_weight=group_key_weight, distance=distance, adv=False if no_adv else None,
+                         watermark=False if no_watermark else None,
+                         watermark_std=watermark_std, seed=seed, device=device,
+                         denoise_us=_denoise(denoise_ms))
+    path = run(scene, _shipped_base(base), out, cfg, resume=resume, allow_unsafe=unsafe_load)
+    typer.echo(f"wrote {path} (watermark: {out / 'watermark.npy'}, keep it on the device)")
+
+
+face_mask_app = typer.Typer(help="The sensor filter's learned face mask.", no_args_is_help=True)
+
+
+app.add_typer(face_mask_app, name="face-mask")
+
+
+@face_mask_app.command("train")
+def face_mask_train_cmd(
+    scenes: Annotated[list[Path], typer.Argument(
+        help="Training scenes: people scenes (with face masks) and others (negatives).")],
+    out: Annotated[Path, typer.Option("--out", help="ONNX file to write (and OUT.json).")],
+    val: Annotated[list[Path] | None, typer.Option(help="Held-out scenes to score (repeatable).")
+                   ] = None,
+    steps: Annotated[int, typer.Option(min=1)] = 1500,
+    seed: Annotated[int, typer.Option()] = 0,
+) -> None:
+    """Train the face mask on simulated scenes and export it for the device (onnxruntime)."""
+    from toolkit.train.face_mask import train_face_mask
+
+    rep = train_face_mask(scenes, out, steps=steps, seed=seed, val=val or [])
+    for k, v in rep.items():
+        if isinstance(v, dict):
+            typer.echo(f"{k}: face pixels covered {v['face_cover']:.2f}, background {v['bg_cover']:.3f}, "
+                       f"IoU {v['iou']:.2f}")
+    typer.echo(f"wrote {out} ({rep['parameters']} parameters, {rep['minutes']} min)")
