@@ -93,7 +93,7 @@ def _trace_shapes(model: E2VIDRecurrent, split: Split, pad: Padding
     return {"front_out": tuple(fo[0].shape), "middle_out": tuple(mo[0].shape)}, skips
 
 
-def _to_onnx(module: torch.nn.Module, args: tuple[torch.Tensor, ...], in_names: list[str],
+def module_to_onnx(module: torch.nn.Module, args: tuple[torch.Tensor, ...], in_names: list[str],
              out_names: list[str]) -> onnx.ModelProto:
     buf = io.BytesIO()
     with warnings.catch_warnings():
@@ -267,7 +267,7 @@ def export_parts(model: E2VIDRecurrent, split: Split, width: int, height: int, *
             m = _identity_graph(ins[0][0], outs[0], ins[0][1])
         else:
             args = tuple(torch.zeros(s) for _, s in ins)
-            m = _to_onnx(PartModule(rear_model if part == "rear" else model, split, part), args,
+            m = module_to_onnx(PartModule(rear_model if part == "rear" else model, split, part), args,
                          [n for n, _ in ins], outs)
         if part in WIRE:
             apply_sender_codec(m, WIRE[part], codec, minmax.get(WIRE[part]))

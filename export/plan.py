@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from export.onnx_export import _to_onnx, conv_macs
+from export.onnx_export import conv_macs, module_to_onnx
 from runtime.device.windows import DEFAULT_UNROLL
 from runtime.errors import EvtoolError
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
@@ -53,7 +53,7 @@ def layer_costs(model: E2VIDRecurrent, width: int, height: int) -> list[LayerCos
             state = tuple(torch.zeros((1, inp.shape[1] if layer.kind in ("lstm", "gru") else 0,
                                        *inp.shape[2:])) for _ in layer.state_names)
             y, _ = run_layer(model, layer, inp, state)
-            m = _to_onnx(_OneLayer(model, layer), (inp, *state), ["x", *layer.state_names],
+            m = module_to_onnx(_OneLayer(model, layer), (inp, *state), ["x", *layer.state_names],
                          ["y", *[f"{s}.out" for s in layer.state_names]])
             out.append(LayerCost(layer, tuple(inp.shape), tuple(y.shape), conv_macs(m)))
             if layer.skip_out:

@@ -139,7 +139,7 @@ class StreamDecoder:
         self.validator = EventValidator(self.name, w, h, time_scale=self.scale)
 
     def _read_header(self) -> None:
-        from runtime.io.prophesee import _raw_geometry, _unknown_size
+        from runtime.io.prophesee import raw_geometry, unknown_size_message
 
         end = _header_end(self.buf)
         if end is None:
@@ -155,9 +155,9 @@ class StreamDecoder:
         if self.version not in ("2.0", "2", "3.0", "3"):
             raise EventFileError(self.name, f"a RAW stream of EVT {self.version or '(none stated)'}; "
                                  "EVT 2.0 and 3.0 are read")
-        stored = _raw_geometry(header)
+        stored = raw_geometry(header)
         if self.size is None and stored is None:
-            raise EventFileError(self.name, f"RAW stream with {_unknown_size(header)}")
+            raise EventFileError(self.name, f"RAW stream with {unknown_size_message(header)}")
         self._start(*(self.size or stored))  # type: ignore[misc]
         if self.version.startswith("3"):
             self.evt3 = need_module("evt3", Path(self.name), "Prophesee RAW").Decoder()

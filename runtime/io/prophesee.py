@@ -44,7 +44,7 @@ PLUGIN_SENSORS = {
 }
 
 
-def _raw_geometry(header: dict[str, str]) -> tuple[int, int] | None:
+def raw_geometry(header: dict[str, str]) -> tuple[int, int] | None:
     """The sensor size a Prophesee header states: ``% geometry WxH``, else the ``% format``
     line's ``width``/``height``, else the sensor of its ``% plugin_name`` (OpenEB's table)."""
     if "geometry" in header:  # "1280x720"
@@ -56,7 +56,7 @@ def _raw_geometry(header: dict[str, str]) -> tuple[int, int] | None:
     return PLUGIN_SENSORS.get(header.get("plugin_name", "").removesuffix("_raw"))
 
 
-def _unknown_size(header: dict[str, str]) -> str:
+def unknown_size_message(header: dict[str, str]) -> str:
     plugin = header.get("plugin_name")
     named = (f"names plugin {plugin[:80]!r}, whose sensor evtool does not know" if plugin
              else "names no plugin")
@@ -73,9 +73,9 @@ def open_raw(path: Path, size: tuple[int, int] | None, time_unit: str | None) ->
     if version not in ("3.0", "3"):
         raise EventFileError(path, f"Prophesee RAW EVT {version[:40]} is not supported (EVT 2.0 and 3.0 are)")
     evt3 = need_module("evt3", path, "Prophesee RAW")
-    stored = _raw_geometry(header)
+    stored = raw_geometry(header)
     if stored is None and size is None:  # as EVT 2.0: never a made-up size (the decoder's 1280x720)
-        raise EventFileError(path, f"EVT 3.0 RAW file with {_unknown_size(header)}")
+        raise EventFileError(path, f"EVT 3.0 RAW file with {unknown_size_message(header)}")
     w, h = size or stored  # type: ignore[misc]
     check_sensor_size(path, w, h)
 
@@ -108,9 +108,9 @@ def evt2_words(words: np.ndarray, time_high: int) -> tuple[tuple[np.ndarray, ...
 
 def _open_evt2(path: Path, header: dict[str, str], offset: int, size: tuple[int, int] | None
                ) -> EventSource:
-    stored = _raw_geometry(header)
+    stored = raw_geometry(header)
     if size is None and stored is None:
-        raise EventFileError(path, f"EVT 2.0 RAW file with {_unknown_size(header)}")
+        raise EventFileError(path, f"EVT 2.0 RAW file with {unknown_size_message(header)}")
     w, h = size or stored  # type: ignore[misc]
     check_sensor_size(path, w, h)
     payload = path.stat().st_size - offset
@@ -146,7 +146,7 @@ def open_prophesee_dat(path: Path, size: tuple[int, int] | None, time_unit: str 
     if "Width" in header and "Height" in header:
         stored = (int(header["Width"]), int(header["Height"]))
     elif "geometry" in header:
-        stored = _raw_geometry(header)
+        stored = raw_geometry(header)
     if size is None and stored is None:
         raise EventFileError(path, "Prophesee DAT without Width/Height in its header; pass --width/--height")
     w, h = size or stored  # type: ignore[misc]

@@ -40,7 +40,14 @@ from torch import Tensor
 from runtime.errors import EvtoolError
 from runtime.progress import progress
 from toolkit import image_metrics as im
-from toolkit.audit.network import LEGIT_LIMIT, Sequences, _crops, _scores, recovers_view, scene_sequences
+from toolkit.audit.network import (
+    LEGIT_LIMIT,
+    Sequences,
+    image_scores,
+    recovers_view,
+    scene_sequences,
+    training_crops,
+)
 from toolkit.eval.protocol import PROTOCOL
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
 from toolkit.models.split import Split, layers, make_split, part_prefixes, run_layers
@@ -129,7 +136,7 @@ def train_server_rear(public: E2VIDRecurrent, split: Split, data: Sequences, noi
     with progress(f"frontier: server rear at {split.k},{split.j}", total=cfg.rear_steps, unit="steps",
                   enabled=show_progress) as bar:
         for _ in range(cfg.rear_steps):
-            vox, tea = _crops(data, rng, cfg.batch_size, cfg.crop, cfg.windows)
+            vox, tea = training_crops(data, rng, cfg.batch_size, cfg.crop, cfg.windows)
             chain = _Chain(public, split, noise_std, gen)
             st: dict[int, tuple[Tensor, ...]] = {}
             loss = vox.new_zeros(())
@@ -196,7 +203,7 @@ def frontier(scene: Path, public_scenes: list[Path], public: E2VIDRecurrent,
            for p in public_scenes]
     data = Sequences(np.concatenate([p.voxels for p in pub]), np.concatenate([p.teacher for p in pub]))
     teacher = [held.teacher[i, -1, 0] for i in range(len(held.teacher))]
-    const = _scores([im.best_constant_image(np.stack(teacher))] * len(teacher), teacher)
+    const = image_scores([im.best_constant_image(np.stack(teacher))] * len(teacher), teacher)
     h, w = held.voxels.shape[-2:]
     share = device_share(public, w, h, cfg.windows)
     cells: list[dict[str, Any]] = []
@@ -214,7 +221,7 @@ def frontier(scene: Path, public_scenes: list[Path], public: E2VIDRecurrent,
         for sigma in cfg.sigmas:
             rear = train_server_rear(public, sp, data, sigma * std, cfg, show_progress)
             outs = _cell_images(public, sp, held, sigma * std, rear, cfg.seed)
-            scored = {n: _scores(v, teacher) for n, v in outs.items()}
+            scored = {n: image_scores(v, teacher) for n, v in outs.items()}
             legit = scored.pop("legitimate")
             best = max(scored, key=lambda n: scored[n]["corr"])
             strongest = scored[best]

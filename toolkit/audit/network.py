@@ -217,7 +217,7 @@ class InversionNet(nn.Module):
         return self.out(self.dec1(torch.cat([a, up], 1)))
 
 
-def _crops(data: Sequences, rng: np.random.Generator, n: int, crop: int, windows: int
+def training_crops(data: Sequences, rng: np.random.Generator, n: int, crop: int, windows: int
            ) -> tuple[Tensor, Tensor]:
     s, t, b, h, w = data.voxels.shape
     idx = rng.integers(0, s, n)
@@ -265,7 +265,7 @@ def train_inversion(public: E2VIDRecurrent, split: Split, data: Sequences, cfg: 
                   enabled=show_progress) as bar:
         for step in range(cfg.inversion_steps):
             _cosine(opt, step, cfg.inversion_steps, [cfg.lr])
-            vox, _ = _crops(data, rng, cfg.batch_size, cfg.crop, cfg.windows)
+            vox, _ = training_crops(data, rng, cfg.batch_size, cfg.crop, cfg.windows)
             x = vox.reshape(-1, *vox.shape[2:])  # windows are independent here
             with torch.no_grad():
                 act = run_layers(public, lo, hi, x, {}, {})
@@ -308,7 +308,7 @@ def train_reverse(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Split,
                   enabled=show_progress) as bar:
         for step in range(cfg.reverse_steps):
             _cosine(opt, step, cfg.reverse_steps, [cfg.lr, cfg.middle_lr])
-            vox, tea = _crops(data, rng, cfg.batch_size, cfg.crop, cfg.windows)
+            vox, tea = training_crops(data, rng, cfg.batch_size, cfg.crop, cfg.windows)
             vox = with_attacker_noise(vox, rng, cfg.attacker_noise)
             order = rng.permutation(random_keys) if random_keys else None
             states: dict[int, tuple[Tensor, ...]] = {}
@@ -329,7 +329,7 @@ def train_reverse(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Split,
 # ---- scoring --------------------------------------------------------------------------------
 
 
-def _scores(images: list[np.ndarray], teacher: list[np.ndarray]) -> dict[str, float]:
+def image_scores(images: list[np.ndarray], teacher: list[np.ndarray]) -> dict[str, float]:
     return {"mae": float(np.mean([im.mae(a, b) for a, b in zip(images, teacher, strict=True)])),
             "ssim": float(np.mean([im.ssim(np.clip(a, 0, 1), b) for a, b in zip(images, teacher,
                                                                                  strict=True)])),
@@ -451,7 +451,7 @@ def _attack_images(row: Row, public: E2VIDRecurrent, split: Split, held: Sequenc
 
 
 def _row_result(outs: dict[str, list[np.ndarray]], teacher: list[np.ndarray]) -> dict[str, Any]:
-    scored = {name: _scores(imgs, teacher) for name, imgs in outs.items()}
+    scored = {name: image_scores(imgs, teacher) for name, imgs in outs.items()}
     res: dict[str, Any] = {"legitimate": scored.pop("legitimate")}
     keys = {n.removeprefix("key:"): scored.pop(n) for n in list(scored) if n.startswith("key:")}
     if keys:
@@ -527,7 +527,7 @@ def audit_network(runs: list[Path], public_scenes: list[Path], *, base: Path | N
                              np.concatenate([p.teacher for p in pub]))
     teacher = [held.teacher[i, -1, 0] for i in range(len(held.teacher))]
     const = im.best_constant_image(np.stack(teacher))
-    reference = {"constant": _scores([const] * len(teacher), teacher)}
+    reference = {"constant": image_scores([const] * len(teacher), teacher)}
     inversion = [train_inversion(public, split, pub_data, cfg, seed, show_progress)
                  for seed in range(cfg.seeds)] if "inversion" in cfg.attacks else []
     rows_in = [Row("vanilla (public base, no protection)", public, None, None)]
@@ -682,7 +682,7 @@ def replay(run: Path, attacker: Path, *, scene: Path | None = None, blocks: int 
              "private network (the user's)": outs["legitimate"][i],
              f"weight swap ({res['swap']['best'].removeprefix('swap@')})": outs[res["swap"]["best"]][i],
              "reverse engineering (the server's own decoder)": outs[res["reverse"]["best"]][i]}
-    constant = _scores([const] * len(teacher), teacher)
+    constant = image_scores([const] * len(teacher), teacher)
     for attack in ("swap", "reverse"):
         res[attack]["recovers_view"] = recovers_view(res[attack], constant)
     return {"blocks": len(teacher), "constant": constant,

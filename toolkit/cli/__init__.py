@@ -23,11 +23,11 @@ from runtime.errors import EvtoolError
 # each registers its commands on the app, in the order --help lists them
 from toolkit.cli import io, export, train, serve, client, client_localize, eval, audit, audit_network  # noqa: F401
 # isort: on
-from toolkit.cli.common import _tidy_help, app
+from toolkit.cli.common import app, tidy_help
 
 __all__ = ["app", "main"]
 
-_tidy_help(app)
+tidy_help(app)
 
 
 def main() -> None:

@@ -14,13 +14,13 @@ from runtime.choices import (
 from runtime.errors import EvtoolError
 from toolkit.cli.common import (
     BaseOpt,
-    _audit_rows,
-    _load_model,
-    _parse_split,
-    _print_rows,
-    _shipped_base,
     app,
+    audit_rows,
+    load_model,
     log,
+    parse_split,
+    print_rows,
+    shipped_base,
 )
 
 audit_app = typer.Typer(help="Privacy audits: the paper's attacks and face blurring.",
@@ -60,7 +60,7 @@ def audit_query_cmd(
     if bad:
         raise EvtoolError(f"unknown attack {bad[0]!r} (expected one of {', '.join(ATTACKS)})")
     colmap_logs(work / "logs")
-    net = load_checkpoint(_shipped_base(model), allow_unsafe=unsafe_load)[0].eval()
+    net = load_checkpoint(shipped_base(model), allow_unsafe=unsafe_load)[0].eval()
     images = EventImages(net, "none")
     train_images = []
     for s in train:
@@ -82,7 +82,7 @@ def audit_query_cmd(
     rows = [[name, f"{sc['mae']:.3f}", f"{sc['ssim']:.3f}", f"{sc['corr']:.2f}",
              result["verdicts"].get(name, "")]
             for name, sc in [*result["attacks"].items(), *result["reference"].items()]]
-    _print_rows(f"feature inversion on {result['queries']} held-out queries ({result['train_images']} "
+    print_rows(f"feature inversion on {result['queries']} held-out queries ({result['train_images']} "
                 f"public training images; constant image corr {c['corr']:.2f})",
                 ["attack", "MAE", "SSIM", "corr", "verdict"], rows)
 
@@ -122,7 +122,7 @@ def audit_sensor_cmd(
     from runtime.device.sensor_filter import FilterConfig
     from toolkit.audit.sensor import Variant, audit_sensor, default_variants, format_table, paper_variants
 
-    net, _ = _load_model(_shipped_base(model), None, unsafe_load)
+    net, _ = load_model(shipped_base(model), None, unsafe_load)
     fm = "" if mask_model is None else str(mask_model)
     if all_variants:
         rows = paper_variants(fm)
@@ -136,7 +136,7 @@ def audit_sensor_cmd(
                        gallery=gallery)
     if json_out is not None:
         json_out.write_text(json.dumps(res, indent=2, default=float))
-    _print_rows(f"{scene}: {res['face_blocks']} of {res['blocks']} blocks with a face",
+    print_rows(f"{scene}: {res['face_blocks']} of {res['blocks']} blocks with a face",
                 ["variant", "accuracy (localized)", "t / R error", "face sharpness filt/unfilt",
                  "SSIM face / bg", "PSNR face / bg", "faces detected (on a face), sharpness",
                  "same person as unfiltered (median distance)"],
@@ -175,13 +175,13 @@ def audit_frontier_cmd(
     from toolkit.audit.network import recovers_view
     from toolkit.models.checkpoint import load_checkpoint
 
-    base, _ = load_checkpoint(_shipped_base(model), allow_unsafe=unsafe_load)
+    base, _ = load_checkpoint(shipped_base(model), allow_unsafe=unsafe_load)
     base.eval()
     for p in base.parameters():
         p.requires_grad_(False)
     over: dict[str, Any] = {}
     if splits:
-        over["splits"] = tuple(_parse_split(x.strip()) for x in splits.split(";") if x.strip())
+        over["splits"] = tuple(parse_split(x.strip()) for x in splits.split(";") if x.strip())
     if sigmas:
         try:
             over["sigmas"] = tuple(float(x) for x in sigmas.split(",") if x.strip())
@@ -192,7 +192,7 @@ def audit_frontier_cmd(
     if blocks:
         over["held_out_blocks"] = blocks
     fcfg = FrontierConfig(**over)
-    extra = _audit_rows(audits or [], base, fcfg.windows)  # a bad JSON is refused before the run
+    extra = audit_rows(audits or [], base, fcfg.windows)  # a bad JSON is refused before the run
 
     def write(partial: dict[str, Any]) -> None:
         if json_out is not None:
@@ -212,7 +212,7 @@ def audit_frontier_cmd(
               f"{r['legitimate']['corr']:.2f}",
               f"{r['scores']['mae']:.3f} / {r['scores']['ssim']:.2f} / {r['scores']['corr']:.2f}",
               r["attack"], "yes" if recovers_view(r["scores"], r["constant"]) else "no"] for r in extra]
-    _print_rows(f"the frontier on {scene} ({res['held_out_blocks']} held-out blocks; constant image "
+    print_rows(f"the frontier on {scene} ({res['held_out_blocks']} held-out blocks; constant image "
                 f"{c['mae']:.3f} / {c['ssim']:.2f} / {c['corr']:.2f})",
                 ["k,j", "protection", "device", "legitimate MAE / corr", "strongest attack MAE / SSIM / corr",
                  "attack", "recovers the view"], rows)

@@ -10,8 +10,8 @@ import typer
 
 from toolkit.cli.audit import audit_app
 from toolkit.cli.common import (
-    _given,
-    _print_rows,
+    given_options,
+    print_rows,
 )
 
 
@@ -43,13 +43,13 @@ def audit_network_cmd(
     from toolkit.audit.network import attack_config, audit_network, format_table
 
     chosen = None if attacks is None else tuple(a.strip() for a in attacks.split(",") if a.strip())
-    cfg = attack_config(preset, **_given(seeds=seeds, attacks=chosen, attacker_noise=attacker_noise,
+    cfg = attack_config(preset, **given_options(seeds=seeds, attacks=chosen, attacker_noise=attacker_noise,
                                          inversion_steps=attack_steps, reverse_steps=attack_steps))
     res = audit_network(runs, public, base=base, cfg=cfg, figures=figures, allow_unsafe=unsafe_load,
                         save_attackers=save_attackers)
     if json_out is not None:
         json_out.write_text(json.dumps(res, indent=2))
-    _print_rows(f"attacks on {res['scene']} ({res['held_out_blocks']} held-out blocks; MAE / "
+    print_rows(f"attacks on {res['scene']} ({res['held_out_blocks']} held-out blocks; MAE / "
                 "correlation with F_Θ(E))",
                 ["row", "legitimate", "", "legit., fresh watermark", "inversion", "swap (best cut)",
                  "reverse eng.", "effective"], format_table(res))

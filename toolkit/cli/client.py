@@ -26,8 +26,8 @@ from toolkit.cli.common import (
     UnrollOpt,
     WidthOpt,
     WindowEventsOpt,
-    _size,
     app,
+    size_options,
 )
 
 client_app = typer.Typer(help="Device-side commands (no torch needed).", no_args_is_help=True)
@@ -61,7 +61,7 @@ def _middle(transport: Transport, dev: Bundle, server: str | None, token: str | 
     return middle, client
 
 
-def _localize_middle(transport: Transport, dev: Bundle, server: str, token: str | None,
+def localize_middle(transport: Transport, dev: Bundle, server: str, token: str | None,
                      server_bundle: Path | None) -> tuple[Middle, KServeClient]:
     """``client localize``'s middle and the client of the server's localizer: the middle on
     the server (block, stream) or, with ``--transport local``, on the device from
@@ -76,7 +76,7 @@ def _localize_middle(transport: Transport, dev: Bundle, server: str, token: str 
     return middle, client
 
 
-def _fit_short_clip(make: Callable[[int | None], Reconstructor], unroll: int | None, events: Path,
+def fit_short_clip(make: Callable[[int | None], Reconstructor], unroll: int | None, events: Path,
                     width: int | None, height: int | None) -> tuple[Reconstructor, int]:
     """A reconstructor for ``events`` (``make(unroll)``) and the blocks it will make. A clip
     shorter than one block, with no ``--unroll`` given, is made one block of all its windows
@@ -119,11 +119,11 @@ def client_reconstruct(
     from runtime.progress import progress
 
     dev = load_bundle(bundle, kind="device")
-    _size(width, height)
+    size_options(width, height)
     inputs = [events, bundle] + ([server_bundle] if server_bundle is not None else [])
     check_replaceable(out, IMAGES_KIND, what="image directory", inputs=inputs)
     middle, client = _middle(transport, dev, server, token, server_bundle, threads)
-    rec, planned = _fit_short_clip(
+    rec, planned = fit_short_clip(
         lambda u: Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None, threads=threads,
                                 unroll=u, window_events=window_events), unroll, events, width, height)
     if planned > max_images:

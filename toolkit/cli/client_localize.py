@@ -19,14 +19,14 @@ if TYPE_CHECKING:
     from runtime.bundle import Bundle
     from runtime.device.reconstructor import Reconstructor
 
-from toolkit.cli.client import _fit_short_clip, _localize_middle, client_app
+from toolkit.cli.client import client_app, fit_short_clip, localize_middle
 from toolkit.cli.common import (
     HeightOpt,
     QueryOpt,
     UnrollOpt,
     WidthOpt,
     WindowEventsOpt,
-    _size,
+    size_options,
 )
 
 
@@ -79,7 +79,7 @@ def client_localize(
     from runtime.outputs import check_replaceable
 
     dev = load_bundle(bundle, kind="device")
-    _size(width, height)
+    size_options(width, height)
     if live is not None:
         if events is not None:
             raise EvtoolError("give --events (a finished file) or --live (a stream), not both")
@@ -91,7 +91,7 @@ def client_localize(
         raise EvtoolError("client localize needs --events and --out (or --live SOURCE)")
     inputs = [events, bundle, *([server_bundle] if server_bundle is not None else [])]
     check_replaceable(out, POSES_KIND, what="poses folder", inputs=inputs)
-    middle, client = _localize_middle(transport, dev, server, token, server_bundle)
+    middle, client = localize_middle(transport, dev, server, token, server_bundle)
     with client:
         filtered = sensor_filter or bool(dev.manifest.get("sensor_filter"))
         def query_reconstructor(u: int | None) -> Reconstructor:
@@ -99,7 +99,7 @@ def client_localize(
             return Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None, unroll=block,
                                  network_windows=network, window_events=window_events)
 
-        rec, _ = _fit_short_clip(query_reconstructor, unroll, events, width, height)
+        rec, _ = fit_short_clip(query_reconstructor, unroll, events, width, height)
         from runtime.progress import progress
 
         poses = []
@@ -151,7 +151,7 @@ def _localize_live(dev: Bundle, live: str, server: str, token: str | None, trans
     if size != dev.sensor_size:
         raise EvtoolError(f"{live}: sensor {size[0]}x{size[1]}, the bundle was exported for "
                           f"{dev.sensor_size[0]}x{dev.sensor_size[1]}")
-    middle, client = _localize_middle(transport, dev, server, token, server_bundle)
+    middle, client = localize_middle(transport, dev, server, token, server_bundle)
     filtered = sensor_filter or bool(dev.manifest.get("sensor_filter"))
     block, network = query_windows(dev.manifest, filtered, unroll)
     rec = Reconstructor(dev, middle, sensor_filter_on=sensor_filter or None, unroll=block,

@@ -92,18 +92,18 @@ def _main(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug l
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
 
 
-def _given(**options: Any) -> dict[str, Any]:
+def given_options(**options: Any) -> dict[str, Any]:
     """The options the user gave (None = "keep the library's default")."""
     return {k: v for k, v in options.items() if v is not None}
 
 
-def _shipped_base(model: Path | None) -> Path:
+def shipped_base(model: Path | None) -> Path:
     from toolkit.models.checkpoint import SHIPPED_BASE
 
     return SHIPPED_BASE if model is None else model
 
 
-def _denoise(ms: str | None) -> int | str | None:
+def parse_denoise(ms: str | None) -> int | str | None:
     """``--denoise-ms``: None (the model's own), 0 (off), ``"auto"`` or the dt in µs."""
     from runtime.device.denoise import AUTO
 
@@ -123,13 +123,13 @@ def _denoise(ms: str | None) -> int | str | None:
     return max(1, int(round(value * 1000)))
 
 
-def _size(width: int | None, height: int | None) -> dict[str, Any]:
+def size_options(width: int | None, height: int | None) -> dict[str, Any]:
     if (width is None) != (height is None):
         raise EvtoolError("give both --width and --height, or neither")
     return {"width": width, "height": height}
 
 
-def _parse_split(split: str) -> tuple[int, int]:
+def parse_split(split: str) -> tuple[int, int]:
     try:
         k, j = (int(v) for v in split.split(","))
     except ValueError:
@@ -137,7 +137,7 @@ def _parse_split(split: str) -> tuple[int, int]:
     return k, j
 
 
-def _load_model(source: Path | None, preset: str | None, unsafe: bool
+def load_model(source: Path | None, preset: str | None, unsafe: bool
                 ) -> tuple[E2VIDRecurrent, dict[str, Any]]:
     from toolkit.models.checkpoint import load_checkpoint, load_run
 
@@ -154,7 +154,7 @@ def _load_model(source: Path | None, preset: str | None, unsafe: bool
                                                     "untrained": True}
 
 
-def _parse_size(size: str, option: str = "--size") -> tuple[int, int]:
+def parse_size(size: str, option: str = "--size") -> tuple[int, int]:
     from runtime.io import MAX_SENSOR_SIDE
 
     try:
@@ -167,7 +167,7 @@ def _parse_size(size: str, option: str = "--size") -> tuple[int, int]:
     return w, h
 
 
-def _print_rows(title: str, columns: list[str], rows: list[list[str]]) -> None:
+def print_rows(title: str, columns: list[str], rows: list[list[str]]) -> None:
     from rich.console import Console
     from rich.table import Table
 
@@ -179,7 +179,7 @@ def _print_rows(title: str, columns: list[str], rows: list[list[str]]) -> None:
     Console(width=140).print(t)
 
 
-def _audit_rows(paths: list[Path], model: Any, unroll: int, size: tuple[int, int] | None = None
+def audit_rows(paths: list[Path], model: Any, unroll: int, size: tuple[int, int] | None = None
                 ) -> list[dict[str, Any]]:
     """The rows of ``audit network`` / ``audit frontier`` JSONs, with the device's share of the
     compute at their split for ``model`` at ``size`` (DAVIS240C's by default; for ``plan
@@ -213,7 +213,7 @@ def _plain(doc: str) -> str:
     return "\n\n".join(" ".join(p.split()) for p in re.split(r"\n\s*\n", text))
 
 
-def _tidy_help(group: typer.Typer) -> None:
+def tidy_help(group: typer.Typer) -> None:
     """Every command's help from its docstring through :func:`_plain`, in every group."""
     for info in group.registered_commands:
         doc = info.help or (info.callback.__doc__ if info.callback else None)
@@ -222,4 +222,4 @@ def _tidy_help(group: typer.Typer) -> None:
             info.short_help = info.short_help or info.help.split("\n\n")[0]
     for sub in group.registered_groups:
         if sub.typer_instance is not None:
-            _tidy_help(sub.typer_instance)
+            tidy_help(sub.typer_instance)

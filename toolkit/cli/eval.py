@@ -21,12 +21,12 @@ from toolkit.cli.common import (
     OverwriteFileOpt,
     QueryOpt,
     WidthOpt,
-    _denoise,
-    _given,
-    _parse_size,
-    _shipped_base,
-    _size,
     app,
+    given_options,
+    parse_denoise,
+    parse_size,
+    shipped_base,
+    size_options,
 )
 
 eval_app = typer.Typer(help="Evaluations (localization).", no_args_is_help=True)
@@ -89,10 +89,10 @@ def map_cmd(
         refuse_inputs_inside(out, [calib], "map")
         src = open_events(scene)
         res = map_recording(scene, out, load_calibration(calib, src.width, src.height),
-                            model=_shipped_base(model), refine_intrinsics=refine_intrinsics,
+                            model=shipped_base(model), refine_intrinsics=refine_intrinsics,
                             scale_distance=scale_distance, overwrite=overwrite,
-                            allow_unsafe=unsafe_load, denoise=_denoise(denoise_ms),
-                            logs_in_map=quiet, **_given(fraction=fraction))
+                            allow_unsafe=unsafe_load, denoise=parse_denoise(denoise_ms),
+                            logs_in_map=quiet, **given_options(fraction=fraction))
         typer.echo(f"map {out}: {res.describe()}")
         return
     if refine_intrinsics or scale_distance is not None:
@@ -100,10 +100,10 @@ def map_cmd(
                           "uses its calib.txt and is aligned to its ground truth)")
     from toolkit.eval.reference_map import map_scene
 
-    info = map_scene(scene, out, model=None if from_frames else _shipped_base(model), mode=mode.value,
+    info = map_scene(scene, out, model=None if from_frames else shipped_base(model), mode=mode.value,
                      from_frames=from_frames,
-                     overwrite=overwrite, allow_unsafe=unsafe_load, denoise=_denoise(denoise_ms),
-                     logs_in_map=quiet, **_given(fraction=fraction))
+                     overwrite=overwrite, allow_unsafe=unsafe_load, denoise=parse_denoise(denoise_ms),
+                     logs_in_map=quiet, **given_options(fraction=fraction))
     typer.echo(f"map {out}: {info.num_registered} of {info.num_images} reference images registered, "
                f"{info.num_points3D} points")
 
@@ -133,10 +133,10 @@ def calibrate(
     from toolkit.calibrate import CalibrateConfig
     from toolkit.calibrate import calibrate as run
 
-    cfg = CalibrateConfig(board=_parse_size(board, "--board"), square_m=square,
+    cfg = CalibrateConfig(board=parse_size(board, "--board"), square_m=square,
                           kind="charuco" if charuco else "checkerboard", max_views=max_views,
                           min_views=min_views)
-    _size(width, height)
+    size_options(width, height)
     res = run(recording, out, cfg, width=width, height=height, overwrite=overwrite)
     typer.echo(f"calibrated from {res.describe()}")
     typer.echo(f"wrote {out}")
@@ -157,8 +157,8 @@ def eval_localize(
     from toolkit.eval.localize import evaluate
     from toolkit.eval.reference_map import denoised_spec, load_mode_model
 
-    net, wm, spec = load_mode_model(None if baseline else _shipped_base(model), allow_unsafe=unsafe_load)
-    denoise = _denoise(denoise_ms)
+    net, wm, spec = load_mode_model(None if baseline else shipped_base(model), allow_unsafe=unsafe_load)
+    denoise = parse_denoise(denoise_ms)
     results = [evaluate(s, model=net, mode=mode.value, watermark=wm, baseline=baseline,
                         spec=denoised_spec(spec, net.cfg.num_bins, denoise, s) if net else spec,
                         query=query.value) for s in scenes]
@@ -209,7 +209,7 @@ def eval_table(
     from toolkit.eval.table import Network, TableRunner, run_table, runs_by_scene, to_markdown
 
     colmap_logs(None if verbose else work / "logs")
-    net, _, spec = load_mode_model(_shipped_base(model), allow_unsafe=unsafe_load)
+    net, _, spec = load_mode_model(shipped_base(model), allow_unsafe=unsafe_load)
     assert net is not None
     private = {}
     for scene, r in runs_by_scene(scenes, run or []).items():
@@ -221,7 +221,7 @@ def eval_table(
         private[scene] = Network(pnet, wm, pspec)
     from toolkit.eval.table import DEFAULT_MAP_DRAWS
 
-    runner = TableRunner(work, Network(net, None, spec), private, denoise=_denoise(denoise_ms),
+    runner = TableRunner(work, Network(net, None, spec), private, denoise=parse_denoise(denoise_ms),
                          query=query.value, map_draws=map_draws or DEFAULT_MAP_DRAWS)
     report = run_table(scenes, runner, [t.strip() for t in tables.split(",") if t.strip()])
     text = to_markdown(report)

@@ -15,12 +15,12 @@ from runtime.choices import (
 from toolkit.choices import ModelPreset
 from toolkit.cli.common import (
     ExportDenoiseOpt,
-    _audit_rows,
-    _denoise,
-    _load_model,
-    _parse_size,
-    _parse_split,
     app,
+    audit_rows,
+    load_model,
+    parse_denoise,
+    parse_size,
+    parse_split,
 )
 
 
@@ -46,11 +46,11 @@ def plan(
     from runtime.io import DAVIS240C_SIZE
 
     name = preset.value if preset else (ModelPreset.E2VID.value if checkpoint is None else None)
-    model, _ = _load_model(checkpoint, name, unsafe_load)
-    w, h = _parse_size(size) if size else DAVIS240C_SIZE
+    model, _ = load_model(checkpoint, name, unsafe_load)
+    w, h = parse_size(size) if size else DAVIS240C_SIZE
     unroll = unroll or DEFAULT_UNROLL
     rows = plan_rows(model, w, h, unroll)
-    leak = _audit_rows(audits or [], model, unroll, (w, h))  # a bad JSON is refused before printing
+    leak = audit_rows(audits or [], model, unroll, (w, h))  # a bad JSON is refused before printing
     confs = configurations(model, w, h, QUERY_UNROLL, unroll)
     if as_json:
         typer.echo(json.dumps({"configurations": confs, "splits": rows, "leakage": leak}
@@ -173,9 +173,9 @@ def export_cmd(
 
     dev, srv, wm = export_source(
         source, device_bundle, server_bundle, codec=codec.value if codec else None,
-        split=_parse_split(split) if split else None, size=_parse_size(size) if size else None,
+        split=parse_split(split) if split else None, size=parse_size(size) if size else None,
         unroll=unroll, scene_id=scene_id, overwrite=overwrite, allow_unsafe=unsafe_load,
-        triton_sequences=triton_sequences, denoise=_denoise(denoise_ms),
+        triton_sequences=triton_sequences, denoise=parse_denoise(denoise_ms),
         middle_precision=middle_precision.value, calibration_events=calibration, camera=calib)
     typer.echo(f"device bundle: {dev}  (watermark: {'yes' if wm else 'no'})")
     typer.echo(f"server bundle: {srv}")

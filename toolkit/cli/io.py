@@ -20,10 +20,10 @@ from toolkit.cli.common import (
     MaxGbOpt,
     OverwriteFileOpt,
     WidthOpt,
-    _given,
-    _parse_size,
-    _size,
     app,
+    given_options,
+    parse_size,
+    size_options,
 )
 
 
@@ -40,7 +40,7 @@ def info(
     from runtime.device.denoise import measure_background
     from runtime.io import open_events, summarize
 
-    src = open_events(file, format=format, **_size(width, height))
+    src = open_events(file, format=format, **size_options(width, height))
     stats = summarize(src)
     bg = measure_background(src.chunks(), src.width, src.height)
     stats["background_activity"] = bg.to_dict()
@@ -92,7 +92,7 @@ def voxel(
                       duration_us=None if window_ms is None else int(round(window_ms * 1000)))
     n, shape = write_voxels(file, out, spec=spec, normalize=not no_normalize, format=format,
                             overwrite=overwrite, max_bytes=int(max_gb * 1e9),
-                            **_given(num_bins=bins), **_size(width, height))
+                            **given_options(num_bins=bins), **size_options(width, height))
     typer.echo(f"wrote {n} windows {shape} to {out}")
 
 
@@ -151,7 +151,7 @@ def filter_cmd(
     from runtime.device.sensor_filter import FilterConfig, default_filter
     from runtime.device.windows import WindowSpec
 
-    given = _given(median=median, reflect=reflect, prefilter=prefilter, fill=fill,
+    given = given_options(median=median, reflect=reflect, prefilter=prefilter, fill=fill,
                    detect_memory=detect_memory, detect_mirror=detect_mirror,
                    mask=None if mask is None else mask.value,
                    mask_model=None if mask_model is None else str(mask_model))
@@ -159,8 +159,8 @@ def filter_cmd(
            else FilterConfig.for_variant(variant.value, **given))
     n = write_filtered_blocks(file, out, cfg, spec=WindowSpec(num_events=window_events),
                               format=format, overwrite=overwrite, max_bytes=int(max_gb * 1e9),
-                              **_given(num_bins=bins, unroll=unroll),
-                              **_size(width, height))
+                              **given_options(num_bins=bins, unroll=unroll),
+                              **size_options(width, height))
     typer.echo(f"wrote {n} filtered blocks to {out}")
 
 
@@ -190,7 +190,7 @@ def simulate(
     """Simulate an event camera in a textured room along a known trajectory."""
     from toolkit.simulator import preset_config, simulate_scene
 
-    w, h = _parse_size(size) if size else (None, None)
+    w, h = parse_size(size) if size else (None, None)
     cfg = preset_config(preset.value, seed=seed, duration_s=duration, width=w, height=h,
                         fps_render=fps_render, illumination=illumination, face_set=face_set)
     path = simulate_scene(out_dir, cfg, txt=not no_txt, overwrite=overwrite)

@@ -8,8 +8,8 @@ from typing import Annotated
 import typer
 
 from toolkit.cli.common import (
-    _given,
     app,
+    given_options,
 )
 
 
@@ -74,7 +74,7 @@ def serve(
     from runtime.server.app import serve as run
     from runtime.server.server_limits import ServingLimits
 
-    limits = ServingLimits(**_given(
+    limits = ServingLimits(**given_options(
         max_sequences=max_sequences, idle_timeout_s=idle_timeout, workers=workers,
         max_batch=max_batch, max_pending=max_pending, max_connections=max_connections,
         max_pending_per_token=max_pending_per_token, header_timeout_s=header_timeout,

@@ -12,11 +12,11 @@ from toolkit.choices import ModelPreset, RetrainPreset
 from toolkit.cli.common import (
     BaseOpt,
     DenoiseOpt,
-    _denoise,
-    _load_model,
-    _parse_split,
-    _shipped_base,
     app,
+    load_model,
+    parse_denoise,
+    parse_split,
+    shipped_base,
 )
 
 
@@ -60,7 +60,7 @@ def eval_recon_cmd(
     """Reconstruction quality (MAE, SSIM) of a model and two classical baselines."""
     from toolkit.eval.recon import eval_recon
 
-    net = _load_model(_shipped_base(model), None, unsafe_load)[0]
+    net = load_model(shipped_base(model), None, unsafe_load)[0]
     res = eval_recon(scene, net, max_blocks=max_blocks)
     if json_out is not None:
         json_out.write_text(json.dumps(res, indent=2))
@@ -141,7 +141,7 @@ def retrain(
     from toolkit.train.retrain import retrain as run
     from toolkit.train.retrain import retrain_config
 
-    cfg = retrain_config(preset.value, split=_parse_split(split) if split else None, epochs=epochs,
+    cfg = retrain_config(preset.value, split=parse_split(split) if split else None, epochs=epochs,
                          steps=steps,
                          lr=lr, batch_size=batch_size, crop=crop, stride=stride,
                          max_sequences=max_sequences, reference_fraction=reference_fraction,
@@ -151,8 +151,8 @@ def retrain(
                          group_key_weight=group_key_weight, distance=distance, adv=False if no_adv else None,
                          watermark=False if no_watermark else None,
                          watermark_std=watermark_std, seed=seed, device=device,
-                         denoise_us=_denoise(denoise_ms))
-    path = run(scene, _shipped_base(base), out, cfg, resume=resume, allow_unsafe=unsafe_load)
+                         denoise_us=parse_denoise(denoise_ms))
+    path = run(scene, shipped_base(base), out, cfg, resume=resume, allow_unsafe=unsafe_load)
     typer.echo(f"wrote {path} (watermark: {out / 'watermark.npy'}, keep it on the device)")
 
 
