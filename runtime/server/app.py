@@ -92,6 +92,9 @@ class LogOnce:
 
 
 class ServedModel(Protocol):
+    """What the KServe layer asks of a model: its metadata, readiness, one inference, the
+    largest legal request body, a line for the log, and closing at shutdown."""
+
     name: str
 
     def metadata(self) -> dict[str, Any]: ...
@@ -100,6 +103,12 @@ class ServedModel(Protocol):
 
     def infer(self, inputs: dict[str, np.ndarray], params: dict[str, Any], client: str
               ) -> tuple[dict[str, np.ndarray], dict[str, Any]]: ...
+
+    def max_request_bytes(self) -> int: ...
+
+    def summary(self) -> str | None: ...
+
+    def close(self) -> None: ...
 
 
 def check_finite(name: str, x: np.ndarray) -> None:
@@ -211,6 +220,19 @@ class MiddleModel:
 
     def ready(self) -> bool:
         return True
+
+    def max_request_bytes(self) -> int:
+        """The largest legal block request, with room for the header."""
+        per = int(np.prod(self.input["shape"])) * self.in_dtype.itemsize
+        return per * self.limits.max_block + (1 << 16)
+
+    def summary(self) -> str | None:
+        return (f"sequences: at most {self.max_sequences} per token, {self.state_bytes / 1e6:.1f} MB "
+                f"of state each, {self.limits.idle_timeout_s:g} s idle timeout")
+
+    def close(self) -> None:
+        if self.batcher is not None:
+            self.batcher.close()
 
     # -- state store (under self._lock)
     def _store(self, client: str) -> _TokenStore:
@@ -510,8 +532,7 @@ def create_app(registry: ModelRegistry, tokens: list[str], *, max_body_bytes: in
         yield
         pool.shutdown(cancel_futures=True)
         for m in registry.models.values():
-            if isinstance(m, MiddleModel) and m.batcher is not None:
-                m.batcher.close()
+            m.close()
         for p in parse_pool:
             p.shutdown(wait=True, cancel_futures=True)  # the worker must not outlive us
 
@@ -832,12 +853,7 @@ def build_registry(server_bundle: str | Path, *, threads: int = 1,
 
 def max_body_for(registry: ModelRegistry) -> int:
     """A body limit that fits the largest legal block request, with room for the header."""
-    biggest = 1 << 20
-    for m in registry.models.values():
-        if isinstance(m, MiddleModel):
-            per = int(np.prod(m.input["shape"])) * m.in_dtype.itemsize
-            biggest = max(biggest, per * m.limits.max_block + (1 << 16))
-    return biggest
+    return max([1 << 20, *(m.max_request_bytes() for m in registry.models.values())])
 
 
 def listen(host: str, port: int) -> socket.socket:
@@ -910,8 +926,7 @@ def serve(server_bundle: str | Path, *, host: str = "127.0.0.1", port: int = 800
                             ssl_certfile=ssl_certfile, ssl_keyfile=ssl_keyfile)
     scheme = "https" if ssl_certfile else "http"
     for m in reg.models.values():
-        if isinstance(m, MiddleModel):
-            log.info("sequences: at most %d per token, %.1f MB of state each, %g s idle timeout",
-                     m.max_sequences, m.state_bytes / 1e6, limits.idle_timeout_s)
+        if (line := m.summary()) is not None:
+            log.info("%s", line)
     log.info("serving %s on %s://%s:%d", ", ".join(reg.models), scheme, host, port)
     uvicorn.Server(config).run(sockets=[sock])

@@ -325,6 +325,15 @@ class LocalizerModel:
     def ready(self) -> bool:
         return True
 
+    def max_request_bytes(self) -> int:
+        return 0  # no limit of its own: the server's floor (1 MiB) and the middle's apply
+
+    def summary(self) -> str | None:
+        return None
+
+    def close(self) -> None:
+        pass
+
     def infer(self, inputs: dict[str, np.ndarray], params: dict[str, Any], client: str
               ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         from runtime.kserve import ProtocolError
