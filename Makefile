@@ -5,7 +5,7 @@ PY      = $(VENV)/bin/python
 STAMP   = $(VENV)/.installed-$(shell sha1sum pyproject.toml | cut -c1-12)
 DEMO   ?= demo-out
 
-.PHONY: demo test test-slow lint bench clean triton
+.PHONY: demo test test-shuffled test-slow lint bench clean triton
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,7 +21,12 @@ test: $(STAMP)
 	-$(MAKE) -s triton  # best effort: without it the Triton tests skip
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/mypy
-	$(PY) -m pytest -q -n auto --dist loadfile  # one worker per core, a test file per worker
+	$(PY) -m pytest -q -n auto --dist loadfile -p no:randomly  # one worker per core, a test file per worker
+
+# the same suite in a random order (pytest-randomly; it prints the seed to rerun an order with
+# -p randomly -p "randomly_seed=N"): every test builds what it needs
+test-shuffled: $(STAMP)
+	$(PY) -m pytest -q -n auto --dist loadfile -p randomly
 
 # the minutes-long end-to-end checks the default run leaves out (pyproject's 'slow' marker)
 test-slow: $(STAMP)
