@@ -199,7 +199,8 @@ DEFAULT_MIN_FACE = 16
 # the default detector's border mirror (pixels) and memory (blocks for a box seen once, for one
 # seen twice): on real photographs under a panning camera every face a recogniser still knew
 # after the filter was one the mask had missed entirely (bench/face_misses.py): cut by the image
-# border, missed for a block or two, or hardly moving in the image. With all three, 27% of 91
+# border or missed for a block or two (these two help), or hardly moving in the image (never
+# found: nothing here helps). With the mirror and both memories, 27% of 91
 # filtered faces in four held-out scenes stay the unfiltered person against 41% without (12% /
 # 12% / 26% / 64% against 21% / 27% / 58% / 64%), rooms without people at SSIM 0.966 / 0.984
 # against 0.968 / 0.979 (bench/real_faces.py, docs/notebook/privacy-sensor.md)
