@@ -203,7 +203,7 @@ def test_concurrent_sequences_do_not_mix(setup: dict) -> None:  # type: ignore[t
 
 def test_batched_windows_equal_unbatched_bitwise(setup: dict) -> None:  # type: ignore[type-arg]
     from runtime.server.app import MiddleModel
-    from runtime.server.batcher import WindowBatcher, _Item
+    from runtime.server.batcher import WindowBatcher
     from runtime.server.server_limits import ServingLimits
     from runtime.split_runtime import PartSession
 
@@ -220,13 +220,10 @@ def test_batched_windows_equal_unbatched_bitwise(setup: dict) -> None:  # type: 
         serial.append(outs)
     # one batch of 8, deterministically: the windows wait in the queue before the runner starts
     batcher = WindowBatcher(part, "front_out", "middle_out", max_batch=8)
-    items = [_Item(seq[0], part.zero_states()) for seq in wires]
-    for it in items:
-        batcher._queue.put(it)
-    batcher._start()
-    for it, want in zip(items, serial, strict=True):
-        assert it.done.wait(60) and it.error is None
-        np.testing.assert_array_equal(it.out, want[0])
+    pending = [batcher.submit(seq[0], part.zero_states()) for seq in wires]
+    batcher.start()
+    for p, want in zip(pending, serial, strict=True):
+        np.testing.assert_array_equal(p.result(timeout=60)[0], want[0])
     assert batcher.batch_sizes == {8: 1}
     batcher.close()
     # the server's model: 8 stream sequences and 8 block requests at once, every answer bitwise

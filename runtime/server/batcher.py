@@ -26,7 +26,9 @@ from runtime.split_runtime import PartSession
 
 
 @dataclass
-class _Item:
+class Pending:
+    """One submitted window: :meth:`result` waits for its output and new states."""
+
     wire: np.ndarray
     states: dict[str, np.ndarray]
     done: threading.Event = field(default_factory=threading.Event)
@@ -34,10 +36,21 @@ class _Item:
     new_states: dict[str, np.ndarray] | None = None
     error: BaseException | None = None
 
+    def result(self, timeout: float | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        if not self.done.wait(timeout):
+            raise TimeoutError("the window did not run in time")
+        if self.error is not None:
+            raise self.error
+        assert self.out is not None and self.new_states is not None
+        return self.out, self.new_states
+
 
 class WindowBatcher:
     """Runs ``part`` (inputs ``wire_in`` + states, outputs ``wire_out`` + states) on batches of
-    windows from concurrent callers. Batch sizes seen are counted in :attr:`batch_sizes`."""
+    windows from concurrent callers. Batch sizes seen are counted in :attr:`batch_sizes`.
+
+    The runners start with the first window (or :meth:`start`); windows :meth:`submit`-ted
+    before that wait in the queue and make the first batches together."""
 
     def __init__(self, part: PartSession, wire_in: str, wire_out: str, *, max_batch: int = 16,
                  runners: int = 1) -> None:
@@ -46,13 +59,14 @@ class WindowBatcher:
         self.part, self.wire_in, self.wire_out = part, wire_in, wire_out
         self.max_batch = max_batch
         self.batch_sizes: dict[int, int] = {}
-        self._queue: queue.SimpleQueue[_Item | None] = queue.SimpleQueue()
+        self._queue: queue.SimpleQueue[Pending | None] = queue.SimpleQueue()
         self._lock = threading.Lock()
         self._runners = runners
         self._threads: list[threading.Thread] = []  # started on the first window
         self._closed = False
 
-    def _start(self) -> None:
+    def start(self) -> None:
+        """Start the runners (once; later calls do nothing)."""
         with self._lock:
             if not self._threads:
                 self._threads = [threading.Thread(target=self._loop, name=f"batch-{i}", daemon=True)
@@ -60,20 +74,22 @@ class WindowBatcher:
                 for t in self._threads:
                     t.start()
 
+    def submit(self, wire: np.ndarray, states: dict[str, np.ndarray]) -> Pending:
+        """Queue one window ([1, ...] wire tensor, its states) without waiting, nor starting the
+        runners."""
+        if self._closed:
+            raise RuntimeError("the batcher is closed")
+        item = Pending(wire, states)
+        self._queue.put(item)
+        return item
+
     def run(self, wire: np.ndarray, states: dict[str, np.ndarray]
             ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """One window ([1, ...] wire tensor, its states) -> (output [1, ...], new states)."""
-        if self._closed:
-            raise RuntimeError("the batcher is closed")
+        item = self.submit(wire, states)
         if not self._threads:
-            self._start()
-        item = _Item(wire, states)
-        self._queue.put(item)
-        item.done.wait()
-        if item.error is not None:
-            raise item.error
-        assert item.out is not None and item.new_states is not None
-        return item.out, item.new_states
+            self.start()
+        return item.result()
 
     def close(self) -> None:
         """Stops the runners once the windows already queued have run."""
@@ -100,7 +116,7 @@ class WindowBatcher:
                 items.append(nxt)
             self._run(items)
 
-    def _run(self, items: list[_Item]) -> None:
+    def _run(self, items: list[Pending]) -> None:
         n = len(items)
         with self._lock:
             self.batch_sizes[n] = self.batch_sizes.get(n, 0) + 1
