@@ -77,20 +77,25 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, object
 
     scene = simulate_scene(tmp / "scene", preset_config("people", duration_s=0.8, width=W, height=H,
                                                         seed=2), txt=False)
+    # a still camera: the people make the events, so the default filter's mask acts (its
+    # still-camera half; the face detector finds nothing at 64x48)
+    still = simulate_scene(tmp / "still", preset_config("people", duration_s=2.0, width=W, height=H,
+                                                        seed=2, speed=0.0), txt=False)
     port = _free_port()
     proc = _start(srv, port, "--max-batch", "8")  # every test here goes through the batcher
-    yield {"model": model, "wm": wm, "dev": dev, "srv": srv, "scene": scene, "port": port,
+    yield {"model": model, "wm": wm, "dev": dev, "srv": srv, "scene": scene, "still": still, "port": port,
            "url": f"http://127.0.0.1:{port}", "tmp": tmp}
     proc.terminate()
     proc.wait(10)
 
 
-def _torch_images(setup: dict, filt: FilterConfig | None) -> list[np.ndarray]:  # type: ignore[type-arg]
+def _torch_images(setup: dict, filt: FilterConfig | None, scene: str = "scene"  # type: ignore[type-arg]
+                  ) -> list[np.ndarray]:
     from runtime.device.face_detect import DetectionMemory
     from runtime.device.sensor_filter import filter_block
     from runtime.io import read_events
 
-    rec = read_events(setup["scene"])
+    rec = read_events(setup[scene])
     out = []
     memory = (None if filt is None
               else DetectionMemory(filt.detect_memory, filt.detect_sure, filt.detect_track))
@@ -110,21 +115,24 @@ def _torch_images(setup: dict, filt: FilterConfig | None) -> list[np.ndarray]:  
 def test_end_to_end_equals_torch(setup: dict, mode: str, filt: str | None) -> None:  # type: ignore[type-arg]
     client = KServeClient(setup["url"], TOKEN)
     middle = BlockMiddle(client) if mode == "block" else StreamMiddle(client)
-    # "default": the device's --sensor-filter on a bundle exported without one (default_filter();
-    # its face mask finds nothing in a 64x48 scene); "paper": the device filtering every block
+    # "default": the device's --sensor-filter on a bundle exported without one (default_filter(),
+    # on the still-camera scene where its mask acts); "paper": the device filtering every block
     rec = Reconstructor(load_bundle(setup["dev"]), middle, sensor_filter_on=(filt == "default") or None)
     cfg = {None: None, "default": default_filter(), "paper": FilterConfig()}[filt]
     if filt == "paper":
         rec.step = BlockStep(rec.step.spec.with_filter(cfg), W, H, rec.step.watermark)
     assert rec.step.spec.sensor_filter is not None or filt is None
-    ours = [b.image for b in rec.iter_file(setup["scene"])]
-    ref = _torch_images(setup, cfg)
+    scene = "still" if filt == "default" else "scene"
+    blocks = list(rec.iter_file(setup[scene]))
+    ours = [b.image for b in blocks]
+    ref = _torch_images(setup, cfg, scene)
     assert len(ours) == len(ref) >= 2
     for a, b in zip(ours, ref, strict=True):
         np.testing.assert_allclose(a, b, atol=5e-3)  # fp16 wire
-    if filt == "paper":
-        unfiltered = _torch_images(setup, None)
+    if filt is not None:
+        unfiltered = _torch_images(setup, None, scene)
         assert np.abs(ours[0] - unfiltered[0]).max() > 1e-3  # the filter did something
+        assert all(b.filtered is not None and b.filtered.any() for b in blocks)  # where it acted
 
 
 def test_cli_client_without_torch(setup: dict) -> None:  # type: ignore[type-arg]
