@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from runtime.choices import FilterMask
 from runtime.device.denoise import denoise_chunks
 from runtime.device.face_detect import DetectionMemory
 from runtime.device.sensor_filter import FilterConfig, default_filter, filter_block
@@ -118,9 +119,9 @@ class BlockSpec:
                     if name and (Path(name).is_absolute() or ".." in Path(name).parts):
                         raise EvtoolError(f"{root}: the manifest's sensor_filter.{key} {name!r} is "
                                           "not inside the bundle; re-export")
-            if filt.mask == "faces" and filt.mask_model and root is not None:
+            if filt.mask == FilterMask.FACES and filt.mask_model and root is not None:
                 filt = dataclasses.replace(filt, mask_model=str(root / filt.mask_model))
-            if filt.mask in ("detector", "people") and filt.detect_model and root is not None:
+            if filt.uses_detector and filt.detect_model and root is not None:
                 filt = dataclasses.replace(filt, detect_model=str(root / filt.detect_model))
         else:
             filt = default_filter() if sensor_filter_on else None
@@ -170,8 +171,8 @@ class BlockStep:
         self.watermark = watermark
         f = self.spec.sensor_filter
         self.memory = (DetectionMemory(f.detect_memory, f.detect_sure, f.detect_track)
-                       if f is not None and max(f.detect_memory, f.detect_track)
-                       and f.mask in ("detector", "people") else None)
+                       if f is not None and max(f.detect_memory, f.detect_track) and f.uses_detector
+                       else None)
 
     @property
     def window(self) -> WindowSpec:

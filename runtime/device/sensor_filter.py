@@ -87,7 +87,7 @@ FILLS = ("filter", "mean", "drop")
 
 
 # the paper's Table A.3 sizes; the published code's EvHumans settings (DESIGN §3)
-_DEFAULT_MEDIAN = {"reference-code": 5}
+_DEFAULT_MEDIAN = {FilterVariant.REFERENCE_CODE.value: 5}
 DEFAULT_MEDIAN, DEFAULT_REFLECT = 13, 23
 
 # a detector box is "sure" at this probability: only a sure box may cross the left or right
@@ -151,7 +151,7 @@ class FilterConfig:
             object.__setattr__(self, "median", _DEFAULT_MEDIAN.get(self.variant, DEFAULT_MEDIAN))
         if self.mask not in MASKS:
             raise EvtoolError(f"unknown filter mask {self.mask!r} (expected one of {', '.join(MASKS)})")
-        if self.mask != "events" and self.variant == "no-blend":
+        if self.mask != FilterMask.EVENTS and self.variant == FilterVariant.NO_BLEND:
             raise EvtoolError("the no-blend variant filters every pixel: it takes no mask")
         if not 0.0 < self.mask_threshold < 1.0:
             raise EvtoolError(f"mask_threshold must be in (0, 1), got {self.mask_threshold}")
@@ -165,7 +165,7 @@ class FilterConfig:
                               f"{self.detect_sure} in (0, 1)")
         if self.fill not in FILLS:
             raise EvtoolError(f"unknown filter fill {self.fill!r} (expected one of {', '.join(FILLS)})")
-        if self.fill != "filter" and self.variant == "no-blend":
+        if self.fill != "filter" and self.variant == FilterVariant.NO_BLEND:
             raise EvtoolError("the no-blend variant filters every pixel: a fill would erase the room")
         if not 0.0 <= self.still_share <= 1.0:
             raise EvtoolError(f"still_share must be in [0, 1], got {self.still_share}")
@@ -177,6 +177,11 @@ class FilterConfig:
     @classmethod
     def for_variant(cls, variant: str, **kw: object) -> FilterConfig:
         return cls(variant=variant, **kw)  # type: ignore[arg-type]
+
+    @property
+    def uses_detector(self) -> bool:
+        """Whether the mask is (or holds) the face detector's boxes."""
+        return self.mask in (FilterMask.DETECTOR, FilterMask.PEOPLE)
 
     @property
     def median_window(self) -> int:
@@ -806,25 +811,25 @@ def filter_block(volume: np.ndarray, config: FilterConfig | None = None,
         if mask.shape != (h, w):
             raise EvtoolError(f"filter mask of shape {mask.shape} for a {h}x{w} block")
         mask = np.asarray(mask, bool)
-    elif cfg.mask == "faces":
+    elif cfg.mask == FilterMask.FACES:
         mask = face_masker(cfg.mask_model, cfg.mask_threshold, cfg.mask_dilate)(v, num_bins)
-    elif cfg.mask in ("detector", "people"):
+    elif cfg.uses_detector:
         boxes = detector_boxes(v, cfg.detect_min_face, cfg.detect_threshold, cfg.detect_model,
                                cfg.detect_mirror, cfg.detect_sure)
         mask = (memory.mask(boxes, span, (h, w), cfg.detect_grow)
                 if memory is not None and span is not None
                 else boxes_mask(boxes, (h, w), cfg.detect_grow))
-        if cfg.mask == "people":
+        if cfg.mask == FilterMask.PEOPLE:
             mask |= still_camera_movers(es.reshape(h, w), cfg)
-    elif cfg.variant == "reference-code":
+    elif cfg.variant == FilterVariant.REFERENCE_CODE:
         mask = _mad_mask(es.reshape(h, w), cfg.mad_k, cfg.dilate)
-    elif cfg.variant == "no-blend":
+    elif cfg.variant == FilterVariant.NO_BLEND:
         mask = np.ones((h, w), bool)
     else:
         mask = _threshold(es).reshape(h, w)
     if cfg.fill != "filter":
         return Filtered(fill_regions(out, mask, cfg.fill), mask)
-    if cfg.variant == "reference-code":
+    if cfg.variant == FilterVariant.REFERENCE_CODE:
         return Filtered(reference_code_filter(v, cfg, mask, out), mask)
     return Filtered(_blend_filter(v, cfg, mask, out), mask)
 
@@ -855,18 +860,18 @@ def _blend_filter(v: np.ndarray, cfg: FilterConfig, mask: np.ndarray, out: np.nd
     """The paper's variants: averaged (or smoothed) voxels where ``mask``, ``out`` (a copy of the
     input) elsewhere."""
     t, h, w = v.shape
-    sparse = cfg.sparse or cfg.variant == "no-blend"
+    sparse = cfg.sparse or cfg.variant == FilterVariant.NO_BLEND
     pix = np.flatnonzero(mask) if sparse else np.arange(h * w)
     if not len(pix):
         return out
     flat = out.reshape(t, h * w)
     src = v
-    if cfg.variant in ("gaussian", "mean"):
+    if cfg.variant in (FilterVariant.GAUSSIAN, FilterVariant.MEAN):
         avg = _smooth3d(v, cfg.smooth, cfg.variant).reshape(t, h * w)[:, pix]
     else:
         med = (_median_at(src.reshape(t, h * w), pix, cfg.median_window)
-               if cfg.variant != "no-median" else None)
-        ref = max_reflection(src, cfg.reflect, pix) if cfg.variant != "no-reflect" else None
+               if cfg.variant != FilterVariant.NO_MEDIAN else None)
+        ref = max_reflection(src, cfg.reflect, pix) if cfg.variant != FilterVariant.NO_REFLECT else None
         if med is not None and ref is not None:
             if sparse:
                 _scatter_mean(med, ref, pix, flat)
