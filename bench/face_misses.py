@@ -2,11 +2,12 @@
 sensor filter's mask covered, whether it touches the image border, and the recogniser's
 distance between the filtered and the unfiltered face.
 
-    .venv/bin/python bench/face_misses.py SCENE... [--detect-memory N] [--max-blocks 16] [--all]
+    .venv/bin/python bench/face_misses.py SCENE... [--old-default] [--max-blocks 16] [--all]
 
 Every ``SCENE`` is simulated with face masks (``evtool simulate --preset people-real``, e.g.
 with held-out face photographs ``--face-set``); blocks of 10 windows in stream order, the base
-network (torch), the default filter (``--detect-memory``: with the detector's memory). The face
+network (torch), the default filter (``--old-default``: without the detector's border mirror
+and memory, the default before them). The face
 boxes are the audit's (:func:`toolkit.audit.identity.face_boxes` of the mask at the block's end).
 Prints, per scene, the faces still "the same person" (distance < 0.6) with their cover and
 place, and a summary: of the recognisable faces, how many the mask missed entirely and how many
@@ -37,14 +38,15 @@ from toolkit.models.checkpoint import SHIPPED_BASE, load_checkpoint  # noqa: E40
 UNROLL = 10
 
 
-def faces_of(scene: Path, model, rec: Recogniser, memory: int, max_blocks: int) -> list[dict]:  # noqa: ANN001
+def faces_of(scene: Path, model, rec: Recogniser, old: bool, max_blocks: int) -> list[dict]:  # noqa: ANN001
     import torch
 
     sc = load_scene(scene)
     src = open_events(scene)
     ev = src.read().events
     plain = BlockStep(BlockSpec(unroll=UNROLL), src.width, src.height)
-    cfg = dataclasses.replace(default_filter(), detect_memory=memory)
+    cfg = (dataclasses.replace(default_filter(), detect_mirror=0, detect_memory=0, detect_track=0)
+           if old else default_filter())
     filt = BlockStep(BlockSpec(unroll=UNROLL, sensor_filter=cfg), src.width, src.height)
     wins = list(plain.windows([ev]))
     out = []
@@ -70,7 +72,8 @@ def faces_of(scene: Path, model, rec: Recogniser, memory: int, max_blocks: int) 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("scenes", nargs="+", type=Path)
-    ap.add_argument("--detect-memory", type=int, default=0)
+    ap.add_argument("--old-default", action="store_true",
+                    help="the default filter without the border mirror and the memory")
     ap.add_argument("--max-blocks", type=int, default=16)
     ap.add_argument("--all", action="store_true", help="print every face box, not only the recognisable")
     a = ap.parse_args()
@@ -79,8 +82,9 @@ def main() -> None:
     rec = Recogniser.load()
     total = {"faces": 0, "same": 0, "missed": 0, "border": 0, "covered_same": 0}
     for scene in a.scenes:
-        rows = faces_of(scene, model, rec, a.detect_memory, a.max_blocks)
-        print(f"\n## {scene.name}: {len(rows)} face boxes, default filter, memory {a.detect_memory}")
+        rows = faces_of(scene, model, rec, a.old_default, a.max_blocks)
+        print(f"\n## {scene.name}: {len(rows)} face boxes, "
+              f"{'the old default (no mirror or memory)' if a.old_default else 'the default filter'}")
         for r in rows:
             same = r["d"] is not None and r["d"] < SAME_PERSON
             if same or a.all:

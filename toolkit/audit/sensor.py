@@ -96,7 +96,8 @@ def true_mask_bound(variant: str = "reference-code") -> Variant:
                    FilterConfig.for_variant(variant, mask="faces"), true_masks=True)
 
 
-# the default: the published filter, pre-filter 9, on the people mask (detector + still-camera movers)
+# the default: the mean fill on the people mask (the detector, its border mirror and memory, and
+# the still-camera movers)
 DEFAULT_ROW = "default (people mask, mean fill)"
 # the former defaults: the mean fill on the people mask without the border mirror and the
 # detector's memory; the published filter (pre-filter 9) on that mask
@@ -141,7 +142,7 @@ def paper_variants(face_mask: str = "") -> list[Variant]:
 
 def default_variants(face_mask: str = "") -> list[Variant]:
     """The reference row, the paper's formula and the published code's filter, each on its own
-    mask and on the learned face mask, evtool's default filter and its two former defaults."""
+    mask and on the learned face mask, evtool's default filter and its three former defaults."""
     return [v for v in paper_variants(face_mask)
             if (v.label.startswith(("no filter", "paper", "reference", "default"))
                 and "detector's boxes" not in v.label) or v.label in (LEARNED_MASK_ROW, MEAN_FILL_ROW,
