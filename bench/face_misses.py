@@ -3,6 +3,14 @@ sensor filter's mask covered, whether it touches the image border, and the recog
 distance between the filtered and the unfiltered face.
 
     .venv/bin/python bench/face_misses.py SCENE... [--old-default] [--max-blocks 16] [--all]
+    .venv/bin/python bench/face_misses.py SCENE... --detector
+
+``--detector`` (no recogniser, no network; every block of each scene): how many of the faces
+(connected parts of the face mask at a block's end, >= 100 px) the detector's boxes cover by at
+least half, split into faces touching the left or right border and the others, for the boxes
+of the block alone, with the sure boxes (>= 0.6) of the block before, and each with the border
+mirror; the share of the pixels away from the faces (15 px) the boxes touch; the median
+probability of the boxes on a face and of those elsewhere.
 
 Every ``SCENE`` is simulated with face masks (``evtool simulate --preset people-real``, e.g.
 with held-out face photographs ``--face-set``); blocks of 10 windows in stream order, the base
@@ -69,6 +77,63 @@ def faces_of(scene: Path, model, rec: Recogniser, old: bool, max_blocks: int) ->
     return out
 
 
+def detector_recall(scene: Path) -> None:
+    import cv2
+
+    from runtime.device.face_detect import boxes_mask, detector_boxes
+    from runtime.device.sensor_filter import DEFAULT_MIN_FACE, DEFAULT_MIRROR, SURE
+
+    cfg = default_filter()
+    sc = load_scene(scene)
+    src = open_events(scene)
+    plain = BlockStep(BlockSpec(unroll=UNROLL), src.width, src.height)
+    wins = list(plain.windows([src.read().events]))
+    blocks = []  # (faces [(pixels, touches the border)], away-from-faces pixels, boxes per mirror)
+    for s in range(0, len(wins) - UNROLL + 1, UNROLL):
+        vol = plain.volume(wins[s:s + UNROLL])
+        truth = sc.mask_at(int(wins[s + UNROLL - 1]["t"][-1])) if sc.has_masks else \
+            np.zeros((src.height, src.width), bool)
+        n, lab, st, _ = cv2.connectedComponentsWithStats(truth.astype(np.uint8))
+        faces = [(lab == c, st[c][0] == 0 or st[c][0] + st[c][2] >= src.width)
+                 for c in range(1, n) if st[c][4] >= 100]
+        away = ~cv2.dilate(truth.astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)
+        boxes = {m: detector_boxes(vol, DEFAULT_MIN_FACE, cfg.detect_threshold, "", m, SURE)
+                 for m in (0, DEFAULT_MIRROR)}
+        blocks.append((faces, away, boxes))
+    print(f"\n## {scene.name}: {len(blocks)} blocks, detector recall (faces covered >= half)")
+    print("| boxes | faces at the border | faces inside | pixels away from faces touched |")
+    print("| --- | --- | --- | --- |")
+    for mirror in (0, DEFAULT_MIRROR):
+        for memory in (0, 1):
+            hit = {True: [0, 0], False: [0, 0]}
+            touched = []
+            for i, (faces, away, boxes) in enumerate(blocks):
+                b = boxes[mirror]
+                if memory and i:
+                    before = blocks[i - 1][2][mirror]
+                    b = np.concatenate([b, before[before[:, 4] >= SURE]])
+                m = boxes_mask(b, away.shape, cfg.detect_grow)
+                touched.append(m[away].mean())
+                for face, border in faces:
+                    hit[border][1] += 1
+                    hit[border][0] += m[face].mean() >= 0.5
+            label = (f"{'mirrored ' + str(mirror) + ' px' if mirror else 'plain'}"
+                     f"{', + the sure boxes of the block before' if memory else ''}")
+            print(f"| {label} | {hit[True][0]}/{hit[True][1]} | {hit[False][0]}/{hit[False][1]} | "
+                  f"{np.mean(touched):.3f} |")
+    on, off = [], []
+    for faces, away, boxes in blocks:
+        every = np.zeros(away.shape, bool)
+        for face, _ in faces:
+            every |= face
+        for x1, y1, x2, y2, p in boxes[0]:
+            box = every[max(0, int(y1)):int(y2) + 1, max(0, int(x1)):int(x2) + 1]
+            (on if box.size and box.mean() > 0.3 else off).append(p)
+    med = {k: float(np.median(v)) if v else float("nan") for k, v in (("on", on), ("off", off))}
+    print(f"box probability, median: on a face {med['on']:.2f} ({len(on)} boxes), "
+          f"elsewhere {med['off']:.2f} ({len(off)})")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("scenes", nargs="+", type=Path)
@@ -76,8 +141,14 @@ def main() -> None:
                     help="the default filter without the border mirror and the memory")
     ap.add_argument("--max-blocks", type=int, default=16)
     ap.add_argument("--all", action="store_true", help="print every face box, not only the recognisable")
+    ap.add_argument("--detector", action="store_true",
+                    help="the detector's recall and false alarms over every block (no recogniser)")
     a = ap.parse_args()
     print(cpu())
+    if a.detector:
+        for scene in a.scenes:
+            detector_recall(scene)
+        return
     model = load_checkpoint(SHIPPED_BASE)[0].eval()
     rec = Recogniser.load()
     total = {"faces": 0, "same": 0, "missed": 0, "border": 0, "covered_same": 0}

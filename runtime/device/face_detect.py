@@ -217,7 +217,8 @@ def detector_boxes(volume: np.ndarray, min_face: int = MIN_FACE, threshold: floa
     borders (``BORDER_REFLECT``). A face entering or leaving the view is cut by the border, and
     the detector, trained on whole faces, misses most of them (on real photographs under a
     panning camera 4 of 31 against 85 of 117 inside); a face is nearly symmetric, so half a face
-    and its mirror image look like a whole one (12 of 31). A box that crosses the border must
+    and its mirror image look like a whole one (12 of 31; ``bench/face_misses.py --detector``).
+    A box that crosses the border must
     have probability ``sure`` (mirrored texture can look like a face too); it is clipped to the
     image when it becomes a mask."""
     det = face_detector(folder, min_face, threshold)
@@ -258,8 +259,9 @@ class DetectionMemory:
 
     Under a moving camera the detector finds a face in some blocks and misses it in the next
     (its angle to the motion, its size, a face that hardly moves in the image and so makes few
-    events): on real photographs under a panning camera the boxes of one block cover 58% of the
-    faces, with the sure ones (≥ 0.6) of the block before 69-71% (docs/notebook/privacy-sensor.md).
+    events): on real photographs under a panning camera the boxes of one block cover 61% of the
+    faces, with the sure ones (≥ 0.6) of the block before 71-73% (``bench/face_misses.py
+    --detector``).
     A face moves little from one block to the next, so a sure box keeps masking for the next
     ``blocks`` blocks, and a box seen in two blocks (a sure box overlapping a remembered one by
     IoU ≥ :data:`SAME_FACE_IOU`: a face the detector keeps finding) for ``tracked`` blocks after
