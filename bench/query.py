@@ -22,12 +22,18 @@ bundle), ``local`` (everything on the device: the middle on the device's core, t
 localizes), ``lines`` (line queries), ``filter`` (the default sensor filter on the device).
 
 1. **Scenes**: held-out `room` and `fast` scenes (``--seed``, ``--duration`` s, simulated into
-   ``--work`` unless there already). Each is mapped once from its first 70% with today's
-   references (blocks of 10 windows through the base network, ``toolkit.eval.localize``); the
-   map is the server's and does not change with the query's configuration.
-2. **Accuracy** (in this process, torch, 2 threads): each configuration's image at every query
-   instant (every 5 windows of the last 30%, the block wholly after the map's part), localized
-   against the map; accuracy at 0.1 m / 5° and the median errors. ``--continuous`` adds the
+   ``--work`` unless there already). Each is mapped as ``evtool eval table`` maps it, in the
+   table's own cache (``WORK/table``: ``evtool eval table WORK/room --tables b --work WORK/table``
+   gives the events row on the very same maps): today's references (blocks of 10 windows
+   through the base network, the background-activity filter as ``auto`` decides), 3 seeded map
+   draws. The maps are the server's and do not change with the query's configuration.
+2. **Accuracy** (in this process, torch, 2 threads): each configuration's image at the table's
+   query instants (the end of every non-overlapping block of 10 windows after the map's part;
+   an instant whose longest block would reach into the map's part is left out), localized
+   against each map draw and scored as the table scores a cell: accuracy at 0.1 m / 5° with
+   its 95% interval (hierarchical bootstrap over draws and queries), the median errors. The
+   ``10x1`` images are the table's query images (``max_abs_diff_to_table_images``: 0 when they
+   are), so its cell is the table's. ``--continuous`` adds the
    other protocol: the network's state carried over every earlier window of the stream (the
    image the network holds at the instant), which needs the device (and the server's middle)
    to run every window all the time.
@@ -36,11 +42,12 @@ localizes), ``lines`` (line queries), ``filter`` (the default sensor filter on t
    core 1 (1 onnxruntime thread), and the device in a subprocess on core 0 that imports no
    torch: voxel grids (and the sensor filter with ``--sensor-filter``), fronts, the middle over
    HTTP in block mode, rear, SIFT, the localizer over HTTP. Per query: the wall time of every
-   phase, the device's CPU time, and the pose, scored like (2). Then again with the server on
-   both cores (2 threads): the phases run one after another, so the device's core is idle while
-   the server computes. Prints p50 / p95 over the queries and the device's share of one core at
-   1, 2 and 5 queries a second (CPU time per query × rate, the time it waits on the server
-   left out) and the rate one query after another keeps up with (1000 / p50 ms).
+   phase, the device's CPU time, and the pose, scored against map draw 0 (the server's). Then
+   again with the server on both cores (2 threads): the phases run one after another, so the
+   device's core is idle while the server computes. Prints p50 / p95 over the queries and the
+   device's share of one core at 1, 2 and 5 queries a second (CPU time per query × rate, the
+   time it waits on the server left out) and the rate one query after another keeps up with
+   (1000 / p50 ms).
 """
 
 from __future__ import annotations
@@ -63,7 +70,6 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 BASE = REPO / "models" / "base-small.safetensors"
 TOKEN = "bench-query-" + "0" * 16
-STRIDE_WINDOWS = 5  # a query instant every 5 of E2VID's windows
 
 
 FLAGS = ("int8", "server", "local", "lines", "filter", "ctx10")
@@ -120,12 +126,11 @@ class Config:
         return max(self.unroll, self.context or 0) * self.window_events(n0)
 
 
-def query_ends(num_events: int, first_query_event: int, n0: int, longest: int, limit: int | None
+def query_ends(table_ends: list[int], first_query_event: int, longest: int, limit: int | None
                ) -> list[int]:
-    """Query instants as event indices (exclusive ends): on E2VID's window boundaries, every
-    :data:`STRIDE_WINDOWS` windows, each with its longest block wholly after ``first_query_event``."""
-    start = -(-(first_query_event + longest) // n0) * n0
-    ends = list(range(start, num_events + 1, STRIDE_WINDOWS * n0))
+    """Query instants as event indices (exclusive ends): the table's (``Scene.table_ends``),
+    each with the longest block of the run wholly after ``first_query_event``."""
+    ends = [e for e in table_ends if e - longest >= first_query_event]
     return ends if limit is None else ends[:limit]
 
 
@@ -342,15 +347,24 @@ def percentile(values: list[float], q: float) -> float:
 
 
 class Scene:
-    """A held-out scene, its map (built once, cached in the work directory) and its events."""
+    """A held-out scene, the maps ``evtool eval table`` builds of it, its events and query instants.
+
+    The maps and the scoring are the table's (:class:`toolkit.eval.table.TableRunner`, cached in
+    ``WORK/table``: ``evtool eval table SCENE --tables b --work WORK/table`` reuses them): the
+    events row's reference images, its :data:`~toolkit.eval.table.DEFAULT_MAP_DRAWS` seeded map
+    draws, the background-activity filter ``auto`` decides on the scene, and the table's query
+    instants (one per non-overlapping block of 10 windows after the map's part). The latency
+    queries go to draw 0, the server's map."""
 
     def __init__(self, work: Path, preset: str, seed: int, duration: float, base: Any) -> None:
+        from runtime.device.blocks import BlockSpec
+        from runtime.device.denoise import denoise_chunks
+        from runtime.device.windows import WindowSpec
         from runtime.io import read_events
         from runtime.io.scene import load_scene
-        from runtime.server.mapping import MapInfo
-        from toolkit.eval.localize import AlignedMap, align_map, build_aligned_map
         from toolkit.eval.protocol import PROTOCOL
-        from toolkit.eval.reference_map import EventImages, Images
+        from toolkit.eval.reference_map import denoised_spec
+        from toolkit.eval.table import Network, TableRunner
         from toolkit.simulator import preset_config, simulate_scene
 
         self.preset = preset
@@ -358,21 +372,36 @@ class Scene:
         if not (self.root / "scene.yaml").is_file():
             simulate_scene(self.root, preset_config(preset, duration_s=duration, seed=seed), txt=False)
         self.scene = load_scene(self.root)
-        self.events = read_events(self.root).events
+        raw = read_events(self.root).events
+        self.spec = denoised_spec(None, base.cfg.num_bins, None, self.root) or BlockSpec(
+            num_bins=base.cfg.num_bins)
+        # the table's windows are cut from the filtered stream: so are the queries' blocks here
+        self.events = raw if self.spec.denoise_us is None else np.concatenate(list(denoise_chunks(
+            [raw], self.scene.width, self.scene.height, self.spec.denoise_us)))
+        self.n0 = int(WindowSpec().resolved(self.scene.width, self.scene.height).num_events or 0)
+        self.runner = TableRunner(work / "table", Network(base))
+        ref, qry, ref_key, _ = self.runner.images(self.root, "none")
+        self.maps = [self.runner.aligned_map(self.root, ref, ref_key, d)
+                     for d in range(self.runner.map_draws)]
+        self.amap = self.maps[0]
+        # the table's query blocks: non-overlapping blocks of `unroll` windows, the first one
+        # the first window after the map's part (t_cut on the unfiltered events, as the table)
         t = self.events["t"]
-        cut = t[0] + PROTOCOL.reference_fraction * (t[-1] - t[0])
-        self.first_query_event = int(np.searchsorted(t, cut, side="right"))
-        self.map_dir = work / f"{preset}-map"
-        refs = work / f"{preset}-map.json"
-        if refs.is_file() and (self.map_dir / "localizer.npz").is_file():
-            saved = json.loads(refs.read_text())
-            ref = Images(saved["names"], saved["times_us"], [])
-            self.amap = AlignedMap(self.map_dir, MapInfo.read(self.map_dir),
-                                   *align_map(self.map_dir, ref, self.root))
-        else:
-            ref = EventImages(base, "none").references(self.root)
-            self.amap = build_aligned_map(self.root, ref, self.map_dir, overwrite=True)
-            refs.write_text(json.dumps({"names": ref.names, "times_us": ref.times_us}))
+        t_cut = raw["t"][0] + PROTOCOL.reference_fraction * (raw["t"][-1] - raw["t"][0])
+        u, n0 = self.spec.unroll, self.n0
+        first_q = next(i for i in range(0, len(t), n0) if t[i] > t_cut) // n0
+        self.first_query_event = first_q * n0
+        self.table_ends = list(range((first_q + u) * n0, len(t) + 1, u * n0))[:len(qry.times_us)]
+        got = [int(t[e - 1]) for e in self.table_ends]
+        if got != list(qry.times_us):  # the instants must be the table's, or nothing compares
+            raise SystemExit(f"{preset}: query instants differ from the table's ({got[:3]} vs "
+                             f"{qry.times_us[:3]})")
+        self.table_queries = qry
+
+    def describe_maps(self) -> str:
+        return "; ".join(f"draw {i}: {m.info.num_registered}/{m.info.num_images} registered, "
+                         f"cameras {np.median(m.camera_t_err):.3f} m off (median)"
+                         for i, m in enumerate(self.maps))
 
     def row(self, t_us: int, ok: bool, qvec: Any, tvec: Any) -> dict[str, Any]:
         r_gt, c_gt = self.scene.pose_at(t_us)
@@ -381,40 +410,57 @@ class Scene:
         t_err, r_err, _ = self.amap.errors(np.asarray(qvec), np.asarray(tvec), r_gt, c_gt)
         return {"t_err_m": t_err, "r_err_deg": r_err}
 
+    def score_images(self, name: str, ends: list[int], images: list[np.ndarray]) -> dict[str, Any]:
+        """Images at the query instants ``ends`` scored as the table scores a cell: against every
+        map draw, accuracy with its hierarchical-bootstrap 95% interval."""
+        from toolkit.eval.localize import score_queries
+        from toolkit.eval.reference_map import Images
+        from toolkit.eval.table import Cell
 
-def accuracy(sc: Scene, base: Any, configs: list[Config], ends: list[int], n0: int,
-             continuous: bool) -> dict[str, dict[str, Any]]:
+        t = self.events["t"]
+        qry = Images([f"query_{e:09d}" for e in ends], [int(t[e - 1]) for e in ends], images)
+        cell = Cell(name, self.preset, [self.root.name],
+                    [[score_queries(m, self.root, qry)["queries"] for m in self.maps]])
+        s = cell.summary()
+        return {"queries": s["num_queries"], "draws": s["num_draws"],
+                "accuracy": round(s["accuracy"], 3),
+                "accuracy_95": [round(v, 3) for v in s["accuracy_95"]],
+                "draw_accuracy": [round(v, 3) for v in s["draw_accuracy"]],
+                "t_med_m": round(s["t_err_median_m"], 4), "r_med_deg": round(s["r_err_median_deg"], 2)}
+
+
+def accuracy(sc: Scene, base: Any, configs: list[Config], ends: list[int], continuous: bool
+             ) -> dict[str, dict[str, Any]]:
+    import dataclasses
+
     import torch
 
-    from runtime.device.blocks import BlockSpec, BlockStep
+    from runtime.device.blocks import BlockStep
     from runtime.device.windows import WindowSpec
-    from runtime.features import extract_sift
-    from runtime.server.localizer import Localizer
 
-    loc = Localizer(sc.map_dir)
     out: dict[str, dict[str, Any]] = {}
-    h, w = sc.scene.height, sc.scene.width
-
-    def localize(images: list[np.ndarray]) -> dict[str, Any]:
-        rows = []
-        for end, img in zip(ends, images, strict=True):
-            kp, desc = extract_sift(img)
-            res = loc.localize(kp, desc)
-            rows.append(sc.row(int(sc.events["t"][end - 1]), res.ok, res.qvec, res.tvec))
-        return score(rows)
-
+    h, w, n0 = sc.scene.height, sc.scene.width, sc.n0
     for cfg in configs:
-        step = BlockStep(BlockSpec(window=WindowSpec(num_events=cfg.window_events(n0)),
-                                   unroll=cfg.unroll), w, h)
+        spec = dataclasses.replace(sc.spec, window=WindowSpec(num_events=cfg.window_events(n0)),
+                                   unroll=cfg.unroll, denoise_us=None)  # the events are filtered
+        step = BlockStep(spec, w, h)
         t0 = time.perf_counter()
         images = [base.reconstruct_block(torch.from_numpy(step(block_windows(sc.events, e, cfg, n0)))
                                          ).numpy() for e in ends]
-        out[cfg.name] = {**localize(images), "seconds": round(time.perf_counter() - t0, 1)}
+        seconds = time.perf_counter() - t0
+        out[cfg.name] = sc.score_images(cfg.name, ends, images)
+        if cfg.unroll == sc.spec.unroll and cfg.scale == 1:  # the table's own query images
+            same = {tq: img for tq, img in zip(sc.table_queries.times_us, sc.table_queries.images,
+                                               strict=True)}
+            t = sc.events["t"]
+            out[cfg.name]["max_abs_diff_to_table_images"] = float(max(
+                np.abs(img - same[int(t[e - 1])]).max() for e, img in zip(ends, images, strict=True)))
+        out[cfg.name]["seconds"] = round(seconds, 1)
         print(f"  {sc.preset} {cfg.name}: {json.dumps(out[cfg.name])}", flush=True)
     if continuous:  # the state of every earlier window: run the whole stream
         from toolkit.models.e2vid import Padding
 
-        step = BlockStep(BlockSpec(), w, h)
+        step = BlockStep(dataclasses.replace(sc.spec, denoise_us=None), w, h)
         pad = Padding.for_size(w, h, base.cfg.pad_multiple)
         want = {e // n0 - 1: e for e in ends}  # window index -> query end
         states = None
@@ -427,7 +473,7 @@ def accuracy(sc: Scene, base: Any, configs: list[Config], ends: list[int], n0: i
                 states = list(st)
                 if k in want:
                     images_at[want[k]] = pad.crop(img)[0, 0].numpy()
-        out["continuous"] = {**localize([images_at[e] for e in ends]),
+        out["continuous"] = {**sc.score_images("continuous", ends, [images_at[e] for e in ends]),
                              "windows_run": max(want) + 1, "seconds": round(time.perf_counter() - t0, 1)}
         print(f"  {sc.preset} continuous: {json.dumps(out['continuous'])}", flush=True)
     return out
@@ -443,9 +489,13 @@ def latency(sc: Scene, base: Any, cfg: Config, ends: list[int], n0: int, work: P
 
     n = cfg.window_events(n0)
     dev, srv = work / f"bundle-{cfg.bundle_name}-device", work / f"bundle-{cfg.bundle_name}-server"
+    if sc.spec.denoise_us is not None:
+        raise SystemExit(f"{sc.preset}: the background-activity filter is on here (auto); the "
+                         "latency device reads the unfiltered events: time a scene where it is off")
+    stamp = {"scene": sc.preset, "map": sc.amap.root.name}  # the map draw the server holds
     if not (dev / "manifest.json").is_file() or not (srv / "map").is_dir() \
             or json.loads((srv / "map" / "scene.json").read_text() if (srv / "map" / "scene.json").is_file()
-                          else "{}").get("scene") != sc.preset:
+                          else "{}") != stamp:
         spec = BlockSpec(window=WindowSpec(num_events=n), unroll=cfg.unroll)
         calibration = None
         if cfg.precision == "int8":  # the user's recording of the room: here the map's part
@@ -455,8 +505,9 @@ def latency(sc: Scene, base: Any, cfg: Config, ends: list[int], n0: int, work: P
             width=sc.scene.width, height=sc.scene.height, blocks=spec,
             middle_precision=cfg.precision, split=(0, 0) if cfg.where == "server" else DEFAULT_SPLIT),
             overwrite=True, middle_calibration=calibration)
-        shutil.copytree(sc.map_dir, srv / "map", dirs_exist_ok=True)
-        (srv / "map" / "scene.json").write_text(json.dumps({"scene": sc.preset}))
+        shutil.rmtree(srv / "map", ignore_errors=True)
+        shutil.copytree(sc.amap.root, srv / "map")
+        (srv / "map" / "scene.json").write_text(json.dumps(stamp))
     port = free_port()
     env = {**os.environ, "EVTOOL_TOKENS": TOKEN, "OMP_NUM_THREADS": str(server_threads)}
     proc = subprocess.Popen(["taskset", "-c", server_cores, sys.executable, "-m", "toolkit.cli", "serve",
@@ -526,7 +577,6 @@ def main() -> None:
     import torch
     from _timing import cpu
 
-    from runtime.device.windows import WindowSpec
     from toolkit.models.checkpoint import load_checkpoint
 
     torch.set_num_threads(2)
@@ -538,13 +588,16 @@ def main() -> None:
     print(f"CPU: {report['cpu']}", flush=True)
     for preset in args.presets.split(","):
         sc = Scene(args.work, preset, args.seed, args.duration, base)
-        n0 = WindowSpec().resolved(sc.scene.width, sc.scene.height).num_events
-        assert n0 is not None
+        n0 = sc.n0
         longest = max(c.block_events(n0) for c in [*configs, *lat])
-        ends = query_ends(len(sc.events), sc.first_query_event, n0, longest, args.queries)
-        print(f"{preset}: {len(ends)} queries; map {sc.amap.info.num_registered}/"
-              f"{sc.amap.info.num_images} registered", flush=True)
-        report["configs"][preset] = accuracy(sc, base, configs, ends, n0, args.continuous)
+        ends = query_ends(sc.table_ends, sc.first_query_event, longest, args.queries)
+        left = len(sc.table_ends) - len(ends)
+        why = f" ({left} left out: a block reaching into the map part, or --queries)" if left else ""
+        print(f"{preset}: {len(ends)} of the table's {len(sc.table_ends)} query instants{why}; "
+              f"maps {sc.describe_maps()}", flush=True)
+        report["maps"] = report.get("maps", {}) | {preset: [m.summary() | {"reference_centers": None}
+                                                            for m in sc.maps]}
+        report["configs"][preset] = accuracy(sc, base, configs, ends, args.continuous)
         report["latency"][preset] = {}
         for cfg in lat:
             for cores, threads in [(("1", 1), ("0,1", 2))[t - 1] for t in args.server_threads]:
