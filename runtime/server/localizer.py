@@ -143,12 +143,18 @@ def inlier_spread(px: np.ndarray) -> float:
 MAX_DISTANCE_RADII = 3.0
 MIN_INLIER_SPREAD = 0.02
 MIN_LINE_TURN = 0.05  # a line query's inlier normals (a, b): their spread across directions
+# A line match's inlier threshold, px (a point's distance to its line). A line constrains one
+# direction, so an outlier lands within the threshold far more often than within a point's
+# 2-D circle of the same radius (a share of about 2 t / L against pi t^2 / A), and those
+# outliers pulled the pose: on a weak events map (8 s room, 11 queries x 3 map draws) lines
+# localized 0.61 at 8 px, 0.73 at 2 or 4 px, 0.70 at 1 px, points 0.76 (docs/localization.md)
+MAX_LINE_ERROR_PX = 2.0
 
 
 class Localizer:
     def __init__(self, map_dir: str | Path, *, top_k: int = 3, ratio: float = 0.8,
-                 use_all_topk: bool = False, min_inliers: int = 12, max_error_px: float = 8.0
-                 ) -> None:
+                 use_all_topk: bool = False, min_inliers: int = 12, max_error_px: float = 8.0,
+                 max_line_error_px: float = MAX_LINE_ERROR_PX) -> None:
         import pycolmap
 
         self.root = Path(map_dir)
@@ -179,6 +185,7 @@ class Localizer:
         self.centre, self.radius = map_extent(self.data)
         self.top_k, self.ratio, self.use_all = top_k, ratio, use_all_topk
         self.min_inliers, self.max_error_px = min_inliers, max_error_px
+        self.max_line_error_px = max_line_error_px
         self.names = [str(n) for n in self.data["names"]]
         self.offsets = self.data["offsets"]
 
@@ -282,7 +289,7 @@ class Localizer:
             ref = self.data["cam_from_world"][used[0]]
             prior = (quat_to_rotmat(ref[:4]), ref[4:7])
         res = estimate_line_pose(ln, self.data["points3D"][p_idx], self.camera.calibration_matrix(),
-                                 max_error_px=self.max_error_px, seed=0, prior=prior)
+                                 max_error_px=self.max_line_error_px, seed=0, prior=prior)
         timings["pnp"] = time.perf_counter() - t2
         if res is None or res.num_inliers < self.min_inliers:
             n = 0 if res is None else res.num_inliers

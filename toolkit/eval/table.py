@@ -63,6 +63,7 @@ from runtime.device.face_detect import NETS as DETECTOR_NETS
 from runtime.device.face_detect import graphs_dir
 from runtime.device.face_mask import model_path as face_mask_path
 from runtime.errors import EvtoolError
+from runtime.server.localizer import MAX_LINE_ERROR_PX
 from runtime.server.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE, DEFAULT_MIN_INLIERS, MapInfo
 from toolkit.eval.baselines import REPRESENTATIONS, Representation
 from toolkit.eval.localize import AlignedMap, align_map, score_queries
@@ -476,8 +477,10 @@ class TableRunner:
 
     def _draw_result(self, scene: Path, method: str, ref: Images, qry: Images, ref_key: str,
                      qry_key: str, draw: int) -> dict[str, Any]:
-        # a points result keeps its old key (earlier caches stay valid)
-        parts = (self._map_key(ref_key, draw), qry_key) + (() if self.query == "points" else (self.query,))
+        # a points result keeps its old key (earlier caches stay valid); a lines result keys on
+        # the line matches' inlier threshold too (line results at another threshold are others)
+        parts = (self._map_key(ref_key, draw), qry_key) + (
+            () if self.query == "points" else (self.query, MAX_LINE_ERROR_PX))
         res_path = self.work / "results" / f"{_digest('result', *parts)}.json"
         if res_path.is_file():  # the same content under another path is the same result
             return {**json.loads(res_path.read_text()), "scene": str(scene)}
