@@ -485,7 +485,7 @@ def latency(sc: Scene, base: Any, cfg: Config, ends: list[int], n0: int, work: P
     from export.quantize import spaced_blocks
     from runtime.device.blocks import BlockSpec, BlockStep
     from runtime.device.windows import WindowSpec
-    from toolkit.models.split import DEFAULT_SPLIT
+    from toolkit.choices import DEFAULT_SPLIT
 
     n = cfg.window_events(n0)
     dev, srv = work / f"bundle-{cfg.bundle_name}-device", work / f"bundle-{cfg.bundle_name}-server"

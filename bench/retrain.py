@@ -29,8 +29,9 @@ import torch
 from toolkit.models.checkpoint import load_checkpoint
 from toolkit.models.e2vid import E2VIDRecurrent
 from toolkit.models.split import make_split
+from toolkit.train.config import RetrainConfig, retrain_config
 from toolkit.train.losses import l1_ssim, sobel_sharpness
-from toolkit.train.retrain import RetrainConfig, _Trainer, retrain_config, teacher_outputs
+from toolkit.train.retrain import _Trainer, teacher_outputs
 
 BASE = Path(__file__).resolve().parents[1] / "models" / "base-small.safetensors"
 

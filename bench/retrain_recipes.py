@@ -38,7 +38,8 @@ from toolkit.eval.protocol import PROTOCOL
 from toolkit.models.checkpoint import load_checkpoint
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
 from toolkit.models.split import make_split
-from toolkit.train.retrain import _crop_batch, _Trainer, retrain_config, teacher_outputs
+from toolkit.train.config import retrain_config
+from toolkit.train.retrain import _crop_batch, _Trainer, teacher_outputs
 
 BASE = Path(__file__).resolve().parents[1] / "models" / "base-small.safetensors"
 RECIPES = {  # name: (watermark std, adversarial loss, init, lr)

@@ -16,9 +16,10 @@ import torch
 from _timing import best_of, cpu
 
 from toolkit.audit.network import run_chain, swap_every_cut
+from toolkit.choices import DEFAULT_SPLIT
 from toolkit.models.checkpoint import load_checkpoint
 from toolkit.models.e2vid import E2VIDRecurrent
-from toolkit.models.split import DEFAULT_SPLIT, layers, make_split, run_layers
+from toolkit.models.split import layers, make_split, run_layers
 
 
 def main() -> None:

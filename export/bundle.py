@@ -43,8 +43,9 @@ from runtime.outputs import (
     replace_on_success,
 )
 from runtime.server.server_limits import DEFAULT_IDLE_TIMEOUT_S, DEFAULT_MAX_SEQUENCES
+from toolkit.choices import DEFAULT_SPLIT
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
-from toolkit.models.split import DEFAULT_SPLIT, make_split
+from toolkit.models.split import make_split
 
 TRITON_MODEL = MIDDLE_MODEL
 TRITON_BLOCK_MODEL = f"{MIDDLE_MODEL}_block"  # block mode on Triton (no sequence batcher)

@@ -18,8 +18,9 @@ from torch import Tensor, nn
 from export.onnx_export import conv_macs, module_to_onnx
 from runtime.device.windows import DEFAULT_UNROLL
 from runtime.errors import EvtoolError
+from toolkit.choices import DEFAULT_SPLIT
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
-from toolkit.models.split import DEFAULT_SPLIT, Layer, layers, make_split, run_layer
+from toolkit.models.split import Layer, layers, make_split, run_layer
 
 BYTES = {"fp32": 4, "fp16": 2, "int8": 1}
 

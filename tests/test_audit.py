@@ -152,7 +152,8 @@ def rooms(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 def test_network_audit_attacks_work_on_the_unprotected_base(rooms: dict[str, Path]) -> None:
     from toolkit.audit.network import attack_config, audit_network
-    from toolkit.train.retrain import retrain, retrain_config
+    from toolkit.train.config import retrain_config
+    from toolkit.train.retrain import retrain
 
     run = rooms["tmp"] / "run"
     retrain(rooms["room"], BASE, run, retrain_config("tiny", seed=0, epochs=1, max_sequences=2),
@@ -292,9 +293,10 @@ def test_swap_at_every_cut_is_each_cuts_own_chain() -> None:
     """The shared-prefix swap (the private layers run once for all cuts) against the chain of
     each cut run on its own, on two networks with different weights."""
     from toolkit.audit.network import run_chain, swap_every_cut
+    from toolkit.choices import DEFAULT_SPLIT
     from toolkit.models.checkpoint import load_checkpoint
     from toolkit.models.e2vid import E2VIDRecurrent
-    from toolkit.models.split import DEFAULT_SPLIT, layers, make_split, run_layers
+    from toolkit.models.split import layers, make_split, run_layers
 
     public = load_checkpoint(BASE)[0].eval()
     torch.manual_seed(0)
@@ -371,7 +373,8 @@ def test_a_grouped_row_faces_the_attackers_who_know_the_design(rooms: dict[str, 
     the key search over group orders and the wrong-order check; the key search's best order is
     at least as close as reading the groups as they come (the identity is one of its orders)."""
     from toolkit.audit.network import KEY_SEARCH, attack_config, audit_network
-    from toolkit.train.retrain import retrain, retrain_config
+    from toolkit.train.config import retrain_config
+    from toolkit.train.retrain import retrain
 
     run = rooms["tmp"] / "run-groups"
     retrain(rooms["room"], BASE, run, retrain_config("tiny", seed=0, steps=4, max_sequences=2,

@@ -128,8 +128,8 @@ def test_choices_match_the_tables_they_name() -> None:
     from toolkit.eval.reference_map import MODES
     from toolkit.models.e2vid import PRESETS as MODELS
     from toolkit.simulator import PRESETS as SIMS
+    from toolkit.train.config import RETRAIN_PRESETS
     from toolkit.train.pretrain import PRETRAIN_PRESETS
-    from toolkit.train.retrain import RETRAIN_PRESETS
 
     assert tuple(v.value for v in FilterVariant) == VARIANTS
     assert tuple(m.value for m in ProtectionMode) == MODES

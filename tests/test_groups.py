@@ -115,7 +115,8 @@ def test_group_orders() -> None:
 def grouped_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     from toolkit.models.checkpoint import save_checkpoint
     from toolkit.simulator import preset_config, simulate_scene
-    from toolkit.train.retrain import retrain, retrain_config
+    from toolkit.train.config import retrain_config
+    from toolkit.train.retrain import retrain
 
     tmp = tmp_path_factory.mktemp("groups")
     base = _net(0)

@@ -23,7 +23,8 @@ from toolkit.models.checkpoint import (  # noqa: E402
 )
 from toolkit.models.e2vid import PRESETS, E2VIDRecurrent  # noqa: E402
 from toolkit.models.split import make_split  # noqa: E402
-from toolkit.train.retrain import reference_voxels, retrain, retrain_config  # noqa: E402
+from toolkit.train.config import retrain_config  # noqa: E402
+from toolkit.train.retrain import reference_voxels, retrain  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -211,7 +212,8 @@ def test_wrong_key_term_is_the_squared_correlation_under_a_fresh_draw(data: dict
     """``key`` is corr(F_Θ'(E + W'), F_Θ(E))² averaged over windows, computed independently here
     with the whole network and the audit's correlation; the reconstruction term is untouched."""
     from toolkit.image_metrics import correlation as audit_corr
-    from toolkit.train.retrain import RetrainConfig, _Trainer
+    from toolkit.train.config import RetrainConfig
+    from toolkit.train.retrain import _Trainer
 
     public, private, split, vox, teacher = _loss_inputs(data, seed=3)
     g = torch.Generator().manual_seed(2)
@@ -324,8 +326,9 @@ def test_every_cut_term_is_the_audits_swap_at_that_cut(data: dict[str, Path]) ->
     terms are those of the paper's two ends, whether the middle runs split or whole."""
     from toolkit.audit.network import run_chain
     from toolkit.models.split import layers, run_layers
+    from toolkit.train.config import RetrainConfig
     from toolkit.train.losses import sobel_sharpness
-    from toolkit.train.retrain import RetrainConfig, _Trainer
+    from toolkit.train.retrain import _Trainer
 
     public, private, split, vox, teacher = _loss_inputs(data, seed=4)
     n, (k, m_end) = len(layers(public)), split.bounds("middle")
@@ -519,3 +522,65 @@ def test_sigterm_saves_a_state_that_resumes_to_the_same_weights(data: dict[str, 
     for (k, x), y in zip(load_run(a)[0].state_dict().items(), load_run(b)[0].state_dict().values(),
                          strict=True):
         assert torch.equal(x, y), k
+
+
+# a value other than the "tiny" preset's for every retrain setting the command line takes
+CLI_VALUES = {"epochs": "3", "steps": "2", "lr": "0.002", "batch_size": "1", "adv_weight": "0.5",
+              "adv_start": "0.25", "adv_cuts": "every", "rev_weight": "0.3", "rev_loss": "corr",
+              "key_weight": "0.2", "middle_groups": "2", "group_key_weight": "0.5",
+              "distance": "lpips", "watermark_std": "0.5", "reference_fraction": "0.6",
+              "stride": "2", "crop": "16", "max_sequences": "3", "init": "public", "seed": "7",
+              "device": "cuda"}
+
+
+def test_every_retrain_setting_is_one_field_and_an_option() -> None:
+    """``evtool retrain``'s settings come from RetrainConfig's fields: each field with an
+    option parses, from its flag, into the field's type; nothing else is derived."""
+    import dataclasses
+    import typing
+
+    import typer
+
+    from toolkit.cli import app
+    from toolkit.config import CLI_KEY
+    from toolkit.train.config import RetrainConfig
+
+    fields = {f.name: f for f in dataclasses.fields(RetrainConfig) if CLI_KEY in f.metadata}
+    assert set(fields) == set(CLI_VALUES)  # a new option needs a value above: the test can fail
+    cmd = typer.main.get_command(app).commands["retrain"]  # type: ignore[attr-defined]
+    args = ["--scene", "s", "--out", "o"]
+    for name, value in CLI_VALUES.items():
+        args += ["--" + name.replace("_", "-"), value]
+    params = cmd.make_context("retrain", args).params
+    tiny = retrain_config("tiny")
+    hints = typing.get_type_hints(RetrainConfig)
+    for name, value in CLI_VALUES.items():
+        kind = next(t for t in (int, float, str) if t is hints[name] or t in typing.get_args(hints[name]))
+        assert params[name] == kind(value) and type(params[name]) is kind, name
+        assert params[name] != getattr(tiny, name), name  # each value shows it arrived
+    for bad in (["--steps", "0"], ["--crop", "4"], ["--watermark-std", "0"]):  # the fields' bounds
+        with pytest.raises(Exception, match="greater than or equal"):
+            cmd.make_context("retrain", ["--scene", "s", "--out", "o", *bad])
+
+
+def test_retrain_options_reach_the_run(data: dict[str, Path]) -> None:
+    """Options given on the command line are the run's recipe (config.yaml), on a real run."""
+    import yaml
+    from typer.testing import CliRunner
+
+    from toolkit.cli import app
+
+    out = data["tmp"] / "cli-run"
+    given = {"steps": 1, "lr": 0.002, "adv_start": 0.25, "adv_cuts": "every", "crop": 16,
+             "max_sequences": 3, "seed": 7, "watermark_std": 0.5}
+    args = ["retrain", "--scene", str(data["scene"]), "--out", str(out), "--base", str(data["base"]),
+            "--preset", "tiny"]
+    for k, v in given.items():
+        args += ["--" + k.replace("_", "-"), str(v)]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    conf = yaml.safe_load((out / "config.yaml").read_text())["retrain"]
+    assert {k: conf[k] for k in given} == given
+    bad = CliRunner().invoke(app, ["retrain", "--scene", str(data["scene"]), "--out",
+                                   str(data["tmp"] / "cli-bad"), "--adv-cuts", "some"])
+    assert bad.exit_code != 0 and "--adv-cuts must be one of" in str(bad.exception)

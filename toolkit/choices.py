@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from enum import Enum
 
+DEFAULT_SPLIT = (2, 2)  # the paper's split (--split k,j): the first two layers front, the last two rear
+
 
 class SimPreset(str, Enum):
     ROOM = "room"

@@ -22,3 +22,14 @@ def from_preset(presets: Mapping[str, T], name: str, overrides: Mapping[str, Any
     if bad:
         raise EvtoolError(f"unknown {what} settings: {', '.join(sorted(bad))}")
     return dataclasses.replace(base, **{k: v for k, v in overrides.items() if v is not None})  # type: ignore[type-var]
+
+
+CLI_KEY = "cli"  # the field metadata key a setting's command-line option lives under
+
+
+def cli_option(help: str, *, flag: str | None = None, min: float | None = None) -> dict[str, Any]:
+    """Metadata for a config field that is also a command-line option
+    (``field(default=..., metadata=cli_option(...))``): its help, its flag (default
+    ``--name-with-dashes``) and a lower bound. The command derives the option from the field
+    (:func:`toolkit.cli.common.config_options`), so a new setting is one field."""
+    return {CLI_KEY: {"help": help, "flag": flag, "min": min}}

@@ -214,9 +214,10 @@ def _save_views(private: Any, watermark: np.ndarray, scene: Path, folder: Path) 
     from runtime.device.watermark import apply_watermark
     from runtime.io import read_events
     from toolkit.audit.network import run_chain
+    from toolkit.choices import DEFAULT_SPLIT
     from toolkit.models.checkpoint import load_checkpoint
     from toolkit.models.e2vid import Padding
-    from toolkit.models.split import DEFAULT_SPLIT, layers, make_split
+    from toolkit.models.split import layers, make_split
 
     public, _ = load_checkpoint(BASE)
     rec = read_events(scene)
@@ -243,7 +244,8 @@ def _save_views(private: Any, watermark: np.ndarray, scene: Path, folder: Path) 
 def _private_mechanics(scene: Path, out: Path) -> dict[str, Any]:
     from export.bundle import ExportSettings, export_bundles, weights_of
     from toolkit.models.checkpoint import load_run, load_run_watermark
-    from toolkit.train.retrain import retrain, retrain_config
+    from toolkit.train.config import retrain_config
+    from toolkit.train.retrain import retrain
 
     run = out / "retrain-tiny"
     if run.exists():

@@ -67,12 +67,13 @@ from runtime.errors import EvtoolError
 from runtime.io import open_events
 from runtime.progress import progress
 from toolkit import image_metrics as im
+from toolkit.choices import DEFAULT_SPLIT
 from toolkit.config import from_preset
 from toolkit.eval.protocol import PROTOCOL
 from toolkit.models.checkpoint import load_checkpoint, load_run, load_run_config, load_run_watermark
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
 from toolkit.models.groups import permute_groups, wrong_keys
-from toolkit.models.split import DEFAULT_SPLIT, Split, layers, make_split, part_prefixes, run_layers
+from toolkit.models.split import Split, layers, make_split, part_prefixes, run_layers
 from toolkit.train.losses import l1_ssim
 from toolkit.train.retrain import returned, teacher_outputs
 

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import json
 import logging
 import sys
+import typing
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any, TypeVar
 
 import typer
 
@@ -15,6 +19,7 @@ from runtime.choices import (
 )
 from runtime.errors import EvtoolError
 from runtime.io.formats import FORMATS
+from toolkit.config import CLI_KEY
 
 if TYPE_CHECKING:
 
@@ -90,6 +95,41 @@ def _main(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug l
           ) -> None:
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def config_options(config: type) -> Callable[[F], F]:
+    """A command taking ``**settings`` gets one option per field of the dataclass ``config``
+    that carries :func:`toolkit.config.cli_option` metadata: its flag, help and lower bound from
+    the field, its type the field's (``X | None`` as ``X``), default None (the preset's). The
+    command passes ``settings`` on as overrides, so a new setting is one field."""
+
+    def add(command: F) -> F:
+        hints = typing.get_type_hints(config)
+        sig = inspect.signature(command)
+        own = [p for p in sig.parameters.values() if p.kind is not inspect.Parameter.VAR_KEYWORD]
+        derived = []
+        for f in dataclasses.fields(config):
+            meta = f.metadata.get(CLI_KEY)
+            if meta is None:
+                continue
+            kinds = [t for t in typing.get_args(hints[f.name]) if t is not type(None)] or [hints[f.name]]
+            if len(kinds) != 1 or kinds[0] not in (int, float, str):
+                raise TypeError(f"{config.__name__}.{f.name}: an option needs one int, float or str type")
+            flag = meta["flag"] or "--" + f.name.replace("_", "-")
+            extra = {} if meta["min"] is None else {"min": meta["min"]}
+            option = typer.Option(flag, help=meta["help"], **extra)
+            derived.append(inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=None,
+                                             annotation=Annotated[kinds[0] | None, option]))
+        clash = {p.name for p in own} & {p.name for p in derived}
+        if clash:
+            raise TypeError(f"{command.__name__}: {', '.join(sorted(clash))} both own and derived")
+        command.__signature__ = sig.replace(parameters=[*own, *derived])  # type: ignore[attr-defined]
+        return command
+
+    return add
 
 
 def given_options(**options: Any) -> dict[str, Any]:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -13,11 +13,13 @@ from toolkit.cli.common import (
     BaseOpt,
     DenoiseOpt,
     app,
+    config_options,
     load_model,
     parse_denoise,
     parse_split,
     shipped_base,
 )
+from toolkit.train.config import RetrainConfig
 
 
 @app.command()
@@ -79,6 +81,7 @@ def eval_recon_cmd(
 
 
 @app.command()
+@config_options(RetrainConfig)
 def retrain(
     scene: Annotated[Path, typer.Option("--scene", help="Scene directory or event file of the room.")],
     out: Annotated[Path, typer.Option("--out", help="Run directory.")],
@@ -87,71 +90,20 @@ def retrain(
                     ] = None,
     preset: Annotated[RetrainPreset, typer.Option(help="Recipe.")] = RetrainPreset.QUICK,
     split: Annotated[str | None, typer.Option(help="k,j (default 2,2).")] = None,
-    steps: Annotated[int | None, typer.Option(min=1, help="Optimizer steps (sets the epochs).")] = None,
-    epochs: Annotated[int | None, typer.Option(min=1)] = None,
-    lr: Annotated[float | None, typer.Option()] = None,
-    batch_size: Annotated[int | None, typer.Option("--batch-size", min=1)] = None,
-    crop: Annotated[int | None, typer.Option(min=8, help="Random square crops (pixels).")] = None,
-    stride: Annotated[int | None, typer.Option(
-        min=1, help="Windows between training sequences (overlap; default: the preset's).")] = None,
-    max_sequences: Annotated[int | None, typer.Option(
-        "--max-sequences", min=1, help="Use at most this many training sequences.")] = None,
-    reference_fraction: Annotated[float | None, typer.Option(
-        "--reference-fraction", help="Part of the recording to train on (default 0.7).")] = None,
-    init: Annotated[str | None, typer.Option(help="random (paper) | public (start from Θ).")] = None,
-    adv_weight: Annotated[float | None, typer.Option("--adv-weight")] = None,
-    adv_start: Annotated[float | None, typer.Option(
-        "--adv-start", help="Fraction of the steps before the adversarial loss starts.")] = None,
-    adv_cuts: Annotated[str | None, typer.Option(
-        "--adv-cuts", help="Swaps the adversarial loss penalises: ends (the paper's two) | every "
-                           "(also one random cut inside the middle per step; quick's default; "
-                           "docs/privacy.md).")] = None,
-    rev_weight: Annotated[float | None, typer.Option(
-        "--rev-weight", min=0.0,
-        help="Learned-rear term against reverse engineering (0: off; docs/privacy.md).")] = None,
-    rev_loss: Annotated[str | None, typer.Option(
-        "--rev-loss", help="What the learned-rear term penalises: sharpness (as L_adv) | corr "
-                           "(squared correlation with F_Θ(E)).")] = None,
-    key_weight: Annotated[float | None, typer.Option(
-        "--key-weight", min=0.0,
-        help="Wrong-key term: penalise the output's correlation with F_Θ(E) under a fresh "
-             "watermark draw (0: off; docs/privacy.md).")] = None,
-    middle_groups: Annotated[int | None, typer.Option(
-        "--middle-groups", min=1,
-        help="A middle equivariant to permutations of this many channel groups: its weights "
-             "cannot hold the group order, the device's front and rear do (1: off; "
-             "docs/privacy.md).")] = None,
-    group_key_weight: Annotated[float | None, typer.Option(
-        "--group-key-weight", min=0.0,
-        help="With --middle-groups: penalise the private rear's correlation with F_Θ(E) when it "
-             "reads the groups in a wrong order (default 1).")] = None,
-    distance: Annotated[str | None, typer.Option(help="l1ssim | lpips")] = None,
     no_adv: Annotated[bool, typer.Option("--no-adv", help="Ablation: no adversarial loss.")] = False,
     no_watermark: Annotated[bool, typer.Option("--no-watermark", help="Ablation: no watermark.")] = False,
-    watermark_std: Annotated[float | None, typer.Option(
-        "--watermark-std", min=1e-3, help="Watermark N(0, std²) (paper: 1; docs/privacy.md).")] = None,
-    seed: Annotated[int | None, typer.Option(
-        help="Seed for order and crops (the watermark stays secret: os.urandom).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out.")] = False,
     denoise_ms: DenoiseOpt = None,
-    device: Annotated[str | None, typer.Option(help="cpu | cuda")] = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load", help="Allow full unpickling.")] = False,
+    **settings: Any,
 ) -> None:
     """Per-room private re-training with the adversarial loss and the noise watermark."""
+    from toolkit.train.config import retrain_config
     from toolkit.train.retrain import retrain as run
-    from toolkit.train.retrain import retrain_config
 
-    cfg = retrain_config(preset.value, split=parse_split(split) if split else None, epochs=epochs,
-                         steps=steps,
-                         lr=lr, batch_size=batch_size, crop=crop, stride=stride,
-                         max_sequences=max_sequences, reference_fraction=reference_fraction,
-                         init=init, adv_weight=adv_weight, adv_start=adv_start, adv_cuts=adv_cuts,
-                         rev_weight=rev_weight,
-                         rev_loss=rev_loss, key_weight=key_weight, middle_groups=middle_groups,
-                         group_key_weight=group_key_weight, distance=distance, adv=False if no_adv else None,
-                         watermark=False if no_watermark else None,
-                         watermark_std=watermark_std, seed=seed, device=device,
-                         denoise_us=parse_denoise(denoise_ms))
+    cfg = retrain_config(preset.value, split=parse_split(split) if split else None,
+                         adv=False if no_adv else None, watermark=False if no_watermark else None,
+                         denoise_us=parse_denoise(denoise_ms), **settings)
     path = run(scene, shipped_base(base), out, cfg, resume=resume, allow_unsafe=unsafe_load)
     typer.echo(f"wrote {path} (watermark: {out / 'watermark.npy'}, keep it on the device)")
 

@@ -29,8 +29,6 @@ from torch import Tensor, nn
 from runtime.errors import EvtoolError
 from toolkit.models.e2vid import E2VIDRecurrent, RecurrentConvLayer
 
-DEFAULT_SPLIT = (2, 2)  # paper: the first two layers front, the last two rear
-
 
 @dataclass(frozen=True)
 class Layer:

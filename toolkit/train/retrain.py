@@ -67,7 +67,6 @@ import logging
 import math
 import os
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -80,123 +79,20 @@ from runtime.bundle import WATERMARK_FILE
 from runtime.device.blocks import BlockSpec, BlockStep
 from runtime.device.denoise import AUTO, background_of, resolve_denoise
 from runtime.device.watermark import make_test_watermark, make_watermark, save_watermark
-from runtime.device.windows import DEFAULT_UNROLL
 from runtime.errors import EvtoolError
 from runtime.io import open_events
 from runtime.outputs import refuse_inputs_inside, write_private
 from runtime.progress import progress
-from toolkit.config import from_preset
-from toolkit.eval.protocol import PROTOCOL
 from toolkit.models.checkpoint import RUN_CONFIG, RUN_MODEL, load_checkpoint, load_run_config, save_checkpoint
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
 from toolkit.models.groups import permute_groups, project, random_wrong_key, tie, tied_convs
-from toolkit.models.split import DEFAULT_SPLIT, Split, layers, make_split, part_prefixes, run_layers
+from toolkit.models.split import Split, layers, make_split, part_prefixes, run_layers
+from toolkit.train.config import RetrainConfig
 from toolkit.train.losses import correlation, l1_ssim, sobel_sharpness
 from toolkit.train.stopping import terminate_as_interrupt
 
 RUN_STATE = "train_state.pt"
 logger = logging.getLogger("evtool")
-
-
-@dataclass(frozen=True)
-class RetrainConfig:
-    epochs: int = 10
-    steps: int | None = None  # total optimizer steps; when set, the epochs follow from it
-    lr: float = 1e-4
-    batch_size: int = 2
-    adv_weight: float = 1.0
-    adv_start: float = 0.0  # fraction of the steps trained on the reconstruction loss alone first
-    # which weight swaps L_adv penalises: "ends" (the paper's two: public middle and rear, public
-    # rear; the dataclass default, so "paper" is the paper's) or "every" (the "quick" preset's:
-    # also, each step, one cut inside the middle drawn at random: the private middle up to it,
-    # public layers after it, no device head skip, as the audit's swap)
-    adv_cuts: str = "ends"
-    # λ_rev of the learned-rear term (not in the paper; docs/privacy.md): a rear R_ψ trained alongside
-    # on the private middle's output without the device's head skip (the reverse-engineering
-    # attacker's decoder, given the room's own data) and Θ' penalised by its sharpness or its
-    # correlation with F_Θ(E) (rev_loss). 0: off.
-    rev_weight: float = 0.0
-    rev_loss: str = "sharpness"  # sharpness (Sobel, as L_adv) | corr (squared correlation with F_Θ(E))
-    # λ_key of the wrong-key term (not in the paper; docs/privacy.md): Θ' fed E plus a fresh
-    # N(0, std²) draw instead of its own watermark (what an attacker who knows the recipe can
-    # add) is penalised by its output's squared correlation with F_Θ(E), from the first step.
-    # 0: off. Without it a trained Θ' gives the same output whatever noise it gets.
-    key_weight: float = 0.0
-    # a middle equivariant to permutations of this many channel groups (toolkit/models/groups.py;
-    # 1: off, the paper's network). Its weights cannot hold which group carries what: the device's
-    # front and rear do (the privacy notebook's "A middle with no order of its own", docs/notebook/).
-    middle_groups: int = 1
-    # with middle_groups > 1: every step the private rear also reads the middle's output in a
-    # random wrong group order, penalised by its squared correlation with F_Θ(E) (a rear that
-    # reads the groups in another order must learn nothing)
-    group_key_weight: float = 1.0
-    distance: str = "l1ssim"
-    adv: bool = True
-    watermark: bool = True
-    watermark_std: float = 1.0  # the paper's N(0, 1); docs/privacy.md measures smaller ones
-    split: tuple[int, int] = DEFAULT_SPLIT
-    reference_fraction: float = PROTOCOL.reference_fraction
-    unroll: int = DEFAULT_UNROLL
-    stride: int | None = None  # windows between training sequences (None: unroll, no overlap)
-    # the background-activity filter's dt on the room's events (runtime/device/denoise.py; None
-    # or 0: off; "auto": decided on the room's events when the run starts, the config then holds
-    # the choice and config.yaml's ``denoise_auto`` the measure); recorded in the run's block
-    # settings, so the exported device runs it too
-    denoise_us: int | str | None = None
-    crop: int | None = None  # random square crops (None: whole frames)
-    max_sequences: int | None = None  # cap on training sequences per epoch
-    init: str = "random"  # random (the paper) | public (start from Θ)
-    warmup_steps: int = 0
-    schedule: str = "constant"  # constant | cosine (to lr_min_ratio·lr at the last step)
-    lr_min_ratio: float = 0.05
-    grad_clip: float | None = None
-    seed: int | None = None  # order and crops; None: random. Never touches the watermark.
-    test_watermark_seed: int | None = None  # tests only: a reproducible, NOT secret watermark
-    device: str = "cpu"
-
-
-ADV_CUTS = ("ends", "every")
-
-RETRAIN_PRESETS: dict[str, RetrainConfig] = {
-    # the default: 32 minutes measured alone on this 2-core CPU, 30 s room at 240x180 (docs/privacy.md):
-    # 64 px random crops, Adam 1e-3 with warm-up and cosine decay, 2000 steps (1000 leave the
-    # legitimate output at 0.62x the constant image, 2000 at 0.42x), the adversarial loss from step
-    # 1200 on (from the start it stalls the reconstruction: docs/privacy.md), at every swap cut
-    # (the paper's two ends leave a dark room's interior cuts open; 39 minutes alone for the
-    # normal room with every cut)
-    "quick": RetrainConfig(steps=2000, lr=1e-3, batch_size=2, crop=64, warmup_steps=20,
-                           schedule="cosine", grad_clip=1.0, adv_start=0.6, adv_cuts="every"),
-    "paper": RetrainConfig(),  # Adam 1e-4, batch 2, 10 epochs (paper, Appendix C)
-    "tiny": RetrainConfig(epochs=10, lr=1e-3, batch_size=2, unroll=4, crop=32, max_sequences=8),
-}
-
-
-def retrain_config(preset: str, **overrides: Any) -> RetrainConfig:
-    cfg = from_preset(RETRAIN_PRESETS, preset, overrides, "retrain")
-    if cfg.distance not in ("l1ssim", "lpips"):
-        raise EvtoolError(f"--distance must be l1ssim or lpips, got {cfg.distance!r}")
-    if cfg.init not in ("random", "public"):
-        raise EvtoolError(f"--init must be random or public, got {cfg.init!r}")
-    if cfg.key_weight < 0 or (cfg.key_weight > 0 and not cfg.watermark):
-        raise EvtoolError("--key-weight must be >= 0, and needs the watermark (it penalises "
-                          "the output under a wrong one)")
-    if cfg.adv_cuts not in ADV_CUTS:
-        raise EvtoolError(f"--adv-cuts must be one of {', '.join(ADV_CUTS)}, got {cfg.adv_cuts!r}")
-    if cfg.rev_loss not in ("sharpness", "corr"):
-        raise EvtoolError(f"--rev-loss must be sharpness or corr, got {cfg.rev_loss!r}")
-    if cfg.middle_groups < 1 or cfg.group_key_weight < 0:
-        raise EvtoolError("--middle-groups must be >= 1 and --group-key-weight >= 0")
-    if cfg.schedule not in ("constant", "cosine"):
-        raise EvtoolError(f"the learning-rate schedule must be constant or cosine, got {cfg.schedule!r}")
-    if not 0 <= cfg.adv_start < 1:
-        raise EvtoolError("adv_start is the fraction of steps before the adversarial loss, in [0, 1)")
-    if not 0 < cfg.reference_fraction <= 1:
-        raise EvtoolError("the reference fraction must be in (0, 1]")
-    if cfg.stride is not None and cfg.stride < 1:
-        raise EvtoolError("the sequence stride must be >= 1 window")
-    if cfg.denoise_us != AUTO:
-        resolve_denoise(cfg.denoise_us)  # a bad dt fails here; retrain() resolves it (0: off)
-    return cfg
 
 
 def reference_voxels(scene: str | Path, spec: BlockSpec, fraction: float, stride: int | None = None
