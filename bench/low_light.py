@@ -85,13 +85,19 @@ def lux(preset: str, level: float) -> float:
 
 
 def cell(report: dict[str, Any], method: str) -> dict[str, Any]:
-    cells = [c for c in report["cells"] if c["method"] == method and c.get("num_queries")]
+    """The method's one cell; a sensor whose query part holds no whole block (too few events
+    for one block of windows in low light) has no queries: it localizes nothing (0 of 0)."""
+    cells = [c for c in report["cells"] if c["method"] == method]
     if len(cells) != 1:
         raise SystemExit(f"expected one {method} cell, got {len(cells)}")
+    if not cells[0].get("num_queries"):
+        return {**cells[0], "num_queries": 0, "accuracy": 0.0, "accuracy_95": [0.0, 0.0]}
     return cells[0]
 
 
 def fmt(c: dict[str, Any]) -> str:
+    if not c["num_queries"]:
+        return "no query: too few events for one block"
     lo, hi = c["accuracy_95"]
     return f"{c['accuracy']:.2f} [{lo:.2f}, {hi:.2f}] ({c['num_queries']} q)"
 
