@@ -40,7 +40,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 BASE = REPO / "models" / "base-small.safetensors"
 PAPER_INTENSITY = 0.26  # the paper's Table loc_eval, low lighting, intensity camera
-PAPER_EVENTS = 0.72  # ... its events (reconstruction) in the same split
+PAPER_EVENTS = 0.68  # ... its events (reconstruction) in the same split
 HDR_LAMP_LM = 800.0  # the hdr preset's lamp
 HDR_INDIRECT_LUX = 6.0  # its indirect light at 800 lm (docs/simulator.md)
 
