@@ -147,7 +147,7 @@ MIN_LINE_TURN = 0.05  # a line query's inlier normals (a, b): their spread acros
 # direction, so an outlier lands within the threshold far more often than within a point's
 # 2-D circle of the same radius (a share of about 2 t / L against pi t^2 / A), and those
 # outliers pulled the pose: on a weak events map (8 s room, 11 queries x 3 map draws) lines
-# localized 0.61 at 8 px, 0.73 at 2 or 4 px, 0.70 at 1 px, points 0.76 (docs/localization.md)
+# localized 0.61 at 8 px, 0.73 at 2 or 4 px, 0.70 at 1 px, points 0.76 (bench/line_threshold.py)
 MAX_LINE_ERROR_PX = 2.0
 
 
