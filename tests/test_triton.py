@@ -43,6 +43,7 @@ def triton(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, objec
     ports = [_free_port() for _ in range(3)]
     argv, env = triton_command(srv / "triton-python", http_port=ports[0], grpc_port=ports[1],
                                metrics_port=ports[2])
+    argv.append("--exit-timeout-secs=5")  # at the end, not Triton's 30 s wait for live sequences
     log = open(tmp / "triton.log", "wb")  # noqa: SIM115 - lives with the process
     proc = subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT)
     log.close()
