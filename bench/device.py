@@ -63,7 +63,7 @@ def main() -> None:
     from export.bundle import ExportSettings, export_bundles
     from runtime.bundle import load_bundle
     from runtime.device.blocks import BlockSpec, BlockStep
-    from runtime.device.sensor_filter import default_filter
+    from runtime.device.filter import default_filter
     from runtime.device.voxel import events_to_voxel, normalize_voxel
     from runtime.device.windows import iter_blocks
     from runtime.io import open_events

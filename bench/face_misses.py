@@ -36,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from _timing import cpu  # noqa: E402
 
 from runtime.device.blocks import BlockSpec, BlockStep  # noqa: E402
-from runtime.device.sensor_filter import default_filter  # noqa: E402
+from runtime.device.filter import default_filter  # noqa: E402
 from runtime.io import open_events  # noqa: E402
 from runtime.io.scene import load_scene  # noqa: E402
 from toolkit.audit.identity import SAME_PERSON, Recogniser, describe_faces, face_boxes  # noqa: E402
@@ -81,7 +81,7 @@ def detector_recall(scene: Path) -> None:
     import cv2
 
     from runtime.device.face_detect import boxes_mask, detector_boxes
-    from runtime.device.sensor_filter import DEFAULT_MIN_FACE, DEFAULT_MIRROR, SURE
+    from runtime.device.filter import DEFAULT_MIN_FACE, DEFAULT_MIRROR, SURE
 
     cfg = default_filter()
     sc = load_scene(scene)

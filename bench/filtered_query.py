@@ -33,7 +33,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from runtime.device.blocks import BlockSpec, BlockStep  # noqa: E402
-from runtime.device.sensor_filter import default_filter  # noqa: E402
+from runtime.device.filter import default_filter  # noqa: E402
 from runtime.io import open_events  # noqa: E402
 from runtime.io.scene import load_scene  # noqa: E402
 from toolkit import image_metrics as im  # noqa: E402

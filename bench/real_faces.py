@@ -26,7 +26,7 @@ from pathlib import Path
 
 import torch
 
-from runtime.device.sensor_filter import FACE_PREFILTER, FilterConfig, default_filter
+from runtime.device.filter import FACE_PREFILTER, FilterConfig, default_filter
 from toolkit.audit.sensor import MEAN_FILL_ROW, Variant, audit_sensor, format_identity, true_mask_bound
 from toolkit.eval.real import SAMPLES, real_data_dir
 from toolkit.models.checkpoint import SHIPPED_BASE, load_checkpoint
@@ -85,7 +85,7 @@ def spreads(paths: list[tuple[str, Path, int, int | None]]) -> None:
     import numpy as np
 
     from runtime.device.blocks import BlockSpec, BlockStep
-    from runtime.device.sensor_filter import event_spread
+    from runtime.device.filter import event_spread
     from runtime.device.windows import WindowSpec
     from runtime.io import open_events
 

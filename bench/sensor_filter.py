@@ -29,7 +29,7 @@ import numpy as np  # noqa: E402
 from _timing import best_and_median  # noqa: E402
 
 from runtime.device.blocks import BlockSpec, BlockStep  # noqa: E402
-from runtime.device.sensor_filter import (  # noqa: E402
+from runtime.device.filter import (  # noqa: E402
     FilterConfig,
     blend_mask,
     default_filter,

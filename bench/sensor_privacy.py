@@ -29,7 +29,7 @@ from pathlib import Path
 
 import torch
 
-from runtime.device.sensor_filter import FilterConfig, default_filter
+from runtime.device.filter import FilterConfig, default_filter
 from toolkit.audit.sensor import (
     DEFAULT_ROW,
     Variant,

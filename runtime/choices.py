@@ -31,6 +31,15 @@ class FilterMask(str, Enum):
     PEOPLE = "people"
 
 
+class FilterFill(str, Enum):
+    """What goes inside the sensor filter's mask: the variant's ``filter``, or what carries no
+    identity: each region's own ``mean`` per bin, or nothing (``drop``)."""
+
+    FILTER = "filter"
+    MEAN = "mean"
+    DROP = "drop"
+
+
 class MiddlePrecision(str, Enum):
     """The server's middle graph: fp32, or int8 QDQ calibrated on the room (export/quantize.py)."""
 

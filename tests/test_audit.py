@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from runtime.device.sensor_filter import FilterConfig
+from runtime.device.filter import FilterConfig
 from runtime.errors import EvtoolError
 from toolkit import image_metrics as im
 

@@ -15,8 +15,8 @@ torch = pytest.importorskip("torch")
 from export.bundle import ExportSettings, export_bundles  # noqa: E402
 from runtime.bundle import load_bundle  # noqa: E402
 from runtime.device.blocks import BlockSpec, BlockStep  # noqa: E402
+from runtime.device.filter import FilterConfig, default_filter, sensor_filter  # noqa: E402
 from runtime.device.reconstructor import Reconstructor  # noqa: E402
-from runtime.device.sensor_filter import FilterConfig, default_filter, sensor_filter  # noqa: E402
 from runtime.device.voxel import events_to_voxel  # noqa: E402
 from runtime.device.watermark import apply_watermark, make_test_watermark  # noqa: E402
 from runtime.device.windows import WindowSpec, iter_blocks, iter_windows  # noqa: E402
@@ -122,8 +122,8 @@ def test_private_files_are_0600_from_creation(tmp_path: Path) -> None:
 
 
 def test_choices_match_the_tables_they_name() -> None:
-    from runtime.choices import FilterVariant, ProtectionMode
-    from runtime.device.sensor_filter import VARIANTS
+    from runtime.choices import FilterFill, FilterMask, FilterVariant, ProtectionMode
+    from runtime.device.filter import FILLS, MASK_MAKERS, MASKS, VARIANTS
     from toolkit.choices import ModelPreset, RetrainPreset, SimPreset
     from toolkit.eval.reference_map import MODES
     from toolkit.models.e2vid import PRESETS as MODELS
@@ -132,6 +132,8 @@ def test_choices_match_the_tables_they_name() -> None:
     from toolkit.train.pretrain import PRETRAIN_PRESETS
 
     assert tuple(v.value for v in FilterVariant) == VARIANTS
+    assert tuple(m.value for m in FilterMask) == MASKS and set(MASK_MAKERS) == set(FilterMask)
+    assert tuple(f.value for f in FilterFill) == FILLS
     assert tuple(m.value for m in ProtectionMode) == MODES
     assert {p.value for p in SimPreset} == set(SIMS)
     assert {p.value for p in ModelPreset} == set(MODELS) == set(PRETRAIN_PRESETS)

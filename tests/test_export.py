@@ -283,7 +283,7 @@ def test_forged_device_bundles_are_one_line_errors(tmp_path: Path, tamper: str) 
     from runtime.bundle import DIGEST, manifest_digest, sha256_file
     from runtime.device.blocks import BlockSpec
     from runtime.device.face_detect import FaceDetector
-    from runtime.device.sensor_filter import default_filter
+    from runtime.device.filter import default_filter
 
     dev, _ = export_bundles(_model(), tmp_path / "device", tmp_path / "server",
                             ExportSettings(width=W, height=H,

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from runtime.device.face_detect import FaceDetector, boxes_mask, crops, detector_mask, integrated_image, nms
-from runtime.device.sensor_filter import FilterConfig, filter_block
+from runtime.device.filter import FilterConfig, filter_block
 from runtime.errors import EvtoolError
 
 FACES = Path(__file__).resolve().parents[1] / "toolkit" / "simulator" / "faces"
@@ -131,7 +131,7 @@ def test_detector_mask_drives_the_filter() -> None:
 
 
 def test_people_mask_adds_the_movers_only_under_a_still_camera() -> None:
-    from runtime.device.sensor_filter import default_filter, still_camera_movers
+    from runtime.device.filter import default_filter, still_camera_movers
 
     rng = np.random.default_rng(3)
     cfg = default_filter()
@@ -209,7 +209,7 @@ def test_a_stream_masks_a_face_the_detector_misses_in_the_next_block() -> None:
     from dataclasses import replace
 
     from runtime.device.blocks import BlockSpec, BlockStep
-    from runtime.device.sensor_filter import default_filter
+    from runtime.device.filter import default_filter
 
     img, (x0, y0, x1, y1) = _photo_on_canvas("t1-1.png", (100, 40))
     face = np.stack([img - 0.45] * 5).astype(np.float32) * 0.2

@@ -15,8 +15,8 @@ from export.bundle import ExportSettings, export_bundles  # noqa: E402
 from runtime.bundle import load_bundle  # noqa: E402
 from runtime.device.blocks import BlockSpec, BlockStep  # noqa: E402
 from runtime.device.face_mask import DEFAULT_MODEL, FACE_MASK_FILE, FaceMasker, mask_features  # noqa: E402
+from runtime.device.filter import FilterConfig, filter_block  # noqa: E402
 from runtime.device.reconstructor import Reconstructor  # noqa: E402
-from runtime.device.sensor_filter import FilterConfig, filter_block  # noqa: E402
 from runtime.errors import EvtoolError  # noqa: E402
 from runtime.io import read_events  # noqa: E402
 from runtime.split_runtime import LocalMiddle  # noqa: E402

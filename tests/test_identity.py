@@ -84,7 +84,7 @@ def test_the_sensor_audit_reports_identity(tmp_path: Path) -> None:
     scene = simulate_scene(tmp_path / "p", preset_config("people-real", duration_s=1.0, seed=9511),
                            txt=False)
     model, _ = load_checkpoint(SHIPPED_BASE)
-    from runtime.device.sensor_filter import FilterConfig
+    from runtime.device.filter import FilterConfig
 
     every_pixel = Variant("no-blend", FilterConfig.for_variant("no-blend"))  # acts on every face
     res = audit_sensor(scene, model, variants=[Variant("no filter", None), every_pixel],

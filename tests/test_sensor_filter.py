@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime.device.sensor_filter import (
+from runtime.device.filter import (
     VARIANTS,
     FilterConfig,
     blend_mask,
@@ -283,7 +283,7 @@ def test_reference_code_variant_follows_the_published_algorithm() -> None:
 def test_reference_code_on_a_small_mask_computes_only_around_it(where: str) -> None:
     """The cropped computation (the mask's box grown by the patches' and pre-filter's reach)
     equals the whole-frame one, also where the box meets the sensor's edge."""
-    from runtime.device.sensor_filter import reference_code_filter
+    from runtime.device.filter import reference_code_filter
 
     rng = np.random.default_rng(3)
     v = rng.normal(0, 1, (10, 90, 120)).astype(np.float32)

@@ -177,7 +177,7 @@ def _filter_people(scene: Path, base: Any, out: Path) -> dict[str, Any]:
     """The sensor-level audit on the scene with faces (no localization: 2 s are too short to
     map): face sharpness and SSIM faces vs background for the default filter, and its speed."""
     from runtime.device.blocks import BlockSpec, BlockStep
-    from runtime.device.sensor_filter import default_filter
+    from runtime.device.filter import default_filter
     from runtime.device.windows import iter_blocks
     from runtime.io import read_events
     from toolkit.audit.sensor import Variant, audit_sensor

@@ -25,10 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from runtime.choices import FilterMask
 from runtime.device.denoise import denoise_chunks
 from runtime.device.face_detect import DetectionMemory
-from runtime.device.sensor_filter import FilterConfig, default_filter, filter_block
+from runtime.device.filter import FilterConfig, default_filter, filter_block, saved_filter
 from runtime.device.voxel import DEFAULT_BINS, events_to_voxel, events_to_voxel_into
 from runtime.device.watermark import apply_watermark, check_watermark
 from runtime.device.windows import DEFAULT_UNROLL, WindowSpec, iter_blocks, iter_windows
@@ -107,22 +106,7 @@ class BlockSpec:
         if sensor_filter_on is False:
             filt = None
         elif saved:
-            if not isinstance(saved, dict):
-                raise TypeError("sensor_filter is not a mapping")
-            unknown = sorted(set(map(str, saved)) - {f.name for f in dataclasses.fields(FilterConfig)})
-            if unknown:
-                raise TypeError(f"sensor_filter has unknown settings {', '.join(unknown[:4])}")
-            filt = FilterConfig(**saved)
-            if root is not None:  # a bundle's models are its own files, named relative to it
-                for key in ("mask_model", "detect_model"):
-                    name = getattr(filt, key)
-                    if name and (Path(name).is_absolute() or ".." in Path(name).parts):
-                        raise EvtoolError(f"{root}: the manifest's sensor_filter.{key} {name!r} is "
-                                          "not inside the bundle; re-export")
-            if filt.mask == FilterMask.FACES and filt.mask_model and root is not None:
-                filt = dataclasses.replace(filt, mask_model=str(root / filt.mask_model))
-            if filt.uses_detector and filt.detect_model and root is not None:
-                filt = dataclasses.replace(filt, detect_model=str(root / filt.detect_model))
+            filt = saved_filter(saved, root)
         else:
             filt = default_filter() if sensor_filter_on else None
         denoise = manifest.get("denoise") or {}

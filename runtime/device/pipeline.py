@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.device.blocks import BlockSpec, BlockStep, block_times
-from runtime.device.sensor_filter import FilterConfig
+from runtime.device.filter import FilterConfig
 from runtime.device.voxel import DEFAULT_BINS, events_to_voxel
 from runtime.device.windows import DEFAULT_UNROLL, WindowSpec, iter_blocks, iter_windows
 from runtime.errors import EvtoolError

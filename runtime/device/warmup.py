@@ -11,7 +11,7 @@ import time
 import numpy as np
 
 from runtime.device.denoise import BackgroundActivityFilter
-from runtime.device.sensor_filter import FilterConfig, sensor_filter
+from runtime.device.filter import FilterConfig, sensor_filter
 from runtime.device.voxel import events_to_voxel
 from runtime.io import random_recording
 

@@ -54,7 +54,7 @@ import numpy as np
 import torch
 
 from runtime.device.blocks import BlockSpec, BlockStep
-from runtime.device.sensor_filter import FACE_PREFILTER, FilterConfig, default_filter, filter_block
+from runtime.device.filter import FACE_PREFILTER, FilterConfig, default_filter, filter_block
 from runtime.device.windows import DEFAULT_UNROLL, WindowSpec
 from runtime.errors import EvtoolError
 from runtime.io import open_events

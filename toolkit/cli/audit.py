@@ -119,7 +119,7 @@ def audit_sensor_cmd(
 ) -> None:
     """Does the sensor filter blur faces, hide who they are, and keep localization? (paper
     Table sensor_eval, plus identity: dlib's face recogniser, the audit extra)."""
-    from runtime.device.sensor_filter import FilterConfig
+    from runtime.device.filter import FilterConfig
     from toolkit.audit.sensor import Variant, audit_sensor, default_variants, format_table, paper_variants
 
     net, _ = load_model(shipped_base(model), None, unsafe_load)

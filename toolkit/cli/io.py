@@ -147,8 +147,8 @@ def filter_cmd(
     and, under a still camera, whatever moves; each region filled with its own mean); --variant
     picks a paper variant on its own event mask. The .npz records the filter it ran (variant,
     mask, fill, sizes, the whole config as JSON)."""
+    from runtime.device.filter import FilterConfig, default_filter
     from runtime.device.pipeline import write_filtered_blocks
-    from runtime.device.sensor_filter import FilterConfig, default_filter
     from runtime.device.windows import WindowSpec
 
     given = given_options(median=median, reflect=reflect, prefilter=prefilter, fill=fill,

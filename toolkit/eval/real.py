@@ -88,7 +88,7 @@ def gallery(model: Any, folder: Path | None = None) -> list[dict[str, Any]]:
     """Per sample found: its description, the last block's image without and with the default
     sensor filter, and, where the face is known, the face-box sharpness ratio (filtered /
     unfiltered mean Sobel, over every block) and the wall's (the rest of the image)."""
-    from runtime.device.sensor_filter import default_filter
+    from runtime.device.filter import default_filter
     from toolkit import image_metrics as im
     from toolkit.audit.sensor import box_mask
 

@@ -31,7 +31,7 @@ from runtime.calibration import Calibration, Undistorter
 from runtime.choices import ProtectionMode
 from runtime.device.blocks import BlockSpec, BlockStep
 from runtime.device.denoise import DEFAULT_DENOISE, resolve_denoise
-from runtime.device.sensor_filter import default_filter
+from runtime.device.filter import default_filter
 from runtime.errors import EvtoolError
 from runtime.features import extract_sift
 from runtime.io import open_events
