@@ -23,7 +23,8 @@ from hypothesis import strategies as st
 from runtime.errors import EventFileError
 from runtime.io import MAX_SENSOR_SIDE, open_events, read_events
 from runtime.kserve import DATATYPES, HEADER, ProtocolError, Tensor, decode, encode
-from runtime.server.app import requested_outputs, sequence_key
+from runtime.server.app import requested_outputs
+from runtime.server.sequences import sequence_key
 from tests.conftest import REPO
 
 FUZZ = settings(max_examples=int(os.environ.get("EVTOOL_FUZZ_EXAMPLES", "150")), deadline=None,

@@ -22,8 +22,8 @@ from export.bundle import ExportSettings, export_bundles  # noqa: E402
 from runtime.bundle import load_bundle  # noqa: E402
 from runtime.device.blocks import BlockSpec, BlockStep  # noqa: E402
 from runtime.device.client import BlockMiddle, KServeClient, ServerError, StreamMiddle  # noqa: E402
+from runtime.device.filter import FilterConfig, default_filter  # noqa: E402
 from runtime.device.reconstructor import Reconstructor  # noqa: E402
-from runtime.device.sensor_filter import FilterConfig, default_filter  # noqa: E402
 from runtime.device.voxel import events_to_voxel  # noqa: E402
 from runtime.device.windows import WindowSpec, iter_blocks, iter_windows  # noqa: E402
 from runtime.kserve import HEADER, Tensor, encode  # noqa: E402
@@ -92,7 +92,7 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, object
 def _torch_images(setup: dict, filt: FilterConfig | None, scene: str = "scene"  # type: ignore[type-arg]
                   ) -> list[np.ndarray]:
     from runtime.device.face_detect import DetectionMemory
-    from runtime.device.sensor_filter import filter_block
+    from runtime.device.filter import filter_block
     from runtime.io import read_events
 
     rec = read_events(setup[scene])
@@ -210,8 +210,8 @@ def test_concurrent_sequences_do_not_mix(setup: dict) -> None:  # type: ignore[t
 
 
 def test_batched_windows_equal_unbatched_bitwise(setup: dict) -> None:  # type: ignore[type-arg]
-    from runtime.server.app import MiddleModel
     from runtime.server.batcher import WindowBatcher
+    from runtime.server.middle import MiddleModel
     from runtime.server.server_limits import ServingLimits
     from runtime.split_runtime import PartSession
 
@@ -649,7 +649,8 @@ def _asgi_post(app: object, path: str, body: bytes, headers: dict[str, str]
 
 def test_a_server_bug_is_a_json_500_and_the_server_keeps_serving(setup: dict,  # type: ignore[type-arg]
                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
-    from runtime.server.app import build_registry, create_app
+    from runtime.server.app import create_app
+    from runtime.server.serve import build_registry
 
     reg = build_registry(setup["srv"])
     app = create_app(reg, [TOKEN])

@@ -71,7 +71,7 @@ def serve(
     ssl_keyfile: Annotated[Path | None, typer.Option("--ssl-keyfile", help="TLS private key (PEM).")] = None,
 ) -> None:
     """Serve the middle part (and the localizer, once mapped) over KServe v2 / HTTP(S)."""
-    from runtime.server.app import serve as run
+    from runtime.server.serve import serve as run
     from runtime.server.server_limits import ServingLimits
 
     limits = ServingLimits(**given_options(
