@@ -16,6 +16,24 @@ import pytest
 pytest.importorskip("matplotlib")
 
 from tests.conftest import REPO  # noqa: E402
+from toolkit.demo_report import (  # noqa: E402
+    Attack,
+    DemoReport,
+    LinesQuery,
+    Localization,
+    Meta,
+    NetworkProtection,
+    Quality,
+    RealRecording,
+    RealRecordings,
+    ReconstructionQuality,
+    Scores,
+    SensorFilter,
+    ShippedProtection,
+    Simulate,
+    SplitInference,
+)
+from toolkit.records import RecordError  # noqa: E402
 from toolkit.report import write_demo_report  # noqa: E402
 
 ARTIFACTS = REPO / "test-artifacts"
@@ -74,30 +92,33 @@ def demo_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     (out / "real").mkdir()
     cv2.imwrite(str(out / "real" / "person.png"), (rng.random((60, 168)) * 255).astype(np.uint8))
-    score = {"mae": 0.06, "ssim": 0.8, "corr": 0.9}
-    report = {"meta": {"date": "2026-12-24 12:00 UTC", "version": "9.9.9", "commit": "abc123def456"},
-              "simulate": {"room": str(room), "seconds": 1.0},
-              "reconstruction_quality": {"blocks": 6, "network": {"ssim": 0.43, "mae": 0.1},
-                                         "direct_integration": {"ssim": 0.33, "mae": 0.2}, "seconds": 2.0},
-              "split_inference": {"blocks": 3, "windows": 30, "max_abs_diff_vs_torch": 1.6e-4,
-                                  "bytes_up": 21_205_704, "bytes_down": 21_204_644, "seconds": 3.3},
-              "localization": {"accuracy": 0.92, "num_queries": 13, "t_err_median_m": 0.02,
-                               "lines_query": {"accuracy": 0.85, "num_localized": 12}},
-              "sensor_filter": {"filter": "default", "face_sharpness_ratio": 0.49, "ssim_faces": 0.44,
-                                "ssim_background": 0.94, "ms_per_block": 40.0},
-              "network_protection": {"epochs": 2, "server_bundle_holds_device_secrets": False,
-                                     "last_epoch": {"recon": 1.0, "mae_private": 0.18, "mae_constant": 0.1,
-                                                    "swap_cut_layer": "dec0"}},
-              "shipped_protection": {"held_out_blocks": 8, "same_room_as_trained": True, "legitimate": score,
-                                     "constant_image": {"mae": 0.14, "ssim": 0.3, "corr": 0.18},
-                                     "weight_swap": {"mae": 0.16, "ssim": 0.3, "corr": 0.08,
-                                                     "cut": "enc0.lstm", "recovers_view": False},
-                                     "reverse_engineering": {"mae": 0.09, "ssim": 0.5, "corr": 0.8,
-                                                             "decoder": "reverse#0", "recovers_view": True}},
-              "real_recordings": {"recordings": [{"file": "person.aedat4", "what": "a person", "blocks": 2,
-                                                  "image": str(out / "real" / "person.png"),
-                                                  "face_sharpness_ratio": 0.88}]}}
-    (out / "report.json").write_text(json.dumps(report))
+    report = DemoReport(
+        meta=Meta(date="2026-12-24 12:00 UTC", version="9.9.9", commit="abc123def456"),
+        simulate=Simulate(room=str(room), people=str(room), seconds=1.0),
+        reconstruction_quality=ReconstructionQuality(blocks=6, network=Quality(ssim=0.43, mae=0.1),
+                                                     direct_integration=Quality(ssim=0.33, mae=0.2),
+                                                     seconds=2.0),
+        split_inference=SplitInference(blocks=3, windows=30, max_abs_diff_vs_torch=1.6e-4,
+                                       bytes_up=21_205_704, bytes_down=21_204_644, seconds=3.3),
+        localization=Localization(num_reference=20, num_registered=20, num_queries=13, num_localized=12,
+                                  accuracy=0.92, t_err_median_m=0.02,
+                                  lines_query=LinesQuery(accuracy=0.85, num_localized=12)),
+        sensor_filter=SensorFilter(filter="default", face_sharpness_ratio=0.49, ssim_faces=0.44,
+                                   ssim_background=0.94, ms_per_block=40.0),
+        network_protection=NetworkProtection(epochs=2, server_bundle_holds_device_secrets=False,
+                                             last_epoch={"recon": 1.0, "mae_private": 0.18,
+                                                         "mae_constant": 0.1, "swap_cut_layer": "dec0"}),
+        shipped_protection=ShippedProtection(
+            held_out_blocks=8, same_room_as_trained=True, legitimate=Scores(mae=0.06, ssim=0.8, corr=0.9),
+            constant_image=Scores(mae=0.14, ssim=0.3, corr=0.18),
+            weight_swap=Attack(mae=0.16, ssim=0.3, corr=0.08, cut="enc0.lstm", recovers_view=False),
+            reverse_engineering=Attack(mae=0.09, ssim=0.5, corr=0.8, decoder="reverse#0",
+                                       recovers_view=True)),
+        real_recordings=RealRecordings(recordings=[RealRecording(
+            file="person.aedat4", what="a person", blocks=2, image=str(out / "real" / "person.png"),
+            face_sharpness_ratio=0.88)]))
+    report.save(out / "report.json")
+    assert DemoReport.load(out / "report.json") == report  # what the demo writes reads back whole
     return out
 
 
@@ -142,6 +163,21 @@ def test_report_is_self_contained_with_every_figure_and_table(demo_out: Path) ->
 
         img = cv2.imdecode(np.frombuffer(base64.b64decode(data), np.uint8), cv2.IMREAD_COLOR)
         assert img is not None and img.shape[0] > 50 and img.std() > 1  # decodes, not blank
+
+
+def test_a_report_that_drifted_from_its_types_is_refused(demo_out: Path, tmp_path: Path) -> None:
+    """A field renamed, retyped or missing on the writer's side is an error naming it, not a
+    table that silently loses a row."""
+    good = json.loads((demo_out / "report.json").read_text())
+    for change, where in [(lambda r: r["localization"].update(acc=r["localization"].pop("accuracy")),
+                           "localization"),
+                          (lambda r: r["split_inference"].update(blocks="three"), "split_inference.blocks"),
+                          (lambda r: r["meta"].pop("commit"), "commit")]:
+        bad = json.loads(json.dumps(good))
+        change(bad)
+        (tmp_path / "report.json").write_text(json.dumps(bad))
+        with pytest.raises(RecordError, match=where):
+            DemoReport.load(tmp_path / "report.json")
 
 
 def test_a_nearly_flat_panel_is_not_blank() -> None:
@@ -222,11 +258,12 @@ DEMO_OUT = os.environ.get("EVTOOL_DEMO_OUT")
 def test_the_demo_out_renders_in_a_headless_browser() -> None:
     """What `make demo` wrote, every step present, its page whole in a real browser."""
     out = Path(DEMO_OUT or "")
-    report = json.loads((out / "report.json").read_text())
-    for step in ("simulate", "reconstruction_quality", "split_inference", "localization",
-                 "sensor_filter", "network_protection", "shipped_protection", "real_recordings"):
-        assert step in report, step
-    assert "legitimate" in report["shipped_protection"], report["shipped_protection"]  # a real protection
+    report = DemoReport.load(out / "report.json")  # the demo's JSON fits the report's types
+    assert [name for name, _ in report.steps()] == [
+        "simulate", "reconstruction_quality", "split_inference", "localization", "sensor_filter",
+        "network_protection", "shipped_protection", "real_recordings"]
+    assert report.shipped_protection is not None and report.shipped_protection.legitimate is not None, \
+        report.shipped_protection  # a real protection, not skipped
     images, tables = _render(out.resolve() / "report.html", ARTIFACTS / "demo-report.png")
     # event frame, the shipped run's views, the mechanics' views, faces, trajectory, CDF (+ real ones)
     assert len(images) >= 6 and all(done and width > 100 for done, width, _, _ in images), images

@@ -20,6 +20,7 @@ Everything lands in ``--out`` with a ``report.json`` and a ``report.html``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import socket
@@ -27,12 +28,30 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
 from runtime.errors import EvtoolError
+from toolkit.demo_report import (
+    Attack,
+    DemoReport,
+    LinesQuery,
+    Localization,
+    Meta,
+    NetworkProtection,
+    Quality,
+    RealRecording,
+    RealRecordings,
+    ReconstructionQuality,
+    Scores,
+    SensorFilter,
+    ShippedProtection,
+    Simulate,
+    SplitInference,
+)
 from toolkit.models.checkpoint import SHIPPED_BASE
+from toolkit.records import to_json
 
 REPO = Path(__file__).resolve().parents[1]
 BASE = SHIPPED_BASE
@@ -40,12 +59,17 @@ SHIPPED_RUN = REPO / "models" / "demo-room-private"  # the default recipe on the
 DEMO_SECONDS = 8.0
 
 
-def _step(report: dict[str, Any], name: str, t0: float, **values: Any) -> None:
-    report[name] = {**values, "seconds": round(time.perf_counter() - t0, 1)}
-    print(f"[demo] {name}: {json.dumps(report[name])}", flush=True)
+S = TypeVar("S")
 
 
-def _meta() -> dict[str, str]:
+def _step(name: str, t0: float, section: S) -> S:
+    """``section`` with the step's seconds since ``t0``, said on stdout as it is."""
+    done = dataclasses.replace(section, seconds=round(time.perf_counter() - t0, 1))  # type: ignore[type-var]
+    print(f"[demo] {name}: {json.dumps(to_json(done))}", flush=True)
+    return done
+
+
+def _meta() -> Meta:
     """When and from what the report was made: the UTC date, evtool's version, the git commit
     (``unknown`` outside a git checkout)."""
     import datetime
@@ -61,10 +85,10 @@ def _meta() -> dict[str, str]:
     except (OSError, subprocess.SubprocessError):
         commit = "unknown"
     now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    return {"date": now, "version": evtool_version(), "commit": commit}
+    return Meta(date=now, version=evtool_version(), commit=commit)
 
 
-def run_demo(*, out: Path, duration_s: float = 8.0, verbose: bool = False) -> dict[str, Any]:
+def run_demo(*, out: Path, duration_s: float = 8.0, verbose: bool = False) -> DemoReport:
     import torch
 
     from runtime.server.mapping import colmap_logs
@@ -78,47 +102,49 @@ def run_demo(*, out: Path, duration_s: float = 8.0, verbose: bool = False) -> di
     logs = None if verbose else out / "logs"
     colmap_logs(logs)
     torch.set_num_threads(2)
-    report: dict[str, Any] = {"meta": _meta()}
+    meta = _meta()
     t0 = time.perf_counter()
     room = simulate_scene(out / "scene-room", preset_config("room", duration_s=duration_s, seed=7))
     people = simulate_scene(out / "scene-people", preset_config("people-real", duration_s=2.0, seed=8),
                             txt=False)
-    _step(report, "simulate", t0, room=str(room), people=str(people))
+    simulate = _step("simulate", t0, Simulate(room=str(room), people=str(people)))
 
     t0 = time.perf_counter()
     base, _ = load_checkpoint(BASE)
     rec = eval_recon(room, base, max_blocks=6)
-    _step(report, "reconstruction_quality", t0, blocks=rec["blocks"],
-          **{k: {"ssim": round(rec[k]["ssim"], 3), "mae": round(rec[k]["mae"], 3)}
-             for k in ("network", "direct_integration", "leaky_integration")})
+    quality = {k: Quality(ssim=round(rec[k]["ssim"], 3), mae=round(rec[k]["mae"], 3))
+               for k in ("network", "direct_integration", "leaky_integration")}
+    recon = _step("reconstruction_quality", t0, ReconstructionQuality(
+        blocks=rec["blocks"], network=quality["network"], direct_integration=quality["direct_integration"],
+        leaky_integration=quality["leaky_integration"]))
 
     t0 = time.perf_counter()
-    report["split_inference"] = _serve_and_reconstruct(base, room, out, logs)
-    report["split_inference"]["seconds"] = round(time.perf_counter() - t0, 1)
-    print(f"[demo] split_inference: {json.dumps(report['split_inference'])}", flush=True)
+    split = _step("split_inference", t0, _serve_and_reconstruct(base, room, out, logs))
 
     t0 = time.perf_counter()
     from toolkit.eval.localize import evaluate
 
     loc = evaluate(room, model=base, mode="none", out=out / "localize", also=("lines",))
     lines = loc["lines_query"]
-    _step(report, "localization", t0, **{k: loc[k] for k in (
-        "num_reference", "num_registered", "num_points3D", "num_queries", "num_localized",
-        "t_err_median_m", "r_err_median_deg", "accuracy", "map_t_err_median_m",
-        "map_r_err_median_deg", "server_s_median")},
-        lines_query={k: lines[k] for k in ("num_localized", "accuracy", "t_err_median_m",
-                                            "r_err_median_deg", "server_s_median")})
+    localization = _step("localization", t0, Localization(
+        **{k: loc[k] for k in ("num_reference", "num_registered", "num_points3D", "num_queries",
+                               "num_localized", "t_err_median_m", "r_err_median_deg", "accuracy",
+                               "map_t_err_median_m", "map_r_err_median_deg", "server_s_median")},
+        lines_query=LinesQuery(**{k: lines[k] for k in ("num_localized", "accuracy", "t_err_median_m",
+                                                        "r_err_median_deg", "server_s_median")})))
 
     t0 = time.perf_counter()
-    _step(report, "sensor_filter", t0, **_filter_people(people, base, out))
-
+    sensor = _step("sensor_filter", t0, _filter_people(people, base, out))
     t0 = time.perf_counter()
-    _step(report, "network_protection", t0, **_private_mechanics(room, out))
+    mechanics = _step("network_protection", t0, _private_mechanics(room, out))
     t0 = time.perf_counter()
-    _step(report, "shipped_protection", t0, **_shipped_protection(room, out, duration_s))
+    shipped = _step("shipped_protection", t0, _shipped_protection(room, out, duration_s))
     t0 = time.perf_counter()
-    _step(report, "real_recordings", t0, **_real_recordings(base, out))
-    (out / "report.json").write_text(json.dumps(report, indent=2))
+    real = _step("real_recordings", t0, _real_recordings(base, out))
+    report = DemoReport(meta=meta, simulate=simulate, reconstruction_quality=recon, split_inference=split,
+                        localization=localization, sensor_filter=sensor, network_protection=mechanics,
+                        shipped_protection=shipped, real_recordings=real)
+    report.save(out / "report.json")
     try:
         from toolkit.report import write_demo_report
 
@@ -129,7 +155,7 @@ def run_demo(*, out: Path, duration_s: float = 8.0, verbose: bool = False) -> di
     return report
 
 
-def _serve_and_reconstruct(base: Any, scene: Path, out: Path, logs: Path | None) -> dict[str, Any]:
+def _serve_and_reconstruct(base: Any, scene: Path, out: Path, logs: Path | None) -> SplitInference:
     import torch
 
     from export.bundle import ExportSettings, export_bundles
@@ -164,16 +190,15 @@ def _serve_and_reconstruct(base: Any, scene: Path, out: Path, logs: Path | None)
             for _, blk in zip(range(3), BlockStep(BlockSpec(), 240, 180).blocks([events]), strict=False):
                 ref.append(base.reconstruct_block(torch.from_numpy(blk.voxels)).numpy())
             err = max(float(np.abs(a.image - b).max()) for a, b in zip(blocks, ref, strict=True))
-            return {"blocks": len(blocks), "windows": len(blocks) * BlockSpec().unroll,
-                    "max_abs_diff_vs_torch": err,
-                    "bytes_up": client.bytes_sent, "bytes_down": client.bytes_received,
-                    "images": str(out / "split-images")}
+            return SplitInference(blocks=len(blocks), windows=len(blocks) * BlockSpec().unroll,
+                                  max_abs_diff_vs_torch=err, bytes_up=client.bytes_sent,
+                                  bytes_down=client.bytes_received, images=str(out / "split-images"))
     finally:
         proc.terminate()
         proc.wait(10)
 
 
-def _filter_people(scene: Path, base: Any, out: Path) -> dict[str, Any]:
+def _filter_people(scene: Path, base: Any, out: Path) -> SensorFilter:
     """The sensor-level audit on the scene with faces (no localization: 2 s are too short to
     map): face sharpness and SSIM faces vs background for the default filter, and its speed."""
     from runtime.device.blocks import BlockSpec, BlockStep
@@ -196,12 +221,11 @@ def _filter_people(scene: Path, base: Any, out: Path) -> dict[str, Any]:
         step.from_volume(vol)
         times.append(time.perf_counter() - t0)
     warm = times[1:] or times  # the first call also loads the compiled kernels
-    return {"filter": f"{filt.variant}, mask {filt.mask}, fill {filt.fill}",
-            "face_blocks": row["face_blocks"],
-            "face_sharpness_ratio": round(row["sharpness_ratio"], 3),
-            "ssim_faces": round(row["ssim_face"], 3), "ssim_background": round(row["ssim_bg"], 3),
-            "ms_per_block": round(1e3 * float(np.median(warm)), 2),
-            "first_block_ms": round(1e3 * times[0], 1), "figures": str(out / "audit-sensor" / "fig")}
+    return SensorFilter(filter=f"{filt.variant}, mask {filt.mask}, fill {filt.fill}",
+                        face_blocks=row["face_blocks"], face_sharpness_ratio=round(row["sharpness_ratio"], 3),
+                        ssim_faces=round(row["ssim_face"], 3), ssim_background=round(row["ssim_bg"], 3),
+                        ms_per_block=round(1e3 * float(np.median(warm)), 2),
+                        first_block_ms=round(1e3 * times[0], 1), figures=str(out / "audit-sensor" / "fig"))
 
 
 def _save_views(private: Any, watermark: np.ndarray, scene: Path, folder: Path) -> None:
@@ -241,7 +265,7 @@ def _save_views(private: Any, watermark: np.ndarray, scene: Path, folder: Path) 
     np.savez(folder / "views.npz", **views)
 
 
-def _private_mechanics(scene: Path, out: Path) -> dict[str, Any]:
+def _private_mechanics(scene: Path, out: Path) -> NetworkProtection:
     from export.bundle import ExportSettings, export_bundles, weights_of
     from toolkit.models.checkpoint import load_run, load_run_watermark
     from toolkit.train.config import retrain_config
@@ -264,14 +288,21 @@ def _private_mechanics(scene: Path, out: Path) -> dict[str, Any]:
     secrets = weights_of(dev / "front.onnx") + weights_of(dev / "rear.onnx")
     blobs = [p.read_bytes() for p in srv.rglob("*") if p.is_file()]
     leaked = any(s in b for s in secrets for b in blobs) or any(wm.tobytes()[:256] in b for b in blobs)
-    return {"epochs": len(log), "last_epoch": {k: round(v, 4) if isinstance(v, float) else v
-                                               for k, v in log[-1].items()},
-            "server_bundle_holds_device_secrets": leaked, "device_bundle": str(dev),
-            "server_bundle": str(srv)}
+    return NetworkProtection(epochs=len(log), last_epoch={k: round(v, 4) if isinstance(v, float) else v
+                                                          for k, v in log[-1].items()},
+                             server_bundle_holds_device_secrets=leaked, device_bundle=str(dev),
+                             server_bundle=str(srv))
 
 
-def _scores(d: dict[str, Any]) -> dict[str, float]:
-    return {k: round(float(d[k]), 3) for k in ("mae", "ssim", "corr")}
+def _scores(d: dict[str, Any]) -> Scores:
+    return Scores(mae=round(float(d["mae"]), 3), ssim=round(float(d["ssim"]), 3),
+                  corr=round(float(d["corr"]), 3))
+
+
+def _attack(d: dict[str, Any], **which: str) -> Attack:
+    """An attack's scores and verdict (``which``: its strongest cut or decoder)."""
+    s = _scores(d)
+    return Attack(mae=s.mae, ssim=s.ssim, corr=s.corr, recovers_view=bool(d["recovers_view"]), **which)
 
 
 GRID_TOLERANCE = 1e-4  # of the events moved between cells: a few events, not another room
@@ -291,7 +322,7 @@ def events_grid(scene: Path) -> np.ndarray:
     return np.bincount((ti * 4 + yi) * 4 + xi, minlength=128).astype(np.float64)
 
 
-def _shipped_protection(room: Path, out: Path, duration_s: float) -> dict[str, Any]:
+def _shipped_protection(room: Path, out: Path, duration_s: float) -> ShippedProtection:
     """The shipped private run of the demo room and its audit's reverse-engineering attacker on
     the room's held-out blocks (:func:`toolkit.audit.network.replay`): scores and the views."""
     import hashlib
@@ -301,9 +332,10 @@ def _shipped_protection(room: Path, out: Path, duration_s: float) -> dict[str, A
     from toolkit.audit.network import replay
 
     if not (SHIPPED_RUN / "model.safetensors").is_file():
-        return {"skipped": f"{SHIPPED_RUN.relative_to(REPO)} is missing"}
+        return ShippedProtection(skipped=f"{SHIPPED_RUN.relative_to(REPO)} is missing")
     if duration_s != DEMO_SECONDS:
-        return {"skipped": f"the shipped run is for the {DEMO_SECONDS:g} s demo room, not {duration_s:g} s"}
+        return ShippedProtection(
+            skipped=f"the shipped run is for the {DEMO_SECONDS:g} s demo room, not {duration_s:g} s")
     prov = yaml.safe_load((SHIPPED_RUN / "provenance.yaml").read_text())
     same = hashlib.md5((room / "events.npz").read_bytes()).hexdigest() == prov["scene_events_md5"]
     if not same and prov.get("scene_events_grid"):  # the same room up to last-bit rounding
@@ -313,28 +345,26 @@ def _shipped_protection(room: Path, out: Path, duration_s: float) -> dict[str, A
     folder = out / "network-protection"
     folder.mkdir(parents=True, exist_ok=True)
     np.savez(folder / "shipped-views.npz", **res["views"])
-    return {"run": str(SHIPPED_RUN.relative_to(REPO)), "same_room_as_trained": same,
-            "held_out_blocks": res["blocks"], "constant_image": _scores(res["constant"]),
-            "legitimate": _scores(res["legitimate"]),
-            "weight_swap": {**_scores(res["swap"]), "cut": res["swap"]["best"].removeprefix("swap@"),
-                            "recovers_view": res["swap"]["recovers_view"]},
-            "reverse_engineering": {**_scores(res["reverse"]), "decoder": res["reverse"]["best"],
-                                    "recovers_view": res["reverse"]["recovers_view"]},
-            "views": str(folder / "shipped-views.npz")}
+    return ShippedProtection(
+        run=str(SHIPPED_RUN.relative_to(REPO)), same_room_as_trained=same, held_out_blocks=res["blocks"],
+        constant_image=_scores(res["constant"]), legitimate=_scores(res["legitimate"]),
+        weight_swap=_attack(res["swap"], cut=res["swap"]["best"].removeprefix("swap@")),
+        reverse_engineering=_attack(res["reverse"], decoder=res["reverse"]["best"]),
+        views=str(folder / "shipped-views.npz"))
 
 
-def _real_recordings(base: Any, out: Path) -> dict[str, Any]:
+def _real_recordings(base: Any, out: Path) -> RealRecordings:
     """What the public base makes of ``../shared/data/real`` (absent on a fresh clone)."""
     from toolkit.eval.real import gallery, save_pair
 
     rows = gallery(base)
     if not rows:
-        return {"skipped": "no real recordings (../shared/data/real)"}
+        return RealRecordings(skipped="no real recordings (../shared/data/real)")
     found = []
     for r in rows:
         name = save_pair(r, out / "real" / (r["file"].split(".")[0] + ".png"))
         ratios: dict[str, float] = {k: round(r[k], 3) for k in ("face_sharpness_ratio",
                                                                 "rest_sharpness_ratio") if k in r}
-        found.append({"file": r["file"], "what": r["what"], "blocks": r["blocks"], "image": str(name),
-                      **ratios})
-    return {"recordings": found}
+        found.append(RealRecording(file=r["file"], what=r["what"], blocks=r["blocks"], image=str(name),
+                                   **ratios))
+    return RealRecordings(recordings=found)

@@ -1,8 +1,8 @@
 """``demo-out/report.html``: the demo's numbers and figures on one self-contained page.
 
 Every figure is a PNG embedded as a data URI (the file can be mailed or opened offline); the
-tables come from ``report.json`` as the demo wrote it, so the page never shows a number the
-JSON does not hold. Figures (matplotlib, the ``report`` extra):
+tables come from ``report.json`` as the demo wrote it (:class:`toolkit.demo_report.DemoReport`),
+so the page never shows a number the JSON does not hold. Figures (matplotlib, the ``report`` extra):
 
 - an event frame (positive / negative counts of one window);
 - a held-out block through the public network, the shipped private run, the weight swap and the
@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from runtime.errors import EvtoolError
+from toolkit.demo_report import Attack, DemoReport, ShippedProtection
 from toolkit.eval.protocol import PROTOCOL
 
 
@@ -138,6 +139,8 @@ def error_cdf_figure(queries: list[dict[str, Any]]) -> str:
 
 
 def _cell(v: Any) -> str:
+    if v is None:
+        return "—"
     if isinstance(v, float):
         return "∞" if not np.isfinite(v) else f"{v:.3g}"
     if isinstance(v, dict):
@@ -194,114 +197,110 @@ def _blur_verdict(ratio: Any) -> str:
             else f"does not blur them enough (> {BLUR_GOAL})")
 
 
-def _verdict(scores: dict[str, Any]) -> str:
+def _verdict(attack: Attack) -> str:
     """The audit's verdict on an attack (``recovers_view``, toolkit.audit.network.recovers_view)."""
-    return "recovers the view" if scores["recovers_view"] else "stopped"
+    return "recovers the view" if attack.recovers_view else "stopped"
 
 
-def network_table(sp: dict[str, Any]) -> str:
+def network_table(sp: ShippedProtection) -> str:
     """The shipped private run: what the user gets and what the server recovers, next to the
     constant image (an attacker who learned nothing)."""
-    c = sp["constant_image"]
-    rows = [["the user's private network", sp["legitimate"]["mae"], sp["legitimate"]["ssim"],
-             sp["legitimate"]["corr"], f"{sp['legitimate']['mae'] / c['mae']:.2f}× the constant image"],
-            [f"weight swap (strongest cut, {sp['weight_swap']['cut']})", sp["weight_swap"]["mae"],
-             sp["weight_swap"]["ssim"], sp["weight_swap"]["corr"], _verdict(sp["weight_swap"])],
+    c, legit, swap, rev = sp.constant_image, sp.legitimate, sp.weight_swap, sp.reverse_engineering
+    assert c is not None and legit is not None and swap is not None and rev is not None
+    rows = [["the user's private network", legit.mae, legit.ssim, legit.corr,
+             f"{legit.mae / c.mae:.2f}× the constant image"],
+            [f"weight swap (strongest cut, {swap.cut})", swap.mae, swap.ssim, swap.corr, _verdict(swap)],
             ["reverse engineering (a front and rear the server trains on public data)",
-             sp["reverse_engineering"]["mae"], sp["reverse_engineering"]["ssim"],
-             sp["reverse_engineering"]["corr"], _verdict(sp["reverse_engineering"])],
-            ["best constant image (learned nothing)", c["mae"], c["ssim"], c["corr"], "reference"]]
-    room = "" if sp.get("same_room_as_trained", True) else (
+             rev.mae, rev.ssim, rev.corr, _verdict(rev)],
+            ["best constant image (learned nothing)", c.mae, c.ssim, c.corr, "reference"]]
+    room = "" if sp.same_room_as_trained else (
         " — WARNING: this room differs from the one the run was trained on (the simulator changed)")
     return _grid(f"Network-level protection: the shipped private run of this room, "
-                 f"{sp['held_out_blocks']} held-out blocks{room}",
+                 f"{sp.held_out_blocks} held-out blocks{room}",
                  ["output", "MAE to F_Θ(E)", "SSIM", "correlation", "verdict"], rows)
 
 
-def summary_tables(report: dict[str, Any]) -> list[tuple[str, str]]:
+def _errors(t_m: float | None, r_deg: float | None) -> str:
+    return f"{_cell(t_m)} m / {_cell(r_deg)}°"
+
+
+def summary_tables(report: DemoReport) -> list[tuple[str, str]]:
     """The paper-style tables, each as (section, HTML): reconstruction quality per method,
     localization, the protections' numbers, the wire and the time of every step."""
     out = []
-    rq = report.get("reconstruction_quality") or {}
-    methods = [(k, v) for k, v in rq.items() if isinstance(v, dict) and {"ssim", "mae"} <= set(v)]
-    if methods:
+    rq = report.reconstruction_quality
+    if rq is not None:
         out.append(("reconstruction", _grid(
-            f"Reconstruction quality ({rq.get('blocks', '?')} blocks, vs the frames)",
-            ["method", "SSIM ↑", "MAE ↓"], [[k.replace("_", " "), v["ssim"], v["mae"]] for k, v in methods])))
-    si = report.get("split_inference") or {}
-    if si:
-        windows = si.get("windows") or 0
-
-        def per_window(key: str) -> str:
-            return f"{si.get(key, 0) / windows / 1e6:.2f}" if windows else "—"
+            f"Reconstruction quality ({rq.blocks} blocks, vs the frames)", ["method", "SSIM ↑", "MAE ↓"],
+            [[k.replace("_", " "), q.ssim, q.mae] for k, q in rq.methods()])))
+    si = report.split_inference
+    if si is not None:
+        def per_window(n: int) -> str:
+            return f"{n / si.windows / 1e6:.2f}" if si.windows else "—"
 
         out.append(("split", _grid("Split inference over HTTP (front and rear here, middle in "
                                    "`evtool serve`)",
                                    ["blocks", "windows", "max |diff| vs torch", "MB up per window",
                                     "MB down per window"],
-                                   [[si.get("blocks"), windows or "—", si.get("max_abs_diff_vs_torch"),
-                                     per_window("bytes_up"), per_window("bytes_down")]])))
-    loc = report.get("localization") or {}
-    if loc:
-        n = loc.get("num_queries")
-        rows = [["points (keypoints + descriptors)", _accuracy(loc.get("accuracy"), n),
-                 f"{loc.get('num_localized')} / {loc.get('num_queries')}",
-                 f"{_cell(loc.get('t_err_median_m'))} m / {_cell(loc.get('r_err_median_deg'))}°",
-                 f"{loc.get('num_registered')} / {loc.get('num_reference')}"]]
-        lq = loc.get("lines_query") or {}
-        if lq:
-            rows.append(["lines (a random line through each keypoint)", _accuracy(lq.get("accuracy"), n),
-                         f"{lq.get('num_localized')} / {loc.get('num_queries')}",
-                         f"{_cell(lq.get('t_err_median_m'))} m / {_cell(lq.get('r_err_median_deg'))}°",
+                                   [[si.blocks, si.windows or "—", si.max_abs_diff_vs_torch,
+                                     per_window(si.bytes_up), per_window(si.bytes_down)]])))
+    loc = report.localization
+    if loc is not None:
+        n = loc.num_queries
+        rows = [["points (keypoints + descriptors)", _accuracy(loc.accuracy, n),
+                 f"{loc.num_localized} / {n}", _errors(loc.t_err_median_m, loc.r_err_median_deg),
+                 f"{loc.num_registered} / {loc.num_reference}"]]
+        lq = loc.lines_query
+        if lq is not None:
+            rows.append(["lines (a random line through each keypoint)", _accuracy(lq.accuracy, n),
+                         f"{lq.num_localized} / {n}", _errors(lq.t_err_median_m, lq.r_err_median_deg),
                          "the same map"])
         out.append(("localization", _grid(
             "Localization (events, no protection), per query kind",
             ["query sends", "accuracy (0.1 m / 5°) [95% interval]", "localized", "median t / R error",
              "map cameras"], rows,
             f"The demo's room is short: docs/localization.md has the accuracies on >= {MIN_QUERIES} "
-            "queries per cell." if isinstance(n, int) and n < MIN_QUERIES else "")))
-    sf = report.get("sensor_filter") or {}
-    if sf:
+            "queries per cell." if n < MIN_QUERIES else "")))
+    sf = report.sensor_filter
+    if sf is not None:
         out.append(("sensor", _grid(
             "Sensor-level protection on real face photographs moved through the simulator's room "
             "(the default filter; the real recording of a person is below)",
             ["filter", "face sharpness filtered / unfiltered", "SSIM faces / background", "ms per block",
              "verdict"],
-            [[sf.get("filter"), sf.get("face_sharpness_ratio"),
-              f"{_cell(sf.get('ssim_faces'))} / {_cell(sf.get('ssim_background'))}",
-              sf.get("ms_per_block"), _blur_verdict(sf.get("face_sharpness_ratio"))]],
+            [[sf.filter, sf.face_sharpness_ratio, f"{_cell(sf.ssim_faces)} / {_cell(sf.ssim_background)}",
+              sf.ms_per_block, _blur_verdict(sf.face_sharpness_ratio)]],
             "Blur is not anonymity: `evtool audit sensor` asks a face recogniser who the filtered "
             "faces still are (docs/privacy.md: a quarter of them, on real photographs).")))
-    sp = report.get("shipped_protection") or {}
-    if "legitimate" in sp:
+    sp = report.shipped_protection
+    if sp is not None and sp.legitimate is not None:
         out.append(("shipped", network_table(sp)))
-    npr = report.get("network_protection") or {}
-    last = npr.get("last_epoch") or {}
-    if last:
-        secrets = npr.get("server_bundle_holds_device_secrets")
+    npr = report.network_protection
+    if npr is not None and npr.last_epoch:
+        last = npr.last_epoch
+        secrets = npr.server_bundle_holds_device_secrets
         priv, const = last.get("mae_private"), last.get("mae_constant")
         worse = isinstance(priv, (int, float)) and isinstance(const, (int, float)) and priv > const
         out.append(("mechanics", _grid(
-            f"Network-level mechanics: a {npr.get('epochs')}-epoch retrain here (far too short "
+            f"Network-level mechanics: a {npr.epochs}-epoch retrain here (far too short "
             "for a good image: it runs the steps), its bundles and the secrets scan",
             ["MAE to F_Θ: private", "constant image", "rear weight swap", "front swap",
              "device secrets in the server bundle"],
             [[priv, const, last.get("mae_swap_rear"), last.get("mae_swap_front"),
-              "none" if secrets is False else "FOUND" if secrets else "—"]],
-            (f"The private output is further from F_Θ(E) than the constant image: {npr.get('epochs')} "
+              "FOUND" if secrets else "none"]],
+            (f"The private output is further from F_Θ(E) than the constant image: {npr.epochs} "
              "epochs from random initialisation cannot learn the image. This row checks the "
              "mechanics (training steps, export, the secrets scan); the protection a user gets is "
              "the shipped run's, above." if worse else ""))))
-    real = (report.get("real_recordings") or {}).get("recordings") or []
+    real = report.real_recordings.recordings if report.real_recordings is not None else []
     if real:
         out.append(("real", _grid(
             "Real recordings (../shared/data/real): the public base, without | with the default "
             "sensor filter",
             ["recording", "what", "blocks", "face sharpness filtered / unfiltered", "verdict"],
-            [[r["file"], r["what"], r["blocks"], r.get("face_sharpness_ratio", "—"),
-              _blur_verdict(r.get("face_sharpness_ratio"))] for r in real])))
-    steps = [[k.replace("_", " "), v["seconds"]] for k, v in report.items()
-             if isinstance(v, dict) and "seconds" in v]
+            [[r.file, r.what, r.blocks, "—" if r.face_sharpness_ratio is None else r.face_sharpness_ratio,
+              _blur_verdict(r.face_sharpness_ratio)] for r in real])))
+    steps = [[k.replace("_", " "), v] for k, v in report.steps()]
     if steps:
         out.append(("steps", _grid("Time per step (s)", ["step", "seconds"], steps)))
     return out
@@ -327,14 +326,13 @@ def _figure(caption: str, data: str) -> str:
             f"<figcaption>{html.escape(caption)}</figcaption></figure>")
 
 
-def _made(report: dict[str, Any]) -> str:
-    meta = report.get("meta") or {}
-    return ("<p class='meta'>Made " + html.escape(str(meta.get("date", "at an unknown date")))
-            + f" by evtool {html.escape(str(meta.get('version', 'unknown')))}, commit "
-            + html.escape(str(meta.get("commit", "unknown"))) + ".</p>")
+def _made(report: DemoReport) -> str:
+    meta = report.meta
+    return (f"<p class='meta'>Made {html.escape(meta.date)} by evtool {html.escape(meta.version)}, "
+            f"commit {html.escape(meta.commit)}.</p>")
 
 
-def render(report: dict[str, Any], figures: list[tuple[str, str, str]]) -> str:
+def render(report: DemoReport, figures: list[tuple[str, str, str]]) -> str:
     """The page: what it shows, when and from which commit, then one section per table with its
     figures under it (``figures``: (section, caption, PNG data)); a figure whose section has no
     table closes the page under its own heading. The raw fields stay in ``report.json``."""
@@ -357,9 +355,9 @@ def write_demo_report(out: Path) -> Path:
     from runtime.device.windows import WindowSpec, iter_windows
     from runtime.io import read_events
 
-    report = json.loads((out / "report.json").read_text())
+    report = DemoReport.load(out / "report.json")
     figures: list[tuple[str, str, str]] = []
-    room = Path(report["simulate"]["room"])
+    room = Path(report.simulate.room)
     rec = read_events(room)
     window = next(iter_windows([rec.events], WindowSpec().resolved(rec.width, rec.height)))
     figures.append(("reconstruction", "Event frame: one window of the room (red: positive, blue: negative).",
@@ -380,13 +378,13 @@ def write_demo_report(out: Path) -> Path:
                             "protection): the public "
                             "network, the private one with its watermark, and the rear weight swap.",
                             image_row_figure([(str(n), z[n]) for n in z.files])))
-    for r in (report.get("real_recordings") or {}).get("recordings") or []:
-        if Path(r["image"]).is_file():
-            ratio = (f" Face sharpness with the filter: {r['face_sharpness_ratio']:.2f} of unfiltered."
-                     if "face_sharpness_ratio" in r else "")
-            figures.append(("real", f"{r['file']}: {r['what']}. Left: the public base; right: "
+    for r in report.real_recordings.recordings if report.real_recordings is not None else []:
+        if Path(r.image).is_file():
+            ratio = (f" Face sharpness with the filter: {r.face_sharpness_ratio:.2f} of unfiltered."
+                     if r.face_sharpness_ratio is not None else "")
+            figures.append(("real", f"{r.file}: {r.what}. Left: the public base; right: "
                             "with the default "
-                            f"sensor filter.{ratio}", _png_file(Path(r["image"]))))
+                            f"sensor filter.{ratio}", _png_file(Path(r.image))))
     faces = sorted((out / "audit-sensor" / "fig").glob("faces_*.png"))
     legend = out / "audit-sensor" / "fig" / "faces_legend.txt"
     if faces:

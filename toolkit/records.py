@@ -1,0 +1,69 @@
+"""Typed results as JSON: a frozen dataclass to plain JSON values and back, checked against its
+fields on the way in (an unknown key, a missing field without a default or a value of the wrong
+type is an error naming where it is), so a writer and a reader sharing a type cannot drift apart."""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+
+class RecordError(ValueError):
+    """A JSON value that does not fit its record type."""
+
+
+def to_json(record: Any) -> Any:
+    """Plain JSON values (dicts, lists, numbers, strings, None) of a dataclass instance."""
+    return dataclasses.asdict(record)
+
+
+def from_json(cls: type[T], data: Any, where: str = "") -> T:
+    """An instance of the dataclass ``cls`` from ``data`` (what :func:`to_json` wrote)."""
+    where = where or cls.__name__
+    if not isinstance(data, dict):
+        raise RecordError(f"{where}: expected an object, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise RecordError(f"{where}: unknown field(s) {', '.join(map(str, unknown[:5]))}")
+    kw = {k: _value(hints[k], v, f"{where}.{k}") for k, v in data.items()}
+    try:
+        return cls(**kw)
+    except TypeError as e:  # a required field missing
+        raise RecordError(f"{where}: {e}") from None
+
+
+def _value(tp: Any, v: Any, where: str) -> Any:
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if tp is Any:
+        return v
+    if origin in (typing.Union, types.UnionType):
+        if v is None and type(None) in args:
+            return None
+        errors = []
+        for a in (a for a in args if a is not type(None)):
+            try:
+                return _value(a, v, where)
+            except RecordError as e:
+                errors.append(str(e))
+        raise RecordError("; ".join(errors))
+    if dataclasses.is_dataclass(tp):
+        return from_json(tp, v, where)  # type: ignore[arg-type]
+    if origin is list:
+        if not isinstance(v, list):
+            raise RecordError(f"{where}: expected a list, got {type(v).__name__}")
+        return [_value(args[0], x, f"{where}[{i}]") for i, x in enumerate(v)]
+    if origin is dict:
+        if not isinstance(v, dict):
+            raise RecordError(f"{where}: expected an object, got {type(v).__name__}")
+        return {k: _value(args[1], x, f"{where}.{k}") for k, x in v.items()}
+    if tp is float and isinstance(v, (int, float)) and not isinstance(v, bool):
+        return float(v)
+    if tp in (int, str, bool) and isinstance(v, tp) and (tp is bool or not isinstance(v, bool)):
+        return v
+    raise RecordError(f"{where}: expected {getattr(tp, '__name__', tp)}, got {type(v).__name__} {v!r:.40}")
