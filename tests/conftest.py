@@ -21,6 +21,19 @@ SHARED = REPO.parent / "shared"
 
 T = TypeVar("T")
 
+# the files that take minutes, longest first: `make test` hands whole files to its workers in
+# collection order (--dist loadfile), so a long file collected last (alphabetically) leaves one
+# worker running it alone at the end; started first, the short files fill in around it
+LONG_FILES = ("test_your_camera.py", "test_live.py", "test_retrain.py", "test_audit.py", "test_outputs.py",
+              "test_localize.py", "test_serve.py", "test_simulator.py", "test_events.py")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if config.pluginmanager.hasplugin("randomly"):  # a shuffled run keeps its own order
+        return
+    rank = {name: i for i, name in enumerate(LONG_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: same order within
+
 
 @pytest.fixture
 def rec() -> Recording:

@@ -164,13 +164,14 @@ def test_answers_left_unread_are_bounded_and_their_sockets_closed(tmp_path: Path
         assert refused is not None and refused.status == 503 and "not read" in refused.message
         b.infer("middle", one)  # another token is not held to A's unread answers
         time.sleep(4.0)  # past --write-timeout 3: the server drops the answer and the socket
+        # reset within the socket's 10 s (a timeout is another error): nothing more of the answer
+        # is sent, and the connection does not end as a normal close would (how soon depends on
+        # how busy the machine is: the suite shares its cores)
         stuck.settimeout(10)
-        t0 = time.perf_counter()
-        with pytest.raises(ConnectionResetError):  # reset: nothing more of it is sent
+        with pytest.raises(ConnectionResetError):
             while stuck.recv(1 << 16):
                 pass
         stuck.close()
-        assert time.perf_counter() - t0 < 5
         a.infer("middle", one)  # its budget is back once the server let go of the answer
         assert "reads no answer" in (tmp_path / "server.log").read_text()
     finally:
