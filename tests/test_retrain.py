@@ -581,6 +581,19 @@ def test_retrain_options_reach_the_run(data: dict[str, Path]) -> None:
     assert res.exit_code == 0, res.output
     conf = yaml.safe_load((out / "config.yaml").read_text())["retrain"]
     assert {k: conf[k] for k in given} == given
+    # --config: another run's config.yaml is its whole recipe, the options given override it
+    again = data["tmp"] / "cli-again"
+    res = CliRunner().invoke(app, ["retrain", "--scene", str(data["scene"]), "--out", str(again), "--base",
+                                   str(data["base"]), "--config", str(out / "config.yaml"), "--seed", "8"])
+    assert res.exit_code == 0, res.output
+    assert yaml.safe_load((again / "config.yaml").read_text())["retrain"] == {**conf, "seed": 8}
+    settings = data["tmp"] / "settings.yaml"
+    for text, said in [("lr: 0.002\nsteps: 1\nlearning_rate: 1\n", "unknown retrain settings learning_rate"),
+                       ("steps: many\n", "steps: expected int")]:
+        settings.write_text(text)
+        res = CliRunner().invoke(app, ["retrain", "--scene", str(data["scene"]), "--out",
+                                       str(data["tmp"] / "cli-bad-file"), "--config", str(settings)])
+        assert res.exit_code != 0 and said in str(res.exception), (text, res.exception)
     bad = CliRunner().invoke(app, ["retrain", "--scene", str(data["scene"]), "--out",
                                    str(data["tmp"] / "cli-bad"), "--adv-cuts", "some"])
     assert bad.exit_code != 0 and "--adv-cuts must be one of" in str(bad.exception)

@@ -31,14 +31,15 @@ def from_json(cls: type[T], data: Any, where: str = "") -> T:
     unknown = sorted(set(data) - names)
     if unknown:
         raise RecordError(f"{where}: unknown field(s) {', '.join(map(str, unknown[:5]))}")
-    kw = {k: _value(hints[k], v, f"{where}.{k}") for k, v in data.items()}
+    kw = {k: value_of(hints[k], v, f"{where}.{k}") for k, v in data.items()}
     try:
         return cls(**kw)
     except TypeError as e:  # a required field missing
         raise RecordError(f"{where}: {e}") from None
 
 
-def _value(tp: Any, v: Any, where: str) -> Any:
+def value_of(tp: Any, v: Any, where: str) -> Any:
+    """``v`` (a JSON or YAML value) as the type ``tp`` (a field's annotation), or RecordError."""
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if tp is Any:
         return v
@@ -48,7 +49,7 @@ def _value(tp: Any, v: Any, where: str) -> Any:
         errors = []
         for a in (a for a in args if a is not type(None)):
             try:
-                return _value(a, v, where)
+                return value_of(a, v, where)
             except RecordError as e:
                 errors.append(str(e))
         raise RecordError("; ".join(errors))
@@ -57,11 +58,15 @@ def _value(tp: Any, v: Any, where: str) -> Any:
     if origin is list:
         if not isinstance(v, list):
             raise RecordError(f"{where}: expected a list, got {type(v).__name__}")
-        return [_value(args[0], x, f"{where}[{i}]") for i, x in enumerate(v)]
+        return [value_of(args[0], x, f"{where}[{i}]") for i, x in enumerate(v)]
+    if origin is tuple and args and args[-1] is not Ellipsis:
+        if not isinstance(v, (list, tuple)) or len(v) != len(args):
+            raise RecordError(f"{where}: expected {len(args)} values, got {v!r:.40}")
+        return tuple(value_of(a, x, f"{where}[{i}]") for i, (a, x) in enumerate(zip(args, v, strict=True)))
     if origin is dict:
         if not isinstance(v, dict):
             raise RecordError(f"{where}: expected an object, got {type(v).__name__}")
-        return {k: _value(args[1], x, f"{where}.{k}") for k, x in v.items()}
+        return {k: value_of(args[1], x, f"{where}.{k}") for k, x in v.items()}
     if tp is float and isinstance(v, (int, float)) and not isinstance(v, bool):
         return float(v)
     if tp in (int, str, bool) and isinstance(v, tp) and (tp is bool or not isinstance(v, bool)):

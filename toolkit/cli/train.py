@@ -93,16 +93,21 @@ def retrain(
     no_adv: Annotated[bool, typer.Option("--no-adv", help="Ablation: no adversarial loss.")] = False,
     no_watermark: Annotated[bool, typer.Option("--no-watermark", help="Ablation: no watermark.")] = False,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out.")] = False,
+    config: Annotated[Path | None, typer.Option(
+        "--config", help="Settings from a YAML file (RetrainConfig's field names) or another run's "
+                         "config.yaml (its whole recipe); the options given here override them.")
+                      ] = None,
     denoise_ms: DenoiseOpt = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load", help="Allow full unpickling.")] = False,
     **settings: Any,
 ) -> None:
     """Per-room private re-training with the adversarial loss and the noise watermark."""
-    from toolkit.train.config import retrain_config
+    from toolkit.train.config import read_retrain_settings, retrain_config
     from toolkit.train.retrain import retrain as run
 
-    cfg = retrain_config(preset.value, split=parse_split(split) if split else None,
-                         adv=False if no_adv else None, watermark=False if no_watermark else None,
+    cfg = retrain_config(preset.value, read_retrain_settings(config) if config else None,
+                         split=parse_split(split) if split else None, adv=False if no_adv else None,
+                         watermark=False if no_watermark else None,
                          denoise_us=parse_denoise(denoise_ms), **settings)
     path = run(scene, shipped_base(base), out, cfg, resume=resume, allow_unsafe=unsafe_load)
     typer.echo(f"wrote {path} (watermark: {out / 'watermark.npy'}, keep it on the device)")

@@ -3,17 +3,23 @@ to import (no torch), so ``evtool retrain`` derives its options from the fields.
 
 from __future__ import annotations
 
+import dataclasses
+import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from runtime.device.denoise import AUTO, resolve_denoise
 from runtime.device.windows import DEFAULT_UNROLL
 from runtime.errors import EvtoolError
+from runtime.outputs import read_yaml_mapping
 from toolkit.choices import DEFAULT_SPLIT
 from toolkit.config import cli_option, from_preset
 from toolkit.eval.protocol import PROTOCOL
+from toolkit.records import RecordError, value_of
 
-__all__ = ["ADV_CUTS", "RETRAIN_PRESETS", "RetrainConfig", "retrain_config"]
+__all__ = ["ADV_CUTS", "RETRAIN_PRESETS", "RetrainConfig", "read_retrain_settings", "retrain_config"]
 
 
 @dataclass(frozen=True)
@@ -111,8 +117,32 @@ RETRAIN_PRESETS: dict[str, RetrainConfig] = {
 }
 
 
-def retrain_config(preset: str, **overrides: Any) -> RetrainConfig:
-    cfg = from_preset(RETRAIN_PRESETS, preset, overrides, "retrain")
+def read_retrain_settings(path: Path) -> dict[str, Any]:
+    """``evtool retrain --config FILE``: RetrainConfig's fields from a YAML mapping, or from a
+    run's ``config.yaml`` (its ``retrain`` section: the run's whole recipe), each checked against
+    its field's type; an unknown name is an error."""
+    data = read_yaml_mapping(Path(path), f"{path}: no such settings file", "retrain settings")
+    if isinstance(data.get("retrain"), dict):  # a run's config.yaml
+        data = data["retrain"]
+    hints = typing.get_type_hints(RetrainConfig)
+    unknown = sorted(set(map(str, data)) - set(hints))
+    if unknown:
+        raise EvtoolError(f"{path}: unknown retrain settings {', '.join(unknown[:5])} (the names are "
+                          "RetrainConfig's fields, as a run's config.yaml holds them)")
+    try:
+        return {k: value_of(hints[k], v, f"{path}: {k}") for k, v in data.items()}
+    except RecordError as e:
+        raise EvtoolError(str(e)) from None
+
+
+def retrain_config(preset: str, settings: Mapping[str, Any] | None = None, **overrides: Any
+                   ) -> RetrainConfig:
+    """The preset's recipe, then ``settings`` (a settings file's: every value, None too), then
+    the non-None ``overrides`` (the command line's), checked."""
+    presets = RETRAIN_PRESETS
+    if settings and preset in presets:
+        presets = {preset: dataclasses.replace(presets[preset], **settings)}
+    cfg = from_preset(presets, preset, overrides, "retrain")
     if cfg.distance not in ("l1ssim", "lpips"):
         raise EvtoolError(f"--distance must be l1ssim or lpips, got {cfg.distance!r}")
     if cfg.init not in ("random", "public"):
