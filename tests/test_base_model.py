@@ -72,15 +72,15 @@ def test_event_pipeline_with_the_base_maps_and_localizes(tmp_path: Path) -> None
     scene = simulate_scene(tmp_path / "room", preset_config("room", duration_s=8.0, seed=9001),
                            txt=False)
     res = evaluate(scene, model=model, mode="none", out=tmp_path / "eval")
-    summary = {k: v for k, v in res.items() if k != "queries"}
-    assert res["num_registered"] >= 0.8 * res["num_reference"], summary
-    assert res["num_queries"] >= 6
-    assert res["num_localized"] >= 0.6 * res["num_queries"], summary  # most queries localize
+    summary = {k: v for k, v in res.to_json().items() if k != "queries"}
+    assert res.num_registered >= 0.8 * res.num_reference, summary
+    assert res.num_queries >= 6
+    assert res.num_localized >= 0.6 * res.num_queries, summary  # most queries localize
     # guided matching keeps these maps straight (bench/event_maps.py on this room: reference
     # cameras 1.6 cm from the ground truth and accuracy 0.875 in two runs; without it 6-16 cm
     # and 0.0-0.125). COLMAP's multithreaded mapping varies between runs, hence the margins.
-    assert res["map_t_err_median_m"] < 0.05, summary
-    assert res["accuracy"] >= 0.5, summary
+    assert res.map_t_err_median_m < 0.05, summary
+    assert res.accuracy >= 0.5, summary
 
 
 @pytest.mark.skipif(not LOWLIGHT.exists(), reason="no shipped low-light base")

@@ -1,7 +1,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
@@ -21,6 +21,9 @@ from runtime.geometry import (  # noqa: E402
 )
 from runtime.server.localizer import mutual_ratio_matches  # noqa: E402
 from runtime.server.mapping import vlad  # noqa: E402
+
+if TYPE_CHECKING:
+    from toolkit.eval.results import LocalizeResult
 
 
 def _rand_rot(rng: np.random.Generator) -> np.ndarray:
@@ -86,7 +89,7 @@ def room(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def room_eval(room: Path) -> dict[str, Any]:
+def room_eval(room: Path) -> LocalizeResult:
     """The room's map from its frames and its queries scored (the map: ``room_map``)."""
     from toolkit.eval.localize import evaluate
 
@@ -94,20 +97,20 @@ def room_eval(room: Path) -> dict[str, Any]:
 
 
 @pytest.fixture(scope="module")
-def room_map(room: Path, room_eval: dict[str, Any]) -> Path:
+def room_map(room: Path, room_eval: LocalizeResult) -> Path:
     return room.parent / "eval" / "map"
 
 
-def test_room_mapped_from_frames_localizes_accurately(room_eval: dict[str, Any]) -> None:
+def test_room_mapped_from_frames_localizes_accurately(room_eval: LocalizeResult) -> None:
     res = room_eval
-    assert res["num_registered"] >= 0.9 * res["num_reference"]
-    assert res["num_queries"] >= 20
+    assert res.num_registered >= 0.9 * res.num_reference
+    assert res.num_queries >= 20
     # not a broken map: at COLMAP's default registration threshold (30 inliers) one map of this
     # scene had its cameras 0.26 m (median) off; bent ones (up to 14 cm max, even at 60) stay
     # within 2.1 cm median (runtime/server/mapping.py)
-    assert res["map_t_err_median_m"] < 0.05, res
-    assert res["accuracy"] >= 0.9, res
-    assert res["t_err_median_m"] < 0.1 and res["r_err_median_deg"] < 3.0
+    assert res.map_t_err_median_m < 0.05, res
+    assert res.accuracy >= 0.9, res
+    assert res.t_err_median_m < 0.1 and res.r_err_median_deg < 3.0
 
 
 def test_line_queries_localize_nearly_as_points_do(room: Path, room_map: Path) -> None:

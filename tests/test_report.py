@@ -33,6 +33,7 @@ from toolkit.demo_report import (  # noqa: E402
     Simulate,
     SplitInference,
 )
+from toolkit.eval.results import LocalizeResult, QueryScore  # noqa: E402
 from toolkit.records import RecordError  # noqa: E402
 from toolkit.report import write_demo_report  # noqa: E402
 
@@ -75,13 +76,19 @@ def demo_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
                                                             seed=3), txt=False)
     rng = np.random.default_rng(0)
     gt = np.cumsum(rng.normal(0, 0.05, (12, 3)), axis=0)
-    queries = [{"name": f"q{i}", "t_err_m": float(abs(rng.normal(0, 0.05))), "r_err_deg": 1.0 + i,
-                "center_gt": gt[i].tolist(), "center_est": (gt[i] + 0.02).tolist()} for i in range(12)]
-    queries.append({"name": "lost", "t_err_m": float("inf"), "r_err_deg": float("inf"),
-                    "center_gt": gt[-1].tolist(), "center_est": None})
+    queries = [QueryScore(name=f"q{i}", t_us=i, status="ok", inliers=50, server_s=0.03,
+                          t_err_m=float(abs(rng.normal(0, 0.05))), r_err_deg=1.0 + i,
+                          center_gt=gt[i].tolist(), center_est=(gt[i] + 0.02).tolist()) for i in range(12)]
+    queries.append(QueryScore(name="lost", t_us=12, status="too few matches", inliers=0, server_s=0.03,
+                              t_err_m=float("inf"), r_err_deg=float("inf"), center_gt=gt[-1].tolist()))
+    loc = LocalizeResult(scene=str(room), mode="none", query="points", num_queries=13, num_localized=12,
+                         t_err_median_m=0.02, r_err_median_deg=6.0, accuracy=0.92, server_s_median=0.03,
+                         num_reference=20, num_registered=20, num_points3D=500, sim3_scale=1.0,
+                         sim3_cameras=20, map_t_err_median_m=0.01, map_t_err_max_m=0.03,
+                         map_r_err_median_deg=0.3, map_r_err_max_deg=0.9,
+                         reference_centers=(gt[::2] + 0.3).tolist(), queries=queries)
     (out / "localize").mkdir()
-    (out / "localize" / "result.json").write_text(json.dumps(
-        {"queries": queries, "reference_centers": (gt[::2] + 0.3).tolist()}))
+    (out / "localize" / "result.json").write_text(json.dumps(loc.to_json()))
     (out / "network-protection").mkdir()
     flat = 0.9 + 0.04 * rng.random((48, 64))  # a saturated attack output, like the demo's rear swap
     np.savez(out / "network-protection" / "views.npz", a=rng.random((48, 64)), b=rng.random((48, 64)),

@@ -125,13 +125,17 @@ def run_demo(*, out: Path, duration_s: float = 8.0, verbose: bool = False) -> De
     from toolkit.eval.localize import evaluate
 
     loc = evaluate(room, model=base, mode="none", out=out / "localize", also=("lines",))
-    lines = loc["lines_query"]
+    lines = loc.lines_query
+    assert lines is not None  # also=("lines",)
     localization = _step("localization", t0, Localization(
-        **{k: loc[k] for k in ("num_reference", "num_registered", "num_points3D", "num_queries",
-                               "num_localized", "t_err_median_m", "r_err_median_deg", "accuracy",
-                               "map_t_err_median_m", "map_r_err_median_deg", "server_s_median")},
-        lines_query=LinesQuery(**{k: lines[k] for k in ("num_localized", "accuracy", "t_err_median_m",
-                                                        "r_err_median_deg", "server_s_median")})))
+        num_reference=loc.num_reference, num_registered=loc.num_registered, num_points3D=loc.num_points3D,
+        num_queries=loc.num_queries, num_localized=loc.num_localized, t_err_median_m=loc.t_err_median_m,
+        r_err_median_deg=loc.r_err_median_deg, accuracy=loc.accuracy,
+        map_t_err_median_m=loc.map_t_err_median_m, map_r_err_median_deg=loc.map_r_err_median_deg,
+        server_s_median=loc.server_s_median,
+        lines_query=LinesQuery(num_localized=lines.num_localized, accuracy=lines.accuracy,
+                               t_err_median_m=lines.t_err_median_m, r_err_median_deg=lines.r_err_median_deg,
+                               server_s_median=lines.server_s_median)))
 
     t0 = time.perf_counter()
     sensor = _step("sensor_filter", t0, _filter_people(people, base, out))

@@ -28,6 +28,7 @@ import numpy as np
 from runtime.errors import EvtoolError
 from toolkit.demo_report import Attack, DemoReport, ShippedProtection
 from toolkit.eval.protocol import PROTOCOL
+from toolkit.eval.results import LocalizeResult, QueryScore
 
 
 def _png(fig: Any) -> str:
@@ -98,10 +99,10 @@ def _top_axes(points: np.ndarray) -> tuple[int, int]:
     return a, b
 
 
-def trajectory_figure(reference: np.ndarray, queries: list[dict[str, Any]]) -> str:
+def trajectory_figure(reference: np.ndarray, queries: list[QueryScore]) -> str:
     plt = _plt()
-    gt = np.array([q["center_gt"] for q in queries if q.get("center_gt") is not None]).reshape(-1, 3)
-    est = np.array([q["center_est"] for q in queries if q.get("center_est") is not None]).reshape(-1, 3)
+    gt = np.array([q.center_gt for q in queries]).reshape(-1, 3)
+    est = np.array([q.center_est for q in queries if q.center_est is not None]).reshape(-1, 3)
     a, b = _top_axes(np.concatenate([reference.reshape(-1, 3), gt, est]))
     names = "xyz"
     fig, ax = plt.subplots(figsize=(5, 4))
@@ -118,13 +119,13 @@ def trajectory_figure(reference: np.ndarray, queries: list[dict[str, Any]]) -> s
     return _png(fig)
 
 
-def error_cdf_figure(queries: list[dict[str, Any]]) -> str:
+def error_cdf_figure(queries: list[QueryScore]) -> str:
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(8, 3))
     panels = ((axes[0], "t_err_m", PROTOCOL.t_limit_m, "m"),
               (axes[1], "r_err_deg", PROTOCOL.r_limit_deg, "°"))
     for ax, key, limit, unit in panels:
-        errs = np.sort(np.array([q[key] for q in queries], np.float64))
+        errs = np.sort(np.array([getattr(q, key) for q in queries], np.float64))
         finite = errs[np.isfinite(errs)]
         if len(errs):
             ax.step(finite, np.arange(1, len(finite) + 1) / len(errs), where="post")
@@ -390,11 +391,12 @@ def write_demo_report(out: Path) -> Path:
     if faces:
         figures.append(("sensor", "Face crops: " + (legend.read_text().strip() if legend.is_file() else ""),
                         _png_file(faces[0])))
-    loc = json.loads((out / "localize" / "result.json").read_text())
-    queries = loc.get("queries", [])
-    if loc.get("reference_centers"):
+    result = out / "localize" / "result.json"
+    loc = LocalizeResult.from_json(json.loads(result.read_text()), str(result))
+    queries = loc.queries
+    if loc.reference_centers:
         figures.append(("localization", "Map cameras (aligned to the ground truth), query ground truth and "
-                        "estimates.", trajectory_figure(np.array(loc["reference_centers"]), queries)))
+                        "estimates.", trajectory_figure(np.array(loc.reference_centers), queries)))
     if queries:
         figures.append(("localization", "Per-query error CDFs; dashed: the accuracy thresholds "
                         f"({PROTOCOL.t_limit_m} m, "

@@ -156,6 +156,7 @@ def eval_localize(
     """The paper's localization table: median errors and accuracy (0.1 m, 5°) per scene."""
     from toolkit.eval.localize import evaluate
     from toolkit.eval.reference_map import denoised_spec, load_mode_model
+    from toolkit.eval.results import ROW_HEADER
 
     net, wm, spec = load_mode_model(None if baseline else shipped_base(model), allow_unsafe=unsafe_load)
     denoise = parse_denoise(denoise_ms)
@@ -163,19 +164,16 @@ def eval_localize(
                         spec=denoised_spec(spec, net.cfg.num_bins, denoise, s) if net else spec,
                         query=query.value) for s in scenes]
     if json_out is not None:
-        json_out.write_text(json.dumps(results if len(results) > 1 else results[0], indent=2))
+        rows = [r.to_json() for r in results]
+        json_out.write_text(json.dumps(rows if len(rows) > 1 else rows[0], indent=2))
     from rich.console import Console
     from rich.table import Table
 
     t = Table(title="localization (errors after Sim3 alignment to ground truth)")
-    for c in ("scene", "mode", "t-err (m)", "R-err (°)", "acc", "queries", "registered/ref",
-              "map err (m / °)"):
+    for c in ROW_HEADER:
         t.add_column(c)
     for r in results:
-        t.add_row(Path(r["scene"]).name, r["mode"], f"{r['t_err_median_m']:.3f}",
-                  f"{r['r_err_median_deg']:.2f}", f"{r['accuracy']:.2f}", str(r["num_queries"]),
-                  f"{r['num_registered']}/{r['num_reference']}",
-                  f"{r['map_t_err_median_m']:.3f} / {r['map_r_err_median_deg']:.2f}")
+        t.add_row(*r.row())
     Console(width=120).print(t)
 
 

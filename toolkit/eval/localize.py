@@ -30,6 +30,7 @@ from runtime.server.localizer import Localizer
 from runtime.server.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE, DEFAULT_MIN_INLIERS, MapInfo
 from toolkit.eval.protocol import PROTOCOL
 from toolkit.eval.reference_map import EventImages, Images, frame_images, make_map
+from toolkit.eval.results import LocalizeResult
 from toolkit.models.e2vid import E2VIDRecurrent
 
 
@@ -74,7 +75,9 @@ def evaluate(scene: str | Path, *, model: E2VIDRecurrent | None = None, mode: st
              stride: int = PROTOCOL.stride,
              matcher: str = DEFAULT_MATCHER, max_reference: int = DEFAULT_MAX_REFERENCE,
              guided: bool = True, query: str = "points", also: Sequence[str] = ()
-             ) -> dict[str, Any]:
+             ) -> LocalizeResult:
+    """Map the scene's reference part from ``model``'s images (or the frames: ``baseline``
+    ``intensity``), localize its queries, score them; ``out/result.json`` holds the result."""
     scene = Path(scene)
     work = Path(out) if out is not None else scene / "eval-localize"
     t0 = time.perf_counter()
@@ -92,8 +95,9 @@ def evaluate(scene: str | Path, *, model: E2VIDRecurrent | None = None, mode: st
                              max_reference=max_reference, guided=guided, query=query, also=also)
     result.update(mode=baseline or mode, seconds_images=round(t_images, 1),
                   seconds_total=round(time.perf_counter() - t0, 1))
-    (work / "result.json").write_text(json.dumps(result, indent=2))
-    return result
+    typed = LocalizeResult.from_json(result, str(scene))
+    (work / "result.json").write_text(json.dumps(typed.to_json(), indent=2))
+    return typed
 
 
 @dataclass(frozen=True)
