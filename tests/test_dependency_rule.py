@@ -160,3 +160,25 @@ def test_the_command_line_is_one_small_module_per_group() -> None:
     mods = {cb.__module__ for cb in callbacks(app)}
     assert mods <= {f"toolkit.cli.{p.stem}" for p in folder.glob("*.py")} - {"toolkit.cli.common"}, mods
     assert len(mods) >= 8
+
+
+def test_every_name_the_benches_and_tests_import_exists() -> None:
+    """The benches are not imported by the suite: a module split or a name made public would
+    leave a bench importing what is gone. Every ``from evtool_module import name`` in bench/ and
+    tests/ resolves (a module, or a name in one)."""
+    import importlib
+
+    missing = []
+    for f in sorted([*(REPO / "bench").glob("*.py"), *(REPO / "tests").glob("*.py")]):
+        for node in ast.walk(ast.parse(f.read_text())):
+            if not (isinstance(node, ast.ImportFrom) and node.module
+                    and node.module.split(".")[0] in ("runtime", "toolkit", "export")):
+                continue
+            module = importlib.import_module(node.module)
+            for alias in node.names:
+                if not hasattr(module, alias.name):
+                    try:
+                        importlib.import_module(f"{node.module}.{alias.name}")
+                    except ImportError:
+                        missing.append(f"{f.relative_to(REPO)}: {node.module}.{alias.name}")
+    assert missing == []

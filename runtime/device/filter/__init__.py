@@ -75,7 +75,11 @@ About 8 ms per 50x180x240 block on one core here, identical to the loop referenc
 from runtime.device.filter.apply import Filtered, blend_filter, fill_regions, filter_block, sensor_filter
 from runtime.device.filter.config import (
     DEFAULT_MEDIAN,
+    DEFAULT_MEMORY,
+    DEFAULT_MIN_FACE,
+    DEFAULT_MIRROR,
     DEFAULT_REFLECT,
+    DEFAULT_TRACK,
     FACE_PREFILTER,
     FILLS,
     MASKS,
@@ -98,7 +102,8 @@ from runtime.device.filter.masks import (
 )
 from runtime.device.filter.reference_code import reference_code_filter
 
-__all__ = ["DEFAULT_MEDIAN", "DEFAULT_REFLECT", "FACE_PREFILTER", "FILLS", "MASKS", "MASK_MAKERS", "SURE",
+__all__ = ["DEFAULT_MEDIAN", "DEFAULT_MEMORY", "DEFAULT_MIN_FACE", "DEFAULT_MIRROR", "DEFAULT_REFLECT",
+           "DEFAULT_TRACK", "FACE_PREFILTER", "FILLS", "MASKS", "MASK_MAKERS", "SURE",
            "VARIANTS", "FilterConfig", "Filtered", "MaskInput", "MaskMaker", "blend_filter", "blend_mask",
            "block_mask", "default_filter", "event_spread", "fill_regions", "filter_block", "mad_mask",
            "max_reflection", "reference_code_filter", "saved_filter", "selection_network", "sensor_filter",
