@@ -1,6 +1,6 @@
 """Sensor-level filter speed on realistic 50x180x240 blocks, one thread.
 
-    .venv/bin/python bench/sensor_filter.py [--repeat 30]
+    .venv/bin/python bench/sensor_filter.py [--repeat 30] [--detector-before DIR]
 
 Blocks are 10 windows x 5 bins of events from the simulator's `people` preset: one with
 E2VID's window rule (0.35*W*H = 15,120 events per window, ~1.5e5 per block) and one with
@@ -33,6 +33,7 @@ from runtime.device.filter import (  # noqa: E402
     FilterConfig,
     blend_mask,
     default_filter,
+    filter_block,
     max_reflection,
     reference_code_filter,
     sensor_filter,
@@ -105,7 +106,7 @@ def published_style(v: np.ndarray, median: int = 5, reflect: int = 23, mean_size
     return np.where(u[None], 0.5 * ref_vox + 0.5 * med_vox, e)
 
 
-def compare_published(v: np.ndarray, repeat: int) -> None:
+def compare_published(v: np.ndarray, repeat: int, detector_before: Path | None = None) -> None:
     cfg = FilterConfig.for_variant("reference-code")
     ours = timings(lambda: sensor_filter(v, cfg), repeat)
     t0 = time.perf_counter()
@@ -139,6 +140,30 @@ def compare_published(v: np.ndarray, repeat: int) -> None:
     dflt = timings(lambda: sensor_filter(v, default_filter()), repeat)
     print(f"  default                   {dflt[0]:7.2f} / {dflt[1]:6.2f}   ({default_filter().mask} mask, "
           f"pre-filter {default_filter().prefilter}, fill {default_filter().fill})")
+    own = filter_block(v, default_filter()).mask
+    alone = timings(lambda: filter_block(v, default_filter(), mask=own), repeat)
+    print(f"  default on its mask, given {alone[0]:6.2f} / {alone[1]:6.2f}   (the filter alone: the "
+          f"detector and its mask cost {dflt[0] - alone[0]:+.2f})")
+    if detector_before is not None:  # the same cascade from other graph files, e.g. an older export
+        other = dataclasses.replace(default_filter(), detect_model=str(detector_before))
+        t = timings(lambda: sensor_filter(v, other), repeat)
+        same = np.array_equal(sensor_filter(v, other), sensor_filter(v, default_filter()))
+        print(f"  default, graphs of {detector_before}: {t[0]:.2f} / {t[1]:.2f} ({t[0] / dflt[0]:.2f}x "
+              f"the shipped graphs' time; the same output: {same})")
+    import runtime.device.face_detect as fd
+    from toolkit.reference import nms_greedy_numpy
+
+    d = default_filter()
+    args = (d.detect_min_face, d.detect_threshold, d.detect_model, d.detect_mirror, d.detect_sure)
+    fast = timings(lambda: fd.detector_boxes(v, *args), repeat)
+    kept, fd.nms = fd.nms, nms_greedy_numpy  # the vectorised numpy form the numba loop replaced
+    try:
+        slow = timings(lambda: fd.detector_boxes(v, *args), repeat)
+        same = fd.detector_boxes(v, *args).tobytes()
+    finally:
+        fd.nms = kept
+    print(f"  the default's MTCNN        {fast[0]:6.2f} / {fast[1]:6.2f}   (NMS in numpy instead: "
+          f"{slow[0]:.2f} / {slow[1]:.2f}; the same boxes: {same == fd.detector_boxes(v, *args).tobytes()})")
     flat = dataclasses.replace(default_filter(), detect_mirror=0)
     t = timings(lambda: sensor_filter(v, flat), repeat)
     print(f"  default, no border mirror {t[0]:7.2f} / {t[1]:6.2f}   (the mirror's cost: "
@@ -160,6 +185,9 @@ def make_block(events: np.ndarray, w: int, h: int, per_window: int) -> tuple[np.
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeat", type=int, default=30)
+    ap.add_argument("--detector-before", type=Path, default=None,
+                    help="a folder of face detector graphs to time against the shipped ones (e.g. "
+                         "an earlier export: git show REV:models/face-detector/rnet.onnx > DIR/rnet.onnx)")
     ap.add_argument("--real", type=Path, default=REAL,
                     help="also time the first block of a real recording (skipped if absent)")
     args = ap.parse_args()
@@ -178,7 +206,7 @@ def main() -> None:
         ours = bench_block(v, n_events, label, cfg, args.repeat)
         if label == "E2VID windows":
             compare_naive(v, cfg, ours)
-            compare_published(v, args.repeat)
+            compare_published(v, args.repeat, args.detector_before)
     if args.real.exists():
         from runtime.io import read_events
 

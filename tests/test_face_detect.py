@@ -47,6 +47,26 @@ def test_nms_matches_a_pairwise_reference(mode: str) -> None:
     assert nms(np.zeros((0, 5)), 0.5).tolist() == []
 
 
+def test_nms_keeps_what_the_vectorised_numpy_form_kept() -> None:
+    """The numba loop against the numpy form it replaced, on P-Net-like float32 boxes (many
+    duplicates and near-duplicates on a grid, tied scores) and float64 ones, both modes."""
+    from toolkit.reference import nms_greedy_numpy
+
+    rng = np.random.default_rng(5)
+    for trial in range(60):
+        n = int(rng.integers(1, 400))
+        dtype = np.float32 if trial % 3 else np.float64
+        xy = np.floor(rng.uniform(0, 120, (n, 2)) / 2) * 2  # a stride-2 grid: exact overlaps
+        side = np.floor(rng.uniform(12, 40, (n, 1)))
+        score = np.round(rng.uniform(0.4, 1.0, (n, 1)), 1)  # ties
+        boxes = np.concatenate([xy, xy + side, score, rng.normal(0, 0.1, (n, 4))], 1).astype(dtype)
+        for mode in ("union", "min"):
+            for thr in (0.5, 0.7):
+                got = nms(boxes, thr, mode)
+                assert got.dtype == np.int64
+                assert got.tolist() == nms_greedy_numpy(boxes, thr, mode).tolist(), (trial, mode, thr)
+
+
 def test_grey_folding_is_exact() -> None:
     torch = pytest.importorskip("torch")
     from toolkit.models.mtcnn import SCALE, SHIFT, fold_grey_input
@@ -55,6 +75,54 @@ def test_grey_folding_is_exact() -> None:
     x = torch.rand(2, 1, 20, 24)
     ref = conv((SCALE * x + SHIFT).repeat(1, 3, 1, 1))
     assert torch.allclose(fold_grey_input(conv)(x), ref, atol=1e-5)
+
+
+def test_the_prelu_rewrite_gives_the_same_outputs_bit_for_bit() -> None:
+    """``split_prelu`` on a graph of per-channel PReLUs (slopes of both signs, as MTCNN's) and on
+    a torch export of PReLU layers: the same values, every bit but an exact zero's sign (-0 for
+    0); the shipped graphs hold none."""
+    pytest.importorskip("torch")
+    import onnx
+    import onnxruntime as ort
+    import torch
+    from onnx import helper, numpy_helper
+
+    from runtime.device.face_detect import DEFAULT_DIR
+    from toolkit.models.mtcnn import split_prelu
+
+    rng = np.random.default_rng(0)
+    slope = rng.uniform(-1.3, 1.3, (6, 1, 1)).astype(np.float32)
+    graph = helper.make_graph(
+        [helper.make_node("PRelu", ["x", "a"], ["h"]), helper.make_node("PRelu", ["h", "a"], ["y"])], "g",
+        [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [None, 6, 9, 11])],
+        [helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [None, 6, 9, 11])],
+        [numpy_helper.from_array(slope, "a")])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    x = rng.normal(0, 3, (4, 6, 9, 11)).astype(np.float32)
+    x[0, 0, 0, :3] = [0.0, -0.0, 1e-38]  # zeros and a denormal
+    runs = []
+    for m in (model, split_prelu(onnx.load_from_string(model.SerializeToString()))):
+        onnx.checker.check_model(m)
+        runs.append(ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"])
+                    .run(None, {"x": x})[0])
+    assert [n.op_type for n in split_prelu(model).graph.node].count("PRelu") == 0
+    np.testing.assert_array_equal(runs[0], runs[1])  # -0.0 == 0.0
+    nonzero = runs[0] != 0
+    assert runs[0][nonzero].tobytes() == runs[1][nonzero].tobytes() and nonzero.sum() > 0.9 * x.size
+    net = torch.nn.Sequential(torch.nn.Conv2d(1, 5, 3), torch.nn.PReLU(5)).eval()
+    with torch.no_grad():
+        net[1].weight.copy_(torch.tensor([-0.6, 1.2, 0.3, 0.0, -1.1]))
+    from export.onnx_export import module_to_onnx
+
+    exported = module_to_onnx(net, (torch.rand(1, 1, 12, 12),), ["image"], ["out"]).SerializeToString()
+    img = rng.random((1, 1, 12, 12)).astype(np.float32)
+    a, b = (ort.InferenceSession(g.SerializeToString(), providers=["CPUExecutionProvider"])
+            .run(None, {"image": img})[0] for g in (onnx.load_from_string(exported),
+                                                     split_prelu(onnx.load_from_string(exported))))
+    np.testing.assert_array_equal(a, b)
+    assert a[a != 0].tobytes() == b[a != 0].tobytes()
+    for name in ("pnet", "rnet", "onet"):
+        assert all(n.op_type != "PRelu" for n in onnx.load(str(DEFAULT_DIR / f"{name}.onnx")).graph.node)
 
 
 def test_crops_pad_with_zero_outside_the_image() -> None:

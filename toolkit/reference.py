@@ -314,3 +314,25 @@ def ray_quad_hits_dense(rays: np.ndarray, o: np.ndarray, u: np.ndarray, v: np.nd
     best = np.argmin(lam, axis=0)
     cols = np.arange(lam.shape[1])
     return best, lam[best, cols], s[best, cols], t[best, cols]
+
+
+def nms_greedy_numpy(boxes: np.ndarray, thr: float, mode: str = "union") -> np.ndarray:
+    """The face detector's greedy non-maximum suppression, vectorised per kept box in numpy (its
+    implementation until a numba loop replaced it; :func:`runtime.device.face_detect.nms` must
+    keep the same indices): ``[K, >=5]`` boxes (score in column 4), the indices kept, best first;
+    ``mode`` "union" (IoU) or "min" (intersection over the smaller box)."""
+    if not len(boxes):
+        return np.zeros(0, np.int64)
+    x1, y1, x2, y2 = (boxes[:, i] for i in range(4))
+    area = (x2 - x1 + 1) * (y2 - y1 + 1)
+    order = np.argsort(-boxes[:, 4], kind="stable")
+    keep = []
+    while len(order):
+        i, rest = order[0], order[1:]
+        keep.append(i)
+        iw = np.maximum(0.0, np.minimum(x2[i], x2[rest]) - np.maximum(x1[i], x1[rest]) + 1)
+        ih = np.maximum(0.0, np.minimum(y2[i], y2[rest]) - np.maximum(y1[i], y1[rest]) + 1)
+        inter = iw * ih
+        den = np.minimum(area[i], area[rest]) if mode == "min" else area[i] + area[rest] - inter
+        order = rest[inter / den <= thr]
+    return np.asarray(keep, np.int64)
