@@ -76,8 +76,10 @@ class Calibration:
                               f"is {width}x{height}: calibrate this camera at its own size")
 
     def to_dict(self) -> dict[str, Any]:
+        """Plain YAML / JSON values (numpy scalars, as a computed calibration may hold, cast)."""
         d = asdict(self)
-        d["distortion"] = [float(v) for v in self.distortion]
+        d.update(width=int(self.width), height=int(self.height), fx=float(self.fx), fy=float(self.fy),
+                 cx=float(self.cx), cy=float(self.cy), distortion=[float(v) for v in self.distortion])
         return {"calib_version": CALIB_VERSION, **d}
 
     @classmethod

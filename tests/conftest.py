@@ -24,8 +24,8 @@ T = TypeVar("T")
 # the files that take minutes, longest first: `make test` hands whole files to its workers in
 # collection order (--dist loadfile), so a long file collected last (alphabetically) leaves one
 # worker running it alone at the end; started first, the short files fill in around it
-LONG_FILES = ("test_your_camera.py", "test_live.py", "test_retrain.py", "test_audit.py", "test_outputs.py",
-              "test_localize.py", "test_serve.py", "test_simulator.py", "test_events.py")
+LONG_FILES = ("test_your_camera.py", "test_live.py", "test_metric_map.py", "test_retrain.py", "test_audit.py",
+              "test_outputs.py", "test_localize.py", "test_serve.py", "test_simulator.py", "test_events.py")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -33,6 +33,9 @@ def test_calibration_files_round_trip_and_refuse_bad_input(tmp_path: Path) -> No
     back = load_calibration(cal.write(tmp_path / "calib.yaml"))
     assert back == cal and back.info["rms_px"] == 0.3
     assert load_calibration(tmp_path) == cal  # a folder holding calib.yaml
+    computed = Calibration(np.int64(240), 180, np.float64(200.0), np.float64(201.0), np.float64(122.5),  # type: ignore[arg-type]
+                           np.float64(87.5), tuple(np.float64(v) for v in LENS.distortion))  # type: ignore[arg-type]
+    assert load_calibration(computed.write(tmp_path / "numpy.yaml")) == LENS  # numpy scalars written plain
     (tmp_path / "c.txt").write_text("200 201 122.5 87.5 -0.2 0.05 0.0008 -0.0005 0\n")
     assert load_calibration(tmp_path / "c.txt", 240, 180) == cal
     (tmp_path / "p.txt").write_text("200 201 122.5 87.5\n")

@@ -4,7 +4,8 @@ cut in two: the map's part and the queries' part), so the guide cannot go stale.
 
 Checked on the way: the calibration recovers the simulator's lens, the events-only map
 registers its references and says its frame is arbitrary, and the client localizes the later
-part of the room against it."""
+part of the room against it. The guide's metric step (``--scale-distance``) has its own file,
+tests/test_metric_map.py."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -54,21 +56,36 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def room_config(board_cfg: Any) -> Any:
+    """The guide's room, seen through the board's camera (its lens and principal point): one
+    camera calibrated on the board and used in the room."""
+    from toolkit.simulator import preset_config
+
+    return preset_config("room", duration_s=8.0, seed=56002, distortion=board_cfg.distortion,
+                         principal_offset=board_cfg.principal_offset)
+
+
+def cut_room(room: Path, tmp: Path) -> tuple[Path, Path]:
+    """The room's events cut into its map part (the first 70%) and its query part."""
+    ev = read_events(room / "events.npz")
+    t = ev.events["t"]
+    cut = int(np.searchsorted(t, t[0] + 0.7 * (t[-1] - t[0])))
+    write_events(tmp / "room.npz", Recording(ev.events[:cut], ev.width, ev.height))
+    write_events(tmp / "query.npz", Recording(ev.events[cut:], ev.width, ev.height))
+    return tmp / "room.npz", tmp / "query.npz"
+
+
 def _recordings(tmp: Path) -> tuple[dict[str, str], dict[str, object]]:
     """A board recording and a room cut into its map part (first 70%) and query part."""
     from toolkit.simulator import preset_config, simulate_scene
 
     board_cfg = preset_config("board", duration_s=8.0, seed=56001)
     board = simulate_scene(tmp / "sim-board", board_cfg, txt=False)
-    room = simulate_scene(tmp / "sim-room", preset_config("room", duration_s=8.0, seed=56002),
-                          txt=False)
-    ev = read_events(room / "events.npz")
-    t = ev.events["t"]
-    cut = int(np.searchsorted(t, t[0] + 0.7 * (t[-1] - t[0])))
-    write_events(tmp / "room.npz", Recording(ev.events[:cut], ev.width, ev.height))
-    write_events(tmp / "query.npz", Recording(ev.events[cut:], ev.width, ev.height))
-    env = {"BOARD": str(board / "events.npz"), "ROOM": str(tmp / "room.npz"), "QUERY": str(tmp / "query.npz"),
-           "SIZE": f"{ev.width}x{ev.height}", "SQUARE": str(board_cfg.board_square_m)}
+    room = simulate_scene(tmp / "sim-room", room_config(board_cfg), txt=False)
+    room_part, query = cut_room(room, tmp)
+    size = f"{board_cfg.width}x{board_cfg.height}"
+    env = {"BOARD": str(board / "events.npz"), "ROOM": str(room_part), "QUERY": str(query),
+           "SIZE": size, "SQUARE": str(board_cfg.board_square_m)}
     return env, {"calibration": board_cfg.calibration}
 
 
@@ -129,47 +146,6 @@ def test_the_guide_runs_on_recordings_of_events_alone(tmp_path: Path) -> None:
     by_block = {p["block"]: p for p in poses}
     for r in served:  # the same blocks as the file's, the same poses
         assert r["status"] == by_block[r["block"]]["status"]
-    _check_metric_scale(work, env, tmp_path / "sim-room")
-
-
-def _check_metric_scale(work: Path, env: dict[str, str], scene: Path) -> None:
-    """`--scale-distance` (the guide's metric step): the true distance between the camera at two
-    instants makes every distance in the map metric (checked on all reference pairs)."""
-    from runtime.io import open_events
-    from runtime.io.scene import load_scene
-
-    sc = load_scene(scene)
-    t0 = int(next(open_events(env["ROOM"]).chunks())["t"][0])
-    ta, tb = 0.8, 4.6
-    metres = float(np.linalg.norm(sc.pose_at(t0 + ta * 1e6)[1] - sc.pose_at(t0 + tb * 1e6)[1]))
-    p = subprocess.run(["evtool", "map", env["ROOM"], "--calib", "calib.yaml", "--out", "metric",
-                        "--scale-distance", str(ta), str(tb), f"{metres:.4f}"], cwd=work, env=env,
-                       capture_output=True, text=True, timeout=900)
-    assert p.returncode == 0, p.stderr[-3000:]
-    assert "cameras span" in p.stdout and "arbitrary" not in p.stdout
-    meta = yaml.safe_load((work / "metric" / "map.yaml").read_text())
-    assert meta["frame"]["kind"] == "metric"
-    with np.load(work / "metric" / "localizer.npz") as z:
-        names, poses = [str(n) for n in z["names"]], z["cam_from_world"]
-    from runtime.geometry import invert_pose, quat_to_rotmat
-
-    centres = np.array([invert_pose(quat_to_rotmat(q[:4]), q[4:7])[1] for q in poses])
-    times = np.array([meta["reference_times_us"][n] for n in names], np.float64)
-    order = np.argsort(times)
-
-    def at(t_s: float) -> np.ndarray:  # the map's camera at an instant, between its references
-        return np.array([np.interp(t0 + t_s * 1e6, times[order], centres[order, k]) for k in range(3)])
-
-    assert float(np.linalg.norm(at(ta) - at(tb))) == pytest.approx(metres, rel=0.01)
-    # every other distance in metres too, as far as the map is true to the room (an 8 s board's
-    # calibration leaves the map's shape off by ~12% here; with the true lens it is 1-2 cm,
-    # bench/events_only_map.py)
-    truth = np.array([sc.pose_at(meta["reference_times_us"][n])[1] for n in names])
-    i, j = np.triu_indices(len(names), 1)
-    far = np.linalg.norm(truth[i] - truth[j], axis=1) > 0.3  # pairs far enough apart to measure
-    ratio = np.linalg.norm(centres[i] - centres[j], axis=1)[far] / np.linalg.norm(
-        truth[i] - truth[j], axis=1)[far]
-    assert np.median(ratio) == pytest.approx(1.0, abs=0.25)
 
 
 def _wait_ready(port: int, proc: subprocess.Popen[bytes], log: Path) -> None:
