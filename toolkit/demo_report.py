@@ -123,10 +123,9 @@ class Scores:
 
 
 @dataclass(frozen=True)
-class Attack:
-    mae: float
-    ssim: float
-    corr: float
+class Attack(Scores):
+    """An attack's output scored as the others, and the audit's verdict on it."""
+
     recovers_view: bool
     cut: str = ""  # the weight swap's strongest cut
     decoder: str = ""  # the reverse-engineering attacker's best decoder
