@@ -13,9 +13,10 @@ into the first convolution, exactly (it has no padding, so every tap is inside t
 So every graph takes ``[N, 1, H, W]`` float32 in [0, 1] (the reconstruction's own range).
 
 Each PReLU is then written as ``Relu(x) + a·Min(x, 0)`` (:func:`split_prelu`): the same values
-bit for bit, and onnxruntime runs it faster (its PRelu broadcasts a per-channel slope slowly:
-one PReLU was 13 of R-Net's 23 ms on 227 proposals; the cascade now takes about 40% less on
-one core, ``bench/sensor_filter.py``).
+(only an exact zero's sign can differ), and onnxruntime runs it faster (its PRelu broadcasts a
+per-channel slope slowly): the default sensor filter with these graphs took 24.0 ms per block
+against 29.8 ms with one PRelu node each, in one run of ``bench/sensor_filter.py
+--detector-before`` (the gain is larger on random inputs than on real crops).
 
     .venv/bin/python -m toolkit.models.mtcnn WHEEL_OR_DATA_DIR --out models/face-detector
 
