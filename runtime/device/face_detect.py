@@ -59,9 +59,9 @@ def nms(boxes: np.ndarray, thr: float, mode: str = "union") -> np.ndarray:
 
     A numba loop over the boxes in score order (a box is dropped by the first kept one it
     overlaps beyond ``thr``), in the boxes' own float type with the same operations as the
-    vectorised form it replaced (``toolkit.reference.nms_greedy_numpy``: the same indices; ten
-    times faster on P-Net's proposals, where the Python loop over kept boxes cost a third of the
-    cascade)."""
+    vectorised form it replaced (``toolkit.reference.nms_greedy_numpy``: the same indices; its
+    Python loop over the kept boxes was a fifth of the cascade: 28.1 against 22.7 ms per block
+    in one run of ``bench/sensor_filter.py``)."""
     if not len(boxes):
         return np.zeros(0, np.int64)
     b = np.ascontiguousarray(boxes[:, :5])
