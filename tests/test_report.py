@@ -113,7 +113,7 @@ def demo_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
         sensor_filter=SensorFilter(filter="default", face_sharpness_ratio=0.49, ssim_faces=0.44,
                                    ssim_background=0.94, ms_per_block=40.0),
         network_protection=NetworkProtection(epochs=2, server_bundle_holds_device_secrets=False,
-                                             last_epoch={"recon": 1.0, "mae_private": 0.18,
+                                             last_epoch={"epoch": 2, "recon": 1.0, "mae_private": 0.18,
                                                          "mae_constant": 0.1, "swap_cut_layer": "dec0"}),
         shipped_protection=ShippedProtection(
             held_out_blocks=8, same_room_as_trained=True, legitimate=Scores(mae=0.06, ssim=0.8, corr=0.9),
@@ -125,7 +125,9 @@ def demo_out(tmp_path_factory: pytest.TempPathFactory) -> Path:
             file="person.aedat4", what="a person", blocks=2, image=str(out / "real" / "person.png"),
             face_sharpness_ratio=0.88)]))
     report.save(out / "report.json")
-    assert DemoReport.load(out / "report.json") == report  # what the demo writes reads back whole
+    back = DemoReport.load(out / "report.json")
+    assert back == report  # what the demo writes reads back whole
+    assert back.network_protection is not None and type(back.network_protection.last_epoch["epoch"]) is int
     return out
 
 

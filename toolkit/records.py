@@ -47,7 +47,9 @@ def value_of(tp: Any, v: Any, where: str) -> Any:
         if v is None and type(None) in args:
             return None
         errors = []
-        for a in (a for a in args if a is not type(None)):
+        arms = [a for a in args if a is not type(None)]
+        arms.sort(key=lambda a: a is not type(v))  # an arm of the value's own type first (2 stays an int)
+        for a in arms:
             try:
                 return value_of(a, v, where)
             except RecordError as e:
