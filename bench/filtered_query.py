@@ -86,8 +86,8 @@ def main() -> None:
                     boxes = [idt.face_boxes(mask, 150)]
                     score = idt.identity_scores(idt.describe_faces(rec, [ref], boxes),
                                                 idt.describe_faces(rec, [img], boxes))
-                    if score["faces"]:
-                        same.setdefault(name, []).extend([score["same_share"]] * score["faces"])
+                    if score.faces and score.same_share is not None:
+                        same.setdefault(name, []).extend([score.same_share] * score.faces)
         print(f"{scene.name}: {len(rows.get(next(iter(rows), ''), []))} face blocks so far", flush=True)
     print(f"\nfilter: {cfg.variant}, mask {cfg.mask}, fill {cfg.fill}")
     print("| query | face blocks | face sharpness filtered / unfiltered | same person as unfiltered |")

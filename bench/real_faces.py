@@ -27,7 +27,8 @@ from pathlib import Path
 import torch
 
 from runtime.device.filter import FACE_PREFILTER, FilterConfig, default_filter
-from toolkit.audit.sensor import MEAN_FILL_ROW, Variant, audit_sensor, format_identity, true_mask_bound
+from toolkit.audit.results import SensorAuditResult
+from toolkit.audit.sensor import MEAN_FILL_ROW, SensorAuditConfig, Variant, run, true_mask_bound
 from toolkit.eval.real import SAMPLES, real_data_dir
 from toolkit.models.checkpoint import SHIPPED_BASE, load_checkpoint
 
@@ -99,27 +100,25 @@ def spreads(paths: list[tuple[str, Path, int, int | None]]) -> None:
         print(f"| {name} | {min(vals):.2f}..{max(vals):.2f} |", flush=True)
 
 
-def print_set(name: str, res: dict) -> None:
-    print(f"\n## {name}: {res['face_blocks']} of {res['blocks']} blocks with a face")
-    strangers = (res.get("identity") or {}).get("strangers")
-    if strangers:
-        print(f"(strangers: {strangers['pairs']} pairs of different people, "
-              f"{100 * strangers['same_share']:.0f}% 'the same', "
-              f"median distance {strangers['distance_median']:.2f}; the unfiltered face filled flat: "
-              f"{100 * res['identity']['faceless']['same_share']:.0f}% 'the same person', "
-              f"median {res['identity']['faceless']['distance_median']:.2f})")
+def print_set(name: str, res: SensorAuditResult) -> None:
+    print(f"\n## {name}: {res.face_blocks} of {res.blocks} blocks with a face")
+    if res.identity is not None:
+        st, fl = res.identity.strangers, res.identity.faceless
+        print(f"(strangers: {st.pairs} pairs of different people, {100 * st.same_share:.0f}% 'the same', "
+              f"median distance {st.distance_median:.2f}; the unfiltered face filled flat: "
+              f"{100 * (fl.same_share or 0):.0f}% 'the same person', "
+              f"median {fl.distance_median or float('nan'):.2f})")
     print("| mask | face sharpness filt/unfilt | SSIM face / bg | dlib faces (on a face) | room touched "
           "| SSIM image | same person as unfiltered (median d) |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
-    for r in res["rows"]:
-        sharp = f"{r['sharpness_ratio']:.2f}" if r.get("face_blocks") else "-"
-        ssim = f"{r['ssim_face']:.2f} / {r['ssim_bg']:.2f}" if r.get("face_blocks") else "-"
-        det = (f"{r['faces_detected']:.0f} ({r['faces_detected_on_mask']:.0f})"
-               if "faces_detected" in r else "-")
-        room = f"{r['mask_bg_cover']:.3f}" if "mask_bg_cover" in r else f"{r.get('mask_cover', 0):.3f}"
-        whole = f"{r['ssim_image']:.3f}" if "ssim_image" in r else "-"
-        print(f"| {r['variant']} | {sharp} | {ssim} | {det} | {room} | {whole} | "
-              f"{format_identity(r.get('identity'))} |", flush=True)
+    for r in res.rows:
+        sharp = f"{r.sharpness_ratio:.2f}" if r.face_blocks else "-"
+        ssim = f"{r.ssim_face:.2f} / {r.ssim_bg:.2f}" if r.face_blocks else "-"
+        det = (f"{r.faces_detected:.0f} ({r.faces_detected_on_mask or 0:.0f})"
+               if r.faces_detected is not None else "-")
+        room = f"{r.mask_bg_cover:.3f}" if r.mask_bg_cover is not None else f"{r.mask_cover:.3f}"
+        print(f"| {r.variant} | {sharp} | {ssim} | {det} | {room} | {r.ssim_image:.3f} | "
+              f"{r.identity.text() if r.identity is not None else '-'} |", flush=True)
 
 
 def main() -> None:
@@ -147,7 +146,7 @@ def main() -> None:
         return
     variants = [v for v in candidates(args.face_mask)
                 if v.config is None or not args.only or any(k in v.label for k in args.only.split(","))]
-    sets: list[tuple[str, dict]] = []
+    sets: list[tuple[str, SensorAuditResult]] = []
     with tempfile.TemporaryDirectory() as tmp:
         real = None if args.no_real else real_data_dir()
         if real is not None:
@@ -160,24 +159,25 @@ def main() -> None:
             # (8,000 events: 7 blocks) for more looks at the same face
             for window_events in (s.window_events, 8000):
                 t0 = time.perf_counter()
-                res = audit_sensor(real / s.file, model, variants=variants, labels=labels, unroll=s.unroll,
-                                   window_events=window_events, work=Path(tmp) / "real", show_progress=False)
+                cfg = SensorAuditConfig(variants=tuple(variants), labels=labels, unroll=s.unroll,
+                                        window_events=window_events)
+                res = run(real / s.file, model, cfg, work=Path(tmp) / "real", show_progress=False)
                 sets.append((f"{s.file} (real person, windows of {window_events or '0.35·W·H'} events)", res))
                 print(f"{s.file}: {time.perf_counter() - t0:.0f} s")
                 print_set(*sets[-1])
         for scene in args.scenes:
             t0 = time.perf_counter()
             faces = (scene / "masks.txt").is_file()  # no faces: no true-mask bound
-            res = audit_sensor(scene, model, variants=[v for v in variants if faces or not v.true_masks],
-                               localize=False, work=Path(tmp) / scene.name,
-                               max_blocks=args.max_blocks, show_progress=False, gallery=args.gallery)
+            cfg = SensorAuditConfig(variants=tuple(v for v in variants if faces or not v.true_masks),
+                                    localize=False, max_blocks=args.max_blocks, gallery=args.gallery)
+            res = run(scene, model, cfg, work=Path(tmp) / scene.name, show_progress=False)
             sets.append((scene.name, res))
             print(f"{scene.name}: {time.perf_counter() - t0:.0f} s")
             print_set(*sets[-1])
             if args.json:
-                args.json.write_text(json.dumps(dict(sets), indent=2, default=float))
+                args.json.write_text(json.dumps({k: r.to_json() for k, r in sets}, indent=2, default=float))
     if args.json:
-        args.json.write_text(json.dumps(dict(sets), indent=2, default=float))
+        args.json.write_text(json.dumps({k: r.to_json() for k, r in sets}, indent=2, default=float))
 
 
 if __name__ == "__main__":

@@ -32,11 +32,11 @@ import torch
 from runtime.device.filter import FilterConfig, default_filter
 from toolkit.audit.sensor import (
     DEFAULT_ROW,
+    SensorAuditConfig,
     Variant,
-    audit_sensor,
     default_variants,
-    format_table,
     paper_variants,
+    run,
     true_mask_bound,
 )
 from toolkit.models.checkpoint import load_checkpoint
@@ -128,16 +128,17 @@ def main() -> None:
             if not (map_scene / "scene.yaml").exists():
                 simulate_scene(map_scene, preset_config("room", duration_s=duration, seed=seed), txt=False)
         here = rows if preset == "people" else [r for r in rows if not r.true_masks]
-        res = audit_sensor(scene, model, variants=here, map_scene=map_scene,
-                           work=work / f"audit-{preset}{seed}", show_progress=False)
-        results[f"{preset}{seed}"] = res
-        print(f"\n{preset} (seed {seed}): {res['face_blocks']} face blocks of {res['blocks']}; map "
-              f"{res['map']['num_registered']}/{res['map']['num_reference']} registered")
+        res = run(scene, model, SensorAuditConfig(variants=tuple(here), map_scene=map_scene),
+                  work=work / f"audit-{preset}{seed}", show_progress=False)
+        results[f"{preset}{seed}"] = res.to_json()
+        assert res.map is not None
+        print(f"\n{preset} (seed {seed}): {res.face_blocks} face blocks of {res.blocks}; map "
+              f"{res.map.num_registered}/{res.map.num_reference} registered")
         print(f"  {'variant':46s} {'accuracy':>14s} {'t / R err':>14s} {'face sharp':>10s} "
               f"{'SSIM face/bg':>13s} {'PSNR face/bg':>13s} {'mask face/room':>14s}  faces detected")
-        for r, row in zip(format_table(res), res["rows"], strict=True):
-            cover = (f"{row['mask_face_cover']:.2f} / {row['mask_bg_cover']:.2f}"
-                     if "mask_face_cover" in row else "-")
+        for r, row in zip(res.table(), res.rows, strict=True):
+            cover = (f"{row.mask_face_cover:.2f} / {row.mask_bg_cover:.2f}"
+                     if row.mask_face_cover is not None and row.mask_bg_cover is not None else "-")
             print(f"  {r[0]:46s} {r[1]:>14s} {r[2]:>14s} {r[3]:>10s} {r[4]:>13s} {r[5]:>13s} "
                   f"{cover:>14s}  {r[6]}", flush=True)
     if args.json:

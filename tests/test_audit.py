@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from runtime.device.filter import FilterConfig
+from runtime.device.filter import FilterConfig, default_filter
 from runtime.errors import EvtoolError
 from toolkit import image_metrics as im
 
@@ -96,43 +96,49 @@ def people(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.mark.slow  # bench/sensor_privacy.py measures these rows on held-out people scenes
 def test_sensor_audit_end_to_end(people: Path, tmp_path: Path) -> None:
+    from toolkit.audit.results import SensorAuditResult
     from toolkit.audit.sensor import (
         DEFAULT_ROW,
         LEARNED_MASK_ROW,
-        audit_sensor,
+        SensorAuditConfig,
         default_variants,
+        run,
         true_mask_bound,
     )
     from toolkit.models.checkpoint import load_checkpoint
 
     model, _ = load_checkpoint(BASE)
-    res = audit_sensor(people, model, variants=[*default_variants(), true_mask_bound()], localize=False,
-                       work=tmp_path / "work", figures=tmp_path / "fig", show_progress=False)
-    rows = {r["variant"]: r for r in res["rows"]}
-    assert res["face_blocks"] >= 2
-    assert rows["no filter"]["sharpness_ratio"] == pytest.approx(1.0)
-    assert rows["no filter"]["ssim_face"] == pytest.approx(1.0)
+    cfg = SensorAuditConfig(variants=(*default_variants(), true_mask_bound()), localize=False)
+    res = run(people, model, cfg, work=tmp_path / "work", figures=tmp_path / "fig", show_progress=False)
+    assert res.face_blocks >= 2
+    plain = res.row("no filter")
+    assert plain.sharpness_ratio == pytest.approx(1.0) and plain.ssim_face == pytest.approx(1.0)
     # the published filter scrambles the masked voxels: the faces lose sharpness (measured 0.34)
-    published = rows["reference-code (published)"]
-    assert published["sharpness_ratio"] < 0.95 and published["ssim_face"] < 0.95
+    published = res.row("reference-code (published)")
+    assert published.sharpness_ratio < 0.95 and published.ssim_face < 0.95
     # on the learned face mask it changes the faces and leaves the room (measured at this small
     # size, faces of ~8 px radius: SSIM faces 0.73, background 0.98)
-    on_faces = rows["reference-code on the face mask"]
-    assert on_faces["ssim_bg"] > 0.95 and on_faces["ssim_bg"] - on_faces["ssim_face"] > 0.1
+    on_faces = res.row("reference-code on the face mask")
+    assert on_faces.ssim_bg > 0.95 and on_faces.ssim_bg - on_faces.ssim_face > 0.1
     # the old default's wider mean pre-filter blurs the same faces more, the room no more
-    old = rows[LEARNED_MASK_ROW]
-    assert old["sharpness_ratio"] < on_faces["sharpness_ratio"]
-    assert old["ssim_bg"] > 0.95
+    old = res.row(LEARNED_MASK_ROW)
+    assert old.sharpness_ratio < on_faces.sharpness_ratio
+    assert old.ssim_bg > 0.95
     # the default (a detector of real faces; the camera moves) leaves the room as it is
-    assert rows[DEFAULT_ROW]["ssim_bg"] > 0.95 and rows[DEFAULT_ROW]["mask_cover"] < 0.1
+    assert res.row(DEFAULT_ROW).ssim_bg > 0.95 and res.row(DEFAULT_ROW).mask_cover < 0.1
     # the bound acts on every face pixel (the true masks, dilated) and on little of the room;
     # the published filter's own mask acts on the room about as much as on the faces
-    bound = rows["reference-code on the true face masks (bound)"]
-    assert bound["mask_face_cover"] == pytest.approx(1.0)
-    assert bound["mask_bg_cover"] < 0.5 * published["mask_bg_cover"]
-    assert bound["ssim_bg"] - bound["ssim_face"] > published["ssim_bg"] - published["ssim_face"]
+    bound = res.row("reference-code on the true face masks (bound)")
+    assert bound.mask_face_cover == pytest.approx(1.0)
+    assert bound.mask_bg_cover < 0.5 * published.mask_bg_cover
+    assert bound.ssim_bg - bound.ssim_face > published.ssim_bg - published.ssim_face
     assert list((tmp_path / "fig").glob("faces_*.png"))
-    assert (tmp_path / "work" / "audit_sensor.json").is_file()
+    # what it wrote reads back as the same result, and has no localization columns
+    written = tmp_path / "work" / "audit_sensor.json"
+    back = SensorAuditResult.read(written)  # the same values (NaN included: as text)
+    assert json.dumps(back.to_json()) == json.dumps(res.to_json())
+    assert back.row(DEFAULT_ROW).filter == default_filter()
+    assert "accuracy" not in json.loads(written.read_text())["rows"][0]
 
 
 @pytest.fixture(scope="module")
@@ -339,7 +345,7 @@ def test_sensor_audit_on_a_recording_with_labels(people: Path, tmp_path: Path) -
     """A bare recording (no scene around it) scored on hand-written face boxes: the rows a
     scene's masks give, without localization."""
     from runtime.io.scene import load_scene
-    from toolkit.audit.sensor import Variant, audit_sensor
+    from toolkit.audit.sensor import SensorAuditConfig, Variant, run
     from toolkit.models.checkpoint import load_checkpoint
 
     sc = load_scene(people)
@@ -354,18 +360,18 @@ def test_sensor_audit_on_a_recording_with_labels(people: Path, tmp_path: Path) -
     model, _ = load_checkpoint(BASE)
     on_box = FilterConfig.for_variant("reference-code", mask="detector")
     published = FilterConfig.for_variant("reference-code")
-    res = audit_sensor(rec, model, variants=[Variant("no filter", None), Variant("detector", on_box),
-                                             Variant("published", published)],
-                       labels=labels, unroll=5, work=tmp_path / "w", show_progress=False)
-    assert res["map"] is None and res["labels"] == str(labels) and res["unroll"] == 5
-    assert res["face_blocks"] == res["blocks"] >= 2  # the box is there the whole time
-    rows = {r["variant"]: r for r in res["rows"]}
-    assert "accuracy" not in rows["no filter"]
-    assert rows["no filter"]["sharpness_ratio"] == pytest.approx(1.0)
-    assert rows["no filter"]["ssim_image"] == pytest.approx(1.0) and rows["no filter"]["mask_cover"] == 0
-    assert rows["published"]["sharpness_ratio"] < 0.95 and rows["published"]["ssim_image"] < 1.0
+    cfg = SensorAuditConfig(variants=(Variant("no filter", None), Variant("detector", on_box),
+                                      Variant("published", published)), labels=labels, unroll=5)
+    res = run(rec, model, cfg, work=tmp_path / "w", show_progress=False)
+    assert res.map is None and res.labels == str(labels) and res.unroll == 5
+    assert res.face_blocks == res.blocks >= 2  # the box is there the whole time
+    plain = res.row("no filter")
+    assert plain.accuracy is None and plain.num_queries is None
+    assert plain.sharpness_ratio == pytest.approx(1.0)
+    assert plain.ssim_image == pytest.approx(1.0) and plain.mask_cover == 0
+    assert res.row("published").sharpness_ratio < 0.95 and res.row("published").ssim_image < 1.0
     with pytest.raises(EvtoolError, match="scene"):
-        audit_sensor(rec, model, variants=[Variant("no filter", None)], work=tmp_path / "w2")
+        run(rec, model, SensorAuditConfig(variants=(Variant("no filter", None),)), work=tmp_path / "w2")
 
 
 def test_a_grouped_row_faces_the_attackers_who_know_the_design(rooms: dict[str, Path]) -> None:
@@ -404,12 +410,12 @@ def test_sensor_audit_on_a_bare_recording_points_at_labels(tmp_path: Path, layou
     the audit says to give --labels, not which scene file is missing."""
     from runtime.io import write_events
     from tests.conftest import random_recording
-    from toolkit.audit.sensor import audit_sensor
+    from toolkit.audit.sensor import run
 
     root = tmp_path / "rec"
     root.mkdir()
     path = write_events(root / ("events.npz" if layout == "folder" else "rec.npz"),
                         random_recording(n=2000, width=32, height=24))
     with pytest.raises(EvtoolError, match="--labels") as e:
-        audit_sensor(root if layout == "folder" else path, None)  # type: ignore[arg-type]
+        run(root if layout == "folder" else path, None)  # type: ignore[arg-type]
     assert "images.txt" not in str(e.value)

@@ -12,6 +12,7 @@ import pytest
 
 from runtime.errors import EvtoolError
 from toolkit.audit import identity as idt
+from toolkit.audit.results import IdentityScores
 
 pytestmark = pytest.mark.skipif(idt.weights_folder() is None,
                                 reason="the audit extra (dlib, face-recognition-models)")
@@ -33,8 +34,8 @@ def _room_with(photo: np.ndarray, at: tuple[int, int], shape: tuple[int, int] = 
 
 def test_strangers_are_strangers_and_a_face_stays_itself(rec: idt.Recogniser) -> None:
     base = idt.stranger_baseline(rec)
-    assert base["people"] == 7 and base["pairs"] == 21
-    assert base["same_share"] <= 0.1 and base["distance_median"] > idt.SAME_PERSON
+    assert base.people == 7 and base.pairs == 21
+    assert base.same_share <= 0.1 and base.distance_median > idt.SAME_PERSON
     photos = idt.load_photos(idt.STRANGERS)
     me = rec.describe_photo(photos[0])
     small = cv2.resize(cv2.resize(photos[0], (32, 42), interpolation=cv2.INTER_AREA), (96, 126))
@@ -58,12 +59,12 @@ def test_identity_scores_tell_a_kept_face_from_a_removed_one(rec: idt.Recogniser
     gallery = [rec.describe_photo(photos[6])]
     kept = idt.identity_scores(plain, idt.describe_faces(rec, [img], boxes), gallery)
     gone = idt.identity_scores(plain, idt.describe_faces(rec, [removed], boxes), gallery)
-    assert kept == {"faces": 1, "same_share": 1.0, "distance_median": 0.0, "reid_share": 1.0,
-                    "reid_share_unfiltered": 1.0}
-    assert gone["same_share"] == 0.0 and gone["reid_share"] == 0.0 and gone["reid_share_unfiltered"] == 1.0
-    assert idt.identity_scores([[]], [[]]) == {"faces": 0}
+    assert kept == IdentityScores(faces=1, same_share=1.0, distance_median=0.0, reid_share=1.0,
+                                  reid_share_unfiltered=1.0)
+    assert gone.same_share == 0.0 and gone.reid_share == 0.0 and gone.reid_share_unfiltered == 1.0
+    assert idt.identity_scores([[]], [[]]) == IdentityScores(faces=0)
     floor = idt.faceless_floor(rec, [img], boxes, plain)
-    assert floor["faces"] == 1 and floor["same_share"] == 0.0  # a sharp face: its flat box is no one
+    assert floor.faces == 1 and floor.same_share == 0.0  # a sharp face: its flat box is no one
 
 
 def test_a_bad_gallery_is_refused(tmp_path: Path) -> None:
@@ -77,7 +78,7 @@ def test_a_bad_gallery_is_refused(tmp_path: Path) -> None:
 def test_the_sensor_audit_reports_identity(tmp_path: Path) -> None:
     """A short scene with real face photographs: the unfiltered row is the person by
     construction; every row carries the recogniser's scores and the stranger floor."""
-    from toolkit.audit.sensor import Variant, audit_sensor
+    from toolkit.audit.sensor import SensorAuditConfig, Variant, run
     from toolkit.models.checkpoint import SHIPPED_BASE, load_checkpoint
     from toolkit.simulator import preset_config, simulate_scene
 
@@ -87,13 +88,16 @@ def test_the_sensor_audit_reports_identity(tmp_path: Path) -> None:
     from runtime.device.filter import FilterConfig
 
     every_pixel = Variant("no-blend", FilterConfig.for_variant("no-blend"))  # acts on every face
-    res = audit_sensor(scene, model, variants=[Variant("no filter", None), every_pixel],
-                       localize=False, work=tmp_path / "w", unroll=2, max_blocks=6, gallery=idt.STRANGERS)
-    ident = res["identity"]
-    assert ident["strangers"]["pairs"] == 21 and ident["gallery"]["photos"] == 7
-    assert ident["faceless"]["faces"] > 0 and 0 <= ident["faceless"]["same_share"] <= 1
-    plain, filt = (r["identity"] for r in res["rows"])
-    assert plain["faces"] == filt["faces"] > 0
-    assert plain["same_share"] == 1.0 and plain["distance_median"] == 0.0
-    assert plain["reid_share"] == plain["reid_share_unfiltered"]
-    assert filt["distance_median"] > 0.05  # the filter changed the faces the recogniser sees
+    cfg = SensorAuditConfig(variants=(Variant("no filter", None), every_pixel), localize=False,
+                            unroll=2, max_blocks=6, gallery=idt.STRANGERS)
+    res = run(scene, model, cfg, work=tmp_path / "w")
+    ident = res.identity
+    assert ident is not None and ident.gallery is not None
+    assert ident.strangers.pairs == 21 and ident.gallery.photos == 7
+    assert ident.faceless.faces > 0 and 0 <= (ident.faceless.same_share or 0) <= 1
+    plain, filt = (r.identity for r in res.rows)
+    assert plain is not None and filt is not None
+    assert plain.faces == filt.faces > 0
+    assert plain.same_share == 1.0 and plain.distance_median == 0.0
+    assert plain.reid_share == plain.reid_share_unfiltered
+    assert (filt.distance_median or 0) > 0.05  # the filter changed the faces the recogniser sees

@@ -209,13 +209,15 @@ def _filter_people(scene: Path, base: Any, out: Path) -> SensorFilter:
     from runtime.device.filter import default_filter
     from runtime.device.windows import iter_blocks
     from runtime.io import read_events
-    from toolkit.audit.sensor import Variant, audit_sensor
+    from toolkit.audit.sensor import SensorAuditConfig, Variant, run
 
     filt = default_filter()
-    res = audit_sensor(scene, base, variants=[Variant("no filter", None), Variant("default", filt)],
-                       localize=False, work=out / "audit-sensor", figures=out / "audit-sensor" / "fig",
-                       show_progress=False)
-    row = res["rows"][1]
+    cfg = SensorAuditConfig(variants=(Variant("no filter", None), Variant("default", filt)), localize=False)
+    res = run(scene, base, cfg, work=out / "audit-sensor", figures=out / "audit-sensor" / "fig",
+              show_progress=False)
+    row = res.row("default")
+    if row.sharpness_ratio is None or row.ssim_face is None or row.ssim_bg is None:
+        raise EvtoolError(f"{scene}: no block with a face to score the filter on")
     ev = read_events(scene).events
     step = BlockStep(BlockSpec(sensor_filter=filt), 240, 180)
     times = []
@@ -226,8 +228,8 @@ def _filter_people(scene: Path, base: Any, out: Path) -> SensorFilter:
         times.append(time.perf_counter() - t0)
     warm = times[1:] or times  # the first call also loads the compiled kernels
     return SensorFilter(filter=f"{filt.variant}, mask {filt.mask}, fill {filt.fill}",
-                        face_blocks=row["face_blocks"], face_sharpness_ratio=round(row["sharpness_ratio"], 3),
-                        ssim_faces=round(row["ssim_face"], 3), ssim_background=round(row["ssim_bg"], 3),
+                        face_blocks=row.face_blocks, face_sharpness_ratio=round(row.sharpness_ratio, 3),
+                        ssim_faces=round(row.ssim_face, 3), ssim_background=round(row.ssim_bg, 3),
                         ms_per_block=round(1e3 * float(np.median(warm)), 2),
                         first_block_ms=round(1e3 * times[0], 1), figures=str(out / "audit-sensor" / "fig"))
 

@@ -16,9 +16,25 @@ class RecordError(ValueError):
     """A JSON value that does not fit its record type."""
 
 
-def to_json(record: Any) -> Any:
-    """Plain JSON values (dicts, lists, numbers, strings, None) of a dataclass instance."""
-    return dataclasses.asdict(record)
+def to_json(record: Any, *, omit_none: bool = False) -> Any:
+    """Plain JSON values (dicts, lists, numbers, strings, None) of a dataclass instance.
+    ``omit_none``: a field whose value is None and whose default is None is left out, at every
+    depth (a table row that has no localization columns has no such keys; :func:`from_json`
+    reads them back as their default)."""
+    if not omit_none:
+        return dataclasses.asdict(record)
+    return _compact(record)
+
+
+def _compact(v: Any) -> Any:
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return {f.name: _compact(x) for f in dataclasses.fields(v)
+                if not ((x := getattr(v, f.name)) is None and f.default is None)}
+    if isinstance(v, (list, tuple)):
+        return type(v)(_compact(x) for x in v)
+    if isinstance(v, dict):
+        return {k: _compact(x) for k, x in v.items()}
+    return v
 
 
 def from_json(cls: type[T], data: Any, where: str = "") -> T:

@@ -25,6 +25,7 @@ Scores, per face and block (a face box: a connected part of the block's face mas
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +35,7 @@ import cv2
 import numpy as np
 
 from runtime.errors import EvtoolError
+from toolkit.audit.results import IdentityScores, StrangerBaseline
 
 SAME_PERSON = 0.6  # dlib's threshold for its face descriptor
 STRANGERS = Path(__file__).resolve().parents[1] / "simulator" / "faces"
@@ -116,13 +118,13 @@ def load_photos(folder: str | Path) -> list[np.ndarray]:
     return photos
 
 
-def stranger_baseline(rec: Recogniser, folder: str | Path = STRANGERS) -> dict[str, Any]:
+def stranger_baseline(rec: Recogniser, folder: str | Path = STRANGERS) -> StrangerBaseline:
     """How often the recogniser calls two different people the same: every pair of the
     photographs in ``folder`` (each one person)."""
     desc = [rec.describe_photo(p) for p in load_photos(folder)]
     d = [distance(a, b) for a, b in itertools.combinations(desc, 2)]
-    return {"pairs": len(d), "same_share": float(np.mean(np.asarray(d) < SAME_PERSON)),
-            "distance_median": float(np.median(d)), "people": len(desc)}
+    return StrangerBaseline(pairs=len(d), same_share=float(np.mean(np.asarray(d) < SAME_PERSON)),
+                            distance_median=float(np.median(d)), people=len(desc))
 
 
 def describe_faces(rec: Recogniser, images: list[np.ndarray],
@@ -132,7 +134,7 @@ def describe_faces(rec: Recogniser, images: list[np.ndarray],
 
 
 def faceless_floor(rec: Recogniser, images: list[np.ndarray], boxes: list[list[tuple[int, int, int, int]]],
-                   unfiltered: list[list[np.ndarray]]) -> dict[str, Any]:
+                   unfiltered: list[list[np.ndarray]]) -> IdentityScores:
     """The recogniser's floor in context: each face box of each (unfiltered) image filled with
     its own mean, so that no face is left, against the face itself. On low-resolution
     reconstructions the box's surroundings (hair, outline, the room) can keep a faceless box
@@ -145,13 +147,13 @@ def faceless_floor(rec: Recogniser, images: list[np.ndarray], boxes: list[list[t
             blank[y0:y1, x0:x1] = img[y0:y1, x0:x1].mean()
             dist.append(distance(d, rec.describe(blank, (x0, y0, x1, y1))))
     if not dist:
-        return {"faces": 0}
-    return {"faces": len(dist), "same_share": float(np.mean(np.asarray(dist) < SAME_PERSON)),
-            "distance_median": float(np.median(dist))}
+        return IdentityScores(faces=0)
+    return IdentityScores(faces=len(dist), same_share=float(np.mean(np.asarray(dist) < SAME_PERSON)),
+                          distance_median=float(np.median(dist)))
 
 
 def identity_scores(unfiltered: list[list[np.ndarray]], filtered: list[list[np.ndarray]],
-                    gallery: list[np.ndarray] | None = None) -> dict[str, Any]:
+                    gallery: list[np.ndarray] | None = None) -> IdentityScores:
     """From the descriptors of every face box of every block (:func:`describe_faces`, the
     unfiltered and the filtered reconstructions): whether the filtered face is the unfiltered
     person, and (``gallery``: descriptors of the people's photographs) whether each is
@@ -159,14 +161,14 @@ def identity_scores(unfiltered: list[list[np.ndarray]], filtered: list[list[np.n
     pairs = [(du, df) for us, fs in zip(unfiltered, filtered, strict=True)
              for du, df in zip(us, fs, strict=True)]
     if not pairs:
-        return {"faces": 0}
+        return IdentityScores(faces=0)
     dist = np.asarray([distance(du, df) for du, df in pairs])
-    out: dict[str, Any] = {"faces": len(pairs), "same_share": float(np.mean(dist < SAME_PERSON)),
-                           "distance_median": float(np.median(dist))}
+    out = IdentityScores(faces=len(pairs), same_share=float(np.mean(dist < SAME_PERSON)),
+                         distance_median=float(np.median(dist)))
     if gallery:
         def reid(d: np.ndarray) -> bool:
             return min(distance(d, g) for g in gallery) < SAME_PERSON
 
-        out["reid_share"] = float(np.mean([reid(df) for _, df in pairs]))
-        out["reid_share_unfiltered"] = float(np.mean([reid(du) for du, _ in pairs]))
+        out = dataclasses.replace(out, reid_share=float(np.mean([reid(df) for _, df in pairs])),
+                                  reid_share_unfiltered=float(np.mean([reid(du) for du, _ in pairs])))
     return out

@@ -36,8 +36,8 @@ detector on the recording's APS frames), one face per line, ``#`` comments:
 The face rows are scored as on a simulated scene, with the box masks as the faces; there are
 no poses, so there is no localization row.
 
-Output: a dict (and ``--json``) with one row per variant, and with ``figures`` side-by-side face
-crops (unfiltered | each variant) as PNGs.
+Output: a :class:`~toolkit.audit.results.SensorAuditResult` (and ``--json``) with one row per
+variant, and with ``figures`` side-by-side face crops (unfiltered | each variant) as PNGs.
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ import torch
 
 from runtime.device.blocks import BlockSpec, BlockStep
 from runtime.device.filter import FACE_PREFILTER, FilterConfig, default_filter, filter_block
-from runtime.device.windows import DEFAULT_UNROLL, WindowSpec
+from runtime.device.windows import WindowSpec
 from runtime.errors import EvtoolError
 from runtime.io import open_events
 from runtime.io.scene import is_scene_dir, load_scene
@@ -72,21 +72,14 @@ from toolkit.audit.identity import (
     stranger_baseline,
     weights_folder,
 )
+from toolkit.audit.results import Gallery, IdentitySettings, SensorAuditResult, SensorRow
+from toolkit.audit.sensor_config import SensorAuditConfig, Variant
 from toolkit.eval.localize import build_aligned_map, score_queries
 from toolkit.eval.protocol import PROTOCOL
 from toolkit.eval.reference_map import EventImages, Images
 from toolkit.models.e2vid import E2VIDRecurrent
 
 MIN_FACE_PIXELS = 150  # a block counts as "with a face" when its mask covers this many pixels
-
-
-@dataclass(frozen=True)
-class Variant:
-    label: str
-    config: FilterConfig | None  # None: no filter (the reference row)
-    # acts on the scene's true face masks (union over the block, dilated by the config's
-    # mask_dilate) instead of its own mask: the bound a perfect face mask would reach
-    true_masks: bool = False
 
 
 def true_mask_bound(variant: str = "reference-code") -> Variant:
@@ -335,50 +328,30 @@ def _save_crops(path: Path, unfiltered: np.ndarray, filtered: list[np.ndarray], 
     cv2.imwrite(str(path), np.clip(np.rint(big * 255), 0, 255).astype(np.uint8))
 
 
-def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Variant] | None = None,
-                 map_scene: str | Path | None = None, work: str | Path | None = None,
-                 figures: str | Path | None = None, localize: bool = True,
-                 fraction: float = PROTOCOL.reference_fraction,
-                 max_blocks: int | None = None, show_progress: bool | None = None,
-                 exclude_check: bool = False, labels: str | Path | None = None,
-                 unroll: int = DEFAULT_UNROLL, window_events: int | None = None,
-                 gallery: str | Path | None = None) -> dict[str, Any]:
-    """Run the sensor-level audit; returns the rows (one per variant) and the settings.
-    ``exclude_check``: also localize with the device's features kept out of the blend mask.
-    ``labels``: a face label file (module docstring) for a recording without masks; ``scene``
-    may then be any recording (no localization). ``unroll`` / ``window_events``: the blocks'
-    windows (short real recordings need fewer than the default 10 per block). ``gallery``: a
-    folder of photographs of the people in view: the identity scores add their re-identification
-    (:mod:`toolkit.audit.identity`; the identity scores need the ``audit`` extra)."""
-    scene = Path(scene)
-    if gallery is not None:
-        load_photos(gallery)  # a bad folder is refused before any work
-    faces = load_face_labels(labels) if labels is not None else None
-    if faces is None and not is_scene_dir(scene):
-        raise EvtoolError(
-            f"{scene}: a recording of events alone (no scene's frames, poses and face masks): give "
-            f"the faces to score with --labels FILE (one box per line, 'x0 y0 x1 y1' or "
-            f"'t0 t1 x0 y0 x1 y1', seconds after the first event)")
-    sc = load_scene(scene) if faces is None or is_scene_dir(scene) else None
-    if sc is None:
-        localize = False  # a recording: no poses
-    has_faces = faces is not None or (sc is not None and sc.has_masks)
-    variants = variants or default_variants()
-    work = Path(work) if work is not None else (scene / "audit-sensor" if sc is not None
-                                                 else Path(f"audit-sensor-{scene.stem.split('.')[0]}"))
-    work.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    src = open_events(scene)
-    w, h = src.width, src.height
+@dataclass
+class _Blocks:
+    """A scene's blocks as the audit scores them: each block's volume, span, face mask at its
+    end and the pixels a face covered during it, and which of them are queries."""
+
+    vols: list[np.ndarray]
+    spans: list[tuple[int, int]]
+    masks: list[np.ndarray]
+    during: list[np.ndarray]
+    starts: list[int]
+    query: list[int]
+
+
+def _blocks(scene: Path, src: Any, spec: BlockSpec, cfg: SensorAuditConfig,
+            faces: list[FaceLabel] | None, sc: Any) -> _Blocks:
     ev = src.read().events
-    spec = BlockSpec(num_bins=model.cfg.num_bins, unroll=unroll, window=WindowSpec(num_events=window_events))
-    base_step = BlockStep(spec, w, h)
-    wins = list(base_step.windows([ev]))
-    u = base_step.spec.unroll
-    starts = list(range(0, len(wins) - u + 1, u))[:max_blocks]
+    h, w = src.height, src.width
+    step = BlockStep(spec, w, h)
+    wins = list(step.windows([ev]))
+    u = spec.unroll
+    starts = list(range(0, len(wins) - u + 1, u))[:cfg.max_blocks]
     if not starts:
         raise EvtoolError(f"{scene}: fewer than {u} windows")
-    t_cut = ev["t"][0] + fraction * (ev["t"][-1] - ev["t"][0])
+    t_cut = ev["t"][0] + cfg.fraction * (ev["t"][-1] - ev["t"][0])
     ends = [int(wins[i + u - 1]["t"][-1]) for i in starts]
     if faces is not None:
         masks = [labels_mask(faces, (e - int(ev["t"][0])) * 1e-6, (h, w)) for e in ends]
@@ -386,17 +359,51 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
         masks = [sc.mask_at(t) for t in ends]
     else:
         masks = [np.zeros((h, w), bool) for _ in ends]  # no faces to score: localization only
-    vols = [base_step.volume(wins[i:i + u]) for i in starts]
     spans = [(int(wins[i]["t"][0]), e) for i, e in zip(starts, ends, strict=True)]
-    during = ([sc.mask_during(int(wins[i]["t"][0]), e) for i, e in zip(starts, ends, strict=True)]
+    during = ([sc.mask_during(a, b) for a, b in spans]
               if faces is None and sc is not None and sc.has_masks
               else masks)  # every pixel a face covered during each block
+    return _Blocks(vols=[step.volume(wins[i:i + u]) for i in starts], spans=spans, masks=masks,
+                   during=during, starts=starts,
+                   query=[i for i, t in enumerate(starts) if wins[t]["t"][0] > t_cut])
+
+
+def run(scene: str | Path, model: E2VIDRecurrent, cfg: SensorAuditConfig | None = None, *,
+        work: str | Path | None = None, figures: str | Path | None = None,
+        show_progress: bool | None = None) -> SensorAuditResult:
+    """Run the sensor-level audit on ``scene`` (a simulated scene, or with ``cfg.labels`` any
+    recording: no localization there; ``cfg`` None: the defaults) and write
+    ``work/audit_sensor.json``; ``figures``: the face crops. The identity scores need the
+    ``audit`` extra (a ``gallery`` requires it)."""
+    scene = Path(scene)
+    cfg = cfg or SensorAuditConfig()
+    if cfg.gallery is not None:
+        load_photos(cfg.gallery)  # a bad folder is refused before any work
+    faces = load_face_labels(cfg.labels) if cfg.labels is not None else None
+    if faces is None and not is_scene_dir(scene):
+        raise EvtoolError(
+            f"{scene}: a recording of events alone (no scene's frames, poses and face masks): give "
+            f"the faces to score with --labels FILE (one box per line, 'x0 y0 x1 y1' or "
+            f"'t0 t1 x0 y0 x1 y1', seconds after the first event)")
+    sc = load_scene(scene) if faces is None or is_scene_dir(scene) else None
+    localize = cfg.localize and sc is not None  # a recording: no poses
+    has_faces = faces is not None or (sc is not None and sc.has_masks)
+    variants = list(cfg.variants) or default_variants()
+    work = Path(work) if work is not None else (scene / "audit-sensor" if sc is not None
+                                                 else Path(f"audit-sensor-{scene.stem.split('.')[0]}"))
+    work.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    src = open_events(scene)
+    w, h = src.width, src.height
+    spec = BlockSpec(num_bins=model.cfg.num_bins, unroll=cfg.unroll,
+                     window=WindowSpec(num_events=cfg.window_events))
+    b = _blocks(scene, src, spec, cfg, faces, sc)
 
     def images(v: Variant) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
         step = BlockStep(spec.with_filter(v.config), w, h)
         out: list[np.ndarray] = []
         blends: list[np.ndarray | None] = []
-        for vol, face, span in zip(vols, during, spans, strict=True):
+        for vol, face, span in zip(b.vols, b.during, b.spans, strict=True):
             m: np.ndarray | None
             if v.true_masks and v.config is not None:
                 if not has_faces:
@@ -413,49 +420,51 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
 
     amap = None
     if localize:
-        mscene = Path(map_scene) if map_scene is not None else scene
-        ref, _ = EventImages(model, "none").reference_and_queries(mscene, fraction, PROTOCOL.stride)
+        mscene = cfg.map_scene if cfg.map_scene is not None else scene
+        ref, _ = EventImages(model, "none").reference_and_queries(mscene, cfg.fraction, PROTOCOL.stride)
         amap = build_aligned_map(mscene, ref, work / "map", overwrite=True)
-    rows, recon, blend = [], {}, {}
+    recon, blend = {}, {}
     with progress("sensor audit", total=len(variants), unit="variants", enabled=show_progress) as bar:
         for v in variants:
             recon[v.label], blend[v.label] = images(v)
             bar.advance(1)
     plain = recon[variants[0].label] if variants[0].config is None else images(Variant("", None))[0]
     detector = face_detector()
-    face_idx = [i for i, m in enumerate(masks) if m.sum() >= MIN_FACE_PIXELS]
-    recogniser = _recogniser(gallery is not None)
-    ident: dict[str, Any] = {}
+    face_idx = [i for i, m in enumerate(b.masks) if m.sum() >= MIN_FACE_PIXELS]
+    recogniser = _recogniser(cfg.gallery is not None)
+    ident: IdentitySettings | None = None
     if recogniser is not None and face_idx:
-        boxes = [face_boxes(masks[i], MIN_FACE_PIXELS) for i in face_idx]
+        boxes = [face_boxes(b.masks[i], MIN_FACE_PIXELS) for i in face_idx]
         plain_desc = describe_faces(recogniser, [plain[i] for i in face_idx], boxes)
-        ident["strangers"] = stranger_baseline(recogniser)
-        ident["faceless"] = faceless_floor(recogniser, [plain[i] for i in face_idx], boxes, plain_desc)
-        shots = ([recogniser.describe_photo(p) for p in load_photos(gallery)]
-                 if gallery is not None else None)
-        ident["gallery"] = None if gallery is None else {"folder": str(gallery), "photos": len(shots or [])}
-    q = [i for i, t in enumerate(starts) if wins[t]["t"][0] > t_cut]  # the query blocks
-    names, times = [f"query_{starts[i]:05d}.png" for i in q], [ends[i] for i in q]
+        shots = ([recogniser.describe_photo(p) for p in load_photos(cfg.gallery)]
+                 if cfg.gallery is not None else None)
+        ident = IdentitySettings(
+            recogniser="dlib face descriptor (ResNet, 128-d)", same_person_below=SAME_PERSON,
+            strangers=stranger_baseline(recogniser),
+            faceless=faceless_floor(recogniser, [plain[i] for i in face_idx], boxes, plain_desc),
+            gallery=None if cfg.gallery is None else Gallery(str(cfg.gallery), len(shots or [])))
+    q = b.query
+    names, times = [f"query_{b.starts[i]:05d}.png" for i in q], [b.spans[i][1] for i in q]
+    rows = []
     for v in variants:
-        row: dict[str, Any] = {"variant": v.label,
-                               "filter": None if v.config is None else v.config.__dict__.copy()}
-        per = [face_measures(plain[i], recon[v.label][i], masks[i]) for i in face_idx]
+        row: dict[str, Any] = {}
+        per = [face_measures(plain[i], recon[v.label][i], b.masks[i]) for i in face_idx]
         if detector is not None:
             for p, i in zip(per, face_idx, strict=True):
-                p.update(detection_measures(detector, plain[i], recon[v.label][i], masks[i]))
+                p.update(detection_measures(detector, plain[i], recon[v.label][i], b.masks[i]))
         row.update(summarize_faces(per))
-        if recogniser is not None and "strangers" in ident:
+        if recogniser is not None and ident is not None:
             row["identity"] = identity_scores(plain_desc, describe_faces(
                 recogniser, [recon[v.label][i] for i in face_idx], boxes), shots)
         # every block: how much of the image the filter changed and where it acted (a scene
         # without people: the cost of the filter's false alarms)
         row["ssim_image"] = float(np.mean([im.ssim(recon[v.label][i], plain[i]) for i in range(len(plain))]))
-        row["mask_cover"] = float(np.mean([b.mean() if (b := blend[v.label][i]) is not None else 0.0
+        row["mask_cover"] = float(np.mean([m.mean() if (m := blend[v.label][i]) is not None else 0.0
                                            for i in range(len(plain))]))
-        acted = [(b, during[i]) for i in face_idx if (b := blend[v.label][i]) is not None]
+        acted = [(m, b.during[i]) for i in face_idx if (m := blend[v.label][i]) is not None]
         if acted:  # where the filter acted: on the faces, on the room
-            row["mask_face_cover"] = float(np.mean([b[f].mean() for b, f in acted]))
-            row["mask_bg_cover"] = float(np.mean([b[~f].mean() for b, f in acted]))
+            row["mask_face_cover"] = float(np.mean([m[f].mean() for m, f in acted]))
+            row["mask_bg_cover"] = float(np.mean([m[~f].mean() for m, f in acted]))
         if amap is not None:
             imgs = [recon[v.label][i] for i in q]
             loc = score_queries(amap, scene, Images(names, times, imgs))
@@ -463,63 +472,26 @@ def audit_sensor(scene: str | Path, model: E2VIDRecurrent, *, variants: list[Var
                                             "r_err_median_deg", "accuracy")})
             row["blend_mask_coverage"] = float(np.mean([m.mean() for m in blend[v.label] if m is not None])
                                                if v.config is not None else 0.0)
-            if v.config is not None and exclude_check:  # features kept out of the blend mask
+            if v.config is not None and cfg.exclude_check:  # features kept out of the blend mask
                 outside = score_queries(amap, scene, Images(names, times, imgs,
                                                             [blend[v.label][i] for i in q]))
                 row["accuracy_features_outside_mask"] = outside["accuracy"]
-        rows.append(row)
+        rows.append(SensorRow(variant=v.label, filter=v.config, **row))
     if figures is not None:
         fig = Path(figures)
         fig.mkdir(parents=True, exist_ok=True)
         for n, i in enumerate(face_idx[:: max(1, len(face_idx) // 6)][:6]):
             _save_crops(fig / f"faces_{n}.png", plain[i], [recon[v.label][i] for v in variants
-                                                           if v.config is not None], masks[i])
+                                                           if v.config is not None], b.masks[i])
         (fig / "faces_legend.txt").write_text(
             "left to right: unfiltered, " + ", ".join(v.label for v in variants if v.config) + "\n")
-    result = {"scene": str(scene), "map_scene": str(map_scene or scene) if localize else None,
-              "labels": None if labels is None else str(labels), "unroll": u,
-              "window_events": window_events, "blocks": len(starts),
-              "face_blocks": len(face_idx), "min_face_pixels": MIN_FACE_PIXELS,
-              "face_detector": "dlib HOG (upsample 1)" if detector is not None else None,
-              "identity": ({"recogniser": "dlib face descriptor (ResNet, 128-d)",
-                            "same_person_below": SAME_PERSON, **ident} if ident else None),
-              "map": amap.summary() if amap is not None else None, "rows": rows,
-              "seconds": round(time.perf_counter() - t0, 1)}
-    (work / "audit_sensor.json").write_text(json.dumps(result, indent=2, default=float))
+    result = SensorAuditResult(
+        scene=str(scene), map_scene=str(cfg.map_scene or scene) if localize else None,
+        labels=None if cfg.labels is None else str(cfg.labels), unroll=spec.unroll,
+        window_events=cfg.window_events, blocks=len(b.starts), face_blocks=len(face_idx),
+        min_face_pixels=MIN_FACE_PIXELS,
+        face_detector="dlib HOG (upsample 1)" if detector is not None else None, identity=ident,
+        map=amap.map_summary() if amap is not None else None, rows=rows,
+        seconds=round(time.perf_counter() - t0, 1))
+    (work / "audit_sensor.json").write_text(json.dumps(result.to_json(), indent=2))
     return result
-
-
-def format_table(result: dict[str, Any]) -> list[list[str]]:
-    """Rows for printing: variant, localization, face sharpness ratio, SSIM faces / background."""
-    out = []
-    for r in result["rows"]:
-        loc = (f"{r['accuracy']:.2f} ({r['num_localized']}/{r['num_queries']})"
-               if "accuracy" in r else "-")
-        errs = (f"{r['t_err_median_m']:.3f} / {r['r_err_median_deg']:.2f}"
-                if "t_err_median_m" in r else "-")
-        if r.get("face_blocks"):
-            faces = [f"{r['sharpness_ratio']:.2f}", f"{r['ssim_face']:.2f} / {r['ssim_bg']:.2f}",
-                     f"{r['psnr_face']:.1f} / {r['psnr_bg']:.1f}"]
-        else:
-            faces = ["-", "-", "-"]
-        if "faces_detected" in r:
-            faces.append(f"{r['faces_detected']:.0f} ({r['faces_detected_on_mask']:.0f}), "
-                         f"{r.get('detection_sharpness_ratio', float('nan')):.2f}")
-        elif r.get("face_blocks"):  # faces to detect, and no detector installed
-            faces.append("- (pip install '.[audit]')")
-        else:
-            faces.append("-")
-        faces.append(format_identity(r.get("identity")))
-        out.append([r["variant"], loc, errs, *faces])
-    return out
-
-
-def format_identity(ident: dict[str, Any] | None) -> str:
-    """'same person in S%' (filtered vs unfiltered) [and 're-identified R% (unfiltered U%)']."""
-    if not ident or not ident.get("faces"):
-        return "-"
-    text = f"{100 * ident['same_share']:.0f}% of {ident['faces']} (d {ident['distance_median']:.2f})"
-    if "reid_share" in ident:
-        text += (f"; re-id {100 * ident['reid_share']:.0f}% "
-                 f"(unfilt. {100 * ident['reid_share_unfiltered']:.0f}%)")
-    return text

@@ -12,10 +12,13 @@ from runtime.choices import (
     FilterVariant,
 )
 from runtime.errors import EvtoolError
+from toolkit.audit.sensor_config import SensorAuditConfig
 from toolkit.cli.common import (
     BaseOpt,
     app,
     audit_rows,
+    config_options,
+    given_options,
     load_model,
     log,
     parse_split,
@@ -88,6 +91,7 @@ def audit_query_cmd(
 
 
 @audit_app.command("sensor")
+@config_options(SensorAuditConfig)
 def audit_sensor_cmd(
     scene: Annotated[Path, typer.Argument(
         help="Scene with face masks (simulator preset people), or a recording with --labels.")],
@@ -96,31 +100,19 @@ def audit_sensor_cmd(
         help="Filter variants to audit (repeatable; default: paper and reference-code).")] = None,
     all_variants: Annotated[bool, typer.Option(
         "--all-variants", help="Every row of Tables sensor_eval, A.2 and A.3.")] = False,
-    map_scene: Annotated[Path | None, typer.Option(
-        "--map-scene", help="Map from this recording of the room (e.g. without people).")] = None,
-    no_localize: Annotated[bool, typer.Option("--no-localize", help="Skip the localization cost.")
-                           ] = False,
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the results as JSON.")] = None,
     figures: Annotated[Path | None, typer.Option(help="Save side-by-side face crops here.")] = None,
     mask_model: Annotated[Path | None, typer.Option(
         "--mask-model", help="Face mask ONNX for the face-mask rows (default: models/face-mask.onnx).")
                           ] = None,
-    labels: Annotated[Path | None, typer.Option(
-        help="Face boxes of a real recording: lines 'x0 y0 x1 y1' or 't0 t1 x0 y0 x1 y1' (seconds "
-             "after the first event); the faces to score instead of a scene's masks.")] = None,
-    unroll: Annotated[int, typer.Option(min=1, help="Windows per block (10; fewer for short "
-                                                    "recordings).")] = 10,
-    window_events: Annotated[int | None, typer.Option(
-        "--window-events", min=1, help="Events per window (default: E2VID's 0.35·W·H).")] = None,
-    gallery: Annotated[Path | None, typer.Option(
-        help="A folder of photographs of the people in view: how often a recogniser "
-             "re-identifies them in the filtered and unfiltered reconstructions.")] = None,
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
+    **settings: Any,
 ) -> None:
     """Does the sensor filter blur faces, hide who they are, and keep localization? (paper
     Table sensor_eval, plus identity: dlib's face recogniser, the audit extra)."""
     from runtime.device.filter import FilterConfig
-    from toolkit.audit.sensor import Variant, audit_sensor, default_variants, format_table, paper_variants
+    from toolkit.audit.results import ROW_HEADER
+    from toolkit.audit.sensor import Variant, default_variants, paper_variants, run
 
     net, _ = load_model(shipped_base(model), None, unsafe_load)
     fm = "" if mask_model is None else str(mask_model)
@@ -131,24 +123,15 @@ def audit_sensor_cmd(
                                                for v in variant]
     else:
         rows = default_variants(fm)
-    res = audit_sensor(scene, net, variants=rows, map_scene=map_scene, localize=not no_localize,
-                       figures=figures, labels=labels, unroll=unroll, window_events=window_events,
-                       gallery=gallery)
+    cfg = SensorAuditConfig(variants=tuple(rows), **given_options(**settings))
+    res = run(scene, net, cfg, figures=figures)
     if json_out is not None:
-        json_out.write_text(json.dumps(res, indent=2, default=float))
-    print_rows(f"{scene}: {res['face_blocks']} of {res['blocks']} blocks with a face",
-                ["variant", "accuracy (localized)", "t / R error", "face sharpness filt/unfilt",
-                 "SSIM face / bg", "PSNR face / bg", "faces detected (on a face), sharpness",
-                 "same person as unfiltered (median distance)"],
-                format_table(res))
-    strangers = (res.get("identity") or {}).get("strangers")
-    if strangers:
-        typer.echo(f"identity: dlib's recogniser calls two faces one person below distance "
-                   f"{res['identity']['same_person_below']}; {strangers['pairs']} pairs of different "
-                   f"people: {100 * strangers['same_share']:.0f}% 'the same' (median "
-                   f"{strangers['distance_median']:.2f}), the floor a filter cannot go under; the "
-                   f"unfiltered faces filled flat: {100 * res['identity']['faceless']['same_share']:.0f}% "
-                   f"still 'the same person' (below that, 'same person' cannot be read)")
+        json_out.write_text(json.dumps(res.to_json(), indent=2, default=float))
+    print_rows(f"{scene}: {res.face_blocks} of {res.blocks} blocks with a face", list(ROW_HEADER),
+               res.table())
+    floors = res.identity_text()
+    if floors:
+        typer.echo(floors)
 
 
 @audit_app.command("frontier")

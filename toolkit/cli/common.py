@@ -103,7 +103,8 @@ F = TypeVar("F", bound=Callable[..., Any])
 def config_options(config: type) -> Callable[[F], F]:
     """A command taking ``**settings`` gets one option per field of the dataclass ``config``
     that carries :func:`toolkit.config.cli_option` metadata: its flag, help and lower bound from
-    the field, its type the field's (``X | None`` as ``X``), default None (the preset's). The
+    the field, its type the field's (``X | None`` as ``X``; a bool's flag names both sides,
+    ``--localize/--no-localize``), default None (the preset's). The
     command passes ``settings`` on as overrides, so a new setting is one field."""
 
     def add(command: F) -> F:
@@ -116,9 +117,12 @@ def config_options(config: type) -> Callable[[F], F]:
             if meta is None:
                 continue
             kinds = [t for t in typing.get_args(hints[f.name]) if t is not type(None)] or [hints[f.name]]
-            if len(kinds) != 1 or kinds[0] not in (int, float, str):
-                raise TypeError(f"{config.__name__}.{f.name}: an option needs one int, float or str type")
+            if len(kinds) != 1 or kinds[0] not in (int, float, str, bool, Path):
+                raise TypeError(f"{config.__name__}.{f.name}: an option needs one int, float, str, "
+                                f"bool or Path type")
             flag = meta["flag"] or "--" + f.name.replace("_", "-")
+            if kinds[0] is bool and "/" not in flag:
+                raise TypeError(f"{config.__name__}.{f.name}: a bool option's flag is '--on/--off'")
             extra = {} if meta["min"] is None else {"min": meta["min"]}
             option = typer.Option(flag, help=meta["help"], **extra)
             derived.append(inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=None,

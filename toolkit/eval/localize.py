@@ -30,8 +30,9 @@ from runtime.server.localizer import Localizer
 from runtime.server.mapping import DEFAULT_MATCHER, DEFAULT_MAX_REFERENCE, DEFAULT_MIN_INLIERS, MapInfo
 from toolkit.eval.protocol import PROTOCOL
 from toolkit.eval.reference_map import EventImages, Images, frame_images, make_map
-from toolkit.eval.results import LocalizeResult
+from toolkit.eval.results import LocalizeResult, MapSummary
 from toolkit.models.e2vid import E2VIDRecurrent
+from toolkit.records import to_json
 
 
 def align_map(map_dir: Path, ref: Images, scene: Path
@@ -123,15 +124,19 @@ class AlignedMap:
         t_err, r_err = pose_errors(self.rotation @ r_wc_map, c_w, r_gt, c_gt)
         return t_err, r_err, c_w
 
-    def summary(self) -> dict[str, Any]:
+    def map_summary(self) -> MapSummary:
         t, r = self.camera_t_err, self.camera_r_err
         centers = aligned_centers(self.root, self.scale, self.rotation, self.translation)
-        return {"num_reference": self.info.num_images, "num_registered": self.info.num_registered,
-                "num_points3D": self.info.num_points3D, "sim3_scale": self.scale,
-                "sim3_cameras": len(t),
-                "map_t_err_median_m": float(np.median(t)), "map_t_err_max_m": float(np.max(t)),
-                "map_r_err_median_deg": float(np.median(r)), "map_r_err_max_deg": float(np.max(r)),
-                "reference_centers": np.round(centers, 4).tolist()}
+        return MapSummary(num_reference=self.info.num_images, num_registered=self.info.num_registered,
+                          num_points3D=self.info.num_points3D, sim3_scale=float(self.scale),
+                          sim3_cameras=len(t), map_t_err_median_m=float(np.median(t)),
+                          map_t_err_max_m=float(np.max(t)), map_r_err_median_deg=float(np.median(r)),
+                          map_r_err_max_deg=float(np.max(r)),
+                          reference_centers=np.round(centers, 4).tolist())
+
+    def summary(self) -> dict[str, Any]:
+        """:meth:`map_summary` as JSON values (the keys a scored cell's JSON holds)."""
+        return to_json(self.map_summary())
 
 
 def build_aligned_map(scene: Path, ref: Images, out: Path, *, matcher: str = DEFAULT_MATCHER,

@@ -41,6 +41,24 @@ class QueriesSummary:
 
 
 @dataclass(frozen=True)
+class MapSummary:
+    """A map built from reference images, aligned to the ground truth by a Sim3: how many
+    references it registered, and its reference cameras' errors after the Sim3 (how straight
+    the map is)."""
+
+    num_reference: int
+    num_registered: int
+    num_points3D: int
+    sim3_scale: float
+    sim3_cameras: int
+    map_t_err_median_m: float
+    map_t_err_max_m: float
+    map_r_err_median_deg: float
+    map_r_err_max_deg: float
+    reference_centers: list[list[float]]
+
+
+@dataclass(frozen=True)
 class LocalizeResult:
     """``evtool eval localize``'s result for one scene (``result.json``): the queries' summary,
     how straight the map is (its reference cameras after the Sim3), each query, and the other
