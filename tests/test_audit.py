@@ -157,7 +157,9 @@ def rooms(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 def test_network_audit_attacks_work_on_the_unprotected_base(rooms: dict[str, Path]) -> None:
-    from toolkit.audit.network import attack_config, audit_network
+    from toolkit.audit.network import audit_network
+    from toolkit.audit.network_config import attack_config
+    from toolkit.audit.results import NetworkAuditResult
     from toolkit.train.config import retrain_config
     from toolkit.train.retrain import retrain
 
@@ -167,30 +169,37 @@ def test_network_audit_attacks_work_on_the_unprotected_base(rooms: dict[str, Pat
     res = audit_network([run], [rooms["public0"], rooms["public1"]],
                         cfg=attack_config("tiny"), work=rooms["tmp"] / "audit",
                         figures=rooms["tmp"] / "fig", show_progress=False)
-    const = res["reference"]["constant"]
-    vanilla, barely = res["rows"]
-    assert vanilla["row"].startswith("vanilla") and barely["row"] == "full"
+    const = res.reference.constant
+    vanilla, barely = res.rows
+    assert vanilla.row.startswith("vanilla") and barely.row == "full"
+    assert vanilla.swap is not None and vanilla.inversion is not None
     # Θ' = Θ: the legitimate output is F_Θ itself, and the server's swap (public rear on the
     # middle's output, without the device's head skip) recovers the view
-    assert vanilla["legitimate"]["mae"] < 1e-6
-    assert vanilla["swap"]["mae"] < 0.5 * const["mae"] and vanilla["swap"]["corr"] > 0.8
-    assert vanilla["validated"]["swap"]
+    assert vanilla.legitimate.mae < 1e-6
+    assert vanilla.swap.mae < 0.5 * const.mae and vanilla.swap.corr > 0.8
+    assert vanilla.validated["swap"]
     # G_Φ inverts the public front: its voxels through F_Θ keep the view (an L1-trained G_Φ
     # output a flat zero grid at 240x180, scoring like the constant image)
-    assert vanilla["inversion"]["mae"] < const["mae"] and vanilla["inversion"]["corr"] > 0.5
-    assert vanilla["validated"]["inversion"]
-    assert not vanilla["effective"]  # an unprotected network is not a protection
+    assert vanilla.inversion.mae < const.mae and vanilla.inversion.corr > 0.5
+    assert vanilla.validated["inversion"]
+    assert not vanilla.effective  # an unprotected network is not a protection
     # one epoch on two sequences: the private output is not useful, and the audit says so
-    assert not barely["effective"]
-    assert any("legitimate output is not useful" in w for w in barely["why_not"])
+    assert not barely.effective
+    assert any("legitimate output is not useful" in w for w in barely.why_not)
     assert list((rooms["tmp"] / "fig").glob("attacks_*.png"))
     # the row's own network with a wrong key is scored (not an attack: not in the verdict)
-    assert set(barely["wrong_key"]) == {"none", "fresh", "shifted"} and "wrong_key" not in vanilla
+    assert barely.wrong_key is not None and vanilla.wrong_key is None
+    assert set(barely.wrong_key) == {"none", "fresh", "shifted"}
     # "needs its own watermark": no wrong watermark (fresh, shifted) recovers the view
     from toolkit.audit.network import recovers_view
 
-    own = not any(recovers_view(barely["wrong_key"][k], const) for k in ("fresh", "shifted"))
-    assert barely["needs_own_watermark"] is own
+    own = not any(recovers_view(barely.wrong_key[k], const) for k in ("fresh", "shifted"))
+    assert barely.needs_own_watermark is own
+    # what it wrote reads back as the same result; the vanilla row has no wrong-key keys
+    written = NetworkAuditResult.read(rooms["tmp"] / "audit" / "audit_network.json")
+    assert json.dumps(written.to_json()) == json.dumps(res.to_json())
+    data = json.loads((rooms["tmp"] / "audit" / "audit_network.json").read_text())
+    assert "wrong_key" not in data["rows"][0] and "wrong_key" in data["rows"][1]
     # a swap-only audit reads no public data, but a missing public scene is still an error
     from runtime.errors import EvtoolError
 
@@ -207,11 +216,14 @@ def test_network_audit_attacks_work_on_the_unprotected_base(rooms: dict[str, Pat
                                    "--preset", "tiny", "--attacks", "swap", "--attack-steps", "7",
                                    "--json", str(rooms["tmp"] / "cli.json")])
     assert out.exit_code == 0, out.output
-    twice = json.loads((rooms["tmp"] / "cli.json").read_text())
-    assert twice["attack"]["inversion_steps"] == twice["attack"]["reverse_steps"] == 7
-    assert [r["row"] for r in twice["rows"][1:]] == ["full (run)", "full (run)"]  # told apart
-    assert twice["rows"][1]["legitimate"] == pytest.approx(barely["legitimate"])  # the same network
-    assert twice["rows"][2]["legitimate"] == pytest.approx(barely["legitimate"]) and "full" in out.output
+    twice = NetworkAuditResult.read(rooms["tmp"] / "cli.json")
+    assert twice.attack.inversion_steps == twice.attack.reverse_steps == 7
+    assert twice.attack.attacks == ("swap",)
+    assert [r.row for r in twice.rows[1:]] == ["full (run)", "full (run)"]  # told apart
+    for r in twice.rows[1:]:  # the same network
+        assert [r.legitimate.mae, r.legitimate.corr] == pytest.approx([barely.legitimate.mae,
+                                                                        barely.legitimate.corr])
+    assert "full" in out.output and "only swap run: not a full audit" in out.output
     # a run trained on background-activity filtered events is audited on them; runs that saw
     # different events cannot share one audit
     filtered = rooms["tmp"] / "run-denoise"
@@ -223,27 +235,31 @@ def test_network_audit_attacks_work_on_the_unprotected_base(rooms: dict[str, Pat
     alone = audit_network([filtered], [rooms["public0"]], cfg=attack_config("tiny", attacks=("swap",)),
                           show_progress=False)
     # the held-out blocks are other events: the teacher's images, so the constant image, differ
-    assert alone["reference"]["constant"] != twice["reference"]["constant"]
+    assert alone.reference.constant != twice.reference.constant
 
 
 def test_a_subset_of_attacks_is_reported_as_such() -> None:
     from runtime.errors import EvtoolError
-    from toolkit.audit.network import _verdicts, attack_config, format_table
+    from toolkit.audit.network import _verdicts
+    from toolkit.audit.network_config import attack_config
+    from toolkit.audit.results import ImageScores, NetworkAuditResult, NetworkRow, References, StrongestAttack
 
     with pytest.raises(EvtoolError, match="unknown attack"):
         attack_config("tiny", attacks=("inversion", "bogus"))
     assert attack_config("tiny", attacks=("reverse",)).attacks == ("reverse",)
-    const = {"mae": 0.14, "ssim": 0.3, "corr": 0.2}
-    good = {"mae": 0.02, "ssim": 0.9, "corr": 0.98}
-    bad = {"mae": 0.3, "ssim": 0.1, "corr": 0.05}
-    table = [{"row": "vanilla", "legitimate": good, "reverse": good},
-             {"row": "full", "legitimate": good, "reverse": bad}]
-    _verdicts(table, const)
-    assert table[0]["validated"] == {"reverse": True}
-    assert not table[1]["effective"] and "not a full audit" in table[1]["why_not"][-1]
-    rows = format_table({"reference": {"constant": const}, "rows": table})
-    assert rows[2][3] == "-" and rows[2][4] == "not run" and rows[2][6] == "0.300 / 0.05"
-    assert "needs_own_watermark" not in table[1]  # no wrong-key scores, no verdict on them
+    const = ImageScores(mae=0.14, ssim=0.3, corr=0.2)
+    good = ImageScores(mae=0.02, ssim=0.9, corr=0.98)
+    bad = ImageScores(mae=0.3, ssim=0.1, corr=0.05)
+    table = _verdicts([
+        NetworkRow("vanilla", None, good, reverse=StrongestAttack(0.02, 0.9, 0.98, "reverse#0")),
+        NetworkRow("full", "run", good, reverse=StrongestAttack(0.3, 0.1, 0.05, "reverse#0"))], const)
+    assert table[0].validated == {"reverse": True}
+    assert not table[1].effective and "not a full audit" in table[1].why_not[-1]
+    res = NetworkAuditResult("room", "base", [], [2, 2], 6, References(const), attack_config("tiny"), table)
+    rows = res.table()
+    assert rows[2][3] == "-" and rows[2][4] == "not run" and rows[2][6] == bad.text() == "0.300 / 0.05"
+    assert table[1].needs_own_watermark is None  # no wrong-key scores, no verdict on them
+    assert "needs_own_watermark" not in res.to_json()["rows"][1]
 
 
 def test_wrong_key_feeds_the_private_network_another_watermark(rooms: dict[str, Path]) -> None:
@@ -262,24 +278,31 @@ def test_wrong_key_feeds_the_private_network_another_watermark(rooms: dict[str, 
     wm = make_test_watermark(public.cfg.num_bins, 48, 64, seed=WRONG_KEY_SEED + 1, std=0.5)
     outs = _attack_images(Row("noisy public", public, wm, None), public, make_split(public, 2, 2),
                           held, [], [], swap=False)
-    res = _row_result(outs, teacher)
-    own, none, fresh = res["legitimate"], res["wrong_key"]["none"], res["wrong_key"]["fresh"]
-    assert none["mae"] < 1e-6 and own["mae"] > 0.01 and fresh["mae"] > 0.01
+    res = _row_result("noisy public", None, outs, teacher)
+    assert res.wrong_key is not None
+    own, none, fresh = res.legitimate, res.wrong_key["none"], res.wrong_key["fresh"]
+    assert none.mae < 1e-6 and own.mae > 0.01 and fresh.mae > 0.01
     assert not np.allclose(outs["key:fresh"][0], outs["legitimate"][0], atol=1e-3)
     assert not np.allclose(outs["key:shifted"][0], outs["legitimate"][0], atol=1e-3)
     # judged as an attack is: a fresh draw as close as the constant image, or correlating, works
-    const = {"mae": 0.14, "ssim": 0.3, "corr": 0.2}
-    far, near = {"mae": 0.3, "ssim": 0.1, "corr": 0.05}, {"mae": 0.3, "ssim": 0.1, "corr": 0.4}
-    table = [{"row": "vanilla", "legitimate": none, "swap": none}] + [
-        {"row": "r", "legitimate": own, "swap": far, "wrong_key": {"none": none, "fresh": f, "shifted": m}}
-        for f, m in ((far, far), (near, far), (far, near), (fresh, res["wrong_key"]["shifted"]))]
-    _verdicts(table, const)
-    assert [r["needs_own_watermark"] for r in table[1:]] == [True, False, False, False]
+    from toolkit.audit.results import ImageScores, NetworkRow, StrongestAttack
+
+    const = ImageScores(mae=0.14, ssim=0.3, corr=0.2)
+    far, near = ImageScores(mae=0.3, ssim=0.1, corr=0.05), ImageScores(mae=0.3, ssim=0.1, corr=0.4)
+
+    def swap(x: ImageScores) -> StrongestAttack:
+        return StrongestAttack(x.mae, x.ssim, x.corr, "swap@enc1.conv")
+
+    table = [NetworkRow("vanilla", None, none, swap=swap(none))] + [
+        NetworkRow("r", "run", own, swap=swap(far), wrong_key={"none": none, "fresh": f, "shifted": m})
+        for f, m in ((far, far), (near, far), (far, near), (fresh, res.wrong_key["shifted"]))]
+    assert [r.needs_own_watermark for r in _verdicts(table, const)[1:]] == [True, False, False, False]
 
 
 def test_attacker_noise_is_a_fixed_pattern_per_sample() -> None:
     torch = pytest.importorskip("torch")
-    from toolkit.audit.network import attack_config, with_attacker_noise
+    from toolkit.audit.network import with_attacker_noise
+    from toolkit.audit.network_config import attack_config
 
     vox = torch.zeros(6, 3, 5, 32, 32)  # [T, N, B, h, w]
     rng = np.random.default_rng(0)
@@ -378,7 +401,8 @@ def test_a_grouped_row_faces_the_attackers_who_know_the_design(rooms: dict[str, 
     """A grouped middle's row adds the reverse engineering trained with random group orders,
     the key search over group orders and the wrong-order check; the key search's best order is
     at least as close as reading the groups as they come (the identity is one of its orders)."""
-    from toolkit.audit.network import KEY_SEARCH, attack_config, audit_network
+    from toolkit.audit.network import KEY_SEARCH, audit_network
+    from toolkit.audit.network_config import attack_config
     from toolkit.train.config import retrain_config
     from toolkit.train.retrain import retrain
 
@@ -388,19 +412,19 @@ def test_a_grouped_row_faces_the_attackers_who_know_the_design(rooms: dict[str, 
             show_progress=False)
     cfg = attack_config("tiny", attacks=("reverse",), reverse_steps=8, held_out_blocks=3)
     res = audit_network([run], [rooms["public0"]], cfg=cfg, show_progress=False)
-    vanilla, grouped = res["rows"]
-    assert grouped["row"] == "w/o watermark, 4-group middle"
-    d = grouped["details"]
+    vanilla, grouped = res.rows
+    assert grouped.row == "w/o watermark, 4-group middle"
+    d = grouped.details
     assert {"reverse#0", "reverse-frozen#0", "reverse-keysearch#0", "reverse-keyless#0",
             "reverse-keyless-frozen#0"} <= set(d)
-    assert d["reverse-keysearch#0"]["corr"] >= d["reverse-frozen#0"]["corr"] - 1e-6
-    assert grouped["reverse"]["corr"] == max(v["corr"] for k, v in d.items() if k.startswith("reverse"))
-    assert set(grouped["wrong_key"]) == {"order"}
+    assert d["reverse-keysearch#0"].corr >= d["reverse-frozen#0"].corr - 1e-6
+    assert grouped.reverse is not None and grouped.wrong_key is not None
+    assert grouped.reverse.corr == max(v.corr for k, v in d.items() if k.startswith("reverse"))
+    assert set(grouped.wrong_key) == {"order"}
     from toolkit.audit.network import recovers_view
 
-    assert grouped["needs_own_order"] is (not recovers_view(grouped["wrong_key"]["order"],
-                                                            res["reference"]["constant"]))
-    assert "reverse-keysearch#0" not in vanilla["details"] and "wrong_key" not in vanilla
+    assert grouped.needs_own_order is (not recovers_view(grouped.wrong_key["order"], res.reference.constant))
+    assert "reverse-keysearch#0" not in vanilla.details and vanilla.wrong_key is None
     assert KEY_SEARCH == 24  # every order of 4 groups
 
 

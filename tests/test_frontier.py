@@ -3,6 +3,7 @@ with noise on the sent features, scored against F_Θ(E) and the constant image."
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -73,24 +74,31 @@ def test_leakage_rows_read_both_audits_and_plan_prints_them(result: dict, scenes
     from typer.testing import CliRunner
 
     from toolkit.audit.frontier import leakage_rows, plot
+    from toolkit.audit.network_config import attack_config
+    from toolkit.audit.results import ImageScores, NetworkAuditResult, NetworkRow, References, StrongestAttack
     from toolkit.cli import app
+    from toolkit.records import RecordError, to_json
 
     rows = leakage_rows(result)
-    assert [r["split"] for r in rows] == [(1, 2), (1, 2), (2, 2), (2, 2)]
-    const = result["reference"]["constant"]
-    good, bad = {"mae": 0.02, "ssim": 0.9, "corr": 0.97}, {"mae": 0.3, "ssim": 0.1, "corr": 0.05}
-    network = {"split": [2, 2], "reference": {"constant": const},
-               "rows": [{"row": "full", "legitimate": good, "swap": bad,
-                         "reverse": {**good, "best": "reverse#0"}, "inversion": None}]}
+    assert [r.split for r in rows] == [(1, 2), (1, 2), (2, 2), (2, 2)]
+    assert [r.scores.corr for r in rows] == [c["strongest"]["corr"] for c in result["cells"]]
+    const = ImageScores(**result["reference"]["constant"])
+    good, bad = ImageScores(0.02, 0.9, 0.97), StrongestAttack(0.3, 0.1, 0.05, "swap@enc1.conv")
+    network = NetworkAuditResult("room", "base", ["public"], [2, 2], 6, References(const),
+                                 attack_config("tiny"), [NetworkRow("full", "run", good, swap=bad,
+                                 reverse=StrongestAttack(0.02, 0.9, 0.97, "reverse#0"))]).to_json()
     (net_row,) = leakage_rows(network)
-    assert net_row["attack"] == "reverse (reverse#0)" and net_row["scores"]["corr"] == 0.97
+    assert net_row.attack == "reverse (reverse#0)" and net_row.scores.corr == 0.97
+    assert net_row.constant == const and net_row.legitimate == good
     with pytest.raises(EvtoolError, match="not an audit JSON"):
-        leakage_rows({"reference": {"constant": const}})
+        leakage_rows({"reference": {"constant": to_json(const)}})
+    with pytest.raises(RecordError, match="rows"):  # a network audit's JSON that drifted
+        leakage_rows({**network, "rows": [{**network["rows"][0], "legit": network["rows"][0]["legitimate"]}]})
     tmp = scenes["tmp"]
     (tmp / "frontier.json").write_text(json.dumps(result))
     (tmp / "network.json").write_text(json.dumps(network))
     pytest.importorskip("matplotlib")
-    figure = plot(result, tmp / "fig" / "frontier.png", [{**net_row, "device_share": 0.05}])
+    figure = plot(result, tmp / "fig" / "frontier.png", [dataclasses.replace(net_row, device_share=0.05)])
     import cv2
 
     img = cv2.imread(str(figure))

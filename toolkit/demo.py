@@ -33,6 +33,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from runtime.errors import EvtoolError
+from toolkit.audit.results import ImageScores
 from toolkit.demo_report import (
     Attack,
     DemoReport,
@@ -300,15 +301,14 @@ def _private_mechanics(scene: Path, out: Path) -> NetworkProtection:
                              server_bundle=str(srv))
 
 
-def _scores(d: dict[str, Any]) -> Scores:
-    return Scores(mae=round(float(d["mae"]), 3), ssim=round(float(d["ssim"]), 3),
-                  corr=round(float(d["corr"]), 3))
+def _scores(d: ImageScores) -> Scores:
+    return Scores(mae=round(d.mae, 3), ssim=round(d.ssim, 3), corr=round(d.corr, 3))
 
 
-def _attack(d: dict[str, Any], **which: str) -> Attack:
+def _attack(d: ImageScores, recovers_view: bool, **which: str) -> Attack:
     """An attack's scores and verdict (``which``: its strongest cut or decoder)."""
     s = _scores(d)
-    return Attack(mae=s.mae, ssim=s.ssim, corr=s.corr, recovers_view=bool(d["recovers_view"]), **which)
+    return Attack(mae=s.mae, ssim=s.ssim, corr=s.corr, recovers_view=recovers_view, **which)
 
 
 GRID_TOLERANCE = 1e-4  # of the events moved between cells: a few events, not another room
@@ -350,12 +350,13 @@ def _shipped_protection(room: Path, out: Path, duration_s: float) -> ShippedProt
     res = replay(SHIPPED_RUN, SHIPPED_RUN / "attacker-reverse.safetensors", scene=room)
     folder = out / "network-protection"
     folder.mkdir(parents=True, exist_ok=True)
-    np.savez(folder / "shipped-views.npz", **res["views"])
+    views: dict[str, Any] = dict(res.views)
+    np.savez(folder / "shipped-views.npz", **views)
     return ShippedProtection(
-        run=str(SHIPPED_RUN.relative_to(REPO)), same_room_as_trained=same, held_out_blocks=res["blocks"],
-        constant_image=_scores(res["constant"]), legitimate=_scores(res["legitimate"]),
-        weight_swap=_attack(res["swap"], cut=res["swap"]["best"].removeprefix("swap@")),
-        reverse_engineering=_attack(res["reverse"], decoder=res["reverse"]["best"]),
+        run=str(SHIPPED_RUN.relative_to(REPO)), same_room_as_trained=same, held_out_blocks=res.blocks,
+        constant_image=_scores(res.constant), legitimate=_scores(res.legitimate),
+        weight_swap=_attack(res.swap, res.swap_recovers_view, cut=res.swap.best.removeprefix("swap@")),
+        reverse_engineering=_attack(res.reverse, res.reverse_recovers_view, decoder=res.reverse.best),
         views=str(folder / "shipped-views.npz"))
 
 

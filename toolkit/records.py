@@ -4,6 +4,7 @@ type is an error naming where it is), so a writer and a reader sharing a type ca
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import types
 import typing
@@ -16,25 +17,31 @@ class RecordError(ValueError):
     """A JSON value that does not fit its record type."""
 
 
-def to_json(record: Any, *, omit_none: bool = False) -> Any:
-    """Plain JSON values (dicts, lists, numbers, strings, None) of a dataclass instance.
-    ``omit_none``: a field whose value is None and whose default is None is left out, at every
-    depth (a table row that has no localization columns has no such keys; :func:`from_json`
-    reads them back as their default)."""
-    if not omit_none:
-        return dataclasses.asdict(record)
-    return _compact(record)
+OMIT_NONE = "omit_none"  # a record class's ClassVar: its unset optional fields are left out
 
 
-def _compact(v: Any) -> Any:
+def to_json(record: Any) -> Any:
+    """Plain JSON values (dicts, lists, numbers, strings, None) of a dataclass instance. A
+    record class with ``omit_none: ClassVar[bool] = True`` leaves out each of its fields whose
+    value is None and whose default is None (a table row without localization columns has no
+    such keys; :func:`from_json` reads them back as their default); every other None is written."""
+    return _plain(record)
+
+
+def _plain(v: Any) -> Any:
     if dataclasses.is_dataclass(v) and not isinstance(v, type):
-        return {f.name: _compact(x) for f in dataclasses.fields(v)
-                if not ((x := getattr(v, f.name)) is None and f.default is None)}
+        omit = getattr(v, OMIT_NONE, False)
+        out = {}
+        for f in dataclasses.fields(v):
+            x = getattr(v, f.name)
+            if not (omit and x is None and f.default is None):
+                out[f.name] = _plain(x)
+        return out
     if isinstance(v, (list, tuple)):
-        return type(v)(_compact(x) for x in v)
+        return type(v)(_plain(x) for x in v)
     if isinstance(v, dict):
-        return {k: _compact(x) for k, x in v.items()}
-    return v
+        return {k: _plain(x) for k, x in v.items()}
+    return copy.deepcopy(v)
 
 
 def from_json(cls: type[T], data: Any, where: str = "") -> T:
@@ -77,6 +84,10 @@ def value_of(tp: Any, v: Any, where: str) -> Any:
         if not isinstance(v, list):
             raise RecordError(f"{where}: expected a list, got {type(v).__name__}")
         return [value_of(args[0], x, f"{where}[{i}]") for i, x in enumerate(v)]
+    if origin is tuple and len(args) == 2 and args[1] is Ellipsis:  # tuple[X, ...]
+        if not isinstance(v, (list, tuple)):
+            raise RecordError(f"{where}: expected a list, got {type(v).__name__}")
+        return tuple(value_of(args[0], x, f"{where}[{i}]") for i, x in enumerate(v))
     if origin is tuple and args and args[-1] is not Ellipsis:
         if not isinstance(v, (list, tuple)) or len(v) != len(args):
             raise RecordError(f"{where}: expected {len(args)} values, got {v!r:.40}")

@@ -48,9 +48,11 @@ from toolkit.audit.network import (
     scene_sequences,
     training_crops,
 )
+from toolkit.audit.results import ImageScores, LeakageRow, NetworkAuditResult
 from toolkit.eval.protocol import PROTOCOL
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
 from toolkit.models.split import Split, layers, make_split, part_prefixes, run_layers
+from toolkit.records import from_json, to_json
 from toolkit.train.losses import l1_ssim
 
 DEFAULT_SPLITS = ((1, 2), (2, 2), (3, 3), (5, 4))
@@ -210,7 +212,7 @@ def frontier(scene: Path, public_scenes: list[Path], public: E2VIDRecurrent,
 
     def result() -> dict[str, Any]:
         return {"scene": str(scene), "public_scenes": [str(p) for p in public_scenes],
-                "held_out_blocks": len(teacher), "reference": {"constant": const},
+                "held_out_blocks": len(teacher), "reference": {"constant": to_json(const)},
                 "config": {**cfg.__dict__, "splits": [list(s) for s in cfg.splits],
                            "sigmas": list(cfg.sigmas)},
                 "cells": cells, "seconds": round(time.perf_counter() - t0, 1),
@@ -223,16 +225,17 @@ def frontier(scene: Path, public_scenes: list[Path], public: E2VIDRecurrent,
             outs = _cell_images(public, sp, held, sigma * std, rear, cfg.seed)
             scored = {n: image_scores(v, teacher) for n, v in outs.items()}
             legit = scored.pop("legitimate")
-            best = max(scored, key=lambda n: scored[n]["corr"])
+            best = max(scored, key=lambda n: scored[n].corr)
             strongest = scored[best]
             recovers = recovers_view(strongest, const)
             cells.append({
                 "split": [sp.k, sp.j], "protection": "none" if sigma == 0 else f"noise {sigma:g}x",
                 "sigma": sigma, "sent_std": std, "device_share": share[(sp.k, sp.j)],
                 "server_sees": f"{layers(public)[sp.k - 1].name} activations",
-                "device_skips": list(sp.device_skips), "legitimate": legit, "attacks": scored,
-                "strongest": {**strongest, "attack": best},
-                "legit_useful": legit["mae"] <= LEGIT_LIMIT * const["mae"],
+                "device_skips": list(sp.device_skips), "legitimate": to_json(legit),
+                "attacks": {n: to_json(v) for n, v in scored.items()},
+                "strongest": {**to_json(strongest), "attack": best},
+                "legit_useful": legit.mae <= LEGIT_LIMIT * const.mae,
                 "attack_recovers_view": recovers})
             if on_cell is not None:
                 on_cell(result())
@@ -242,33 +245,40 @@ def frontier(scene: Path, public_scenes: list[Path], public: E2VIDRecurrent,
 # ---- reading measured leakage next to the cost (evtool plan --audit) -------------------------
 
 
-def leakage_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
-    """Normalise a frontier JSON or an ``audit network`` JSON into rows of (split, protection,
-    legitimate, strongest attack): what ``evtool plan --audit`` prints next to each split."""
+def leakage_rows(result: dict[str, Any]) -> list[LeakageRow]:
+    """A frontier JSON or an ``audit network`` JSON as rows of (split, protection, legitimate,
+    strongest attack): what ``evtool plan --audit`` prints next to each split (an audit JSON is
+    read as its type: a field missing or mistyped is an error naming it)."""
     if not isinstance(result, dict) or "constant" not in result.get("reference", {}):
         raise EvtoolError("not an audit JSON (evtool audit network --json or audit frontier --json)")
-    const = result["reference"]["constant"]
+    const = from_json(ImageScores, result["reference"]["constant"], "reference.constant")
     out = []
     if "cells" in result:
-        for c in result["cells"]:
-            out.append({"split": tuple(c["split"]), "protection": c["protection"],
-                        "legitimate": c["legitimate"], "attack": c["strongest"]["attack"],
-                        "scores": c["strongest"], "constant": const})
+        for i, c in enumerate(result["cells"]):
+            strongest = {k: v for k, v in c["strongest"].items() if k != "attack"}
+            legit = from_json(ImageScores, c["legitimate"], f"cells[{i}].legitimate")
+            out.append(LeakageRow(split=(int(c["split"][0]), int(c["split"][1])), protection=c["protection"],
+                                  legitimate=legit, attack=c["strongest"]["attack"],
+                                  scores=from_json(ImageScores, strongest, f"cells[{i}].strongest"),
+                                  constant=const))
         return out
     if "rows" not in result or "split" not in result:
         raise EvtoolError("not an audit JSON (evtool audit network --json or audit frontier --json)")
-    for r in result["rows"]:
-        cands = {a: r[a] for a in ("inversion", "swap", "reverse") if r.get(a)}
+    audit = NetworkAuditResult.from_json(result)
+    k, j = audit.split
+    for r in audit.rows:
+        cands = r.attacks()
         if not cands:
             continue
-        best = max(cands, key=lambda a: cands[a]["corr"])
-        out.append({"split": tuple(result["split"]), "protection": r["row"], "legitimate": r["legitimate"],
-                    "attack": f"{best} ({cands[best].get('best', best)})", "scores": cands[best],
-                    "constant": const})
+        best = max(cands, key=lambda a: cands[a].corr)
+        s = cands[best]
+        out.append(LeakageRow(split=(k, j), protection=r.row, legitimate=r.legitimate,
+                              attack=f"{best} ({s.best or best})",
+                              scores=ImageScores(s.mae, s.ssim, s.corr), constant=const))
     return out
 
 
-def plot(result: dict[str, Any], path: Path, extra: list[dict[str, Any]] | None = None) -> Path:
+def plot(result: dict[str, Any], path: Path, extra: list[LeakageRow] | None = None) -> Path:
     """The frontier as a figure: the device's share of the compute against what the strongest
     attack recovers (correlation with F_Θ(E)), one marker per protection, each labelled with the
     legitimate output's MAE as a multiple of the constant image's; ``extra`` rows (from
@@ -293,9 +303,9 @@ def plot(result: dict[str, Any], path: Path, extra: list[dict[str, Any]] | None 
         ax.annotate(label(c["split"], c["protection"], c["legitimate"]), (x, y), fontsize=6,
                     xytext=(3, 2), textcoords="offset points")
     for r in extra or []:
-        x, y = 100 * r["device_share"], r["scores"]["corr"]
+        x, y = 100 * r.device_share, r.scores.corr
         ax.scatter(x, y, marker="*", s=90, c="k")
-        ax.annotate(label(list(r["split"]), r["protection"], r["legitimate"]), (x, y), fontsize=6,
+        ax.annotate(label(list(r.split), r.protection, to_json(r.legitimate)), (x, y), fontsize=6,
                     xytext=(3, -12), textcoords="offset points")
     ax.axhline(0.3, ls="--", c="gray", lw=0.8)
     ax.axvline(15, ls=":", c="gray", lw=0.8)

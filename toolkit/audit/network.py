@@ -67,55 +67,28 @@ from runtime.errors import EvtoolError
 from runtime.io import open_events
 from runtime.progress import progress
 from toolkit import image_metrics as im
+from toolkit.audit.network_config import AttackConfig
+from toolkit.audit.results import (
+    ImageScores,
+    NetworkAuditResult,
+    NetworkRow,
+    References,
+    StrongestAttack,
+)
 from toolkit.choices import DEFAULT_SPLIT
-from toolkit.config import from_preset
 from toolkit.eval.protocol import PROTOCOL
 from toolkit.models.checkpoint import load_checkpoint, load_run, load_run_config, load_run_watermark
 from toolkit.models.e2vid import E2VIDRecurrent, Padding
 from toolkit.models.groups import permute_groups, wrong_keys
 from toolkit.models.split import Split, layers, make_split, part_prefixes, run_layers
+from toolkit.records import to_json
 from toolkit.train.losses import l1_ssim
 from toolkit.train.retrain import returned, teacher_outputs
 
-ATTACKS = ("inversion", "swap", "reverse")
 CORRELATION_LIMIT = 0.2  # an attack output correlating less than this with F_Θ(E) shows ~nothing
 LEGIT_LIMIT = 0.5  # the legitimate output must be within half the constant image's MAE
 WRONG_KEY_SEED = 0x0DD  # the auditor's own watermark draw (any draw has the same statistics)
 WRONG_KEY_SHIFT = (7, 11)  # the secret itself, rolled by (rows, columns): does *where* matter?
-
-
-@dataclass(frozen=True)
-class AttackConfig:
-    inversion_steps: int = 600
-    reverse_steps: int = 600
-    crop: int = 64
-    batch_size: int = 2
-    windows: int = 10  # windows per training sequence (a block)
-    lr: float = 1e-3
-    middle_lr: float = 1e-4  # fine-tuning of F²_Θ' in the reverse-engineering attack
-    seeds: int = 1  # attacker seeds: every attack is trained this many times, the strongest kept
-    held_out_blocks: int = 24  # held-out room blocks scored (evenly spaced)
-    reference_fraction: float | None = None  # None: the run's (the room's training part)
-    # std of the attacker's own noise on its training voxels in reverse engineering (0: the
-    # paper's attacker, without a watermark); one who knows the recipe adds N(0, σ²) like it
-    attacker_noise: float = 0.0
-    attacks: tuple[str, ...] = ("inversion", "swap", "reverse")  # which to run (ATTACKS)
-
-
-ATTACK_PRESETS: dict[str, AttackConfig] = {
-    "quick": AttackConfig(),
-    "tiny": AttackConfig(inversion_steps=200, reverse_steps=60, crop=32, windows=4,
-                         held_out_blocks=6),
-}
-
-
-def attack_config(preset: str, **overrides: Any) -> AttackConfig:
-    cfg = from_preset(ATTACK_PRESETS, preset, overrides, "attack")
-    unknown = [a for a in cfg.attacks if a not in ATTACKS]
-    if unknown or not cfg.attacks:
-        raise EvtoolError(f"unknown attack {unknown[0] if unknown else '(none)'!r} (choose from "
-                          f"{', '.join(ATTACKS)})")
-    return cfg
 
 
 # ---- data ------------------------------------------------------------------------------------
@@ -330,11 +303,11 @@ def train_reverse(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Split,
 # ---- scoring --------------------------------------------------------------------------------
 
 
-def image_scores(images: list[np.ndarray], teacher: list[np.ndarray]) -> dict[str, float]:
-    return {"mae": float(np.mean([im.mae(a, b) for a, b in zip(images, teacher, strict=True)])),
-            "ssim": float(np.mean([im.ssim(np.clip(a, 0, 1), b) for a, b in zip(images, teacher,
-                                                                                 strict=True)])),
-            "corr": float(np.mean([im.correlation(a, b) for a, b in zip(images, teacher, strict=True)]))}
+def image_scores(images: list[np.ndarray], teacher: list[np.ndarray]) -> ImageScores:
+    pairs = list(zip(images, teacher, strict=True))
+    return ImageScores(mae=float(np.mean([im.mae(a, b) for a, b in pairs])),
+                       ssim=float(np.mean([im.ssim(np.clip(a, 0, 1), b) for a, b in pairs])),
+                       corr=float(np.mean([im.correlation(a, b) for a, b in pairs])))
 
 
 @dataclass
@@ -451,22 +424,23 @@ def _attack_images(row: Row, public: E2VIDRecurrent, split: Split, held: Sequenc
     return outs
 
 
-def _row_result(outs: dict[str, list[np.ndarray]], teacher: list[np.ndarray]) -> dict[str, Any]:
+def _row_result(label: str, run: str | None, outs: dict[str, list[np.ndarray]],
+                teacher: list[np.ndarray]) -> NetworkRow:
+    """The row's scores (its verdicts come from :func:`_verdicts`, against the vanilla row)."""
     scored = {name: image_scores(imgs, teacher) for name, imgs in outs.items()}
-    res: dict[str, Any] = {"legitimate": scored.pop("legitimate")}
+    legitimate = scored.pop("legitimate")
     keys = {n.removeprefix("key:"): scored.pop(n) for n in list(scored) if n.startswith("key:")}
-    if keys:
-        res["wrong_key"] = keys
-    res["details"] = scored
+    strongest: dict[str, StrongestAttack] = {}
     for attack, prefix in (("swap", "swap@"), ("inversion", "inversion#"), ("reverse", "reverse")):
         cands = {n: v for n, v in scored.items() if n.startswith(prefix)}
         if not cands:  # not run (--attacks)
             continue
-        best = max(cands, key=lambda n: cands[n]["corr"])
-        res[attack] = {**cands[best], "best": best}
-        if attack == "swap":
-            res[attack]["mean_mae"] = float(np.mean([v["mae"] for v in cands.values()]))
-    return res
+        best = max(cands, key=lambda n: cands[n].corr)
+        mean_mae = float(np.mean([v.mae for v in cands.values()])) if attack == "swap" else None
+        strongest[attack] = StrongestAttack(**dataclasses.asdict(cands[best]), best=best, mean_mae=mean_mae)
+    return NetworkRow(row=label, run=run, legitimate=legitimate, details=scored, wrong_key=keys or None,
+                      inversion=strongest.get("inversion"), swap=strongest.get("swap"),
+                      reverse=strongest.get("reverse"))
 
 
 def _label(conf: dict[str, Any]) -> str:
@@ -482,7 +456,7 @@ def _label(conf: dict[str, Any]) -> str:
 def audit_network(runs: list[Path], public_scenes: list[Path], *, base: Path | None = None,
                   cfg: AttackConfig | None = None, work: Path | None = None,
                   figures: Path | None = None, show_progress: bool | None = None,
-                  allow_unsafe: bool = False, save_attackers: Path | None = None) -> dict[str, Any]:
+                  allow_unsafe: bool = False, save_attackers: Path | None = None) -> NetworkAuditResult:
     """The attacks against the public base (``vanilla``) and every run; returns the table.
 
     ``save_attackers``: also write each row's strongest reverse-engineering network there
@@ -528,7 +502,7 @@ def audit_network(runs: list[Path], public_scenes: list[Path], *, base: Path | N
                              np.concatenate([p.teacher for p in pub]))
     teacher = [held.teacher[i, -1, 0] for i in range(len(held.teacher))]
     const = im.best_constant_image(np.stack(teacher))
-    reference = {"constant": image_scores([const] * len(teacher), teacher)}
+    reference = References(constant=image_scores([const] * len(teacher), teacher))
     inversion = [train_inversion(public, split, pub_data, cfg, seed, show_progress)
                  for seed in range(cfg.seeds)] if "inversion" in cfg.attacks else []
     rows_in = [Row("vanilla (public base, no protection)", public, None, None)]
@@ -548,21 +522,20 @@ def audit_network(runs: list[Path], public_scenes: list[Path], *, base: Path | N
                    for seed in range(cfg.seeds)] if "reverse" in cfg.attacks and row.groups > 1 else []
         outs = _attack_images(row, public, split, held, inversion, reverse, "swap" in cfg.attacks,
                               keyless)
-        res = _row_result(outs, teacher)
-        table.append({"row": row.label, "run": row.run, **res})
+        res = _row_result(row.label, row.run, outs, teacher)
         if save_attackers is not None and reverse:
-            table[-1]["attacker"] = str(_save_attacker(Path(save_attackers), row.label, reverse, res,
-                                                       cfg, split_kj))
+            res = dataclasses.replace(res, attacker=str(_save_attacker(Path(save_attackers), row.label,
+                                                                       reverse, res, cfg, split_kj)))
+        table.append(res)
         if figures is not None:
             _save_examples(Path(figures), row.label, outs, teacher, const)
-    _verdicts(table, reference["constant"])
-    result = {"scene": str(scene), "base": str(base), "public_scenes": [str(p) for p in public_scenes],
-              "split": list(split_kj), "held_out_blocks": len(teacher), "reference": reference,
-              "attack": dataclasses.asdict(cfg), "rows": table,
-              "seconds": round(time.perf_counter() - t0, 1)}
+    result = NetworkAuditResult(
+        scene=str(scene), base=str(base), public_scenes=[str(p) for p in public_scenes],
+        split=[int(v) for v in split_kj], held_out_blocks=len(teacher), reference=reference,
+        attack=cfg, rows=_verdicts(table, reference.constant), seconds=round(time.perf_counter() - t0, 1))
     if work is not None:
         Path(work).mkdir(parents=True, exist_ok=True)
-        (Path(work) / "audit_network.json").write_text(json.dumps(result, indent=2))
+        (Path(work) / "audit_network.json").write_text(json.dumps(result.to_json(), indent=2))
     return result
 
 
@@ -570,58 +543,62 @@ def _slug(label: str) -> str:
     return "".join(ch if ch.isalnum() else "_" for ch in label)[:40]
 
 
-def _save_attacker(folder: Path, label: str, reverse: list[E2VIDRecurrent], res: dict[str, Any],
+def _save_attacker(folder: Path, label: str, reverse: list[E2VIDRecurrent], res: NetworkRow,
                    cfg: AttackConfig, split: tuple[int, ...]) -> Path:
     """The reverse-engineering network of the strongest attacker seed (by correlation)."""
     from toolkit.models.checkpoint import save_checkpoint
 
-    best = str(res["reverse"]["best"])  # "reverse#i" or "reverse-frozen#i"
+    assert res.reverse is not None
+    best = res.reverse.best  # "reverse#i" or "reverse-frozen#i"
     net = reverse[int(best.rsplit("#", 1)[1])]
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{_slug(label)}-reverse.safetensors"
     save_checkpoint(net, path, extra={"kind": "reverse-engineering attacker", "row": label,
                                       "decode": "own middle and rear" if best.startswith("reverse#")
                                       else "the server's middle, own rear",
-                                      "split": list(split), "scores": res["reverse"],
+                                      "split": list(split), "scores": to_json(res.reverse),
                                       "attack": dataclasses.asdict(cfg)}, half=True)
     return path
 
 
-def recovers_view(scores: dict[str, float], const: dict[str, float]) -> bool:
+def recovers_view(scores: ImageScores, const: ImageScores) -> bool:
     """An output shows the view when it is closer than the constant image or correlates
     ``CORRELATION_LIMIT`` or more with F_Θ(E) (the audit's rule for an attack that works)."""
-    return scores["mae"] < const["mae"] or scores["corr"] >= CORRELATION_LIMIT
+    return scores.mae < const.mae or scores.corr >= CORRELATION_LIMIT
 
 
-def _verdicts(table: list[dict[str, Any]], const: dict[str, float]) -> None:
-    """Mark each attack validated (it beats the constant image on the vanilla row), and each
-    row's protection effective or not, with the reason."""
-    vanilla = table[0]
+def _verdicts(table: list[NetworkRow], const: ImageScores) -> list[NetworkRow]:
+    """Each row with its verdicts: which attacks are validated (each beats the constant image on
+    the vanilla row, the first), and whether its protection is effective, with the reasons."""
+    vanilla = table[0].attacks()
     run = [a for a in ("swap", "inversion", "reverse") if a in vanilla]
-    validated = {a: vanilla[a]["mae"] < const["mae"] and vanilla[a]["corr"] > CORRELATION_LIMIT
-                 for a in run}
+    validated: dict[str, bool] = {a: vanilla[a].mae < const.mae and vanilla[a].corr > CORRELATION_LIMIT
+                                  for a in run}
+    out = []
     for row in table:
-        row["validated"] = validated
         reasons = []
-        if row["legitimate"]["mae"] > LEGIT_LIMIT * const["mae"]:
-            reasons.append(f"the legitimate output is not useful (MAE {row['legitimate']['mae']:.3f} "
-                           f"> {LEGIT_LIMIT} x constant {const['mae']:.3f})")
+        if row.legitimate.mae > LEGIT_LIMIT * const.mae:
+            reasons.append(f"the legitimate output is not useful (MAE {row.legitimate.mae:.3f} "
+                           f"> {LEGIT_LIMIT} x constant {const.mae:.3f})")
+        attacks = row.attacks()
         for a in run:
-            x = row[a]
+            x = attacks[a]
             if recovers_view(x, const):
-                reasons.append(f"{a} recovers the view (MAE {x['mae']:.3f}, corr {x['corr']:.2f})")
+                reasons.append(f"{a} recovers the view (MAE {x.mae:.3f}, corr {x.corr:.2f})")
             elif not validated[a]:
                 reasons.append(f"{a} fails here but also failed on the unprotected base: not shown "
                                "to be a working attack")
         if len(run) < 3:
             reasons.append(f"only {', '.join(run)} run: not a full audit")
-        row["effective"] = not reasons
-        row["why_not"] = reasons
-        keys = row.get("wrong_key") or {}
-        if "fresh" in keys:  # each judged as an attack is: Θ' needs its own key when every wrong one fails
-            row["needs_own_watermark"] = not any(recovers_view(keys[k], const) for k in ("fresh", "shifted"))
-        if "order" in keys:  # a grouped middle: does the rear need the device's group order?
-            row["needs_own_order"] = not recovers_view(keys["order"], const)
+        keys = row.wrong_key or {}
+        out.append(dataclasses.replace(
+            row, validated=validated, effective=not reasons, why_not=reasons,
+            # each judged as an attack is: Θ' needs its own key when every wrong one fails
+            needs_own_watermark=(not any(recovers_view(keys[k], const) for k in ("fresh", "shifted"))
+                                 if "fresh" in keys else None),
+            # a grouped middle: does the rear need the device's group order?
+            needs_own_order=not recovers_view(keys["order"], const) if "order" in keys else None))
+    return out
 
 
 def _save_examples(folder: Path, label: str, outs: dict[str, list[np.ndarray]],
@@ -639,24 +616,24 @@ def _save_examples(folder: Path, label: str, outs: dict[str, list[np.ndarray]],
         "left to right: F_Θ(E), best constant image, " + ", ".join(names) + "\n")
 
 
-def format_table(result: dict[str, Any]) -> list[list[str]]:
-    c = result["reference"]["constant"]
-    out = [["constant image", "-", f"{c['mae']:.3f} / {c['corr']:.2f}", "-", "-", "-", "-", "-"]]
-    for r in result["rows"]:
-        def cell(x: dict[str, float] | None) -> str:
-            return "not run" if x is None else f"{x['mae']:.3f} / {x['corr']:.2f}"
+@dataclass(frozen=True)
+class Replay:
+    """:func:`replay`'s scores (each attack with the audit's verdict) and one block's images."""
 
-        fresh = (r.get("wrong_key") or {}).get("fresh")
-        out.append([r["row"], cell(r["legitimate"]), "", "-" if fresh is None else cell(fresh),
-                    cell(r.get("inversion")), cell(r.get("swap")), cell(r.get("reverse")),
-                    "yes" if r["effective"] else "no"])
-    return out
-
+    blocks: int
+    constant: ImageScores
+    legitimate: ImageScores
+    swap: StrongestAttack
+    reverse: StrongestAttack
+    swap_recovers_view: bool
+    reverse_recovers_view: bool
+    wrong_key: dict[str, ImageScores] | None
+    views: dict[str, np.ndarray]
 
 
 @torch.no_grad()
 def replay(run: Path, attacker: Path, *, scene: Path | None = None, blocks: int = 8,
-           allow_unsafe: bool = False) -> dict[str, Any]:
+           allow_unsafe: bool = False) -> Replay:
     """A run and a saved reverse-engineering attacker (``audit network --save-attackers``) on
     held-out blocks of the run's room (``scene`` overrides where the room is), without training
     anything: MAE / SSIM / correlation to F_Θ(E) of the legitimate output, the weight swap at
@@ -677,15 +654,15 @@ def replay(run: Path, attacker: Path, *, scene: Path | None = None, blocks: int 
     const = im.best_constant_image(np.stack(teacher))
     row = Row("full", private.eval(), load_run_watermark(run), str(run))
     outs = _attack_images(row, public, split, held, [], [attack_net.eval()], swap=True)
-    res = _row_result(outs, teacher)
+    res = _row_result(row.label, row.run, outs, teacher)
+    assert res.swap is not None and res.reverse is not None
     i = len(teacher) // 2
     views = {"public network F_Θ(E)": teacher[i], "best constant image": const,
              "private network (the user's)": outs["legitimate"][i],
-             f"weight swap ({res['swap']['best'].removeprefix('swap@')})": outs[res["swap"]["best"]][i],
-             "reverse engineering (the server's own decoder)": outs[res["reverse"]["best"]][i]}
+             f"weight swap ({res.swap.best.removeprefix('swap@')})": outs[res.swap.best][i],
+             "reverse engineering (the server's own decoder)": outs[res.reverse.best][i]}
     constant = image_scores([const] * len(teacher), teacher)
-    for attack in ("swap", "reverse"):
-        res[attack]["recovers_view"] = recovers_view(res[attack], constant)
-    return {"blocks": len(teacher), "constant": constant,
-            "legitimate": res["legitimate"], "swap": res["swap"], "reverse": res["reverse"],
-            "wrong_key": res.get("wrong_key"), "views": {k: np.clip(v, 0, 1) for k, v in views.items()}}
+    return Replay(blocks=len(teacher), constant=constant, legitimate=res.legitimate, swap=res.swap,
+                  reverse=res.reverse, swap_recovers_view=recovers_view(res.swap, constant),
+                  reverse_recovers_view=recovers_view(res.reverse, constant), wrong_key=res.wrong_key,
+                  views={k: np.clip(v, 0, 1) for k, v in views.items()})

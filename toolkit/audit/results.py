@@ -1,17 +1,33 @@
-"""The sensor audit's results as types, light to import (no torch, no dlib): what
-``evtool audit sensor`` returns and writes (``audit_sensor.json``, ``--json``), and what the
-command line, the demo and the benches read. A row's JSON has only the columns it measured (a
-row without localization has no ``accuracy`` key), as the audit always wrote it."""
+"""The audits' results as types, light to import (no torch, no dlib): what ``evtool audit
+sensor`` and ``evtool audit network`` return and write (``audit_sensor.json``,
+``audit_network.json``, ``--json``), and what the command line, the demo and the benches read.
+A row's JSON has only the columns it measured (a row without localization has no ``accuracy``
+key, one without a watermark no ``wrong_key``), as the audits always wrote them."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar, TypeVar
 
 from runtime.device.filter.config import FilterConfig
+from runtime.errors import EvtoolError
+from toolkit.audit.network_config import AttackConfig
 from toolkit.eval.results import MapSummary
-from toolkit.records import from_json, to_json
+from toolkit.records import RecordError, from_json, to_json
+
+T = TypeVar("T")
+
+
+def _read(cls: type[T], path: str | Path, what: str) -> T:
+    """``cls`` from the JSON file ``path``, or an error naming the file and what is wrong."""
+    path = Path(path)
+    try:
+        return from_json(cls, json.loads(path.read_text()), path.name)
+    except (OSError, ValueError) as e:
+        reason = str(e) if isinstance(e, RecordError) else f"not {what} ({e})"
+        raise EvtoolError(f"{path}: {reason}") from None
 
 
 @dataclass(frozen=True)
@@ -20,6 +36,8 @@ class IdentityScores:
     within the same-person distance of the unfiltered face and the median distance, and with a
     gallery the share re-identified against its photographs, filtered and unfiltered. ``faces``
     0: no face box, no shares."""
+
+    omit_none: ClassVar[bool] = True  # a column it did not measure is left out (records.to_json)
 
     faces: int
     same_share: float | None = None
@@ -70,6 +88,8 @@ class SensorRow:
     """One filter variant's row: face scores (means over the blocks with a face; absent without
     one), what the filter changed in every block, and localization with the filtered queries
     (absent when the audit does not localize)."""
+
+    omit_none: ClassVar[bool] = True  # a column it did not measure is left out (records.to_json)
 
     variant: str
     filter: FilterConfig | None  # None: the unfiltered reference row
@@ -153,7 +173,7 @@ class SensorAuditResult:
     seconds: float = 0.0
 
     def to_json(self) -> Any:
-        return to_json(self, omit_none=True)
+        return to_json(self)
 
     @classmethod
     def from_json(cls, data: Any, where: str = "") -> SensorAuditResult:
@@ -162,17 +182,7 @@ class SensorAuditResult:
     @classmethod
     def read(cls, path: str | Path) -> SensorAuditResult:
         """A result the audit wrote (``audit_sensor.json`` or ``--json``)."""
-        import json
-
-        from runtime.errors import EvtoolError
-        from toolkit.records import RecordError
-
-        path = Path(path)
-        try:
-            return cls.from_json(json.loads(path.read_text()), path.name)
-        except (OSError, ValueError) as e:
-            reason = str(e) if isinstance(e, RecordError) else f"not a sensor audit's JSON ({e})"
-            raise EvtoolError(f"{path}: {reason}") from None
+        return _read(cls, path, "a sensor audit's JSON")
 
     def row(self, variant: str) -> SensorRow:
         """The row of the variant labelled ``variant``."""
@@ -199,3 +209,150 @@ class SensorAuditResult:
             text += (f"; the unfiltered faces filled flat: {100 * f.same_share:.0f}% still 'the same "
                      f"person' (below that, 'same person' cannot be read)")
         return text
+
+
+# ---- evtool audit network ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ImageScores:
+    """Images against the public network's output F_Θ(E) on the held-out blocks: mean MAE, SSIM
+    and Pearson correlation."""
+
+    mae: float
+    ssim: float
+    corr: float
+
+    def text(self) -> str:
+        """'MAE / corr', as the audit's table shows a cell."""
+        return f"{self.mae:.3f} / {self.corr:.2f}"
+
+
+@dataclass(frozen=True)
+class StrongestAttack(ImageScores):
+    """An attack's strongest try (the highest correlation): its scores, which try it was (a
+    swap's cut, an attacker's seed and decoder) and, for the swap, the mean MAE over its cuts
+    (the paper's average)."""
+
+    omit_none: ClassVar[bool] = True  # a column it did not measure is left out (records.to_json)
+
+    best: str = ""
+    mean_mae: float | None = None
+
+
+@dataclass(frozen=True)
+class NetworkRow:
+    """One network's row: the legitimate output, each attack's strongest try and every try
+    (``details``), the legitimate network fed wrong keys (``wrong_key``: no watermark, a fresh
+    draw, its own shifted; a grouped middle's wrong group order), and the audit's verdicts."""
+
+    omit_none: ClassVar[bool] = True  # a column it did not measure is left out (records.to_json)
+
+    row: str
+    run: str | None  # None: the public base (the vanilla row)
+    legitimate: ImageScores
+    details: dict[str, ImageScores] = field(default_factory=dict)
+    wrong_key: dict[str, ImageScores] | None = None
+    inversion: StrongestAttack | None = None
+    swap: StrongestAttack | None = None
+    reverse: StrongestAttack | None = None
+    attacker: str | None = None  # the saved reverse-engineering network (--save-attackers)
+    validated: dict[str, bool] = field(default_factory=dict)  # each attack works on the vanilla row
+    effective: bool = False
+    why_not: list[str] = field(default_factory=list)
+    needs_own_watermark: bool | None = None
+    needs_own_order: bool | None = None
+
+    def attacks(self) -> dict[str, StrongestAttack]:
+        """The attacks that ran, by name."""
+        return {a: s for a in ("inversion", "swap", "reverse") if (s := getattr(self, a)) is not None}
+
+    def cells(self) -> list[str]:
+        """This row of :data:`NETWORK_HEADER`."""
+        def cell(x: ImageScores | None) -> str:
+            return "not run" if x is None else x.text()
+
+        fresh = (self.wrong_key or {}).get("fresh")
+        return [self.row, cell(self.legitimate), "", "-" if fresh is None else cell(fresh),
+                cell(self.inversion), cell(self.swap), cell(self.reverse),
+                "yes" if self.effective else "no"]
+
+    def notes(self) -> list[str]:
+        """The verdicts in words: why the protection is not effective, and what the wrong keys
+        tell."""
+        out = [f"{self.row}: {why}" for why in self.why_not]
+        keys = self.wrong_key or {}
+        if "order" in keys:
+            o = keys["order"]
+            out.append(f"{self.row}: the private rear reading the groups in a wrong order scores MAE "
+                       f"{o.mae:.3f} / corr {o.corr:.2f}: "
+                       + ("it needs the device's order" if self.needs_own_order else
+                          "it reads the view without the device's order"))
+        if "fresh" in keys:
+            f, z, m = keys["fresh"], keys["none"], keys["shifted"]
+            verdict = ("it needs its own watermark" if self.needs_own_watermark else
+                       "it works without its own watermark: the secret adds nothing an attacker "
+                       "who knows the recipe lacks")
+            out.append(f"{self.row}: the private network fed a fresh watermark draw scores MAE "
+                       f"{f.mae:.3f} / corr {f.corr:.2f}, its own shifted {m.mae:.3f} / "
+                       f"{m.corr:.2f}, none {z.mae:.3f} / {z.corr:.2f}: {verdict}")
+        return out
+
+
+NETWORK_HEADER = ("row", "legitimate", "", "legit., fresh watermark", "inversion", "swap (best cut)",
+                  "reverse eng.", "effective")
+
+
+@dataclass(frozen=True)
+class References:
+    constant: ImageScores  # the best constant image: an attacker who learned nothing
+
+
+@dataclass(frozen=True)
+class NetworkAuditResult:
+    """``evtool audit network``'s result (``audit_network.json``, ``--json``): the room, the
+    base, the split, the attackers' settings, the constant-image reference and one row per
+    network (the first the unprotected public base, which validates the attacks)."""
+
+    scene: str
+    base: str
+    public_scenes: list[str]
+    split: list[int]
+    held_out_blocks: int
+    reference: References
+    attack: AttackConfig
+    rows: list[NetworkRow] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def to_json(self) -> Any:
+        return to_json(self)
+
+    @classmethod
+    def from_json(cls, data: Any, where: str = "") -> NetworkAuditResult:
+        return from_json(cls, data, where)
+
+    @classmethod
+    def read(cls, path: str | Path) -> NetworkAuditResult:
+        """A result the audit wrote (``audit_network.json`` or ``--json``)."""
+        return _read(cls, path, "a network audit's JSON")
+
+    def table(self) -> list[list[str]]:
+        """The constant image's row, then every network's (:data:`NETWORK_HEADER`)."""
+        c = self.reference.constant
+        return [["constant image", "-", c.text(), "-", "-", "-", "-", "-"]] + [r.cells() for r in self.rows]
+
+
+@dataclass(frozen=True)
+class LeakageRow:
+    """What a server recovers at one split under one protection (a frontier cell or a network
+    audit's row, :func:`toolkit.audit.frontier.leakage_rows`): the legitimate output, the
+    strongest attack and its scores, the constant image; with the device's share of the compute
+    at that split where a reader adds it."""
+
+    split: tuple[int, int]
+    protection: str
+    legitimate: ImageScores
+    attack: str
+    scores: ImageScores
+    constant: ImageScores
+    device_share: float = float("nan")

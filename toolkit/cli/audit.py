@@ -190,11 +190,10 @@ def audit_frontier_cmd(
              f"{x['legitimate']['corr']:.2f}",
              f"{x['strongest']['mae']:.3f} / {x['strongest']['ssim']:.2f} / {x['strongest']['corr']:.2f}",
              x["strongest"]["attack"], "yes" if x["attack_recovers_view"] else "no"] for x in res["cells"]]
-    rows += [[f"{r['split'][0]},{r['split'][1]}", r["protection"], f"{100 * r['device_share']:.1f}%",
-              f"{r['legitimate']['mae']:.3f} ({r['legitimate']['mae'] / c['mae']:.2f}x) / "
-              f"{r['legitimate']['corr']:.2f}",
-              f"{r['scores']['mae']:.3f} / {r['scores']['ssim']:.2f} / {r['scores']['corr']:.2f}",
-              r["attack"], "yes" if recovers_view(r["scores"], r["constant"]) else "no"] for r in extra]
+    rows += [[f"{r.split[0]},{r.split[1]}", r.protection, f"{100 * r.device_share:.1f}%",
+              f"{r.legitimate.mae:.3f} ({r.legitimate.mae / c['mae']:.2f}x) / {r.legitimate.corr:.2f}",
+              f"{r.scores.mae:.3f} / {r.scores.ssim:.2f} / {r.scores.corr:.2f}",
+              r.attack, "yes" if recovers_view(r.scores, r.constant) else "no"] for r in extra]
     print_rows(f"the frontier on {scene} ({res['held_out_blocks']} held-out blocks; constant image "
                 f"{c['mae']:.3f} / {c['ssim']:.2f} / {c['corr']:.2f})",
                 ["k,j", "protection", "device", "legitimate MAE / corr", "strongest attack MAE / SSIM / corr",

@@ -40,7 +40,9 @@ def audit_network_cmd(
     unsafe_load: Annotated[bool, typer.Option("--unsafe-load")] = False,
 ) -> None:
     """The paper's three attacks (inversion, weight swapping, reverse engineering) per run."""
-    from toolkit.audit.network import attack_config, audit_network, format_table
+    from toolkit.audit.network import audit_network
+    from toolkit.audit.network_config import attack_config
+    from toolkit.audit.results import NETWORK_HEADER
 
     chosen = None if attacks is None else tuple(a.strip() for a in attacks.split(",") if a.strip())
     cfg = attack_config(preset, **given_options(seeds=seeds, attacks=chosen, attacker_noise=attacker_noise,
@@ -48,26 +50,9 @@ def audit_network_cmd(
     res = audit_network(runs, public, base=base, cfg=cfg, figures=figures, allow_unsafe=unsafe_load,
                         save_attackers=save_attackers)
     if json_out is not None:
-        json_out.write_text(json.dumps(res, indent=2))
-    print_rows(f"attacks on {res['scene']} ({res['held_out_blocks']} held-out blocks; MAE / "
-                "correlation with F_Θ(E))",
-                ["row", "legitimate", "", "legit., fresh watermark", "inversion", "swap (best cut)",
-                 "reverse eng.", "effective"], format_table(res))
-    for r in res["rows"]:
-        for why in r["why_not"]:
-            typer.echo(f"{r['row']}: {why}")
-        keys = r.get("wrong_key") or {}
-        if "order" in keys:
-            o = keys["order"]
-            typer.echo(f"{r['row']}: the private rear reading the groups in a wrong order scores MAE "
-                       f"{o['mae']:.3f} / corr {o['corr']:.2f}: "
-                       + ("it needs the device's order" if r["needs_own_order"] else
-                          "it reads the view without the device's order"))
-        if "fresh" in keys:
-            f, z, m = keys["fresh"], keys["none"], keys["shifted"]
-            verdict = ("it needs its own watermark" if r["needs_own_watermark"] else
-                       "it works without its own watermark: the secret adds nothing an attacker "
-                       "who knows the recipe lacks")
-            typer.echo(f"{r['row']}: the private network fed a fresh watermark draw scores MAE "
-                       f"{f['mae']:.3f} / corr {f['corr']:.2f}, its own shifted {m['mae']:.3f} / "
-                       f"{m['corr']:.2f}, none {z['mae']:.3f} / {z['corr']:.2f}: {verdict}")
+        json_out.write_text(json.dumps(res.to_json(), indent=2))
+    print_rows(f"attacks on {res.scene} ({res.held_out_blocks} held-out blocks; MAE / "
+               "correlation with F_Θ(E))", list(NETWORK_HEADER), res.table())
+    for r in res.rows:
+        for note in r.notes():
+            typer.echo(note)

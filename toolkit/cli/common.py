@@ -22,7 +22,7 @@ from runtime.io.formats import FORMATS
 from toolkit.config import CLI_KEY
 
 if TYPE_CHECKING:
-
+    from toolkit.audit.results import LeakageRow
     from toolkit.models.e2vid import E2VIDRecurrent
 
 app = typer.Typer(
@@ -224,14 +224,14 @@ def print_rows(title: str, columns: list[str], rows: list[list[str]]) -> None:
 
 
 def audit_rows(paths: list[Path], model: Any, unroll: int, size: tuple[int, int] | None = None
-                ) -> list[dict[str, Any]]:
+                ) -> list[LeakageRow]:
     """The rows of ``audit network`` / ``audit frontier`` JSONs, with the device's share of the
     compute at their split for ``model`` at ``size`` (DAVIS240C's by default; for ``plan
     --audit`` and the frontier figure)."""
     from runtime.io import DAVIS240C_SIZE
     from toolkit.audit.frontier import device_share, leakage_rows
 
-    rows = []
+    rows: list[LeakageRow] = []
     for p in paths:
         if not p.is_file():
             raise EvtoolError(f"audit JSON not found: {p}")
@@ -239,11 +239,10 @@ def audit_rows(paths: list[Path], model: Any, unroll: int, size: tuple[int, int]
             rows += leakage_rows(json.loads(p.read_text()))
         except (ValueError, KeyError, TypeError) as e:
             raise EvtoolError(f"{p}: not an audit JSON ({e})") from None
-    if rows:
-        share = device_share(model, *(size or DAVIS240C_SIZE), unroll)
-        for r in rows:
-            r["device_share"] = share.get(tuple(r["split"]), float("nan"))
-    return rows
+    if not rows:
+        return rows
+    share = device_share(model, *(size or DAVIS240C_SIZE), unroll)
+    return [dataclasses.replace(r, device_share=share.get(r.split, float("nan"))) for r in rows]
 
 
 def _plain(doc: str) -> str:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
@@ -22,6 +22,9 @@ from toolkit.cli.common import (
     parse_size,
     parse_split,
 )
+
+if TYPE_CHECKING:
+    from toolkit.audit.results import LeakageRow
 
 
 @app.command()
@@ -53,7 +56,10 @@ def plan(
     leak = audit_rows(audits or [], model, unroll, (w, h))  # a bad JSON is refused before printing
     confs = configurations(model, w, h, QUERY_UNROLL, unroll)
     if as_json:
-        typer.echo(json.dumps({"configurations": confs, "splits": rows, "leakage": leak}
+        from toolkit.records import to_json
+
+        leakage = [to_json(r) for r in leak]
+        typer.echo(json.dumps({"configurations": confs, "splits": rows, "leakage": leakage}
                               if audits else {"configurations": confs, "splits": rows}))
         return
     from rich.console import Console
@@ -107,17 +113,16 @@ def plan(
         for col in ("k,j", "% full", "protection", "legit. (x const.)", "strongest attack",
                     "scores", "constant", "recovers"):
             lt.add_column(col, overflow="fold")
-        for r in sorted(leak, key=lambda r: (r["split"], r["protection"])):
-            c, a = r["constant"], r["scores"]
-            lt.add_row(f"{r['split'][0]},{r['split'][1]}", f"{100 * r['device_share']:.1f}%", r["protection"],
-                       f"{r['legitimate']['mae'] / c['mae']:.2f}x", r["attack"],
-                       f"{a['mae']:.3f} / {a['ssim']:.2f} / {a['corr']:.2f}",
-                       f"{c['mae']:.3f} / {c['corr']:.2f}",
-                       "yes" if recovers_view(a, c) else "no")
+        for lr in sorted(leak, key=lambda x: (x.split, x.protection)):
+            const, a = lr.constant, lr.scores
+            lt.add_row(f"{lr.split[0]},{lr.split[1]}", f"{100 * lr.device_share:.1f}%", lr.protection,
+                       f"{lr.legitimate.mae / const.mae:.2f}x", lr.attack,
+                       f"{a.mae:.3f} / {a.ssim:.2f} / {a.corr:.2f}", const.text(),
+                       "yes" if recovers_view(a, const) else "no")
         console.print(lt)
 
 
-def _recovered(leak: list[dict[str, Any]], conf: dict[str, Any]) -> str:
+def _recovered(leak: list[LeakageRow], conf: dict[str, Any]) -> str:
     """What a server recovers in a configuration: the view where it holds the whole network or
     the public weights of its split, nothing of the network's where it all runs on the device,
     else the strongest audited attack at the configuration's split (``leak``: the audits' rows)."""
@@ -129,12 +134,12 @@ def _recovered(leak: list[dict[str, Any]], conf: dict[str, Any]) -> str:
         return "the view (it runs the network)"
     if not conf["private"]:
         return "the view (it has the public weights)"
-    here = [r for r in leak if list(r["split"]) == conf["split"]]
+    here = [r for r in leak if list(r.split) == conf["split"]]
     if not here:
         return "not audited at this split"
-    worst = max(here, key=lambda r: r["scores"]["corr"])
-    verdict = "the view" if recovers_view(worst["scores"], worst["constant"]) else "nothing"
-    return f"{verdict} ({worst['attack']}, corr. {worst['scores']['corr']:.2f})"
+    worst = max(here, key=lambda r: r.scores.corr)
+    verdict = "the view" if recovers_view(worst.scores, worst.constant) else "nothing"
+    return f"{verdict} ({worst.attack}, corr. {worst.scores.corr:.2f})"
 
 
 @app.command("export")

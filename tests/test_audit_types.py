@@ -1,6 +1,6 @@
-"""The sensor audit's settings and result as types: the settings checked when made, the command's
-options derived from their fields, and the result's JSON read back as the same result (the
-audit's own run is in tests/test_audit.py and tests/test_identity.py)."""
+"""The audits' settings and results as types: the sensor audit's settings checked when made, the
+command's options derived from their fields, and each result's JSON read back as the same result
+(the audits' own runs are in tests/test_audit.py and tests/test_identity.py)."""
 
 from __future__ import annotations
 
@@ -151,3 +151,25 @@ def test_the_table_says_what_each_row_measured() -> None:
     assert "21 pairs of different people: 5% 'the same'" in (loc.identity_text() or "")
     with pytest.raises(KeyError):
         loc.row("no such variant")
+
+
+def test_the_shipped_network_audit_reads_as_its_type_and_writes_the_same() -> None:
+    """The demo run's audit.json (a real ``audit network`` output) through NetworkAuditResult and
+    back: the same JSON (its one hand-set null, the vanilla row's attacker, aside), the same
+    verdicts, and the table and notes the command prints from it."""
+    from tests.conftest import REPO
+    from toolkit.audit.results import NetworkAuditResult
+
+    path = REPO / "models" / "demo-room-private" / "audit.json"
+    res = NetworkAuditResult.read(path)
+    raw = json.loads(path.read_text())
+    raw["rows"] = [{k: v for k, v in r.items() if k != "attacker" or v is not None} for r in raw["rows"]]
+    assert json.dumps(json.loads(json.dumps(res.to_json())), sort_keys=True) == json.dumps(raw, sort_keys=True)
+    assert res.attack.attacks == ("swap", "reverse") and res.attack.reference_fraction is None
+    full = res.rows[1]
+    assert full.row == "full" and full.swap is not None and full.swap.best.startswith("swap@")
+    assert full.swap.mean_mae is not None and full.reverse is not None and full.reverse.mean_mae is None
+    table = res.table()
+    assert table[0][0] == "constant image" and table[2][4] == "not run"  # no inversion in this audit
+    assert table[2][5] == full.swap.text() and table[2][7] == ("yes" if full.effective else "no")
+    assert any("fresh watermark draw" in n for n in full.notes())
