@@ -105,18 +105,17 @@ def main() -> None:
     for preset, seed in TRAIN:
         _, ref, qry = scene_images(args.work, preset, seed, args.duration, model)
         train_images += [*ref.images, *qry.images]
-    result = qa.audit_query(train_images, [qa.HeldOut(a.root, ref, qry) for a, ref, qry in held_out],
-                            steps=args.steps, log=print)
-    print(f"\nfeature inversion, {result['train_images']} public training images, {result['queries']} "
+    result, outputs = qa.audit_query(train_images, [qa.HeldOut(a.root, ref, qry) for a, ref, qry in held_out],
+                                     steps=args.steps, log=print)
+    print(f"\nfeature inversion, {result.train_images} public training images, {result.queries} "
           f"held-out queries, {args.steps} steps each (against the device's reconstruction)")
     print(f"{'attack':22s} {'MAE':>6s} {'SSIM':>6s} {'corr':>6s}  verdict")
-    for name, sc in [*result["attacks"].items(), *result["reference"].items()]:
-        print(f"{name:22s} {sc['mae']:6.3f} {sc['ssim']:6.3f} {sc['corr']:6.2f}  "
-              f"{result['verdicts'].get(name, '')}")
+    for name, mae, ssim, corr, verdict in result.table():
+        print(f"{name:22s} {mae:>6s} {ssim:>6s} {corr:>6s}  {verdict}")
     print(f"share of a line query's features its solved pose pins down: median "
-          f"{result['pinned_share_median']:.2f}")
-    fig = qa.figure(result)
-    report["attack"] = {k: v for k, v in result.items() if k != "outputs"}
+          f"{result.pinned_share_median:.2f}")
+    fig = qa.figure(result, outputs)
+    report["attack"] = result.to_json()
     if args.json is not None:
         args.json.write_text(json.dumps(report, indent=2))
         cv2.imwrite(str(args.json.with_suffix(".png")), (fig * 255).astype(np.uint8))

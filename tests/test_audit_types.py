@@ -164,7 +164,8 @@ def test_the_shipped_network_audit_reads_as_its_type_and_writes_the_same() -> No
     res = NetworkAuditResult.read(path)
     raw = json.loads(path.read_text())
     raw["rows"] = [{k: v for k, v in r.items() if k != "attacker" or v is not None} for r in raw["rows"]]
-    assert json.dumps(json.loads(json.dumps(res.to_json())), sort_keys=True) == json.dumps(raw, sort_keys=True)
+    written = json.loads(json.dumps(res.to_json()))
+    assert json.dumps(written, sort_keys=True) == json.dumps(raw, sort_keys=True)
     assert res.attack.attacks == ("swap", "reverse") and res.attack.reference_fraction is None
     full = res.rows[1]
     assert full.row == "full" and full.swap is not None and full.swap.best.startswith("swap@")

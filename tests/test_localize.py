@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -111,6 +112,49 @@ def test_room_mapped_from_frames_localizes_accurately(room_eval: LocalizeResult)
     assert res.map_t_err_median_m < 0.05, res
     assert res.accuracy >= 0.9, res
     assert res.t_err_median_m < 0.1 and res.r_err_median_deg < 3.0
+
+
+def test_the_query_audit_scores_its_attacks_on_a_real_map(room: Path, room_map: Path, tmp_path: Path) -> None:
+    """``evtool audit query``'s step end to end on the room's map: every attack trained (a few
+    steps) and scored on its held-out queries against the device's images, the references, the
+    verdicts judged against the constant image, the JSON read back, and the figure's tiles."""
+    from toolkit.audit.network import image_scores
+    from toolkit.audit.query import HeldOut, audit_query, constant_reference, figure
+    from toolkit.audit.results import QueryAuditResult
+    from toolkit.eval.reference_map import Images, frame_images
+
+    def unit(x: Images, step: int = 1) -> Images:  # images in [0, 1], as the device's reconstructions
+        return Images(x.names[::step], x.times_us[::step],
+                      [i.astype(np.float32) / 255 for i in x.images[::step]])
+
+    frames = frame_images(room, 0.7)
+    ref, few = unit(frames[0]), unit(frames[1], 6)
+    res, outs = audit_query(ref.images[::4], [HeldOut(room_map, ref, few)], steps=2, seed=1)
+    assert res.queries == len(few.images) >= 3 and res.train_images == len(ref.images[::4])
+    assert set(res.attacks) == {"points", "lines", "lines+pose"}
+    assert set(res.reference) == {"retrieved map image", "constant image", "map at the solved pose"}
+    assert res.reference["constant image"] == constant_reference(few.images)
+    # every reference and attack score is its images against the device's: the retrieved map
+    # image is one of the map's reference images, the device's images are the queries
+    assert all(any(r is m for m in ref.images) for r in outs["retrieved map image"])
+    assert all(a is b for a, b in zip(outs["device image"], few.images, strict=True))
+    assert res.reference["retrieved map image"] == image_scores(outs["retrieved map image"], few.images)
+    assert res.attacks["lines"].mae == image_scores(outs["lines"], few.images).mae
+    assert 0 < res.pinned_share_median <= 1  # the solved poses pin some of each line query down
+    # the verdicts follow the rules against the constant image (two steps of training: most
+    # likely "not validated", which the verdict then says with its reason)
+    const, pts = res.reference["constant image"], res.attacks["points"]
+    assert res.verdicts["points"].startswith("validated") is (pts.corr >= 0.5 and pts.mae < const.mae)
+    for name in ("lines", "lines+pose"):
+        a = res.attacks[name]
+        assert res.verdicts[name].startswith("holds") is (a.corr <= 0.2 and a.mae >= const.mae)
+    path = tmp_path / "audit.json"
+    path.write_text(json.dumps(res.to_json()))
+    assert QueryAuditResult.read(path) == res
+    assert [r[0] for r in res.table()] == [*res.attacks, *res.reference]
+    tiles = figure(res, outs, rows=2)
+    h, w = few.images[0].shape
+    assert tiles.shape == (2 * (h + 4), 6 * (w + 4))  # device, 3 attacks, map at pose, retrieved
 
 
 def test_line_queries_localize_nearly_as_points_do(room: Path, room_map: Path) -> None:

@@ -19,7 +19,7 @@ pytest.importorskip("torch")
 pytest.importorskip("pycolmap")
 
 from tests.conftest import REPO  # noqa: E402
-from tests.test_your_camera import cut_room, room_config  # noqa: E402
+from tests.test_your_camera import BOARD_SECONDS, cut_room, room_config  # noqa: E402
 
 
 def test_scale_distance_makes_an_events_only_map_metric(tmp_path: Path) -> None:
@@ -28,13 +28,13 @@ def test_scale_distance_makes_an_events_only_map_metric(tmp_path: Path) -> None:
     from runtime.io.scene import load_scene
     from toolkit.simulator import preset_config, simulate_scene
 
-    cfg = room_config(preset_config("board", duration_s=8.0, seed=56001))
+    cfg = room_config(preset_config("board", duration_s=BOARD_SECONDS, seed=56001))
     scene = simulate_scene(tmp_path / "sim-room", cfg, txt=False)
     room, _ = cut_room(scene, tmp_path)
     cfg.calibration.write(tmp_path / "calib.yaml")
     sc = load_scene(scene)
     t0 = int(next(open_events(room).chunks())["t"][0])
-    ta, tb = 0.8, 4.6
+    ta, tb = 0.6, 3.6  # in the map's part of the room (its first 70%)
     metres = float(np.linalg.norm(sc.pose_at(t0 + ta * 1e6)[1] - sc.pose_at(t0 + tb * 1e6)[1]))
     p = subprocess.run([sys.executable, "-m", "toolkit.cli", "map", str(room), "--calib", "calib.yaml",
                         "--out", "metric", "--scale-distance", str(ta), str(tb), f"{metres:.4f}"],

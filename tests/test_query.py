@@ -103,7 +103,8 @@ def test_rasterized_queries_put_descriptors_where_the_server_may_know_them() -> 
 
 def test_the_attack_trains_and_inverts(tmp_path: object) -> None:
     pytest.importorskip("torch")
-    from toolkit.audit.query import invert, make_query, scores, train_attack
+    from toolkit.audit.network import image_scores
+    from toolkit.audit.query import invert, make_query, train_attack
 
     rng = np.random.default_rng(0)
     images = []
@@ -116,5 +117,5 @@ def test_the_attack_trains_and_inverts(tmp_path: object) -> None:
     q = make_query(*extract_sift(images[0]), rng)
     out = invert(net, [q], "points", 180, 240)
     assert out[0].shape == (180, 240) and 0 <= out[0].min() and out[0].max() <= 1
-    s = scores(out, images[:1])
-    assert set(s) == {"mae", "ssim", "corr"}
+    s = image_scores(out, images[:1])
+    assert 0 <= s.mae <= 1 and -1 <= s.corr <= 1 and s.ssim <= 1

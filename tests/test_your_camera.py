@@ -31,6 +31,10 @@ from runtime.io import Recording, read_events, write_events  # noqa: E402
 from tests.conftest import REPO  # noqa: E402
 
 GUIDE = REPO / "docs" / "your-camera.md"
+# the recordings' lengths, as short as the checks below allow: each second of board or room is
+# about 10 blocks the calibration or the map reconstructs (the suite's longest step); a 6 s board
+# put the principal point 4.0 px off
+BOARD_SECONDS, ROOM_SECONDS = 8.0, 6.0
 VARIABLES = {"BOARD", "ROOM", "QUERY", "SIZE", "SQUARE", "PORT"}
 
 
@@ -61,7 +65,7 @@ def room_config(board_cfg: Any) -> Any:
     camera calibrated on the board and used in the room."""
     from toolkit.simulator import preset_config
 
-    return preset_config("room", duration_s=8.0, seed=56002, distortion=board_cfg.distortion,
+    return preset_config("room", duration_s=ROOM_SECONDS, seed=56002, distortion=board_cfg.distortion,
                          principal_offset=board_cfg.principal_offset)
 
 
@@ -79,7 +83,7 @@ def _recordings(tmp: Path) -> tuple[dict[str, str], dict[str, object]]:
     """A board recording and a room cut into its map part (first 70%) and query part."""
     from toolkit.simulator import preset_config, simulate_scene
 
-    board_cfg = preset_config("board", duration_s=8.0, seed=56001)
+    board_cfg = preset_config("board", duration_s=BOARD_SECONDS, seed=56001)
     board = simulate_scene(tmp / "sim-board", board_cfg, txt=False)
     room = simulate_scene(tmp / "sim-room", room_config(board_cfg), txt=False)
     room_part, query = cut_room(room, tmp)

@@ -6,11 +6,16 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import types
 import typing
+from pathlib import Path
 from typing import Any, TypeVar
 
+from runtime.errors import EvtoolError
+
 T = TypeVar("T")
+R = TypeVar("R", bound="Record")
 
 
 class RecordError(ValueError):
@@ -101,3 +106,25 @@ def value_of(tp: Any, v: Any, where: str) -> Any:
     if tp in (int, str, bool) and isinstance(v, tp) and (tp is bool or not isinstance(v, bool)):
         return v
     raise RecordError(f"{where}: expected {getattr(tp, '__name__', tp)}, got {type(v).__name__} {v!r:.40}")
+
+
+class Record:
+    """A result type's JSON methods, for a frozen dataclass that subclasses it: :func:`to_json`,
+    :func:`from_json` and :meth:`read` (a file it wrote, or an error naming the file and the
+    field that does not fit)."""
+
+    def to_json(self) -> Any:
+        return to_json(self)
+
+    @classmethod
+    def from_json(cls: type[R], data: Any, where: str = "") -> R:
+        return from_json(cls, data, where)
+
+    @classmethod
+    def read(cls: type[R], path: str | Path) -> R:
+        path = Path(path)
+        try:
+            return from_json(cls, json.loads(path.read_text()), path.name)
+        except (OSError, ValueError) as e:
+            reason = str(e) if isinstance(e, RecordError) else f"not a {cls.__name__}'s JSON ({e})"
+            raise EvtoolError(f"{path}: {reason}") from None

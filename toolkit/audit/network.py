@@ -53,6 +53,7 @@ import dataclasses
 import json
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -303,7 +304,7 @@ def train_reverse(public: E2VIDRecurrent, private: E2VIDRecurrent, split: Split,
 # ---- scoring --------------------------------------------------------------------------------
 
 
-def image_scores(images: list[np.ndarray], teacher: list[np.ndarray]) -> ImageScores:
+def image_scores(images: Sequence[np.ndarray], teacher: Sequence[np.ndarray]) -> ImageScores:
     pairs = list(zip(images, teacher, strict=True))
     return ImageScores(mae=float(np.mean([im.mae(a, b) for a, b in pairs])),
                        ssim=float(np.mean([im.ssim(np.clip(a, 0, 1), b) for a, b in pairs])),
@@ -352,7 +353,7 @@ def _read_returned(net: E2VIDRecurrent, split: Split, ret: list[Tensor], order: 
 @torch.no_grad()
 def _attack_images(row: Row, public: E2VIDRecurrent, split: Split, held: Sequences,
                    inversion: list[InversionNet], reverse: list[E2VIDRecurrent], swap: bool = True,
-                   keyless: list[E2VIDRecurrent] | None = None) -> dict[str, Any]:
+                   keyless: list[E2VIDRecurrent] | None = None) -> dict[str, list[np.ndarray]]:
     """Every attack's images on the held-out blocks (and the legitimate output's).
 
     A grouped row (``row.groups`` > 1) adds the attacks that know the design: ``keyless``, the

@@ -35,7 +35,8 @@ from runtime.device.query_lines import shuffled_lines
 from runtime.errors import EvtoolError
 from runtime.features import extract_sift
 from toolkit import image_metrics as im
-from toolkit.audit.network import InversionNet
+from toolkit.audit.network import InversionNet, image_scores
+from toolkit.audit.results import ImageScores, InversionScores, QueryAuditResult
 from toolkit.eval.reference_map import Images
 
 SCALE = 2  # the sparse maps are at half the image's resolution
@@ -197,18 +198,10 @@ def invert(model: QueryInversion, queries: Sequence[Query], attack: str, height:
     return out
 
 
-def scores(images: Sequence[np.ndarray], targets: Sequence[np.ndarray]) -> dict[str, float]:
-    """Mean MAE / SSIM / correlation of ``images`` against the device's ``targets``."""
-    pairs = list(zip(images, targets, strict=True))
-    return {"mae": float(np.mean([im.mae(a, b) for a, b in pairs])),
-            "ssim": float(np.mean([im.ssim(np.clip(a, 0, 1), b) for a, b in pairs])),
-            "corr": float(np.mean([im.correlation(a, b) for a, b in pairs]))}
-
-
-def constant_reference(targets: Sequence[np.ndarray]) -> dict[str, float]:
+def constant_reference(targets: Sequence[np.ndarray]) -> ImageScores:
     """The best constant image's scores: what an attacker knowing nothing of the query gets."""
     const = im.best_constant_image(np.stack(targets))
-    return scores([const] * len(targets), targets)
+    return image_scores([const] * len(targets), targets)
 
 
 CORRELATION_GOAL = 0.5  # a point attack below it is too weak to score a protection
@@ -249,10 +242,12 @@ class HeldOut:
 
 def audit_query(train_images: Sequence[np.ndarray], held_out: Sequence[HeldOut], *,
                 steps: int = 600, attacks: Sequence[str] = ATTACKS, seed: int = 43,
-                log: Callable[[str], None] | None = None) -> dict[str, Any]:
+                log: Callable[[str], None] | None = None
+                ) -> tuple[QueryAuditResult, dict[str, list[np.ndarray]]]:
     """Train each attack on ``train_images`` (public reconstructions) and score it on every
     query of ``held_out`` against the device's image; with the retrieved map image and the
-    best constant image as references. ``outputs`` (not JSON) holds the images, per attack."""
+    best constant image as references. Returns the result and the images behind it (per
+    attack and reference, and the device's own: :func:`figure`'s)."""
     from runtime.server.localizer import Localizer
 
     rng = np.random.default_rng(seed)
@@ -279,59 +274,56 @@ def audit_query(train_images: Sequence[np.ndarray], held_out: Sequence[HeldOut],
     if not targets:
         raise EvtoolError("no held-out queries to score the attacks on")
     height, width = targets[0].shape
-    result: dict[str, Any] = {"train_images": len(train_images), "queries": len(targets),
-                              "steps": steps, "attacks": {}, "outputs": {}}
+    scored: dict[str, InversionScores] = {}
+    outputs: dict[str, list[np.ndarray]] = {}
+    reference = {"retrieved map image": image_scores(retrieved, targets),
+                 "constant image": constant_reference(targets)}
     for attack in attacks:
         t0 = time.perf_counter()
         net = train_attack(train_images, attack, steps=steps, seed=seed, log=log)
-        out = invert(net, queries, attack, height, width)
-        result["outputs"][attack] = out
-        result["attacks"][attack] = {**scores(out, targets), "train_s": round(time.perf_counter() - t0, 1)}
+        outputs[attack] = invert(net, queries, attack, height, width)
+        s = image_scores(outputs[attack], targets)
+        scored[attack] = InversionScores(s.mae, s.ssim, s.corr, train_s=round(time.perf_counter() - t0, 1))
         if attack == "points":  # what the pose alone gives a server that holds the map
-            view = invert(net, map_views, "points", height, width)
-            result["outputs"][MAP_AT_POSE] = view
-            result["map_at_pose"] = scores(view, targets)
-    result["reference"] = {"retrieved map image": scores(retrieved, targets),
-                           "constant image": constant_reference(targets)}
-    if "map_at_pose" in result:
-        result["reference"][MAP_AT_POSE] = result.pop("map_at_pose")
-    result["outputs"]["retrieved map image"] = retrieved
-    result["outputs"]["device image"] = targets
+            outputs[MAP_AT_POSE] = invert(net, map_views, "points", height, width)
+            reference[MAP_AT_POSE] = image_scores(outputs[MAP_AT_POSE], targets)
+    outputs["retrieved map image"] = retrieved
+    outputs["device image"] = targets
     pinned = [len(q.placed_index) / max(len(q.lines), 1) for q in queries if q.placed_index is not None]
-    result["pinned_share_median"] = float(np.median(pinned)) if pinned else 0.0
-    result["verdicts"] = verdicts(result)
-    return result
+    return QueryAuditResult(train_images=len(train_images), queries=len(targets), steps=steps,
+                            attacks=scored, reference=reference,
+                            pinned_share_median=float(np.median(pinned)) if pinned else 0.0,
+                            verdicts=verdicts(scored, reference["constant image"])), outputs
 
 
-def verdicts(result: dict[str, Any]) -> dict[str, str]:
+def verdicts(attacks: dict[str, InversionScores], const: ImageScores) -> dict[str, str]:
     """Whether the point attack is strong enough to judge with, and for each line attack
-    whether the line query holds against it."""
-    const = result["reference"]["constant image"]
+    whether the line query holds against it (``const``: the constant image's scores)."""
     out: dict[str, str] = {}
-    pts = result["attacks"].get("points")
+    pts = attacks.get("points")
     if pts is not None:
         out["points"] = ("validated: the attack recovers the view from point queries"
-                         if pts["corr"] >= CORRELATION_GOAL and pts["mae"] < const["mae"] else
-                         f"not validated: correlation {pts['corr']:.2f} < {CORRELATION_GOAL} or no "
+                         if pts.corr >= CORRELATION_GOAL and pts.mae < const.mae else
+                         f"not validated: correlation {pts.corr:.2f} < {CORRELATION_GOAL} or no "
                          "closer than the constant image (a weak attack proves nothing)")
-    for name, sc in result["attacks"].items():
+    for name, sc in attacks.items():
         if name == "points":
             continue
-        holds = sc["corr"] <= CORRELATION_LIMIT and sc["mae"] >= const["mae"]
+        holds = sc.corr <= CORRELATION_LIMIT and sc.mae >= const.mae
         out[name] = ("holds: no closer than the constant image" if holds else
-                     f"does not hold: correlation {sc['corr']:.2f}, MAE {sc['mae']:.3f} against the "
-                     f"constant image's {const['corr']:.2f} / {const['mae']:.3f}")
+                     f"does not hold: correlation {sc.corr:.2f}, MAE {sc.mae:.3f} against the "
+                     f"constant image's {const.corr:.2f} / {const.mae:.3f}")
     return out
 
 
-def figure(result: dict[str, Any], rows: int = 4) -> np.ndarray:
-    """Tiles [rows x (device image, each attack, retrieved map image)] in [0, 1]."""
-    outs = result["outputs"]
-    names = ["device image", *result["attacks"], *(n for n in (MAP_AT_POSE, "retrieved map image")
-                                                    if n in outs)]
-    n = len(outs["device image"])
+def figure(result: QueryAuditResult, outputs: dict[str, list[np.ndarray]], rows: int = 4) -> np.ndarray:
+    """Tiles [rows x (device image, each attack, the map at the pose, retrieved map image)] in
+    [0, 1] (``outputs``: :func:`audit_query`'s images)."""
+    names = ["device image", *result.attacks, *(n for n in (MAP_AT_POSE, "retrieved map image")
+                                                 if n in outputs)]
+    n = len(outputs["device image"])
     lines = []
     for i in np.linspace(0, n - 1, min(rows, n)).astype(int):
-        lines.append(np.concatenate([np.pad(np.clip(outs[k][i], 0, 1), 2, constant_values=1.0)
+        lines.append(np.concatenate([np.pad(np.clip(outputs[k][i], 0, 1), 2, constant_values=1.0)
                                      for k in names], 1))
     return np.concatenate(lines, 0)

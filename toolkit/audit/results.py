@@ -6,28 +6,13 @@ key, one without a watermark no ``wrong_key``), as the audits always wrote them.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, ClassVar, TypeVar
+from typing import ClassVar
 
 from runtime.device.filter.config import FilterConfig
-from runtime.errors import EvtoolError
 from toolkit.audit.network_config import AttackConfig
 from toolkit.eval.results import MapSummary
-from toolkit.records import RecordError, from_json, to_json
-
-T = TypeVar("T")
-
-
-def _read(cls: type[T], path: str | Path, what: str) -> T:
-    """``cls`` from the JSON file ``path``, or an error naming the file and what is wrong."""
-    path = Path(path)
-    try:
-        return from_json(cls, json.loads(path.read_text()), path.name)
-    except (OSError, ValueError) as e:
-        reason = str(e) if isinstance(e, RecordError) else f"not {what} ({e})"
-        raise EvtoolError(f"{path}: {reason}") from None
+from toolkit.records import Record
 
 
 @dataclass(frozen=True)
@@ -154,7 +139,7 @@ ROW_HEADER = ("variant", "accuracy (localized)", "t / R error", "face sharpness 
 
 
 @dataclass(frozen=True)
-class SensorAuditResult:
+class SensorAuditResult(Record):
     """``evtool audit sensor``'s result: the settings it ran with, the map its localization
     used, and one row per variant (the first is the reference its measures compare against)."""
 
@@ -171,18 +156,6 @@ class SensorAuditResult:
     map: MapSummary | None
     rows: list[SensorRow] = field(default_factory=list)
     seconds: float = 0.0
-
-    def to_json(self) -> Any:
-        return to_json(self)
-
-    @classmethod
-    def from_json(cls, data: Any, where: str = "") -> SensorAuditResult:
-        return from_json(cls, data, where)
-
-    @classmethod
-    def read(cls, path: str | Path) -> SensorAuditResult:
-        """A result the audit wrote (``audit_sensor.json`` or ``--json``)."""
-        return _read(cls, path, "a sensor audit's JSON")
 
     def row(self, variant: str) -> SensorRow:
         """The row of the variant labelled ``variant``."""
@@ -309,7 +282,7 @@ class References:
 
 
 @dataclass(frozen=True)
-class NetworkAuditResult:
+class NetworkAuditResult(Record):
     """``evtool audit network``'s result (``audit_network.json``, ``--json``): the room, the
     base, the split, the attackers' settings, the constant-image reference and one row per
     network (the first the unprotected public base, which validates the attacks)."""
@@ -323,18 +296,6 @@ class NetworkAuditResult:
     attack: AttackConfig
     rows: list[NetworkRow] = field(default_factory=list)
     seconds: float = 0.0
-
-    def to_json(self) -> Any:
-        return to_json(self)
-
-    @classmethod
-    def from_json(cls, data: Any, where: str = "") -> NetworkAuditResult:
-        return from_json(cls, data, where)
-
-    @classmethod
-    def read(cls, path: str | Path) -> NetworkAuditResult:
-        """A result the audit wrote (``audit_network.json`` or ``--json``)."""
-        return _read(cls, path, "a network audit's JSON")
 
     def table(self) -> list[list[str]]:
         """The constant image's row, then every network's (:data:`NETWORK_HEADER`)."""
@@ -356,3 +317,34 @@ class LeakageRow:
     scores: ImageScores
     constant: ImageScores
     device_share: float = float("nan")
+
+
+# ---- evtool audit query -----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class InversionScores(ImageScores):
+    """A feature-inversion attack's images against the device's, and how long it trained."""
+
+    train_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class QueryAuditResult(Record):
+    """``evtool audit query``'s result (``--json``): each attack's scores on the held-out queries,
+    the references (the constant image, the retrieved map image, the map seen at the solved
+    pose), the share of a line query's features its pose pins down, and the verdicts in words."""
+
+    train_images: int
+    queries: int
+    steps: int
+    attacks: dict[str, InversionScores]
+    reference: dict[str, ImageScores]
+    pinned_share_median: float
+    verdicts: dict[str, str]
+
+    def table(self) -> list[list[str]]:
+        """One row per attack, then per reference: name, MAE, SSIM, corr, verdict."""
+        rows: list[tuple[str, ImageScores]] = [*self.attacks.items(), *self.reference.items()]
+        return [[name, f"{s.mae:.3f}", f"{s.ssim:.3f}", f"{s.corr:.2f}", self.verdicts.get(name, "")]
+                for name, s in rows]

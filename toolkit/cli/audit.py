@@ -74,20 +74,16 @@ def audit_query_cmd(
         ref, qry = images.reference_and_queries(s)
         amap = build_aligned_map(s, ref, work / Path(s).name / "map", overwrite=True)
         held.append(HeldOut(amap.root, ref, qry))
-    result = audit_query(train_images, held, steps=steps, attacks=attacks,
-                         log=lambda m: log.info("%s", m))
+    result, outputs = audit_query(train_images, held, steps=steps, attacks=attacks,
+                                  log=lambda m: log.info("%s", m))
     if figure_out is not None:
-        cv2.imwrite(str(figure_out), (figure(result) * 255).astype("uint8"))
-    result.pop("outputs")  # images: the figure's, not JSON
+        cv2.imwrite(str(figure_out), (figure(result, outputs) * 255).astype("uint8"))
     if json_out is not None:
-        json_out.write_text(json.dumps(result, indent=2))
-    c = result["reference"]["constant image"]
-    rows = [[name, f"{sc['mae']:.3f}", f"{sc['ssim']:.3f}", f"{sc['corr']:.2f}",
-             result["verdicts"].get(name, "")]
-            for name, sc in [*result["attacks"].items(), *result["reference"].items()]]
-    print_rows(f"feature inversion on {result['queries']} held-out queries ({result['train_images']} "
-                f"public training images; constant image corr {c['corr']:.2f})",
-                ["attack", "MAE", "SSIM", "corr", "verdict"], rows)
+        json_out.write_text(json.dumps(result.to_json(), indent=2))
+    c = result.reference["constant image"]
+    print_rows(f"feature inversion on {result.queries} held-out queries ({result.train_images} "
+               f"public training images; constant image corr {c.corr:.2f})",
+               ["attack", "MAE", "SSIM", "corr", "verdict"], result.table())
 
 
 @audit_app.command("sensor")

@@ -5,9 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
-from toolkit.records import from_json, to_json
+from toolkit.records import Record
 
 
 @dataclass(frozen=True)
@@ -59,10 +58,10 @@ class MapSummary:
 
 
 @dataclass(frozen=True)
-class LocalizeResult:
-    """``evtool eval localize``'s result for one scene (``result.json``): the queries' summary,
-    how straight the map is (its reference cameras after the Sim3), each query, and the other
-    query kinds scored on the same map."""
+class LocalizeResult(MapSummary, Record):
+    """``evtool eval localize``'s result for one scene (``result.json``): how straight the map
+    is (:class:`MapSummary`'s fields, its reference cameras after the Sim3), the queries'
+    summary, each query, and the other query kinds scored on the same map."""
 
     scene: str
     mode: str
@@ -73,28 +72,11 @@ class LocalizeResult:
     r_err_median_deg: float
     accuracy: float
     server_s_median: float
-    num_reference: int
-    num_registered: int
-    num_points3D: int
-    sim3_scale: float
-    sim3_cameras: int
-    map_t_err_median_m: float
-    map_t_err_max_m: float
-    map_r_err_median_deg: float
-    map_r_err_max_deg: float
-    reference_centers: list[list[float]]
     queries: list[QueryScore]
     points_query: QueriesSummary | None = None
     lines_query: QueriesSummary | None = None
     seconds_images: float = 0.0
     seconds_total: float = 0.0
-
-    def to_json(self) -> Any:
-        return to_json(self)
-
-    @classmethod
-    def from_json(cls, data: Any, where: str = "") -> LocalizeResult:
-        return from_json(cls, data, where)
 
     def row(self) -> list[str]:
         """The row of ``evtool eval localize``'s table (:data:`ROW_HEADER`)."""
