@@ -64,6 +64,9 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, objec
     np.save(tmp / "query.npy", ev)
     (tmp / "query.raw").write_bytes(RAW_HEADER + evt3_encode(ev["t"], ev["x"], ev["y"],
                                                               (ev["p"] > 0).astype(np.int64)))
+    short = ev[ev["t"] < int(ev["t"][0]) + 1_000_000]  # its first second: enough blocks to compare
+    (tmp / "query-1s.raw").write_bytes(RAW_HEADER + evt3_encode(short["t"], short["x"], short["y"],
+                                                                 (short["p"] > 0).astype(np.int64)))
     port = _free_port()
     proc = _start(srv, port)
     try:
@@ -202,7 +205,7 @@ def test_everything_on_the_device_sends_the_server_only_the_queries(served: dict
     localizes; the poses are those of the split run (the same images up to the fp16 wire)."""
     tmp = served["tmp"]
     common = ["client", "localize", "--bundle", str(served["dev"]), "--server", served["url"],
-              "--events", str(tmp / "query.raw"), "--query", "points"]
+              "--events", str(tmp / "query-1s.raw"), "--query", "points"]
     split = _evtool(*common, "--out", str(tmp / "poses-split"), token=served["token"])
     local = _evtool(*common, "--transport", "local", "--server-bundle", str(served["srv"]),
                     "--out", str(tmp / "poses-local"), token=served["token"])

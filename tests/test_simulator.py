@@ -361,10 +361,10 @@ def test_real_face_photographs_in_the_people_preset(tmp_path: Path) -> None:
 
 
 def test_the_render_kernel_is_every_quad_against_every_ray() -> None:
-    """The numba render kernel against its brute-force definition (all quads, all rays, in
+    """The numba render kernels against their brute-force definitions (all quads, all rays, in
     numpy) along a trajectory: the same nearest quad, depth and texture coordinates."""
     from toolkit.reference import ray_quad_hits_dense
-    from toolkit.simulator.scene import Room, _nearest_hits, pixel_rays
+    from toolkit.simulator.scene import Room, _atlas_coords, _nearest_hits, pixel_rays
     from toolkit.simulator.trajectory import Trajectory, TrajectorySpec
 
     cfg = preset_config("room", width=96, height=72, seed=4)
@@ -385,6 +385,11 @@ def test_the_render_kernel_is_every_quad_against_every_ray() -> None:
         np.testing.assert_allclose(depth[hit], rd[hit], rtol=1e-6)
         np.testing.assert_allclose(s[hit], rs[hit], atol=1e-9)
         np.testing.assert_allclose(t[hit], rt[hit], atol=1e-9)
+        # the atlas coordinates: bitwise what the numpy form gives (the render's numbers stay)
+        off = room._offsets[best]
+        mx, my = _atlas_coords(best, s, t, room._offsets)
+        np.testing.assert_array_equal(mx, (off[:, 0] + s * off[:, 2]).astype(np.float32))
+        np.testing.assert_array_equal(my, (off[:, 1] + t * off[:, 3]).astype(np.float32))
         hits += int(hit.sum())
         assert len(np.unique(best[hit])) >= 2  # a view of several quads, not one wall
     assert hits > 0.95 * 12 * rays.shape[1]  # a closed room: (almost) every ray hits

@@ -69,12 +69,14 @@ def room_config(board_cfg: Any) -> Any:
                          principal_offset=board_cfg.principal_offset)
 
 
-def cut_room(room: Path, tmp: Path) -> tuple[Path, Path]:
-    """The room's events cut into its map part (the first 70%) and its query part."""
+def cut_room(room: Path, tmp: Path, map_s: float | None = None) -> tuple[Path, Path]:
+    """The room's events cut into its map part (the first 70%, or its first ``map_s`` seconds)
+    and its query part (the rest)."""
     ev = read_events(room / "events.npz")
     t = ev.events["t"]
     cut = int(np.searchsorted(t, t[0] + 0.7 * (t[-1] - t[0])))
-    write_events(tmp / "room.npz", Recording(ev.events[:cut], ev.width, ev.height))
+    end = cut if map_s is None else int(np.searchsorted(t, t[0] + map_s * 1e6))
+    write_events(tmp / "room.npz", Recording(ev.events[:end], ev.width, ev.height))
     write_events(tmp / "query.npz", Recording(ev.events[cut:], ev.width, ev.height))
     return tmp / "room.npz", tmp / "query.npz"
 

@@ -336,9 +336,8 @@ class Room:
         u = self._u[keep] @ r_cw.T
         v = self._v[keep] @ r_cw.T
         best, depth, sb, tb = _nearest_hits(rays, o, u, v)  # float32 rays: promoted exactly
-        off = self._offsets[keep][best]
-        mapx = (off[:, 0] + sb * off[:, 2]).astype(np.float32).reshape(height, width)
-        mapy = (off[:, 1] + tb * off[:, 3]).astype(np.float32).reshape(height, width)
+        mapx, mapy = _atlas_coords(best, sb, tb, self._offsets[keep])
+        mapx, mapy = mapx.reshape(height, width), mapy.reshape(height, width)
         img = cv2.remap(self.atlas, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         hit = np.isfinite(depth).reshape(height, width)
         img = np.where(hit, img, 0.5).astype(np.float32)
@@ -387,6 +386,23 @@ def _nearest_hits(rays: np.ndarray, o: np.ndarray, u: np.ndarray, v: np.ndarray
             best[j], sb[j], tb[j] = q, s, t
         depth[j] = near
     return best, depth, sb, tb
+
+
+@numba.njit(cache=True, nogil=True)
+def _atlas_coords(best: np.ndarray, s: np.ndarray, t: np.ndarray, offsets: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Each pixel's position in the texture atlas: its quad's ``x0 + s·sx``, ``y0 + t·sy``
+    (``offsets`` [Q, 4] float32: x0, y0, sx, sy), computed in float64 and stored as float32,
+    as ``(off[best, 0] + s * off[best, 2]).astype(float32)`` does, without its temporaries (a
+    third of a render in numpy)."""
+    n = best.shape[0]
+    mapx = np.empty(n, np.float32)
+    mapy = np.empty(n, np.float32)
+    for j in range(n):
+        q = best[j]
+        mapx[j] = np.float64(offsets[q, 0]) + s[j] * np.float64(offsets[q, 2])
+        mapy[j] = np.float64(offsets[q, 1]) + t[j] * np.float64(offsets[q, 3])
+    return mapx, mapy
 
 
 def pixel_rays(k: np.ndarray, width: int, height: int) -> np.ndarray:
