@@ -30,11 +30,11 @@ def test_scale_distance_makes_an_events_only_map_metric(tmp_path: Path) -> None:
 
     cfg = room_config(preset_config("board", duration_s=BOARD_SECONDS, seed=56001))
     scene = simulate_scene(tmp_path / "sim-room", cfg, txt=False)
-    room, _ = cut_room(scene, tmp_path, map_s=3.0)  # 3 s: as many metres to measure, half the blocks
+    room, _ = cut_room(scene, tmp_path, map_s=2.0)  # 2 s of the room: metres enough, a third of its blocks
     cfg.calibration.write(tmp_path / "calib.yaml")
     sc = load_scene(scene)
     t0 = int(next(open_events(room).chunks())["t"][0])
-    ta, tb = 0.4, 2.6  # in the map's part of the room
+    ta, tb = 0.3, 1.8  # in the map's part of the room
     metres = float(np.linalg.norm(sc.pose_at(t0 + ta * 1e6)[1] - sc.pose_at(t0 + tb * 1e6)[1]))
     p = subprocess.run([sys.executable, "-m", "toolkit.cli", "map", str(room), "--calib", "calib.yaml",
                         "--out", "metric", "--scale-distance", str(ta), str(tb), f"{metres:.4f}"],
