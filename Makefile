@@ -21,7 +21,7 @@ test: $(STAMP)
 	-$(MAKE) -s triton  # best effort: without it the Triton tests skip
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/mypy
-	$(PY) -m pytest -q -n auto --dist loadfile -p no:randomly  # one worker per core, a test file per worker
+	$(PY) -m pytest -q -n auto --dist loadfile --no-loadscope-reorder -p no:randomly  # one worker per core, a test file per worker, in conftest's order (xdist would sort the files by their number of tests: the 2-test guide last)
 
 # the same suite in a random order (pytest-randomly; it prints the seed to rerun an order with
 # -p randomly -p "randomly_seed=N"): every test builds what it needs
@@ -30,7 +30,7 @@ test-shuffled: $(STAMP)
 
 # the minutes-long end-to-end checks the default run leaves out (pyproject's 'slow' marker)
 test-slow: $(STAMP)
-	$(PY) -m pytest -q -n auto --dist loadfile -m slow
+	$(PY) -m pytest -q -n auto --dist loadfile --no-loadscope-reorder -m slow
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
