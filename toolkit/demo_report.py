@@ -8,6 +8,7 @@ import json
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
+from toolkit.audit.results import ImageScores as Scores  # the three scores, one home (the audits')
 from toolkit.records import from_json, to_json
 
 LogValue = float | int | str | bool | None
@@ -113,13 +114,6 @@ class NetworkProtection:
     device_bundle: str = ""
     server_bundle: str = ""
     seconds: float = 0.0
-
-
-@dataclass(frozen=True)
-class Scores:
-    mae: float
-    ssim: float
-    corr: float
 
 
 @dataclass(frozen=True)

@@ -293,19 +293,19 @@ def plot(result: dict[str, Any], path: Path, extra: list[LeakageRow] | None = No
 
     const = result["reference"]["constant"]["mae"]
     fig, ax = plt.subplots(figsize=(7.5, 4.6))
-    def label(split: list[int], protection: str, legit: dict[str, float]) -> str:
-        return f"{split[0]},{split[1]} {protection}\nlegit {legit['mae'] / const:.2f}x"
+    def label(split: list[int], protection: str, legit_mae: float) -> str:
+        return f"{split[0]},{split[1]} {protection}\nlegit {legit_mae / const:.2f}x"
 
     colour = {s: f"C{i}" for i, s in enumerate(sorted({c["sigma"] for c in result["cells"]}))}
     for c in result["cells"]:
         x, y = 100 * c["device_share"], c["strongest"]["corr"]
         ax.scatter(x, y, marker="o" if c["sigma"] == 0 else "s", s=40, c=colour[c["sigma"]])
-        ax.annotate(label(c["split"], c["protection"], c["legitimate"]), (x, y), fontsize=6,
+        ax.annotate(label(c["split"], c["protection"], c["legitimate"]["mae"]), (x, y), fontsize=6,
                     xytext=(3, 2), textcoords="offset points")
     for r in extra or []:
         x, y = 100 * r.device_share, r.scores.corr
         ax.scatter(x, y, marker="*", s=90, c="k")
-        ax.annotate(label(list(r.split), r.protection, to_json(r.legitimate)), (x, y), fontsize=6,
+        ax.annotate(label(list(r.split), r.protection, r.legitimate.mae), (x, y), fontsize=6,
                     xytext=(3, -12), textcoords="offset points")
     ax.axhline(0.3, ls="--", c="gray", lw=0.8)
     ax.axvline(15, ls=":", c="gray", lw=0.8)
